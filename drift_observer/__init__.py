@@ -1,0 +1,7 @@
+"""drift_observer: steady-state Kalman drift observer for NOx model/sensor fusion.
+
+The ROS-free core is :mod:`drift_observer.estimator`; :mod:`drift_observer.node` is the
+ROS 2 node, a thin adapter over it.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,75 @@
+"""``drift-observer``: one console script, one sub-command per module.
+
+Each command module defines ``add_arguments(parser)`` and ``run(args) -> int``; only the
+module of the command asked for is imported, so ROS-free commands never load rclpy. A
+:class:`~drift_observer.errors.CliError` (or ``ValueError``/``OSError`` from input checks) is
+reported as one line on stderr with a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from .errors import CliError
+
+PROG = "drift-observer"
+
+#: command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "node": ("drift_observer.node", "run the live ROS 2 node (accepts --ros-args ...)"),
+    "synth": ("drift_observer.synth", "write a synthetic bench bag with ground truth"),
+    "replay": ("drift_observer.replay", "run the observer over a bag, write the outputs"),
+    "play": ("drift_observer.play", "publish a bag into the ROS graph (optionally /clock)"),
+    "identify": ("drift_observer.identify", "fit the sensor's a and tau from a step test"),
+    "tune": ("drift_observer.tune", "choose noise_ratio from data"),
+    "plot": ("drift_observer.plot", "plot a replayed bag (the paper's Figs. 7/8)"),
+    "param": ("drift_observer.param_client", "get/set a parameter of a running node"),
+    "demo": ("drift_observer.demo", "the end-to-end demo on a built-in synthetic bench"),
+}
+
+
+def _usage() -> str:
+    lines = [f"usage: {PROG} COMMAND [ARGS ...]", "", "commands:"]
+    width = max(len(c) for c in COMMANDS)
+    lines += [f"  {c:<{width}}  {h}" for c, (_, h) in COMMANDS.items()]
+    lines += ["", f"'{PROG} COMMAND --help' describes each command."]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``drift-observer`` console script."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if args else 2
+    command, rest = args[0], args[1:]
+    if command not in COMMANDS:
+        print(f"{PROG}: error: unknown command '{command}'\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[command][0])
+    parser = argparse.ArgumentParser(
+        prog=f"{PROG} {command}", description=COMMANDS[command][1]
+    )
+    module.add_arguments(parser)
+    if getattr(module, "PASS_THROUGH", False):
+        ns, extra = parser.parse_known_args(rest)
+        ns.ros_args = extra
+    else:
+        ns = parser.parse_args(rest)
+    try:
+        return int(module.run(ns) or 0)
+    except CliError as exc:
+        print(f"{PROG} {command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except (ValueError, OSError) as exc:
+        print(f"{PROG} {command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

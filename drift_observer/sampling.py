@@ -1,0 +1,244 @@
+"""Sampling semantics shared by the live node and offline replay.
+
+The filter steps at clock times that are integer multiples of ``sample_period``
+(``t_k = k * period``), starting at the first grid time at or after the first model sample.
+At step ``t_k`` it takes a zero-order hold of the inputs:
+
+* the model value is the latest model message stamped ``<= t_k``, if it is at most
+  ``model_timeout`` old; otherwise there is no model value and the step is skipped;
+* the sensor value is the latest sensor message stamped ``<= t_k``, if it is at most
+  ``sensor_timeout`` old; otherwise the step is a prediction only.
+
+A non-finite message value (NaN, +-inf) is an invalid sample: it is counted, and it replaces
+the held value (a sensor that reports "invalid" is not held at its last good value).
+
+The live node stamps messages with its clock on receipt and calls :meth:`Sampler.advance`
+from its timer; ``replay`` stamps them with the bag's log time and calls it per chunk. Both go
+through this one class, so both see the same steps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["SampledSteps", "Sampler", "SamplerCounters"]
+
+_NS = 1_000_000_000
+
+
+class SampledSteps(NamedTuple):
+    """Steps produced by one :meth:`Sampler.advance` call (NaN = no value)."""
+
+    t_ns: npt.NDArray[np.int64]
+    model: npt.NDArray[np.float64]
+    sensor: npt.NDArray[np.float64]
+
+
+@dataclass
+class SamplerCounters:
+    """Message-level counts."""
+
+    model_msgs: int = 0
+    sensor_msgs: int = 0
+    rejected_model: int = 0
+    rejected_sensor: int = 0
+
+
+def _seconds_to_ns(name: str, value: float) -> int:
+    if not (0.0 < value < math.inf):
+        raise ValueError(f"{name} must be in (0, inf) s, got {value!r}")
+    return round(value * _NS)
+
+
+class _Stream:
+    """Pending messages of one input plus the latest one already applied to a step."""
+
+    def __init__(self) -> None:
+        self.t: list[npt.NDArray[np.int64]] = []
+        self.v: list[npt.NDArray[np.float64]] = []
+        self.scalar_t: list[int] = []
+        self.scalar_v: list[float] = []
+        self.last_t: int | None = None  # newest stamp seen (monotonicity check)
+        self.held_t: int | None = None  # latest message applied to a processed step
+        self.held_v = math.nan
+
+    def check(self, t0: int, name: str) -> None:
+        if self.last_t is not None and t0 < self.last_t:
+            raise ValueError(
+                f"{name} timestamps go backwards ({t0} ns after {self.last_t} ns)"
+            )
+
+    def pending(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+        if self.scalar_t:
+            self.t.append(np.asarray(self.scalar_t, dtype=np.int64))
+            self.v.append(np.asarray(self.scalar_v, dtype=np.float64))
+            self.scalar_t, self.scalar_v = [], []
+        if not self.t:
+            return np.empty(0, np.int64), np.empty(0, np.float64)
+        if len(self.t) > 1:
+            self.t = [np.concatenate(self.t)]
+            self.v = [np.concatenate(self.v)]
+        return self.t[0], self.v[0]
+
+    def hold(
+        self, grid: npt.NDArray[np.int64], timeout_ns: int
+    ) -> npt.NDArray[np.float64]:
+        """Zero-order hold of this stream at ``grid``; consumes messages up to grid[-1]."""
+        t, v = self.pending()
+        if t.size:
+            idx = np.searchsorted(t, grid, side="right") - 1
+            have = idx >= 0
+            src_t = t[np.maximum(idx, 0)]
+            src_v = v[np.maximum(idx, 0)]
+        else:
+            have = np.zeros(grid.shape, dtype=bool)
+            src_t = np.zeros(grid.shape, dtype=np.int64)
+            src_v = np.full(grid.shape, np.nan)
+        if self.held_t is not None:
+            src_t = np.where(have, src_t, self.held_t)
+            src_v = np.where(have, src_v, self.held_v)
+            have = np.ones(grid.shape, dtype=bool)
+        out = np.where(have & (grid - src_t <= timeout_ns), src_v, np.nan)
+        used = int(np.searchsorted(t, grid[-1], side="right"))
+        if used:
+            self.held_t, self.held_v = int(t[used - 1]), float(v[used - 1])
+            self.t = [t[used:]] if used < t.size else []
+            self.v = [v[used:]] if used < t.size else []
+        return out
+
+
+class Sampler:
+    """Step grid, zero-order hold and input timeouts (see the module docstring).
+
+    Args:
+        sample_period: step period (s), > 0.
+        sensor_timeout: oldest sensor sample still used (s), > 0.
+        model_timeout: oldest model sample still used (s), > 0.
+    """
+
+    def __init__(
+        self, sample_period: float, sensor_timeout: float, model_timeout: float = 0.5
+    ) -> None:
+        self.period_ns = _seconds_to_ns("sample_period", sample_period)
+        self.sensor_timeout_ns = _seconds_to_ns("sensor_timeout", sensor_timeout)
+        self.model_timeout_ns = _seconds_to_ns("model_timeout", model_timeout)
+        self.counters = SamplerCounters()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all messages and the grid position (e.g. after a backwards time jump)."""
+        self._model = _Stream()
+        self._sensor = _Stream()
+        self._next_k: int | None = None
+        self._last_step_ns: int | None = None
+
+    def set_timeouts(
+        self, sensor_timeout: float | None = None, model_timeout: float | None = None
+    ) -> None:
+        """Change the input timeouts (s); applies from the next step."""
+        if sensor_timeout is not None:
+            self.sensor_timeout_ns = _seconds_to_ns("sensor_timeout", sensor_timeout)
+        if model_timeout is not None:
+            self.model_timeout_ns = _seconds_to_ns("model_timeout", model_timeout)
+
+    @property
+    def last_step_ns(self) -> int | None:
+        """Clock time of the last step produced, or None."""
+        return self._last_step_ns
+
+    @property
+    def next_step_ns(self) -> int | None:
+        """Clock time of the next step, once a model sample has arrived."""
+        return None if self._next_k is None else self._next_k * self.period_ns
+
+    # ----------------------------------------------------------------- input
+
+    def _first(self, t0: int) -> None:
+        if self._next_k is None:
+            self._next_k = -(-t0 // self.period_ns)  # first grid time >= t0
+
+    def add_model(self, t_ns: int, value: float) -> bool:
+        """One model message stamped ``t_ns``; returns False if its value is invalid."""
+        s = self._model
+        s.check(t_ns, "model")
+        s.last_t = t_ns
+        s.scalar_t.append(t_ns)
+        s.scalar_v.append(value)
+        self._first(t_ns)
+        self.counters.model_msgs += 1
+        ok = math.isfinite(value)
+        if not ok:
+            self.counters.rejected_model += 1
+        return ok
+
+    def add_sensor(self, t_ns: int, value: float) -> bool:
+        """One sensor message stamped ``t_ns``; returns False if its value is invalid."""
+        s = self._sensor
+        s.check(t_ns, "sensor")
+        s.last_t = t_ns
+        s.scalar_t.append(t_ns)
+        s.scalar_v.append(value)
+        self.counters.sensor_msgs += 1
+        ok = math.isfinite(value)
+        if not ok:
+            self.counters.rejected_sensor += 1
+        return ok
+
+    def extend(
+        self,
+        model_t: npt.ArrayLike,
+        model_v: npt.ArrayLike,
+        sensor_t: npt.ArrayLike,
+        sensor_v: npt.ArrayLike,
+    ) -> None:
+        """Many messages at once (each stream sorted by stamp), as replay reads them."""
+        for stream, name, t_in, v_in in (
+            (self._model, "model", model_t, model_v),
+            (self._sensor, "sensor", sensor_t, sensor_v),
+        ):
+            t = np.asarray(t_in, dtype=np.int64)
+            v = np.asarray(v_in, dtype=np.float64)
+            if t.size == 0:
+                continue
+            if t.shape != v.shape:
+                raise ValueError(f"{name}: stamps and values differ in length")
+            stream.check(int(t[0]), name)
+            if t.size > 1 and bool(np.any(t[1:] < t[:-1])):
+                raise ValueError(f"{name} timestamps go backwards")
+            stream.pending()  # flush scalar messages first, keeping order
+            stream.t.append(t)
+            stream.v.append(v)
+            stream.last_t = int(t[-1])
+            bad = int(np.count_nonzero(~np.isfinite(v)))
+            if name == "model":
+                self._first(int(t[0]))
+                self.counters.model_msgs += t.size
+                self.counters.rejected_model += bad
+            else:
+                self.counters.sensor_msgs += t.size
+                self.counters.rejected_sensor += bad
+
+    # ----------------------------------------------------------------- steps
+
+    def advance(self, now_ns: int, inclusive: bool = True) -> SampledSteps:
+        """All steps with ``t_k <= now_ns`` (``< now_ns`` if not inclusive) not yet produced.
+
+        Messages stamped after the last step produced stay pending for later steps.
+        """
+        if self._next_k is None:
+            return SampledSteps(np.empty(0, np.int64), np.empty(0), np.empty(0))
+        p = self.period_ns
+        k_last = now_ns // p if inclusive else (now_ns - 1) // p
+        if k_last < self._next_k:
+            return SampledSteps(np.empty(0, np.int64), np.empty(0), np.empty(0))
+        grid = np.arange(self._next_k, k_last + 1, dtype=np.int64) * p
+        model = self._model.hold(grid, self.model_timeout_ns)
+        sensor = self._sensor.hold(grid, self.sensor_timeout_ns)
+        self._next_k = k_last + 1
+        self._last_step_ns = int(grid[-1])
+        return SampledSteps(grid, model, sensor)

@@ -1,0 +1,37 @@
+"""Test-wide setup: every DDS participant stays on loopback, in a domain of this run's own.
+
+ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a ROS_DOMAIN_ID derived from this pytest
+process are set before anything imports rclpy; subprocesses inherit them (use ``ros_env``).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+
+import pytest
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.pop("ROS_STATIC_PEERS", None)
+if "DRIFT_OBSERVER_TEST_DOMAIN" in os.environ:
+    os.environ["ROS_DOMAIN_ID"] = os.environ["DRIFT_OBSERVER_TEST_DOMAIN"]
+else:
+    # 1..100: a different domain for each run, so parallel runs do not cross-talk.
+    os.environ["ROS_DOMAIN_ID"] = str(random.Random(os.getpid()).randint(1, 100))
+os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "1")
+
+
+@pytest.fixture
+def ros_env() -> dict[str, str]:
+    """Environment for subprocesses that join this run's DDS domain (loopback only)."""
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+@pytest.fixture
+def repo_root() -> Path:
+    """The repository root (for config files)."""
+    return Path(__file__).resolve().parent.parent

@@ -1,0 +1,452 @@
+"""The estimator core against independent truth: DARE, the Riccati recursion (eq. 6), mpmath,
+filterpy's Kalman filter, and synthetic data with a known drift."""
+
+from __future__ import annotations
+
+import math
+
+import mpmath
+import numpy as np
+import pytest
+import scipy.linalg
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drift_observer import estimator as est
+from drift_observer.estimator import (
+    DriftObserver,
+    filter_batch,
+    innovation_variance,
+    steady_state_covariance,
+    steady_state_gain,
+    tau_to_steps,
+)
+
+# --------------------------------------------------------------------------- references
+
+
+def system(a: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A, B, C of eq. (2)."""
+    return (
+        np.array([[1.0, 0.0], [1.0 - a, a]]),
+        np.array([0.0, 1.0 - a]),
+        np.array([[0.0, 1.0]]),
+    )
+
+
+def dare_gain_cov(a: float, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gain and posterior covariance from scipy's DARE (sigma_v^2 = 1)."""
+    A, _, C = system(a)
+    Q = np.diag([rho, 0.0])
+    M = scipy.linalg.solve_discrete_are(A.T, C.T, Q, np.array([[1.0]]))  # prior P
+    K = (M @ C.T / (C @ M @ C.T + 1.0)).ravel()
+    P = (np.eye(2) - np.outer(K, C)) @ M
+    return K, P
+
+
+def riccati_iterate(a: np.ndarray, rho: np.ndarray, iters: int) -> tuple[np.ndarray, ...]:
+    """Eq. (6a)-(6c) iterated (vectorised over parameter pairs) from P = I."""
+    n = a.size
+    p1, p2, p4 = np.ones(n), np.zeros(n), np.ones(n)
+    b = 1.0 - a
+    for _ in range(iters):
+        # (6a): M = A P A^T + Q
+        m1 = p1 + rho
+        m2 = b * p1 + a * p2
+        m4 = b * (b * p1 + a * p2) + a * (b * p2 + a * p4)
+        # (6b), (6c)
+        s = m4 + 1.0
+        k1, k2 = m2 / s, m4 / s
+        p1, p2, p4 = m1 - k1 * m2, (1.0 - k2) * m2, (1.0 - k2) * m4
+    return k1, k2, p1, p2, p4
+
+
+def mp_gain(a: float, rho: float) -> tuple[mpmath.mpf, mpmath.mpf]:
+    """The fixed point of eq. (6) itself, solved by Newton's method in 50-digit arithmetic.
+
+    Unknowns: the prior covariance M = [[m1, m2], [m2, m4]]; equation: one pass of
+    (6c) then (6a) maps M to itself. Starts from scipy's DARE; independent of the quartic.
+    """
+    A, _, C = system(a)
+    M0 = scipy.linalg.solve_discrete_are(A.T, C.T, np.diag([rho, 0.0]), np.array([[1.0]]))
+    with mpmath.workdps(50):
+        a_, r_ = mpmath.mpf(a), mpmath.mpf(rho)
+        b_ = 1 - a_
+
+        def residual(m1: mpmath.mpf, m2: mpmath.mpf, m4: mpmath.mpf) -> list[mpmath.mpf]:
+            s = m4 + 1
+            k1, k2 = m2 / s, m4 / s
+            p1, p2, p4 = m1 - k1 * m2, (1 - k2) * m2, (1 - k2) * m4  # (6c)
+            n1 = p1 + r_  # (6a)
+            n2 = b_ * p1 + a_ * p2
+            n4 = b_ * (b_ * p1 + a_ * p2) + a_ * (b_ * p2 + a_ * p4)
+            return [n1 - m1, n2 - m2, n4 - m4]
+
+        m1, m2, m4 = mpmath.findroot(
+            residual, (mpmath.mpf(M0[0, 0]), mpmath.mpf(M0[0, 1]), mpmath.mpf(M0[1, 1])),
+            tol=mpmath.mpf(10) ** -45, maxsteps=200,
+        )
+        assert max(abs(r) for r in residual(m1, m2, m4)) < mpmath.mpf(10) ** -40
+        return m2 / (m4 + 1), m4 / (m4 + 1)
+
+
+A_GRID = np.concatenate([np.linspace(0.0, 0.99, 34), [0.995, 0.999]])
+RHO_GRID = np.logspace(-6, 4, 41)
+
+
+# --------------------------------------------------------------------------- the gain
+
+
+def test_gain_matches_dare_on_dense_grid() -> None:
+    worst = 0.0
+    for a in A_GRID:
+        for rho in RHO_GRID:
+            k = np.array(steady_state_gain(float(a), float(rho)))
+            ref, _ = dare_gain_cov(float(a), float(rho))
+            worst = max(worst, float(np.max(np.abs(k - ref) / np.abs(ref))))
+    assert worst <= 1e-9
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    a=st.floats(0.0, 0.999),
+    log_rho=st.floats(-6.0, 4.0),
+)
+def test_gain_matches_dare_random(a: float, log_rho: float) -> None:
+    rho = 10.0**log_rho
+    k = np.array(steady_state_gain(a, rho))
+    ref, _ = dare_gain_cov(a, rho)
+    np.testing.assert_allclose(k, ref, rtol=1e-9, atol=0)
+
+
+def test_gain_is_the_fixed_point_of_the_riccati_recursion() -> None:
+    aa, rr = np.meshgrid(np.linspace(0.0, 0.95, 20), np.logspace(-2, 4, 25))
+    a, rho = aa.ravel(), rr.ravel()
+    k1, k2, *_ = riccati_iterate(a, rho, 20000)
+    for i in range(a.size):
+        g = steady_state_gain(float(a[i]), float(rho[i]))
+        assert g[0] == pytest.approx(k1[i], rel=1e-9)
+        assert g[1] == pytest.approx(k2[i], rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("a", "rho"),
+    [
+        (0.0, 1e-12), (0.0, 1.0), (0.0, 1e8), (0.5, 1e-12), (0.999999, 1e-12),
+        (0.999999, 1.0), (0.999999, 1e8), (1e-12, 1e-6), (0.9, 1.0), (0.9, 2.0),
+        (0.999, 1e-6), (0.999, 1e4), (0.3, 3e-9),
+    ],
+)
+def test_gain_full_precision_at_the_ends(a: float, rho: float) -> None:
+    k1, k2 = steady_state_gain(a, rho)
+    ref1, ref2 = mp_gain(a, rho)
+    assert math.isfinite(k1) and math.isfinite(k2)
+    assert k1 == pytest.approx(float(ref1), rel=1e-13)
+    assert k2 == pytest.approx(float(ref2), rel=1e-13)
+    # eq. (22a) holds at the true fixed point (checked in 50 digits: 1 - k2 cancels in floats)
+    assert float(ref1) == pytest.approx(float(mpmath.sqrt(rho * (1 - ref2))), rel=1e-13)
+    assert 0.0 < k2 < 1.0
+
+
+def test_paper_fig6_example_and_the_erratum() -> None:
+    """a = 0.9, sigma_v^2 = 1, sigma_w^2 in {1, 2} (the paper's Fig. 6)."""
+    k1, k2 = steady_state_gain(0.9, 1.0)
+    assert (round(k1, 6), round(k2, 6)) == (0.832120, 0.307576)
+    k1b, k2b = steady_state_gain(0.9, 2.0)
+    ref, _ = dare_gain_cov(0.9, 2.0)
+    np.testing.assert_allclose([k1b, k2b], ref, rtol=1e-12)
+
+    def printed_closed_form(a: float, rho: float) -> tuple[float, float]:
+        # Iterate the printed eqs. (21) and (22b) to their own fixed point.
+        k2 = 0.5
+        for _ in range(10000):
+            s = (1 - a) * math.sqrt(rho / (1 - k2) * (1 + a - a * k2) + a * a * k2)
+            k2 = s / (s + 1)
+        return math.sqrt((1 - k2) * rho), k2
+
+    p1, p2 = printed_closed_form(0.9, 1.0)
+    assert (round(p1, 4), round(p2, 4)) == (0.9339, 0.1279)
+    assert abs(p2 - k2) > 0.1  # the printed closed form is not the fixed point of eq. (6)
+
+
+# --------------------------------------------------------------------------- covariance
+
+
+def test_covariance_matches_dare_and_recursion() -> None:
+    worst = 0.0
+    for a in A_GRID:
+        for rho in RHO_GRID[::2]:
+            P = steady_state_covariance(float(a), float(rho))
+            _, ref = dare_gain_cov(float(a), float(rho))
+            ref = 0.5 * (ref + ref.T)
+            worst = max(worst, float(np.max(np.abs(P - ref) / np.abs(ref))))
+    assert worst <= 1e-9
+    a = np.array([0.9, 0.9, 0.5])
+    rho = np.array([1.0, 2.0, 0.1])
+    *_, p1, p2, p4 = riccati_iterate(a, rho, 5000)
+    for i in range(3):
+        P = steady_state_covariance(float(a[i]), float(rho[i]), sigma_v2=2.5)
+        np.testing.assert_allclose(
+            P / 2.5, [[p1[i], p2[i]], [p2[i], p4[i]]], rtol=1e-10
+        )
+
+
+def test_innovation_variance() -> None:
+    a, rho = 0.8, 0.3
+    A, _, C = system(a)
+    M = scipy.linalg.solve_discrete_are(A.T, C.T, np.diag([rho, 0.0]), np.array([[1.0]]))
+    assert innovation_variance(a, rho, 4.0) == pytest.approx(4.0 * (M[1, 1] + 1.0), rel=1e-10)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+@pytest.mark.parametrize("a", [1.0, -0.1, 1.5, math.nan, math.inf, "0.5", None, True])
+def test_invalid_a(a: object) -> None:
+    with pytest.raises(ValueError, match=r"^a must"):
+        steady_state_gain(a, 1.0)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"^a must"):
+        DriftObserver(a=a)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("rho", [0.0, -1.0, math.nan, math.inf])
+def test_invalid_noise_ratio(rho: float) -> None:
+    with pytest.raises(ValueError, match=r"noise_ratio must be in \(0, inf\)"):
+        steady_state_gain(0.9, rho)
+    with pytest.raises(ValueError, match="noise_ratio"):
+        filter_batch([1.0], [1.0], noise_ratio=rho)
+
+
+def test_invalid_delay_and_drift() -> None:
+    with pytest.raises(ValueError, match="delay_steps must be an integer"):
+        DriftObserver(delay_steps=2.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"delay_steps must be in \[0, 10\]"):
+        DriftObserver(delay_steps=11, max_delay_steps=10)
+    with pytest.raises(ValueError, match="delay_steps"):
+        DriftObserver(delay_steps=-1)
+    with pytest.raises(ValueError, match="initial_drift must be finite"):
+        DriftObserver(initial_drift=math.nan)
+    with pytest.raises(ValueError, match="sigma_v2"):
+        steady_state_covariance(0.9, 1.0, sigma_v2=0.0)
+
+
+def test_tau_to_steps_rounds_halves_up_and_survives_float_error() -> None:
+    assert tau_to_steps(0.75, 0.1) == 8  # the paper's case (round() would give 8 too)
+    assert tau_to_steps(0.65, 0.1) == 7  # 6.5 -> 7 (round(6.5) == 6)
+    assert tau_to_steps(0.6, 0.1) == 6  # 0.6 / 0.1 == 5.999...
+    assert tau_to_steps(0.3, 0.1) == 3  # 2.9999999999999996
+    assert tau_to_steps(0.05, 0.1) == 1
+    assert tau_to_steps(0.0, 0.1) == 0
+    assert tau_to_steps(0.04, 0.1) == 0
+    with pytest.raises(ValueError, match="tau"):
+        tau_to_steps(-0.1, 0.1)
+    with pytest.raises(ValueError, match="sample_period"):
+        tau_to_steps(0.5, 0.0)
+
+
+# --------------------------------------------------------------------------- streaming filter
+
+
+def test_startup_state_and_delay_padding() -> None:
+    a, k = 0.8, steady_state_gain(0.8, 1.0)
+    obs = DriftObserver(a=a, delay_steps=3, noise_ratio=1.0, initial_drift=2.0)
+    theta = obs.step(10.0, 15.0)
+    # x0 = [2, 15]; u_0 = m_0 = 10 (padded); prior x_f = 0.2*2 + 0.8*15 + 0.2*10
+    xp = (1 - a) * 2.0 + a * 15.0 + (1 - a) * 10.0
+    assert theta == pytest.approx(2.0 + k[0] * (15.0 - xp), rel=1e-15)
+    assert obs.delayed_model == 10.0
+    for m in (20.0, 30.0):
+        obs.step(m, None)
+        assert obs.delayed_model == 10.0  # still padding with the first model value
+    obs.step(40.0, None)
+    assert obs.delayed_model == 10.0  # m_{3-3} = m_0
+    obs.step(50.0, None)
+    assert obs.delayed_model == 20.0  # m_{4-3}
+    assert obs.estimate_aligned == pytest.approx(20.0 + obs.drift)
+
+    obs2 = DriftObserver(a=a, delay_steps=0, initial_drift=2.0)
+    obs2.step(10.0, math.nan)  # no sensor: x0 = [2, m0 + 2]
+    assert obs2.state == pytest.approx((2.0, (1 - a) * 2 + a * 12.0 + (1 - a) * 10.0))
+
+
+def test_invalid_samples_never_enter_the_state() -> None:
+    obs = DriftObserver(a=0.9, delay_steps=2, noise_ratio=1.0)
+    for _ in range(5):
+        obs.step(100.0, 110.0)
+    state = obs.state
+    for bad in (math.nan, math.inf, -math.inf):
+        assert obs.step(bad, 110.0) == state[0]
+        assert obs.state == state
+    assert obs.rejected_model == 3
+    theta = obs.drift
+    for bad_y in (math.nan, math.inf, None):
+        assert obs.step(100.0, bad_y) == theta  # prediction only: theta unchanged
+    assert obs.rejected_sensor == 2  # None is "no sample", not a rejection
+    assert all(math.isfinite(v) for v in obs.state)
+
+
+def test_retune_keeps_theta_and_history_and_is_atomic() -> None:
+    obs = DriftObserver(a=0.9, delay_steps=2, noise_ratio=1.0, max_delay_steps=6)
+    for k in range(10):
+        obs.step(float(k), float(k) + 5.0)
+    theta = obs.drift
+    obs.retune(delay_steps=5)
+    assert obs.drift == theta
+    obs.step(10.0, None)
+    assert obs.delayed_model == 5.0  # m_{10-5}, from history already held
+    obs.retune(delay_steps=6)
+    obs.step(11.0, None)
+    assert obs.delayed_model == 5.0
+    before = (obs.a, obs.delay_steps, obs.noise_ratio, obs.gain, obs.state)
+    with pytest.raises(ValueError, match="noise_ratio"):
+        obs.retune(a=0.5, noise_ratio=-1.0)
+    with pytest.raises(ValueError, match=r"delay_steps must be in \[0, 6\]"):
+        obs.retune(a=0.5, delay_steps=7)
+    assert (obs.a, obs.delay_steps, obs.noise_ratio, obs.gain, obs.state) == before
+    obs.retune(a=0.5, noise_ratio=4.0)
+    assert obs.gain == steady_state_gain(0.5, 4.0)
+    assert obs.drift == before[4][0]
+
+
+def test_matches_filterpy_kalman_filter_in_steady_state() -> None:
+    filterpy = pytest.importorskip("filterpy.kalman")
+    a, rho, d = 0.85, 0.5, 4
+    rng = np.random.default_rng(7)
+    n = 400
+    m = 200 + 50 * np.sin(np.arange(n) / 20) + rng.normal(0, 3, n)
+    y = m + 30 + rng.normal(0, 1, n)
+    y[rng.random(n) < 0.2] = np.nan
+    obs = DriftObserver(a=a, delay_steps=d, noise_ratio=rho)
+    ours = [obs.step(mm, yy) for mm, yy in zip(m, y)]
+    A, B, C = system(a)
+    kf = filterpy.KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
+    kf.F, kf.B, kf.H = A, B.reshape(2, 1), C
+    kf.Q, kf.R = np.diag([rho, 0.0]), np.array([[1.0]])
+    kf.x = np.array([[0.0], [y[0] if np.isfinite(y[0]) else m[0]]])
+    kf.P = steady_state_covariance(a, rho)  # start in steady state: constant gain
+    u = np.concatenate([np.full(d, m[0]), m])[:n]
+    theirs = []
+    for k in range(n):
+        kf.predict(u=np.array([[u[k]]]))
+        if np.isfinite(y[k]):
+            kf.update(np.array([[y[k]]]))
+        else:
+            kf.P = steady_state_covariance(a, rho)  # our filter keeps the steady-state gain
+        theirs.append(float(kf.x[0, 0]))
+    np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-9)
+
+
+def test_converges_to_a_known_drift_on_eq1_data() -> None:
+    """Sensor from the paper's model, eq. (1): first-order lag a and delay d of the truth."""
+    rng = np.random.default_rng(3)
+    a, d, n, drift = 0.9, 8, 6000, -37.5
+    truth = 400 + 150 * (np.sin(np.arange(n) / 80) > 0) + 20 * np.sin(np.arange(n) / 7)
+    lagged = np.empty(n)
+    xf = truth[0]
+    src = np.concatenate([np.full(d, truth[0]), truth])
+    for k in range(n):
+        xf = a * xf + (1 - a) * src[k]
+        lagged[k] = xf
+    sensor = lagged + rng.normal(0, 2.0, n)
+    sensor[:200] = np.nan  # warm-up
+    model = truth - drift + rng.normal(0, 1.0, n)
+    theta = filter_batch(model, sensor, a=a, delay_steps=d, noise_ratio=0.01)
+    assert abs(np.mean(theta[-2000:]) - drift) < 0.5
+    aligned = np.concatenate([np.full(d, np.nan), model[:-d]]) + theta
+    err_aligned = aligned[2000:] - truth[2000 - d : n - d]
+    err_model = model[2000:] - truth[2000:]
+    assert np.sqrt(np.mean(err_aligned**2)) < 0.1 * np.sqrt(np.mean(err_model**2))
+
+
+# --------------------------------------------------------------------------- batch == stream
+
+
+def loop(model: np.ndarray, sensor: np.ndarray, **kw: float) -> tuple[np.ndarray, DriftObserver]:
+    obs = DriftObserver(**kw)  # type: ignore[arg-type]
+    out = np.array([obs.step(mm, yy) for mm, yy in zip(model.tolist(), sensor.tolist())])
+    return out, obs
+
+
+@st.composite
+def signals(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    n = draw(st.integers(1, 3000))
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    level = draw(st.floats(0.0, 2000.0))
+    m = level + np.cumsum(rng.normal(0, 5, n)) + rng.normal(0, 2, n)
+    y = m + draw(st.floats(-300.0, 300.0)) + rng.normal(0, 3, n)
+    y[: draw(st.integers(0, n))] = np.nan  # start-up: sensor not valid yet
+    y[rng.random(n) < draw(st.floats(0.0, 0.5))] = np.nan
+    for _ in range(draw(st.integers(0, 5))):  # gaps
+        s = int(rng.integers(0, n))
+        y[s : s + int(rng.integers(1, 400))] = np.nan
+    y[rng.random(n) < 0.002] = np.inf
+    m[: draw(st.integers(0, 5))] = np.nan  # start-up: no model yet
+    m[rng.random(n) < draw(st.floats(0.0, 0.05))] = np.nan
+    kw = {
+        "a": draw(st.floats(0.0, 0.99)),
+        "noise_ratio": 10.0 ** draw(st.floats(-4.0, 2.0)),
+        "delay_steps": draw(st.integers(0, 30)),
+        "initial_drift": draw(st.floats(-100.0, 100.0)),
+    }
+    return m, y, kw
+
+
+@settings(max_examples=150, deadline=None)
+@given(signals())
+def test_batch_equals_streaming(sig: tuple[np.ndarray, np.ndarray, dict[str, float]]) -> None:
+    m, y, kw = sig
+    ref, obs = loop(m, y, **kw)
+    out = filter_batch(m, y, **kw)  # type: ignore[arg-type]
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9)
+    # chunked run() continues exactly where the loop would be
+    obs2 = DriftObserver(**kw)  # type: ignore[arg-type]
+    parts = [obs2.run(m[i : i + 777], y[i : i + 777]).drift for i in range(0, m.size, 777)]
+    np.testing.assert_allclose(np.concatenate(parts), ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(obs2.state, obs.state, rtol=0, atol=1e-9)
+    assert (obs2.steps, obs2.updates, obs2.rejected_model, obs2.rejected_sensor) == (
+        obs.steps, obs.updates, obs.rejected_model, obs.rejected_sensor
+    )
+
+
+def test_batch_equals_streaming_long_signal_across_chunks() -> None:
+    rng = np.random.default_rng(11)
+    n = est._CHUNK + 60_000
+    t = np.arange(n)
+    m = 300 + 120 * np.sin(t / 900) + 60 * (np.sin(t / 53) > 0.3) + rng.normal(0, 4, n)
+    y = m + 25 * np.sin(t / 20000) + rng.normal(0, 2, n)
+    y[:600] = np.nan
+    for s in rng.integers(0, n, 40):
+        y[s : s + rng.integers(1, 3000)] = np.nan
+    m[:4] = np.nan
+    m[rng.random(n) < 1e-4] = np.nan
+    kw = {"a": 0.9, "delay_steps": 8, "noise_ratio": 1e-3, "initial_drift": 0.0}
+    ref, obs = loop(m, y, **kw)
+    o2 = DriftObserver(**kw)  # type: ignore[arg-type]
+    res = o2.run(m, y)
+    np.testing.assert_allclose(res.drift, ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(o2.state, obs.state, rtol=0, atol=1e-9)
+    ok = np.isfinite(m)
+    assert np.all(np.isnan(res.delayed_model[~ok]))
+    # delayed model: m_{k-d} over the compacted (valid-model) sequence, padded with m_0
+    mc = m[ok]
+    expect = np.concatenate([np.full(8, mc[0]), mc[:-8]])
+    np.testing.assert_array_equal(res.delayed_model[ok], expect)
+
+
+def test_run_continues_after_step_and_vice_versa() -> None:
+    rng = np.random.default_rng(5)
+    m = 100 + rng.normal(0, 5, 5000)
+    y = m + 10 + rng.normal(0, 1, 5000)
+    y[1000:1500] = np.nan
+    ref, _ = loop(m, y, a=0.7, delay_steps=5, noise_ratio=0.2)
+    obs = DriftObserver(a=0.7, delay_steps=5, noise_ratio=0.2)
+    a = [obs.step(mm, yy) for mm, yy in zip(m[:100], y[:100])]
+    b = obs.run(m[100:4000], y[100:4000]).drift.tolist()
+    c = [obs.step(mm, yy) for mm, yy in zip(m[4000:], y[4000:])]
+    np.testing.assert_allclose(a + b + c, ref, rtol=0, atol=1e-9)
+
+
+def test_run_rejects_mismatched_lengths() -> None:
+    with pytest.raises(ValueError, match="length"):
+        DriftObserver().run([1.0, 2.0], [1.0])
