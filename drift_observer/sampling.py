@@ -103,7 +103,7 @@ class _Stream:
             src_t = np.where(have, src_t, self.held_t)
             src_v = np.where(have, src_v, self.held_v)
             have = np.ones(grid.shape, dtype=bool)
-        out = np.where(have & (grid - src_t <= timeout_ns), src_v, np.nan)
+        out = np.where(have & (grid - src_t <= timeout_ns) & np.isfinite(src_v), src_v, np.nan)
         used = int(np.searchsorted(t, grid[-1], side="right"))
         if used:
             self.held_t, self.held_v = int(t[used - 1]), float(v[used - 1])

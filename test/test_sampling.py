@@ -1,0 +1,202 @@
+"""The shared sampling semantics: step grid, zero-order hold, timeouts, invalid samples."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drift_observer.params import Params
+from drift_observer.sampling import Sampler
+
+MS = 1_000_000
+
+
+def brute_force(
+    mt: np.ndarray, mv: np.ndarray, stt: np.ndarray, sv: np.ndarray,
+    period: int, s_to: int, m_to: int, t_end: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The documented semantics, written as plainly as possible."""
+    k0 = -(-int(mt[0]) // period)
+    ts, ms, ss = [], [], []
+    k = k0
+    while k * period <= t_end:
+        t = k * period
+        m = math.nan
+        idx = [i for i in range(mt.size) if mt[i] <= t]
+        if idx and t - mt[idx[-1]] <= m_to:
+            m = float(mv[idx[-1]])
+        s = math.nan
+        idx = [i for i in range(stt.size) if stt[i] <= t]
+        if idx and t - stt[idx[-1]] <= s_to:
+            s = float(sv[idx[-1]])
+        ts.append(t)
+        ms.append(m)
+        ss.append(s)
+        k += 1
+    return np.array(ts), np.array(ms), np.array(ss)
+
+
+def test_grid_hold_and_timeouts() -> None:
+    s = Sampler(sample_period=0.1, sensor_timeout=0.25, model_timeout=0.15)
+    s.add_model(130 * MS, 1.0)  # first grid time at or after 130 ms is 200 ms
+    s.add_sensor(50 * MS, 10.0)
+    s.add_model(210 * MS, 2.0)
+    out = s.advance(305 * MS)
+    assert out.t_ns.tolist() == [200 * MS, 300 * MS]
+    assert out.model.tolist() == [1.0, 2.0]  # latest stamped <= t_k
+    # sensor from 50 ms: 150 ms old at 200 ms (used), 250 ms old at 300 ms (== timeout: used)
+    assert out.sensor.tolist() == [10.0, 10.0]
+    out = s.advance(400 * MS)
+    assert out.t_ns.tolist() == [400 * MS]
+    assert math.isnan(out.model[0])  # 190 ms old > model_timeout
+    assert math.isnan(out.sensor[0])  # 350 ms old > sensor_timeout
+    assert s.advance(400 * MS).t_ns.size == 0  # nothing new
+
+
+def test_messages_after_the_step_stay_pending() -> None:
+    s = Sampler(0.1, 1.0)
+    s.add_model(0, 1.0)
+    s.add_model(150 * MS, 2.0)  # stamped after the 100 ms step
+    out = s.advance(100 * MS)
+    assert out.model.tolist() == [1.0, 1.0]
+    assert s.advance(200 * MS).model.tolist() == [2.0]
+
+
+def test_invalid_sample_replaces_the_held_value_and_is_counted() -> None:
+    s = Sampler(0.1, 1.0)
+    s.add_model(0, 5.0)
+    assert s.add_sensor(0, 7.0)
+    assert not s.add_sensor(110 * MS, math.nan)
+    assert not s.add_model(110 * MS, math.inf)
+    out = s.advance(200 * MS)
+    assert out.sensor[:2].tolist() == [7.0, 7.0]
+    assert math.isnan(out.sensor[2]) and math.isnan(out.model[2])
+    assert (s.counters.rejected_sensor, s.counters.rejected_model) == (1, 1)
+    assert (s.counters.sensor_msgs, s.counters.model_msgs) == (2, 2)
+
+
+def test_backwards_stamps_are_refused_and_reset_recovers() -> None:
+    s = Sampler(0.1, 1.0)
+    s.add_model(500 * MS, 1.0)
+    with pytest.raises(ValueError, match="backwards"):
+        s.add_model(400 * MS, 1.0)
+    with pytest.raises(ValueError, match="backwards"):
+        s.extend(np.array([600, 550]) * MS, [1.0, 2.0], [], [])
+    s.reset()
+    s.add_model(0, 3.0)
+    assert s.advance(0).model.tolist() == [3.0]
+
+
+def test_invalid_construction() -> None:
+    with pytest.raises(ValueError, match="sample_period"):
+        Sampler(0.0, 1.0)
+    with pytest.raises(ValueError, match="sensor_timeout"):
+        Sampler(0.1, -1.0)
+    s = Sampler(0.1, 1.0)
+    with pytest.raises(ValueError, match="model_timeout"):
+        s.set_timeouts(model_timeout=math.nan)
+
+
+@st.composite
+def streams(draw: st.DrawFn) -> tuple[np.ndarray, ...]:
+    seed = draw(st.integers(0, 2**31))
+    rng = np.random.default_rng(seed)
+    nm, ns = draw(st.integers(1, 120)), draw(st.integers(0, 60))
+    mt = np.sort(rng.integers(0, 5000 * MS, nm))
+    stt = np.sort(rng.integers(0, 5000 * MS, ns))
+    mv = rng.normal(100, 10, nm)
+    sv = rng.normal(100, 10, ns)
+    mv[rng.random(nm) < 0.1] = np.nan
+    sv[rng.random(ns) < 0.1] = np.nan
+    return mt, mv, stt, sv
+
+
+@settings(max_examples=60, deadline=None)
+@given(streams(), st.integers(1, 10))
+def test_streaming_batch_and_brute_force_agree(sig: tuple[np.ndarray, ...], pieces: int) -> None:
+    mt, mv, stt, sv = sig
+    period, s_to, m_to = 100 * MS, 400 * MS, 250 * MS
+    t_end = int(max(mt[-1], stt[-1] if stt.size else 0))
+    ref = brute_force(mt, mv, stt, sv, period, s_to, m_to, t_end)
+
+    batch = Sampler(0.1, 0.4, 0.25)
+    # replay-style: chunks of messages, steps strictly before the chunk's last stamp
+    cuts = np.linspace(0, t_end, pieces + 1)[1:-1].astype(np.int64)
+    got: list[tuple[np.ndarray, ...]] = []
+    lo = -1
+    for c in [*cuts.tolist(), t_end]:
+        fm = (mt > lo) & (mt <= c)
+        fs = (stt > lo) & (stt <= c)
+        batch.extend(mt[fm], mv[fm], stt[fs], sv[fs])
+        got.append(tuple(batch.advance(c, inclusive=(c == t_end))))
+        lo = c
+    bt = np.concatenate([g[0] for g in got])
+    bm = np.concatenate([g[1] for g in got])
+    bs = np.concatenate([g[2] for g in got])
+    np.testing.assert_array_equal(bt, ref[0])
+    np.testing.assert_array_equal(bm, ref[1])
+    np.testing.assert_array_equal(bs, ref[2])
+
+    # node-style: one message at a time, advance whenever the clock passes a grid time
+    live = Sampler(0.1, 0.4, 0.25)
+    events = sorted(
+        [(int(t), 0, float(v)) for t, v in zip(mt, mv)]
+        + [(int(t), 1, float(v)) for t, v in zip(stt, sv)]
+    )
+    lt: list[int] = []
+    lm: list[float] = []
+    ls: list[float] = []
+    for t, kind, v in events:
+        o = live.advance(t - 1) if t > 0 else None  # timer fired before this message
+        if o is not None:
+            lt += o.t_ns.tolist()
+            lm += o.model.tolist()
+            ls += o.sensor.tolist()
+        (live.add_model if kind == 0 else live.add_sensor)(t, v)
+    o = live.advance(t_end)
+    lt += o.t_ns.tolist()
+    lm += o.model.tolist()
+    ls += o.sensor.tolist()
+    np.testing.assert_array_equal(lt, ref[0])
+    np.testing.assert_array_equal(lm, ref[1])
+    np.testing.assert_array_equal(ls, ref[2])
+
+
+def test_params_validation_and_yaml(tmp_path: object, repo_root: object) -> None:
+    from pathlib import Path
+
+    from drift_observer.params import load_params_yaml, write_params_yaml
+
+    p = Params.create(a=0.8, tau=2)  # an integer for a double is accepted
+    assert (p.a, p.tau, p.delay_steps) == (0.8, 2.0, 20)
+    assert Params(tau=0.65).delay_steps == 7
+    for bad, match in [
+        ({"a": 1.0}, r"a must be in \[0, 1\)"),
+        ({"noise_ratio": 0}, "noise_ratio"),
+        ({"tau": 6.0}, r"tau must be in \[0, 5\] s \(max_delay\)"),
+        ({"sensor_timeout": -1}, "sensor_timeout"),
+        ({"initial_drift": math.inf}, "initial_drift"),
+        ({"state_file": 3}, "state_file must be a string"),
+        ({"bogus": 1}, "unknown parameter"),
+        ({"a": "0.5"}, "a must be a number"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            p.replace(**bad)
+    assert p.a == 0.8  # unchanged after rejections
+    cfg = load_params_yaml(Path(str(repo_root)) / "config" / "drift_observer.yaml")
+    assert Params.create(**cfg) == Params()  # the shipped config is the defaults
+    out = Path(str(tmp_path)) / "p.yaml"
+    write_params_yaml(out, {"a": 0.85, "tau": 0.9})
+    assert load_params_yaml(out) == {"a": 0.85, "tau": 0.9}
+    out.write_text("drift_observer: [1, 2]\n")
+    with pytest.raises(ValueError, match="ros__parameters"):
+        load_params_yaml(out)
+    out.write_text("other_node:\n  ros__parameters: {a: 0.5}\n")
+    with pytest.raises(ValueError, match="no section for node"):
+        load_params_yaml(out)
+    out.write_text("/**:\n  ros__parameters: {a: 0.5}\n")
+    assert load_params_yaml(out) == {"a": 0.5}
