@@ -555,7 +555,8 @@ class DriftObserver:
         xp = np.empty_like(th)
         e = np.empty_like(th)
         tmp = np.empty_like(th)
-        xf_res = np.empty_like(res)
+        last = (n - 1) % blk  # row of step n - 1 (in the last lane)
+        xl_last = xl
         for i in range(blk):
             np.multiply(th, b, out=xp)
             np.multiply(xl, a, out=tmp)
@@ -567,55 +568,53 @@ class DriftObserver:
                 np.multiply(e, g1[i], out=tmp)
                 th += tmp
                 np.multiply(e, g2[i], out=xl)
-                res[i] = th
-                xl += xp
-                xf_res[i] = xl
             else:
                 xp += bu[i]
                 np.subtract(yb[i], xp, out=e)
                 np.multiply(e, k1, out=tmp)
                 th += tmp
                 np.multiply(e, k2, out=xl)
-                xl += xp
-                res[i, 0] = th
-                xf_res[i, 0] = xl
-        # Reorder to (column, lane, step within block).
-        res = np.ascontiguousarray(res.transpose(1, 2, 0))
-        xf_res = np.ascontiguousarray(xf_res.transpose(1, 2, 0))
-        # Transition over each step of a block: theta row phi_t, x_f row phi_x.
+            xl += xp
+            res[i] = th
+            if i == last:
+                xl_last = xl.copy()
+        # res[i, c, j]: theta at step i of lane j for solution c. Split into the forced
+        # solution and the transition (theta rows), per lane (gaps) or shared (no gaps).
         if gaps:
-            phi_t = res[1:, :nb, :]  # (2, nb, blk): per lane
-            phi_x = xf_res[1:, :nb, :]
-            forced_t, forced_x = res[0], xf_res[0]
+            forced_t = res[:, 0, :]
+            phi_t0, phi_t1 = res[:, 1, :], res[:, 2, :]
+            fx_end, px0_end, px1_end = xl[0], xl[1], xl[2]
+            fx_last, px0_last, px1_last = xl_last[0, -1], xl_last[1, -1], xl_last[2, -1]
+            pt0_end, pt1_end = phi_t0[-1].tolist(), phi_t1[-1].tolist()
         else:
-            phi_t = res[0, nb:, :][:, None, :]  # (2, 1, blk): shared by all lanes
-            phi_x = xf_res[0, nb:, :][:, None, :]
-            forced_t, forced_x = res[0, :nb], xf_res[0, :nb]
-        # True state before each block, block by block.
-        pt0 = np.broadcast_to(phi_t[0, :, -1], (nb,)).tolist()
-        pt1 = np.broadcast_to(phi_t[1, :, -1], (nb,)).tolist()
-        px0 = np.broadcast_to(phi_x[0, :, -1], (nb,)).tolist()
-        px1 = np.broadcast_to(phi_x[1, :, -1], (nb,)).tolist()
-        ft = forced_t[:, -1].tolist()
-        fx = forced_x[:, -1].tolist()
+            forced_t = res[:, 0, :nb]
+            phi_t0, phi_t1 = res[:, 0, nb : nb + 1], res[:, 0, nb + 1 : nb + 2]
+            fx_end = xl[:nb]
+            px0_end = np.full(nb, xl[nb])
+            px1_end = np.full(nb, xl[nb + 1])
+            fx_last, px0_last, px1_last = xl_last[nb - 1], xl_last[nb], xl_last[nb + 1]
+            pt0_end = [float(phi_t0[-1, 0])] * nb
+            pt1_end = [float(phi_t1[-1, 0])] * nb
+        # True state before each block, block by block: X_j = Phi_j X_{j-1} + X_j^forced.
+        ft, fx = forced_t[-1].tolist(), fx_end.tolist()
+        px0, px1 = px0_end.tolist(), px1_end.tolist()
         s_t = [0.0] * nb
         s_x = [0.0] * nb
         t0, x0 = theta, xf
         for j in range(nb):
             s_t[j], s_x[j] = t0, x0
             t0, x0 = (
-                ft[j] + pt0[j] * t0 + pt1[j] * x0,
+                ft[j] + pt0_end[j] * t0 + pt1_end[j] * x0,
                 fx[j] + px0[j] * t0 + px1[j] * x0,
             )
-        st = np.array(s_t)[:, None]
-        sx = np.array(s_x)[:, None]
-        full_t = forced_t + phi_t[0] * st
-        full_t += phi_t[1] * sx
-        out[:] = full_t.ravel()[:n]
-        j, i = divmod(n - 1, blk)
-        jl = j if gaps else 0
-        last_x = float(forced_x[j, i] + phi_x[0, jl, i] * s_t[j] + phi_x[1, jl, i] * s_x[j])
-        return float(full_t[j, i]), last_x
+        st_ = np.array(s_t)
+        sx_ = np.array(s_x)
+        full_t = phi_t0 * st_
+        full_t += phi_t1 * sx_
+        full_t += forced_t
+        out[:] = full_t.T.ravel()[:n]
+        xf_n = float(fx_last + px0_last * s_t[-1] + px1_last * s_x[-1])
+        return float(full_t[last, -1]), xf_n
 
 
 def filter_batch(
