@@ -168,6 +168,21 @@ def test_paper_fig6_example_and_the_erratum() -> None:
     assert (round(p1, 4), round(p2, 4)) == (0.9339, 0.1279)
     assert abs(p2 - k2) > 0.1  # the printed closed form is not the fixed point of eq. (6)
 
+    # The corrected eq. (19)/(21): a^2 k2 stands outside the square root,
+    # s = (1-a)(1+a-a k2) sqrt(rho/(1-k2)) + a^2 k2; with (22b) its fixed point is the truth.
+    for rho in (1.0, 2.0):
+        a, q = 0.9, 0.5
+        for _ in range(20000):
+            s = (1 - a) * (1 + a - a * q) * math.sqrt(rho / (1 - q)) + a * a * q
+            q = s / (s + 1)
+        assert q == pytest.approx(steady_state_gain(a, rho)[1], rel=1e-12)
+    # The printed (23a) takes the square root of (1 + a k2/(1-a)) too; the truth does not.
+    P = steady_state_covariance(0.9, 1.0)
+    printed_23a = math.sqrt(1.0 / (1 - k2) * (1 + 0.9 * k2 / 0.1))
+    assert P[0, 0] == pytest.approx(math.sqrt(1.0 / (1 - k2)) * (1 + 0.9 * k2 / 0.1), rel=1e-12)
+    assert abs(P[0, 0] - printed_23a) > 2.0
+    assert (round(P[0, 0], 6), round(printed_23a, 4)) == (4.528419, 2.3328)
+
 
 # --------------------------------------------------------------------------- covariance
 
