@@ -1,0 +1,289 @@
+"""The live node's logic, free of ROS: inputs, steps, time jumps, health and checkpoints.
+
+:class:`LiveObserver` is what the rclpy node (:mod:`drift_observer.node`) drives: it feeds
+receipt-stamped messages into the one :class:`~drift_observer.sampling.Sampler`, steps the
+:class:`~drift_observer.estimator.DriftObserver` on the sampler's grid, handles clock jumps,
+applies validated runtime parameter changes and computes the diagnostic status. Keeping it
+ROS-free makes it testable in milliseconds and keeps the node a thin adapter.
+
+All times are integer nanoseconds of the node clock (ROS time, i.e. sim time under
+``use_sim_time``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from .estimator import DriftObserver
+from .params import Params
+from .sampling import Sampler
+
+__all__ = [
+    "FORWARD_JUMP_MIN_S",
+    "Health",
+    "InputMonitor",
+    "LiveObserver",
+    "StepOutputs",
+    "forward_jump_ns",
+]
+
+_NS = 1_000_000_000
+
+#: A clock step forward of more than max(this, 10 sample periods) between two timer ticks is a
+#: time jump (e.g. a bag player seeking) and resets the delay line, like a backwards jump.
+FORWARD_JUMP_MIN_S = 5.0
+
+# Diagnostic levels (the values of diagnostic_msgs/DiagnosticStatus).
+OK, WARN, ERROR = 0, 1, 2
+
+
+def forward_jump_ns(sample_period: float) -> int:
+    """Smallest forward clock step between timer ticks that counts as a time jump (ns)."""
+    return round(max(FORWARD_JUMP_MIN_S, 10.0 * sample_period) * _NS)
+
+
+class InputMonitor:
+    """Receipt time, validity and message rate of one input, on the node clock."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.invalid = 0
+        self.last_ns: int | None = None  # latest message
+        self.last_valid_ns: int | None = None  # latest finite message
+        self.rate_hz = 0.0
+        self._rate_t: int | None = None
+        self._rate_n = 0
+
+    def add(self, now_ns: int, valid: bool) -> None:
+        """One message received at ``now_ns``."""
+        self.count += 1
+        self.last_ns = now_ns
+        if valid:
+            self.last_valid_ns = now_ns
+        else:
+            self.invalid += 1
+
+    def age_s(self, now_ns: int) -> float:
+        """Seconds since the latest valid message (inf if none)."""
+        if self.last_valid_ns is None:
+            return math.inf
+        return max(0.0, (now_ns - self.last_valid_ns) / _NS)
+
+    def update_rate(self, now_ns: int, min_window_s: float = 0.5) -> float:
+        """Message rate (Hz) since the previous update at least ``min_window_s`` ago.
+
+        While the clock stands still (paused sim time) the previous rate is kept.
+        """
+        if self._rate_t is None or now_ns < self._rate_t:
+            self._rate_t, self._rate_n = now_ns, self.count
+            return self.rate_hz
+        dt = (now_ns - self._rate_t) / _NS
+        if dt >= min_window_s:
+            self.rate_hz = (self.count - self._rate_n) / dt
+            self._rate_t, self._rate_n = now_ns, self.count
+        return self.rate_hz
+
+    def forget_times(self) -> None:
+        """Drop the receipt times (after a clock jump they belong to another time line)."""
+        self.last_ns = self.last_valid_ns = None
+        self._rate_t = None
+
+
+@dataclass
+class StepOutputs:
+    """Outputs of the filter steps run by one :meth:`LiveObserver.tick` (one entry per step)."""
+
+    t_ns: list[int] = field(default_factory=list)
+    drift: list[float] = field(default_factory=list)
+    aligned: list[float] = field(default_factory=list)
+
+
+@dataclass
+class Health:
+    """Diagnostic summary: level (0 OK, 1 WARN, 2 ERROR), message, key values."""
+
+    level: int
+    message: str
+    values: dict[str, str]
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.6g}"
+
+
+class LiveObserver:
+    """Sampler + drift observer + clock-jump handling + health, as the live node uses them.
+
+    Args:
+        params: the validated parameter set.
+        initial_drift: theta-hat to start from (a restored checkpoint), default
+            ``params.initial_drift``.
+    """
+
+    def __init__(self, params: Params, initial_drift: float | None = None) -> None:
+        self.params = params
+        theta0 = params.initial_drift if initial_drift is None else initial_drift
+        self.sampler = Sampler(params.sample_period, params.sensor_timeout, params.model_timeout)
+        self.observer = DriftObserver(
+            a=params.a,
+            delay_steps=params.delay_steps,
+            noise_ratio=params.noise_ratio,
+            initial_drift=theta0,
+            max_delay_steps=params.max_delay_steps,
+        )
+        self.model = InputMonitor()
+        self.sensor = InputMonitor()
+        self.time_jumps = 0
+        self.last_jump: str = ""
+        self._fwd_jump_ns = forward_jump_ns(params.sample_period)
+        self._last_tick_ns: int | None = None
+        self._last_input_ns: int | None = None
+        self._steps_run = 0
+        #: Called with a reason on every clock jump (the node logs it).
+        self.on_jump: Callable[[str], None] | None = None
+
+    # ----------------------------------------------------------------- inputs
+
+    @property
+    def drift(self) -> float:
+        """Current theta-hat (ppm)."""
+        return self.observer.drift
+
+    def on_model(self, now_ns: int, value: float) -> float:
+        """A model message received at ``now_ns``; returns the causal estimate ``m + θ̂``.
+
+        The estimate is NaN for an invalid (non-finite) model value.
+        """
+        self._check_input_time(now_ns)
+        ok = self.sampler.add_model(now_ns, value)
+        self.model.add(now_ns, ok)
+        return value + self.observer.drift
+
+    def on_sensor(self, now_ns: int, value: float) -> None:
+        """A sensor message received at ``now_ns`` (NaN = invalid sample)."""
+        self._check_input_time(now_ns)
+        ok = self.sampler.add_sensor(now_ns, value)
+        self.sensor.add(now_ns, ok)
+
+    def _check_input_time(self, now_ns: int) -> None:
+        last = self._last_input_ns
+        if last is not None and now_ns < last:
+            self.time_jump(f"clock went back {(last - now_ns) / _NS:.3f} s")
+        self._last_input_ns = now_ns
+
+    # ----------------------------------------------------------------- steps
+
+    def tick(self, now_ns: int) -> StepOutputs:
+        """Run every filter step due at ``now_ns`` (the timer callback); returns the outputs.
+
+        A clock that went backwards since the last tick, or jumped forward by more than
+        :func:`forward_jump_ns`, first resets the sampler and the observer's delay line and
+        start-up state (theta-hat is kept), see :meth:`time_jump`.
+        """
+        last = self._last_tick_ns
+        if last is not None:
+            if now_ns < last:
+                self.time_jump(f"clock went back {(last - now_ns) / _NS:.3f} s")
+            elif now_ns - last > self._fwd_jump_ns:
+                self.time_jump(f"clock jumped forward {(now_ns - last) / _NS:.3f} s")
+        self._last_tick_ns = now_ns
+        out = StepOutputs()
+        steps = self.sampler.advance(now_ns)
+        if steps.t_ns.size == 0:
+            return out
+        obs = self.observer
+        for t, m, y in zip(steps.t_ns.tolist(), steps.model.tolist(), steps.sensor.tolist()):
+            if m != m:  # no model value: the step is skipped (no estimate)
+                continue
+            obs.step(m, y)
+            out.t_ns.append(t)
+            out.drift.append(obs.drift)
+            out.aligned.append(obs.estimate_aligned)
+        self._steps_run += len(out.t_ns)
+        return out
+
+    def time_jump(self, why: str) -> None:
+        """Handle a clock jump: reset sampler, delay line and start-up state; keep theta-hat."""
+        self.time_jumps += 1
+        self.last_jump = why
+        self.sampler.reset()
+        self.observer.reset(None)
+        self.model.forget_times()
+        self.sensor.forget_times()
+        self._last_tick_ns = None
+        self._last_input_ns = None
+        if self.on_jump is not None:
+            self.on_jump(why)
+
+    # ----------------------------------------------------------------- parameters
+
+    def update(self, **changes: Any) -> Params:
+        """Validate ``changes`` and apply them from the next step, keeping theta-hat.
+
+        Raises ``ValueError`` with the reason, and then nothing changes. ``sample_period``
+        and ``max_delay`` cannot change at runtime.
+        """
+        new = self.params.replace(**changes)
+        for frozen in ("sample_period", "max_delay"):
+            if getattr(new, frozen) != getattr(self.params, frozen):
+                raise ValueError(f"{frozen} is read-only at runtime")
+        self.observer.retune(a=new.a, delay_steps=new.delay_steps, noise_ratio=new.noise_ratio)
+        self.sampler.set_timeouts(new.sensor_timeout, new.model_timeout)
+        self.params = new
+        return new
+
+    # ----------------------------------------------------------------- health
+
+    def health(self, now_ns: int) -> Health:
+        """Diagnostic level, message and key values at ``now_ns``.
+
+        ERROR: no valid model sample within ``model_timeout`` (no estimate). WARN: no valid
+        sensor sample within ``sensor_timeout`` (prediction only), or ``|θ̂| > drift_limit``.
+        """
+        p = self.params
+        obs = self.observer
+        model_age = self.model.age_s(now_ns)
+        sensor_age = self.sensor.age_s(now_ns)
+        model_rate = self.model.update_rate(now_ns)
+        sensor_rate = self.sensor.update_rate(now_ns)
+        problems: list[tuple[int, str]] = []
+        if model_age > p.model_timeout:
+            what = "no model input" if self.model.last_valid_ns is None else "model stale"
+            problems.append((ERROR, f"{what}: no estimate"))
+        if sensor_age > p.sensor_timeout:
+            what = "no sensor input" if self.sensor.last_valid_ns is None else "sensor stale"
+            problems.append((WARN, f"{what}: prediction only"))
+        if abs(obs.drift) > p.drift_limit:
+            problems.append((WARN, f"|drift| {abs(obs.drift):.4g} ppm > drift_limit"))
+        level = max((lv for lv, _ in problems), default=OK)
+        message = "; ".join(m for _, m in problems) or "ok"
+        k1, k2 = obs.gain
+        c = self.sampler.counters
+        values = {
+            "a": _fmt(obs.a),
+            "tau": _fmt(p.tau),
+            "delay_steps": str(obs.delay_steps),
+            "noise_ratio": _fmt(obs.noise_ratio),
+            "k1": _fmt(k1),
+            "k2": _fmt(k2),
+            "drift": _fmt(obs.drift),
+            "drift_limit": _fmt(p.drift_limit),
+            "sample_period": _fmt(p.sample_period),
+            "model_age": _fmt(model_age),
+            "model_rate": _fmt(model_rate),
+            "sensor_age": _fmt(sensor_age),
+            "sensor_rate": _fmt(sensor_rate),
+            "model_msgs": str(c.model_msgs),
+            "sensor_msgs": str(c.sensor_msgs),
+            "rejected_model": str(c.rejected_model),
+            "rejected_sensor": str(c.rejected_sensor),
+            "steps": str(self._steps_run),
+            "sensor_updates": str(obs.updates),
+            "time_jumps": str(self.time_jumps),
+            "last_time_jump": self.last_jump,
+        }
+        return Health(level, message, values)
+
