@@ -1,0 +1,257 @@
+# rclpy is only partly annotated; its untyped calls are fine here.
+# mypy: disallow-untyped-calls=False
+"""``drift-observer param get|set``: read or change a running node's parameters.
+
+A small client over the standard rcl_interfaces parameter services (what ``ros2 param``
+uses), for machines without ros2cli::
+
+    drift-observer param get a
+    drift-observer param set a 0.85
+    drift-observer param set a 0.8 tau 0.6        # several at once: set atomically
+    drift-observer param get tau --node /bench1/drift_observer
+
+VALUE is parsed like ``ros2 param set`` does (a YAML scalar or flow list: ``2`` is an
+integer, ``2.0`` a double, ``true`` a bool, anything else a string). An integer for a double
+parameter is sent as a double. Exit status: 0 on success, 1 if the node rejected the change
+(the reason is printed), 3 if the node or its parameter services were not found in time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from typing import Any
+
+import yaml
+
+from .errors import CliError
+
+__all__ = [
+    "EXIT_NOT_FOUND",
+    "EXIT_REJECTED",
+    "add_arguments",
+    "format_value",
+    "parse_value",
+    "run",
+]
+
+EXIT_REJECTED = 1
+EXIT_NOT_FOUND = 3
+
+# rcl_interfaces/msg/ParameterType constants (kept here so parsing needs no ROS import).
+NOT_SET, BOOL, INTEGER, DOUBLE, STRING = 0, 1, 2, 3, 4
+BYTE_ARRAY, BOOL_ARRAY, INTEGER_ARRAY, DOUBLE_ARRAY, STRING_ARRAY = 5, 6, 7, 8, 9
+TYPE_NAMES = {
+    NOT_SET: "not set", BOOL: "bool", INTEGER: "integer", DOUBLE: "double", STRING: "string",
+    BYTE_ARRAY: "byte array", BOOL_ARRAY: "bool array", INTEGER_ARRAY: "integer array",
+    DOUBLE_ARRAY: "double array", STRING_ARRAY: "string array",
+}
+
+
+def parse_value(text: str) -> tuple[int, Any]:
+    """``(parameter type, value)`` for a command-line VALUE, the way ``ros2 param set`` does."""
+    try:
+        v = yaml.safe_load(text)
+    except yaml.YAMLError:
+        return STRING, text
+    if isinstance(v, bool):
+        return BOOL, v
+    if isinstance(v, int):
+        return INTEGER, v
+    if isinstance(v, float):
+        return DOUBLE, v
+    if isinstance(v, str):
+        return STRING, v
+    if isinstance(v, list) and v:
+        for kind, ptype in ((bool, BOOL_ARRAY), (int, INTEGER_ARRAY), (float, DOUBLE_ARRAY),
+                            (str, STRING_ARRAY)):
+            if all(isinstance(x, kind) and not (kind is int and isinstance(x, bool))
+                   for x in v):
+                return ptype, v
+        if all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            return DOUBLE_ARRAY, [float(x) for x in v]
+    return STRING, text
+
+
+def format_value(ptype: int, value: Any) -> str:
+    """Human-readable value (strings quoted, so an empty string is visible)."""
+    if ptype == STRING:
+        return repr(value)
+    if ptype == DOUBLE and isinstance(value, float) and math.isfinite(value):
+        return repr(value)
+    if ptype == BOOL:
+        return "true" if value else "false"
+    return str(value)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``param get NAME`` / ``param set NAME VALUE [NAME VALUE ...]``."""
+    parser.add_argument("action", choices=("get", "set"), help="read or change parameters")
+    parser.add_argument("name", help="parameter name")
+    parser.add_argument(
+        "values", nargs="*", metavar="VALUE",
+        help="new value (set); more NAME VALUE pairs are set atomically, all or none",
+    )
+    parser.add_argument("--node", default="/drift_observer",
+                        help="fully qualified node name (default: /drift_observer)")
+    parser.add_argument("--timeout", type=float, default=5.0,
+                        help="seconds to wait for the node's services (default: 5)")
+
+
+def _pairs(args: argparse.Namespace) -> list[tuple[str, str]]:
+    if args.action == "get":
+        if args.values:
+            raise CliError("get takes one NAME and no VALUE", 2)
+        return []
+    items = [args.name, *args.values]
+    if len(items) % 2:
+        raise CliError("set needs NAME VALUE [NAME VALUE ...]", 2)
+    return [(items[i], items[i + 1]) for i in range(0, len(items), 2)]
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the command; returns the exit status (see the module docstring)."""
+    if not (args.timeout > 0):
+        raise CliError("--timeout must be > 0", 2)
+    pairs = _pairs(args)
+    node_name = args.node if args.node.startswith("/") else "/" + args.node
+    with _Client(node_name, args.timeout) as client:
+        if args.action == "get":
+            return client.get(args.name)
+        return client.set(pairs)
+
+
+class _Client:
+    """One short-lived rclpy node with clients for the remote node's parameter services."""
+
+    def __init__(self, node_name: str, timeout: float) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.remote = node_name.rstrip("/")
+        self.timeout = timeout
+        self.context = Context()
+        rclpy.init(args=[], context=self.context)
+        self.node = rclpy.create_node(
+            f"drift_observer_param_client_{os.getpid()}",
+            context=self.context,
+            start_parameter_services=False,
+            enable_rosout=False,
+        )
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def __enter__(self) -> _Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+    def _call(self, srv_type: Any, service: str, request: Any) -> Any:
+        client = self.node.create_client(srv_type, f"{self.remote}/{service}")
+        try:
+            if not client.wait_for_service(timeout_sec=self.timeout):
+                raise CliError(
+                    f"node {self.remote} not found (no {service} service within "
+                    f"{self.timeout:g} s; check the name, ROS_DOMAIN_ID and discovery range)",
+                    EXIT_NOT_FOUND,
+                )
+            future = client.call_async(request)
+            self.executor.spin_until_future_complete(future, timeout_sec=self.timeout)
+            if not future.done():
+                raise CliError(
+                    f"node {self.remote}: no answer from {service} within {self.timeout:g} s",
+                    EXIT_NOT_FOUND,
+                )
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def _describe(self, names: list[str]) -> list[Any]:
+        from rcl_interfaces.srv import DescribeParameters
+
+        resp = self._call(
+            DescribeParameters, "describe_parameters", DescribeParameters.Request(names=names)
+        )
+        return list(resp.descriptors)
+
+    def get(self, name: str) -> int:
+        """Print ``name = value (type)``; exit 1 if the node has no such parameter."""
+        from rcl_interfaces.srv import GetParameters
+
+        resp = self._call(GetParameters, "get_parameters", GetParameters.Request(names=[name]))
+        values = list(resp.values)
+        if not values or values[0].type == NOT_SET:
+            raise CliError(f"node {self.remote} has no parameter '{name}'", EXIT_REJECTED)
+        ptype, value = _from_msg(values[0])
+        print(f"{name} = {format_value(ptype, value)} ({TYPE_NAMES.get(ptype, ptype)})")
+        return 0
+
+    def set(self, pairs: list[tuple[str, str]]) -> int:
+        """Set one parameter, or several atomically; print the outcome."""
+        from rcl_interfaces.msg import Parameter
+        from rcl_interfaces.srv import SetParameters, SetParametersAtomically
+
+        names = [n for n, _ in pairs]
+        descriptors = self._describe(names)
+        msgs = []
+        for (name, text), desc in zip(pairs, descriptors):
+            if desc.type == NOT_SET:
+                raise CliError(f"node {self.remote} has no parameter '{name}'", EXIT_REJECTED)
+            ptype, value = parse_value(text)
+            if desc.type == DOUBLE and ptype == INTEGER:
+                ptype, value = DOUBLE, float(value)
+            msgs.append(Parameter(name=name, value=_to_msg(ptype, value)))
+        if len(msgs) == 1:
+            resp = self._call(
+                SetParameters, "set_parameters", SetParameters.Request(parameters=msgs)
+            )
+            result = resp.results[0]
+        else:
+            resp = self._call(
+                SetParametersAtomically, "set_parameters_atomically",
+                SetParametersAtomically.Request(parameters=msgs),
+            )
+            result = resp.result
+        what = ", ".join(f"{n}={t}" for n, t in pairs)
+        if not result.successful:
+            raise CliError(
+                f"{self.remote} rejected {what}: {result.reason or 'no reason given'}",
+                EXIT_REJECTED,
+            )
+        print(f"set {what} on {self.remote}")
+        return 0
+
+
+def _to_msg(ptype: int, value: Any) -> Any:
+    from rcl_interfaces.msg import ParameterValue
+
+    v = ParameterValue(type=ptype)
+    field = {
+        BOOL: "bool_value", INTEGER: "integer_value", DOUBLE: "double_value",
+        STRING: "string_value", BOOL_ARRAY: "bool_array_value",
+        INTEGER_ARRAY: "integer_array_value", DOUBLE_ARRAY: "double_array_value",
+        STRING_ARRAY: "string_array_value",
+    }[ptype]
+    setattr(v, field, value)
+    return v
+
+
+def _from_msg(v: Any) -> tuple[int, Any]:
+    t = int(v.type)
+    field = {
+        BOOL: "bool_value", INTEGER: "integer_value", DOUBLE: "double_value",
+        STRING: "string_value", BYTE_ARRAY: "byte_array_value",
+        BOOL_ARRAY: "bool_array_value", INTEGER_ARRAY: "integer_array_value",
+        DOUBLE_ARRAY: "double_array_value", STRING_ARRAY: "string_array_value",
+    }.get(t)
+    if field is None:
+        return t, None
+    value = getattr(v, field)
+    if t in (BYTE_ARRAY, BOOL_ARRAY, INTEGER_ARRAY, DOUBLE_ARRAY, STRING_ARRAY):
+        value = list(value)
+    return t, value
