@@ -117,7 +117,8 @@ def main() -> None:
     mb = 300 + 100 * np.sin(np.arange(n) / 3000) + rng.normal(0, 5, n)
     yb = mb + 20 + rng.normal(0, 2, n)
     yb[:300] = np.nan
-    yb[rng.random(n) < 0.001] = np.nan
+    for s0 in rng.integers(0, n, 20):  # sensor dropouts
+        yb[s0 : s0 + rng.integers(10, 500)] = np.nan
     t_batch = best(lambda: filter_batch(mb, yb), repeat=3)
     n_loop = min(n, 500_000)
     ml, yl = mb[:n_loop].tolist(), yb[:n_loop].tolist()

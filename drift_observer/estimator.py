@@ -215,6 +215,106 @@ def _isfinite(x: object) -> bool:
         return False
 
 
+# Block length of the linear-recurrence solver _linrec.
+_LR_BLOCK = 32
+# Runs of one kind (all updates, or all predictions) at least this long go to _linrec.
+_LONG_RUN = 1024
+_W_CACHE: dict[bytes, tuple[FloatArray, FloatArray, FloatArray]] = {}
+
+
+def _block_operators(m: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """For ``x_k = M x_{k-1} + h_k`` over a block of L steps from a zero state:
+
+    ``W`` (2L x 2L) maps the block's inputs (rows ``(c', t)``) to its states (rows ``(c, i)``),
+    ``W[(c, i), (c', t)] = (M^(i-t))[c, c']`` for ``t <= i``; ``Pw`` (2L x 2) gives the
+    contribution ``M^(i+1)`` of the state before the block; ``ML = M^L``.
+    """
+    key = m.tobytes()
+    hit = _W_CACHE.get(key)
+    if hit is not None:
+        return hit
+    L = _LR_BLOCK
+    p = np.empty((L + 1, 2, 2))
+    p[0] = np.eye(2)
+    for k in range(1, L + 1):
+        p[k] = m @ p[k - 1]
+    w = np.zeros((2, L, 2, L))
+    for lag in range(L):
+        i = np.arange(lag, L)
+        w[:, i, :, i - lag] = p[lag]
+    pw = np.ascontiguousarray(p[1:].transpose(1, 0, 2).reshape(2 * L, 2))
+    out = (w.reshape(2 * L, 2 * L), pw, p[L].copy())
+    if len(_W_CACHE) > 64:
+        _W_CACHE.clear()
+    _W_CACHE[key] = out
+    return out
+
+
+def _linrec(m: FloatArray, h: FloatArray, s: tuple[float, float]) -> FloatArray:
+    """Solve ``x_k = M x_{k-1} + h_k`` (k = 0..n-1, ``x_{-1} = s``); return x as (2, n).
+
+    Blocks of L steps are solved from a zero state by one matrix product with the
+    block-Toeplitz operator of :func:`_block_operators`; the states between blocks obey the
+    same kind of recurrence with ``M^L``, solved recursively; each block is then corrected by
+    ``M^(i+1)`` times its true start state. Every value is a short sum of terms
+    ``M^j h``: no high-order recursion, so no loss of accuracy for poles near 1.
+    """
+    n = h.shape[1]
+    L = _LR_BLOCK
+    if n <= 2 * L:
+        a00, a01, a10, a11 = m.ravel().tolist()
+        x0, x1 = s
+        r0: list[float] = []
+        r1: list[float] = []
+        for h0, h1 in zip(h[0].tolist(), h[1].tolist()):
+            x0, x1 = a00 * x0 + a01 * x1 + h0, a10 * x0 + a11 * x1 + h1
+            r0.append(x0)
+            r1.append(x1)
+        return np.array([r0, r1]).reshape(2, n)
+    nb = -(-n // L)
+    hp = np.zeros((nb, 2, L))
+    nf, rem = divmod(n, L)
+    hp[:nf] = h[:, : nf * L].reshape(2, nf, L).transpose(1, 0, 2)
+    if rem:
+        hp[nf, :, :rem] = h[:, nf * L :]
+    xloc, _ = _solve_blocks(m, hp, s, n, full=True)
+    return xloc
+
+
+def _solve_blocks(
+    m: FloatArray, hp: FloatArray, s: tuple[float, float], n: int, full: bool
+) -> tuple[FloatArray, tuple[float, float]]:
+    """Core of :func:`_linrec` on inputs already in lane layout ``hp`` (nb, 2, L).
+
+    Returns the states as (2, n) if ``full``, else only the first component (n,), and the
+    state after step n - 1.
+    """
+    L = _LR_BLOCK
+    nb = hp.shape[0]
+    w, pw, ml = _block_operators(m)
+    last_j, last_i = divmod(n - 1, L)
+    # Rows j: [x_0 of block j (L values), x_1 of block j (L values)], from a zero state.
+    xloc = hp.reshape(nb, 2 * L) @ (w.T if full else w[:L].T)
+    ends_in = np.empty((2, nb))
+    ends_in[0] = xloc[:, L - 1]
+    np.dot(hp.reshape(nb, 2 * L), w[2 * L - 1], out=ends_in[1])
+    ends = _linrec(ml, ends_in, s)  # true state after each block
+    starts = np.empty((2, nb))
+    starts[:, 0] = s
+    starts[:, 1:] = ends[:, :-1]
+    xloc += starts.T @ (pw.T if full else pw[:L].T)
+    sj = starts[:, last_j]
+    x1_last = float(
+        hp[last_j].reshape(2 * L) @ w[L + last_i] + pw[L + last_i] @ sj
+    )
+    end = (float(xloc[last_j, last_i]), x1_last)
+    if full:
+        out: FloatArray = xloc.reshape(nb, 2, L).transpose(1, 0, 2).reshape(2, nb * L)[:, :n]
+    else:
+        out = xloc.reshape(nb * L)[:n]
+    return out, end
+
+
 class DriftObserver:
     """Streaming steady-state drift observer (eq. 5 with the fixed-point gain of eq. 6).
 
@@ -460,11 +560,25 @@ class DriftObserver:
         has_y = np.isfinite(yc)
         theta_c = np.empty(nc)
         theta, xf = self._theta, self._xf
-        for c0 in range(0, nc, _CHUNK):  # chunks keep the working set in cache
-            c1 = min(c0 + _CHUNK, nc)
-            theta, xf = self._scan(
-                uc[c0:c1], yc[c0:c1], has_y[c0:c1], theta, xf, theta_c[c0:c1]
-            )
+        # Long runs of one kind (updates only / predictions only) are LTI: _lti. What lies
+        # between them mixes both: _scan. Both work in chunks that keep data in cache.
+        change = np.flatnonzero(has_y[1:] != has_y[:-1]) + 1
+        r_start = np.concatenate(([0], change))
+        r_end = np.concatenate((change, [nc]))
+        long_runs = (r_end - r_start) >= _LONG_RUN
+        pos = 0
+        for s0, s1 in [*zip(r_start[long_runs].tolist(), r_end[long_runs].tolist()), (nc, nc)]:
+            for c0 in range(pos, s0, _CHUNK):
+                c1 = min(c0 + _CHUNK, s0)
+                theta, xf = self._scan(
+                    uc[c0:c1], yc[c0:c1], has_y[c0:c1], theta, xf, theta_c[c0:c1]
+                )
+            for c0 in range(s0, s1, _CHUNK):
+                c1 = min(c0 + _CHUNK, s1)
+                theta, xf = self._lti(
+                    uc[c0:c1], yc[c0:c1], bool(has_y[s0]), theta, xf, theta_c[c0:c1]
+                )
+            pos = s1
 
         # Write back the state exactly as the loop would leave it.
         self._theta, self._xf, self._u = float(theta), float(xf), float(uc[-1])
@@ -480,10 +594,46 @@ class DriftObserver:
         else:
             delayed_out[idx] = uc
             # Skipped steps report theta-hat after the latest processed step.
-            pos = np.cumsum(valid_m) - 1  # index into the compacted arrays
-            theta_before = theta_c[np.maximum(pos, 0)]
-            drift_out[:] = np.where(pos >= 0, theta_before, theta0)
+            latest = np.cumsum(valid_m) - 1  # index into the compacted arrays
+            theta_before = theta_c[np.maximum(latest, 0)]
+            drift_out[:] = np.where(latest >= 0, theta_before, theta0)
         return BatchOutput(drift_out, delayed_out)
+
+    def _lti(
+        self, u: FloatArray, y: FloatArray, update: bool, theta: float, xf: float,
+        out: FloatArray,
+    ) -> tuple[float, float]:
+        """A run of steps all with (``update``) or all without a sensor sample.
+
+        With updates: ``x_k = F x_{k-1} + G w_k``, ``F = (I - K C) A``,
+        ``G w_k = (I - K C) B u_k + K y_k`` (eq. 5a then 5b); without: ``x_k = A x_{k-1} + B u_k``
+        (eq. 5a). Solved by :func:`_linrec`.
+        """
+        a, k1, k2 = self._a, self._k1, self._k2
+        b = 1.0 - a
+        n = u.size
+        L = _LR_BLOCK
+        nb = -(-n // L)
+        if nb * L != n:
+            u = np.concatenate((u, np.zeros(nb * L - n)))
+            y = np.concatenate((y, np.zeros(nb * L - n)))
+        ul = u.reshape(nb, L)
+        hp = np.empty((nb, 2, L))  # inputs h_k in lane layout (see _solve_blocks)
+        if update:
+            m = np.array([[1.0 - k1 * b, -k1 * a], [(1.0 - k2) * b, (1.0 - k2) * a]])
+            np.subtract(y.reshape(nb, L), b * ul, out=hp[:, 0])
+            hp[:, 0] *= k1
+            np.multiply(ul, (1.0 - k2) * b, out=hp[:, 1])
+            hp[:, 1] += k2 * y.reshape(nb, L)
+        else:
+            m = np.array([[1.0, 0.0], [b, a]])
+            hp[:, 0] = 0.0
+            np.multiply(ul, b, out=hp[:, 1])
+        if nb * L != n:
+            hp[-1, :, n - (nb - 1) * L :] = 0.0
+        theta_all, end = _solve_blocks(m, hp, (theta, xf), n, full=False)
+        out[:] = theta_all
+        return end
 
     def _scan(
         self,

@@ -465,3 +465,23 @@ def test_run_continues_after_step_and_vice_versa() -> None:
 def test_run_rejects_mismatched_lengths() -> None:
     with pytest.raises(ValueError, match="length"):
         DriftObserver().run([1.0, 2.0], [1.0])
+
+
+@pytest.mark.parametrize("a", [0.0, 0.9, 0.999])
+def test_linear_recurrence_solver_matches_plain_loop(a: float) -> None:
+    rng = np.random.default_rng(int(a * 1000))
+    k1, k2 = steady_state_gain(a, 0.01)
+    b = 1 - a
+    for m in (
+        np.array([[1 - k1 * b, -k1 * a], [(1 - k2) * b, (1 - k2) * a]]),  # update steps
+        np.array([[1.0, 0.0], [b, a]]),  # prediction steps: eigenvalue 1
+    ):
+        for n in (1, 63, 64, 65, 1000, 70_001):
+            h = rng.normal(300, 50, (2, n))
+            x = est._linrec(m, h, (3.0, 250.0))
+            ref = np.empty((2, n))
+            s = np.array([3.0, 250.0])
+            for k in range(n):
+                s = m @ s + h[:, k]
+                ref[:, k] = s
+            np.testing.assert_allclose(x, ref, rtol=1e-13, atol=1e-9)
