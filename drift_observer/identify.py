@@ -1,0 +1,523 @@
+"""``drift-observer identify``: fit the sensor's pole ``a`` and pure delay ``tau`` from a bag.
+
+The sensor model is the paper's, eq. (1)-(2), with the drift as a slowly varying offset::
+
+    x_f,k = a x_f,k-1 + (1 - a) u_k,    u_k = m_{k-d},    y_k = x_f,k + theta~_k + v_k
+
+(``theta~`` is the drift seen through the lag; it varies slowly, so it is modelled as a
+piecewise-linear function of time with knots every ``drift_window`` seconds). The fit is an
+output-error least-squares fit: the lagged, delayed *model* (noise-free) is simulated and
+compared with the sensor, so sensor noise does not bias ``a`` the way an equation-error (ARX)
+fit on noisy differenced data would. The offset is projected out in closed form (variable
+projection), leaving a one-dimensional search over ``a`` for each delay:
+
+1. integer scan: for every ``d`` in ``0 .. max_delay/sample_period`` the best ``a`` (coarse
+   grid in the lag's time constant, then Brent), giving the residual curve over ``d``;
+2. sub-sample refinement around the best ``d``: the input is the two-tap blend
+   ``u_k = (1 - f) m_{k-d} + f m_{k-d-1}``, ``0 <= f <= 1``, with ``f`` solved in closed form
+   (the residual is quadratic in it). For a first-order lag driven by a piecewise-constant
+   input this blend is *exact* for a delay between ``d`` and ``d + 1`` steps: a lag whose
+   response starts ``phi`` of a step late gives ``1 - a^(k+phi)``, which is the paper's
+   discrete lag driven by weight ``w = (1 - a^phi)/(1 - a)`` on the first sample and 1 after.
+   Inverting, the delay in the paper's step units is
+   ``delta = d + 1 - ln(1 - (1 - f)(1 - a)) / ln(a)``, and ``tau = delta * sample_period``.
+
+The node rounds ``tau`` to whole steps (halves up), so the fitted ``a`` with ``tau`` is what
+it runs; the integer scan is reported alongside for transparency.
+
+Confidence: the standard error of ``a`` from the Gauss-Newton curvature of the residual, the
+relative residual increase at the neighbouring integer delays, and an excitation measure
+(RMS of the simulated sensor response not explained by the offset, over the residual RMS). A
+bag without excitation (no steps) is refused with :class:`NoExcitationError`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from scipy import sparse
+from scipy.linalg import cho_factor, cho_solve
+from scipy.optimize import minimize_scalar
+from scipy.signal import lfilter
+
+from .errors import CliError
+from .estimator import tau_to_steps
+
+__all__ = [
+    "DelayFit",
+    "Identification",
+    "IdentificationError",
+    "NoExcitationError",
+    "add_arguments",
+    "identify_arrays",
+    "run",
+]
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Largest pole searched (time constant ~2000 steps).
+A_MAX = 0.9995
+#: Refusal thresholds: the fitted response must stand out of the residual by this factor
+#: (RMS over RMS), pin ``a`` down to this standard error, explain this fraction of the
+#: sensor's non-drift variation, and be faster than this pole (else it is indistinguishable
+#: from the drift offset).
+MIN_EXCITATION_SNR = 0.5
+MAX_A_STDERR = 0.02
+MIN_R2 = 0.3
+MAX_A_FIT = 0.999
+
+
+class IdentificationError(ValueError):
+    """``a`` and ``tau`` cannot be identified from these data."""
+
+
+class NoExcitationError(IdentificationError):
+    """The data do not excite the sensor dynamics enough to identify ``a`` and ``tau``."""
+
+
+@dataclass(frozen=True)
+class DelayFit:
+    """Best fit at one integer delay: pole ``a`` and residual sum of squares (ppm^2)."""
+
+    delay_steps: int
+    a: float
+    rss: float
+
+
+@dataclass(frozen=True)
+class Identification:
+    """Result of :func:`identify_arrays` (all residuals after removing the drift offset).
+
+    Attributes:
+        a: discrete sensor pole at ``sample_period``.
+        tau: pure delay (s), sub-sample; the node uses ``delay_steps = round(tau/period)``.
+        delay_steps: ``tau`` in whole steps (halves up), what the node and replay run.
+        sample_period: step period (s) of the fit.
+        r2: fraction of the sensor's non-drift variation explained by the model.
+        residual_rms: RMS of the fit residual (ppm), about the sensor noise level.
+        a_stderr: standard error of ``a`` (white-residual Gauss-Newton estimate).
+        delay_contrast: relative residual increase at the better neighbouring integer
+            delay (``rss(d*+-1)/rss(d*) - 1``); large means the delay is well determined.
+        excitation_snr: RMS of the simulated sensor response to the model's excursions
+            (orthogonal to the drift offset) over ``residual_rms``.
+        steps_detected: number of step-like jumps in the model signal.
+        n_samples: number of sensor samples in the fit.
+        drift_window: knot spacing (s) of the piecewise-linear drift offset.
+        integer_fit: best fit with an integer delay.
+        scan: best fit for each integer delay scanned.
+    """
+
+    a: float
+    tau: float
+    delay_steps: int
+    sample_period: float
+    r2: float
+    residual_rms: float
+    a_stderr: float
+    delay_contrast: float
+    excitation_snr: float
+    steps_detected: int
+    n_samples: int
+    drift_window: float
+    integer_fit: DelayFit
+    scan: tuple[DelayFit, ...] = field(repr=False)
+
+    @property
+    def time_constant(self) -> float:
+        """Equivalent continuous time constant ``-period/ln(a)`` (s); 0 for ``a = 0``."""
+        return 0.0 if self.a <= 0.0 else -self.sample_period / math.log(self.a)
+
+    def as_dict(self, with_scan: bool = True) -> dict[str, Any]:
+        """JSON-ready dict (the scan as a list of ``{delay_steps, a, rss}``)."""
+        out = asdict(self)
+        out["time_constant"] = self.time_constant
+        if not with_scan:
+            out.pop("scan")
+        else:
+            out["scan"] = [asdict(s) for s in self.scan]
+        return out
+
+
+# --------------------------------------------------------------------------- fit core
+
+
+def _lag(u: FloatArray, a: float) -> FloatArray:
+    """Eq. (2) sensor lag ``x_k = a x_{k-1} + (1-a) u_k`` from rest (``x_{-1} = 0``)."""
+    out: FloatArray = lfilter([1.0 - a], [1.0, -a], u)
+    return out
+
+
+def _hat_basis(k: npt.NDArray[np.int64], spacing: int) -> sparse.csr_matrix:
+    """Piecewise-linear (hat) functions of step index ``k`` with knots every ``spacing``.
+
+    Sparse (two non-zeros per row); the functions sum to one, so constants are in the span.
+    """
+    k0, k1 = int(k[0]), int(k[-1])
+    n_knots = max(2, -(-(k1 - k0) // spacing) + 1)
+    pos = (k - k0) / spacing
+    j = np.minimum(np.floor(pos).astype(np.int64), n_knots - 2)
+    frac = pos - j
+    rows = np.repeat(np.arange(k.size), 2)
+    cols = np.stack((j, j + 1), axis=1).ravel()
+    vals = np.stack((1.0 - frac, frac), axis=1).ravel()
+    basis = sparse.csr_matrix((vals, (rows, cols)), shape=(k.size, n_knots))
+    used = np.flatnonzero(np.asarray(abs(basis).sum(axis=0)).ravel() > 0)
+    # Knots without data (long gaps) would make the normal equations singular.
+    out: sparse.csr_matrix = basis[:, used].tocsr()
+    return out
+
+
+def _count_steps(m: FloatArray) -> int:
+    """Step-like jumps: one-sample changes far above the signal's typical change."""
+    dm = np.abs(np.diff(m))
+    dm = dm[np.isfinite(dm)]
+    if dm.size == 0:
+        return 0
+    scale = float(np.median(dm)) * 1.4826
+    span = float(np.ptp(m[np.isfinite(m)]))
+    thresh = max(8.0 * scale, 0.05 * span, 1e-9 * (1.0 + span))
+    big = dm > thresh
+    if not big.any():
+        return 0
+    # Count runs (a step spread over two samples counts once).
+    return int(np.count_nonzero(big[1:] & ~big[:-1]) + int(big[0]))
+
+
+class _Problem:
+    """Projected least-squares problem on fixed rows, shared by all delays and poles."""
+
+    def __init__(self, um: FloatArray, y_rows: FloatArray, rows: npt.NDArray[np.int64],
+                 spacing: int, d_max: int) -> None:
+        self.um = um
+        self.rows = rows
+        self.d_max = d_max
+        self.basis = _hat_basis(rows, spacing)
+        self.basis_t = self.basis.T.tocsr()
+        gram = (self.basis_t @ self.basis).toarray()
+        # Tiny ridge: a knot touched only by near-zero weights keeps the Gram matrix SPD.
+        gram[np.diag_indices_from(gram)] += 1e-12 * float(np.max(np.diag(gram)))
+        self.chol = cho_factor(gram)
+        self.n_basis = int(self.basis.shape[1])
+        self.yp = self.proj(y_rows)
+        self.tss = float(self.yp @ self.yp)
+        # idx[:, d] = rows - d: the simulated response delayed by d steps at each row.
+        self.idx = rows[:, None] - np.arange(d_max + 2)[None, :]
+
+    def proj(self, v: FloatArray) -> FloatArray:
+        """Remove the drift offset (the hat-function span) from ``v`` (along axis 0).
+
+        ``v - B (B^T B)^-1 B^T v`` with the sparse basis ``B``: no dense matrix products.
+        """
+        coef = cho_solve(self.chol, self.basis_t @ v)
+        out: FloatArray = v - self.basis @ coef
+        return out
+
+    def delayed(self, a: float, delays: npt.NDArray[np.int64]) -> FloatArray:
+        """Projected simulated sensor response for pole ``a``, one column per delay."""
+        s = _lag(self.um, a)
+        idx = self.idx[:, delays]
+        cols = np.where(idx >= 0, s[np.maximum(idx, 0)], 0.0)
+        return self.proj(cols)
+
+    def rss_all(self, a: float) -> FloatArray:
+        """RSS for every integer delay ``0 .. d_max`` at pole ``a``."""
+        sp = self.delayed(a, np.arange(self.d_max + 1))
+        r = self.yp[:, None] - sp
+        out: FloatArray = np.einsum("ij,ij->j", r, r)
+        return out
+
+    def rss_int(self, a: float, d: int) -> float:
+        r = self.yp - self.delayed(a, np.array([d]))[:, 0]
+        return float(r @ r)
+
+    def frac_fit(self, a: float, d: int) -> tuple[float, float]:
+        """Best blend ``f`` in [0, 1] between delays ``d`` and ``d + 1`` at pole ``a``; RSS."""
+        sp = self.delayed(a, np.array([d, d + 1]))
+        base = self.yp - sp[:, 0]
+        diff = sp[:, 1] - sp[:, 0]
+        dd = float(diff @ diff)
+        f = 0.0 if dd <= 0.0 else min(1.0, max(0.0, float(base @ diff) / dd))
+        r = base - f * diff
+        return f, float(r @ r)
+
+    def residual(self, a: float, d: int, f: float) -> FloatArray:
+        sp = self.delayed(a, np.array([d, d + 1]))
+        out: FloatArray = self.yp - (1.0 - f) * sp[:, 0] - f * sp[:, 1]
+        return out
+
+
+def _a_grid() -> FloatArray:
+    """Poles on a log grid of the lag's time constant (0.2 .. 1000 steps), plus ``a = 0``."""
+    tc = np.logspace(math.log10(0.2), math.log10(1000.0), 48)
+    return np.concatenate(([0.0], np.exp(-1.0 / tc)))
+
+
+def _refine(fun: Any, grid: FloatArray, i: int) -> tuple[float, float]:
+    """Bounded Brent search of ``fun`` between the grid neighbours of ``grid[i]``."""
+    lo = float(grid[max(i - 1, 0)])
+    hi = float(grid[min(i + 1, grid.size - 1)]) if i + 1 < grid.size else A_MAX
+    hi = min(hi, A_MAX)
+    if hi <= lo:
+        return float(grid[i]), float(fun(float(grid[i])))
+    res = minimize_scalar(fun, bounds=(lo, hi), method="bounded",
+                          options={"xatol": 1e-7})
+    best_a, best_v = float(res.x), float(res.fun)
+    v_grid = float(fun(float(grid[i])))
+    if v_grid < best_v:
+        return float(grid[i]), v_grid
+    return best_a, best_v
+
+
+def _frac_to_delay(d: int, f: float, a: float) -> float:
+    """Delay in steps of the blend ``(1-f) m_{k-d} + f m_{k-d-1}`` through pole ``a``.
+
+    ``delta = d + 1 - ln(1 - (1-f)(1-a)) / ln(a)`` (see the module docstring); linear in ``f``
+    in the limit ``a -> 0`` (no lag, where a fractional delay is only a blend).
+    """
+    if f <= 0.0:
+        return float(d)
+    if f >= 1.0:
+        return float(d + 1)
+    if a < 1e-6:
+        return d + f
+    return d + 1.0 - math.log1p(-(1.0 - f) * (1.0 - a)) / math.log(a)
+
+
+def identify_arrays(
+    model: npt.ArrayLike,
+    sensor: npt.ArrayLike,
+    sample_period: float,
+    *,
+    max_delay: float = 5.0,
+    drift_window: float = 20.0,
+    subsample: bool = True,
+) -> Identification:
+    """Fit ``a`` and ``tau`` of the sensor model (eq. 1-2) to step-grid samples.
+
+    Args:
+        model: model value at each step (NaN = no value; held over short gaps).
+        sensor: sensor value at each step (NaN = no sample; such steps are not fitted).
+        sample_period: step period (s) the pole ``a`` refers to.
+        max_delay: largest delay scanned (s).
+        drift_window: knot spacing (s) of the piecewise-linear drift offset; must be well
+            above the sensor's settling time and below the time scale of the drift.
+        subsample: refine the delay between whole steps (see the module docstring).
+
+    Raises:
+        NoExcitationError: the model has no excursions the sensor's response can be fitted to
+            (e.g. no steps), or the fit leaves ``a`` undetermined.
+        ValueError: bad arguments, too little data.
+    """
+    m = np.asarray(model, dtype=np.float64).ravel()
+    y = np.asarray(sensor, dtype=np.float64).ravel()
+    if m.shape != y.shape:
+        raise ValueError(f"model and sensor differ in length ({m.size} vs {y.size})")
+    if not (0.0 < sample_period < math.inf):
+        raise ValueError(f"sample_period must be in (0, inf) s, got {sample_period!r}")
+    if not (0.0 <= max_delay < math.inf):
+        raise ValueError(f"max_delay must be in [0, inf) s, got {max_delay!r}")
+    if not (0.0 < drift_window < math.inf):
+        raise ValueError(f"drift_window must be in (0, inf) s, got {drift_window!r}")
+    n = m.size
+    fin_m = np.isfinite(m)
+    if not fin_m.any():
+        raise ValueError("no valid model samples")
+    # Hold the model over gaps (leading gap: first value), remember where it was missing.
+    idx = np.where(fin_m, np.arange(n), -1)
+    np.maximum.accumulate(idx, out=idx)
+    first = int(np.argmax(fin_m))
+    mf = m[np.where(idx >= 0, idx, first)]
+    um = mf - mf[0]
+
+    spacing = max(2, tau_to_steps(drift_window, sample_period))
+    d_max = min(tau_to_steps(max_delay, sample_period), max(0, n // 4))
+    k_all = np.arange(n)
+    ok = np.isfinite(y) & (k_all > d_max)
+    if not fin_m.all():
+        # Rows whose delayed inputs (up to d_max + 1 back) include a held value.
+        miss = np.convolve(~fin_m, np.ones(d_max + 2), mode="full")[:n] > 0
+        ok &= ~miss
+    rows = np.flatnonzero(ok).astype(np.int64)
+    n_basis_est = max(2, math.ceil(n / spacing) + 1)
+    if rows.size < max(30, 3 * n_basis_est):
+        raise ValueError(
+            f"too few usable sensor samples ({rows.size}) for the fit: record a longer test"
+        )
+    prob = _Problem(um, y[rows], rows, spacing, d_max)
+    m_exc = prob.proj(um[rows])
+    steps = _count_steps(mf)
+    m_rms = float(np.sqrt(m_exc @ m_exc / rows.size))
+    y_scale = float(np.sqrt(prob.tss / rows.size))
+    if m_rms <= 1e-9 * (1.0 + float(np.max(np.abs(mf)))):
+        raise NoExcitationError(
+            "the model signal has no excursions faster than the drift window "
+            f"({drift_window:g} s): no steps to identify a and tau from"
+        )
+
+    # 1. Integer scan: coarse grid in a for all delays at once, then Brent per delay.
+    grid = _a_grid()
+    table = np.array([prob.rss_all(float(a)) for a in grid])  # (n_a, d_max + 1)
+    best_i = np.argmin(table, axis=0)
+    coarse = table[best_i, np.arange(d_max + 1)]
+    d_star = int(np.argmin(coarse))
+    refine = {d_star - 1, d_star, d_star + 1} | set(
+        np.flatnonzero(coarse <= 1.1 * coarse[d_star]).tolist()
+    )
+    scan: list[DelayFit] = []
+    for d in range(d_max + 1):
+        if d in refine:
+            a_d, r_d = _refine(lambda a, d=d: prob.rss_int(a, d), grid, int(best_i[d]))
+        else:
+            a_d, r_d = float(grid[best_i[d]]), float(coarse[d])
+        scan.append(DelayFit(d, a_d, r_d))
+    int_best = min(scan, key=lambda s: s.rss)
+    d_star = int_best.delay_steps
+    nb = [s.rss for s in scan if abs(s.delay_steps - d_star) == 1]
+    contrast = (min(nb) / int_best.rss - 1.0) if nb and int_best.rss > 0 else math.inf
+
+    # 2. Sub-sample refinement between d*-1 .. d*+1.
+    a_hat, d_hat, f_hat, rss = int_best.a, d_star, 0.0, int_best.rss
+    if subsample:
+        for d in (d_star - 1, d_star):
+            if d < 0 or d + 1 > d_max + 1:
+                continue
+            i0 = int(np.argmin(np.abs(grid - int_best.a)))
+            a_d, r_d = _refine(lambda a, d=d: prob.frac_fit(a, d)[1], grid, i0)
+            # Brent between the grid neighbours of the integer fit; widen once if at a bound.
+            if r_d < rss:
+                f_d = prob.frac_fit(a_d, d)[0]
+                a_hat, d_hat, f_hat, rss = a_d, d, f_d, r_d
+    delta = _frac_to_delay(d_hat, f_hat, a_hat)
+    tau = delta * sample_period
+
+    dof = max(1, rows.size - prob.n_basis - 2)
+    sigma = math.sqrt(rss / dof)
+    h = 1e-5 * max(1e-3, 1.0 - a_hat)
+    lo, hi = max(0.0, a_hat - h), min(A_MAX, a_hat + h)
+    jac = (prob.residual(hi, d_hat, f_hat) - prob.residual(lo, d_hat, f_hat)) / (hi - lo)
+    jn = float(np.sqrt(jac @ jac))
+    a_se = sigma / jn if jn > 0 else math.inf
+    resp = prob.yp - prob.residual(a_hat, d_hat, f_hat)
+    exc_rms = float(np.sqrt(resp @ resp / rows.size))
+    res_rms = math.sqrt(rss / rows.size)
+    snr = exc_rms / res_rms if res_rms > 0 else math.inf
+    r2 = 1.0 - rss / prob.tss if prob.tss > 0 else 0.0
+
+    if snr < MIN_EXCITATION_SNR or a_se > MAX_A_STDERR:
+        raise NoExcitationError(
+            "not enough excitation to identify a and tau: the sensor's response to the "
+            f"model's steps is {exc_rms:.3g} ppm RMS against {res_rms:.3g} ppm residual "
+            f"(needs {MIN_EXCITATION_SNR:g}x), a = {a_hat:.3f} +- {a_se:.3g}; "
+            f"{steps} step(s) found in the model (sensor variation {y_scale:.3g} ppm RMS)"
+        )
+    if r2 < MIN_R2 or a_hat > MAX_A_FIT:
+        raise IdentificationError(
+            "the sensor does not follow the model as a first-order lag plus delay "
+            f"(best fit a = {a_hat:.4f}, tau = {tau:.3g} s explains R2 = {r2:.2f} of the "
+            f"non-drift variation; needs {MIN_R2:g} and a <= {MAX_A_FIT:g}): check the "
+            "topics, max delay and drift window"
+        )
+    return Identification(
+        a=a_hat,
+        tau=tau,
+        delay_steps=tau_to_steps(tau, sample_period),
+        sample_period=float(sample_period),
+        r2=r2,
+        residual_rms=res_rms,
+        a_stderr=a_se,
+        delay_contrast=contrast,
+        excitation_snr=snr,
+        steps_detected=steps,
+        n_samples=int(rows.size),
+        drift_window=float(drift_window),
+        integer_fit=int_best,
+        scan=tuple(scan),
+    )
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``drift-observer identify``."""
+    parser.add_argument("input", metavar="IN", help="rosbag2 directory or .mcap file")
+    parser.add_argument("--model-topic", default="nox/model", help="default: %(default)s")
+    parser.add_argument("--sensor-topic", default="nox/sensor", help="default: %(default)s")
+    parser.add_argument("--sample-period", type=float, default=0.1,
+                        help="node step period (s) the pole a refers to (default: %(default)s)")
+    parser.add_argument("--sensor-timeout", type=float, default=1.0,
+                        help="sensor samples older than this are not used (s, default: "
+                        "%(default)s), as in the node")
+    parser.add_argument("--max-delay", type=float, default=5.0,
+                        help="largest delay scanned (s, default: %(default)s)")
+    parser.add_argument("--drift-window", type=float, default=20.0,
+                        help="knot spacing of the slowly varying drift offset (s, default: "
+                        "%(default)s)")
+    parser.add_argument("--no-subsample", action="store_true",
+                        help="fit whole-step delays only")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--out", metavar="PARAMS.yaml",
+                        help="write a params file (a, tau, sample_period) for the node/replay")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``drift-observer identify``."""
+    from .tuning import load_grid, write_params_atomic
+
+    grid = load_grid(
+        args.input,
+        model_topic=args.model_topic,
+        sensor_topic=args.sensor_topic,
+        sample_period=args.sample_period,
+        sensor_timeout=args.sensor_timeout,
+    )
+    try:
+        res = identify_arrays(
+            grid.model,
+            grid.sensor,
+            args.sample_period,
+            max_delay=args.max_delay,
+            drift_window=args.drift_window,
+            subsample=not args.no_subsample,
+        )
+    except IdentificationError as exc:
+        raise CliError(f"{args.input}: {exc}") from None
+    if args.out:
+        write_params_atomic(
+            args.out, {"a": res.a, "tau": res.tau, "sample_period": res.sample_period}
+        )
+    if args.json:
+        out = res.as_dict()
+        out["input"] = str(args.input)
+        if args.out:
+            out["params_file"] = str(args.out)
+        print(json.dumps(out))
+    else:
+        _print_report(res, sys.stdout)
+        if args.out:
+            print(f"wrote {args.out}")
+    return 0
+
+
+def _print_report(res: Identification, stream: Any) -> None:
+    p = res.sample_period
+    lines = [
+        f"a               {res.a:.4f}  (+- {res.a_stderr:.2g}; time constant "
+        f"{res.time_constant:.3f} s at {p:g} s steps)",
+        f"tau             {res.tau:.3f} s  ({res.tau / p:.2f} steps; node uses "
+        f"{res.delay_steps} steps = {res.delay_steps * p:.3f} s)",
+        f"integer fit     d = {res.integer_fit.delay_steps}, a = {res.integer_fit.a:.4f}",
+        f"fit             R2 = {res.r2:.4f} (of the non-drift variation), residual "
+        f"{res.residual_rms:.3g} ppm RMS over {res.n_samples} samples",
+        f"confidence      delay contrast {res.delay_contrast:.3g} (residual increase at "
+        f"d +- 1), excitation {res.excitation_snr:.3g}x residual, {res.steps_detected} "
+        "step(s) in the model",
+    ]
+    print("\n".join(lines), file=stream)
