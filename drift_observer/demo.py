@@ -1,0 +1,234 @@
+"""``drift-observer demo``: the whole job on a built-in synthetic bench, end to end.
+
+1. ``synth``: a bench bag with ground truth (default: the EUDC segment, Fig. 8);
+2. ``identify`` and ``tune``: a, tau and noise_ratio from the bag alone (no truth used);
+3. live: the node with ``use_sim_time``, ``play --clock`` of the bag into it, the node's
+   outputs recorded from the ROS graph (loopback DDS, a domain of this run's own);
+4. offline ``replay`` of the same bag with the same parameters;
+5. accuracy of both against the truth, their agreement, and ``plot``.
+
+Every step is the user-facing command, run as a subprocess, so the demo shows exactly what a
+user would type.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .bags import BagWriter, Series, read_scenario, read_series
+from .errors import CliError
+from .params import Params, load_params_yaml, write_params_yaml
+
+OUTPUTS = ("nox/estimate", "nox/drift", "nox/estimate_aligned")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``drift-observer demo``."""
+    parser.add_argument("--out", type=Path, default=Path("demo_out"),
+                        help="folder for the bags, params and plot (default %(default)s)")
+    parser.add_argument("--scenario", choices=("eudc", "soi-steps"), default="eudc")
+    parser.add_argument("--duration", type=float, default=240.0, help="bench seconds")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--rate", type=float, default=4.0,
+                        help="playback speed-up of the live run (default %(default)s)")
+    parser.add_argument("--offline-only", action="store_true",
+                        help="skip the live ROS part (no DDS)")
+
+
+def _cli(*args: str, capture: bool = False, env: dict[str, str] | None = None) -> str:
+    cmd = [sys.executable, "-m", "drift_observer.cli", *args]
+    print(f"$ drift-observer {shlex.join(args)}", flush=True)
+    res = subprocess.run(cmd, env=env, text=True, capture_output=capture, check=False)
+    if res.returncode != 0:
+        detail = (res.stderr or "").strip().splitlines()
+        raise CliError(f"step failed: drift-observer {shlex.join(args)}"
+                       + (f": {detail[-1]}" if detail else ""))
+    if capture and res.stderr:
+        sys.stderr.write(res.stderr)
+    return res.stdout if capture else ""
+
+
+def _ros_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_STATIC_PEERS", None)
+    env["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 100))
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def _record_live(bag: Path, params: Path, rate: float, env: dict[str, str]
+                 ) -> dict[str, Series]:
+    """Node (sim time) + play --clock; returns the node's outputs stamped in sim time."""
+    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64
+
+    node_cmd = [sys.executable, "-m", "drift_observer.cli", "node", "--ros-args",
+                "--params-file", str(params), "-p", "use_sim_time:=true",
+                "-p", "qos_reliability:=reliable"]
+    print("$ drift-observer node --ros-args --params-file "
+          f"{params} -p use_sim_time:=true -p qos_reliability:=reliable &", flush=True)
+    node_proc = subprocess.Popen(node_cmd, env=env, stdout=subprocess.DEVNULL)
+    play_proc: subprocess.Popen[bytes] | None = None
+    rclpy.init()
+    rec = rclpy.create_node("drift_observer_demo_recorder",
+                            parameter_overrides=[Parameter("use_sim_time", value=True)])  # type: ignore[no-untyped-call]
+    data: dict[str, tuple[list[int], list[float]]] = {t: ([], []) for t in OUTPUTS}
+
+    def make_cb(topic: str) -> Any:
+        def cb(msg: Float64) -> None:
+            t = rec.get_clock().now().nanoseconds
+            if t > 0:  # before the first /clock message sim time is 0
+                data[topic][0].append(t)
+                data[topic][1].append(float(msg.data))
+        return cb
+
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)  # type: ignore[no-untyped-call]
+    for topic in OUTPUTS:
+        rec.create_subscription(Float64, topic, make_cb(topic), qos)
+    ex = SingleThreadedExecutor()
+    ex.add_node(rec)
+    try:
+        deadline = time.monotonic() + 30.0
+        while rec.count_publishers("nox/drift") == 0:  # wait for the node to come up
+            if node_proc.poll() is not None or time.monotonic() > deadline:
+                raise CliError("the node did not start")
+            ex.spin_once(timeout_sec=0.1)
+        print(f"$ drift-observer play {bag} --clock --rate {rate:g}", flush=True)
+        play_proc = subprocess.Popen(
+            [sys.executable, "-m", "drift_observer.cli", "play", str(bag), "--clock",
+             "--rate", str(rate)], env=env, stdout=subprocess.DEVNULL)
+        while play_proc.poll() is None:
+            ex.spin_once(timeout_sec=0.05)
+        if play_proc.returncode != 0:
+            raise CliError(f"play exited with {play_proc.returncode}")
+        end = time.monotonic() + 1.0  # the last outputs in flight
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+    finally:
+        for proc in (play_proc, node_proc):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+        ex.shutdown()
+        rec.destroy_node()  # type: ignore[no-untyped-call]
+        rclpy.shutdown()
+    return {t: Series(np.array(ts, dtype=np.int64), np.array(vs)) for t, (ts, vs)
+            in data.items()}
+
+
+def _rmse(err: npt.NDArray[np.float64]) -> float:
+    err = err[np.isfinite(err)]
+    return float(np.sqrt(np.mean(err**2))) if err.size else float("nan")
+
+
+def _live_metrics(bag: Path, live: dict[str, Series], tau_steps_s: float,
+                  skip_s: float) -> dict[str, float]:
+    truth = read_series(bag, "nox/truth")
+    t0 = int(truth.t_ns[0] + skip_s * 1e9)
+
+    def err(s: Series, shift_s: float = 0.0) -> npt.NDArray[np.float64]:
+        keep = s.t_ns >= t0
+        at = s.t_ns[keep] - round(shift_s * 1e9)
+        ref = np.interp(at.astype(np.float64), truth.t_ns.astype(np.float64), truth.values)
+        out: npt.NDArray[np.float64] = s.values[keep] - ref
+        return out
+
+    return {
+        "estimate_rmse": _rmse(err(live["nox/estimate"])),
+        "aligned_rmse": _rmse(err(live["nox/estimate_aligned"], tau_steps_s)),
+        "model_rmse": _rmse(err(read_series(bag, "nox/model"))),
+        "sensor_rmse": _rmse(err(read_series(bag, "nox/sensor"))),
+        "messages": float(sum(s.t_ns.size for s in live.values())),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    """``drift-observer demo``."""
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    bag, replayed, live_bag = out / "bench", out / "replayed", out / "live"
+    params, plot = out / "params.yaml", out / "demo.png"
+    started = time.monotonic()
+
+    print("\n== 1. a synthetic bench ==", flush=True)
+    _cli("synth", str(bag), "--scenario", args.scenario, "--duration", f"{args.duration:g}",
+         "--seed", str(args.seed), "--force")
+    scenario = read_scenario(bag) or {}
+
+    print("\n== 2. parameters from the data (identify, tune) ==", flush=True)
+    ident = json.loads(_cli("identify", str(bag), "--json", "--out", str(params),
+                            capture=True))
+    tuned = json.loads(_cli("tune", str(bag), "--params", str(params), "--json",
+                            capture=True))
+    values = load_params_yaml(params)
+    values["noise_ratio"] = float(tuned["noise_ratio"])
+    write_params_yaml(params, values)
+    true_a, true_tau = scenario.get("a"), scenario.get("tau")
+    print(f"identified a = {ident['a']:.4f} (true {true_a}), tau = {ident['tau']:.3f} s "
+          f"(true {true_tau}); tuned noise_ratio = {values['noise_ratio']:.3g}")
+
+    print("\n== 3. offline replay ==", flush=True)
+    metrics = json.loads(_cli("replay", str(bag), str(replayed), "--params", str(params),
+                              "--force", "--json", capture=True))
+
+    live: dict[str, Series] | None = None
+    if not args.offline_only:
+        print("\n== 4. live: node (sim time) + play --clock ==", flush=True)
+        live = _record_live(bag, params, args.rate, _ros_env())
+        with BagWriter(live_bag, overwrite=True) as w:
+            for topic in OUTPUTS:
+                w.add_topic(topic)
+            w.write(live)
+        print(f"recorded {sum(s.t_ns.size for s in live.values())} output messages "
+              f"into {live_bag}")
+
+    print("\n== 5. plot ==", flush=True)
+    _cli("plot", str(replayed), str(plot))
+
+    print("\n== result ==")
+    rows = [("model alone", metrics["model"]["rmse"]),
+            ("sensor alone", metrics["sensor"]["rmse"]),
+            ("estimate m + drift (real time), replay", metrics["estimate"]["rmse"]),
+            ("aligned estimate (eq. 26), replay", metrics["estimate_aligned"]["rmse"])]
+    if live is not None:
+        par = Params.create(**values)
+        d_s = par.delay_steps * par.sample_period  # the aligned estimate's look-back
+        lm = _live_metrics(bag, live, d_s, float(scenario.get("warmup", 10.0)) + 20.0)
+        rows += [("estimate m + drift (real time), live", lm["estimate_rmse"]),
+                 ("aligned estimate (eq. 26), live", lm["aligned_rmse"])]
+        rep = read_series(replayed, "nox/drift")
+        ld = live["nox/drift"]
+        if ld.t_ns.size and rep.t_ns.size:
+            ref = np.interp(ld.t_ns.astype(np.float64), rep.t_ns.astype(np.float64),
+                            rep.values)
+            diff = np.abs(ld.values - ref)
+            print(f"live vs offline replay drift: median |diff| {np.median(diff):.3g} ppm, "
+                  f"max {np.max(diff):.3g} ppm over {ld.t_ns.size} steps")
+    print("RMSE against the ground truth (ppm):")
+    for name, v in rows:
+        print(f"  {name:<42} {v:8.2f}")
+    print(f"final drift {metrics['final_drift']:.2f} ppm; outputs in {out}/, plot: {plot}")
+    print(f"demo took {time.monotonic() - started:.0f} s")
+    return 0
