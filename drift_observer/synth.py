@@ -3,12 +3,14 @@
 Signals (all std_msgs/Float64, topics relative like the node's):
 
 * ``nox/truth``: true NOx (ppm) at the model's timestamps.
-* ``nox/model``: truth (no lag) + a slowly varying drift that changes sign + white noise.
+* ``nox/model``: truth (no lag) - a slowly varying drift θ that changes sign + white noise.
+  θ follows the observer's convention (``truth = model + θ``): it is what the observer's
+  θ̂ should converge to.
 * ``nox/sensor``: truth through the paper's sensor model, a pure delay ``tau`` and a first-order
   lag whose discrete pole at ``sample_period`` is ``a`` (continuous time constant
   ``T = -sample_period / ln a``), simulated on a fine grid, plus white noise; NaN during the
   heating warm-up.
-* ``nox/true_drift``: the drift added to the model, on the filter's step grid.
+* ``nox/true_drift``: θ, on the filter's step grid.
 * ``engine/speed`` (rpm) and ``engine/fuel_mass`` (mg/stroke).
 
 Scenarios: ``soi-steps`` (the paper's Fig. 7: start-of-injection steps at constant speed and
@@ -286,7 +288,7 @@ def write_scenario_bag(out: str | Path, sc: Scenario, overwrite: bool = False) -
             if i0 < i1:
                 tm = np.clip(_stamps(i0, i1, sc.model_rate, sc.jitter, rng), 0.0, None)
                 truth = sig.truth(tm)
-                model = truth + sig.drift(tm) + rng.normal(0.0, sc.model_noise, tm.size)
+                model = truth - sig.drift(tm) + rng.normal(0.0, sc.model_noise, tm.size)
                 series[TRUTH_TOPIC] = Series(_ns(start_ns, tm), truth)
                 series[MODEL_TOPIC] = Series(_ns(start_ns, tm), model)
             # Sensor: nominal stamps ts with ts - tau in [s0, s1) (all before tau in the first).
@@ -322,6 +324,7 @@ def write_scenario_bag(out: str | Path, sc: Scenario, overwrite: bool = False) -
             delay_steps=tau_to_steps(sc.tau, sc.sample_period),
             drift={
                 "form": "amplitude * sin(2 pi (t - start) / period + phase)",
+                "meaning": "theta = truth - model (without noise), the observer's drift",
                 "amplitude": sc.drift_amplitude,
                 "period": sc.drift_period,
                 "phase": sc.drift_phase,
