@@ -1,0 +1,442 @@
+"""``drift-observer tune``: choose the noise ratio ``rho = sigma_w^2 / sigma_v^2`` from data.
+
+Innovation likelihood (no truth needed). The steady-state filter of eq. (5), with the gain
+``K = [k1, k2]`` of the fixed point of eq. (6), turns the sensor into innovations
+``e_k = y_k - C x^-_k``, which under the model (eq. 1-4) are white with the steady-state
+variance ``S = sigma_v^2 / (1 - k2)`` (:func:`~drift_observer.estimator.innovation_variance`).
+The Gaussian log-likelihood of ``n`` innovations is
+
+    l(rho, sigma_v^2) = -n/2 ln(2 pi S) - sum(e_k^2) / (2 S).
+
+``sigma_v^2`` is profiled out in closed form, ``sigma_v^2 = (1 - k2) mean(e^2)``, leaving
+``l(rho) = -n/2 (ln(2 pi mean(e^2)) + 1)``: the maximum-likelihood ``rho`` is the one whose
+filter predicts the sensor best (the prediction-error method). The innovations come from the
+vectorised filter (:meth:`~drift_observer.estimator.DriftObserver.run`): at each step with a
+sensor sample ``theta_k = theta_{k-1} + k1 e_k`` (eq. 5b), so ``e_k = (theta_k -
+theta_{k-1}) / k1``.
+
+``l`` is evaluated on a log grid of ``rho`` and refined by Brent's method around the best
+grid point. The flatness of the optimum is the ``rho`` interval where ``l`` stays within one
+unit of its maximum (a likelihood-ratio interval: ``2 * 1 = 2`` on ``chi2_1``, about 84%).
+
+Truth (when the bag has ``nox/truth``): the truth-optimal ``rho`` minimises the RMS error of
+the aligned estimate of eq. (26), ``m_{k-d} + theta_k`` against the truth at step ``k - d``;
+its flatness is the interval within 5% of the minimum RMSE.
+
+Start-up: both criteria start the filter from an initial drift estimated from the first
+seconds of data (median of sensor minus the lagged, delayed model), and skip the first
+``d + 5`` lag time constants, so a wrong initial drift does not favour a large ``rho``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import minimize_scalar
+from scipy.signal import lfilter
+
+from .errors import CliError
+from .estimator import DriftObserver, steady_state_gain, validate_a
+
+__all__ = ["CurvePoint", "TuneResult", "add_arguments", "run", "tune_arrays"]
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Default search range of rho (log10) and grid density.
+LOG10_RHO_RANGE = (-9.0, 2.0)
+POINTS_PER_DECADE = 4
+#: Flatness thresholds: log-likelihood units, relative RMSE.
+LOGLIK_DROP = 1.0
+RMSE_RISE = 0.05
+
+
+@dataclass(frozen=True)
+class CurvePoint:
+    """One evaluated ``rho``: profiled log-likelihood, ML ``sigma_v^2``, truth RMSE or None."""
+
+    noise_ratio: float
+    loglik: float
+    sigma_v2: float
+    rmse: float | None
+
+
+@dataclass(frozen=True)
+class TuneResult:
+    """Result of :func:`tune_arrays`.
+
+    Attributes:
+        noise_ratio: the maximum-likelihood ``rho``.
+        a, delay_steps, sample_period: the sensor model used.
+        sigma_v2: ML sensor noise variance at ``noise_ratio`` (ppm^2).
+        sigma_w2: implied drift random-walk variance per step, ``rho sigma_v^2`` (ppm^2).
+        loglik: maximum profiled log-likelihood.
+        flat_range: ``rho`` interval with log-likelihood within 1 unit of the maximum.
+        at_bound: the optimum lies at the edge of the searched range.
+        truth_optimal: ``rho`` minimising the aligned-estimate RMSE vs truth (None without).
+        truth_rmse_min: that minimum RMSE (ppm).
+        rmse_at_choice: RMSE of the likelihood choice vs truth (ppm).
+        truth_flat_range: ``rho`` interval with RMSE within 5% of the minimum.
+        n_innovations: innovations in the likelihood; initial_drift: the start value used.
+        curve: every evaluated point, ascending in ``rho``.
+    """
+
+    noise_ratio: float
+    a: float
+    delay_steps: int
+    sample_period: float
+    sigma_v2: float
+    sigma_w2: float
+    loglik: float
+    flat_range: tuple[float, float]
+    at_bound: bool
+    truth_optimal: float | None
+    truth_rmse_min: float | None
+    rmse_at_choice: float | None
+    truth_flat_range: tuple[float, float] | None
+    n_innovations: int
+    burn_in_steps: int
+    initial_drift: float
+    curve: tuple[CurvePoint, ...] = field(repr=False)
+
+    @property
+    def ratio_to_truth_optimal(self) -> float | None:
+        """``noise_ratio / truth_optimal`` (None without truth)."""
+        if self.truth_optimal is None:
+            return None
+        return self.noise_ratio / self.truth_optimal
+
+    def as_dict(self, with_curve: bool = True) -> dict[str, Any]:
+        """JSON-ready dict."""
+        out = asdict(self)
+        out["ratio_to_truth_optimal"] = self.ratio_to_truth_optimal
+        if with_curve:
+            out["curve"] = [asdict(c) for c in self.curve]
+        else:
+            out.pop("curve")
+        return out
+
+
+class _Evaluator:
+    """Runs the filter for one ``rho`` and scores it (cached by ``rho``)."""
+
+    def __init__(self, model: FloatArray, sensor: FloatArray, truth: FloatArray | None,
+                 a: float, d: int, theta0: float, burn_in: int) -> None:
+        self.model, self.sensor, self.truth = model, sensor, truth
+        self.a, self.d, self.theta0 = a, d, theta0
+        n = model.size
+        valid = np.isfinite(model) & np.isfinite(sensor)
+        valid[:burn_in] = False
+        self.valid = valid
+        self.n_innov = int(np.count_nonzero(valid))
+        self.cache: dict[float, CurvePoint] = {}
+        self.truth_rows: npt.NDArray[np.intp] | None = None
+        if truth is not None:
+            k = np.arange(n)
+            ok = (k >= burn_in + d) & np.isfinite(model)
+            ok[d:] &= np.isfinite(truth[: n - d])
+            ok[:d] = False
+            self.truth_rows = np.flatnonzero(ok)
+
+    def __call__(self, rho: float) -> CurvePoint:
+        hit = self.cache.get(rho)
+        if hit is not None:
+            return hit
+        obs = DriftObserver(a=self.a, delay_steps=self.d, noise_ratio=rho,
+                            initial_drift=self.theta0, max_delay_steps=self.d)
+        out = obs.run(self.model, self.sensor)
+        theta = out.drift
+        k1, k2 = steady_state_gain(self.a, rho)
+        prev = np.concatenate(([self.theta0], theta[:-1]))
+        e = (theta - prev)[self.valid] / k1
+        mse = float(e @ e) / max(1, e.size)
+        mse = max(mse, 1e-300)
+        loglik = -0.5 * e.size * (math.log(2.0 * math.pi * mse) + 1.0)
+        rmse = None
+        if self.truth is not None and self.truth_rows is not None and self.truth_rows.size:
+            r = self.truth_rows
+            err = out.delayed_model[r] + theta[r] - self.truth[r - self.d]
+            rmse = float(np.sqrt(np.mean(err * err)))
+        pt = CurvePoint(rho, loglik, (1.0 - k2) * mse, rmse)
+        self.cache[rho] = pt
+        return pt
+
+
+def _initial_drift(model: FloatArray, sensor: FloatArray, a: float, d: int,
+                   window: int) -> float:
+    """Median of ``y - lag(m_{k-d})`` over the first ``window`` steps (eq. 1-2, no drift)."""
+    fin = np.isfinite(model)
+    if not fin.any():
+        raise ValueError("no valid model samples")
+    idx = np.where(fin, np.arange(model.size), -1)
+    np.maximum.accumulate(idx, out=idx)
+    mf = model[np.where(idx >= 0, idx, int(np.argmax(fin)))]
+    u = np.concatenate((np.full(d, mf[0]), mf))[: mf.size]
+    x = lfilter([1.0 - a], [1.0, -a], u - u[0]) + u[0]
+    diff = (sensor - x)[:window]
+    diff = diff[np.isfinite(diff)]
+    if diff.size == 0:
+        diff = (sensor - x)[np.isfinite(sensor - x)]
+    if diff.size == 0:
+        raise ValueError("no valid sensor samples")
+    return float(np.median(diff))
+
+
+def _interval(xs: FloatArray, ok: npt.NDArray[np.bool_], i_best: int,
+              values: FloatArray, level: float, above: bool) -> tuple[float, float]:
+    """Contiguous ``x`` interval around ``i_best`` where ``ok``; ends interpolated in log x."""
+    lo = i_best
+    while lo > 0 and ok[lo - 1]:
+        lo -= 1
+    hi = i_best
+    while hi < xs.size - 1 and ok[hi + 1]:
+        hi += 1
+    lx = np.log(xs)
+
+    def cross(i_in: int, i_out: int) -> float:
+        v_in, v_out = values[i_in], values[i_out]
+        if not math.isfinite(v_out) or v_in == v_out:
+            return float(xs[i_in])
+        t = (level - v_in) / (v_out - v_in)
+        return float(math.exp(lx[i_in] + t * (lx[i_out] - lx[i_in])))
+
+    left = cross(lo, lo - 1) if lo > 0 else float(xs[0])
+    right = cross(hi, hi + 1) if hi < xs.size - 1 else float(xs[-1])
+    return left, right
+
+
+def _optimise(ev: _Evaluator, grid: FloatArray, score: Any) -> float:
+    """Minimise ``score(point)`` over the grid, then Brent in log rho between neighbours."""
+    vals = np.array([score(ev(float(r))) for r in grid])
+    i = int(np.argmin(vals))
+    if i in (0, grid.size - 1):
+        return float(grid[i])
+    lo, hi = math.log(grid[i - 1]), math.log(grid[i + 1])
+    res = minimize_scalar(lambda x: score(ev(math.exp(x))), bounds=(lo, hi),
+                          method="bounded", options={"xatol": 1e-3})
+    best = math.exp(float(res.x))
+    return best if score(ev(best)) <= vals[i] else float(grid[i])
+
+
+def tune_arrays(
+    model: npt.ArrayLike,
+    sensor: npt.ArrayLike,
+    a: float,
+    delay_steps: int,
+    sample_period: float = 0.1,
+    truth: npt.ArrayLike | None = None,
+    *,
+    log10_range: tuple[float, float] = LOG10_RHO_RANGE,
+    points_per_decade: int = POINTS_PER_DECADE,
+) -> TuneResult:
+    """Choose ``rho`` by the innovation likelihood (and against ``truth`` if given).
+
+    Args:
+        model, sensor: step-grid inputs (NaN = no value), as the filter sees them.
+        a, delay_steps: the sensor model (eq. 2).
+        sample_period: step period (s), for the start-up window.
+        truth: true NOx at each step (optional): adds the truth-optimal ``rho``.
+        log10_range: searched range of ``log10(rho)``.
+        points_per_decade: density of the log grid.
+    """
+    a = validate_a(a)
+    d = int(delay_steps)
+    if d < 0:
+        raise ValueError(f"delay_steps must be >= 0, got {delay_steps!r}")
+    m = np.asarray(model, dtype=np.float64).ravel()
+    y = np.asarray(sensor, dtype=np.float64).ravel()
+    if m.shape != y.shape:
+        raise ValueError(f"model and sensor differ in length ({m.size} vs {y.size})")
+    tr = None
+    if truth is not None:
+        tr = np.asarray(truth, dtype=np.float64).ravel()
+        if tr.shape != m.shape:
+            raise ValueError(f"truth must have the model's length {m.size}, got {tr.size}")
+        if not np.isfinite(tr).any():
+            tr = None
+    lo10, hi10 = log10_range
+    if not (lo10 < hi10) or points_per_decade < 1:
+        raise ValueError(f"bad search range {log10_range!r} / {points_per_decade!r}")
+    settle = 0 if a <= 0.0 else math.ceil(-5.0 / math.log(a))
+    burn_in = d + 1 + settle
+    window = max(burn_in + 10, round(10.0 / sample_period))
+    theta0 = _initial_drift(m, y, a, d, window)
+    ev = _Evaluator(m, y, tr, a, d, theta0, burn_in)
+    if ev.n_innov < 50:
+        raise ValueError(
+            f"too few sensor samples ({ev.n_innov}) after the start-up to tune noise_ratio"
+        )
+    n_pts = round((hi10 - lo10) * points_per_decade) + 1
+    grid = np.logspace(lo10, hi10, n_pts)
+
+    rho_ml = _optimise(ev, grid, lambda p: -p.loglik)
+    rho_truth = _optimise(ev, grid, lambda p: p.rmse) if tr is not None else None
+
+    curve = tuple(sorted(ev.cache.values(), key=lambda p: p.noise_ratio))
+    xs = np.array([p.noise_ratio for p in curve])
+    ll = np.array([p.loglik for p in curve])
+    best = ev(rho_ml)
+    i_best = int(np.flatnonzero(xs == rho_ml)[0])
+    level = best.loglik - LOGLIK_DROP
+    flat = _interval(xs, ll >= level, i_best, ll, level, True)
+    at_bound = rho_ml in (float(grid[0]), float(grid[-1]))
+
+    t_min = t_flat = rmse_choice = None
+    if rho_truth is not None:
+        rm = np.array([p.rmse for p in curve], dtype=np.float64)
+        t_min = ev(rho_truth).rmse
+        assert t_min is not None
+        t_level = t_min * (1.0 + RMSE_RISE)
+        i_t = int(np.flatnonzero(xs == rho_truth)[0])
+        t_flat = _interval(xs, rm <= t_level, i_t, rm, t_level, False)
+        rmse_choice = best.rmse
+    return TuneResult(
+        noise_ratio=rho_ml,
+        a=a,
+        delay_steps=d,
+        sample_period=float(sample_period),
+        sigma_v2=best.sigma_v2,
+        sigma_w2=rho_ml * best.sigma_v2,
+        loglik=best.loglik,
+        flat_range=flat,
+        at_bound=at_bound,
+        truth_optimal=rho_truth,
+        truth_rmse_min=t_min,
+        rmse_at_choice=rmse_choice,
+        truth_flat_range=t_flat,
+        n_innovations=ev.n_innov,
+        burn_in_steps=burn_in,
+        initial_drift=theta0,
+        curve=curve,
+    )
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``drift-observer tune``."""
+    parser.add_argument("input", metavar="IN", help="rosbag2 directory or .mcap file")
+    parser.add_argument("--params", metavar="YAML",
+                        help="params file (a, tau, sample_period, timeouts), e.g. from identify")
+    parser.add_argument("--a", type=float, help="sensor pole (overrides --params)")
+    parser.add_argument("--tau", type=float, help="sensor delay in s (overrides --params)")
+    parser.add_argument("--sample-period", type=float,
+                        help="step period in s (default: the params file's, else 0.1)")
+    parser.add_argument("--model-topic", default="nox/model", help="default: %(default)s")
+    parser.add_argument("--sensor-topic", default="nox/sensor", help="default: %(default)s")
+    parser.add_argument("--truth-topic", default="nox/truth",
+                        help="ground truth, used when present (default: %(default)s)")
+    parser.add_argument("--range", nargs=2, type=float, metavar=("LO", "HI"),
+                        default=list(LOG10_RHO_RANGE),
+                        help="log10 range of noise_ratio searched (default: %(default)s)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--out", metavar="PARAMS.yaml",
+                        help="write a params file with a, tau and the chosen noise_ratio")
+
+
+def _sensor_model(args: argparse.Namespace, grid_loader: Any) -> tuple[Any, str]:
+    """Resolve (Params, source) from --params/--a/--tau, identifying from the bag if absent."""
+    from .params import Params, load_params_yaml
+
+    values: dict[str, Any] = {}
+    if args.params:
+        values.update(load_params_yaml(args.params))
+    if args.sample_period is not None:
+        values["sample_period"] = args.sample_period
+    if args.a is not None:
+        values["a"] = args.a
+    if args.tau is not None:
+        values["tau"] = args.tau
+    source = "params" if args.params else "arguments"
+    if "a" not in values or "tau" not in values:
+        from .identify import IdentificationError, identify_arrays
+
+        params = Params.create(**values)
+        grid = grid_loader(params)
+        try:
+            ident = identify_arrays(grid.model, grid.sensor, params.sample_period)
+        except IdentificationError as exc:
+            raise CliError(
+                f"{args.input}: give --a and --tau (or --params): identifying them from the "
+                f"bag failed: {exc}"
+            ) from None
+        values.setdefault("a", ident.a)
+        values.setdefault("tau", ident.tau)
+        source = "identified from the bag" if source == "arguments" else source + " + identified"
+    return Params.create(**values), source
+
+
+def run(args: argparse.Namespace) -> int:
+    """``drift-observer tune``."""
+    from .tuning import load_grid, write_params_atomic
+
+    cache: dict[tuple[float, float, float], Any] = {}
+
+    def loader(p: Any) -> Any:
+        key = (p.sample_period, p.sensor_timeout, p.model_timeout)
+        if key not in cache:
+            cache[key] = load_grid(
+                args.input, model_topic=args.model_topic, sensor_topic=args.sensor_topic,
+                truth_topic=args.truth_topic, sample_period=p.sample_period,
+                sensor_timeout=p.sensor_timeout, model_timeout=p.model_timeout,
+            )
+        return cache[key]
+
+    params, source = _sensor_model(args, loader)
+    grid = loader(params)
+    lo, hi = args.range
+    if not (lo < hi):
+        raise CliError(f"--range: LO must be below HI, got {lo:g} {hi:g}")
+    res = tune_arrays(grid.model, grid.sensor, params.a, params.delay_steps,
+                      params.sample_period, grid.truth, log10_range=(lo, hi))
+    if args.out:
+        values = {"a": params.a, "tau": params.tau, "noise_ratio": res.noise_ratio,
+                  "sample_period": params.sample_period}
+        write_params_atomic(args.out, values)
+    if args.json:
+        out = res.as_dict()
+        out.update({"tau": params.tau, "sensor_model_source": source,
+                    "input": str(args.input)})
+        if args.out:
+            out["params_file"] = str(args.out)
+        print(json.dumps(out))
+    else:
+        _print_report(res, params.tau, source, sys.stdout)
+        if args.out:
+            print(f"wrote {args.out}")
+    return 0
+
+
+def _print_report(res: TuneResult, tau: float, source: str, stream: Any) -> None:
+    lo, hi = res.flat_range
+    lines = [
+        f"sensor model     a = {res.a:.4f}, tau = {tau:.3f} s (d = {res.delay_steps}; "
+        f"{source})",
+        f"noise_ratio      {res.noise_ratio:.4g}  (max innovation likelihood"
+        + (", AT THE EDGE of the searched range" if res.at_bound else "") + ")",
+        f"  flat within    {lo:.3g} .. {hi:.3g}  (log-likelihood within {LOGLIK_DROP:g})",
+        f"  noise          sigma_v = {math.sqrt(res.sigma_v2):.3g} ppm, sigma_w = "
+        f"{math.sqrt(res.sigma_w2):.3g} ppm/step",
+    ]
+    if res.truth_optimal is not None:
+        tlo, thi = res.truth_flat_range or (math.nan, math.nan)
+        lines += [
+            f"truth-optimal    {res.truth_optimal:.4g}  (aligned-estimate RMSE "
+            f"{res.truth_rmse_min:.3g} ppm; within 5%: {tlo:.3g} .. {thi:.3g})",
+            f"  choice/truth   x{res.ratio_to_truth_optimal:.3g}, RMSE at the choice "
+            f"{res.rmse_at_choice:.3g} ppm",
+        ]
+    lines.append("")
+    lines.append("   noise_ratio        loglik" + ("     rmse" if res.truth_optimal else ""))
+    for p in res.curve:
+        mark = " <" if p.noise_ratio == res.noise_ratio else ""
+        rm = f" {p.rmse:8.3f}" if p.rmse is not None else ""
+        lines.append(f"  {p.noise_ratio:12.4g} {p.loglik:13.2f}{rm}{mark}")
+    print("\n".join(lines), file=stream)

@@ -1,0 +1,112 @@
+"""tune: the innovation-likelihood choice of noise_ratio against the known random-walk
+variance ratio and the truth-optimal ratio, on arrays following eq. (1)-(4)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from _arrays import paper_bench
+
+from drift_observer.estimator import DriftObserver, innovation_variance, steady_state_gain
+from drift_observer.tune import tune_arrays
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("sigma_w", [0.01, 0.05, 0.2])
+def test_likelihood_choice_near_true_ratio_and_truth_optimum(seed: int, sigma_w: float) -> None:
+    noise = 2.0
+    b = paper_bench(seed, n=6000, sigma_w=sigma_w, noise=noise)
+    res = tune_arrays(b.model, b.sensor, 0.9, 8, 0.1, b.truth)
+    rho_true = (sigma_w / noise) ** 2
+    assert res.truth_optimal is not None
+    assert 1 / 3 <= res.noise_ratio / res.truth_optimal <= 3
+    assert 1 / 3 <= res.noise_ratio / rho_true <= 3
+    assert res.flat_range[0] <= res.noise_ratio <= res.flat_range[1]
+    assert res.flat_range[0] < rho_true < res.flat_range[1] or (
+        1 / 2 <= res.noise_ratio / rho_true <= 2
+    )
+    assert res.sigma_v2 == pytest.approx(noise**2, rel=0.1)
+    assert res.sigma_w2 == pytest.approx(sigma_w**2, rel=2.0)
+    assert not res.at_bound
+    # The choice costs little against the truth-optimal filter.
+    assert res.rmse_at_choice is not None and res.truth_rmse_min is not None
+    assert res.rmse_at_choice <= 1.05 * res.truth_rmse_min
+
+
+def test_slow_sine_drift_likelihood_tracks_truth() -> None:
+    """Not a random walk: the agreement is empirical, but holds for a smooth drift."""
+    for seed in range(3):
+        b = paper_bench(seed, n=6000, drift="sine")
+        res = tune_arrays(b.model, b.sensor, 0.9, 8, 0.1, b.truth)
+        assert res.truth_optimal is not None
+        assert 1 / 3 <= res.noise_ratio / res.truth_optimal <= 3
+
+
+def test_likelihood_is_the_exact_gaussian_innovation_likelihood() -> None:
+    """The curve's value equals the Gaussian log-likelihood of the filter's innovations
+    (computed here by an explicit eq. 5 loop) with sigma_v^2 at its closed-form optimum."""
+    b = paper_bench(4, n=2000, sigma_w=0.1)
+    res = tune_arrays(b.model, b.sensor, 0.9, 8, 0.1)
+    pt = res.curve[len(res.curve) // 2]
+    rho = pt.noise_ratio
+    _, k2 = steady_state_gain(0.9, rho)
+    obs = DriftObserver(0.9, 8, rho, initial_drift=res.initial_drift)
+    innov = []
+    for k, (m, y) in enumerate(zip(b.model, b.sensor)):
+        if k == 0:
+            obs.step(m, y)  # start-up step: state [theta0, y0]
+            innov.append(math.nan)
+            continue
+        theta, xf = obs.state
+        u = b.model[max(0, k - 8)]
+        xp = 0.1 * theta + 0.9 * xf + 0.1 * u  # (5a)
+        innov.append(y - xp)
+        obs.step(m, y)
+    e = np.asarray(innov)[res.burn_in_steps :]
+    s2 = innovation_variance(0.9, rho, pt.sigma_v2)
+    ll = float(np.sum(-0.5 * np.log(2 * np.pi * s2) - e * e / (2 * s2)))
+    assert pt.loglik == pytest.approx(ll, rel=1e-9)
+    assert pt.sigma_v2 == pytest.approx((1 - k2) * np.mean(e * e), rel=1e-9)
+    # sigma_v^2 is at its optimum: any other value gives a lower likelihood.
+    for scale in (0.8, 1.25):
+        s2b = innovation_variance(0.9, rho, pt.sigma_v2 * scale)
+        llb = float(np.sum(-0.5 * np.log(2 * np.pi * s2b) - e * e / (2 * s2b)))
+        assert llb < ll
+
+
+def test_curve_is_sorted_and_peaks_at_the_choice() -> None:
+    b = paper_bench(0, n=4000)
+    res = tune_arrays(b.model, b.sensor, 0.9, 8)
+    rhos = [p.noise_ratio for p in res.curve]
+    assert rhos == sorted(rhos)
+    assert max(p.loglik for p in res.curve) == pytest.approx(res.loglik)
+    assert res.truth_optimal is None and res.rmse_at_choice is None
+    lo, hi = res.flat_range
+    inside = [p for p in res.curve if lo <= p.noise_ratio <= hi]
+    outside = [p for p in res.curve if p.noise_ratio < lo or p.noise_ratio > hi]
+    assert all(p.loglik >= res.loglik - 1.0 - 1e-9 for p in inside)
+    assert all(p.loglik < res.loglik - 1.0 + 1e-9 for p in outside)
+
+
+def test_sensor_gaps_and_the_range_edge() -> None:
+    b = paper_bench(1, n=5000, sigma_w=0.05)
+    y = b.sensor.copy()
+    y[np.random.default_rng(0).random(y.size) < 0.3] = np.nan
+    res = tune_arrays(b.model, y, 0.9, 8, 0.1, b.truth)
+    assert res.truth_optimal is not None
+    assert 1 / 3 <= res.noise_ratio / res.truth_optimal <= 3
+    assert res.n_innovations < 0.75 * y.size
+    edge = tune_arrays(b.model, b.sensor, 0.9, 8, log10_range=(0.0, 2.0))
+    assert edge.at_bound and edge.noise_ratio == pytest.approx(1.0)
+
+
+def test_bad_arguments() -> None:
+    b = paper_bench(0, n=500)
+    with pytest.raises(ValueError, match="a must be"):
+        tune_arrays(b.model, b.sensor, 1.0, 8)
+    with pytest.raises(ValueError, match="differ in length"):
+        tune_arrays(b.model, b.sensor[:-1], 0.9, 8)
+    with pytest.raises(ValueError, match="too few"):
+        tune_arrays(b.model[:40], b.sensor[:40], 0.9, 8)
