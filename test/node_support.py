@@ -1,0 +1,160 @@
+"""Helpers for the live-node tests: an in-process rclpy harness and subprocess control."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import Float64
+
+from drift_observer.node import DriftObserverNode
+
+
+class Probe:
+    """A test node: publishes model/sensor, records estimate/drift/aligned/diagnostics."""
+
+    def __init__(self, node: Node, reliable_inputs: bool = False) -> None:
+        self.node = node
+        rel = ReliabilityPolicy.RELIABLE if reliable_inputs else ReliabilityPolicy.BEST_EFFORT
+        qos = QoSProfile(depth=10, reliability=rel)
+        self.pub_model = node.create_publisher(Float64, "nox/model", qos)
+        self.pub_sensor = node.create_publisher(Float64, "nox/sensor", qos)
+        self.estimate: list[tuple[float, float]] = []  # (wall time received, value)
+        self.drift: list[float] = []
+        self.aligned: list[float] = []
+        self.diagnostics: list[Any] = []
+        node.create_subscription(Float64, "nox/estimate", self._rec(self.estimate, True), 100)
+        node.create_subscription(Float64, "nox/drift", self._rec(self.drift), 100)
+        node.create_subscription(Float64, "nox/estimate_aligned", self._rec(self.aligned), 100)
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+
+    @staticmethod
+    def _rec(store: list[Any], stamped: bool = False) -> Callable[[Float64], None]:
+        def cb(msg: Float64) -> None:
+            store.append((time.monotonic(), msg.data) if stamped else msg.data)
+        return cb
+
+    def _on_diag(self, msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            if st.name.startswith("drift_observer"):
+                self.diagnostics.append(st)
+
+    def publish(self, model: float | None = None, sensor: float | None = None) -> None:
+        if model is not None:
+            self.pub_model.publish(Float64(data=float(model)))
+        if sensor is not None:
+            self.pub_sensor.publish(Float64(data=float(sensor)))
+
+    def last_diag(self) -> tuple[int, str, dict[str, str]] | None:
+        if not self.diagnostics:
+            return None
+        st = self.diagnostics[-1]
+        return st.level[0], st.message, {kv.key: kv.value for kv in st.values}
+
+
+class Harness:
+    """The node under test and a probe node on one executor, in a private context."""
+
+    def __init__(self, ctx: Context, overrides: dict[str, Any] | None = None,
+                 reliable_inputs: bool = False) -> None:
+        self.ctx = ctx
+        params = [Parameter(k, value=v) for k, v in (overrides or {}).items()]
+        self.dut = DriftObserverNode(context=ctx, parameter_overrides=params)
+        self.probe_node = rclpy.create_node(f"probe_{os.getpid()}", context=ctx)
+        self.probe = Probe(self.probe_node, reliable_inputs)
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor.add_node(self.dut)
+        self.executor.add_node(self.probe_node)
+
+    def spin(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.005)
+
+    def spin_until(self, cond: Callable[[], bool], timeout: float, what: str = "") -> None:
+        end = time.monotonic() + timeout
+        while not cond():
+            if time.monotonic() > end:
+                raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+            self.executor.spin_once(timeout_sec=0.005)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.dut.close()
+        self.dut.destroy_node()
+        self.probe_node.destroy_node()
+
+
+@contextmanager
+def ros_context() -> Iterator[Context]:
+    ctx = Context()
+    rclpy.init(args=[], context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        yield ctx
+    finally:
+        ctx.try_shutdown()
+
+
+class Lag:
+    """Continuous-time sensor: first-order lag with discrete pole ``a`` at ``period`` plus
+    pure delay ``tau``, integrated exactly for piecewise-constant input."""
+
+    def __init__(self, a: float, period: float, tau: float) -> None:
+        self.time_constant = -period / math.log(a)
+        self.tau = tau
+        self.hist: list[tuple[float, float]] = []
+        self.x: float | None = None
+        self.t: float | None = None
+
+    def __call__(self, t: float, truth: float) -> float:
+        self.hist.append((t, truth))
+        while len(self.hist) > 1 and self.hist[1][0] <= t - self.tau:
+            self.hist.pop(0)
+        u = self.hist[0][1]
+        if self.x is None or self.t is None:
+            self.x = u
+        else:
+            alpha = math.exp(-(t - self.t) / self.time_constant)
+            self.x = alpha * self.x + (1 - alpha) * u
+        self.t = t
+        return self.x
+
+
+def node_cmd(*ros_args: str) -> list[str]:
+    return [sys.executable, "-m", "drift_observer.cli", "node", "--ros-args", *ros_args]
+
+
+@contextmanager
+def node_process(env: dict[str, str], *ros_args: str) -> Iterator[subprocess.Popen[str]]:
+    """The node as a subprocess; killed (by pid) on exit if still running."""
+    proc = subprocess.Popen(node_cmd(*ros_args), env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        if proc.stdout:
+            proc.stdout.close()
+
+
+def param_cli(env: dict[str, str], *args: str, timeout: float = 30.0
+              ) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "drift_observer.cli", "param", *args],
+                          env=env, capture_output=True, text=True, timeout=timeout)

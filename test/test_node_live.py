@@ -1,0 +1,247 @@
+"""The live node in-process over real DDS (loopback): fusion, QoS, parameters, diagnostics,
+sim time with a backwards clock jump."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from node_support import Harness, Lag, ros_context  # noqa: E402
+from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402
+from rcl_interfaces.msg import ParameterType, ParameterValue  # noqa: E402
+from rcl_interfaces.srv import (  # noqa: E402
+    GetParameters,
+    SetParameters,
+    SetParametersAtomically,
+)
+from rclpy.context import Context  # noqa: E402
+from rclpy.qos import ReliabilityPolicy  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+DRIFT = 25.0
+FAST = {"sample_period": 0.05, "a": 0.8, "tau": 0.2, "model_timeout": 0.3,
+        "sensor_timeout": 0.5}
+
+
+def truth(t: float) -> float:
+    return 100.0 + 15.0 * math.sin(2 * math.pi * 0.1 * t)
+
+
+@pytest.fixture
+def ctx() -> Iterator[Context]:
+    with ros_context() as c:
+        yield c
+
+
+def feed(h: Harness, seconds: float, lag: Lag, sensor: bool = True, model: bool = True,
+         model_hz: float = 100.0, sensor_hz: float = 20.0) -> None:
+    """Publish model (= truth - drift) and lagged, delayed sensor on wall time."""
+    end = time.monotonic() + seconds
+    next_m = next_s = time.monotonic()
+    while (now := time.monotonic()) < end:
+        y = lag(now, truth(now))
+        if model and now >= next_m:
+            h.probe.publish(model=truth(now) - DRIFT)
+            next_m += 1.0 / model_hz
+        if sensor and now >= next_s:
+            h.probe.publish(sensor=y)
+            next_s += 1.0 / sensor_hz
+        h.executor.spin_once(timeout_sec=0.002)
+
+
+def call(h: Harness, srv: Any, name: str, request: Any) -> Any:
+    client = h.probe_node.create_client(srv, f"/drift_observer/{name}")
+    assert client.wait_for_service(timeout_sec=10.0)
+    future = client.call_async(request)
+    h.spin_until(future.done, 10.0, name)
+    h.probe_node.destroy_client(client)
+    return future.result()
+
+
+def pmsg(name: str, value: Any) -> ParameterMsg:
+    if isinstance(value, bool):
+        v = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+    elif isinstance(value, int):
+        v = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+    elif isinstance(value, float):
+        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    else:
+        v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+    return ParameterMsg(name=name, value=v)
+
+
+def test_converges_tracks_truth_and_retunes_over_services(ctx: Context) -> None:
+    h = Harness(ctx, FAST)
+    try:
+        lag = Lag(FAST["a"], FAST["sample_period"], FAST["tau"])
+        h.spin_until(lambda: h.probe.pub_model.get_subscription_count() > 0, 10, "discovery")
+        feed(h, 4.0, lag)
+        p = h.probe
+        assert len(p.drift) > 40 and len(p.aligned) == len(p.drift)
+        assert abs(p.drift[0]) < 10  # started from initial_drift 0 ...
+        assert abs(p.drift[-1] - DRIFT) < 1.0  # ... and converged to the true drift
+        first = [abs(v - truth(t)) for t, v in p.estimate[:5]]
+        recent = [abs(v - truth(t)) for t, v in p.estimate if t > time.monotonic() - 1.0]
+        assert max(first) > 15 and len(recent) > 50 and max(recent) < 2.0
+
+        # Rejections change nothing; the reason names the domain / the max_delay limit.
+        r = call(h, SetParameters, "set_parameters",
+                 SetParameters.Request(parameters=[pmsg("a", 1.5)]))
+        assert not r.results[0].successful and "a" in r.results[0].reason
+        r = call(h, SetParameters, "set_parameters",
+                 SetParameters.Request(parameters=[pmsg("tau", 9.0)]))
+        assert not r.results[0].successful and "5" in r.results[0].reason
+        r = call(h, SetParametersAtomically, "set_parameters_atomically",
+                 SetParametersAtomically.Request(parameters=[pmsg("a", 0.5), pmsg("tau", 9.0)]))
+        assert not r.result.successful
+        r = call(h, SetParameters, "set_parameters",
+                 SetParameters.Request(parameters=[pmsg("sample_period", 0.2)]))
+        assert not r.results[0].successful and "read-only" in r.results[0].reason
+        assert h.dut.live.observer.a == 0.8 and h.dut.live.observer.delay_steps == 4
+
+        # An integer for a double (what `ros2 param set noise_ratio 2` sends) is accepted.
+        r = call(h, SetParameters, "set_parameters",
+                 SetParameters.Request(parameters=[pmsg("noise_ratio", 2)]))
+        assert r.results[0].successful, r.results[0].reason
+        g = call(h, GetParameters, "get_parameters", GetParameters.Request(names=["noise_ratio"]))
+        assert g.values[0].type == ParameterType.PARAMETER_DOUBLE
+        assert g.values[0].double_value == 2.0 and h.dut.live.observer.noise_ratio == 2.0
+
+        # a and tau together, atomically; theta-hat survives the retune.
+        theta = h.dut.live.drift
+        r = call(h, SetParametersAtomically, "set_parameters_atomically",
+                 SetParametersAtomically.Request(parameters=[pmsg("a", 0.8), pmsg("tau", 0.25)]))
+        assert r.result.successful, r.result.reason
+        obs = h.dut.live.observer
+        assert obs.delay_steps == 5 and obs.a == 0.8 and obs.initialized
+        assert abs(h.dut.live.drift - theta) < 1.0
+        n = len(p.drift)
+        feed(h, 0.5, lag)
+        assert len(p.drift) > n and abs(p.drift[n] - DRIFT) < 1.5
+    finally:
+        h.close()
+
+
+def test_reliable_publisher_connects_to_default_best_effort(ctx: Context) -> None:
+    h = Harness(ctx, reliable_inputs=True)
+    try:
+        info = h.probe_node.get_subscriptions_info_by_topic("/nox/model")
+        h.spin_until(lambda: h.probe.pub_model.get_subscription_count() > 0, 10, "match")
+        info = h.probe_node.get_subscriptions_info_by_topic("/nox/model")
+        assert info and info[0].qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+
+        def got() -> bool:
+            h.probe.publish(model=10.0)
+            return len(h.probe.estimate) > 0
+
+        h.spin_until(got, 10, "estimate from a reliable publisher")
+        assert h.probe.estimate[-1][1] == 10.0
+    finally:
+        h.close()
+
+
+def test_qos_reliability_parameter(ctx: Context) -> None:
+    h = Harness(ctx, {"qos_reliability": "reliable"}, reliable_inputs=True)
+    try:
+        h.spin_until(lambda: bool(h.probe_node.get_subscriptions_info_by_topic("/nox/sensor")),
+                     10, "subscription")
+        info = h.probe_node.get_subscriptions_info_by_topic("/nox/sensor")
+        assert info[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE
+    finally:
+        h.close()
+    with pytest.raises(ValueError, match="qos_reliability"):
+        Harness(ctx, {"qos_reliability": "sometimes"})
+
+
+def test_diagnostics_levels(ctx: Context) -> None:
+    h = Harness(ctx, FAST)
+    p = h.probe
+    try:
+        lag = Lag(FAST["a"], FAST["sample_period"], FAST["tau"])
+        h.spin_until(lambda: p.last_diag() is not None, 5, "diagnostics")
+        level, msg, values = p.last_diag()  # type: ignore[misc]
+        st = p.diagnostics[-1]
+        assert st.name == "drift_observer: NOx drift observer"
+        assert st.hardware_id == "/drift_observer"
+        assert level == 2 and "no model input" in msg
+        for key in ("a", "tau", "delay_steps", "noise_ratio", "k1", "k2", "drift",
+                    "model_age", "model_rate", "sensor_age", "sensor_rate",
+                    "rejected_model", "rejected_sensor", "time_jumps"):
+            assert key in values
+        assert values["delay_steps"] == "4" and values["k1"].startswith("0.78")
+
+        def feed_diag(count: int = 1, **kw: Any) -> tuple[int, str, dict[str, str]]:
+            """Feed until ``count`` more diagnostics arrived; the latest one."""
+            n = len(p.diagnostics)
+            end = time.monotonic() + 3 * count
+            while len(p.diagnostics) < n + count:
+                assert time.monotonic() < end, "no diagnostics"
+                feed(h, 0.05, lag, **kw)
+            return p.last_diag()  # type: ignore[return-value]
+
+        level, msg, values = feed_diag(sensor=False)  # model only: prediction only
+        assert level == 1 and "sensor" in msg and "prediction only" in msg
+        level, msg, values = feed_diag(2)
+        assert level == 0, msg
+        assert 60 < float(values["model_rate"]) < 130  # ~100 Hz
+        assert 10 < float(values["sensor_rate"]) < 30  # ~20 Hz
+        assert float(values["model_age"]) < 0.3
+        h.dut.set_parameters([rclpy.parameter.Parameter("drift_limit", value=0.001)])
+        level, msg, values = feed_diag()
+        assert level == 1 and "drift_limit" in msg
+        level, msg, values = feed_diag(model=False, sensor=False)  # inputs stop
+        assert level == 2 and "model stale" in msg
+    finally:
+        h.close()
+
+
+def test_sim_time_and_backwards_clock_jump(ctx: Context) -> None:
+    h = Harness(ctx, {**FAST, "use_sim_time": True})
+    p = h.probe
+    clock_pub = h.probe_node.create_publisher(Clock, "/clock", 10)
+    try:
+        h.spin_until(lambda: p.pub_model.get_subscription_count() > 0
+                     and clock_pub.get_subscription_count() > 0, 10, "discovery")
+        lag = Lag(FAST["a"], FAST["sample_period"], FAST["tau"])
+
+        def run_sim(t0: float, seconds: float, dt: float = 0.01) -> None:
+            """Sim time at twice the wall rate: model and sensor at 100 Hz of sim time."""
+            start = time.monotonic()
+            for i in range(round(seconds / dt)):
+                while time.monotonic() < start + i * dt / 2:
+                    h.executor.spin_once(timeout_sec=0.001)
+                t = t0 + i * dt
+                msg = Clock()
+                msg.clock.sec, msg.clock.nanosec = int(t), round((t % 1) * 1e9) % 1_000_000_000
+                clock_pub.publish(msg)
+                h.executor.spin_once(timeout_sec=0.001)
+                p.publish(model=truth(t) - DRIFT, sensor=lag(t, truth(t)))
+                for _ in range(3):
+                    h.executor.spin_once(timeout_sec=0.001)
+
+        run_sim(100.0, 6.0)
+        assert len(p.drift) > 50 and abs(p.drift[-1] - DRIFT) < 1.0
+        live = h.dut.live
+        # Rates are measured on the sim clock: 100 Hz of sim time (200 Hz of wall time).
+        rate = float(p.last_diag()[2]["model_rate"])  # type: ignore[index]
+        assert abs(rate - 100) < 15
+        n = len(p.drift)
+        lag = Lag(FAST["a"], FAST["sample_period"], FAST["tau"])  # the bag loops
+        run_sim(50.0, 3.0)
+        assert live.time_jumps >= 1 and "back" in live.last_jump
+        after = p.drift[n:]
+        assert len(after) > 30  # stepping resumed on the new time line
+        assert max(abs(v - DRIFT) for v in after) < 2.0  # no garbage, theta-hat kept
+        h.spin_until(lambda: any(s.values and any(kv.key == "time_jumps" and kv.value != "0"
+                                                  for kv in s.values)
+                                 for s in p.diagnostics), 3, "jump in diagnostics")
+    finally:
+        h.close()
