@@ -11,14 +11,15 @@ uses), for machines without ros2cli::
     drift-observer param get tau --node /bench1/drift_observer
 
 VALUE is parsed like ``ros2 param set`` does (a YAML scalar or flow list: ``2`` is an
-integer, ``2.0`` a double, ``true`` a bool, anything else a string). An integer for a double
-parameter is sent as a double. Exit status: 0 on success, 1 if the node rejected the change
+integer, ``2.0`` a double, ``true`` a bool, anything else a string). For a double parameter an
+integer or a number YAML reads as a string (``1e-3``) is sent as a double. Exit status: 0 on success, 1 if the node rejected the change
 (the reason is printed), 3 if the node or its parameter services were not found in time.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 from typing import Any
@@ -203,8 +204,10 @@ class _Client:
             if desc.type == NOT_SET:
                 raise CliError(f"node {self.remote} has no parameter '{name}'", EXIT_REJECTED)
             ptype, value = parse_value(text)
-            if desc.type == DOUBLE and ptype == INTEGER:
-                ptype, value = DOUBLE, float(value)
+            if desc.type == DOUBLE and ptype in (INTEGER, STRING):
+                # ``2`` is an integer and ``1e-3`` a string to YAML 1.1; both mean a double.
+                with contextlib.suppress(ValueError):
+                    ptype, value = DOUBLE, float(value)
             msgs.append(Parameter(name=name, value=_to_msg(ptype, value)))
         if len(msgs) == 1:
             resp = self._call(

@@ -1,0 +1,147 @@
+"""The node as a real process: params file, param client, kill -9 persistence, SIGTERM."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("rclpy")
+
+from node_support import Probe, node_process, param_cli, ros_context
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+_EXECUTORS: dict[Node, SingleThreadedExecutor] = {}
+
+
+@pytest.fixture
+def probe() -> Iterator[tuple[Context, Node, Probe]]:
+    import rclpy
+
+    with ros_context() as ctx:
+        node = rclpy.create_node("process_probe", context=ctx)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        _EXECUTORS[node] = executor
+        try:
+            yield ctx, node, Probe(node)
+        finally:
+            executor.shutdown()
+            del _EXECUTORS[node]
+            node.destroy_node()
+
+
+def spin_until(node: Node, cond: object, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while not cond():  # type: ignore[operator]
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        _EXECUTORS[node].spin_once(timeout_sec=0.01)
+
+
+def test_params_file_and_param_client(ros_env: dict[str, str], repo_root: Path,
+                                      probe: tuple[Context, Node, Probe]) -> None:
+    _, node, p = probe
+    cfg = repo_root / "config" / "drift_observer.yaml"
+    with node_process(ros_env, "--params-file", str(cfg), "-p", "a:=0.8") as proc:
+        spin_until(node, lambda: p.pub_model.get_subscription_count() > 0, 20, "node")
+        r = param_cli(ros_env, "get", "a")
+        assert r.returncode == 0 and r.stdout.strip() == "a = 0.8 (double)", r
+        r = param_cli(ros_env, "get", "max_delay")
+        assert r.stdout.strip() == "max_delay = 5.0 (double)"
+        r = param_cli(ros_env, "set", "noise_ratio", "2")  # integer for a double
+        assert r.returncode == 0, r.stderr
+        r = param_cli(ros_env, "set", "tau", "9")
+        assert r.returncode == 1 and "rejected tau=9" in r.stderr and "5.0" in r.stderr
+        r = param_cli(ros_env, "set", "a", "0.7", "tau", "6")  # atomic: all or nothing
+        assert r.returncode == 1
+        r = param_cli(ros_env, "set", "a", "0.7", "tau", "0.4")
+        assert r.returncode == 0 and "a=0.7, tau=0.4" in r.stdout, r.stderr
+        r = param_cli(ros_env, "get", "a")
+        assert r.stdout.strip() == "a = 0.7 (double)"
+        r = param_cli(ros_env, "set", "sample_period", "0.2")
+        assert r.returncode == 1 and "read-only" in r.stderr
+        r = param_cli(ros_env, "get", "no_such")
+        assert r.returncode == 1 and "no parameter 'no_such'" in r.stderr
+        r = param_cli(ros_env, "get", "a", "--node", "/nobody", "--timeout", "1")
+        assert r.returncode == 3 and "not found" in r.stderr
+        # The node's estimate answers a model message.
+        def got() -> bool:
+            p.publish(model=42.0)
+            return bool(p.estimate)
+        spin_until(node, got, 10, "estimate")
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+        assert proc.returncode == 0, out
+        assert "Traceback" not in out
+        assert "parameters changed: a=0.7, tau=0.4" in out
+
+
+def test_bad_start_parameter_is_one_line_error(ros_env: dict[str, str]) -> None:
+    with node_process(ros_env, "-p", "a:=1.5") as proc:
+        out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 1
+    assert out.strip().splitlines()[-1].endswith("a must be in [0, 1), got 1.5")
+    assert "Traceback" not in out
+
+
+def test_checkpoint_survives_kill_9_and_sigterm(ros_env: dict[str, str], tmp_path: Path,
+                                                 probe: tuple[Context, Node, Probe]) -> None:
+    _, node, p = probe
+    state = tmp_path / "theta.json"
+    args = ("-p", f"state_file:={state}", "-p", "sample_period:=0.05")
+    with node_process(ros_env, *args) as proc:
+        spin_until(node, lambda: p.pub_model.get_subscription_count() > 0, 20, "node")
+
+        def converged() -> bool:
+            p.publish(model=70.0, sensor=100.0)  # drift 30
+            time.sleep(0.01)
+            return state.exists() and abs(json.loads(state.read_text())["drift"] - 30) < 0.5
+        spin_until(node, converged, 20, "checkpoint near 30")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    saved = json.loads(state.read_text())["drift"]
+    with node_process(ros_env, *args) as proc:
+        spin_until(node, lambda: p.pub_model.get_subscription_count() > 0, 20, "restart")
+        rclpy_spin(node, 0.3)  # drain what the killed node sent
+        p.estimate.clear()
+
+        def estimate() -> bool:
+            p.publish(model=10.0)  # no sensor: the estimate is model + restored drift
+            return bool(p.estimate)
+        spin_until(node, estimate, 10, "estimate")
+        assert p.estimate[-1][1] == pytest.approx(10.0 + saved, abs=1e-9)
+        for _ in range(20):  # move theta-hat to ~50, then SIGTERM: final checkpoint
+            p.publish(model=50.0, sensor=100.0)
+            rclpy_spin(node, 0.05)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=15)
+    assert proc.returncode == 0 and "Traceback" not in out
+    assert f"restored drift {saved:g} ppm" in out
+    assert "checkpoint written" in out
+    final = json.loads(state.read_text())["drift"]
+    assert final != saved and final > saved
+    # A corrupt checkpoint is kept aside and the node starts from initial_drift.
+    state.write_text("garbage")
+    with node_process(ros_env, *args, "-p", "initial_drift:=3.0") as proc:
+        p.diagnostics.clear()
+        spin_until(node, lambda: p.last_diag() is not None
+                   and p.last_diag()[2]["drift"] == "3", 20, "restart")  # type: ignore[index]
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+    assert "is corrupt" in out and "WARN" in out
+    assert len(list(tmp_path.glob("theta.json.corrupt-*"))) == 1
+    assert json.loads(state.read_text())["drift"] == 3.0
+
+
+def rclpy_spin(node: Node, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        _EXECUTORS[node].spin_once(timeout_sec=0.01)

@@ -1,0 +1,52 @@
+"""``drift-observer param``: VALUE parsing like ros2 param, argument checks (ROS-free parts).
+
+The client against a running node is exercised in test_node_process.py.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from drift_observer import cli
+from drift_observer.param_client import (
+    BOOL,
+    DOUBLE,
+    DOUBLE_ARRAY,
+    INTEGER,
+    INTEGER_ARRAY,
+    STRING,
+    STRING_ARRAY,
+    format_value,
+    parse_value,
+)
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [("2", (INTEGER, 2)), ("-3", (INTEGER, -3)), ("2.0", (DOUBLE, 2.0)), ("1e-3", (STRING, "1e-3")),
+     (".5", (DOUBLE, 0.5)), ("true", (BOOL, True)), ("False", (BOOL, False)),
+     ("abc", (STRING, "abc")), ("''", (STRING, "")), ("/tmp/x.json", (STRING, "/tmp/x.json")),
+     ("'2'", (STRING, "2")), ("[1, 2]", (INTEGER_ARRAY, [1, 2])),
+     ("[1, 2.5]", (DOUBLE_ARRAY, [1.0, 2.5])), ("[a, b]", (STRING_ARRAY, ["a", "b"])),
+     ("{a: 1}", (STRING, "{a: 1}")), ("[unclosed", (STRING, "[unclosed"))],
+)
+def test_parse_value_like_ros2_param(text: str, expected: tuple[int, object]) -> None:
+    assert parse_value(text) == expected
+
+
+def test_format_value() -> None:
+    assert format_value(DOUBLE, 0.1) == "0.1"
+    assert format_value(STRING, "") == "''"
+    assert format_value(BOOL, True) == "true"
+    assert format_value(INTEGER, 3) == "3"
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["param", "get", "a", "1"], ["param", "set", "a"], ["param", "set", "a", "1", "tau"],
+     ["param", "get", "a", "--timeout", "0"]],
+)
+def test_bad_arguments_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("drift-observer param: error:") and err.count("\n") == 1
