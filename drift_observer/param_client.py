@@ -11,9 +11,10 @@ uses), for machines without ros2cli::
     drift-observer param get tau --node /bench1/drift_observer
 
 VALUE is parsed like ``ros2 param set`` does (a YAML scalar or flow list: ``2`` is an
-integer, ``2.0`` a double, ``true`` a bool, anything else a string). For a double parameter an
-integer or a number YAML reads as a string (``1e-3``) is sent as a double. Exit status: 0 on success, 1 if the node rejected the change
-(the reason is printed), 3 if the node or its parameter services were not found in time.
+integer, ``2.0`` a double, ``true`` a bool, anything else a string). For a double parameter
+an integer or a number YAML reads as a string (``1e-3``) is sent as a double. Exit status: 0
+on success, 1 if the node rejected the change (the reason is printed), 3 if the node or its
+parameter services were not found in time.
 """
 
 from __future__ import annotations
