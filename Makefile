@@ -25,6 +25,7 @@ lint: $(STAMP)
 
 test: lint
 	$(PY) -m pytest
+	bash test/colcon_check.sh
 
 demo: $(STAMP)
 	$(VENV)/bin/drift-observer demo

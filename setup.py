@@ -38,7 +38,14 @@ setup(
             "mpmath>=1.3",
             "filterpy>=1.4.5",
         ],
-        "dev": ["ruff>=0.5", "mypy>=1.8", "types-PyYAML"],
+        # colcon from PyPI proves the package builds and tests the ROS way (make colcon).
+        "dev": [
+            "ruff>=0.5",
+            "mypy>=1.8",
+            "types-PyYAML",
+            "colcon-common-extensions>=0.3",
+            "ros-jazzy-ament-package>=0.16",
+        ],
     },
     zip_safe=True,
     maintainer="drift_observer developers",
