@@ -136,7 +136,7 @@ def _gain_parts(a: float, rho: float) -> tuple[float, float, float]:
     x = (1.0 - a) * s
     two_b = 2.0 * (1.0 + a)
     root = math.hypot(x, two_b)
-    delta = 0.5 * (x + x * x / (root + two_b))  # beta - (1 + a) >= 0
+    delta = 0.5 * (x + x * (x / (root + two_b)))  # beta - (1 + a) >= 0, no overflow
     disc = math.sqrt((1.0 - a) ** 2 + delta * (two_b + delta))  # sqrt(beta^2 - 4a)
     denom = 1.0 + a + delta + disc  # beta + sqrt(beta^2 - 4a)
     u = 2.0 / denom

@@ -148,6 +148,17 @@ def test_gain_full_precision_at_the_ends(a: float, rho: float) -> None:
     assert 0.0 < k2 < 1.0
 
 
+@pytest.mark.parametrize("a", [0.0, 0.5, 0.9, 1.0 - 1e-15])
+@pytest.mark.parametrize("rho", [1e-300, 1e-30, 1e30, 1e300])
+def test_gain_finite_far_outside_the_tested_range(a: float, rho: float) -> None:
+    k1, k2 = steady_state_gain(a, rho)
+    P = steady_state_covariance(a, rho)
+    assert math.isfinite(k1) and math.isfinite(k2) and np.all(np.isfinite(P))
+    assert 0.0 <= k2 <= 1.0 and k1 > 0.0
+    # monotone in rho (to the last few ulps)
+    assert k2 <= steady_state_gain(a, rho * 10 if rho < 1e300 else rho)[1] * (1 + 1e-15)
+
+
 def test_paper_fig6_example_and_the_erratum() -> None:
     """a = 0.9, sigma_v^2 = 1, sigma_w^2 in {1, 2} (the paper's Fig. 6)."""
     k1, k2 = steady_state_gain(0.9, 1.0)
