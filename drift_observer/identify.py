@@ -275,6 +275,33 @@ def _refine(fun: Any, grid: FloatArray, i: int) -> tuple[float, float]:
     return best_a, best_v
 
 
+def _stderr(jac: FloatArray, resid: FloatArray, sigma: float, a: float) -> float:
+    """Standard error of ``a`` (first column of the Jacobian ``jac``; the others are nuisance
+    parameters fitted with it, e.g. the sub-sample delay blend).
+
+    The larger of the white-noise Gauss-Newton value ``sigma sqrt((J^T J)^-1)_00`` and a
+    Newey-West (Bartlett) sandwich estimate that allows for residuals correlated over a few lag
+    time constants and larger at the transients (e.g. from time-stamp jitter against the step
+    grid): ``(J^T J)^-1 (sum_l w_l sum_k g_k g_{k+l}^T) (J^T J)^-1`` with ``g_k = J_k r_k``.
+    """
+    jtj = jac.T @ jac
+    try:
+        inv = np.linalg.inv(jtj)
+    except np.linalg.LinAlgError:
+        return math.inf
+    white = sigma * math.sqrt(max(float(inv[0, 0]), 0.0))
+    g = jac * resid[:, None]
+    lags = 5 if a <= 0.0 else max(5, min(200, math.ceil(-3.0 / math.log(a))))
+    lags = min(lags, g.shape[0] - 1)
+    meat = g.T @ g
+    for lag in range(1, lags + 1):
+        c = g[lag:].T @ g[:-lag]
+        meat += (1.0 - lag / (lags + 1)) * (c + c.T)
+    cov = inv @ meat @ inv
+    robust = math.sqrt(max(float(cov[0, 0]), 0.0))
+    return max(white, robust)
+
+
 def _frac_to_delay(d: int, f: float, a: float) -> float:
     """Delay in steps of the blend ``(1-f) m_{k-d} + f m_{k-d-1}`` through pole ``a``.
 
@@ -401,9 +428,11 @@ def identify_arrays(
     sigma = math.sqrt(rss / dof)
     h = 1e-5 * max(1e-3, 1.0 - a_hat)
     lo, hi = max(0.0, a_hat - h), min(A_MAX, a_hat + h)
-    jac = (prob.residual(hi, d_hat, f_hat) - prob.residual(lo, d_hat, f_hat)) / (hi - lo)
-    jn = float(np.sqrt(jac @ jac))
-    a_se = sigma / jn if jn > 0 else math.inf
+    resid = prob.residual(a_hat, d_hat, f_hat)
+    cols = [(prob.residual(hi, d_hat, f_hat) - prob.residual(lo, d_hat, f_hat)) / (hi - lo)]
+    if subsample:  # the blend f is fitted too: its Jacobian column is exact (r is linear in f)
+        cols.append(prob.residual(a_hat, d_hat, 1.0) - prob.residual(a_hat, d_hat, 0.0))
+    a_se = _stderr(np.stack(cols, axis=1), resid, sigma, a_hat)
     resp = prob.yp - prob.residual(a_hat, d_hat, f_hat)
     exc_rms = float(np.sqrt(resp @ resp / rows.size))
     res_rms = math.sqrt(rss / rows.size)

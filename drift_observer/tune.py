@@ -19,13 +19,20 @@ theta_{k-1}) / k1``.
 grid point. The flatness of the optimum is the ``rho`` interval where ``l`` stays within one
 unit of its maximum (a likelihood-ratio interval: ``2 * 1 = 2`` on ``chi2_1``, about 84%).
 
+Sub-sample delay: the node must round ``tau`` to whole steps, and a half-step mismatch makes
+innovations correlated with the model's slope, which a larger ``rho`` partly absorbs (on the
+synthetic EUDC bags this alone inflates the choice 2-5x). So the likelihood's filter uses the
+sub-sample delay ``tau / sample_period`` as the two-tap blend of the model that identify fits
+(eq. 5 unchanged, only its input ``u_k``); ``--integer-delay`` turns that off.
+
 Truth (when the bag has ``nox/truth``): the truth-optimal ``rho`` minimises the RMS error of
 the aligned estimate of eq. (26), ``m_{k-d} + theta_k`` against the truth at step ``k - d``;
 its flatness is the interval within 5% of the minimum RMSE.
 
 Start-up: both criteria start the filter from an initial drift estimated from the first
-seconds of data (median of sensor minus the lagged, delayed model), and skip the first
-``d + 5`` lag time constants, so a wrong initial drift does not favour a large ``rho``.
+10 s of sensor data (median of sensor minus the lagged, delayed model), and skip ``d + 1``
+steps plus 5 lag time constants after the first sensor sample, so a wrong initial drift (or a
+sensor warm-up) does not favour a large ``rho``.
 """
 
 from __future__ import annotations
@@ -45,7 +52,7 @@ from scipy.signal import lfilter
 from .errors import CliError
 from .estimator import DriftObserver, steady_state_gain, validate_a
 
-__all__ = ["CurvePoint", "TuneResult", "add_arguments", "run", "tune_arrays"]
+__all__ = ["CurvePoint", "TuneResult", "add_arguments", "blend_model", "run", "tune_arrays"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -84,6 +91,7 @@ class TuneResult:
         rmse_at_choice: RMSE of the likelihood choice vs truth (ppm).
         truth_flat_range: ``rho`` interval with RMSE within 5% of the minimum.
         n_innovations: innovations in the likelihood; initial_drift: the start value used.
+        likelihood_delay: the (sub-sample) delay in steps the likelihood's filter used.
         curve: every evaluated point, ascending in ``rho``.
     """
 
@@ -102,6 +110,7 @@ class TuneResult:
     truth_flat_range: tuple[float, float] | None
     n_innovations: int
     burn_in_steps: int
+    likelihood_delay: float
     initial_drift: float
     curve: tuple[CurvePoint, ...] = field(repr=False)
 
@@ -124,14 +133,21 @@ class TuneResult:
 
 
 class _Evaluator:
-    """Runs the filter for one ``rho`` and scores it (cached by ``rho``)."""
+    """Runs the filter for one ``rho`` and scores it (cached by ``rho``).
 
-    def __init__(self, model: FloatArray, sensor: FloatArray, truth: FloatArray | None,
-                 a: float, d: int, theta0: float, burn_in: int) -> None:
-        self.model, self.sensor, self.truth = model, sensor, truth
-        self.a, self.d, self.theta0 = a, d, theta0
+    The likelihood uses the filter on ``lik_model`` with ``lik_d`` (the sub-sample blend of
+    the model, see :func:`blend_model`); the truth RMSE uses the node's filter: the raw model
+    with the integer delay ``d``. Both are eq. (5) with the gain of eq. (6).
+    """
+
+    def __init__(self, model: FloatArray, lik_model: FloatArray, lik_d: int,
+                 sensor: FloatArray, truth: FloatArray | None, a: float, d: int,
+                 theta0: float, burn_in: int) -> None:
+        self.model, self.lik_model, self.sensor, self.truth = model, lik_model, sensor, truth
+        self.a, self.d, self.lik_d, self.theta0 = a, d, lik_d, theta0
+        self.same = lik_d == d and lik_model is model
         n = model.size
-        valid = np.isfinite(model) & np.isfinite(sensor)
+        valid = np.isfinite(lik_model) & np.isfinite(sensor)
         valid[:burn_in] = False
         self.valid = valid
         self.n_innov = int(np.count_nonzero(valid))
@@ -144,33 +160,56 @@ class _Evaluator:
             ok[:d] = False
             self.truth_rows = np.flatnonzero(ok)
 
+    def _run(self, model: FloatArray, d: int, rho: float) -> tuple[FloatArray, FloatArray]:
+        obs = DriftObserver(a=self.a, delay_steps=d, noise_ratio=rho,
+                            initial_drift=self.theta0, max_delay_steps=d)
+        out = obs.run(model, self.sensor)
+        return out.drift, out.delayed_model
+
     def __call__(self, rho: float) -> CurvePoint:
         hit = self.cache.get(rho)
         if hit is not None:
             return hit
-        obs = DriftObserver(a=self.a, delay_steps=self.d, noise_ratio=rho,
-                            initial_drift=self.theta0, max_delay_steps=self.d)
-        out = obs.run(self.model, self.sensor)
-        theta = out.drift
+        theta, delayed = self._run(self.lik_model, self.lik_d, rho)
         k1, k2 = steady_state_gain(self.a, rho)
         prev = np.concatenate(([self.theta0], theta[:-1]))
-        e = (theta - prev)[self.valid] / k1
-        mse = float(e @ e) / max(1, e.size)
-        mse = max(mse, 1e-300)
+        e = (theta - prev)[self.valid] / k1  # eq. (5b): theta_k - theta_{k-1} = k1 e_k
+        mse = max(float(e @ e) / max(1, e.size), 1e-300)
         loglik = -0.5 * e.size * (math.log(2.0 * math.pi * mse) + 1.0)
         rmse = None
         if self.truth is not None and self.truth_rows is not None and self.truth_rows.size:
+            if not self.same:
+                theta, delayed = self._run(self.model, self.d, rho)
             r = self.truth_rows
-            err = out.delayed_model[r] + theta[r] - self.truth[r - self.d]
+            err = delayed[r] + theta[r] - self.truth[r - self.d]  # eq. (26) vs truth at k-d
             rmse = float(np.sqrt(np.mean(err * err)))
         pt = CurvePoint(rho, loglik, (1.0 - k2) * mse, rmse)
         self.cache[rho] = pt
         return pt
 
 
+def blend_model(model: FloatArray, a: float, delay: float) -> tuple[FloatArray, int]:
+    """Model pre-blended for a sub-sample delay of ``delay`` steps (paper-model units).
+
+    Returns ``(m', d)`` with ``d = floor(delay)`` and ``m'_k = (1-f) m_k + f m_{k-1}``, so the
+    filter input ``u_k = m'_{k-d}`` is the two-tap blend identify fits, with
+    ``f = 1 - (1 - a^phi)/(1 - a)``, ``phi = 1 - (delay - d)`` (the inverse of
+    :func:`drift_observer.identify._frac_to_delay`). ``f = 0`` returns ``model`` itself.
+    """
+    d = math.floor(delay + 1e-9)
+    frac = delay - d
+    if frac <= 1e-6:
+        return model, d
+    f = frac if a < 1e-6 else 1.0 - (1.0 - a ** (1.0 - frac)) / (1.0 - a)
+    out = model.copy()
+    out[1:] = (1.0 - f) * model[1:] + f * model[:-1]
+    return out, d
+
+
 def _initial_drift(model: FloatArray, sensor: FloatArray, a: float, d: int,
                    window: int) -> float:
-    """Median of ``y - lag(m_{k-d})`` over the first ``window`` steps (eq. 1-2, no drift)."""
+    """Median of ``y - lag(m_{k-d})`` (eq. 1-2 without drift) over the first ``window`` steps
+    from the first sensor sample on: the drift when the filter first sees the sensor."""
     fin = np.isfinite(model)
     if not fin.any():
         raise ValueError("no valid model samples")
@@ -179,13 +218,12 @@ def _initial_drift(model: FloatArray, sensor: FloatArray, a: float, d: int,
     mf = model[np.where(idx >= 0, idx, int(np.argmax(fin)))]
     u = np.concatenate((np.full(d, mf[0]), mf))[: mf.size]
     x = lfilter([1.0 - a], [1.0, -a], u - u[0]) + u[0]
-    diff = (sensor - x)[:window]
-    diff = diff[np.isfinite(diff)]
-    if diff.size == 0:
-        diff = (sensor - x)[np.isfinite(sensor - x)]
-    if diff.size == 0:
+    fin_y = np.isfinite(sensor)
+    if not fin_y.any():
         raise ValueError("no valid sensor samples")
-    return float(np.median(diff))
+    k0 = int(np.argmax(fin_y))
+    diff = (sensor - x)[k0 : k0 + window]
+    return float(np.median(diff[np.isfinite(diff)]))
 
 
 def _interval(xs: FloatArray, ok: npt.NDArray[np.bool_], i_best: int,
@@ -234,6 +272,7 @@ def tune_arrays(
     *,
     log10_range: tuple[float, float] = LOG10_RHO_RANGE,
     points_per_decade: int = POINTS_PER_DECADE,
+    delay: float | None = None,
 ) -> TuneResult:
     """Choose ``rho`` by the innovation likelihood (and against ``truth`` if given).
 
@@ -244,6 +283,10 @@ def tune_arrays(
         truth: true NOx at each step (optional): adds the truth-optimal ``rho``.
         log10_range: searched range of ``log10(rho)``.
         points_per_decade: density of the log grid.
+        delay: sub-sample delay (steps, e.g. identify's ``tau / sample_period``) for the
+            likelihood: the model is blended between whole steps (:func:`blend_model`), so
+            the rounding to ``delay_steps`` the node must do is not mistaken for drift. Default
+            ``delay_steps`` (no blend). The truth RMSE always uses the node's filter.
     """
     a = validate_a(a)
     d = int(delay_steps)
@@ -264,10 +307,16 @@ def tune_arrays(
     if not (lo10 < hi10) or points_per_decade < 1:
         raise ValueError(f"bad search range {log10_range!r} / {points_per_decade!r}")
     settle = 0 if a <= 0.0 else math.ceil(-5.0 / math.log(a))
-    burn_in = d + 1 + settle
-    window = max(burn_in + 10, round(10.0 / sample_period))
+    fin_y = np.isfinite(y)
+    first_y = int(np.argmax(fin_y)) if fin_y.any() else 0
+    burn_in = first_y + d + 1 + settle  # from the first sensor sample the filter sees
+    window = max(d + 1 + settle + 10, round(10.0 / sample_period))
     theta0 = _initial_drift(m, y, a, d, window)
-    ev = _Evaluator(m, y, tr, a, d, theta0, burn_in)
+    lik_delay = float(d) if delay is None else float(delay)
+    if not (0.0 <= lik_delay < math.inf):
+        raise ValueError(f"delay must be in [0, inf) steps, got {delay!r}")
+    lik_m, lik_d = blend_model(m, a, lik_delay)
+    ev = _Evaluator(m, lik_m, lik_d, y, tr, a, d, theta0, burn_in)
     if ev.n_innov < 50:
         raise ValueError(
             f"too few sensor samples ({ev.n_innov}) after the start-up to tune noise_ratio"
@@ -312,6 +361,7 @@ def tune_arrays(
         truth_flat_range=t_flat,
         n_innovations=ev.n_innov,
         burn_in_steps=burn_in,
+        likelihood_delay=lik_delay,
         initial_drift=theta0,
         curve=curve,
     )
@@ -336,6 +386,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--range", nargs=2, type=float, metavar=("LO", "HI"),
                         default=list(LOG10_RHO_RANGE),
                         help="log10 range of noise_ratio searched (default: %(default)s)")
+    parser.add_argument("--integer-delay", action="store_true",
+                        help="evaluate the likelihood with the node's whole-step delay instead "
+                        "of the sub-sample tau")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--out", metavar="PARAMS.yaml",
                         help="write a params file with a, tau and the chosen noise_ratio")
@@ -394,8 +447,9 @@ def run(args: argparse.Namespace) -> int:
     lo, hi = args.range
     if not (lo < hi):
         raise CliError(f"--range: LO must be below HI, got {lo:g} {hi:g}")
+    delay = None if args.integer_delay else params.tau / params.sample_period
     res = tune_arrays(grid.model, grid.sensor, params.a, params.delay_steps,
-                      params.sample_period, grid.truth, log10_range=(lo, hi))
+                      params.sample_period, grid.truth, log10_range=(lo, hi), delay=delay)
     if args.out:
         values = {"a": params.a, "tau": params.tau, "noise_ratio": res.noise_ratio,
                   "sample_period": params.sample_period}
