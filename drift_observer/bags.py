@@ -38,7 +38,6 @@ import yaml
 from rosbags.rosbag2 import Reader, ReaderError, Writer, WriterError
 from rosbags.rosbag2.enums import StoragePlugin
 from rosbags.rosbag2.storage_mcap import McapReader, McapWriter, PendingChunk, decompress
-from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -155,7 +154,7 @@ class Bag:
         try:
             self._reader = Reader(self.path)
             self._reader.open()
-        except (ReaderError, OSError, KeyError, ValueError, TypeError, struct.error) as exc:
+        except Exception as exc:  # any failure to parse the file: corrupt or not a bag
             raise BagError(f"{self.path}: cannot read bag: {_describe(exc)}") from None
         try:
             self._load()
@@ -261,7 +260,9 @@ class Bag:
                     yield BagChunk({n: _concat(v) for n, v in acc.items()}, watermark)
                     acc = {n: [] for n in topics}
                     count = 0
-        except (ReaderError, SerdeError, struct.error, ValueError, IndexError, OSError) as exc:
+        except BagError:
+            raise
+        except Exception as exc:  # any failure to parse the data: corrupt bag
             raise BagError(f"{self.path}: corrupt bag data: {_describe(exc)}") from None
 
     def _parts(

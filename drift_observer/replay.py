@@ -199,8 +199,12 @@ def replay_bag(
     overwrite: bool = False,
     metrics_skip_s: float = 0.0,
     progress: TextIO | None = None,
+    chunk_messages: int = 100_000,
 ) -> ReplayResult:
-    """Replay ``bag_in`` through the observer, write ``bag_out``; see the module docstring."""
+    """Replay ``bag_in`` through the observer, write ``bag_out``; see the module docstring.
+
+    ``chunk_messages``: input messages processed together (memory vs per-chunk overhead).
+    """
     t_start = time.perf_counter()
     with open_bag(bag_in) as bag:
         bag.require([MODEL_TOPIC, SENSOR_TOPIC])
@@ -216,7 +220,7 @@ def replay_bag(
             writer.set_custom_data(REPLAY_KEY, json.dumps(settings, sort_keys=True))
             for name in (*topics, *OUTPUT_TOPICS):
                 writer.add_topic(name)
-            _run(bag, writer, topics, params, result, progress, t_start)
+            _run(bag, writer, topics, params, result, progress, t_start, chunk_messages)
     result.elapsed_s = time.perf_counter() - t_start
     return result
 
@@ -229,6 +233,7 @@ def _run(
     result: ReplayResult,
     progress: TextIO | None,
     t_start: float,
+    chunk_messages: int,
 ) -> None:
     period_ns = round(params.sample_period * 1e9)
     d = params.delay_steps
@@ -252,7 +257,7 @@ def _run(
     last_in = bag.start_ns
     true_drift_last: float | None = None
 
-    for chunk in bag.chunks(topics):
+    for chunk in bag.chunks(topics, min_messages=chunk_messages):
         m = chunk.series.get(MODEL_TOPIC)
         s = chunk.series.get(SENSOR_TOPIC)
         m_t = m.t_ns if m is not None else np.empty(0, np.int64)

@@ -298,7 +298,7 @@ def write_scenario_bag(out: str | Path, sc: Scenario, overwrite: bool = False) -
                 ts = np.clip(_stamps(i0, i1, sc.sensor_rate, sc.jitter, rng), 0.0, None)
                 y = np.interp(ts - sc.tau, zt, zv, left=float(zv[0]))
                 y = y + rng.normal(0.0, sc.sensor_noise, ts.size)
-                y[ts < sc.warmup] = np.nan
+                y[np.arange(i0, i1) / sc.sensor_rate < sc.warmup] = np.nan  # nominal time
                 series[SENSOR_TOPIC] = Series(_ns(start_ns, ts), y)
             # Engine operating point.
             i0, i1 = math.ceil(s0 * sc.engine_rate), min(math.ceil(s1 * sc.engine_rate), n_engine)

@@ -1,0 +1,306 @@
+"""Offline replay: accuracy on synthetic benches, equivalence with the step loop, output
+format and timing, and clean failures on bad input."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap_ros2.reader import read_ros2_messages
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import Writer
+from rosbags.rosbag2.enums import StoragePlugin
+from rosbags.typesys import Stores, get_typestore
+
+from drift_observer.bags import FLOAT64, BagWriter, Series, open_bag, read_series
+from drift_observer.estimator import DriftObserver
+from drift_observer.params import Params, write_params_yaml
+from drift_observer.replay import replay_bag
+from drift_observer.sampling import Sampler
+from drift_observer.synth import Scenario, write_scenario_bag
+
+TS = get_typestore(Stores.ROS2_JAZZY)
+CLI = [sys.executable, "-m", "drift_observer.cli"]
+OUT_TOPICS = ("nox/estimate", "nox/drift", "nox/estimate_aligned")
+
+
+@pytest.fixture(scope="module")
+def benches(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("benches")
+    bags = {
+        "soi0": Scenario(scenario="soi-steps", duration=60.0, seed=0),
+        "soi1": Scenario(scenario="soi-steps", duration=60.0, seed=1),
+        "eudc": Scenario(scenario="eudc", duration=400.0, seed=2),
+    }
+    for name, sc in bags.items():
+        write_scenario_bag(root / name, sc)
+    return {name: root / name for name in bags}
+
+
+def _replay_cli(bag: Path, out: Path, *extra: str) -> dict[str, Any]:
+    proc = subprocess.run([*CLI, "replay", str(bag), str(out), "--json", *extra],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""  # no progress bar when stderr is not a TTY
+    result: dict[str, Any] = json.loads(proc.stdout)
+    return result
+
+
+@pytest.mark.parametrize("name", ["soi0", "soi1", "eudc"])
+def test_accuracy_vs_truth(benches: dict[str, Path], tmp_path: Path, name: str) -> None:
+    res = _replay_cli(benches[name], tmp_path / "out", "--metrics-skip", "15")
+    m = res["metrics"]
+    model, aligned, est = m["model"]["rmse"], m["aligned"]["rmse"], m["estimate"]["rmse"]
+    assert model > 20.0  # the drift (40 ppm amplitude) dominates the raw model error
+    # The aligned estimate (eq. 26) and the causal estimate are far closer to the truth.
+    assert aligned < 0.3 * model and aligned < 9.0
+    assert est < 0.33 * model and est < 10.0
+    assert abs(m["aligned"]["mean_error"]) < 1.5 and abs(m["estimate"]["mean_error"]) < 2.5
+    assert m["sensor"]["rmse"] > aligned  # the lagged sensor alone is worse too
+    assert res["rejected"]["sensor"] == 100  # the 10 s NaN warm-up at 10 Hz
+    # The drift estimate tracks the true drift (theta = truth - model).
+    t, drift = read_series(tmp_path / "out", "nox/drift")
+    tt, true = read_series(tmp_path / "out", "nox/true_drift")
+    ok = (t - t[0]) / 1e9 > 15.0
+    true_at = np.interp(t[ok], tt, true)
+    assert np.sqrt(np.mean((drift[ok] - true_at) ** 2)) < 8.0
+
+
+def test_estimate_has_no_sensor_lag(benches: dict[str, Path], tmp_path: Path) -> None:
+    """Right after each SOI step the estimate follows the truth; the sensor lags behind."""
+    replay_bag(benches["soi0"], tmp_path / "out", Params())
+    te, est = read_series(tmp_path / "out", "nox/estimate")
+    tt, truth = read_series(tmp_path / "out", "nox/truth")
+    np.testing.assert_array_equal(te, tt)
+    ts, sensor = read_series(tmp_path / "out", "nox/sensor")
+    jumps = np.flatnonzero(np.abs(np.diff(truth)) > 40.0) + 1
+    checked = 0
+    for j in jumps:
+        t_step = tt[j]
+        if (t_step - tt[0]) / 1e9 < 15.0:
+            continue
+        win = (tt >= t_step) & (tt < t_step + 1_000_000_000)
+        jump = abs(truth[j] - truth[j - 1])
+        est_err = np.sqrt(np.mean((est[win] - truth[win]) ** 2))
+        sw = (ts >= t_step) & (ts < t_step + 1_000_000_000)
+        sens_err = np.sqrt(np.mean((sensor[sw] - np.interp(ts[sw], tt, truth)) ** 2))
+        assert est_err < 12.0 and est_err < 0.25 * jump
+        assert sens_err > 0.5 * jump  # the sensor has not even started to respond
+        checked += 1
+    assert checked >= 4
+
+
+def _loop_reference(bag: Path, p: Params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Message by message: Sampler.advance before each message, DriftObserver.step; the last
+    steps are those up to the bag's last message (on any topic, as ``play --clock`` ends)."""
+    tm, vm = read_series(bag, "nox/model")
+    ts, vs = read_series(bag, "nox/sensor")
+    msgs = sorted(itertools.chain(((t, 0, v) for t, v in zip(tm.tolist(), vm.tolist())),
+                                  ((t, 1, v) for t, v in zip(ts.tolist(), vs.tolist()))))
+    sampler = Sampler(p.sample_period, p.sensor_timeout, p.model_timeout)
+    obs = DriftObserver(a=p.a, delay_steps=p.delay_steps, noise_ratio=p.noise_ratio,
+                        initial_drift=p.initial_drift, max_delay_steps=p.max_delay_steps)
+    out_t: list[int] = []
+    out_d: list[float] = []
+    out_a: list[float] = []
+
+    def steps(now: int, inclusive: bool) -> None:
+        st = sampler.advance(now, inclusive=inclusive)
+        for t, m, y in zip(st.t_ns.tolist(), st.model.tolist(), st.sensor.tolist()):
+            if np.isfinite(m):
+                obs.step(m, y)
+                out_t.append(t)
+                out_d.append(obs.drift)
+                out_a.append(obs.estimate_aligned)
+
+    for t, kind, v in msgs:
+        steps(t, inclusive=False)
+        if kind == 0:
+            sampler.add_model(t, v)
+        else:
+            sampler.add_sensor(t, v)
+    with open_bag(bag) as b:  # the end of the bag: its last message on any topic
+        steps(b.end_ns, inclusive=True)
+    return np.array(out_t), np.array(out_d), np.array(out_a)
+
+
+def test_replay_equals_the_step_loop(benches: dict[str, Path], tmp_path: Path) -> None:
+    p = Params.create(a=0.85, tau=0.6, noise_ratio=0.2, sensor_timeout=0.5)
+    res = replay_bag(benches["eudc"], tmp_path / "out", p, chunk_messages=5_000)
+    ref_t, ref_d, ref_a = _loop_reference(benches["eudc"], p)
+    t, drift = read_series(tmp_path / "out", "nox/drift")
+    np.testing.assert_array_equal(t, ref_t)
+    np.testing.assert_allclose(drift, ref_d, rtol=0, atol=1e-9)
+    ta, aligned = read_series(tmp_path / "out", "nox/estimate_aligned")
+    np.testing.assert_array_equal(ta, ref_t - p.delay_steps * 100_000_000)
+    np.testing.assert_allclose(aligned, ref_a, rtol=0, atol=1e-9)
+    assert res.steps == ref_t.size
+    # nox/estimate: every model message, m + theta after the last step at or before it.
+    tm, vm = read_series(benches["eudc"], "nox/model")
+    te, est = read_series(tmp_path / "out", "nox/estimate")
+    np.testing.assert_array_equal(te, tm)
+    idx = np.searchsorted(ref_t, tm, side="right") - 1
+    theta = np.where(idx >= 0, ref_d[np.maximum(idx, 0)], p.initial_drift)
+    np.testing.assert_allclose(est, vm + theta, rtol=0, atol=1e-9)
+    # One chunk at a time or all at once: the same result.
+    replay_bag(benches["eudc"], tmp_path / "out2", p)
+    # (block-parallel scan: equal to rounding)
+    np.testing.assert_allclose(read_series(tmp_path / "out2", "nox/drift").values, drift,
+                               rtol=0, atol=1e-9)
+
+
+def test_output_is_readable_by_rosbags_and_mcap(benches: dict[str, Path],
+                                                tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    replay_bag(benches["soi1"], out, Params())
+    ours = {t: read_series(out, t) for t in (*OUT_TOPICS, "nox/model", "nox/sensor")}
+    with AnyReader([out], default_typestore=TS) as r:
+        conns = [c for c in r.connections if c.topic in ours]
+        got: dict[str, list[tuple[int, float]]] = {t: [] for t in ours}
+        for c, t, raw in r.messages(connections=conns):
+            got[c.topic].append((t, r.deserialize(raw, c.msgtype).data))  # type: ignore[attr-defined]
+    for topic, (t, v) in ours.items():
+        np.testing.assert_array_equal(np.array([x[0] for x in got[topic]]), t)
+        np.testing.assert_array_equal(np.array([x[1] for x in got[topic]]), v)
+    mcap = next(out.glob("*.mcap"))
+    counts: dict[str, int] = {}
+    last = 0
+    for msg in read_ros2_messages(str(mcap), log_time_order=False):
+        assert msg.log_time_ns >= last  # written in log-time order
+        last = msg.log_time_ns
+        counts[msg.channel.topic] = counts.get(msg.channel.topic, 0) + 1
+        if msg.channel.topic == "nox/drift":
+            assert msg.log_time_ns % 100_000_000 == 0  # on the step grid
+    assert {t: counts[t] for t in ours} == {t: s.t_ns.size for t, s in ours.items()}
+    with open_bag(out) as bag:  # inputs copied, scenario metadata kept
+        assert {"nox/truth", "engine/speed", "nox/true_drift"} <= set(bag.topics)
+        assert "drift_observer.scenario" in bag.custom_data
+
+
+def test_params_yaml_and_overrides(benches: dict[str, Path], tmp_path: Path) -> None:
+    yml = tmp_path / "p.yaml"
+    write_params_yaml(yml, {"a": 0.8, "tau": 0.5, "noise_ratio": 0.3, "sensor_timeout": 2.0})
+    res = _replay_cli(benches["soi0"], tmp_path / "o1", "--params", str(yml))
+    assert res["params"]["a"] == 0.8 and res["params"]["tau"] == 0.5
+    assert res["params"]["sensor_timeout"] == 2.0
+    res = _replay_cli(benches["soi0"], tmp_path / "o2", "--params", str(yml), "--a", "0.85",
+                      "--noise-ratio", "0.5")
+    assert res["params"]["a"] == 0.85 and res["params"]["noise_ratio"] == 0.5
+    again = _replay_cli(benches["soi0"], tmp_path / "o3", "--params", str(yml), "--a", "0.85",
+                        "--noise-ratio", "0.5")
+    assert again["final_drift"] == res["final_drift"]  # deterministic
+    assert again["metrics"] == res["metrics"]
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def _float64(v: float) -> bytes:
+    return b"\x00\x01\x00\x00" + np.float64(v).tobytes()
+
+
+def _plain_bag(path: Path, msgs: list[tuple[str, str, int, bytes]],
+               topics: tuple[tuple[str, str], ...] = ()) -> None:
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {}
+        for topic, typ in (*topics, *((m[0], m[1]) for m in msgs)):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, typ, typestore=TS)
+        for topic, _, t, raw in msgs:
+            w.write(conns[topic], t, raw)
+
+
+def _make_bad(kind: str, d: Path, good: Path) -> Path:
+    t0 = 1_700_000_000 * 10**9
+    if kind == "missing":
+        return d / "nope"
+    if kind == "text-file":
+        (d / "notes.txt").write_text("not a bag\n")
+        return d / "notes.txt"
+    if kind == "dir-without-metadata":
+        (d / "dir").mkdir()
+        return d / "dir"
+    if kind == "garbage-mcap":
+        (d / "g.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x01" * 100)
+        return d / "g.mcap"
+    if kind in ("truncated-dir", "truncated-mcap", "corrupt-mcap"):
+        bag = d / "bag"
+        shutil.copytree(good, bag)
+        mcap = next(bag.glob("*.mcap"))
+        data = bytearray(mcap.read_bytes())
+        if kind == "corrupt-mcap":
+            n = len(data)
+            data[int(0.3 * n): int(0.6 * n)] = b"\xff" * (int(0.6 * n) - int(0.3 * n))
+        else:
+            data = data[: len(data) // 2]
+        mcap.write_bytes(bytes(data))
+        return bag if kind != "truncated-mcap" else mcap
+    msgs: list[tuple[str, str, int, bytes]] = []
+    topics: tuple[tuple[str, str], ...] = ()
+    if kind == "missing-topic":
+        msgs = [("nox/model", FLOAT64, t0 + i * 10**7, _float64(1.0)) for i in range(100)]
+    elif kind == "wrong-type":
+        msgs = [("nox/model", FLOAT64, t0 + i * 10**7, _float64(1.0)) for i in range(100)]
+        msgs.append(("nox/sensor", "std_msgs/msg/String", t0 + 5, b"\x00\x01\x00\x00" +
+                     b"\x01\x00\x00\x00\x00"))
+    elif kind == "empty":
+        topics = (("nox/model", FLOAT64), ("nox/sensor", FLOAT64))
+    elif kind == "no-topics":
+        pass
+    elif kind == "non-monotonic":
+        msgs = [("nox/model", FLOAT64, t0 + i * 10**7, _float64(1.0)) for i in range(100)]
+        msgs += [("nox/sensor", FLOAT64, t0 + t * 10**8, _float64(2.0)) for t in (1, 3, 2, 4)]
+    else:
+        raise AssertionError(kind)
+    _plain_bag(d / "bag", msgs, topics)
+    return d / "bag"
+
+
+BAD = ["missing", "text-file", "dir-without-metadata", "garbage-mcap", "truncated-dir",
+       "truncated-mcap", "corrupt-mcap", "missing-topic", "wrong-type", "empty", "no-topics",
+       "non-monotonic"]
+EXPECT = {
+    "missing": "no such file", "text-file": "not a bag", "dir-without-metadata": "metadata",
+    "garbage-mcap": "cannot read bag", "truncated-dir": "cannot read bag",
+    "truncated-mcap": "cannot read bag", "corrupt-mcap": "corrupt", "missing-topic":
+    "no topic 'nox/sensor'", "wrong-type": "has type std_msgs/msg/String", "empty": "empty",
+    "no-topics": "empty", "non-monotonic": "not monotonic",
+}
+
+
+@pytest.mark.parametrize("kind", BAD)
+def test_bad_input_fails_cleanly(benches: dict[str, Path], tmp_path: Path, kind: str) -> None:
+    src = tmp_path / "src"
+    src.mkdir()
+    bad = _make_bad(kind, src, benches["soi0"])
+    outdir = tmp_path / "outdir"
+    outdir.mkdir()
+    proc = subprocess.run([*CLI, "replay", str(bad), str(outdir / "OUT")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("drift-observer replay: error: ")
+    assert EXPECT[kind] in lines[0], lines[0]
+    assert "Traceback" not in proc.stderr
+    assert proc.stdout == ""
+    assert list(outdir.iterdir()) == []  # nothing half-written, no temporary left
+
+
+def test_existing_output_is_not_overwritten(benches: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    with BagWriter(out) as w:
+        w.write({"x": Series(np.array([1], dtype=np.int64), np.array([1.0]))})
+    proc = subprocess.run([*CLI, "replay", str(benches["soi0"]), str(out)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0 and "exists" in proc.stderr
+    assert set(open_bag(out).topics) == {"x"}
+    _replay_cli(benches["soi0"], out, "--force")
+    assert "nox/drift" in open_bag(out).topics
