@@ -47,7 +47,7 @@ def test_topics_rates_jitter_and_warmup(tmp_path: Path) -> None:
         assert dt.min() > 0.0  # strictly increasing despite jitter
         assert abs(dt.mean() - 1 / rate) < 1e-3
         assert np.std((t - t0) / 1e9 * rate - np.arange(t.size)) * 1e3 / rate > 0.5  # jitter
-    ts, ys = d["nox/sensor"]
+    ys = d["nox/sensor"][1]
     assert np.isnan(ys[:50]).all() and np.isfinite(ys[50:]).all()  # 5 s warm-up at 10 Hz
     np.testing.assert_array_equal(d["nox/truth"][0], d["nox/model"][0])
 
