@@ -1,0 +1,188 @@
+"""Live-node benchmark: model-message -> estimate-message latency against a bare rclpy relay,
+and loss and CPU at 1 kHz model input.
+
+    .venv/bin/python benchmarks/bench_node.py [--domain N] [--rounds R] [--seconds S]
+
+Both the node under test (``drift-observer node``) and a minimal rclpy relay (subscribe
+``nox/model``, publish the same value on ``nox/estimate``, same QoS, same executor) run as
+separate processes in their own namespaces; this process publishes to one and then the other
+in interleaved rounds, so both see the same machine load. Latency is measured on this
+process's monotonic clock from publish to receipt of the answer (the value carries a sequence
+number). DDS stays on loopback (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) in a domain of its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import random
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def relay_main() -> int:
+    """The reference: a bare rclpy relay node with the node's QoS and executor."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from std_msgs.msg import Float64
+
+    from drift_observer.node import input_qos
+
+    rclpy.init(args=sys.argv)
+    node = rclpy.create_node("relay")
+    pub = node.create_publisher(Float64, "nox/estimate", 10)
+    out = Float64()
+
+    def cb(msg: Float64) -> None:
+        out.data = msg.data
+        pub.publish(out)
+
+    node.create_subscription(Float64, "nox/model", cb, input_qos())
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    with contextlib.suppress(KeyboardInterrupt, ExternalShutdownException):
+        ex.spin()
+    return 0
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--domain", type=int, default=random.randint(60, 79),
+                    help="ROS_DOMAIN_ID for this run (default: random in 60..79)")
+    ap.add_argument("--rounds", type=int, default=6, help="interleaved latency rounds")
+    ap.add_argument("--per-round", type=int, default=150, help="messages per round")
+    ap.add_argument("--seconds", type=float, default=5.0, help="duration of the 1 kHz run")
+    ap.add_argument("--relay", action="store_true", help=argparse.SUPPRESS)
+    args, _ros_args = ap.parse_known_args()
+    if args.relay:
+        return relay_main()
+
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ.pop("ROS_STATIC_PEERS", None)
+    os.environ["ROS_DOMAIN_ID"] = str(args.domain)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64
+
+    procs = {
+        "node": subprocess.Popen(
+            [sys.executable, "-m", "drift_observer.cli", "node", "--ros-args",
+             "-r", "__ns:=/bench_dut", "--log-level", "warn"],
+            env=env, cwd=ROOT, stdout=subprocess.DEVNULL),
+        "relay": subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--relay", "--ros-args",
+             "-r", "__ns:=/bench_relay"],
+            env=env, cwd=ROOT, stdout=subprocess.DEVNULL),
+    }
+    rclpy.init()
+    node = rclpy.create_node("bench_driver")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    pubs = {}
+    recv: dict[str, dict[int, float]] = {"node": {}, "relay": {}}
+    qos_pub = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+    for name, ns in (("node", "/bench_dut"), ("relay", "/bench_relay")):
+        pubs[name] = node.create_publisher(Float64, f"{ns}/nox/model", qos_pub)
+
+        def cb(msg: Float64, store: dict[int, float] = recv[name]) -> None:
+            store[round(msg.data)] = time.perf_counter()
+
+        node.create_subscription(Float64, f"{ns}/nox/estimate", cb, 1000)
+    try:
+        end = time.monotonic() + 30
+        while any(p.get_subscription_count() == 0 for p in pubs.values()) or any(
+            node.count_publishers(f"{ns}/nox/estimate") == 0
+            for ns in ("/bench_dut", "/bench_relay")
+        ):
+            if time.monotonic() > end:
+                raise SystemExit("bench: processes did not come up within 30 s")
+            ex.spin_once(timeout_sec=0.05)
+
+        def send(name: str, seq0: int, n: int, rate: float) -> dict[int, float]:
+            sent: dict[int, float] = {}
+            msg = Float64()
+            t0 = time.perf_counter()
+            for i in range(n):
+                target = t0 + i / rate
+                while (now := time.perf_counter()) < target:
+                    ex.spin_once(timeout_sec=max(0.0, min(target - now, 0.001)))
+                msg.data = float(seq0 + i)
+                sent[seq0 + i] = time.perf_counter()
+                pubs[name].publish(msg)
+            drain = time.perf_counter() + 0.5
+            while time.perf_counter() < drain:
+                ex.spin_once(timeout_sec=0.01)
+            return sent
+
+        # Warm-up, then interleaved latency rounds at 100 Hz.
+        seq = 1
+        for name in ("node", "relay"):
+            send(name, seq, 50, 100.0)
+            seq += 50
+        lat: dict[str, list[float]] = {"node": [], "relay": []}
+        for _ in range(args.rounds):
+            for name in ("node", "relay"):
+                sent = send(name, seq, args.per_round, 100.0)
+                seq += args.per_round
+                lat[name] += [(recv[name][k] - t) * 1e6 for k, t in sent.items()
+                              if k in recv[name]]
+
+        # 1 kHz: loss (estimates not received) and CPU of each process.
+        load = {}
+        for name in ("node", "relay"):
+            pid = procs[name].pid
+            c0, w0 = cpu_seconds(pid), time.perf_counter()
+            n = round(args.seconds * 1000)
+            sent = send(name, seq, n, 1000.0)
+            seq += n
+            cpu = (cpu_seconds(pid) - c0) / (time.perf_counter() - w0) * 100
+            got = sum(1 for k in sent if k in recv[name])
+            load[name] = (100.0 * (1 - got / n), cpu)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        for p in procs.values():
+            p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+    def q(xs: list[float], f: float) -> float:
+        return statistics.quantiles(xs, n=100)[round(f * 100) - 1] if len(xs) > 2 else float("nan")
+
+    print(f"drift_observer node benchmark (ROS_DOMAIN_ID={args.domain}, loopback, "
+          f"{os.cpu_count()} CPUs)")
+    print(f"{'':28}{'node':>12}{'relay':>12}{'ratio':>8}")
+    med = {k: statistics.median(v) for k, v in lat.items()}
+    p90 = {k: q(v, 0.9) for k, v in lat.items()}
+    print(f"{'latency median (us)':28}{med['node']:12.0f}{med['relay']:12.0f}"
+          f"{med['node'] / med['relay']:8.2f}")
+    print(f"{'latency p90 (us)':28}{p90['node']:12.0f}{p90['relay']:12.0f}"
+          f"{p90['node'] / p90['relay']:8.2f}")
+    print(f"{'samples':28}{len(lat['node']):12d}{len(lat['relay']):12d}")
+    print(f"{'loss at 1 kHz (%)':28}{load['node'][0]:12.2f}{load['relay'][0]:12.2f}")
+    print(f"{'CPU at 1 kHz (% of a core)':28}{load['node'][1]:12.1f}{load['relay'][1]:12.1f}")
+    goal = med["node"] / med["relay"] <= 1.5
+    print(f"median latency ratio {med['node'] / med['relay']:.2f} "
+          f"({'meets' if goal else 'misses'} the <= 1.5x goal)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
