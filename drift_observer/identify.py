@@ -440,11 +440,12 @@ def identify_arrays(
     r2 = 1.0 - rss / prob.tss if prob.tss > 0 else 0.0
 
     if snr < MIN_EXCITATION_SNR or a_se > MAX_A_STDERR:
+        what = "no steps in the model" if steps == 0 else f"only {steps} step(s) in the model"
         raise NoExcitationError(
-            "not enough excitation to identify a and tau: the sensor's response to the "
+            f"not enough excitation to identify a and tau ({what}): the sensor's response to the "
             f"model's steps is {exc_rms:.3g} ppm RMS against {res_rms:.3g} ppm residual "
             f"(needs {MIN_EXCITATION_SNR:g}x), a = {a_hat:.3f} +- {a_se:.3g}; "
-            f"{steps} step(s) found in the model (sensor variation {y_scale:.3g} ppm RMS)"
+            f"sensor variation {y_scale:.3g} ppm RMS"
         )
     if r2 < MIN_R2 or a_hat > MAX_A_FIT:
         raise IdentificationError(

@@ -3,17 +3,21 @@ ground truth (arrays following eq. 1-2, and synthetic bags end to end)."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 from _arrays import continuous_bench, paper_bench
+from _bags import BagFactory, make_factory
 
+from drift_observer.cli import main
 from drift_observer.identify import (
     IdentificationError,
     NoExcitationError,
     identify_arrays,
 )
+from drift_observer.params import Params, load_params_yaml
 
 PERIOD = 0.1
 
@@ -125,3 +129,80 @@ def test_bad_arguments() -> None:
         identify_arrays(b.model[:40], b.sensor[:40], PERIOD)
     with pytest.raises(ValueError, match="no valid model"):
         identify_arrays(np.full(100, np.nan), b.sensor[:100], PERIOD)
+
+
+# --------------------------------------------------------------------------- synthetic bags
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory: pytest.TempPathFactory) -> BagFactory:
+    return make_factory(tmp_path_factory)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_cli_recovers_the_synth_truth_across_seeds(
+    bags: BagFactory, seed: int, tmp_path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, sc = bags.get("soi-steps", seed)
+    out = tmp_path / "p.yaml"
+    assert main(["identify", str(path), "--json", "--out", str(out)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert abs(res["a"] - sc.a) <= 0.01
+    assert abs(res["tau"] - sc.tau) <= sc.sample_period
+    assert res["delay_steps"] == round(sc.tau / sc.sample_period + 0.5 - 1e-9) or abs(
+        res["delay_steps"] * sc.sample_period - sc.tau
+    ) <= sc.sample_period
+    assert res["r2"] > 0.95 and res["delay_contrast"] > 0.05
+    # The params file is what the node and replay read.
+    values = load_params_yaml(out)
+    assert values == {"a": res["a"], "tau": res["tau"], "sample_period": 0.1}
+    p = Params.create(**values)
+    assert p.delay_steps == res["delay_steps"]
+
+
+@pytest.mark.parametrize(("a", "tau"), [(0.95, 1.2), (0.85, 0.5)])
+def test_cli_other_sensors(
+    bags: BagFactory, a: float, tau: float, capsys: pytest.CaptureFixture[str]
+) -> None:
+    for seed in (0, 1, 2):
+        path, sc = bags.get("soi-steps", seed, a=a, tau=tau)
+        assert main(["identify", str(path), "--json"]) == 0
+        res = json.loads(capsys.readouterr().out)
+        assert abs(res["a"] - a) <= 0.01, (seed, res["a"])
+        assert abs(res["tau"] - tau) <= sc.sample_period, (seed, res["tau"])
+
+
+def test_cli_text_report_and_topics(bags: BagFactory, capsys: pytest.CaptureFixture[str]) -> None:
+    path, _ = bags.get("soi-steps", 0)
+    assert main(["identify", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "a " in text and "tau" in text and "R2" in text
+    assert main(["identify", str(path), "--sensor-topic", "nox/nothing"]) == 1
+    err = capsys.readouterr().err
+    assert "no topic 'nox/nothing'" in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_refuses_a_bag_without_steps(
+    bags: BagFactory, tmp_path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, _ = bags.get("soi-steps", 0, step_period=1000.0)
+    out = tmp_path / "p.yaml"
+    assert main(["identify", str(path), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "identify: error:" in err and "no steps" in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kind", ["missing", "not-a-bag", "empty-dir"])
+def test_cli_bad_inputs(kind: str, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    target = tmp_path / kind
+    if kind == "not-a-bag":
+        target = tmp_path / "x.txt"
+        target.write_text("hello")
+    elif kind == "empty-dir":
+        target.mkdir()
+    assert main(["identify", str(target)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("drift-observer identify: error:")
+    assert len(err.strip().splitlines()) == 1
