@@ -1,0 +1,90 @@
+"""``drift-observer play``: a bag into the ROS graph (loopback DDS) with recorded timing and
+/clock; clean Ctrl-C."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drift_observer.bags import open_bag
+from drift_observer.synth import Scenario, write_scenario_bag
+
+pytest.importorskip("rclpy")
+import contextlib
+
+from _ros_probe import recorder
+
+pytestmark = pytest.mark.ros
+CLI = [sys.executable, "-m", "drift_observer.cli"]
+
+
+def test_play_with_clock(tmp_path: Path, ros_env: dict[str, str]) -> None:
+    bag = tmp_path / "b"
+    write_scenario_bag(bag, Scenario(duration=4.0, model_rate=50.0, engine_rate=5.0,
+                                     warmup=1.0, seed=3))
+    with open_bag(bag) as b:
+        topics = b.float64_topics()
+        series = {t: b.series(t) for t in topics}
+        start, end = b.start_ns, b.end_ns
+    with recorder(topics) as rec:
+        proc = subprocess.Popen([*CLI, "play", str(bag), "--rate", "2", "--clock",
+                                 "--delay", "1.5"], env=ros_env, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        try:
+            rec.spin_until(lambda: proc.poll() is not None, timeout=30.0)
+            total = sum(s.t_ns.size for s in series.values())
+            rec.spin_until(lambda: len(rec.messages) >= total, timeout=5.0)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            _, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0, err
+        assert "Traceback" not in err
+        # Every message arrives (reliable, loopback), in order, with its value.
+        for t in topics:
+            np.testing.assert_array_equal(rec.values(t), series[t].values)
+        clock = np.array([c for c, _ in rec.clock])
+        wall = np.array([w for _, w in rec.clock])
+        assert np.all(np.diff(clock) >= 0)  # never goes back
+        assert clock[0] == start and clock[-1] == end
+        all_t = np.unique(np.concatenate([s.t_ns for s in series.values()]))
+        assert np.isin(all_t, clock).all()  # the clock is set to each message's time
+        playing = (clock > start) & (clock < end)
+        assert np.max(np.diff(wall[playing])) < 0.05  # >= 100 Hz-ish between messages
+        # Recorded timing scaled by --rate 2: 4 s of bag in about 2 s.
+        mw = [m[2] for m in rec.messages if m[0] == "nox/model"]
+        assert abs((mw[-1] - mw[0]) - (end - start) / 1e9 / 2.0) < 0.3
+        # While playing, the clock follows the wall clock x rate.
+        slope = np.polyfit(wall[playing], clock[playing] / 1e9, 1)[0]
+        assert slope == pytest.approx(2.0, rel=0.1)
+
+
+def test_ctrl_c_stops_cleanly(tmp_path: Path, ros_env: dict[str, str]) -> None:
+    bag = tmp_path / "b.mcap"
+    write_scenario_bag(bag, Scenario(duration=60.0, seed=1))
+    proc = subprocess.Popen([*CLI, "play", str(bag), "--clock"], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=2.5)
+        assert proc.poll() is None  # still playing
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode in (0, 130)
+    assert "Traceback" not in err and "published" in err
+
+
+def test_play_bad_input(tmp_path: Path, ros_env: dict[str, str]) -> None:
+    proc = subprocess.run([*CLI, "play", str(tmp_path / "none")], env=ros_env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert proc.stderr.strip().count("\n") == 0 and "no such file" in proc.stderr
