@@ -15,7 +15,9 @@ class BagFactory:
         self.root = root
         self.made: dict[str, tuple[Path, Scenario]] = {}
 
-    def get(self, scenario: str = "soi-steps", seed: int = 0, **kw: object) -> tuple[Path, Scenario]:
+    def get(
+        self, scenario: str = "soi-steps", seed: int = 0, **kw: object
+    ) -> tuple[Path, Scenario]:
         key = f"{scenario}-{seed}-" + "-".join(f"{k}={v}" for k, v in sorted(kw.items()))
         if key not in self.made:
             path = self.root / key

@@ -3,13 +3,17 @@ variance ratio and the truth-optimal ratio, on arrays following eq. (1)-(4)."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 from _arrays import paper_bench
+from _bags import BagFactory, make_factory
 
+from drift_observer.cli import main
 from drift_observer.estimator import DriftObserver, innovation_variance, steady_state_gain
+from drift_observer.params import load_params_yaml
 from drift_observer.tune import tune_arrays
 
 
@@ -110,3 +114,76 @@ def test_bad_arguments() -> None:
         tune_arrays(b.model, b.sensor[:-1], 0.9, 8)
     with pytest.raises(ValueError, match="too few"):
         tune_arrays(b.model[:40], b.sensor[:40], 0.9, 8)
+
+
+# --------------------------------------------------------------------------- synthetic bags
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory: pytest.TempPathFactory) -> BagFactory:
+    return make_factory(tmp_path_factory)
+
+
+def _identify(path: object, capsys: pytest.CaptureFixture[str], out: object) -> dict:
+    assert main(["identify", str(path), "--json", "--out", str(out)]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.mark.parametrize(("scenario", "seed"), [
+    ("soi-steps", 0), ("soi-steps", 1), ("soi-steps", 2),
+    ("eudc", 0), ("eudc", 1), ("eudc", 2),
+])
+def test_cli_identify_then_tune_lands_near_the_truth_optimum(
+    bags: BagFactory, scenario: str, seed: int, tmp_path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The chain a user runs: identify -> params file -> tune -> params file. The synth's
+    drift is a slow sine, not a random walk, so agreement is empirical (see tune's docs)."""
+    path, _ = bags.get(scenario, seed)
+    p1, p2 = tmp_path / "ident.yaml", tmp_path / "tuned.yaml"
+    ident = _identify(path, capsys, p1)
+    assert main(["tune", str(path), "--params", str(p1), "--json", "--out", str(p2)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["a"] == pytest.approx(ident["a"]) and res["tau"] == pytest.approx(ident["tau"])
+    assert res["truth_optimal"] is not None
+    ratio = res["noise_ratio"] / res["truth_optimal"]
+    assert 1 / 3 <= ratio <= 3, ratio
+    assert res["ratio_to_truth_optimal"] == pytest.approx(ratio)
+    lo, hi = res["flat_range"]
+    assert lo <= res["noise_ratio"] <= hi
+    assert res["rmse_at_choice"] <= 1.1 * res["truth_rmse_min"]
+    assert math.sqrt(res["sigma_v2"]) == pytest.approx(4.0, rel=0.35)  # synth sensor noise
+    assert len(res["curve"]) >= 40
+    values = load_params_yaml(p2)
+    assert values["noise_ratio"] == res["noise_ratio"] and values["a"] == ident["a"]
+
+
+def test_cli_tune_identifies_when_no_model_is_given(
+    bags: BagFactory, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, sc = bags.get("soi-steps", 0)
+    assert main(["tune", str(path), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["sensor_model_source"] == "identified from the bag"
+    assert abs(res["a"] - sc.a) <= 0.01
+    assert main(["tune", str(path), "--a", "0.9", "--tau", "0.8", "--json",
+                 "--integer-delay"]) == 0
+    res2 = json.loads(capsys.readouterr().out)
+    assert res2["sensor_model_source"] == "arguments" and res2["delay_steps"] == 8
+    assert res2["likelihood_delay"] == 8.0
+    assert main(["tune", str(path), "--a", "0.9", "--tau", "0.8"]) == 0
+    text = capsys.readouterr().out
+    assert "noise_ratio" in text and "truth-optimal" in text
+
+
+def test_cli_tune_bad_inputs(bags: BagFactory, tmp_path,
+                             capsys: pytest.CaptureFixture[str]) -> None:
+    path, _ = bags.get("soi-steps", 0)
+    assert main(["tune", str(path), "--a", "1.5", "--tau", "0.8"]) == 1
+    err = capsys.readouterr().err
+    assert "a must be in [0, 1)" in err and len(err.strip().splitlines()) == 1
+    assert main(["tune", str(tmp_path / "nope"), "--a", "0.9", "--tau", "0.8"]) == 1
+    assert "no such file" in capsys.readouterr().err
+    flat, _ = bags.get("soi-steps", 0, step_period=1000.0)
+    assert main(["tune", str(flat)]) == 1  # cannot identify: asks for --a/--tau
+    err = capsys.readouterr().err
+    assert "give --a and --tau" in err and len(err.strip().splitlines()) == 1

@@ -1,0 +1,109 @@
+"""plot: the Figs. 7/8 PNG of a replayed bag and of a raw bag (replayed in memory)."""
+
+from __future__ import annotations
+
+import builtins
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _bags import BagFactory, make_factory
+
+from drift_observer.cli import main
+
+matplotlib = pytest.importorskip("matplotlib")
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory: pytest.TempPathFactory) -> BagFactory:
+    return make_factory(tmp_path_factory)
+
+
+def _png(path: Path) -> np.ndarray:
+    import matplotlib.image as mpimg
+
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    img = np.asarray(mpimg.imread(path))
+    assert img.ndim == 3 and img.shape[0] > 500 and img.shape[1] > 1000
+    return img
+
+
+def test_plot_replayed_bag(bags: BagFactory, tmp_path: Path,
+                           capsys: pytest.CaptureFixture[str]) -> None:
+    path, _ = bags.get("soi-steps", 0)
+    replayed = tmp_path / "replayed"
+    assert main(["replay", str(path), str(replayed), "--a", "0.9", "--tau", "0.8",
+                 "--noise-ratio", "0.05"]) == 0
+    out = tmp_path / "fig.png"
+    assert main(["plot", str(replayed), str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    img = _png(out)
+    # Drawn, not blank: many distinct colours (lines of five series plus the drift panel).
+    colours = np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)
+    assert len(colours) > 200
+
+
+def test_plot_raw_bag_replays_in_memory(bags: BagFactory, tmp_path: Path) -> None:
+    path, _ = bags.get("eudc", 0)
+    out = tmp_path / "raw.png"
+    assert main(["plot", str(path), str(out), "--a", "0.9", "--tau", "0.85",
+                 "--noise-ratio", "0.01", "--title", "EUDC"]) == 0
+    _png(out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw.png"]  # no leftovers
+
+
+def test_plot_figure_content(bags: BagFactory, tmp_path: Path,
+                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """The axes carry the series, units and parameters asked for."""
+    import matplotlib.pyplot as plt
+
+    from drift_observer import plot as plot_mod
+
+    path, _ = bags.get("soi-steps", 0)
+    replayed = tmp_path / "r"
+    assert main(["replay", str(path), str(replayed), "--noise-ratio", "0.05"]) == 0
+    figs: list = []
+    monkeypatch.setattr(plt, "close", lambda fig: figs.append(fig))
+    plot_mod.plot_bag(replayed, tmp_path / "f.png")
+    fig = figs[0]
+    top, bottom = fig.axes
+    labels = [line.get_label() for line in top.get_lines()]
+    assert labels == ["model u", "sensor y", "estimate u + θ̂ (real time)",
+                      "aligned estimate, eq. (26)", "truth"]
+    assert [line.get_label() for line in bottom.get_lines()][:2] == ["drift θ̂", "true drift"]
+    assert "ppm" in top.get_ylabel() and "ppm" in bottom.get_ylabel()
+    assert bottom.get_xlabel() == "time [s]"
+    title = fig._suptitle.get_text()
+    assert "a = 0.900" in title and "0.05" in title
+    # Times in seconds from the start, and the drift follows the true drift after start-up.
+    t_drift, drift = bottom.get_lines()[0].get_data()
+    t_true, true = bottom.get_lines()[1].get_data()
+    assert 110 < t_drift[-1] < 125
+    late = t_drift > 30
+    err = drift[late] - np.interp(t_drift[late], t_true, true)
+    assert np.sqrt(np.mean(err**2)) < 8.0
+    plt.close("all")
+
+
+def test_plot_errors(bags: BagFactory, tmp_path: Path,
+                     capsys: pytest.CaptureFixture[str],
+                     monkeypatch: pytest.MonkeyPatch) -> None:
+    path, _ = bags.get("soi-steps", 0)
+    assert main(["plot", str(path), str(tmp_path / "x.jpg")]) == 1
+    assert "must be a .png" in capsys.readouterr().err
+    assert main(["plot", str(tmp_path / "missing"), str(tmp_path / "x.png")]) == 1
+    assert "no such file" in capsys.readouterr().err
+    assert main(["plot", str(path), str(tmp_path / "no" / "dir" / "x.png")]) == 1
+    assert "does not exist" in capsys.readouterr().err
+    real_import = builtins.__import__
+
+    def no_mpl(name: str, *args: object, **kw: object) -> object:
+        if name == "matplotlib" or name.startswith("matplotlib."):
+            raise ImportError(name)
+        return real_import(name, *args, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", no_mpl)
+    assert main(["plot", str(path), str(tmp_path / "x.png")]) == 1
+    err = capsys.readouterr().err
+    assert "needs matplotlib" in err and "drift_observer[plot]" in err
+    assert len(err.strip().splitlines()) == 1
