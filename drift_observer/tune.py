@@ -25,6 +25,13 @@ synthetic EUDC bags this alone inflates the choice 2-5x). So the likelihood's fi
 sub-sample delay ``tau / sample_period`` as the two-tap blend of the model that identify fits
 (eq. 5 unchanged, only its input ``u_k``); ``--integer-delay`` turns that off.
 
+Known bias: a sensor stamped at the step-grid instants with a little jitter (a 10 Hz sensor
+on a 10 Hz grid, in phase) is seen randomly 0 or 1 step old. That random delay is not in the
+model (eq. 1) and the likelihood absorbs part of it with a larger ``rho``: on the synthetic
+bags the choice is 1.2-2.7x the truth-optimal ratio (up to ~4x for a fast sensor, a = 0.85),
+against ~1x with the sensor's phase half a period off the grid. The RMSE cost is small (the
+truth optimum is flat): 0.1-6% on those bags.
+
 Truth (when the bag has ``nox/truth``): the truth-optimal ``rho`` minimises the RMS error of
 the aligned estimate of eq. (26), ``m_{k-d} + theta_k`` against the truth at step ``k - d``;
 its flatness is the interval within 5% of the minimum RMSE.
