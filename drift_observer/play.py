@@ -3,14 +3,18 @@
 """``drift-observer play IN``: publish a bag's std_msgs/Float64 topics into the ROS graph.
 
 The stand-in for ``ros2 bag play`` where rosbag2 is not installed. Messages go out with their
-recorded spacing divided by ``--rate``, on reliable publishers (keep last 1000). With
-``--clock``, ``/clock`` (rosgraph_msgs/Clock) carries the bag's time: before each message the
-clock is set to that message's log time, and between messages it advances with the wall
-clock (times ``--rate``) at ``--clock-rate`` Hz (default 100), so nodes with
-``use_sim_time:=true`` see the recording's time line. ``--loop`` starts over at the end (the
-clock then jumps back, like ``ros2 bag play --loop``). Ctrl-C stops cleanly.
+recorded spacing divided by ``--rate``, on reliable publishers (keep last 1000).
 
-rclpy is imported inside :func:`run` only, so the other commands stay ROS-free.
+With ``--clock``, ``/clock`` (rosgraph_msgs/Clock) carries the bag's time: before each message
+the clock is set to that message's log time (at least ``--clock-lead`` earlier, default 2 ms,
+so a node that stamps inputs with its clock on receipt sees the recorded time); between
+messages it advances with the wall clock (times ``--rate``) at ``--clock-rate`` Hz (default
+100), so nodes with ``use_sim_time:=true`` see the recording's time line.
+
+``--loop`` starts over at the end (the clock then jumps back, like ``ros2 bag play --loop``).
+``--wait-subscribers N`` holds the start until every topic has N matched subscribers,
+``--delay S`` for S more seconds (the clock stays at the bag's start meanwhile). Ctrl-C stops
+cleanly. rclpy is imported inside :func:`run` only, so the other commands stay ROS-free.
 """
 
 from __future__ import annotations
@@ -62,9 +66,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", action="store_true", help="publish /clock with the bag's time")
     p.add_argument("--clock-rate", type=float, default=100.0,
                    help="/clock messages per second between bag messages (default 100)")
+    p.add_argument("--clock-lead", type=float, default=0.002, metavar="S",
+                   help="set /clock to a message's time at least S seconds (wall) before "
+                        "publishing it, so receivers stamp it with that time (default 0.002)")
     p.add_argument("--loop", action="store_true", help="start over at the end")
     p.add_argument("--delay", type=float, default=0.0, metavar="S",
                    help="wait S seconds after start-up before the first message (discovery)")
+    p.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
+                   help="before playing, wait (up to 60 s) until every topic has N subscribers")
     p.add_argument("--topics", nargs="+", metavar="TOPIC",
                    help="only these topics (default: every std_msgs/Float64 topic)")
     p.epilog = "ROS arguments go after --ros-args (e.g. --ros-args -r __ns:=/bench)."
@@ -75,6 +84,10 @@ def _check(args: argparse.Namespace) -> None:
         v = getattr(args, name)
         if not (0.0 < v < 1e9):
             raise CliError(f"--{name.replace('_', '-')} must be > 0, got {v!r}")
+    if not (0.0 <= args.clock_lead < 1.0):
+        raise CliError(f"--clock-lead must be in [0, 1) s, got {args.clock_lead!r}")
+    if args.wait_subscribers < 0:
+        raise CliError(f"--wait-subscribers must be >= 0, got {args.wait_subscribers!r}")
     if not (0.0 <= args.delay < 1e6):
         raise CliError(f"--delay must be >= 0, got {args.delay!r}")
     extra = list(getattr(args, "ros_args", []) or [])
@@ -120,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
         msg = Float64()
         clock_msg = Clock()
         clock_period = 1.0 / args.clock_rate
+        lead = args.clock_lead
 
         def send_clock(t_ns: int) -> None:
             assert clock_pub is not None
@@ -128,6 +142,13 @@ def run(args: argparse.Namespace) -> int:
 
         if clock_pub is not None:
             send_clock(start_ns)
+        give_up = time.perf_counter() + 60.0
+        while args.wait_subscribers and time.perf_counter() < give_up and any(
+            p.get_subscription_count() < args.wait_subscribers for p in pubs.values()
+        ):
+            time.sleep(clock_period)
+            if clock_pub is not None:
+                send_clock(start_ns)
         end = time.perf_counter() + args.delay
         while time.perf_counter() < end:
             time.sleep(min(clock_period, max(end - time.perf_counter(), 0.0)))
@@ -139,21 +160,24 @@ def run(args: argparse.Namespace) -> int:
             with open_bag(args.input) as bag:
                 for t, name, v in iter_messages(bag, topics):
                     due = wall0 + (t - start_ns) / _NS / args.rate
-                    while True:
-                        now = time.perf_counter()
-                        if now >= due:
-                            break
-                        if clock_pub is not None:
+                    if clock_pub is not None and t != last_clock:
+                        # The clock runs with the wall clock, then is set to t at least
+                        # `lead` before the message goes out (subscribers stamp it with t).
+                        while True:
+                            now = time.perf_counter()
+                            if now >= due - lead:
+                                break
                             sim = start_ns + int((now - wall0) * args.rate * _NS)
                             if last_clock < sim < t:
                                 send_clock(sim)
                                 last_clock = sim
-                            time.sleep(min(clock_period, due - now))
-                        else:
-                            time.sleep(due - now)
-                    if clock_pub is not None and t != last_clock:
+                            time.sleep(min(clock_period, due - lead - now))
                         send_clock(t)
                         last_clock = t
+                        due = max(due, time.perf_counter() + lead)
+                    now = time.perf_counter()
+                    if now < due:
+                        time.sleep(due - now)
                     msg.data = float(v)
                     pubs[name].publish(msg)
                     published += 1

@@ -304,3 +304,27 @@ def test_existing_output_is_not_overwritten(benches: dict[str, Path], tmp_path: 
     assert set(open_bag(out).topics) == {"x"}
     _replay_cli(benches["soi0"], out, "--force")
     assert "nox/drift" in open_bag(out).topics
+
+
+def test_live_core_at_log_times_equals_replay(benches: dict[str, Path], tmp_path: Path) -> None:
+    """The live node's ROS-free core, fed each message at its log time and ticked at every
+    message time (what the node sees under play --clock), gives replay's drift."""
+    from drift_observer.live import LiveObserver
+
+    replay_bag(benches["soi0"], tmp_path / "out", Params())
+    ref = read_series(tmp_path / "out", "nox/drift").values
+    tm, vm = read_series(benches["soi0"], "nox/model")
+    ts, vs = read_series(benches["soi0"], "nox/sensor")
+    msgs = sorted(itertools.chain(((t, 0, v) for t, v in zip(tm.tolist(), vm.tolist())),
+                                  ((t, 1, v) for t, v in zip(ts.tolist(), vs.tolist()))))
+    live = LiveObserver(Params())
+    got: list[float] = []
+    for t, kind, v in msgs:
+        got += live.tick(t).drift  # the clock reaches t before the message arrives
+        if kind == 0:
+            live.on_model(t, v)
+        else:
+            live.on_sensor(t, v)
+    with open_bag(benches["soi0"]) as b:
+        got += live.tick(b.end_ns).drift
+    np.testing.assert_allclose(np.array(got), ref, rtol=0, atol=1e-9)
