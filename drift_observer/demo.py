@@ -30,7 +30,7 @@ import numpy.typing as npt
 
 from .bags import BagWriter, Series, read_scenario, read_series
 from .errors import CliError
-from .params import Params, load_params_yaml, write_params_yaml
+from .params import Params, load_params_yaml
 
 OUTPUTS = ("nox/estimate", "nox/drift", "nox/estimate_aligned")
 
@@ -181,17 +181,24 @@ def run(args: argparse.Namespace) -> int:
     ident = json.loads(_cli("identify", str(bag), "--json", "--out", str(params),
                             capture=True))
     tuned = json.loads(_cli("tune", str(bag), "--params", str(params), "--json",
-                            capture=True))
+                            "--out", str(params), capture=True))
     values = load_params_yaml(params)
-    values["noise_ratio"] = float(tuned["noise_ratio"])
-    write_params_yaml(params, values)
     true_a, true_tau = scenario.get("a"), scenario.get("tau")
-    print(f"identified a = {ident['a']:.4f} (true {true_a}), tau = {ident['tau']:.3f} s "
-          f"(true {true_tau}); tuned noise_ratio = {values['noise_ratio']:.3g}")
+    print(f"identified a = {ident['a']:.4f} (synth: {true_a}), tau = {ident['tau']:.3f} s "
+          f"(synth: {true_tau} s of continuous-time delay; the discrete model of eq. 1 sees "
+          "about half a step more)")
+    lo, hi = tuned["flat_range"]
+    line = (f"tuned noise_ratio = {tuned['noise_ratio']:.3g} by innovation likelihood "
+            f"(flat within 1 log-likelihood unit over {lo:.2g} .. {hi:.2g})")
+    if tuned.get("truth_optimal") is not None:
+        line += f"; truth-optimal {tuned['truth_optimal']:.3g} (not used)"
+    print(line)
 
     print("\n== 3. offline replay ==", flush=True)
-    metrics = json.loads(_cli("replay", str(bag), str(replayed), "--params", str(params),
-                              "--force", "--json", capture=True))
+    skip = float(scenario.get("warmup", 10.0)) + 20.0  # sensor warm-up, then convergence
+    res = json.loads(_cli("replay", str(bag), str(replayed), "--params", str(params),
+                          "--metrics-skip", f"{skip:g}", "--force", "--json", capture=True))
+    metrics = res["metrics"]
 
     live: dict[str, Series] | None = None
     if not args.offline_only:
@@ -211,11 +218,11 @@ def run(args: argparse.Namespace) -> int:
     rows = [("model alone", metrics["model"]["rmse"]),
             ("sensor alone", metrics["sensor"]["rmse"]),
             ("estimate m + drift (real time), replay", metrics["estimate"]["rmse"]),
-            ("aligned estimate (eq. 26), replay", metrics["estimate_aligned"]["rmse"])]
+            ("aligned estimate (eq. 26), replay", metrics["aligned"]["rmse"])]
     if live is not None:
         par = Params.create(**values)
         d_s = par.delay_steps * par.sample_period  # the aligned estimate's look-back
-        lm = _live_metrics(bag, live, d_s, float(scenario.get("warmup", 10.0)) + 20.0)
+        lm = _live_metrics(bag, live, d_s, skip)
         rows += [("estimate m + drift (real time), live", lm["estimate_rmse"]),
                  ("aligned estimate (eq. 26), live", lm["aligned_rmse"])]
         rep = read_series(replayed, "nox/drift")
@@ -229,6 +236,10 @@ def run(args: argparse.Namespace) -> int:
     print("RMSE against the ground truth (ppm):")
     for name, v in rows:
         print(f"  {name:<42} {v:8.2f}")
-    print(f"final drift {metrics['final_drift']:.2f} ppm; outputs in {out}/, plot: {plot}")
+    true_final = res.get("true_final_drift")
+    print(f"final drift {res['final_drift']:.2f} ppm"
+          + (f" (true {true_final:.2f} ppm)" if true_final is not None else "")
+          + f"; outputs in {out}/")
+    print(f"plot: {plot.resolve()}")
     print(f"demo took {time.monotonic() - started:.0f} s")
     return 0

@@ -103,9 +103,9 @@ def plot_bag(
         2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]}
     )
     styles = [
-        (MODEL_TOPIC, "model u", {"color": "0.55", "lw": 0.8}),
+        (MODEL_TOPIC, "model m", {"color": "0.55", "lw": 0.8}),
         (SENSOR_TOPIC, "sensor y", {"color": "tab:orange", "lw": 1.0}),
-        (ESTIMATE_TOPIC, "estimate u + θ̂ (real time)", {"color": "tab:blue", "lw": 0.9}),
+        (ESTIMATE_TOPIC, "estimate m + θ̂ (real time)", {"color": "tab:blue", "lw": 0.9}),
         (ALIGNED_TOPIC, "aligned estimate, eq. (26)", {"color": "tab:green", "lw": 1.2}),
         (TRUTH_TOPIC, "truth", {"color": "black", "lw": 1.0, "ls": "--", "zorder": 5}),
     ]
