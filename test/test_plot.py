@@ -68,7 +68,7 @@ def test_plot_figure_content(bags: BagFactory, tmp_path: Path,
     fig = figs[0]
     top, bottom = fig.axes
     labels = [line.get_label() for line in top.get_lines()]
-    assert labels == ["model u", "sensor y", "estimate u + θ̂ (real time)",
+    assert labels == ["model m", "sensor y", "estimate m + θ̂ (real time)",
                       "aligned estimate, eq. (26)", "truth"]
     assert [line.get_label() for line in bottom.get_lines()][:2] == ["drift θ̂", "true drift"]
     assert "ppm" in top.get_ylabel() and "ppm" in bottom.get_ylabel()
