@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from .atomic import atomic_file
 from .estimator import tau_to_steps, validate_a, validate_noise_ratio
 
 __all__ = ["NODE_NAME", "PARAMS", "ParamSpec", "Params", "load_params_yaml", "write_params_yaml"]
@@ -144,7 +146,7 @@ class Params:
         return dataclasses.asdict(self)
 
 
-def load_params_yaml(path: str | Path, node_name: str = NODE_NAME) -> dict[str, Any]:
+def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME) -> dict[str, Any]:
     """Read the ``ros__parameters`` of ``node_name`` from a ROS 2 params file.
 
     Accepts ``node_name:``, ``/node_name:`` and the ``/**:`` wildcard keys, the way
@@ -181,8 +183,12 @@ def load_params_yaml(path: str | Path, node_name: str = NODE_NAME) -> dict[str, 
 
 
 def write_params_yaml(
-    path: str | Path, values: dict[str, Any], node_name: str = NODE_NAME
+    path: str | os.PathLike[str], values: dict[str, Any], node_name: str = NODE_NAME
 ) -> None:
-    """Write ``values`` as a ROS 2 params file the node (``--params-file``) and replay read."""
+    """Write ``values`` as a ROS 2 params file the node (``--params-file``) and replay read.
+
+    Atomic: a reader sees the previous file or the complete new one.
+    """
     doc = {node_name: {"ros__parameters": dict(values)}}
-    Path(path).write_text(yaml.safe_dump(doc, sort_keys=False))
+    with atomic_file(path, suffix=".yaml") as tmp:
+        tmp.write_text(yaml.safe_dump(doc, sort_keys=False))

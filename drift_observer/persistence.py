@@ -12,15 +12,15 @@ not JSON, wrong format, non-finite drift) as a problem to report: the file is re
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from .atomic import atomic_file, fsync_dir
 
 __all__ = ["FORMAT", "LoadResult", "StateStore", "load_state", "save_state"]
 
@@ -43,19 +43,6 @@ class LoadResult:
     saved_at: str = ""
 
 
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # pragma: no cover - e.g. platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
-
-
 def save_state(path: str | Path, drift: float, extra: dict[str, Any] | None = None) -> None:
     """Atomically write ``drift`` (and ``extra`` fields) to ``path``.
 
@@ -65,7 +52,6 @@ def save_state(path: str | Path, drift: float, extra: dict[str, Any] | None = No
     if not math.isfinite(drift):
         raise ValueError(f"drift must be finite to be saved, got {drift!r}")
     target = Path(path)
-    directory = target.parent if str(target.parent) else Path(".")
     doc: dict[str, Any] = {
         "format": FORMAT,
         "drift": float(drift),
@@ -74,18 +60,8 @@ def save_state(path: str | Path, drift: float, extra: dict[str, Any] | None = No
     if extra:
         doc.update({k: v for k, v in extra.items() if k not in doc})
     data = (json.dumps(doc, sort_keys=True) + "\n").encode()
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(directory)
+    with atomic_file(target, durable=True) as tmp:
+        tmp.write_bytes(data)
 
 
 def _parse(data: bytes) -> tuple[float, str]:
@@ -114,7 +90,7 @@ def _keep_aside(target: Path) -> Path | None:
         os.replace(target, aside)
     except OSError:
         return None
-    _fsync_dir(target.parent if str(target.parent) else Path("."))
+    fsync_dir(target.parent if str(target.parent) else Path("."))
     return aside
 
 

@@ -12,9 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -128,15 +126,4 @@ def write_params_atomic(path: str | os.PathLike[str], values: dict[str, Any]) ->
     ``replay``) never sees a half-written file.
     """
     Params.create(**values)  # raises ValueError naming the parameter
-    target = Path(path)
-    directory = target.parent if str(target.parent) else Path(".")
-    if not directory.is_dir():
-        raise CliError(f"{target}: directory {directory} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
-    os.close(fd)
-    try:
-        write_params_yaml(tmp, values)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_params_yaml(path, values)
