@@ -218,7 +218,7 @@ def _isfinite(x: object) -> bool:
 # Block length of the linear-recurrence solver _linrec.
 _LR_BLOCK = 32
 # Runs of one kind (all updates, or all predictions) at least this long go to _linrec.
-_LONG_RUN = 1024
+_LONG_RUN = 256
 _W_CACHE: dict[bytes, tuple[FloatArray, FloatArray, FloatArray]] = {}
 
 
@@ -281,17 +281,38 @@ def _linrec(m: FloatArray, h: FloatArray, s: tuple[float, float]) -> FloatArray:
     return xloc
 
 
+def _input_operator(m: FloatArray, g: FloatArray) -> FloatArray:
+    """``W`` of :func:`_block_operators` for inputs ``w_k`` entering as ``h_k = G w_k``."""
+    key = b"G" + m.tobytes() + g.tobytes()
+    hit = _W_CACHE.get(key)
+    if hit is not None:
+        return hit[0]
+    L = _LR_BLOCK
+    w = _block_operators(m)[0].reshape(2 * L, 2, L)
+    wg = np.ascontiguousarray(np.einsum("rct,cj->rjt", w, g).reshape(2 * L, 2 * L))
+    _W_CACHE[key] = (wg, wg, wg)
+    return wg
+
+
 def _solve_blocks(
-    m: FloatArray, hp: FloatArray, s: tuple[float, float], n: int, full: bool
+    m: FloatArray,
+    hp: FloatArray,
+    s: tuple[float, float],
+    n: int,
+    full: bool,
+    g: FloatArray | None = None,
 ) -> tuple[FloatArray, tuple[float, float]]:
     """Core of :func:`_linrec` on inputs already in lane layout ``hp`` (nb, 2, L).
 
+    The inputs are ``h_k`` themselves, or ``w_k`` with ``h_k = G w_k`` when ``g`` is given.
     Returns the states as (2, n) if ``full``, else only the first component (n,), and the
     state after step n - 1.
     """
     L = _LR_BLOCK
     nb = hp.shape[0]
     w, pw, ml = _block_operators(m)
+    if g is not None:
+        w = _input_operator(m, g)
     last_j, last_i = divmod(n - 1, L)
     # Rows j: [x_0 of block j (L values), x_1 of block j (L values)], from a zero state.
     xloc = hp.reshape(nb, 2 * L) @ (w.T if full else w[:L].T)
@@ -557,8 +578,8 @@ class DriftObserver:
         d = self._d
         uc = ext[self._n - d : self._n - d + nc]
 
-        has_y = np.isfinite(yc)
-        theta_c = np.empty(nc)
+        has_y = fin_y if all_valid else fin_y[idx]
+        theta_c = drift_out if all_valid else np.empty(nc)
         theta, xf = self._theta, self._xf
         # Long runs of one kind (updates only / predictions only) are LTI: _lti. What lies
         # between them mixes both: _scan. Both work in chunks that keep data in cache.
@@ -589,7 +610,6 @@ class DriftObserver:
         self._pos = 0
 
         if all_valid:
-            drift_out[:] = theta_c
             delayed_out[:] = uc
         else:
             delayed_out[idx] = uc
@@ -613,25 +633,26 @@ class DriftObserver:
         b = 1.0 - a
         n = u.size
         L = _LR_BLOCK
-        nb = -(-n // L)
-        if nb * L != n:
-            u = np.concatenate((u, np.zeros(nb * L - n)))
-            y = np.concatenate((y, np.zeros(nb * L - n)))
-        ul = u.reshape(nb, L)
-        hp = np.empty((nb, 2, L))  # inputs h_k in lane layout (see _solve_blocks)
+        nb, rem = divmod(n, L)
+        nb += rem > 0
+        # Inputs w_k = (u_k, y_k) in lane layout (see _solve_blocks); G maps them to h_k.
+        wp = np.empty((nb, 2, L))
+        full = n - rem if rem else n
+        wp[: full // L, 0] = u[:full].reshape(-1, L)
+        if rem:
+            wp[-1, :, rem:] = 0.0
+            wp[-1, 0, :rem] = u[full:]
         if update:
             m = np.array([[1.0 - k1 * b, -k1 * a], [(1.0 - k2) * b, (1.0 - k2) * a]])
-            np.subtract(y.reshape(nb, L), b * ul, out=hp[:, 0])
-            hp[:, 0] *= k1
-            np.multiply(ul, (1.0 - k2) * b, out=hp[:, 1])
-            hp[:, 1] += k2 * y.reshape(nb, L)
+            g = np.array([[-k1 * b, k1], [(1.0 - k2) * b, k2]])
+            wp[: full // L, 1] = y[:full].reshape(-1, L)
+            if rem:
+                wp[-1, 1, :rem] = y[full:]
         else:
             m = np.array([[1.0, 0.0], [b, a]])
-            hp[:, 0] = 0.0
-            np.multiply(ul, b, out=hp[:, 1])
-        if nb * L != n:
-            hp[-1, :, n - (nb - 1) * L :] = 0.0
-        theta_all, end = _solve_blocks(m, hp, (theta, xf), n, full=False)
+            g = np.array([[0.0, 0.0], [b, 0.0]])
+            wp[:, 1] = 0.0  # no sensor values (they are NaN here)
+        theta_all, end = _solve_blocks(m, wp, (theta, xf), n, full=False, g=g)
         out[:] = theta_all
         return end
 
