@@ -8,6 +8,43 @@ ROS-free makes it testable in milliseconds and keeps the node a thin adapter.
 
 All times are integer nanoseconds of the node clock (ROS time, i.e. sim time under
 ``use_sim_time``).
+
+Time stamps of the inputs (std_msgs/Float64 has no header, so the node stamps them):
+
+* Wall clock (``use_sim_time`` false): an input is stamped with the node clock when its
+  callback runs, and the step timer runs every step ``t_k <= now``
+  (:meth:`LiveObserver.tick`). Nothing is replayed here, so there is no offline reference;
+  stamps lag the true arrival by the executor's latency (sub-millisecond when idle).
+* Sim time: :class:`ArrivalOrder`. The node takes ``/clock`` and the inputs together and
+  processes them in the order they *arrived* (the middleware's reception time, which
+  does not depend on how far the executor is behind). An input is stamped with the latest
+  ``/clock`` value that arrived before it, and a step ``t_k`` runs when a ``/clock`` value
+  ``> t_k`` arrives (every input stamped ``<= t_k`` came in before it). The node's
+  (depth-1, newest-only) ROS clock is not used for this: sampled when a callback runs, it
+  is often already past a message that waited in the queue, or that a player published
+  just before advancing the clock.
+
+Exactness under sim time (live node vs offline ``replay`` of the same bag, where inputs are
+stamped with their log times and step ``t_k`` uses the messages stamped ``<= t_k``):
+
+* ``drift-observer play --clock``: the player sets ``/clock`` to a message's log time before
+  publishing it, never past the next message's log time, and keeps a gap of ``--clock-lead``
+  (2 ms) before and half of it after each message, so that /clock and the message arrive in
+  the order they were published. Then every input is stamped with exactly its log time and
+  the node makes replay's steps from replay's samples: equal to rounding, however far the
+  node's executor lags (tested under full CPU load). Without the gaps
+  (``--clock-lead 0``) the middleware was measured to deliver 2 of 2612 inputs before the
+  clock update published just before them (0.5 ms early), each such input possibly one step
+  early.
+* ``ros2 bag play --clock-topics-all`` publishes ``/clock`` immediately before each message
+  (no gap): the same, up to such rare swaps.
+* ``ros2 bag play --clock [HZ]`` (a fixed-rate clock, 40 Hz by default): an input is stamped
+  with the last clock tick before it, up to one tick period (times the rate) earlier than its
+  log time; an input logged that little after a grid time is used one step early. The drift
+  then differs from replay at such steps by about noise x gain, which the filter forgets
+  (measured with an emulated 40 Hz player, no rosbag2 here, on the soi-steps bench at rate
+  2: 7 ppm RMS difference, drift error vs truth
+  11.1 ppm RMS against replay's 9.7). Use ``--clock-topics-all`` for agreement.
 """
 
 from __future__ import annotations
@@ -23,6 +60,7 @@ from .sampling import Sampler
 
 __all__ = [
     "FORWARD_JUMP_MIN_S",
+    "ArrivalOrder",
     "Health",
     "InputMonitor",
     "LiveObserver",
@@ -100,6 +138,12 @@ class StepOutputs:
     drift: list[float] = field(default_factory=list)
     aligned: list[float] = field(default_factory=list)
 
+    def extend(self, other: StepOutputs) -> None:
+        """Append the steps of ``other``."""
+        self.t_ns += other.t_ns
+        self.drift += other.drift
+        self.aligned += other.aligned
+
 
 @dataclass
 class Health:
@@ -176,8 +220,12 @@ class LiveObserver:
 
     # ----------------------------------------------------------------- steps
 
-    def tick(self, now_ns: int) -> StepOutputs:
-        """Run every filter step due at ``now_ns`` (the timer callback); returns the outputs.
+    def tick(self, now_ns: int, inclusive: bool = True) -> StepOutputs:
+        """Run every filter step due at ``now_ns``; returns the outputs.
+
+        Due are the steps ``t_k <= now_ns`` (the wall-clock timer), or ``t_k < now_ns`` if not
+        ``inclusive`` (sim time: a clock value ``now_ns`` has arrived, so every input stamped
+        ``<= t_k`` is in).
 
         A clock that went backwards since the last tick, or jumped forward by more than
         :func:`forward_jump_ns`, first resets the sampler and the observer's delay line and
@@ -191,7 +239,7 @@ class LiveObserver:
                 self.time_jump(f"clock jumped forward {(now_ns - last) / _NS:.3f} s")
         self._last_tick_ns = now_ns
         out = StepOutputs()
-        steps = self.sampler.advance(now_ns)
+        steps = self.sampler.advance(now_ns, inclusive)
         if steps.t_ns.size == 0:
             return out
         obs = self.observer
@@ -287,3 +335,59 @@ class LiveObserver:
         }
         return Health(level, message, values)
 
+
+
+#: Event kinds of :class:`ArrivalOrder` (a clock update sorts before an input arriving in the
+#: same nanosecond: a player publishes the clock for a message before the message).
+CLOCK, MODEL, SENSOR = 0, 1, 2
+
+
+class ArrivalOrder:
+    """Sim-time inputs: ``/clock`` and input messages processed in their order of arrival.
+
+    The node adds every message it takes (``/clock``, model, sensor) with its reception time
+    (any clock common to all three, e.g. the middleware's ``received_timestamp``), then calls
+    :meth:`process`. Events are applied in reception order: a clock value ``c`` sets the
+    stamp of later inputs and runs the steps ``t_k < c``; an input is stamped with the latest
+    clock value received before it. So the stamps and steps do not depend on the order or
+    the delay with which the executor hands the messages over (see the module docstring for
+    what that makes exact).
+
+    Inputs that arrive before the first clock value are not sampled (the model's estimate is
+    still returned).
+    """
+
+    def __init__(self, live: LiveObserver) -> None:
+        self.live = live
+        #: Latest clock value applied (ns), or None before the first one.
+        self.clock_ns: int | None = None
+        self._events: list[tuple[int, int, int, float]] = []
+        self._seq = 0
+
+    def add(self, kind: int, received_ns: int, value: float) -> None:
+        """One message: ``kind`` CLOCK (``value`` = clock ns), MODEL or SENSOR (ppm)."""
+        self._events.append((received_ns, kind, self._seq, value))
+        self._seq += 1
+
+    def process(self) -> tuple[list[float], StepOutputs]:
+        """Apply the added messages in reception order.
+
+        Returns the model estimates ``m + θ̂`` (one per model message, in order) and the
+        outputs of the steps that ran.
+        """
+        events, self._events = sorted(self._events), []
+        estimates: list[float] = []
+        out = StepOutputs()
+        live = self.live
+        for _, kind, _, value in events:
+            if kind == CLOCK:
+                self.clock_ns = c = int(value)
+                out.extend(live.tick(c, inclusive=False))
+            elif kind == MODEL:
+                if self.clock_ns is None:
+                    estimates.append(value + live.drift)
+                else:
+                    estimates.append(live.on_model(self.clock_ns, value))
+            elif self.clock_ns is not None:
+                live.on_sensor(self.clock_ns, value)
+        return estimates, out

@@ -9,9 +9,18 @@ Topics (relative names, so namespaces and remaps work), all std_msgs/msg/Float64
   ``nox/drift`` and ``nox/estimate_aligned`` (eq. 26) on every filter step, and
   ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) at 1 Hz.
 
-The filter steps on a timer of ``sample_period`` on the node clock (sim time under
-``use_sim_time``); the sampling semantics are those of :mod:`drift_observer.sampling`, the
-same as offline ``replay``. Inputs are subscribed best effort by default (sensor-data QoS,
+The filter steps at the clock times ``t_k = k * sample_period`` with the sampling semantics
+of :mod:`drift_observer.sampling`, the same as offline ``replay``. On the wall clock a timer
+of ``sample_period`` runs the steps and inputs are stamped with the clock on receipt. Under
+``use_sim_time`` the node also takes ``/clock`` itself and processes it and the inputs in
+their order of arrival (:class:`~drift_observer.live.ArrivalOrder`): an input is stamped
+with the clock value that arrived before it, and a step ``t_k`` runs once a clock value past
+``t_k`` has arrived. With ``drift-observer play --clock`` that makes the live drift equal to
+``replay`` of the same bag, however far the executor lags; see :mod:`drift_observer.live`
+for ``ros2 bag play`` (``--clock-topics-all``: nearly always exact; a fixed-rate ``--clock``:
+inputs up to one clock period early).
+
+Inputs are subscribed best effort by default (sensor-data QoS,
 which also matches reliable publishers such as ``ros2 topic pub``); the read-only parameter
 ``qos_reliability:=reliable`` makes the subscriptions reliable.
 
@@ -25,14 +34,14 @@ import argparse
 import contextlib
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from types import FrameType
 from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
-from rclpy.clock import Clock
+from rclpy.clock import Clock, ROSClock
 from rclpy.clock_type import ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -44,11 +53,13 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
 from rclpy.utilities import ok, remove_ros_args, try_shutdown
+from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 
 from .errors import CliError
-from .live import LiveObserver
+from .live import CLOCK, MODEL, SENSOR, ArrivalOrder, LiveObserver, StepOutputs
 from .params import NODE_NAME, PARAMS, Params, ParamSpec
 from .persistence import StateStore
 
@@ -74,6 +85,9 @@ INPUT_DEPTH = 10
 SPIN_TIMEOUT = 0.1
 #: Wall-clock period (s) of /diagnostics and of the state_file checkpoint.
 DIAGNOSTICS_PERIOD = 1.0
+#: Depth of the node's own /clock subscription (sim time; best effort, so it matches both
+#: best-effort and reliable clock publishers). Deep, so no update is lost while busy.
+CLOCK_DEPTH = 100
 
 _QOS_PARAM = "qos_reliability"
 _DOUBLE_PARAMS = frozenset(p.name for p in PARAMS if p.type is float)
@@ -139,8 +153,14 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._estimate_msg = Float64()
         self._now = self.get_clock().now
-        self.create_subscription(Float64, "nox/model", self._on_model, qos)
-        self.create_subscription(Float64, "nox/sensor", self._on_sensor, qos)
+        # Sim time: /clock and the inputs in their order of arrival (see the module docs).
+        self._arrivals = ArrivalOrder(self._live)
+        self._sub_clock = self._subscribe(
+            ClockMsg, "/clock", self._on_clock,
+            QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=CLOCK_DEPTH,
+                       reliability=ReliabilityPolicy.BEST_EFFORT))
+        self._sub_model = self._subscribe(Float64, "nox/model", self._on_model, qos)
+        self._sub_sensor = self._subscribe(Float64, "nox/sensor", self._on_sensor, qos)
         self._step_timer = self.create_timer(params.sample_period, self._on_step)
         self._diag_timer = self.create_timer(
             DIAGNOSTICS_PERIOD, self._on_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME)
@@ -266,25 +286,68 @@ class DriftObserverNode(Node):  # type: ignore[misc]
 
     # ----------------------------------------------------------------- callbacks
 
-    def _on_model(self, msg: Float64) -> None:
+    def _subscribe(self, msg_type: Any, topic: str,
+                   callback: Callable[[Any, dict[str, int]], None],
+                   qos: QoSProfile) -> Subscription:
+        """A subscription whose callback also gets the message info (reception time)."""
+        # rclpy passes (msg, info) to a two-argument callback; its annotation knows one only.
+        return self.create_subscription(msg_type, topic, callback, qos)  # type: ignore[arg-type]
+
+    def _sim_time(self) -> bool:
+        clock = self.get_clock()
+        return isinstance(clock, ROSClock) and bool(clock.ros_time_is_active)
+
+    def _on_model(self, msg: Float64, info: dict[str, int]) -> None:
+        if self._sim_time():
+            self._arrivals.add(MODEL, info["received_timestamp"], msg.data)
+            self._take_arrivals()
+            return
         now = self._now().nanoseconds
         m = self._estimate_msg
-        if now == 0:  # use_sim_time before the first /clock message
-            m.data = msg.data + self._live.drift
-        else:
-            m.data = self._live.on_model(now, msg.data)
+        m.data = self._live.on_model(now, msg.data)
         self._pub_estimate.publish(m)
 
-    def _on_sensor(self, msg: Float64) -> None:
-        now = self._now().nanoseconds
-        if now != 0:
-            self._live.on_sensor(now, msg.data)
+    def _on_sensor(self, msg: Float64, info: dict[str, int]) -> None:
+        if self._sim_time():
+            self._arrivals.add(SENSOR, info["received_timestamp"], msg.data)
+            self._take_arrivals()
+            return
+        self._live.on_sensor(self._now().nanoseconds, msg.data)
+
+    def _on_clock(self, msg: ClockMsg, info: dict[str, int]) -> None:
+        if self._sim_time():
+            t = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+            self._arrivals.add(CLOCK, info["received_timestamp"], t)
+            self._take_arrivals()
+
+    def _take_arrivals(self) -> None:
+        """Sim time: take every message already received on /clock and the inputs (the
+        executor hands over one per subscription and wait, in no particular order), apply
+        them in arrival order, publish the estimates and the steps."""
+        arrivals = self._arrivals
+        for kind, sub in ((CLOCK, self._sub_clock), (MODEL, self._sub_model),
+                          (SENSOR, self._sub_sensor)):
+            for msg, info in _take_all(sub):
+                value = (msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+                         if kind == CLOCK else msg.data)
+                arrivals.add(kind, info["received_timestamp"], value)
+        estimates, out = arrivals.process()
+        m = self._estimate_msg
+        for e in estimates:
+            m.data = e
+            self._pub_estimate.publish(m)
+        self._publish_steps(out)
 
     def _on_step(self) -> None:
+        if self._sim_time():
+            self._take_arrivals()  # steps run on the clock's arrival
+            return
         now = self._now().nanoseconds
         if now == 0:
             return
-        out = self._live.tick(now)
+        self._publish_steps(self._live.tick(now))
+
+    def _publish_steps(self, out: StepOutputs) -> None:
         if out.drift:
             d, al = Float64(), Float64()
             for drift, aligned in zip(out.drift, out.aligned):
@@ -335,6 +398,18 @@ class DriftObserverNode(Node):  # type: ignore[misc]
             self.get_logger().info(
                 f"checkpoint written: drift {self._live.drift:g} ppm -> {self._store.path}"
             )
+
+
+def _take_all(sub: Subscription) -> list[tuple[Any, dict[str, int]]]:
+    """Every message ``sub`` has received and the executor has not taken yet, with its info
+    (the executor later finds nothing to take, which it handles)."""
+    got: list[tuple[Any, dict[str, int]]] = []
+    with sub.handle:
+        while True:
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            if taken is None:
+                return got
+            got.append(taken)
 
 
 # --------------------------------------------------------------------------- entry points

@@ -6,10 +6,15 @@ The stand-in for ``ros2 bag play`` where rosbag2 is not installed. Messages go o
 recorded spacing divided by ``--rate``, on reliable publishers (keep last 1000).
 
 With ``--clock``, ``/clock`` (rosgraph_msgs/Clock) carries the bag's time: before each message
-the clock is set to that message's log time (at least ``--clock-lead`` earlier, default 2 ms,
-so a node that stamps inputs with its clock on receipt sees the recorded time); between
-messages it advances with the wall clock (times ``--rate``) at ``--clock-rate`` Hz (default
-100), so nodes with ``use_sim_time:=true`` see the recording's time line.
+the clock is set to that message's log time, at least ``--clock-lead`` (wall, default 2 ms)
+before the message goes out; between messages it advances with the wall clock (times
+``--rate``) at ``--clock-rate`` Hz (default 100), so nodes with ``use_sim_time:=true`` see
+the recording's time line. The clock never passes the next message's log time and never goes
+back (except on ``--loop``), and no clock update follows a message sooner than half the lead:
+the middleware may swap two messages of different topics published back to back, so these
+gaps keep /clock and the data in publishing order at the receiver. A receiver that stamps
+each input with the clock value that arrived before it (the drift observer node) then
+stamps it with exactly its log time.
 
 ``--loop`` starts over at the end (the clock then jumps back, like ``ros2 bag play --loop``).
 ``--wait-subscribers N`` holds the start until every topic has N matched subscribers,
@@ -68,7 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="/clock messages per second between bag messages (default 100)")
     p.add_argument("--clock-lead", type=float, default=0.002, metavar="S",
                    help="set /clock to a message's time at least S seconds (wall) before "
-                        "publishing it, so receivers stamp it with that time (default 0.002)")
+                        "publishing it, and update it no sooner than S/2 after a message, so "
+                        "receivers stamp each message with its time (default 0.002)")
     p.add_argument("--loop", action="store_true", help="start over at the end")
     p.add_argument("--delay", type=float, default=0.0, metavar="S",
                    help="wait S seconds after start-up before the first message (discovery)")
@@ -157,21 +163,27 @@ def run(args: argparse.Namespace) -> int:
         while True:
             wall0 = time.perf_counter()
             last_clock = -1
+            sent = -1.0  # wall time the latest message went out
+            guard = lead / 2  # least wall time between a message and the next clock update
             with open_bag(args.input) as bag:
                 for t, name, v in iter_messages(bag, topics):
                     due = wall0 + (t - start_ns) / _NS / args.rate
                     if clock_pub is not None and t != last_clock:
-                        # The clock runs with the wall clock, then is set to t at least
-                        # `lead` before the message goes out (subscribers stamp it with t).
+                        # The clock runs with the wall clock (never reaching t), then is set
+                        # to t at least `lead` before the message goes out (subscribers stamp
+                        # it with t); clock updates come at least `guard` after a message.
                         while True:
                             now = time.perf_counter()
                             if now >= due - lead:
                                 break
                             sim = start_ns + int((now - wall0) * args.rate * _NS)
-                            if last_clock < sim < t:
+                            if last_clock < sim < t and now >= sent + guard:
                                 send_clock(sim)
                                 last_clock = sim
-                            time.sleep(min(clock_period, due - lead - now))
+                            time.sleep(max(min(clock_period, due - lead - now), 0.0))
+                        now = time.perf_counter()
+                        if now < sent + guard:
+                            time.sleep(sent + guard - now)
                         send_clock(t)
                         last_clock = t
                         due = max(due, time.perf_counter() + lead)
@@ -180,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
                         time.sleep(due - now)
                     msg.data = float(v)
                     pubs[name].publish(msg)
+                    sent = time.perf_counter()
                     published += 1
             if not args.loop:
                 break

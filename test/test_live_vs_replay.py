@@ -1,15 +1,15 @@
 """The live node fed by ``play --clock`` (sim time) and offline ``replay`` of the same bag
-give the same drift at the same steps.
+give the same drift at the same steps, to rounding.
 
-Why they can differ at all: the node stamps each input with its clock on receipt, and play
-sets /clock to a message's log time just before publishing it. If the node's executor takes
-a data message before the /clock message that precedes it, the message is stamped with the
-previous clock value (at most one model period earlier). Only a message whose log time lies
-within that window after a grid time t_k can then be sampled one step early. Such a step
-uses a neighbouring model/sensor sample: a difference of the order of the noise (4 ppm) times
-the gain (k1 = 0.83 for a sensor sample, (1 - a) k1 for a model sample), which the filter
-then forgets at the rate of its poles. Hence: most steps agree to rounding, all agree within
-a few ppm, and the RMS difference is a small fraction of a ppm.
+How that holds by construction: play sets /clock to a message's log time before publishing
+it (never past the next message's log time, with a gap on both sides so the two arrive in
+order), and the node applies /clock and the inputs in their order of arrival
+(``drift_observer.live.ArrivalOrder``), stamping each input with the clock value that arrived
+before it - exactly its log time - and running step t_k once a clock value past t_k has
+arrived. So the node makes replay's steps from replay's samples, however far its executor
+lags. (Stamping with the node's ROS clock when the callback ran instead, as before, gave
+stamps up to tens of ms late: that clock keeps only the newest /clock value, which had often
+moved past a message still waiting in the queue; ~5-7 ppm RMS difference.)
 """
 
 from __future__ import annotations
@@ -32,16 +32,9 @@ from _ros_probe import recorder
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
-# Open finding (see the report of issue 4): the node's core (LiveObserver) fed at the bags'
-# log times equals replay to 1e-12 (test_replay.py::test_live_core_at_log_times_equals_replay),
-# but the live node under play --clock currently differs by several ppm RMS.
-XFAIL = pytest.mark.xfail(
-    reason="live node + play --clock differ from replay by ~5 ppm RMS: receipt stamping "
-    "vs /clock ordering in the node is under investigation", strict=False)
 CLI = [sys.executable, "-m", "drift_observer.cli"]
 
 
-@XFAIL
 def test_live_node_with_play_clock_matches_replay(tmp_path: Path,
                                                   ros_env: dict[str, str]) -> None:
     bag = tmp_path / "bench"
@@ -72,9 +65,11 @@ def test_live_node_with_play_clock_matches_replay(tmp_path: Path,
                 p.kill()
             if p is not None:
                 p.communicate(timeout=10)
-    assert got.size >= ref.size - 2  # every step but maybe the very last ones
-    n = min(got.size, ref.size)
-    diff = np.abs(got[:n] - ref[:n])
-    assert np.mean(diff < 1e-6) > 0.9, diff
-    assert diff.max() < 5.0
-    assert np.sqrt(np.mean(diff**2)) < 0.5
+    # Every step (the node may miss only a last grid time that only replay's other topics
+    # reach), the first one included, equal to rounding.
+    assert ref.size - 1 <= got.size <= ref.size
+    n = got.size
+    diff = np.abs(got - ref[:n])
+    assert np.mean(diff < 1e-6) == 1.0, diff
+    assert diff.max() < 1e-9
+    assert np.sqrt(np.mean(diff**2)) < 1e-9

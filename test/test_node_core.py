@@ -134,3 +134,60 @@ def test_health_levels() -> None:
     live.on_sensor(7 * NS, 1.0)
     h = live.health(7 * NS)
     assert h.level == WARN and "drift_limit" in h.message
+
+
+def test_arrival_order_stamps_with_clock_before_each_input_and_equals_replay() -> None:
+    """Sim time: /clock set to each message's log time just before it (play --clock), the
+    messages handed over in a scrambled order and in batches (a lagging executor): stamps are
+    the log times and the drift equals replay's step loop (the Sampler at log times)."""
+    from drift_observer.live import CLOCK, MODEL, SENSOR, ArrivalOrder
+
+    rng = np.random.default_rng(3)
+    p = Params.create()
+    t = np.arange(0, 30, 0.01)
+    tm = np.round((t + rng.normal(0, 0.002, t.size).clip(-0.004, 0.004)) * NS).astype(np.int64)
+    tm[0] = 0  # the first model message exactly on a grid time
+    tm.sort()
+    model = 100.0 + 20.0 * (t % 8 > 4) - DRIFT + rng.normal(0, 1, t.size)
+    ts = tm[::10] + 1_000_000  # sensor messages
+    sensor = model[::10] + DRIFT + rng.normal(0, 1, ts.size)
+    msgs = sorted([(int(a), MODEL, float(v)) for a, v in zip(tm, model)]
+                  + [(int(a), SENSOR, float(v)) for a, v in zip(ts, sensor)])
+    # Arrival sequence: clock = log time, the message, a clock tick part-way to the next one.
+    events: list[tuple[int, float]] = []
+    for i, (lt, kind, v) in enumerate(msgs):
+        events += [(CLOCK, lt), (kind, v)]
+        if i + 1 < len(msgs) and msgs[i + 1][0] > lt + 1:
+            events.append((CLOCK, lt + (msgs[i + 1][0] - lt) // 2))
+    live = LiveObserver(p)
+    arr = ArrivalOrder(live)
+    stamped: list[int] = []
+    on_model, on_sensor = live.on_model, live.on_sensor
+    live.on_model = lambda now, v: (stamped.append(now), on_model(now, v))[1]  # type: ignore
+    live.on_sensor = lambda now, v: (stamped.append(now), on_sensor(now, v))[1]  # type: ignore
+    got: list[float] = []
+    n_est = 0
+    i = 0
+    while i < len(events):
+        batch = [(k, rcv, v) for rcv, (k, v) in enumerate(events[i:i + 7], start=i)]
+        i += 7
+        rng.shuffle(batch)  # handed over in no particular order
+        for k, rcv, v in batch:
+            arr.add(k, rcv, v)
+        est, out = arr.process()
+        n_est += len(est)
+        got += out.drift
+    assert stamped == [m[0] for m in msgs]
+    assert n_est == tm.size
+    # Reference: replay's semantics (Sampler at the log times, all at once).
+    s = Sampler(p.sample_period, p.sensor_timeout, p.model_timeout)
+    s.extend(tm, model, ts, sensor)
+    steps = s.advance(msgs[-1][0] - 1)  # the steps before the last clock value
+    obs = DriftObserver(a=p.a, delay_steps=p.delay_steps, noise_ratio=p.noise_ratio,
+                        initial_drift=p.initial_drift, max_delay_steps=p.max_delay_steps)
+    ok = np.isfinite(steps.model)
+    ref = obs.run(steps.model[ok], steps.sensor[ok]).drift
+    assert steps.t_ns[0] == 0
+    np.testing.assert_allclose(np.array(got), ref, rtol=0, atol=1e-9)
+    assert abs(got[-1] - DRIFT) < 3.0
+    assert live.time_jumps == 0
