@@ -43,8 +43,8 @@ stamped with their log times and step ``t_k`` uses the messages stamped ``<= t_k
   log time; an input logged that little after a grid time is used one step early. The drift
   then differs from replay at such steps by about noise x gain, which the filter forgets
   (measured with an emulated 40 Hz player, no rosbag2 here, on the soi-steps bench at rate
-  2: 7 ppm RMS difference, drift error vs truth
-  11.1 ppm RMS against replay's 9.7). Use ``--clock-topics-all`` for agreement.
+  2: 7 ppm RMS difference, drift error vs truth 11.1 ppm RMS against replay's 9.7). Use
+  ``--clock-topics-all`` for agreement.
 """
 
 from __future__ import annotations
