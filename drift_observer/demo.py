@@ -94,10 +94,9 @@ def _record_live(bag: Path, params: Path, rate: float, env: dict[str, str]
 
     def make_cb(topic: str) -> Any:
         def cb(msg: Float64) -> None:
-            t = rec.get_clock().now().nanoseconds
-            if t > 0:  # before the first /clock message sim time is 0
-                data[topic][0].append(t)
-                data[topic][1].append(float(msg.data))
+            # sim time of receipt (0 until the recorder's first /clock message)
+            data[topic][0].append(rec.get_clock().now().nanoseconds)
+            data[topic][1].append(float(msg.data))
         return cb
 
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)  # type: ignore[no-untyped-call]
@@ -111,10 +110,13 @@ def _record_live(bag: Path, params: Path, rate: float, env: dict[str, str]
             if node_proc.poll() is not None or time.monotonic() > deadline:
                 raise CliError("the node did not start")
             ex.spin_once(timeout_sec=0.1)
-        print(f"$ drift-observer play {bag} --clock --rate {rate:g}", flush=True)
+        print(f"$ drift-observer play {bag} --clock --rate {rate:g} --clock-lead 0.001 "
+              "--topics nox/model nox/sensor --wait-subscribers 1 --delay 1", flush=True)
         play_proc = subprocess.Popen(
             [sys.executable, "-m", "drift_observer.cli", "play", str(bag), "--clock",
-             "--rate", str(rate)], env=env, stdout=subprocess.DEVNULL)
+             "--rate", str(rate), "--clock-lead", "0.001", "--topics", "nox/model",
+             "nox/sensor", "--wait-subscribers", "1", "--delay", "1"],
+            env=env, stdout=subprocess.DEVNULL)
         while play_proc.poll() is None:
             ex.spin_once(timeout_sec=0.05)
         if play_proc.returncode != 0:
@@ -149,7 +151,7 @@ def _live_metrics(bag: Path, live: dict[str, Series], tau_steps_s: float,
     t0 = int(truth.t_ns[0] + skip_s * 1e9)
 
     def err(s: Series, shift_s: float = 0.0) -> npt.NDArray[np.float64]:
-        keep = s.t_ns >= t0
+        keep = s.t_ns >= t0  # also drops what arrived before the recorder had a clock
         at = s.t_ns[keep] - round(shift_s * 1e9)
         ref = np.interp(at.astype(np.float64), truth.t_ns.astype(np.float64), truth.values)
         out: npt.NDArray[np.float64] = s.values[keep] - ref
@@ -225,14 +227,13 @@ def run(args: argparse.Namespace) -> int:
         lm = _live_metrics(bag, live, d_s, skip)
         rows += [("estimate m + drift (real time), live", lm["estimate_rmse"]),
                  ("aligned estimate (eq. 26), live", lm["aligned_rmse"])]
-        rep = read_series(replayed, "nox/drift")
-        ld = live["nox/drift"]
-        if ld.t_ns.size and rep.t_ns.size:
-            ref = np.interp(ld.t_ns.astype(np.float64), rep.t_ns.astype(np.float64),
-                            rep.values)
-            diff = np.abs(ld.values - ref)
-            print(f"live vs offline replay drift: median |diff| {np.median(diff):.3g} ppm, "
-                  f"max {np.max(diff):.3g} ppm over {ld.t_ns.size} steps")
+        rep = read_series(replayed, "nox/drift").values
+        ld = live["nox/drift"].values
+        n = min(ld.size, rep.size)  # step by step; the node may not reach the last step
+        if n:
+            diff = np.abs(ld[:n] - rep[:n])
+            print(f"live vs offline replay, nox/drift step by step: max |diff| "
+                  f"{np.max(diff):.3g} ppm over {n} steps (replay: {rep.size} steps)")
     print("RMSE against the ground truth (ppm):")
     for name, v in rows:
         print(f"  {name:<42} {v:8.2f}")
