@@ -30,6 +30,9 @@ import numpy.typing as npt
 __all__ = ["SampledSteps", "Sampler", "SamplerCounters"]
 
 _NS = 1_000_000_000
+# advance() enumerates at most this many steps densely; beyond, only those that can have a
+# model value (see Sampler._model_steps).
+_DENSE_LIMIT = 100_000
 
 
 class SampledSteps(NamedTuple):
@@ -237,9 +240,42 @@ class Sampler:
         k_last = now_ns // p if inclusive else (now_ns - 1) // p
         if k_last < self._next_k:
             return SampledSteps(np.empty(0, np.int64), np.empty(0), np.empty(0))
-        grid = np.arange(self._next_k, k_last + 1, dtype=np.int64) * p
+        if k_last - self._next_k >= _DENSE_LIMIT:
+            grid = self._model_steps(self._next_k, k_last)
+            self._next_k = k_last + 1
+            if grid.size == 0:
+                return SampledSteps(np.empty(0, np.int64), np.empty(0), np.empty(0))
+        else:
+            grid = np.arange(self._next_k, k_last + 1, dtype=np.int64) * p
         model = self._model.hold(grid, self.model_timeout_ns)
         sensor = self._sensor.hold(grid, self.sensor_timeout_ns)
         self._next_k = k_last + 1
         self._last_step_ns = int(grid[-1])
         return SampledSteps(grid, model, sensor)
+
+    def _model_steps(self, k0: int, k1: int) -> npt.NDArray[np.int64]:
+        """Grid times in steps ``k0..k1`` at which a model value can exist.
+
+        A step has a model value exactly when it lies in ``[t_i, t_i + model_timeout]`` of
+        some model message ``t_i`` (the latest one at or before the step is then at least as
+        fresh). Steps outside every such interval are skipped by the filter and produce no
+        output, so a very long stretch (e.g. the clock jumping ahead by hours) need not be
+        enumerated: memory stays bounded by the messages held.
+        """
+        p, to = self.period_ns, self.model_timeout_ns
+        t, _ = self._model.pending()
+        if self._model.held_t is not None:
+            t = np.concatenate(([self._model.held_t], t))
+        t = t[t <= k1 * p]
+        if t.size == 0:
+            return np.empty(0, np.int64)
+        start = np.maximum(-(-t // p), k0)
+        end = np.minimum((t + to) // p, k1)
+        # Intervals come sorted (t is); keep only what each adds beyond the previous ends.
+        prev_end = np.concatenate(([k0 - 1], np.maximum.accumulate(end)[:-1]))
+        start = np.maximum(start, prev_end + 1)
+        length = np.maximum(end - start + 1, 0)
+        total = int(length.sum())
+        offsets = np.repeat(start - np.concatenate(([0], np.cumsum(length)[:-1])), length)
+        steps: npt.NDArray[np.int64] = (offsets + np.arange(total, dtype=np.int64)) * p
+        return steps

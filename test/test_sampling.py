@@ -200,3 +200,33 @@ def test_params_validation_and_yaml(tmp_path: object, repo_root: object) -> None
         load_params_yaml(out)
     out.write_text("/**:\n  ros__parameters: {a: 0.5}\n")
     assert load_params_yaml(out) == {"a": 0.5}
+
+
+def test_huge_clock_jumps_are_not_enumerated_but_give_the_same_steps(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from drift_observer import sampling
+
+    def run(limit: int) -> tuple[list[int], list[float], list[float]]:
+        monkeypatch.setattr(sampling, "_DENSE_LIMIT", limit)
+        s = Sampler(0.1, 1.0, 0.35)
+        out: list[tuple[int, float, float]] = []
+        s.add_model(0, 1.0)
+        s.add_sensor(0, 5.0)
+        for o in (s.advance(250 * MS),):
+            out += zip(o.t_ns.tolist(), o.model.tolist(), o.sensor.tolist())
+        base = 3_600 * 1000 * MS  # an hour later
+        for i in range(40):  # a 20 Hz model after the jump, with a gap in it
+            if not 10 <= i < 25:
+                s.add_model(base + i * 50 * MS, float(i))
+            if i % 4 == 0:
+                s.add_sensor(base + i * 50 * MS, 100.0 + i)
+        o = s.advance(base + 2_000 * MS)
+        out += zip(o.t_ns.tolist(), o.model.tolist(), o.sensor.tolist())
+        keep = [(t, m, y) for t, m, y in out if m == m]  # steps with a model value
+        return [k[0] for k in keep], [k[1] for k in keep], [k[2] for k in keep]
+
+    dense = run(10**9)
+    sparse = run(0)
+    assert sparse == dense
+    assert len(dense[0]) > 10
