@@ -208,11 +208,29 @@ class BatchOutput(NamedTuple):
     delayed_model: FloatArray
 
 
+def _as_series(name: str, values: npt.ArrayLike) -> FloatArray:
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a 1-D array of numbers") from None
+    if arr.ndim == 0:
+        arr = arr.reshape(1)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be a 1-D array of numbers, got shape {arr.shape}")
+    return arr
+
+
 def _isfinite(x: object) -> bool:
     try:
         return math.isfinite(x)  # type: ignore[arg-type]
     except TypeError:
         return False
+
+
+def _check_number(name: str, x: object) -> None:
+    """NaN and +-inf are "no sample"; anything that is not a real number is an error."""
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a real number (NaN for no sample), got {x!r}")
 
 
 # Block length of the linear-recurrence solver _linrec.
@@ -368,8 +386,10 @@ class DriftObserver:
         max_delay_steps: int | None = None,
     ) -> None:
         if max_delay_steps is None:
-            d = _validate_delay_steps(delay_steps, 2**31)
-            max_delay_steps = max(d, DEFAULT_MAX_DELAY_STEPS)
+            if isinstance(delay_steps, (int, np.integer)) and not isinstance(delay_steps, bool):
+                max_delay_steps = max(int(delay_steps), DEFAULT_MAX_DELAY_STEPS)
+            else:
+                max_delay_steps = DEFAULT_MAX_DELAY_STEPS
         if isinstance(max_delay_steps, bool) or not isinstance(
             max_delay_steps, (int, np.integer)
         ) or max_delay_steps < 0:
@@ -497,6 +517,7 @@ class DriftObserver:
         value, eq. (5b).
         """
         if not _isfinite(model):
+            _check_number("model", model)
             self.rejected_model += 1
             return self._theta
         m = float(model)
@@ -505,6 +526,7 @@ class DriftObserver:
             if _isfinite(sensor):
                 y = float(sensor)
             else:
+                _check_number("sensor", sensor)
                 self.rejected_sensor += 1
         if not self._started:
             self._start(m, y)
@@ -538,11 +560,11 @@ class DriftObserver:
         is evaluated block-parallel (see :meth:`_scan`); results equal the loop's to
         rounding error.
         """
-        m = np.asarray(model, dtype=np.float64).ravel()
+        m = _as_series("model", model)
         if sensor is None:
             y = np.full(m.shape, np.nan)
         else:
-            y = np.asarray(sensor, dtype=np.float64).ravel()
+            y = _as_series("sensor", sensor)
             if y.shape != m.shape:
                 raise ValueError(
                     f"sensor must have the model's length {m.size}, got {y.size}"

@@ -496,3 +496,25 @@ def test_linear_recurrence_solver_matches_plain_loop(a: float) -> None:
                 s = m @ s + h[:, k]
                 ref[:, k] = s
             np.testing.assert_allclose(x, ref, rtol=1e-13, atol=1e-9)
+
+
+def test_api_edge_cases() -> None:
+    assert filter_batch([], []).size == 0
+    assert filter_batch(np.full(5, np.nan), np.full(5, np.nan)).tolist() == [0.0] * 5
+    np.testing.assert_allclose(filter_batch([100, 101], [110, 111]),
+                               filter_batch([100.0, 101.0], [110.0, 111.0]))
+    with pytest.raises(ValueError, match=r"model must be a 1-D array.*\(2, 3\)"):
+        filter_batch(np.ones((2, 3)), np.ones((3, 2)))
+    with pytest.raises(ValueError, match="sensor must be a 1-D array"):
+        filter_batch([1.0], ["x"])
+    obs = DriftObserver()
+    with pytest.raises(ValueError, match="model must be a real number"):
+        obs.step("abc")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="sensor must be a real number"):
+        obs.step(1.0, "x")  # type: ignore[arg-type]
+    assert obs.steps == 0 and obs.rejected_model == 0
+    with pytest.raises(ValueError, match=r"delay_steps must be in \[0, 100\]"):
+        DriftObserver(delay_steps=-1)
+    state = obs.state
+    obs.retune()  # nothing given: nothing changes
+    assert obs.state == state and obs.gain == steady_state_gain(0.9, 1.0)

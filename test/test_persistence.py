@@ -104,3 +104,14 @@ def test_store_disabled_and_failures(tmp_path: Path) -> None:
     assert bad.failures == 1 and "cannot write" in bad.last_error
     bad.set_path(tmp_path / "t.json")
     assert bad.save(1.0) and bad.last_error == ""
+
+
+def test_written_files_get_the_usual_permissions(tmp_path: Path) -> None:
+    from drift_observer.atomic import atomic_file
+
+    target = tmp_path / "f.txt"
+    with atomic_file(target) as tmp:
+        tmp.write_text("x")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~mask
