@@ -18,10 +18,26 @@ import yaml
 from .atomic import atomic_file
 from .estimator import tau_to_steps, validate_a, validate_noise_ratio
 
-__all__ = ["NODE_NAME", "PARAMS", "ParamSpec", "Params", "load_params_yaml", "write_params_yaml"]
+__all__ = [
+    "NODE_NAME",
+    "NODE_ONLY_PARAMS",
+    "PARAMS",
+    "QOS_PARAM",
+    "ParamSpec",
+    "Params",
+    "load_params_yaml",
+    "write_params_yaml",
+]
 
 #: Default node name; also the top-level key of the params YAML.
 NODE_NAME = "drift_observer"
+
+#: The node's read-only QoS parameter (declared by the node, not part of :class:`Params`).
+QOS_PARAM = "qos_reliability"
+#: Parameters the live node declares besides :data:`PARAMS` (its own ``qos_reliability`` and
+#: the ones rclpy declares on every node). A params file may set them; the offline tools
+#: accept and ignore them.
+NODE_ONLY_PARAMS = frozenset({QOS_PARAM, "use_sim_time", "start_type_description_service"})
 
 
 @dataclass(frozen=True)
@@ -146,12 +162,25 @@ class Params:
         return dataclasses.asdict(self)
 
 
+def _yaml_error(exc: yaml.YAMLError) -> str:
+    """One line for a PyYAML error: the problem and where (1-based line and column)."""
+    problem = getattr(exc, "problem", None)
+    mark = getattr(exc, "problem_mark", None)
+    if problem is None:
+        problem = " ".join(str(exc).split())
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    return f"{problem}{where}"
+
+
 def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME) -> dict[str, Any]:
     """Read the ``ros__parameters`` of ``node_name`` from a ROS 2 params file.
 
     Accepts ``node_name:``, ``/node_name:`` and the ``/**:`` wildcard keys, the way
     ``--ros-args --params-file`` does; a flat mapping of parameter names is accepted too.
-    Raises ``ValueError`` with a one-line reason on unreadable or malformed files.
+    Returns the :data:`PARAMS` values; the node-only names (:data:`NODE_ONLY_PARAMS`) are
+    accepted and left out. Raises ``ValueError`` with a one-line reason on unreadable or
+    malformed files and on unknown parameter names (a typo would otherwise be silently
+    replaced by the default).
     """
     try:
         text = Path(path).read_text()
@@ -160,7 +189,7 @@ def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME) -
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ValueError(f"params file {path} is not valid YAML: {exc}") from None
+        raise ValueError(f"params file {path} is not valid YAML: {_yaml_error(exc)}") from None
     if not isinstance(doc, dict):
         raise ValueError(f"params file {path}: expected a mapping at the top level")
     found: dict[str, Any] = {}
@@ -173,12 +202,19 @@ def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME) -
             raise ValueError(f"params file {path}: '{key}' has no ros__parameters mapping")
         found.update(section["ros__parameters"])
     if not sections:
-        if all(k in _SPEC for k in doc):
+        # A flat mapping of parameter values (no node sections, which are mappings).
+        if not any(isinstance(v, dict) for v in doc.values()):
             found.update(doc)
         else:
             raise ValueError(
                 f"params file {path}: no section for node '{node_name}' (or '/**')"
             )
+    unknown = sorted(str(k) for k in found if k not in _SPEC and k not in NODE_ONLY_PARAMS)
+    if unknown:
+        raise ValueError(
+            f"params file {path}: unknown parameter(s) {', '.join(unknown)} (known: "
+            f"{', '.join(p.name for p in PARAMS)}, {', '.join(sorted(NODE_ONLY_PARAMS))})"
+        )
     return {k: v for k, v in found.items() if k in _SPEC}
 
 

@@ -202,6 +202,52 @@ def test_params_validation_and_yaml(tmp_path: object, repo_root: object) -> None
     assert load_params_yaml(out) == {"a": 0.5}
 
 
+def test_params_yaml_rejects_unknown_names_and_allows_node_only_ones(tmp_path: object) -> None:
+    from pathlib import Path
+
+    from drift_observer.params import NODE_ONLY_PARAMS, load_params_yaml
+
+    out = Path(str(tmp_path)) / "p.yaml"
+    # A typo must not silently fall back to the default.
+    out.write_text("drift_observer:\n  ros__parameters: {a: 0.5, noise_raito: 2.0}\n")
+    with pytest.raises(ValueError) as exc:
+        load_params_yaml(out)
+    msg = str(exc.value)
+    assert "unknown parameter(s) noise_raito" in msg and str(out) in msg and "\n" not in msg
+    out.write_text("/**:\n  ros__parameters: {bogus: 1}\n"
+                   "drift_observer:\n  ros__parameters: {a: 0.5}\n")
+    with pytest.raises(ValueError, match=r"unknown parameter.*bogus"):
+        load_params_yaml(out)
+    out.write_text("a: 0.5\nnoise_raito: 2.0\n")  # flat mapping
+    with pytest.raises(ValueError, match=r"unknown parameter.*noise_raito"):
+        load_params_yaml(out)
+    # What the node declares besides Params is accepted (and not returned).
+    assert {"qos_reliability", "use_sim_time", "start_type_description_service"} <= (
+        NODE_ONLY_PARAMS)
+    out.write_text("drift_observer:\n  ros__parameters:\n    a: 0.5\n"
+                   "    qos_reliability: reliable\n    use_sim_time: true\n"
+                   "    start_type_description_service: false\n")
+    assert load_params_yaml(out) == {"a": 0.5}
+
+
+def test_params_yaml_that_is_not_yaml_is_one_line_with_the_line_number(tmp_path: object) -> None:
+    from pathlib import Path
+
+    from drift_observer.params import load_params_yaml
+
+    out = Path(str(tmp_path)) / "p.yaml"
+    out.write_text("drift_observer:\n  ros__parameters:\n    a: [0.5, 1\n    tau: 2\n")
+    with pytest.raises(ValueError) as exc:
+        load_params_yaml(out)
+    msg = str(exc.value)
+    assert "\n" not in msg and "is not valid YAML" in msg and str(out) in msg
+    assert "line 4" in msg
+    out.write_text("a: b: c\n")
+    with pytest.raises(ValueError, match=r"mapping values are not allowed here at line 1, "
+                                         r"column 5$"):
+        load_params_yaml(out)
+
+
 def test_huge_clock_jumps_are_not_enumerated_but_give_the_same_steps(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
