@@ -65,13 +65,13 @@ def _ros_env() -> dict[str, str]:
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env.pop("ROS_STATIC_PEERS", None)
-    env["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 100))
+    env["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(50, 59))  # tests use 1..49
     env["PYTHONUNBUFFERED"] = "1"
     return env
 
 
-def _record_live(bag: Path, params: Path, rate: float, env: dict[str, str]
-                 ) -> dict[str, Series]:
+def _record_live(bag: Path, params: Path, rate: float, duration_s: float,
+                 env: dict[str, str]) -> dict[str, Series]:
     """Node (sim time) + play --clock; returns the node's outputs stamped in sim time."""
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     import rclpy
@@ -117,7 +117,10 @@ def _record_live(bag: Path, params: Path, rate: float, env: dict[str, str]
              "--rate", str(rate), "--clock-lead", "0.001", "--topics", "nox/model",
              "nox/sensor", "--wait-subscribers", "1", "--delay", "1"],
             env=env, stdout=subprocess.DEVNULL)
+        deadline = time.monotonic() + 60.0 + 3.0 * duration_s / rate
         while play_proc.poll() is None:
+            if time.monotonic() > deadline:
+                raise CliError("play did not finish in time")
             ex.spin_once(timeout_sec=0.05)
         if play_proc.returncode != 0:
             raise CliError(f"play exited with {play_proc.returncode}")
@@ -205,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
     live: dict[str, Series] | None = None
     if not args.offline_only:
         print("\n== 4. live: node (sim time) + play --clock ==", flush=True)
-        live = _record_live(bag, params, args.rate, _ros_env())
+        live = _record_live(bag, params, args.rate, args.duration, _ros_env())
         with BagWriter(live_bag, overwrite=True) as w:
             for topic in OUTPUTS:
                 w.add_topic(topic)

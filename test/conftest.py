@@ -17,8 +17,9 @@ os.environ.pop("ROS_STATIC_PEERS", None)
 if "DRIFT_OBSERVER_TEST_DOMAIN" in os.environ:
     os.environ["ROS_DOMAIN_ID"] = os.environ["DRIFT_OBSERVER_TEST_DOMAIN"]
 else:
-    # 1..100: a different domain for each run, so parallel runs do not cross-talk.
-    os.environ["ROS_DOMAIN_ID"] = str(random.Random(os.getpid()).randint(1, 100))
+    # 1..49 (the demo uses 50..59, bench_node 60..79, the colcon check 101..200): a domain
+    # of this run's own, so parallel runs do not cross-talk.
+    os.environ["ROS_DOMAIN_ID"] = str(random.Random(os.getpid()).randint(1, 49))
 os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "1")
 
 
