@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import re
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -60,7 +61,7 @@ from std_msgs.msg import Float64
 
 from .errors import CliError
 from .live import CLOCK, MODEL, SENSOR, ArrivalOrder, LiveObserver, StepOutputs
-from .params import NODE_NAME, PARAMS, Params, ParamSpec
+from .params import NODE_NAME, NODE_ONLY_PARAMS, PARAMS, QOS_PARAM, Params, ParamSpec
 from .persistence import StateStore
 
 __all__ = [
@@ -89,7 +90,7 @@ DIAGNOSTICS_PERIOD = 1.0
 #: best-effort and reliable clock publishers). Deep, so no update is lost while busy.
 CLOCK_DEPTH = 100
 
-_QOS_PARAM = "qos_reliability"
+_QOS_PARAM = QOS_PARAM
 _DOUBLE_PARAMS = frozenset(p.name for p in PARAMS if p.type is float)
 _SPECS = {p.name: p for p in PARAMS}
 
@@ -184,6 +185,14 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         """Validate the start-up values (overrides or defaults), then declare them."""
         overrides: dict[str, Parameter] = getattr(self, "_parameter_overrides", {})
         given = {n: overrides[n].value for n in _SPECS if n in overrides}
+        unknown = sorted(n for n in overrides if n not in _SPECS and n not in NODE_ONLY_PARAMS)
+        if unknown:
+            # Not an error (a shared params file's '/**' section may hold other nodes'
+            # parameters), but a typo must not go unnoticed.
+            self.get_logger().warning(
+                f"ignoring unknown parameter(s) {', '.join(unknown)} (not declared by this "
+                "node)"
+            )
         params = Params.create(**given)
         reliability = "best_effort"
         if _QOS_PARAM in overrides:
@@ -264,7 +273,7 @@ class DriftObserverNode(Node):  # type: ignore[misc]
             return result.drift
         if result.status == "corrupt":
             where = f"kept aside as {result.moved_to}" if result.moved_to else "left in place"
-            log.warn(
+            log.warning(
                 f"state file {self._store.path} is corrupt ({result.reason}); {where}; "
                 "starting from initial_drift"
             )
@@ -281,7 +290,7 @@ class DriftObserverNode(Node):  # type: ignore[misc]
             force=force,
         )
         if self._store.last_error:
-            self.get_logger().warn(self._store.last_error, throttle_duration_sec=30.0)
+            self.get_logger().warning(self._store.last_error, throttle_duration_sec=30.0)
         return written
 
     # ----------------------------------------------------------------- callbacks
@@ -357,7 +366,7 @@ class DriftObserverNode(Node):  # type: ignore[misc]
                 self._pub_aligned.publish(al)
 
     def _on_jump(self, why: str) -> None:
-        self.get_logger().warn(
+        self.get_logger().warning(
             f"time jump ({why}): delay line and start-up state reset, drift "
             f"{self._live.drift:g} ppm kept (jump #{self._live.time_jumps})"
         )
@@ -440,8 +449,41 @@ def run(args: argparse.Namespace) -> int:
     return _run_node(["drift-observer", *getattr(args, "ros_args", [])])
 
 
+def _ros_error_text(exc: BaseException) -> str:
+    """One line from an rcl error: without the C source locations rcl appends
+    (``..., at /project/src/rcl/arguments.c:415``) and the generic prefix."""
+    text = " ".join(str(exc).split())
+    text = re.sub(r",? at \S+\.c:\d+", "", text)
+    text = text.removeprefix("Failed to parse ROS arguments: ").strip() or type(exc).__name__
+    for what, form in (("parameter override rule", "-p NAME:=VALUE"),
+                       ("remap rule", "-r FROM:=TO")):
+        if f"parse {what}" in text:
+            text += f" (expected {form})"
+    return text
+
+
+def _check_params_files(argv: list[str]) -> None:
+    """A ``--params-file`` that cannot be read: say why (rcl only says it cannot open it)."""
+    for i, arg in enumerate(argv[:-1]):
+        if arg == "--params-file":
+            path = argv[i + 1]
+            try:
+                with open(path, "rb"):
+                    pass
+            except OSError as exc:
+                raise CliError(
+                    f"cannot read params file {path}: {exc.strerror or exc}", 2
+                ) from None
+
+
 def _run_node(argv: list[str]) -> int:
-    stray = remove_ros_args(argv)[1:]
+    # Bad --ros-args (a malformed -p, an unreadable or invalid params file) make rcl raise
+    # from remove_ros_args and init: one line and exit 2, no traceback.
+    _check_params_files(argv)
+    try:
+        stray = remove_ros_args(argv)[1:]
+    except Exception as exc:  # RCLInvalidROSArgsError, RCLError
+        raise CliError(f"invalid ROS arguments: {_ros_error_text(exc)}", 2) from None
     if stray:
         raise CliError(
             f"unrecognized arguments: {' '.join(stray)} (ROS arguments go after --ros-args)", 2
@@ -454,7 +496,7 @@ def _run_node(argv: list[str]) -> int:
         try:
             rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
         except Exception as exc:  # rclpy reports bad --ros-args as RCLError
-            raise CliError(f"invalid ROS arguments: {exc}", 2) from None
+            raise CliError(f"invalid ROS arguments: {_ros_error_text(exc)}", 2) from None
         node: DriftObserverNode | None = None
         try:
             try:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -12,7 +14,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from node_support import Probe, node_process, param_cli, ros_context
+from node_support import Probe, node_cmd, node_process, param_cli, ros_context
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -90,6 +92,57 @@ def test_bad_start_parameter_is_one_line_error(ros_env: dict[str, str]) -> None:
     assert proc.returncode == 1
     assert out.strip().splitlines()[-1].endswith("a must be in [0, 1), got 1.5")
     assert "Traceback" not in out
+
+
+_BAD_YAML = "drift_observer:\n  ros__parameters:\n    a: [0.5, 1\n    tau: 2\n"
+
+
+@pytest.mark.parametrize("entry", ["drift-observer node", "drift_observer_node"])
+@pytest.mark.parametrize(
+    ("ros_args", "expected"),
+    [
+        (["--params-file", "/nonexistent/p.yaml"],
+         "cannot read params file /nonexistent/p.yaml: No such file or directory"),
+        (["-p", "a"], "invalid ROS arguments: Couldn't parse parameter override rule: '-p a'"),
+        (["-p", "a:=[1,"], "invalid ROS arguments: Couldn't parse parameter override rule"),
+        (["--params-file", "{bad}"], "invalid ROS arguments: Couldn't parse params file"),
+        (["--params-file"], "invalid ROS arguments: Couldn't parse trailing --params-file"),
+        (["-r", "foo"], "invalid ROS arguments: Couldn't parse remap rule"),
+    ],
+)
+def test_bad_ros_args_are_one_line_and_exit_2(
+    ros_env: dict[str, str], tmp_path: Path, entry: str, ros_args: list[str], expected: str
+) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(_BAD_YAML)
+    args = [str(bad) if a == "{bad}" else a for a in ros_args]
+    if entry == "drift-observer node":
+        cmd = node_cmd(*args)
+    else:  # the console script ros2 run starts: drift_observer.node:main
+        cmd = [sys.executable, "-c", "import sys; from drift_observer.node import main; "
+               "sys.exit(main())", "--ros-args", *args]
+    r = subprocess.run(cmd, env=ros_env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr and r.stdout == ""
+    lines = r.stderr.strip().splitlines()
+    prog = "drift-observer node" if entry == "drift-observer node" else "drift_observer_node"
+    assert len(lines) == 1 and lines[0].startswith(f"{prog}: error: "), r.stderr
+    assert expected in lines[0] and ".c:" not in lines[0]
+
+
+def test_unknown_start_parameter_is_warned_about(ros_env: dict[str, str]) -> None:
+    with node_process(ros_env, "-p", "noise_raito:=2.0") as proc:
+        assert proc.stdout is not None
+        seen = []
+        for line in proc.stdout:
+            seen.append(line)
+            if "noise_ratio=" in line:  # the start-up summary
+                break
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+    text = "".join(seen) + out
+    assert "WARN" in text and "ignoring unknown parameter(s) noise_raito" in text, text
+    assert proc.returncode == 0
 
 
 def test_checkpoint_survives_kill_9_and_sigterm(ros_env: dict[str, str], tmp_path: Path,
