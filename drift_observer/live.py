@@ -196,15 +196,16 @@ class LiveObserver:
         """Current theta-hat (ppm)."""
         return self.observer.drift
 
-    def on_model(self, now_ns: int, value: float) -> float:
+    def on_model(self, now_ns: int, value: float) -> float | None:
         """A model message received at ``now_ns``; returns the causal estimate ``m + θ̂``.
 
-        The estimate is NaN for an invalid (non-finite) model value.
+        An invalid (non-finite) model value is no sample (counted as rejected) and has no
+        estimate: ``None``, and the node publishes nothing for it.
         """
         self._check_input_time(now_ns)
         ok = self.sampler.add_model(now_ns, value)
         self.model.add(now_ns, ok)
-        return value + self.observer.drift
+        return value + self.observer.drift if ok else None
 
     def on_sensor(self, now_ns: int, value: float) -> None:
         """A sensor message received at ``now_ns`` (NaN = invalid sample)."""
@@ -353,8 +354,8 @@ class ArrivalOrder:
     the delay with which the executor hands the messages over (see the module docstring for
     what that makes exact).
 
-    Inputs that arrive before the first clock value are not sampled (the model's estimate is
-    still returned).
+    Inputs that arrive before the first clock value are not sampled (the estimate of a valid
+    model value is still returned).
     """
 
     def __init__(self, live: LiveObserver) -> None:
@@ -372,8 +373,8 @@ class ArrivalOrder:
     def process(self) -> tuple[list[float], StepOutputs]:
         """Apply the added messages in reception order.
 
-        Returns the model estimates ``m + θ̂`` (one per model message, in order) and the
-        outputs of the steps that ran.
+        Returns the model estimates ``m + θ̂`` (one per valid model message, in order; an
+        invalid, non-finite model value has none) and the outputs of the steps that ran.
         """
         events, self._events = sorted(self._events), []
         estimates: list[float] = []
@@ -385,9 +386,12 @@ class ArrivalOrder:
                 out.extend(live.tick(c, inclusive=False))
             elif kind == MODEL:
                 if self.clock_ns is None:
-                    estimates.append(value + live.drift)
+                    if math.isfinite(value):
+                        estimates.append(value + live.drift)
                 else:
-                    estimates.append(live.on_model(self.clock_ns, value))
+                    est = live.on_model(self.clock_ns, value)
+                    if est is not None:
+                        estimates.append(est)
             elif self.clock_ns is not None:
                 live.on_sensor(self.clock_ns, value)
         return estimates, out

@@ -5,7 +5,8 @@
 Topics (relative names, so namespaces and remaps work), all std_msgs/msg/Float64 in ppm:
 
 * in: ``nox/model`` (fast model m), ``nox/sensor`` (sensor y; NaN = invalid sample);
-* out: ``nox/estimate`` on every model message (m + θ̂, computed in the model callback),
+* out: ``nox/estimate`` on every valid model message (m + θ̂, computed in the model
+  callback; a non-finite model value is no sample and has no estimate),
   ``nox/drift`` and ``nox/estimate_aligned`` (eq. 26) on every filter step, and
   ``/diagnostics`` (diagnostic_msgs/DiagnosticArray) at 1 Hz.
 
@@ -311,9 +312,11 @@ class DriftObserverNode(Node):  # type: ignore[misc]
             self._arrivals.add(MODEL, info["received_timestamp"], msg.data)
             self._take_arrivals()
             return
-        now = self._now().nanoseconds
+        estimate = self._live.on_model(self._now().nanoseconds, msg.data)
+        if estimate is None:  # invalid model value: no sample, no estimate (counted)
+            return
         m = self._estimate_msg
-        m.data = self._live.on_model(now, msg.data)
+        m.data = estimate
         self._pub_estimate.publish(m)
 
     def _on_sensor(self, msg: Float64, info: dict[str, int]) -> None:

@@ -50,11 +50,29 @@ def test_converges_and_matches_offline_replay() -> None:
     np.testing.assert_allclose(drift, ref.run(steps.model, steps.sensor).drift, rtol=0, atol=1e-9)
 
 
-def test_model_nan_gives_nan_estimate_and_no_step() -> None:
+def test_invalid_model_value_has_no_estimate_and_no_step() -> None:
+    """NaN is "no sample" (DESIGN): no estimate at all, not a NaN estimate; counted."""
     live = LiveObserver(Params.create())
-    assert math.isnan(live.on_model(NS, math.nan))
+    for bad in (math.nan, math.inf, -math.inf):
+        assert live.on_model(NS, bad) is None
     assert live.tick(2 * NS).drift == []
-    assert live.sampler.counters.rejected_model == 1
+    assert live.sampler.counters.rejected_model == 3
+    assert live.on_model(2 * NS, 10.0) == 10.0
+
+
+def test_arrival_order_gives_no_estimate_for_an_invalid_model_value() -> None:
+    from drift_observer.live import CLOCK, MODEL, ArrivalOrder
+
+    live = LiveObserver(Params.create(initial_drift=2.0))
+    arr = ArrivalOrder(live)
+    arr.add(MODEL, 0, math.nan)  # before the first clock value
+    arr.add(MODEL, 1, 5.0)
+    arr.add(CLOCK, 2, NS)
+    arr.add(MODEL, 3, math.nan)
+    arr.add(MODEL, 4, 7.0)
+    est, _ = arr.process()
+    assert est == [7.0, 9.0]
+    assert live.sampler.counters.rejected_model == 1  # the one after the clock is sampled
 
 
 def test_backwards_jump_resets_delay_line_keeps_drift() -> None:

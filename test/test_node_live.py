@@ -148,6 +148,35 @@ def test_reliable_publisher_connects_to_default_best_effort(ctx: Context) -> Non
         h.close()
 
 
+def test_invalid_model_value_publishes_no_estimate(ctx: Context) -> None:
+    h = Harness(ctx)
+    p = h.probe
+    try:
+        def got() -> bool:
+            p.publish(model=10.0)
+            return len(p.estimate) > 0
+
+        h.spin_until(lambda: p.pub_model.get_subscription_count() > 0, 10, "discovery")
+        h.spin_until(got, 10, "first estimate")
+        h.spin(0.3)  # drain the probes still in flight
+        counters = h.dut.live.sampler.counters
+        rejected = counters.rejected_model
+        msgs = counters.model_msgs
+        p.estimate.clear()
+        for _ in range(5):
+            p.publish(model=math.nan)
+        p.publish(model=20.0)  # a marker behind the NaNs (same publisher, in order)
+        h.spin_until(lambda: any(v == 20.0 for _, v in p.estimate), 10, "marker estimate")
+        h.spin(0.2)
+        arrived = counters.model_msgs - msgs  # 6 unless best effort lost some NaNs
+        assert 2 <= arrived <= 6
+        assert counters.rejected_model - rejected == arrived - 1  # every NaN is rejected ...
+        values = [v for _, v in p.estimate]  # ... and has no estimate
+        assert values == [20.0], values
+    finally:
+        h.close()
+
+
 def test_qos_reliability_parameter(ctx: Context) -> None:
     h = Harness(ctx, {"qos_reliability": "reliable"}, reliable_inputs=True)
     try:
