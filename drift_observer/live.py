@@ -59,28 +59,17 @@ from .params import Params
 from .sampling import Sampler
 
 __all__ = [
-    "FORWARD_JUMP_MIN_S",
     "ArrivalOrder",
     "Health",
     "InputMonitor",
     "LiveObserver",
     "StepOutputs",
-    "forward_jump_ns",
 ]
 
 _NS = 1_000_000_000
 
-#: A clock step forward of more than max(this, 10 sample periods) between two timer ticks is a
-#: time jump (e.g. a bag player seeking) and resets the delay line, like a backwards jump.
-FORWARD_JUMP_MIN_S = 5.0
-
 # Diagnostic levels (the values of diagnostic_msgs/DiagnosticStatus).
 OK, WARN, ERROR = 0, 1, 2
-
-
-def forward_jump_ns(sample_period: float) -> int:
-    """Smallest forward clock step between timer ticks that counts as a time jump (ns)."""
-    return round(max(FORWARD_JUMP_MIN_S, 10.0 * sample_period) * _NS)
 
 
 class InputMonitor:
@@ -182,7 +171,6 @@ class LiveObserver:
         self.sensor = InputMonitor()
         self.time_jumps = 0
         self.last_jump: str = ""
-        self._fwd_jump_ns = forward_jump_ns(params.sample_period)
         self._last_tick_ns: int | None = None
         self._last_input_ns: int | None = None
         self._steps_run = 0
@@ -228,16 +216,18 @@ class LiveObserver:
         ``inclusive`` (sim time: a clock value ``now_ns`` has arrived, so every input stamped
         ``<= t_k`` is in).
 
-        A clock that went backwards since the last tick, or jumped forward by more than
-        :func:`forward_jump_ns`, first resets the sampler and the observer's delay line and
-        start-up state (theta-hat is kept), see :meth:`time_jump`.
+        A clock that went backwards since the last tick (a bag loop) first resets the sampler
+        and the observer's delay line and start-up state (theta-hat is kept), see
+        :meth:`time_jump`; replay never meets that (it refuses backwards stamps). A clock
+        that jumps *forward*, however far (a gap in a bag whose clock jumps with the data,
+        ``ros2 bag play --clock-topics-all``, or a player seeking ahead), is not a reset: the
+        steps in between run as replay runs them (with the timeouts, no model value means no
+        step and no output, and the sampler does not enumerate such stretches), so live and
+        replay agree across gaps.
         """
         last = self._last_tick_ns
-        if last is not None:
-            if now_ns < last:
-                self.time_jump(f"clock went back {(last - now_ns) / _NS:.3f} s")
-            elif now_ns - last > self._fwd_jump_ns:
-                self.time_jump(f"clock jumped forward {(now_ns - last) / _NS:.3f} s")
+        if last is not None and now_ns < last:
+            self.time_jump(f"clock went back {(last - now_ns) / _NS:.3f} s")
         self._last_tick_ns = now_ns
         out = StepOutputs()
         steps = self.sampler.advance(now_ns, inclusive)
@@ -255,7 +245,8 @@ class LiveObserver:
         return out
 
     def time_jump(self, why: str) -> None:
-        """Handle a clock jump: reset sampler, delay line and start-up state; keep theta-hat."""
+        """Handle a backwards clock jump: reset sampler, delay line and start-up state; keep
+        theta-hat."""
         self.time_jumps += 1
         self.last_jump = why
         self.sampler.reset()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drift_observer.estimator import DriftObserver
-from drift_observer.live import ERROR, OK, WARN, LiveObserver, forward_jump_ns
+from drift_observer.live import ERROR, OK, WARN, LiveObserver
 from drift_observer.params import Params
 from drift_observer.sampling import Sampler
 
@@ -96,15 +96,48 @@ def test_backwards_jump_resets_delay_line_keeps_drift() -> None:
     assert live.time_jumps == 2
 
 
-def test_forward_jump_resets() -> None:
+def test_forward_clock_jump_is_no_reset_and_matches_replay_across_the_gap() -> None:
+    """A bag with a gap, its clock jumping with the data (ros2 bag play --clock-topics-all):
+    no reset; the live steps and drift equal replay's (one Sampler over all messages, the
+    steps without a model value skipped) across gaps of 30 s and of ~3 years (1e9 steps,
+    which must not be enumerated)."""
     p = Params.create()
+    t1 = np.arange(0, 40, 0.1)
+    m1, y1 = bench(t1)
+    gaps = (30.0, 1e8)
+    segments = [t1, t1 + 40 + gaps[0], t1 + 80 + gaps[0] + gaps[1]]
+    stamps = np.concatenate([np.round(seg * NS).astype(np.int64) + 3_000_000
+                             for seg in segments])
+    model = np.concatenate([m1] * 3)
+    sensor = np.concatenate([y1 + 5.0 * i for i in range(3)])  # drift changes in the gaps
     live = LiveObserver(p)
-    live.on_model(NS, 1.0)
-    live.tick(NS)
-    live.tick(NS + forward_jump_ns(p.sample_period) // 2)
-    assert live.time_jumps == 0
-    live.tick(10 * NS + forward_jump_ns(p.sample_period))
-    assert live.time_jumps == 1 and "forward" in live.last_jump
+    jumps: list[str] = []
+    live.on_jump = jumps.append
+    t_live: list[int] = []
+    drift: list[float] = []
+    for s, m, y in zip(stamps.tolist(), model.tolist(), sensor.tolist()):
+        out = live.tick(s)  # the clock arrives with the message (and jumps with it)
+        live.on_model(s, m)
+        live.on_sensor(s, y)
+        t_live += out.t_ns
+        drift += out.drift
+    out = live.tick(int(stamps[-1]) + 50_000_000)
+    t_live += out.t_ns
+    drift += out.drift
+    assert live.time_jumps == 0 and jumps == []
+    smp = Sampler(p.sample_period, p.sensor_timeout, p.model_timeout)
+    smp.extend(stamps, model, stamps, sensor)
+    steps = smp.advance(int(stamps[-1]) + 50_000_000)
+    ok = np.isfinite(steps.model)
+    ref = DriftObserver(0.9, p.delay_steps, 1.0, max_delay_steps=p.max_delay_steps)
+    np.testing.assert_array_equal(t_live, steps.t_ns[ok])
+    np.testing.assert_allclose(drift, ref.run(steps.model[ok], steps.sensor[ok]).drift,
+                               rtol=0, atol=1e-9)
+    # Per segment the steps 0.1 .. 39.9 s after its start, then (not for the last) the 5
+    # steps 40.0 .. 40.4 s the last model value is held for (model_timeout 0.5 s): nothing
+    # in the gaps, nothing lost around them.
+    assert len(t_live) == 3 * 399 + 2 * 5
+    assert abs(live.drift - (DRIFT + 10.0)) < 0.5
 
 
 def test_update_validates_and_keeps_drift() -> None:
