@@ -174,12 +174,28 @@ class _Client:
             self.node.destroy_client(client)
 
     def _describe(self, names: list[str]) -> list[Any]:
-        from rcl_interfaces.srv import DescribeParameters
+        """One descriptor per name; ``CliError`` naming the parameters the node lacks."""
+        from rcl_interfaces.srv import DescribeParameters, ListParameters
 
         resp = self._call(
             DescribeParameters, "describe_parameters", DescribeParameters.Request(names=names)
         )
-        return list(resp.descriptors)
+        descriptors = list(resp.descriptors)
+        if len(descriptors) == len(names) and all(d.type != NOT_SET for d in descriptors):
+            return descriptors
+        # rclpy answers an unknown name with an empty list (for all names): find which.
+        listed = self._call(ListParameters, "list_parameters", ListParameters.Request())
+        known = set(listed.result.names)
+        missing = [n for n in names if n not in known]
+        missing += [n for n, d in zip(names, descriptors) if d.type == NOT_SET and n in known]
+        if not missing:
+            raise CliError(
+                f"node {self.remote}: describe_parameters returned {len(descriptors)} "
+                f"descriptor(s) for {len(names)} name(s)", EXIT_REJECTED,
+            )
+        quoted = ", ".join(f"'{n}'" for n in missing)
+        plural = "parameters" if len(missing) > 1 else "parameter"
+        raise CliError(f"node {self.remote} has no {plural} {quoted}", EXIT_REJECTED)
 
     def get(self, name: str) -> int:
         """Print ``name = value (type)``; exit 1 if the node has no such parameter."""
@@ -201,9 +217,7 @@ class _Client:
         names = [n for n, _ in pairs]
         descriptors = self._describe(names)
         msgs = []
-        for (name, text), desc in zip(pairs, descriptors):
-            if desc.type == NOT_SET:
-                raise CliError(f"node {self.remote} has no parameter '{name}'", EXIT_REJECTED)
+        for (name, text), desc in zip(pairs, descriptors, strict=True):
             ptype, value = parse_value(text)
             if desc.type == DOUBLE and ptype in (INTEGER, STRING):
                 # ``2`` is an integer and ``1e-3`` a string to YAML 1.1; both mean a double.

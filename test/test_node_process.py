@@ -72,6 +72,14 @@ def test_params_file_and_param_client(ros_env: dict[str, str], repo_root: Path,
         assert r.returncode == 1 and "read-only" in r.stderr
         r = param_cli(ros_env, "get", "no_such")
         assert r.returncode == 1 and "no parameter 'no_such'" in r.stderr
+        r = param_cli(ros_env, "set", "nosuch", "1")
+        assert r.returncode == 1, r
+        assert r.stderr.strip() == (
+            "drift-observer param: error: node /drift_observer has no parameter 'nosuch'")
+        r = param_cli(ros_env, "set", "a", "0.6", "nosuch", "1", "tau", "0.5", "bad", "2")
+        assert r.returncode == 1 and "has no parameters 'nosuch', 'bad'" in r.stderr, r
+        r = param_cli(ros_env, "get", "a")
+        assert r.stdout.strip() == "a = 0.7 (double)"  # nothing was set
         r = param_cli(ros_env, "get", "a", "--node", "/nobody", "--timeout", "1")
         assert r.returncode == 3 and "not found" in r.stderr
         # The node's estimate answers a model message.
