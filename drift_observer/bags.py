@@ -11,7 +11,15 @@ Iteration is chunked, so memory stays flat in bag length.
 Writing (:class:`BagWriter`) is atomic: the bag is built in a temporary directory beside the
 target and renamed into place only when complete; on any error or ``KeyboardInterrupt``
 nothing is left behind. It uses rosbags' :class:`~rosbags.rosbag2.Writer` (rosbag2 version 9,
-MCAP storage) with a bulk path for Float64 messages.
+MCAP storage) with a bulk path for Float64 messages. Log times must be ``>= 0`` (MCAP stores
+unsigned nanoseconds since the epoch); the bag metadata names ``jazzy`` as its ROS distro
+(the typestore the messages are serialized with), in ``metadata.yaml`` and in the MCAP's
+rosbag2 metadata record.
+
+Topic names: ``x`` and ``/x`` name the same topic (:meth:`Bag.resolve`). Our tools use
+relative names (``nox/model``, like the node), while ``ros2 bag record`` stores fully
+qualified ones (``/nox/model``); a name given to a reading method matches either form in the
+bag, the exact one first if the bag has both.
 
 Every failure on user input is a :class:`BagError`: one line, no traceback in the CLI.
 """
@@ -21,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import struct
 import tempfile
@@ -46,6 +55,7 @@ from .errors import CliError
 __all__ = [
     "FLOAT64",
     "MODEL_TOPIC",
+    "ROS_DISTRO",
     "SCENARIO_KEY",
     "SENSOR_TOPIC",
     "TRUTH_TOPIC",
@@ -72,6 +82,10 @@ _CDR_LE = b"\x00\x01"  # CDR encapsulation, little endian
 _F64_PAYLOAD = 12  # 4-byte encapsulation header + one double
 _MSG_HEAD = 1 + 8 + 2 + 4 + 8 + 8  # opcode, record length, channel, sequence, log/publish time
 _MAX_CHUNK = 1 << 20  # bytes of an MCAP chunk, as rosbags writes them
+
+#: ``ros_distro`` in the metadata of the bags we write (rosbags writes "rosbags").
+ROS_DISTRO = "jazzy"
+_DISTRO_LINE = re.compile(r"^(\s*ros_distro:\s*)rosbags\s*$", re.MULTILINE)
 
 _TYPESTORE: Typestore | None = None
 
@@ -195,25 +209,40 @@ class Bag:
 
     # ------------------------------------------------------------- validation
 
+    def resolve(self, topic: str) -> str | None:
+        """The bag's name of ``topic``, or None if the bag has no such topic.
+
+        ``x`` and ``/x`` are the same topic (a relative name, as our command line takes
+        them, matches the fully qualified name ``ros2 bag record`` writes, and vice versa);
+        if the bag has both, the exact name is preferred.
+        """
+        if topic in self.topics:
+            return topic
+        twin = topic[1:] if topic.startswith("/") else f"/{topic}"
+        return twin if twin in self.topics else None
+
     def require(self, topics: Iterable[str], msgtype: str = FLOAT64) -> None:
-        """Raise :class:`BagError` unless each topic exists with ``msgtype`` and messages."""
+        """Raise :class:`BagError` unless each topic exists with ``msgtype`` and messages
+        (names as in :meth:`resolve`)."""
         if self.message_count == 0:
             raise BagError(f"{self.path}: the bag is empty (no messages)")
         for name in topics:
-            info = self.topics.get(name)
-            if info is None:
+            real = self.resolve(name)
+            if real is None:
                 have = ", ".join(sorted(self.topics)) or "none"
                 raise BagError(f"{self.path}: no topic '{name}' (topics: {have})")
+            info = self.topics[real]
             if info.msgtype != msgtype:
                 raise BagError(
-                    f"{self.path}: topic '{name}' has type {info.msgtype}, expected {msgtype}"
+                    f"{self.path}: topic '{real}' has type {info.msgtype}, expected {msgtype}"
                 )
             if info.count == 0:
-                raise BagError(f"{self.path}: topic '{name}' has no messages")
+                raise BagError(f"{self.path}: topic '{real}' has no messages")
 
     def has(self, topic: str, msgtype: str = FLOAT64) -> bool:
-        """True if ``topic`` exists with ``msgtype`` and at least one message."""
-        info = self.topics.get(topic)
+        """True if ``topic`` (see :meth:`resolve`) exists with ``msgtype`` and messages."""
+        real = self.resolve(topic)
+        info = None if real is None else self.topics[real]
         return info is not None and info.msgtype == msgtype and info.count > 0
 
     def float64_topics(self) -> list[str]:
@@ -228,17 +257,22 @@ class Bag:
         """Messages of ``topics`` (Float64, see :meth:`require`) in chunks of about
         ``min_messages`` or more, each topic's series in log-time order.
 
+        The chunks' series are keyed by the names given (matched as in :meth:`resolve`); a
+        topic the bag does not have gives empty series.
+
         Raises :class:`BagError` on corrupt data and on a topic whose log times go backwards
         in recording order.
         """
-        conns = [c for c in self._reader.connections if c.topic in set(topics)]
+        real = {name: self.resolve(name) or name for name in topics}
+        wanted = set(real.values())
+        conns = [c for c in self._reader.connections if c.topic in wanted]
         for c in conns:
             if c.msgtype != FLOAT64:
                 raise BagError(
                     f"{self.path}: topic '{c.topic}' has type {c.msgtype}, expected {FLOAT64}"
                 )
         last_t: dict[str, int] = {}
-        acc: dict[str, list[Series]] = {n: [] for n in topics}
+        acc: dict[str, list[Series]] = {n: [] for n in wanted}
         count = 0
         try:
             for part, watermark in self._parts(conns, min_messages):
@@ -257,8 +291,9 @@ class Bag:
                     acc[name].append(s)
                     count += s.t_ns.size
                 if watermark is None or count >= min_messages:
-                    yield BagChunk({n: _concat(v) for n, v in acc.items()}, watermark)
-                    acc = {n: [] for n in topics}
+                    merged = {n: _concat(v) for n, v in acc.items()}
+                    yield BagChunk({n: merged[r] for n, r in real.items()}, watermark)
+                    acc = {n: [] for n in wanted}
                     count = 0
         except BagError:
             raise
@@ -281,7 +316,7 @@ class Bag:
             yield from _generic_parts(self._reader, conns, min_messages)
 
     def series(self, topic: str) -> Series:
-        """All messages of one Float64 topic."""
+        """All messages of one Float64 topic (name matched as in :meth:`resolve`)."""
         self.require([topic])
         parts = [c.series[topic] for c in self.chunks([topic])]
         return _concat(parts)
@@ -550,6 +585,10 @@ class _FastMcapWriter(McapWriter):
             if self.chunk.bio.tell() >= _MAX_CHUNK:
                 self.close_chunk()
 
+    def close(self, version: int, metadata: str) -> None:
+        """Finish the file; its rosbag2 metadata record names :data:`ROS_DISTRO`."""
+        super().close(version, _DISTRO_LINE.sub(rf"\g<1>{ROS_DISTRO}", metadata))
+
     def close_chunk(self) -> None:
         """Write the pending chunk and its message indexes (numpy-built)."""
         for cid, msgs in self.chunk.msgs.items():  # messages written one by one
@@ -636,6 +675,13 @@ class _Writer(Writer):
         self.min_timestamp = min(self.min_timestamp, int(t_ns[0]))
         self.max_timestamp = max(self.max_timestamp, int(t_ns[-1]))
 
+    def close(self) -> None:
+        """Close the storage and write metadata.yaml, naming :data:`ROS_DISTRO`."""
+        metapath = self.metapath
+        super().close()
+        text = metapath.read_text("utf8")
+        metapath.write_text(_DISTRO_LINE.sub(rf"\g<1>{ROS_DISTRO}", text), "utf8")
+
 
 class BagWriter:
     """Atomic writer of a rosbag2 directory (version 9, MCAP) or, for ``*.mcap``, one file.
@@ -667,7 +713,8 @@ class BagWriter:
         self._flushed_ns = -(2**63)
         self._done = False
         try:
-            self._writer.open()
+            with self._writing():
+                self._writer.open()
         except BaseException:
             self.abort()
             raise
@@ -698,12 +745,28 @@ class BagWriter:
             self._pending[topic] = []
 
     def write(self, series: Mapping[str, Series], upto_ns: int | None = None) -> None:
-        """Queue messages per topic; flush all queued ones stamped ``< upto_ns`` (None: all)."""
+        """Queue messages per topic; flush all queued ones stamped ``< upto_ns`` (None: all).
+
+        Raises :class:`BagError` on a log time before the epoch (< 0: MCAP cannot hold it).
+        """
+        for topic, s in series.items():
+            if s.t_ns.size and int(s.t_ns.min()) < 0:
+                raise BagError(f"{self.out}: topic '{topic}': log time {int(s.t_ns.min())} ns is "
+                               "before 1970 (negative), a bag cannot hold it")
         for topic, s in series.items():
             self.add_topic(topic)
             if s.t_ns.size:
                 self._pending[topic].append(s)
-        self._flush(upto_ns)
+        with self._writing():
+            self._flush(upto_ns)
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Storage-level failures (struct/overflow/rosbags writer errors) as one BagError."""
+        try:
+            yield
+        except (struct.error, OverflowError, WriterError) as exc:
+            raise BagError(f"{self.out}: cannot write bag: {_describe(exc)}") from None
 
     def _flush(self, upto_ns: int | None) -> None:
         ts: list[npt.NDArray[np.int64]] = []
@@ -737,8 +800,9 @@ class BagWriter:
         if self._done:
             return
         try:
-            self._flush(None)
-            self._writer.close()
+            with self._writing():
+                self._flush(None)
+                self._writer.close()
             src = self._bagdir
             if self.out.suffix == ".mcap":
                 src = self._bagdir / f"{self._bagdir.name}.mcap"

@@ -172,3 +172,72 @@ def test_writer_orders_across_calls_and_rejects_disorder(tmp_path: Path) -> None
         w.write({"a": Series(np.array([T0 + 5]), np.array([1.0]))})
         w.write({"a": Series(np.array([T0 + 1]), np.array([1.0]))})
     assert not (tmp_path / "c").exists()
+
+
+def test_relative_and_absolute_names_are_the_same_topic(tmp_path: Path) -> None:
+    """``ros2 bag record`` stores /nox/model; our tools ask for nox/model (and vice versa)."""
+    model, sensor = _series(30, 10_000_000), _series(3, 100_000_000, seed=1)
+    _rosbags_bag(tmp_path / "abs", [
+        *(("/nox/model", FLOAT64, t, _f64(v)) for t, v in zip(model.t_ns.tolist(),
+                                                               model.values.tolist())),
+        *(("/nox/sensor", FLOAT64, T0 + 10**9 + i, _f64(float(i))) for i in range(3)),
+    ])
+    with open_bag(tmp_path / "abs") as bag:
+        assert bag.resolve("nox/model") == "/nox/model"
+        assert bag.resolve("/nox/model") == "/nox/model"
+        assert bag.resolve("nox/other") is None
+        bag.require(["nox/model", "nox/sensor"])
+        assert bag.has("nox/model") and not bag.has("nox/truth")
+        np.testing.assert_array_equal(bag.series("nox/model").values, model.values)
+        chunks = list(bag.chunks(["nox/model", "/nox/sensor", "nox/none"]))
+        got = chunks[-1].series if len(chunks) == 1 else None
+        assert got is not None and set(got) == {"nox/model", "/nox/sensor", "nox/none"}
+        np.testing.assert_array_equal(got["nox/model"].t_ns, model.t_ns)
+        assert got["/nox/sensor"].t_ns.size == 3 and got["nox/none"].t_ns.size == 0
+        with pytest.raises(BagError, match="no topic 'nox/truth'"):
+            bag.require(["nox/truth"])
+    # Relative names in the bag answer absolute requests too; with both, the exact one wins.
+    _write(tmp_path / "both", {"nox/model": model, "/nox/model": sensor})
+    with open_bag(tmp_path / "both") as bag:
+        assert bag.resolve("nox/model") == "nox/model"
+        assert bag.resolve("/nox/model") == "/nox/model"
+        assert bag.series("/nox/model").t_ns.size == 3
+        assert bag.series("nox/model").t_ns.size == 30
+    _write(tmp_path / "rel", {"nox/model": model})
+    assert read_series(tmp_path / "rel", "/nox/model").t_ns.size == 30
+
+
+def test_writer_rejects_negative_log_times(tmp_path: Path) -> None:
+    """MCAP log times are unsigned: a negative one is one BagError, and nothing is left."""
+    out = tmp_path / "neg"
+    with pytest.raises(BagError, match="before 1970") as info, BagWriter(out) as w:
+        w.write({"ok": Series(np.array([5, 10]), np.array([1.0, 2.0]))}, upto_ns=10)
+        w.write({"nox/estimate_aligned": Series(np.array([-800, 20]), np.array([1.0, 2.0]))})
+    assert "\n" not in str(info.value) and "nox/estimate_aligned" in str(info.value)
+    assert list(tmp_path.iterdir()) == []
+    # Log time 0 is fine.
+    _write(out, {"a": Series(np.array([0, 1]), np.array([1.0, 2.0]))})
+    assert read_series(out, "a").t_ns.tolist() == [0, 1]
+
+
+@pytest.mark.parametrize("name", ["bag", "bag.mcap"])
+def test_written_bags_name_the_jazzy_distro(tmp_path: Path, name: str) -> None:
+    """metadata.yaml and the MCAP's rosbag2 record say ros_distro: jazzy (what
+    ``ros2 bag info`` shows), not rosbags' placeholder."""
+    import yaml
+    from mcap.reader import make_reader
+
+    out = tmp_path / name
+    _write(out, {"nox/model": _series(10, 1000)})
+    mcap = out if name.endswith(".mcap") else next(out.glob("*.mcap"))
+    with mcap.open("rb") as f:
+        recs = [r for r in make_reader(f).iter_metadata() if r.name == "rosbag2"]
+    assert len(recs) == 1
+    meta = yaml.safe_load(recs[0].metadata["serialized_metadata"])
+    assert meta["ros_distro"] == "jazzy"
+    assert meta["topics_with_message_count"][0]["message_count"] == 10
+    if out.is_dir():
+        doc = yaml.safe_load((out / "metadata.yaml").read_text())
+        assert doc["rosbag2_bagfile_information"]["ros_distro"] == "jazzy"
+        assert doc["rosbag2_bagfile_information"]["message_count"] == 10
+    assert read_series(out, "nox/model").t_ns.size == 10  # still readable
