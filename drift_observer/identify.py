@@ -480,13 +480,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", metavar="IN", help="rosbag2 directory or .mcap file")
     parser.add_argument("--model-topic", default="nox/model", help="default: %(default)s")
     parser.add_argument("--sensor-topic", default="nox/sensor", help="default: %(default)s")
-    parser.add_argument("--sample-period", type=float, default=0.1,
-                        help="node step period (s) the pole a refers to (default: %(default)s)")
-    parser.add_argument("--sensor-timeout", type=float, default=1.0,
-                        help="sensor samples older than this are not used (s, default: "
-                        "%(default)s), as in the node")
-    parser.add_argument("--max-delay", type=float, default=5.0,
-                        help="largest delay scanned (s, default: %(default)s)")
+    parser.add_argument("--params", metavar="YAML",
+                        help="params file of the node (sample period, timeouts, max delay); "
+                        "its other values are kept in --out")
+    parser.add_argument("--sample-period", type=float, default=None,
+                        help="node step period (s) the pole a refers to (default: the params "
+                        "file's, else 0.1)")
+    parser.add_argument("--sensor-timeout", type=float, default=None,
+                        help="sensor samples older than this are not used (s, default: the "
+                        "params file's, else 1.0), as in the node")
+    parser.add_argument("--max-delay", type=float, default=None,
+                        help="largest delay scanned (s, default: the params file's max_delay, "
+                        "else 5.0)")
     parser.add_argument("--drift-window", type=float, default=20.0,
                         help="knot spacing of the slowly varying drift offset (s, default: "
                         "%(default)s)")
@@ -494,40 +499,75 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fit whole-step delays only")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--out", metavar="PARAMS.yaml",
-                        help="write a params file (a, tau, sample_period) for the node/replay")
+                        help="write a params file for the node/replay: the complete parameter "
+                        "set used (--params merged with the fitted a and tau, max_delay raised "
+                        "if tau needs it)")
+
+
+def base_params(path: str | None, **overrides: Any) -> tuple[Any, dict[str, Any]]:
+    """``(Params, node-only values)`` from the params file ``path`` (or the defaults) with
+    the ``overrides`` that are not None (command-line options) applied; ``ValueError``."""
+    from .params import NODE_ONLY_PARAMS, Params, load_params_yaml
+
+    values = load_params_yaml(path, node_only=True) if path else {}
+    node_only = {k: values.pop(k) for k in list(values) if k in NODE_ONLY_PARAMS}
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return Params.create(**values), node_only
+
+
+def with_fit(base: Any, a: float, tau: float, scan_max_delay: float | None = None) -> Any:
+    """``base`` with the fitted ``a`` and ``tau``; ``max_delay`` raised to hold ``tau`` (to
+    the delay range scanned, at most 60 s) when ``tau`` exceeds it, so the node and replay
+    accept the result. ``ValueError`` if ``tau`` is beyond any valid ``max_delay``."""
+    max_delay = base.max_delay
+    if tau > max_delay:
+        max_delay = min(max(tau, scan_max_delay or 0.0), 60.0)
+    return base.replace(a=a, tau=tau, max_delay=max_delay)
 
 
 def run(args: argparse.Namespace) -> int:
     """``drift-observer identify``."""
-    from .tuning import load_grid, write_params_atomic
+    from .params import write_params_file
+    from .tuning import load_grid
 
+    try:
+        base, node_only = base_params(
+            args.params, sample_period=args.sample_period, sensor_timeout=args.sensor_timeout
+        )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    scan = base.max_delay if args.max_delay is None else args.max_delay
     grid = load_grid(
         args.input,
         model_topic=args.model_topic,
         sensor_topic=args.sensor_topic,
-        sample_period=args.sample_period,
-        sensor_timeout=args.sensor_timeout,
+        sample_period=base.sample_period,
+        sensor_timeout=base.sensor_timeout,
+        model_timeout=base.model_timeout,
     )
     try:
         res = identify_arrays(
             grid.model,
             grid.sensor,
-            args.sample_period,
-            max_delay=args.max_delay,
+            base.sample_period,
+            max_delay=scan,
             drift_window=args.drift_window,
             subsample=not args.no_subsample,
         )
-    except IdentificationError as exc:
+    except ValueError as exc:  # IdentificationError, too little data
         raise CliError(f"{args.input}: {exc}") from None
+    try:
+        params = with_fit(base, res.a, res.tau, scan)
+    except ValueError as exc:
+        raise CliError(f"{args.input}: the fit is not a valid parameter set: {exc}") from None
     if args.out:
-        write_params_atomic(
-            args.out, {"a": res.a, "tau": res.tau, "sample_period": res.sample_period}
-        )
+        write_params_file(args.out, params, node_only)
     if args.json:
         out = res.as_dict()
         out["input"] = str(args.input)
         if args.out:
             out["params_file"] = str(args.out)
+            out["params"] = {**params.as_dict(), **node_only}
         print(json.dumps(out))
     else:
         _print_report(res, sys.stdout)

@@ -26,6 +26,7 @@ __all__ = [
     "ParamSpec",
     "Params",
     "load_params_yaml",
+    "write_params_file",
     "write_params_yaml",
 ]
 
@@ -172,15 +173,17 @@ def _yaml_error(exc: yaml.YAMLError) -> str:
     return f"{problem}{where}"
 
 
-def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME) -> dict[str, Any]:
+def load_params_yaml(
+    path: str | os.PathLike[str], node_name: str = NODE_NAME, *, node_only: bool = False
+) -> dict[str, Any]:
     """Read the ``ros__parameters`` of ``node_name`` from a ROS 2 params file.
 
     Accepts ``node_name:``, ``/node_name:`` and the ``/**:`` wildcard keys, the way
     ``--ros-args --params-file`` does; a flat mapping of parameter names is accepted too.
     Returns the :data:`PARAMS` values; the node-only names (:data:`NODE_ONLY_PARAMS`) are
-    accepted and left out. Raises ``ValueError`` with a one-line reason on unreadable or
-    malformed files and on unknown parameter names (a typo would otherwise be silently
-    replaced by the default).
+    accepted and left out unless ``node_only`` (to write them back). Raises ``ValueError``
+    with a one-line reason on unreadable or malformed files and on unknown parameter names
+    (a typo would otherwise be silently replaced by the default).
     """
     try:
         text = Path(path).read_text()
@@ -215,7 +218,8 @@ def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME) -
             f"params file {path}: unknown parameter(s) {', '.join(unknown)} (known: "
             f"{', '.join(p.name for p in PARAMS)}, {', '.join(sorted(NODE_ONLY_PARAMS))})"
         )
-    return {k: v for k, v in found.items() if k in _SPEC}
+    keep = _SPEC.keys() | (NODE_ONLY_PARAMS if node_only else frozenset())
+    return {k: v for k, v in found.items() if k in keep}
 
 
 def write_params_yaml(
@@ -228,3 +232,23 @@ def write_params_yaml(
     doc = {node_name: {"ros__parameters": dict(values)}}
     with atomic_file(path, suffix=".yaml") as tmp:
         tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
+
+
+def write_params_file(
+    path: str | os.PathLike[str],
+    params: Params,
+    node_only: dict[str, Any] | None = None,
+    node_name: str = NODE_NAME,
+) -> None:
+    """Write the complete parameter set ``params`` (validated) as a params file, with the
+    node-only values ``node_only`` (e.g. read from the input file) kept beside it.
+
+    What the tools write: a file with every value they used, so a value of the input file
+    (a timeout, ``state_file``, ``max_delay``) is not silently replaced by its default.
+    """
+    params.validate()
+    extra = dict(node_only or {})
+    bad = sorted(set(extra) - NODE_ONLY_PARAMS)
+    if bad:
+        raise ValueError(f"not node-only parameter(s): {', '.join(bad)}")
+    write_params_yaml(path, {**params.as_dict(), **extra}, node_name)

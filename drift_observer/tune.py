@@ -398,16 +398,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "of the sub-sample tau")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--out", metavar="PARAMS.yaml",
-                        help="write a params file with a, tau and the chosen noise_ratio")
+                        help="write a params file: the complete parameter set used (--params "
+                        "merged with a, tau and the chosen noise_ratio)")
 
 
-def _sensor_model(args: argparse.Namespace, grid_loader: Any) -> tuple[Any, str]:
-    """Resolve (Params, source) from --params/--a/--tau, identifying from the bag if absent."""
-    from .params import Params, load_params_yaml
+def _sensor_model(args: argparse.Namespace,
+                  grid_loader: Any) -> tuple[Any, dict[str, Any], str]:
+    """Resolve (Params, node-only values of the params file, source) from
+    --params/--a/--tau, identifying a and/or tau from the bag if absent."""
+    from .params import NODE_ONLY_PARAMS, Params, load_params_yaml
 
     values: dict[str, Any] = {}
     if args.params:
-        values.update(load_params_yaml(args.params))
+        values.update(load_params_yaml(args.params, node_only=True))
+    node_only = {k: values.pop(k) for k in list(values) if k in NODE_ONLY_PARAMS}
     if args.sample_period is not None:
         values["sample_period"] = args.sample_period
     if args.a is not None:
@@ -416,26 +420,30 @@ def _sensor_model(args: argparse.Namespace, grid_loader: Any) -> tuple[Any, str]
         values["tau"] = args.tau
     source = "params" if args.params else "arguments"
     if "a" not in values or "tau" not in values:
-        from .identify import IdentificationError, identify_arrays
+        from .identify import identify_arrays, with_fit
 
         params = Params.create(**values)
         grid = grid_loader(params)
         try:
-            ident = identify_arrays(grid.model, grid.sensor, params.sample_period)
-        except IdentificationError as exc:
+            ident = identify_arrays(grid.model, grid.sensor, params.sample_period,
+                                    max_delay=params.max_delay)
+        except ValueError as exc:  # IdentificationError, too little data
             raise CliError(
                 f"{args.input}: give --a and --tau (or --params): identifying them from the "
                 f"bag failed: {exc}"
             ) from None
-        values.setdefault("a", ident.a)
-        values.setdefault("tau", ident.tau)
         source = "identified from the bag" if source == "arguments" else source + " + identified"
-    return Params.create(**values), source
+        if "tau" in values:
+            return params.replace(a=ident.a), node_only, source
+        # The identified tau may lie up to a step beyond the delay range scanned.
+        return with_fit(params, values.get("a", ident.a), ident.tau), node_only, source
+    return Params.create(**values), node_only, source
 
 
 def run(args: argparse.Namespace) -> int:
     """``drift-observer tune``."""
-    from .tuning import load_grid, write_params_atomic
+    from .params import write_params_file
+    from .tuning import load_grid
 
     cache: dict[tuple[float, float, float], Any] = {}
 
@@ -449,24 +457,29 @@ def run(args: argparse.Namespace) -> int:
             )
         return cache[key]
 
-    params, source = _sensor_model(args, loader)
+    params, node_only, source = _sensor_model(args, loader)
     grid = loader(params)
     lo, hi = args.range
     if not (lo < hi):
         raise CliError(f"--range: LO must be below HI, got {lo:g} {hi:g}")
     delay = None if args.integer_delay else params.tau / params.sample_period
-    res = tune_arrays(grid.model, grid.sensor, params.a, params.delay_steps,
-                      params.sample_period, grid.truth, log10_range=(lo, hi), delay=delay)
+    try:
+        res = tune_arrays(grid.model, grid.sensor, params.a, params.delay_steps,
+                          params.sample_period, grid.truth, log10_range=(lo, hi), delay=delay)
+    except ValueError as exc:  # no valid samples, too few
+        raise CliError(f"{args.input}: {exc}") from None
+    tuned = params.replace(noise_ratio=res.noise_ratio)
     if args.out:
-        values = {"a": params.a, "tau": params.tau, "noise_ratio": res.noise_ratio,
-                  "sample_period": params.sample_period}
-        write_params_atomic(args.out, values)
+        # Everything used (the --params file's timeouts, state_file, max_delay, ... and its
+        # node-only values), with the chosen noise_ratio.
+        write_params_file(args.out, tuned, node_only)
     if args.json:
         out = res.as_dict()
         out.update({"tau": params.tau, "sensor_model_source": source,
                     "input": str(args.input)})
         if args.out:
             out["params_file"] = str(args.out)
+            out["params"] = {**tuned.as_dict(), **node_only}
         print(json.dumps(out))
     else:
         _print_report(res, params.tau, source, sys.stdout)

@@ -155,9 +155,69 @@ def test_cli_recovers_the_synth_truth_across_seeds(
     assert res["r2"] > 0.95 and res["delay_contrast"] > 0.05
     # The params file is what the node and replay read.
     values = load_params_yaml(out)
-    assert values == {"a": res["a"], "tau": res["tau"], "sample_period": 0.1}
+    assert values == {**Params().as_dict(), "a": res["a"], "tau": res["tau"]}  # the full set
     p = Params.create(**values)
     assert p.delay_steps == res["delay_steps"]
+    assert res["params"] == values
+
+
+def test_cli_out_keeps_the_params_file_and_holds_a_long_delay(
+    bags: BagFactory, tmp_path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--out writes every parameter used, not just a and tau: the --params file's timeouts,
+    state_file, drift_limit and node-only values survive, and a tau beyond the file's
+    max_delay (found with a wider --max-delay) comes with a max_delay that holds it."""
+    path, sc = bags.get("soi-steps", 0, tau=6.3)
+    given = tmp_path / "node.yaml"
+    given.write_text(
+        "drift_observer:\n  ros__parameters:\n"
+        "    noise_ratio: 0.02\n    sensor_timeout: 2.5\n    model_timeout: 0.7\n"
+        "    state_file: /var/lib/nox/theta.json\n    max_delay: 5.0\n"
+        "    drift_limit: 80.0\n    initial_drift: 4.0\n    qos_reliability: reliable\n"
+    )
+    out = tmp_path / "out.yaml"
+    assert main(["identify", str(path), "--params", str(given), "--max-delay", "10",
+                 "--json", "--out", str(out)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert abs(res["tau"] - sc.tau) <= sc.sample_period and res["tau"] > 5.0
+    values = load_params_yaml(out)
+    assert values == {
+        "a": res["a"], "tau": res["tau"], "noise_ratio": 0.02, "sample_period": 0.1,
+        "sensor_timeout": 2.5, "model_timeout": 0.7, "initial_drift": 4.0,
+        "state_file": "/var/lib/nox/theta.json", "max_delay": 10.0, "drift_limit": 80.0,
+    }
+    assert load_params_yaml(out, node_only=True)["qos_reliability"] == "reliable"
+    assert Params.create(**values).delay_steps == res["delay_steps"]  # node/replay accept it
+    # Without --params: the defaults, with max_delay raised all the same.
+    out2 = tmp_path / "out2.yaml"
+    assert main(["identify", str(path), "--max-delay", "10", "--out", str(out2)]) == 0
+    capsys.readouterr()
+    v2 = load_params_yaml(out2)
+    assert v2["max_delay"] == 10.0 and v2["tau"] == pytest.approx(res["tau"])
+    assert Params.create(**v2).tau == v2["tau"]
+    # Replay reads the file (it rejected it before: tau > max_delay 5).
+    assert main(["replay", str(path), str(tmp_path / "replayed"), "--params", str(out)]) == 0
+
+
+def test_cli_errors_name_the_input(bags: BagFactory, tmp_path,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from drift_observer.bags import BagWriter, Series
+
+    short, _ = bags.get("soi-steps", 0, duration=2.0)
+    assert main(["identify", str(short)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"drift-observer identify: error: {short}: too few usable sensor")
+    assert len(err.splitlines()) == 1
+    nan_bag = tmp_path / "nan_model"
+    t = 1_700_000_000_000_000_000 + np.arange(600, dtype=np.int64) * 100_000_000
+    with BagWriter(nan_bag) as w:
+        w.write({"nox/model": Series(t, np.full(t.size, np.nan)),
+                 "nox/sensor": Series(t, np.full(t.size, 100.0))})
+    for cmd in (["identify", str(nan_bag)], ["tune", str(nan_bag), "--a", "0.9", "--tau", "0.8"]):
+        assert main(cmd) == 1
+        err = capsys.readouterr().err.strip()
+        assert f"error: {nan_bag}: " in err and "no valid model samples" in err, err
+        assert len(err.splitlines()) == 1
 
 
 @pytest.mark.parametrize(("a", "tau"), [(0.95, 1.2), (0.85, 0.5)])

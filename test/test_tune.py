@@ -157,6 +157,47 @@ def test_cli_identify_then_tune_lands_near_the_truth_optimum(
     assert values["noise_ratio"] == res["noise_ratio"] and values["a"] == ident["a"]
 
 
+def test_cli_tune_out_over_its_params_file_keeps_every_value(
+    bags: BagFactory, tmp_path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """tune --params P --out P: only noise_ratio changes; the file's timeouts, state_file,
+    max_delay, drift_limit and node-only values are written back, not dropped."""
+    path, _ = bags.get("soi-steps", 0)
+    p = tmp_path / "node.yaml"
+    p.write_text(
+        "drift_observer:\n  ros__parameters:\n"
+        "    a: 0.9\n    tau: 0.8\n    noise_ratio: 1.0\n    sample_period: 0.1\n"
+        "    sensor_timeout: 2.5\n    model_timeout: 0.7\n    initial_drift: 4.0\n"
+        "    state_file: /var/lib/nox/theta.json\n    max_delay: 8.0\n"
+        "    drift_limit: 80.0\n    use_sim_time: true\n"
+    )
+    before = load_params_yaml(p)
+    assert main(["tune", str(path), "--params", str(p), "--json", "--out", str(p)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    after = load_params_yaml(p)
+    assert res["noise_ratio"] != 1.0
+    assert after == {**before, "noise_ratio": res["noise_ratio"]}
+    assert res["params"] == {**after, "use_sim_time": True}
+    assert load_params_yaml(p, node_only=True)["use_sim_time"] is True
+
+
+def test_cli_tune_identified_long_delay_is_held_by_max_delay(
+    bags: BagFactory, tmp_path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, sc = bags.get("soi-steps", 0, tau=6.3)
+    p = tmp_path / "node.yaml"
+    p.write_text("drift_observer:\n  ros__parameters:\n    max_delay: 10.0\n"
+                 "    sensor_timeout: 1.5\n")
+    out = tmp_path / "tuned.yaml"
+    assert main(["tune", str(path), "--params", str(p), "--json", "--out", str(out)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["sensor_model_source"] == "params + identified"
+    assert abs(res["tau"] - sc.tau) <= sc.sample_period
+    values = load_params_yaml(out)
+    assert values["max_delay"] == 10.0 and values["sensor_timeout"] == 1.5
+    assert values["tau"] == res["tau"] and values["noise_ratio"] == res["noise_ratio"]
+
+
 def test_cli_tune_identifies_when_no_model_is_given(
     bags: BagFactory, capsys: pytest.CaptureFixture[str]
 ) -> None:
