@@ -32,7 +32,10 @@ def test_likelihood_choice_near_true_ratio_and_truth_optimum(seed: int, sigma_w:
         1 / 2 <= res.noise_ratio / rho_true <= 2
     )
     assert res.sigma_v2 == pytest.approx(noise**2, rel=0.1)
-    assert res.sigma_w2 == pytest.approx(sigma_w**2, rel=2.0)
+    # The random-walk variance itself: within a factor 2 of the truth (8 seeds per sigma_w
+    # measured 0.51x .. 1.65x; a 6000-step walk pins it down no better), and consistent.
+    assert abs(math.log(res.sigma_w2 / sigma_w**2)) <= math.log(2.0)
+    assert res.sigma_w2 == pytest.approx(res.noise_ratio * res.sigma_v2, rel=1e-12)
     assert not res.at_bound
     # The choice costs little against the truth-optimal filter.
     assert res.rmse_at_choice is not None and res.truth_rmse_min is not None
