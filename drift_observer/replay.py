@@ -6,15 +6,26 @@ integer multiples of ``sample_period``, zero-order hold, timeouts), steps with n
 are skipped, and the node's parameters come from its own params YAML. Outputs, as the node
 publishes them, each at its time:
 
-* ``nox/estimate`` at every model message: ``m + θ̂``, θ̂ after the last step at or before the
-  message (what the node's model callback publishes);
+* ``nox/estimate`` at every model message: ``m + θ̂``, θ̂ after the last step strictly before
+  the message. That is what the node publishes under sim time: a step ``t_k`` runs once a
+  clock value past ``t_k`` has arrived, so a model message stamped exactly ``t_k`` gets the
+  θ̂ of the steps before it (:class:`~drift_observer.live.ArrivalOrder`);
 * ``nox/drift`` at every step ``t_k``: θ̂_k;
-* ``nox/estimate_aligned`` (eq. 26) at ``t_k - d·sample_period``, the time it describes.
+* ``nox/estimate_aligned`` (eq. 26) at ``t_k - d·sample_period``, the time it describes. The
+  first ``d`` steps describe times before the recording started; those aligned values are
+  not written (nor scored), so every output lies within the input's time span.
 
-OUT holds the input's Float64 topics plus these, in log-time order. Metrics against
-``nox/truth`` (when present) compare every value to the truth at the time it describes
-(zero-order hold of the truth messages). The bag is processed chunk by chunk (memory flat in
-bag length) and written atomically.
+Topics: the inputs are ``--model-topic``/``--sensor-topic``/``--truth-topic`` (default
+``nox/model``, ``nox/sensor``, ``nox/truth``), matched as :meth:`~drift_observer.bags.Bag.resolve`
+does (``x`` and ``/x`` alike, so bags from ``ros2 bag record`` work). The outputs are written in
+the model topic's namespace (:func:`output_topics`): ``nox/estimate`` etc. for ``nox/model``,
+``/nox/estimate`` for ``/nox/model``, ``/bench/nox/estimate`` for ``/bench/nox/model``.
+
+OUT holds the input's Float64 topics plus these, in log-time order; outputs already in the
+input (a replayed or recorded bag) are dropped and recomputed. Metrics against the truth
+(when present) compare every value to the truth at the time it describes (zero-order hold of
+the truth messages). The bag is processed chunk by chunk (memory flat in bag length) and
+written atomically; OUT may not be IN (nor a directory holding IN).
 """
 
 from __future__ import annotations
@@ -53,8 +64,10 @@ __all__ = [
     "ErrorStats",
     "ReplayResult",
     "add_arguments",
+    "output_topics",
     "replay_bag",
     "run",
+    "same_topic",
 ]
 
 ESTIMATE_TOPIC = "nox/estimate"
@@ -114,7 +127,9 @@ class ReplayResult:
     metrics: dict[str, ErrorStats] | None = None
     metrics_skip_s: float = 0.0
     elapsed_s: float = 0.0
-    skipped_topics: list[str] = field(default_factory=list)
+    skipped_topics: list[str] = field(default_factory=list)  # not std_msgs/Float64
+    replaced_topics: list[str] = field(default_factory=list)  # old outputs, recomputed
+    truth_topic: str | None = None  # as named in the input, if it has one
 
     def as_dict(self) -> dict[str, Any]:
         """Plain, JSON-serialisable dict."""
@@ -135,6 +150,8 @@ class ReplayResult:
             "metrics_skip_s": self.metrics_skip_s,
             "elapsed_s": self.elapsed_s,
             "skipped_topics": self.skipped_topics,
+            "replaced_topics": self.replaced_topics,
+            "truth_topic": self.truth_topic,
         }
 
 
@@ -191,6 +208,62 @@ def _progress(out: TextIO, done: int, total: int, t0: float) -> None:
     out.flush()
 
 
+def same_topic(a: str, b: str) -> bool:
+    """``x`` and ``/x`` are the same topic (see :meth:`~drift_observer.bags.Bag.resolve`)."""
+    return a == b or a.lstrip("/") == b.lstrip("/")
+
+
+def output_topics(model_topic: str) -> tuple[str, str, str]:
+    """Names of the estimate, drift and aligned-estimate outputs for a bag whose model topic
+    is named ``model_topic``: the node's ``nox/estimate``, ``nox/drift``,
+    ``nox/estimate_aligned`` in the model topic's namespace (``/bench/nox/model`` ->
+    ``/bench/nox/estimate``; another model name: absolute iff it is)."""
+    tail = MODEL_TOPIC
+    if model_topic == tail or model_topic.endswith("/" + tail):
+        ns = model_topic[: -len(tail)]
+    else:
+        ns = "/" if model_topic.startswith("/") else ""
+    return (ns + ESTIMATE_TOPIC, ns + DRIFT_TOPIC, ns + ALIGNED_TOPIC)
+
+
+@dataclass(frozen=True)
+class _Topics:
+    """The topics of one replay, as named in the input bag (outputs: as written)."""
+
+    model: str
+    sensor: str
+    truth: str | None
+    true_drift: str | None
+    outputs: tuple[str, str, str]
+    inputs: list[str]  # Float64 topics copied to OUT
+
+
+def _same_path(a: Path, b: Path) -> bool:
+    ra, rb = a.resolve(), b.resolve()
+    return ra == rb or rb in ra.parents
+
+
+def _topics(bag: Bag, model: str, sensor: str, truth: str, result: ReplayResult) -> _Topics:
+    bag.require([model, sensor])
+    m = bag.resolve(model)
+    s = bag.resolve(sensor)
+    assert m is not None and s is not None
+    outputs = output_topics(m)
+    for role, name in (("model", m), ("sensor", s)):
+        if any(same_topic(name, o) for o in outputs):
+            raise CliError(f"{bag.path}: the {role} topic '{name}' is an output topic of "
+                           "replay; give the input with --model-topic/--sensor-topic")
+    floats = bag.float64_topics()
+    old = [t for t in floats if any(same_topic(t, o) for o in outputs)]
+    result.replaced_topics = sorted(old)
+    result.skipped_topics = sorted(t for t in bag.topics if t not in floats)
+    inputs = [t for t in floats if t not in old]
+    tr = bag.resolve(truth) if bag.has(truth) else None
+    td = bag.resolve(TRUE_DRIFT_TOPIC) if bag.has(TRUE_DRIFT_TOPIC) else None
+    result.truth_topic = tr
+    return _Topics(m, s, tr, td, outputs, inputs)
+
+
 def replay_bag(
     bag_in: str | Path,
     bag_out: str | Path,
@@ -200,25 +273,33 @@ def replay_bag(
     metrics_skip_s: float = 0.0,
     progress: TextIO | None = None,
     chunk_messages: int = 100_000,
+    model_topic: str = MODEL_TOPIC,
+    sensor_topic: str = SENSOR_TOPIC,
+    truth_topic: str = TRUTH_TOPIC,
 ) -> ReplayResult:
     """Replay ``bag_in`` through the observer, write ``bag_out``; see the module docstring.
 
     ``chunk_messages``: input messages processed together (memory vs per-chunk overhead).
+    ``model_topic``, ``sensor_topic``, ``truth_topic``: the input topics (``x`` matches
+    ``/x``); the truth is optional (no metrics without it).
     """
     t_start = time.perf_counter()
     with open_bag(bag_in) as bag:
-        bag.require([MODEL_TOPIC, SENSOR_TOPIC])
+        if _same_path(Path(bag_in), Path(bag_out)):
+            raise CliError(f"{bag_out}: OUT is the input bag {bag_in} (or holds it); "
+                           "write the replay to another path")
         result = ReplayResult(str(bag_in), str(bag_out), params.as_dict())
         result.metrics_skip_s = metrics_skip_s
-        topics = [t for t in bag.float64_topics() if t not in OUTPUT_TOPICS]
-        result.skipped_topics = sorted(t for t in bag.topics if t not in topics)
+        topics = _topics(bag, model_topic, sensor_topic, truth_topic, result)
         with BagWriter(bag_out, overwrite=overwrite) as writer:
             for key, value in bag.custom_data.items():
                 if key != REPLAY_KEY:
                     writer.set_custom_data(key, value)
-            settings = {"input": str(bag_in), "params": params.as_dict()}
+            settings = {"input": str(bag_in), "params": params.as_dict(),
+                        "topics": {"model": topics.model, "sensor": topics.sensor,
+                                   "truth": topics.truth, "outputs": list(topics.outputs)}}
             writer.set_custom_data(REPLAY_KEY, json.dumps(settings, sort_keys=True))
-            for name in (*topics, *OUTPUT_TOPICS):
+            for name in (*topics.inputs, *topics.outputs):
                 writer.add_topic(name)
             _run(bag, writer, topics, params, result, progress, t_start, chunk_messages)
     result.elapsed_s = time.perf_counter() - t_start
@@ -228,7 +309,7 @@ def replay_bag(
 def _run(
     bag: Bag,
     writer: BagWriter,
-    topics: list[str],
+    names: _Topics,
     params: Params,
     result: ReplayResult,
     progress: TextIO | None,
@@ -246,7 +327,9 @@ def _run(
         initial_drift=params.initial_drift,
         max_delay_steps=params.max_delay_steps,
     )
-    has_truth = bag.has(TRUTH_TOPIC)
+    topics = names.inputs
+    estimate_topic, drift_topic, aligned_topic = names.outputs
+    has_truth = names.truth is not None
     truth = _Truth()
     stats = {k: ErrorStats() for k in METRIC_STREAMS} if has_truth else None
     pending = {k: _Buffer() for k in METRIC_STREAMS}  # values waiting for their truth
@@ -258,8 +341,8 @@ def _run(
     true_drift_last: float | None = None
 
     for chunk in bag.chunks(topics, min_messages=chunk_messages):
-        m = chunk.series.get(MODEL_TOPIC)
-        s = chunk.series.get(SENSOR_TOPIC)
+        m = chunk.series.get(names.model)
+        s = chunk.series.get(names.sensor)
         m_t = m.t_ns if m is not None else np.empty(0, np.int64)
         m_v = m.values if m is not None else np.empty(0)
         s_t = s.t_ns if s is not None else np.empty(0, np.int64)
@@ -280,26 +363,32 @@ def _run(
         drift = out.drift
         aligned = out.delayed_model + drift
         aligned_t = step_t - shift_ns
-        # Causal estimate of each model message whose steps are all done.
+        # The first d steps describe times before the recording: not written, not scored.
+        inside = aligned_t >= bag.start_ns
+        if not bool(inside.all()):
+            aligned, aligned_t = aligned[inside], aligned_t[inside]
+        # Causal estimate of each model message whose steps are all done: theta after the
+        # last step strictly before it (the live node under sim time runs step t_k once a
+        # clock value > t_k has arrived, after a model message stamped t_k).
         model_wait.add(m_t, m_v)
         et, ev = model_wait.take(w)
-        idx = np.searchsorted(step_t, et, side="right") - 1
+        idx = np.searchsorted(step_t, et, side="left") - 1
         theta = np.where(idx >= 0, drift[np.maximum(idx, 0)] if drift.size else 0.0, theta_before)
         est = ev + theta
-        series = dict(chunk.series)
-        series[ESTIMATE_TOPIC] = Series(et, est)
-        series[DRIFT_TOPIC] = Series(step_t, drift)
-        series[ALIGNED_TOPIC] = Series(aligned_t, aligned)
+        series = {k: v for k, v in chunk.series.items() if k in topics}
+        series[estimate_topic] = Series(et, est)
+        series[drift_topic] = Series(step_t, drift)
+        series[aligned_topic] = Series(aligned_t, aligned)
         # All later messages are stamped >= w; later aligned values >= w - d*period.
         writer.write(series, upto_ns=None if w is None else w - shift_ns)
         result.messages_out += sum(x.t_ns.size for x in series.values())
         if drift.size:
             result.final_drift = float(drift[-1])
-        td = chunk.series.get(TRUE_DRIFT_TOPIC)
+        td = None if names.true_drift is None else chunk.series.get(names.true_drift)
         if td is not None and td.t_ns.size:
             true_drift_last = float(td.values[-1])
         if stats is not None:
-            tr = chunk.series.get(TRUTH_TOPIC)
+            tr = None if names.truth is None else chunk.series.get(names.truth)
             if tr is not None:
                 truth.buf.add(tr.t_ns, tr.values)
             pending["model"].add(m_t, m_v)
@@ -342,6 +431,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--a", type=float, help="override the sensor pole a")
     p.add_argument("--tau", type=float, help="override the sensor delay tau (s)")
     p.add_argument("--noise-ratio", type=float, help="override noise_ratio")
+    p.add_argument("--model-topic", default=MODEL_TOPIC, metavar="TOPIC",
+                   help="model input (default %(default)s; x and /x are the same topic)")
+    p.add_argument("--sensor-topic", default=SENSOR_TOPIC, metavar="TOPIC",
+                   help="sensor input (default %(default)s)")
+    p.add_argument("--truth-topic", default=TRUTH_TOPIC, metavar="TOPIC",
+                   help="ground truth for the metrics, if the bag has it (default %(default)s)")
     p.add_argument("--metrics-skip", type=float, default=0.0, metavar="S",
                    help="leave the first S seconds out of the metrics (default 0)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -379,18 +474,22 @@ def format_result(res: ReplayResult) -> str:
         f"  final drift {_fmt(res.final_drift)} ppm"
         + ("" if res.true_final_drift is None else f" (true {res.true_final_drift:.3f} ppm)"),
     ]
+    truth = res.truth_topic or TRUTH_TOPIC
     if res.metrics is None:
-        lines.append("  no nox/truth in the bag: no accuracy metrics")
+        lines.append(f"  no {truth} in the bag: no accuracy metrics")
     else:
-        lines.append("  vs nox/truth        RMSE ppm   mean err ppm        n")
+        lines.append(f"  vs {truth:<16} RMSE ppm   mean err ppm        n")
         for name, st in res.metrics.items():
             d = st.as_dict()
             lines.append(
                 f"  {name:<16} {_fmt(d['rmse'], '10.3f')} {_fmt(d['mean_error'], '14.3f')}"
                 f" {d['n']:>8}"
             )
+    if res.replaced_topics:
+        lines.append("  recomputed (the input's old outputs dropped): "
+                     f"{', '.join(res.replaced_topics)}")
     if res.skipped_topics:
-        lines.append(f"  not copied (not Float64 inputs): {', '.join(res.skipped_topics)}")
+        lines.append(f"  not copied (not std_msgs/Float64): {', '.join(res.skipped_topics)}")
     return "\n".join(lines)
 
 
@@ -403,6 +502,8 @@ def run(args: argparse.Namespace) -> int:
     res = replay_bag(
         args.input, args.output, params, overwrite=args.force,
         metrics_skip_s=args.metrics_skip, progress=progress,
+        model_topic=args.model_topic, sensor_topic=args.sensor_topic,
+        truth_topic=args.truth_topic,
     )
     if args.json:
         print(json.dumps(res.as_dict()))

@@ -138,15 +138,23 @@ def test_replay_equals_the_step_loop(benches: dict[str, Path], tmp_path: Path) -
     t, drift = read_series(tmp_path / "out", "nox/drift")
     np.testing.assert_array_equal(t, ref_t)
     np.testing.assert_allclose(drift, ref_d, rtol=0, atol=1e-9)
+    # The aligned estimate at the time it describes; the first d steps describe times before
+    # the recording and are not written.
     ta, aligned = read_series(tmp_path / "out", "nox/estimate_aligned")
-    np.testing.assert_array_equal(ta, ref_t - p.delay_steps * 100_000_000)
-    np.testing.assert_allclose(aligned, ref_a, rtol=0, atol=1e-9)
+    with open_bag(benches["eudc"]) as b:
+        start = b.start_ns
+    ref_ta = ref_t - p.delay_steps * 100_000_000
+    inside = ref_ta >= start
+    assert 0 < np.count_nonzero(~inside) <= p.delay_steps
+    np.testing.assert_array_equal(ta, ref_ta[inside])
+    np.testing.assert_allclose(aligned, ref_a[inside], rtol=0, atol=1e-9)
     assert res.steps == ref_t.size
-    # nox/estimate: every model message, m + theta after the last step at or before it.
+    # nox/estimate: every model message, m + theta after the last step strictly before it
+    # (the live node under sim time, see test_live_core_at_log_times_equals_replay).
     tm, vm = read_series(benches["eudc"], "nox/model")
     te, est = read_series(tmp_path / "out", "nox/estimate")
     np.testing.assert_array_equal(te, tm)
-    idx = np.searchsorted(ref_t, tm, side="right") - 1
+    idx = np.searchsorted(ref_t, tm, side="left") - 1
     theta = np.where(idx >= 0, ref_d[np.maximum(idx, 0)], p.initial_drift)
     np.testing.assert_allclose(est, vm + theta, rtol=0, atol=1e-9)
     # One chunk at a time or all at once: the same result.
@@ -328,3 +336,158 @@ def test_live_core_at_log_times_equals_replay(benches: dict[str, Path], tmp_path
     with open_bag(benches["soi0"]) as b:
         got += live.tick(b.end_ns).drift
     np.testing.assert_allclose(np.array(got), ref, rtol=0, atol=1e-9)
+
+
+def test_sim_time_arrival_order_equals_replay_on_grid_stamps(tmp_path: Path) -> None:
+    """Model stamps exactly on the step grid (no jitter): the node's sim-time core
+    (ArrivalOrder: /clock set to each message's log time just before it) publishes replay's
+    nox/estimate value by value, i.e. m + theta of the steps strictly before the message,
+    and replay's nox/drift."""
+    from drift_observer.live import CLOCK, MODEL, SENSOR, ArrivalOrder, LiveObserver
+
+    bag = tmp_path / "grid"
+    write_scenario_bag(bag, Scenario(duration=20.0, warmup=3.0, step_period=4.0, jitter=0.0,
+                                     seed=5))
+    replay_bag(bag, tmp_path / "out", Params())
+    ref_t, ref_d = read_series(tmp_path / "out", "nox/drift")
+    te, ref_e = read_series(tmp_path / "out", "nox/estimate")
+    tm, vm = read_series(bag, "nox/model")
+    ts, vs = read_series(bag, "nox/sensor")
+    on_grid = np.isin(tm, ref_t)
+    assert on_grid.sum() >= 150  # every 10th model message lies on a step time
+    # The test has teeth: "steps at or before" the message would give other estimates there.
+    right = np.searchsorted(ref_t, tm, side="right")
+    left = np.searchsorted(ref_t, tm, side="left")
+    assert np.count_nonzero(right != left) == on_grid.sum()
+
+    msgs = sorted(itertools.chain(((t, MODEL, v) for t, v in zip(tm.tolist(), vm.tolist())),
+                                  ((t, SENSOR, v) for t, v in zip(ts.tolist(), vs.tolist()))))
+    arrivals = ArrivalOrder(LiveObserver(Params()))
+    received = itertools.count()
+    clock = -1
+    for t, kind, v in msgs:
+        if t != clock:  # play --clock: the clock is set to the message's time before it
+            arrivals.add(CLOCK, next(received), float(t))
+            clock = t
+        arrivals.add(kind, next(received), v)
+    with open_bag(bag) as b:
+        # The steps up to the end (a clock past the last message; ArrivalOrder takes clock
+        # values as floats, 256 ns resolution at these times, so not just end + 1 ns).
+        arrivals.add(CLOCK, next(received), float(b.end_ns + 1_000_000))
+    estimates, out = arrivals.process()
+    np.testing.assert_array_equal(np.array(out.t_ns), ref_t)
+    np.testing.assert_allclose(np.array(out.drift), ref_d, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(te, tm)
+    np.testing.assert_allclose(np.array(estimates), ref_e, rtol=0, atol=1e-9)
+
+
+def test_bag_starting_at_time_zero(tmp_path: Path) -> None:
+    """synth --start 0: the first d aligned values describe times before 0 (before the
+    recording); they are not written, and nothing crashes (was: struct.error traceback)."""
+    bag, out = tmp_path / "x", tmp_path / "out"
+    proc = subprocess.run([*CLI, "synth", str(bag), "--scenario", "soi-steps", "--duration",
+                           "20", "--start", "0"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    res = _replay_cli(bag, out)
+    assert res["steps"] == 201
+    ta, _ = read_series(out, "nox/estimate_aligned")
+    td, _ = read_series(out, "nox/drift")
+    d = Params().delay_steps
+    assert ta[0] == 0 and ta.size == td.size - d  # t_k - d*T >= 0 only
+    np.testing.assert_array_equal(ta, td[d:] - d * 100_000_000)
+    assert res["metrics"]["aligned"]["n"] == ta.size
+    with open_bag(out) as b:
+        assert b.start_ns == 0
+
+
+def test_absolute_topic_names_through_replay_identify_and_tune(benches: dict[str, Path],
+                                                                tmp_path: Path) -> None:
+    """A bag as ``ros2 bag record`` writes it (/nox/model, /nox/sensor, ...): replay writes
+    /nox/estimate etc. with the same values as for the relative-name bag; identify and tune
+    read it too."""
+    from _topics import absolute_copy
+
+    from drift_observer.cli import main
+
+    bag = tmp_path / "abs"
+    assert "/nox/model" in absolute_copy(benches["soi0"], bag)
+    res = _replay_cli(bag, tmp_path / "out")
+    ref = _replay_cli(benches["soi0"], tmp_path / "ref")
+    assert res["metrics"] == ref["metrics"] and res["final_drift"] == ref["final_drift"]
+    assert res["truth_topic"] == "/nox/truth"
+    with open_bag(tmp_path / "out") as b:
+        names = set(b.topics)
+    assert {"/nox/model", "/nox/estimate", "/nox/drift", "/nox/estimate_aligned"} <= names
+    assert not names & {"nox/estimate", "nox/drift", "nox/estimate_aligned"}
+    for t in OUT_TOPICS:
+        got, want = read_series(tmp_path / "out", "/" + t), read_series(tmp_path / "ref", t)
+        np.testing.assert_array_equal(got.t_ns, want.t_ns)
+        np.testing.assert_array_equal(got.values, want.values)
+    # Explicit names, either form.
+    again = _replay_cli(bag, tmp_path / "out2", "--model-topic", "/nox/model",
+                        "--sensor-topic", "nox/sensor", "--truth-topic", "nox/truth")
+    assert again["metrics"] == ref["metrics"]
+    # identify and tune go through the same topic matching.
+    params = tmp_path / "p.yaml"
+    assert main(["identify", str(bag), "--json", "--out", str(params)]) == 0
+    assert main(["tune", str(bag), "--params", str(params), "--json"]) == 0
+
+
+def test_other_topic_names_and_namespaced_outputs(benches: dict[str, Path],
+                                                 tmp_path: Path) -> None:
+    """--model-topic etc. choose the inputs; outputs go to the model topic's namespace."""
+    from drift_observer.replay import output_topics
+
+    assert output_topics("nox/model") == OUT_TOPICS
+    assert output_topics("/nox/model") == tuple("/" + t for t in OUT_TOPICS)
+    assert output_topics("/bench/nox/model") == tuple("/bench/" + t for t in OUT_TOPICS)
+    assert output_topics("engine/m") == OUT_TOPICS
+    with open_bag(benches["soi1"]) as b:
+        src = {t: b.series(t) for t in b.float64_topics()}
+    bag = tmp_path / "ns"
+    with BagWriter(bag) as w:
+        w.write({f"/bench/{t}": s for t, s in src.items()})
+    ref = _replay_cli(benches["soi1"], tmp_path / "ref")
+    res = _replay_cli(bag, tmp_path / "out", "--model-topic", "/bench/nox/model",
+                      "--sensor-topic", "bench/nox/sensor", "--truth-topic", "/bench/nox/truth")
+    assert res["metrics"] == ref["metrics"]
+    with open_bag(tmp_path / "out") as b:
+        assert {"/bench/" + t for t in OUT_TOPICS} <= set(b.topics)
+    proc = subprocess.run([*CLI, "replay", str(bag), str(tmp_path / "o3")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "no topic 'nox/model'" in proc.stderr
+
+
+def test_replaying_a_replayed_bag_recomputes_the_outputs(benches: dict[str, Path],
+                                                        tmp_path: Path) -> None:
+    first, second = tmp_path / "r1", tmp_path / "r2"
+    _replay_cli(benches["soi0"], first)
+    proc = subprocess.run([*CLI, "replay", str(first), str(second)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert ("recomputed (the input's old outputs dropped): nox/drift, nox/estimate, "
+            "nox/estimate_aligned") in proc.stdout
+    assert "not copied" not in proc.stdout
+    for t in OUT_TOPICS:  # once each, the same values
+        a, b = read_series(first, t), read_series(second, t)
+        np.testing.assert_array_equal(a.t_ns, b.t_ns)
+        np.testing.assert_array_equal(a.values, b.values)
+    with open_bag(second) as b2, open_bag(first) as b1:
+        assert {t: i.count for t, i in b2.topics.items()} == {
+            t: i.count for t, i in b1.topics.items()}
+
+
+def test_output_may_not_be_the_input(benches: dict[str, Path], tmp_path: Path) -> None:
+    bag = tmp_path / "b"
+    shutil.copytree(benches["soi0"], bag)
+    before = sorted((p.name, p.stat().st_size) for p in bag.iterdir())
+    mcap = next(bag.glob("*.mcap"))
+    for args in ([str(bag), str(bag)], [str(bag), str(tmp_path / "." / "b")],
+                 [str(mcap), str(bag)], [str(mcap), str(mcap)]):
+        proc = subprocess.run([*CLI, "replay", *args, "--force"], capture_output=True,
+                              text=True, timeout=60)
+        assert proc.returncode == 1, args
+        assert proc.stderr.count("\n") == 1 and "is the input bag" in proc.stderr
+        assert "Traceback" not in proc.stderr
+    assert sorted((p.name, p.stat().st_size) for p in bag.iterdir()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b"]
