@@ -108,3 +108,15 @@ def test_cli(tmp_path: Path) -> None:
     assert bad.returncode != 0
     assert bad.stderr.strip().count("\n") == 0 and "a must be in" in bad.stderr
     assert not (tmp_path / "y").exists()
+
+
+def test_metadata_names_jazzy(tmp_path: Path) -> None:
+    """``ros2 bag info`` on Jazzy shows the distro from metadata.yaml (rosbags writes
+    'rosbags' there unless told otherwise)."""
+    import yaml
+
+    write_scenario_bag(tmp_path / "b", Scenario(duration=2.0))
+    doc = yaml.safe_load((tmp_path / "b" / "metadata.yaml").read_text())
+    info = doc["rosbag2_bagfile_information"]
+    assert info["ros_distro"] == "jazzy" and info["version"] == 9
+    assert info["storage_identifier"] == "mcap"
