@@ -6,6 +6,12 @@ drift ``theta`` (and the true drift when present). A raw bag (no ``nox/drift``) 
 memory first with the parameters given (``--params``/``--a``/``--tau``/``--noise-ratio``,
 default the node's). matplotlib is an optional extra (``pip install drift_observer[plot]``); it
 is imported only here, with the Agg backend.
+
+Topics: ``--model-topic``/``--sensor-topic``/``--truth-topic`` (default ``nox/model`` etc.;
+``x`` and ``/x`` are the same topic, so bags from ``ros2 bag record`` work); the outputs are
+looked up in the model topic's namespace, as ``replay`` writes them
+(:func:`~drift_observer.replay.output_topics`). Time is in seconds from the first input
+message (model, sensor or truth).
 """
 
 from __future__ import annotations
@@ -22,16 +28,15 @@ import numpy as np
 import numpy.typing as npt
 
 from .atomic import atomic_file
-from .bags import MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC, Series, open_bag
+from .bags import MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC, Bag, Series, open_bag
 from .errors import CliError
+from .replay import DRIFT_TOPIC, REPLAY_KEY, TRUE_DRIFT_TOPIC, output_topics
 
 __all__ = ["add_arguments", "plot_bag", "run"]
 
-ESTIMATE_TOPIC = "nox/estimate"
-DRIFT_TOPIC = "nox/drift"
-ALIGNED_TOPIC = "nox/estimate_aligned"
-TRUE_DRIFT_TOPIC = "nox/true_drift"
-REPLAY_KEY = "drift_observer.replay"
+#: What plot_bag draws, by role (a replayed bag's topics, see _roles).
+_INPUTS = ("model", "sensor", "truth")
+_NO_STEPS = "no filter steps (no valid model samples)"
 
 
 def _pyplot() -> Any:
@@ -47,13 +52,25 @@ def _pyplot() -> Any:
     return plt
 
 
-def _read(path: str | os.PathLike[str]) -> tuple[dict[str, Series], dict[str, str]]:
+def _roles(bag: Bag, model: str, sensor: str, truth: str) -> dict[str, str]:
+    """Role -> the bag's topic name, for the roles the bag has."""
+    bag.require([model, sensor])
+    real_model = bag.resolve(model)
+    assert real_model is not None
+    estimate, drift, aligned = output_topics(real_model)
+    wanted = {"model": model, "sensor": sensor, "truth": truth, "estimate": estimate,
+              "drift": drift, "aligned": aligned, "true_drift": TRUE_DRIFT_TOPIC}
+    return {role: real for role, t in wanted.items() if (real := bag.resolve(t)) is not None}
+
+
+def _read(
+    path: str | os.PathLike[str], model: str, sensor: str, truth: str
+) -> tuple[dict[str, Series], dict[str, str], set[str]]:
+    """Series by role (those with messages), custom_data, and the roles the bag names."""
     with open_bag(path) as bag:
-        bag.require([MODEL_TOPIC, SENSOR_TOPIC])
-        names = [t for t in (MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC, ESTIMATE_TOPIC,
-                             DRIFT_TOPIC, ALIGNED_TOPIC, TRUE_DRIFT_TOPIC) if bag.has(t)]
-        series = {t: bag.series(t) for t in names}
-        return series, dict(bag.custom_data)
+        roles = _roles(bag, model, sensor, truth)
+        series = {r: bag.series(t) for r, t in roles.items() if bag.has(t)}
+        return series, dict(bag.custom_data), set(roles)
 
 
 def _decimate(s: Series, t0: int, max_points: int) -> tuple[npt.NDArray[np.float64],
@@ -86,14 +103,23 @@ def plot_bag(
     name: str | None = None,
     max_points: int = 20_000,
     dpi: int = 120,
+    model_topic: str = MODEL_TOPIC,
+    sensor_topic: str = SENSOR_TOPIC,
+    truth_topic: str = TRUTH_TOPIC,
 ) -> Path:
-    """Draw the Figs. 7/8 panels of a replayed bag into ``out`` (PNG, written atomically)."""
+    """Draw the Figs. 7/8 panels of a replayed bag into ``out`` (PNG, written atomically).
+
+    The time axis starts at the first input message (model, sensor or truth; the aligned
+    estimate describes earlier times than it is computed at, so it does not set it).
+    """
     plt = _pyplot()
-    series, custom = _read(path)
-    if DRIFT_TOPIC not in series:
+    series, custom, named = _read(path, model_topic, sensor_topic, truth_topic)
+    if "drift" not in series:
+        if "drift" in named:  # replayed, but no step had a model value
+            raise CliError(f"{name or path}: {_NO_STEPS}")
         raise CliError(f"{path}: no '{DRIFT_TOPIC}' topic: replay the bag first (or plot the "
                        "raw bag through 'drift-observer plot', which replays it in memory)")
-    t0 = int(min(s.t_ns[0] for s in series.values() if s.t_ns.size))
+    t0 = int(min(series[r].t_ns[0] for r in _INPUTS if r in series and series[r].t_ns.size))
     params: dict[str, Any] = {}
     if REPLAY_KEY in custom:
         try:
@@ -104,11 +130,11 @@ def plot_bag(
         2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]}
     )
     styles = [
-        (MODEL_TOPIC, "model m", {"color": "0.55", "lw": 0.8}),
-        (SENSOR_TOPIC, "sensor y", {"color": "tab:orange", "lw": 1.0}),
-        (ESTIMATE_TOPIC, "estimate m + θ̂ (real time)", {"color": "tab:blue", "lw": 0.9}),
-        (ALIGNED_TOPIC, "aligned estimate, eq. (26)", {"color": "tab:green", "lw": 1.2}),
-        (TRUTH_TOPIC, "truth", {"color": "black", "lw": 1.0, "ls": "--", "zorder": 5}),
+        ("model", "model m", {"color": "0.55", "lw": 0.8}),
+        ("sensor", "sensor y", {"color": "tab:orange", "lw": 1.0}),
+        ("estimate", "estimate m + θ̂ (real time)", {"color": "tab:blue", "lw": 0.9}),
+        ("aligned", "aligned estimate, eq. (26)", {"color": "tab:green", "lw": 1.2}),
+        ("truth", "truth", {"color": "black", "lw": 1.0, "ls": "--", "zorder": 5}),
     ]
     for topic, label, kw in styles:
         if topic in series and series[topic].t_ns.size:
@@ -118,10 +144,10 @@ def plot_bag(
     ax1.grid(True, alpha=0.3)
     ax1.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), fontsize=8, ncol=5,
                frameon=False)
-    t, v = _decimate(series[DRIFT_TOPIC], t0, max_points)
+    t, v = _decimate(series["drift"], t0, max_points)
     ax2.plot(t, v, color="tab:red", lw=1.2, label="drift θ̂")
-    if TRUE_DRIFT_TOPIC in series and series[TRUE_DRIFT_TOPIC].t_ns.size:
-        t, v = _decimate(series[TRUE_DRIFT_TOPIC], t0, max_points)
+    if "true_drift" in series and series["true_drift"].t_ns.size:
+        t, v = _decimate(series["true_drift"], t0, max_points)
         ax2.plot(t, v, color="black", lw=1.0, ls="--", label="true drift")
     ax2.axhline(0.0, color="0.7", lw=0.6)
     ax2.set_ylabel("drift θ [ppm]")
@@ -160,6 +186,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tau", type=float, help="sensor delay, s (raw bag)")
     parser.add_argument("--noise-ratio", type=float, help="noise ratio (raw bag)")
     parser.add_argument("--title", help="figure title (default: bag name and parameters)")
+    parser.add_argument("--model-topic", default=MODEL_TOPIC, metavar="TOPIC",
+                        help="model input (default %(default)s; x and /x are the same topic)")
+    parser.add_argument("--sensor-topic", default=SENSOR_TOPIC, metavar="TOPIC",
+                        help="sensor input (default %(default)s)")
+    parser.add_argument("--truth-topic", default=TRUTH_TOPIC, metavar="TOPIC",
+                        help="ground truth, drawn if present (default %(default)s)")
 
 
 def _replay_in_memory(args: argparse.Namespace, tmpdir: str) -> Path:
@@ -174,7 +206,10 @@ def _replay_in_memory(args: argparse.Namespace, tmpdir: str) -> Path:
         if v is not None:
             values[key] = v
     out = Path(tmpdir) / "replayed"
-    replay_bag(args.input, out, Params.create(**values))
+    res = replay_bag(args.input, out, Params.create(**values), model_topic=args.model_topic,
+                     sensor_topic=args.sensor_topic, truth_topic=args.truth_topic)
+    if res.steps == 0:
+        raise CliError(f"{args.input}: {_NO_STEPS}")
     return out
 
 
@@ -183,15 +218,17 @@ def run(args: argparse.Namespace) -> int:
     _pyplot()  # fail early, before any work, if matplotlib is missing
     if not str(args.output).lower().endswith(".png"):
         raise CliError(f"{args.output}: the output must be a .png file")
+    topics = {"model_topic": args.model_topic, "sensor_topic": args.sensor_topic,
+              "truth_topic": args.truth_topic}
     with open_bag(args.input) as bag:
-        bag.require([MODEL_TOPIC, SENSOR_TOPIC])
-        replayed = bag.has(DRIFT_TOPIC)
+        replayed = "drift" in {r for r, t in _roles(bag, args.model_topic, args.sensor_topic,
+                                                    args.truth_topic).items() if bag.has(t)}
     if replayed:
-        plot_bag(args.input, args.output, title=args.title)
+        plot_bag(args.input, args.output, title=args.title, **topics)
     else:
         with tempfile.TemporaryDirectory(prefix="drift_observer_plot_") as tmp:
             bag_path = _replay_in_memory(args, tmp)
             plot_bag(bag_path, args.output, title=args.title,
-                     name=f"{Path(args.input).name} (replayed)")
+                     name=f"{Path(args.input).name} (replayed)", **topics)
     print(f"wrote {args.output}")
     return 0

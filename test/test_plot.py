@@ -107,3 +107,87 @@ def test_plot_errors(bags: BagFactory, tmp_path: Path,
     err = capsys.readouterr().err
     assert "needs matplotlib" in err and "drift_observer[plot]" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def _figure(monkeypatch: pytest.MonkeyPatch, bag: Path, out: Path, **kw: object) -> object:
+    import matplotlib.pyplot as plt
+
+    from drift_observer import plot as plot_mod
+
+    figs: list = []
+    monkeypatch.setattr(plt, "close", lambda fig: figs.append(fig))
+    plot_mod.plot_bag(bag, out, **kw)  # type: ignore[arg-type]
+    return figs[0]
+
+
+def test_time_axis_starts_at_the_inputs(tmp_path: Path,
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """t = 0 is the first input message, not the aligned estimate (stamped t_k - d*T, which
+    shifted every curve by d*T)."""
+    from drift_observer.bags import BagWriter, Series
+
+    t0 = 1_700_000_000 * 10**9
+    ms = np.arange(0, 10 * 10**9, 10**7, dtype=np.int64) + t0
+    steps = np.arange(0, 10 * 10**9, 10**8, dtype=np.int64) + t0
+    aligned_t = steps - 8 * 10**8  # as an older replay wrote it
+    bag = tmp_path / "b"
+    with BagWriter(bag) as w:
+        w.write({"nox/model": Series(ms, np.ones(ms.size)),
+                 "nox/sensor": Series(steps, np.ones(steps.size)),
+                 "nox/drift": Series(steps, np.zeros(steps.size)),
+                 "nox/estimate_aligned": Series(aligned_t, np.ones(steps.size))})
+    fig = _figure(monkeypatch, bag, tmp_path / "f.png")
+    top, bottom = fig.axes  # type: ignore[attr-defined]
+    lines = {line.get_label(): line.get_xdata() for line in top.get_lines()}
+    assert lines["model m"][0] == 0.0 and lines["sensor y"][0] == 0.0
+    assert lines["aligned estimate, eq. (26)"][0] == pytest.approx(-0.8)
+    assert bottom.get_lines()[0].get_xdata()[0] == 0.0
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
+
+
+def test_no_valid_model_samples(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A bag whose model values are all invalid: one line naming the input, not the
+    in-memory replay's temporary directory."""
+    from drift_observer.bags import BagWriter, Series
+
+    t = 1_700_000_000 * 10**9 + np.arange(0, 5 * 10**9, 10**7, dtype=np.int64)
+    bag = tmp_path / "nan"
+    with BagWriter(bag) as w:
+        w.write({"nox/model": Series(t, np.full(t.size, np.nan)),
+                 "nox/sensor": Series(t[::10], np.ones(t[::10].size))})
+    assert main(["plot", str(bag), str(tmp_path / "x.png")]) == 1
+    err = capsys.readouterr().err
+    assert err.strip() == f"drift-observer plot: error: {bag}: no filter steps (no valid model " \
+                          "samples)"
+    assert not (tmp_path / "x.png").exists()
+    # The same bag replayed first (its drift topic has no messages): the same reason.
+    assert main(["replay", str(bag), str(tmp_path / "r")]) == 0
+    capsys.readouterr()
+    assert main(["plot", str(tmp_path / "r"), str(tmp_path / "x.png")]) == 1
+    assert "no filter steps (no valid model samples)" in capsys.readouterr().err
+
+
+def test_plot_absolute_topic_names(bags: BagFactory, tmp_path: Path,
+                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """Bags as ros2 bag record writes them (/nox/model ...), raw and replayed."""
+    from _topics import absolute_copy
+
+    path, _ = bags.get("soi-steps", 0)
+    bag = tmp_path / "abs"
+    absolute_copy(path, bag)
+    assert main(["plot", str(bag), str(tmp_path / "raw.png")]) == 0
+    _png(tmp_path / "raw.png")
+    assert main(["replay", str(bag), str(tmp_path / "r")]) == 0
+    fig = _figure(monkeypatch, tmp_path / "r", tmp_path / "r.png")
+    top, bottom = fig.axes  # type: ignore[attr-defined]
+    assert len(top.get_lines()) == 5 and len(bottom.get_lines()) >= 2
+    assert main(["plot", str(tmp_path / "r"), str(tmp_path / "r2.png"), "--model-topic",
+                 "/nox/model", "--sensor-topic", "/nox/sensor", "--truth-topic",
+                 "/nox/truth"]) == 0
+    assert main(["plot", str(bag), str(tmp_path / "x.png"), "--sensor-topic",
+                 "nox/none"]) == 1
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
