@@ -38,6 +38,10 @@ class Probe:
         self.drift: list[float] = []
         self.aligned: list[float] = []
         self.diagnostics: list[Any] = []
+        #: Per entry of ``diagnostics``: (header stamp in s of the node clock, wall receipt).
+        self.diag_times: list[tuple[float, float]] = []
+        #: Wall-clock (time.time) publish times of the model and sensor messages.
+        self.published: dict[str, list[float]] = {"model": [], "sensor": []}
         node.create_subscription(Float64, "nox/estimate", self._rec(self.estimate, True), 100)
         node.create_subscription(Float64, "nox/drift", self._rec(self.drift), 100)
         node.create_subscription(Float64, "nox/estimate_aligned", self._rec(self.aligned), 100)
@@ -50,15 +54,36 @@ class Probe:
         return cb
 
     def _on_diag(self, msg: DiagnosticArray) -> None:
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         for st in msg.status:
             if st.name.startswith("drift_observer"):
                 self.diagnostics.append(st)
+                self.diag_times.append((stamp, time.monotonic()))
 
     def publish(self, model: float | None = None, sensor: float | None = None) -> None:
         if model is not None:
             self.pub_model.publish(Float64(data=float(model)))
+            self.published["model"].append(time.time())
         if sensor is not None:
             self.pub_sensor.publish(Float64(data=float(sensor)))
+            self.published["sensor"].append(time.time())
+
+    def rate_window(self, name: str = "model", since: int = 0) -> tuple[int, int] | None:
+        """The latest rate window: diagnostics ``i < j`` (indices ``>= since``, stamps at
+        least the node's 0.5 s window apart on the node clock) such that the ``<name>_rate``
+        reported at ``j`` is the message count between them over their stamps' difference.
+        (A diagnostics less than 0.5 s after the previous update repeats the old rate, so
+        the latest ``j`` need not be one.) None if no pair matches."""
+        vals = [{kv.key: kv.value for kv in st.values} for st in self.diagnostics]
+        t = [s for s, _ in self.diag_times]
+        for j in range(len(vals) - 1, since, -1):
+            rate, n_j = float(vals[j][f"{name}_rate"]), int(vals[j][f"{name}_msgs"])
+            for i in range(j - 1, since - 1, -1):
+                dt = t[j] - t[i]
+                n = n_j - int(vals[i][f"{name}_msgs"])
+                if dt >= 0.5 - 1e-6 and n > 0 and math.isclose(rate, n / dt, rel_tol=1e-4):
+                    return i, j
+        return None
 
     def last_diag(self) -> tuple[int, str, dict[str, str]] | None:
         if not self.diagnostics:

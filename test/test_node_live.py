@@ -24,6 +24,8 @@ from rclpy.context import Context  # noqa: E402
 from rclpy.qos import ReliabilityPolicy  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 
+from drift_observer.node import INPUT_DEPTH  # noqa: E402
+
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 DRIFT = 25.0
@@ -218,11 +220,27 @@ def test_diagnostics_levels(ctx: Context) -> None:
 
         level, msg, values = feed_diag(sensor=False)  # model only: prediction only
         assert level == 1 and "sensor" in msg and "prediction only" in msg
-        level, msg, values = feed_diag(2)
+        level, msg, values = feed_diag(3)
         assert level == 0, msg
-        assert 60 < float(values["model_rate"]) < 130  # ~100 Hz
-        assert 10 < float(values["sensor_rate"]) < 30  # ~20 Hz
         assert float(values["model_age"]) < 0.3
+        # Rates (on the node clock, here wall time): the messages received between two
+        # diagnostics over their stamps' difference, and those are about what was published
+        # (~100 and ~20 Hz, or less on a loaded machine: compared with what the probe
+        # achieved, not with the nominal rates).
+        since = len(p.diagnostics) - 3
+        for name in ("model", "sensor"):
+            win = p.rate_window(name, since)
+            assert win is not None, (name, p.last_diag())
+            i, j = win
+            ti, tj = p.diag_times[i][0], p.diag_times[j][0]
+            vals = {kv.key: kv.value for kv in p.diagnostics[j].values}
+            received = round(float(vals[f"{name}_rate"]) * (tj - ti))
+            # Received in (ti, tj]: published before tj, and of those published before ti
+            # at most a queue's worth (INPUT_DEPTH) not yet taken at ti. Drops and a
+            # lagging executor may lose or defer some: half of what was sent is plenty.
+            sent = p.published[name]
+            assert received <= sum(ti < x <= tj for x in sent) + INPUT_DEPTH + 2, name
+            assert received >= 0.5 * sum(ti < x <= tj - 0.1 for x in sent) >= 5, name
         h.dut.set_parameters([rclpy.parameter.Parameter("drift_limit", value=0.001)])
         level, msg, values = feed_diag()
         assert level == 1 and "drift_limit" in msg
@@ -241,11 +259,12 @@ def test_sim_time_and_backwards_clock_jump(ctx: Context) -> None:
                      and clock_pub.get_subscription_count() > 0, 10, "discovery")
         lag = Lag(FAST["a"], FAST["sample_period"], FAST["tau"])
 
-        def run_sim(t0: float, seconds: float, dt: float = 0.01) -> None:
-            """Sim time at twice the wall rate: model and sensor at 100 Hz of sim time."""
+        def run_sim(t0: float, seconds: float, dt: float = 0.01, speed: float = 2.0) -> None:
+            """Sim time at ``speed`` times the wall rate at most (a loaded machine makes it
+            slower): model and sensor at exactly 100 Hz of sim time."""
             start = time.monotonic()
             for i in range(round(seconds / dt)):
-                while time.monotonic() < start + i * dt / 2:
+                while time.monotonic() < start + i * dt / speed:
                     h.executor.spin_once(timeout_sec=0.001)
                 t = t0 + i * dt
                 msg = Clock()
@@ -259,9 +278,20 @@ def test_sim_time_and_backwards_clock_jump(ctx: Context) -> None:
         run_sim(100.0, 6.0)
         assert len(p.drift) > 50 and abs(p.drift[-1] - DRIFT) < 1.0
         live = h.dut.live
-        # Rates are measured on the sim clock: 100 Hz of sim time (200 Hz of wall time).
-        rate = float(p.last_diag()[2]["model_rate"])  # type: ignore[index]
-        assert abs(rate - 100) < 15
+        # Rates are measured on the sim clock. Sim time at half the wall rate (or slower,
+        # under load): 100 Hz of sim time is at most 50 Hz of wall time, so a wall-clock
+        # measurement cannot pass, whatever the load.
+        n_diag = len(p.diagnostics)
+        run_sim(106.0, 3.0, speed=0.5)
+        win = p.rate_window("model", since=n_diag - 1)
+        assert win is not None, p.last_diag()  # a count over a sim-time window
+        i, j = win
+        (ti, wi), (tj, wj) = p.diag_times[i], p.diag_times[j]
+        rate = float({kv.key: kv.value for kv in p.diagnostics[j].values}["model_rate"])
+        received = rate * (tj - ti)
+        assert received <= 100 * (tj - ti) + 1 + INPUT_DEPTH + 2  # 100 Hz of sim time sent
+        assert rate >= 1.5 * received / (wj - wi)  # not the wall-clock rate (<= half of it)
+        assert rate >= 50  # most of what was sent arrived
         n = len(p.drift)
         lag = Lag(FAST["a"], FAST["sample_period"], FAST["tau"])  # the bag loops
         run_sim(50.0, 3.0)
