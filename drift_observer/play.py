@@ -17,9 +17,11 @@ each input with the clock value that arrived before it (the drift observer node)
 stamps it with exactly its log time.
 
 ``--loop`` starts over at the end (the clock then jumps back, like ``ros2 bag play --loop``).
-``--wait-subscribers N`` holds the start until every topic has N matched subscribers,
-``--delay S`` for S more seconds (the clock stays at the bag's start meanwhile). Ctrl-C stops
-cleanly. rclpy is imported inside :func:`run` only, so the other commands stay ROS-free.
+``--wait-subscribers N`` holds the start until every topic has N matched subscribers (at most
+``--wait-timeout`` s, default 60; then it warns on stderr, naming the topics still short of
+subscribers, and plays anyway), ``--delay S`` for S more seconds (the clock stays at the
+bag's start meanwhile). Ctrl-C stops cleanly. rclpy is imported inside :func:`run` only, so
+the other commands stay ROS-free.
 """
 
 from __future__ import annotations
@@ -37,12 +39,15 @@ from typing import Any
 from .bags import Bag, BagError, open_bag
 from .errors import CliError
 
-__all__ = ["PASS_THROUGH", "add_arguments", "iter_messages", "run"]
+__all__ = ["PASS_THROUGH", "WAIT_SUBSCRIBERS_S", "add_arguments", "iter_messages", "run"]
 
 #: The CLI passes ``--ros-args ...`` through to rclpy.
 PASS_THROUGH = True
 
 _NS = 1_000_000_000
+#: Default of ``--wait-timeout``: how long ``--wait-subscribers`` waits before it warns and
+#: plays anyway (s).
+WAIT_SUBSCRIBERS_S = 60.0
 
 
 def iter_messages(bag: Bag, topics: list[str]) -> Iterator[tuple[int, str, float]]:
@@ -79,7 +84,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--delay", type=float, default=0.0, metavar="S",
                    help="wait S seconds after start-up before the first message (discovery)")
     p.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
-                   help="before playing, wait (up to 60 s) until every topic has N subscribers")
+                   help="before playing, wait until every topic has N subscribers (up to "
+                        "--wait-timeout, then warn on stderr and play anyway)")
+    p.add_argument("--wait-timeout", type=float, default=WAIT_SUBSCRIBERS_S, metavar="S",
+                   help="longest wait for --wait-subscribers, s (default %(default)g)")
     p.add_argument("--topics", nargs="+", metavar="TOPIC",
                    help="only these topics (default: every std_msgs/Float64 topic)")
     p.epilog = "ROS arguments go after --ros-args (e.g. --ros-args -r __ns:=/bench)."
@@ -94,6 +102,8 @@ def _check(args: argparse.Namespace) -> None:
         raise CliError(f"--clock-lead must be in [0, 1) s, got {args.clock_lead!r}")
     if args.wait_subscribers < 0:
         raise CliError(f"--wait-subscribers must be >= 0, got {args.wait_subscribers!r}")
+    if not (0.0 <= args.wait_timeout < 1e6):
+        raise CliError(f"--wait-timeout must be >= 0, got {args.wait_timeout!r}")
     if not (0.0 <= args.delay < 1e6):
         raise CliError(f"--delay must be >= 0, got {args.delay!r}")
     extra = list(getattr(args, "ros_args", []) or [])
@@ -148,10 +158,20 @@ def run(args: argparse.Namespace) -> int:
 
         if clock_pub is not None:
             send_clock(start_ns)
-        give_up = time.perf_counter() + 60.0
-        while args.wait_subscribers and time.perf_counter() < give_up and any(
-            p.get_subscription_count() < args.wait_subscribers for p in pubs.values()
-        ):
+        give_up = time.perf_counter() + args.wait_timeout
+
+        def short() -> list[str]:
+            n = args.wait_subscribers
+            return [t for t, p in pubs.items() if p.get_subscription_count() < n]
+
+        while args.wait_subscribers and short():
+            if time.perf_counter() >= give_up:
+                lacking = ", ".join(f"{t} ({pubs[t].get_subscription_count()})"
+                                    for t in short())
+                print(f"drift-observer play: warning: gave up waiting after "
+                      f"{args.wait_timeout:g} s for {args.wait_subscribers} subscriber(s) "
+                      f"on: {lacking}; playing anyway", file=sys.stderr)
+                break
             time.sleep(clock_period)
             if clock_pub is not None:
                 send_clock(start_ns)

@@ -33,7 +33,8 @@ def test_play_with_clock(tmp_path: Path, ros_env: dict[str, str]) -> None:
         start, end = b.start_ns, b.end_ns
     with recorder(topics) as rec:
         proc = subprocess.Popen([*CLI, "play", str(bag), "--rate", "2", "--clock",
-                                 "--delay", "1.5"], env=ros_env, stdout=subprocess.PIPE,
+                                 "--wait-subscribers", "1", "--delay", "0.5"],
+                                env=ros_env, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         try:
             rec.spin_until(lambda: proc.poll() is not None, timeout=30.0)
@@ -44,7 +45,7 @@ def test_play_with_clock(tmp_path: Path, ros_env: dict[str, str]) -> None:
                 proc.kill()
             _, err = proc.communicate(timeout=10)
         assert proc.returncode == 0, err
-        assert "Traceback" not in err
+        assert "Traceback" not in err and "warning" not in err  # the recorder subscribed
         # Every message arrives (reliable, loopback), in order, with its value.
         for t in topics:
             np.testing.assert_array_equal(rec.values(t), series[t].values)
@@ -54,14 +55,27 @@ def test_play_with_clock(tmp_path: Path, ros_env: dict[str, str]) -> None:
         assert clock[0] == start and clock[-1] == end
         all_t = np.unique(np.concatenate([s.t_ns for s in series.values()]))
         assert np.isin(all_t, clock).all()  # the clock is set to each message's time
+        # Timing, judged by robust statistics (a loaded 2-core machine may stall the player or
+        # the recorder now and then, which a max or a least-squares fit would pick up): the
+        # clock is updated about every 10 ms wall while playing (model messages every 20 ms
+        # of bag at rate 2, and --clock-rate 100 between them) ...
         playing = (clock > start) & (clock < end)
-        assert np.max(np.diff(wall[playing])) < 0.05  # >= 100 Hz-ish between messages
-        # Recorded timing scaled by --rate 2: 4 s of bag in about 2 s.
+        gaps = np.diff(wall[playing])
+        assert gaps.size > 100
+        assert np.median(gaps) < 0.02
+        assert np.quantile(gaps, 0.9) < 0.05
+        # ... and the bag's time runs at --rate 2 against the wall clock: the median of the
+        # rates over 0.25 s windows, and the whole span (4 s of bag in about 2 s). The bounds
+        # allow for a player slowed by a saturated CPU (measured 1.77 with both cores busy);
+        # rate 1 or 4 would be far outside them.
+        w, c = wall[playing], clock[playing] / 1e9
+        edges = np.searchsorted(w, np.arange(w[0], w[-1], 0.25))
+        rates = [(c[j] - c[i]) / (w[j] - w[i]) for i, j in zip(edges[:-1], edges[1:])
+                 if j > i and w[j] > w[i]]
+        assert len(rates) >= 5
+        assert np.median(rates) == pytest.approx(2.0, rel=0.25)
         mw = [m[2] for m in rec.messages if m[0] == "nox/model"]
-        assert abs((mw[-1] - mw[0]) - (end - start) / 1e9 / 2.0) < 0.3
-        # While playing, the clock follows the wall clock x rate.
-        slope = np.polyfit(wall[playing], clock[playing] / 1e9, 1)[0]
-        assert slope == pytest.approx(2.0, rel=0.1)
+        assert (mw[-1] - mw[0]) == pytest.approx((end - start) / 1e9 / 2.0, rel=0.25)
 
 
 def test_ctrl_c_stops_cleanly(tmp_path: Path, ros_env: dict[str, str]) -> None:
@@ -88,3 +102,19 @@ def test_play_bad_input(tmp_path: Path, ros_env: dict[str, str]) -> None:
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0
     assert proc.stderr.strip().count("\n") == 0 and "no such file" in proc.stderr
+
+
+def test_wait_subscribers_gives_up_with_a_warning(tmp_path: Path,
+                                                  ros_env: dict[str, str]) -> None:
+    """Nobody subscribes: after --wait-timeout the player says so on stderr and plays."""
+    bag = tmp_path / "b"
+    write_scenario_bag(bag, Scenario(duration=0.5, warmup=0.0, seed=2))
+    proc = subprocess.run([*CLI, "play", str(bag), "--topics", "nox/model", "nox/sensor",
+                           "--wait-subscribers", "2", "--wait-timeout", "0.5", "--rate", "4"],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert lines[0] == ("drift-observer play: warning: gave up waiting after 0.5 s for 2 "
+                        "subscriber(s) on: nox/model (0), nox/sensor (0); playing anyway")
+    assert lines[-1].startswith("published 57 messages on 2 topics")
+    assert "Traceback" not in proc.stderr
