@@ -16,6 +16,7 @@ from drift_observer.synth import Scenario, write_scenario_bag
 
 pytest.importorskip("rclpy")
 import contextlib
+import itertools
 
 from _ros_probe import recorder
 
@@ -70,7 +71,7 @@ def test_play_with_clock(tmp_path: Path, ros_env: dict[str, str]) -> None:
         # rate 1 or 4 would be far outside them.
         w, c = wall[playing], clock[playing] / 1e9
         edges = np.searchsorted(w, np.arange(w[0], w[-1], 0.25))
-        rates = [(c[j] - c[i]) / (w[j] - w[i]) for i, j in zip(edges[:-1], edges[1:])
+        rates = [(c[j] - c[i]) / (w[j] - w[i]) for i, j in itertools.pairwise(edges)
                  if j > i and w[j] > w[i]]
         assert len(rates) >= 5
         assert np.median(rates) == pytest.approx(2.0, rel=0.25)
