@@ -1,5 +1,10 @@
 """The live node fed by ``play --clock`` (sim time) and offline ``replay`` of the same bag
-give the same drift at the same steps, to rounding.
+give the same drift at the same steps, and the same estimate at every model message, to
+rounding.
+
+The bag has no timestamp jitter, so every 10th model message (and every sensor message) lies
+exactly on a step time: the case where "the steps before the message" (the node: step t_k
+runs once a clock value past t_k has arrived) and "the steps at or before it" differ.
 
 How that holds by construction: play sets /clock to a message's log time before publishing
 it (never past the next message's log time, with a gap on both sides so the two arrive in
@@ -39,16 +44,19 @@ def test_live_node_with_play_clock_matches_replay(tmp_path: Path,
                                                   ros_env: dict[str, str]) -> None:
     bag = tmp_path / "bench"
     write_scenario_bag(bag, Scenario(scenario="soi-steps", duration=24.0, warmup=3.0,
-                                     step_period=4.0, seed=7))
+                                     step_period=4.0, seed=7, jitter=0.0))
     replay_bag(bag, tmp_path / "replayed", Params())
-    ref = read_series(tmp_path / "replayed", "nox/drift").values
+    ref_t, ref = read_series(tmp_path / "replayed", "nox/drift")
+    tm, _ = read_series(bag, "nox/model")
+    assert np.isin(tm, ref_t).sum() >= 200  # model stamps on the step grid
+    ref_est = read_series(tmp_path / "replayed", "nox/estimate").values
 
     node = subprocess.Popen([*CLI, "node", "--ros-args", "-p", "use_sim_time:=true",
                              "-p", "qos_reliability:=reliable"], env=ros_env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     play: subprocess.Popen[str] | None = None
     try:
-        with recorder(["nox/drift"]) as rec:
+        with recorder(["nox/drift", "nox/estimate"]) as rec:
             up = rec.spin_until(lambda: rec.node.count_publishers("nox/drift") > 0, 30.0)
             assert up, "the node did not come up"
             play = subprocess.Popen(
@@ -58,7 +66,10 @@ def test_live_node_with_play_clock_matches_replay(tmp_path: Path,
             rec.spin_until(lambda: play is not None and play.poll() is not None, 60.0)
             rec.spin_until(lambda: False, 1.0)  # the last steps
             assert play.returncode == 0
-            got = np.array([m[1] for m in rec.messages])
+            got = np.array(rec.values("nox/drift"))
+            got_est = np.array(rec.values("nox/estimate"))
+            _, play_err = play.communicate(timeout=10)
+            assert "warning" not in play_err  # the node subscribed before playing
     finally:
         for p in (play, node):
             if p is not None and p.poll() is None:
@@ -73,3 +84,7 @@ def test_live_node_with_play_clock_matches_replay(tmp_path: Path,
     assert np.mean(diff < 1e-6) == 1.0, diff
     assert diff.max() < 1e-9
     assert np.sqrt(np.mean(diff**2)) < 1e-9
+    # nox/estimate at every model message (reliable, loopback: none lost), value by value.
+    assert got_est.size == ref_est.size
+    diff = np.abs(got_est - ref_est)
+    assert diff.max() < 1e-9, (np.flatnonzero(diff >= 1e-9), diff.max())
