@@ -353,11 +353,12 @@ class ArrivalOrder:
         self.live = live
         #: Latest clock value applied (ns), or None before the first one.
         self.clock_ns: int | None = None
-        self._events: list[tuple[int, int, int, float]] = []
+        self._events: list[tuple[int, int, int, int | float]] = []
         self._seq = 0
 
-    def add(self, kind: int, received_ns: int, value: float) -> None:
-        """One message: ``kind`` CLOCK (``value`` = clock ns), MODEL or SENSOR (ppm)."""
+    def add(self, kind: int, received_ns: int, value: int | float) -> None:
+        """One message: ``kind`` CLOCK (``value`` = clock ns, an int: a float would round
+        epoch nanoseconds to 256 ns), MODEL or SENSOR (``value`` in ppm)."""
         self._events.append((received_ns, kind, self._seq, value))
         self._seq += 1
 
@@ -373,7 +374,9 @@ class ArrivalOrder:
         live = self.live
         for _, kind, _, value in events:
             if kind == CLOCK:
-                self.clock_ns = c = int(value)
+                if not isinstance(value, int):
+                    raise TypeError("a clock value must be int nanoseconds")
+                self.clock_ns = c = value
                 out.extend(live.tick(c, inclusive=False))
             elif kind == MODEL:
                 if self.clock_ns is None:

@@ -367,13 +367,13 @@ def test_sim_time_arrival_order_equals_replay_on_grid_stamps(tmp_path: Path) -> 
     clock = -1
     for t, kind, v in msgs:
         if t != clock:  # play --clock: the clock is set to the message's time before it
-            arrivals.add(CLOCK, next(received), float(t))
+            arrivals.add(CLOCK, next(received), int(t))
             clock = t
         arrivals.add(kind, next(received), v)
     with open_bag(bag) as b:
         # The steps up to the end (a clock past the last message; ArrivalOrder takes clock
         # values as floats, 256 ns resolution at these times, so not just end + 1 ns).
-        arrivals.add(CLOCK, next(received), float(b.end_ns + 1_000_000))
+        arrivals.add(CLOCK, next(received), int(b.end_ns + 1_000_000))
     estimates, out = arrivals.process()
     np.testing.assert_array_equal(np.array(out.t_ns), ref_t)
     np.testing.assert_allclose(np.array(out.drift), ref_d, rtol=0, atol=1e-9)
