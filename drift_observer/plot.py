@@ -195,18 +195,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _replay_in_memory(args: argparse.Namespace, tmpdir: str) -> Path:
-    from .params import Params, load_params_yaml
-    from .replay import replay_bag
+    from .replay import params_from_args, replay_bag
 
-    values: dict[str, Any] = {}
-    if args.params:
-        values.update(load_params_yaml(args.params))
-    for key in ("a", "tau", "noise_ratio"):
-        v = getattr(args, key)
-        if v is not None:
-            values[key] = v
     out = Path(tmpdir) / "replayed"
-    res = replay_bag(args.input, out, Params.create(**values), model_topic=args.model_topic,
+    res = replay_bag(args.input, out, params_from_args(args), model_topic=args.model_topic,
                      sensor_topic=args.sensor_topic, truth_topic=args.truth_topic)
     if res.steps == 0:
         raise CliError(f"{args.input}: {_NO_STEPS}")

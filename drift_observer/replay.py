@@ -65,6 +65,7 @@ __all__ = [
     "ReplayResult",
     "add_arguments",
     "output_topics",
+    "params_from_args",
     "replay_bag",
     "run",
     "same_topic",
@@ -443,7 +444,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
 
 
-def _params(args: argparse.Namespace) -> Params:
+def params_from_args(args: argparse.Namespace) -> Params:
+    """``--params YAML`` overridden by ``--a/--tau/--noise-ratio``, validated (CliError)."""
     values: dict[str, Any] = {}
     if args.params is not None:
         values.update(load_params_yaml(args.params))
@@ -495,7 +497,7 @@ def format_result(res: ReplayResult) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """``drift-observer replay``."""
-    params = _params(args)
+    params = params_from_args(args)
     if not (0.0 <= args.metrics_skip < math.inf):
         raise CliError(f"--metrics-skip must be >= 0, got {args.metrics_skip!r}")
     progress = sys.stderr if sys.stderr.isatty() else None

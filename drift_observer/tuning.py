@@ -20,10 +20,9 @@ import numpy.typing as npt
 
 from .bags import MODEL_TOPIC, SCENARIO_KEY, SENSOR_TOPIC, TRUTH_TOPIC, BagError, open_bag
 from .errors import CliError
-from .params import Params, write_params_yaml
 from .sampling import Sampler
 
-__all__ = ["GridData", "grid_series", "load_grid", "write_params_atomic"]
+__all__ = ["GridData", "grid_series", "load_grid"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -117,13 +116,3 @@ def load_grid(
         except ValueError:
             scenario = None
     return GridData(t_ns, model, sensor, truth, float(sample_period), scenario)
-
-
-def write_params_atomic(path: str | os.PathLike[str], values: dict[str, Any]) -> None:
-    """Validate ``values`` (as the node would) and write them as a params YAML, atomically.
-
-    The file is written beside the target and renamed into place, so a reader (the node,
-    ``replay``) never sees a half-written file.
-    """
-    Params.create(**values)  # raises ValueError naming the parameter
-    write_params_yaml(path, values)
