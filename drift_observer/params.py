@@ -183,7 +183,8 @@ def load_params_yaml(
     Returns the :data:`PARAMS` values; the node-only names (:data:`NODE_ONLY_PARAMS`) are
     accepted and left out unless ``node_only`` (to write them back). Raises ``ValueError``
     with a one-line reason on unreadable or malformed files and on unknown parameter names
-    (a typo would otherwise be silently replaced by the default).
+    in this node's section (a typo would otherwise be silently replaced by the default);
+    unknown names in ``/**`` are left to the other nodes they are meant for.
     """
     try:
         text = Path(path).read_text()
@@ -196,6 +197,7 @@ def load_params_yaml(
     if not isinstance(doc, dict):
         raise ValueError(f"params file {path}: expected a mapping at the top level")
     found: dict[str, Any] = {}
+    shared: set[str] = set()  # names from '/**', meant for every node: others may not know them
     sections = [k for k in ("/**", node_name, "/" + node_name.lstrip("/")) if k in doc]
     for key in sections:
         section = doc[key]
@@ -203,7 +205,12 @@ def load_params_yaml(
             section.get("ros__parameters"), dict
         ):
             raise ValueError(f"params file {path}: '{key}' has no ros__parameters mapping")
-        found.update(section["ros__parameters"])
+        values = section["ros__parameters"]
+        if key == "/**":
+            shared.update(str(k) for k in values)
+        else:
+            shared.difference_update(str(k) for k in values)
+        found.update(values)
     if not sections:
         # A flat mapping of parameter values (no node sections, which are mappings).
         if not any(isinstance(v, dict) for v in doc.values()):
@@ -212,6 +219,8 @@ def load_params_yaml(
             raise ValueError(
                 f"params file {path}: no section for node '{node_name}' (or '/**')"
             )
+    for k in [k for k in found if k in shared and k not in _SPEC and k not in NODE_ONLY_PARAMS]:
+        del found[k]
     unknown = sorted(str(k) for k in found if k not in _SPEC and k not in NODE_ONLY_PARAMS)
     if unknown:
         raise ValueError(

@@ -216,8 +216,7 @@ def test_params_yaml_rejects_unknown_names_and_allows_node_only_ones(tmp_path: o
     assert "unknown parameter(s) noise_raito" in msg and str(out) in msg and "\n" not in msg
     out.write_text("/**:\n  ros__parameters: {bogus: 1}\n"
                    "drift_observer:\n  ros__parameters: {a: 0.5}\n")
-    with pytest.raises(ValueError, match=r"unknown parameter.*bogus"):
-        load_params_yaml(out)
+    assert load_params_yaml(out) == {"a": 0.5}  # '/**' is shared with other nodes
     out.write_text("a: 0.5\nnoise_raito: 2.0\n")  # flat mapping
     with pytest.raises(ValueError, match=r"unknown parameter.*noise_raito"):
         load_params_yaml(out)
@@ -276,3 +275,18 @@ def test_huge_clock_jumps_are_not_enumerated_but_give_the_same_steps(
     sparse = run(0)
     assert sparse == dense
     assert len(dense[0]) > 10
+
+
+def test_params_yaml_wildcard_section_may_hold_other_nodes_parameters(tmp_path: object) -> None:
+    from pathlib import Path
+
+    from drift_observer.params import load_params_yaml
+
+    f = Path(str(tmp_path)) / "shared.yaml"
+    f.write_text("/**:\n  ros__parameters: {use_sim_time: true, other_node_gain: 3, a: 0.7}\n"
+                 "drift_observer:\n  ros__parameters: {tau: 0.5}\n")
+    assert load_params_yaml(f) == {"a": 0.7, "tau": 0.5}
+    f.write_text("/**:\n  ros__parameters: {other_node_gain: 3}\n"
+                 "drift_observer:\n  ros__parameters: {noise_raito: 2.0}\n")
+    with pytest.raises(ValueError, match=r"unknown parameter.*noise_raito"):
+        load_params_yaml(f)
