@@ -110,11 +110,11 @@ def _record_live(bag: Path, params: Path, rate: float, duration_s: float,
             if node_proc.poll() is not None or time.monotonic() > deadline:
                 raise CliError("the node did not start")
             ex.spin_once(timeout_sec=0.1)
-        print(f"$ drift-observer play {bag} --clock --rate {rate:g} --clock-lead 0.001 "
+        print(f"$ drift-observer play {bag} --clock --rate {rate:g} "
               "--topics nox/model nox/sensor --wait-subscribers 1 --delay 1", flush=True)
         play_proc = subprocess.Popen(
             [sys.executable, "-m", "drift_observer.cli", "play", str(bag), "--clock",
-             "--rate", str(rate), "--clock-lead", "0.001", "--topics", "nox/model",
+             "--rate", str(rate), "--topics", "nox/model",
              "nox/sensor", "--wait-subscribers", "1", "--delay", "1"],
             env=env, stdout=subprocess.DEVNULL)
         deadline = time.monotonic() + 60.0 + 3.0 * duration_s / rate
