@@ -122,6 +122,8 @@ class Scenario:
             raise ValueError(f"a must be in (0, 1) for a simulated sensor, got {self.a!r}")
         if not (0.0 <= self.start < 9e9):
             raise ValueError(f"start must be in [0, 9e9) s, got {self.start!r}")
+        if not (0 <= self.seed < 2**63):
+            raise ValueError(f"seed must be in [0, 2^63), got {self.seed!r}")
         if self.duration * max(self.model_rate, self.sensor_rate) > 1e9:
             raise ValueError("duration x rate exceeds 1e9 messages")
 

@@ -120,3 +120,13 @@ def test_metadata_names_jazzy(tmp_path: Path) -> None:
     info = doc["rosbag2_bagfile_information"]
     assert info["ros_distro"] == "jazzy" and info["version"] == 9
     assert info["storage_identifier"] == "mcap"
+
+
+def test_negative_seed_is_refused_by_name(tmp_path: Path) -> None:
+    res = subprocess.run([sys.executable, "-m", "drift_observer.cli", "synth",
+                          str(tmp_path / "x"), "--scenario", "eudc", "--seed", "-1"],
+                         capture_output=True, text=True, check=False)
+    assert res.returncode == 1
+    assert res.stderr.strip().splitlines() == [
+        "drift-observer synth: error: seed must be in [0, 2^63), got -1"]
+    assert not (tmp_path / "x").exists()
