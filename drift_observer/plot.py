@@ -30,7 +30,13 @@ import numpy.typing as npt
 from .atomic import atomic_file
 from .bags import MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC, Bag, Series, open_bag
 from .errors import CliError
-from .replay import DRIFT_TOPIC, REPLAY_KEY, TRUE_DRIFT_TOPIC, output_topics
+from .replay import (
+    DRIFT_TOPIC,
+    REPLAY_KEY,
+    TRUE_DRIFT_TOPIC,
+    add_topic_arguments,
+    output_topics,
+)
 
 __all__ = ["add_arguments", "plot_bag", "run"]
 
@@ -186,12 +192,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tau", type=float, help="sensor delay, s (raw bag)")
     parser.add_argument("--noise-ratio", type=float, help="noise ratio (raw bag)")
     parser.add_argument("--title", help="figure title (default: bag name and parameters)")
-    parser.add_argument("--model-topic", default=MODEL_TOPIC, metavar="TOPIC",
-                        help="model input (default %(default)s; x and /x are the same topic)")
-    parser.add_argument("--sensor-topic", default=SENSOR_TOPIC, metavar="TOPIC",
-                        help="sensor input (default %(default)s)")
-    parser.add_argument("--truth-topic", default=TRUTH_TOPIC, metavar="TOPIC",
-                        help="ground truth, drawn if present (default %(default)s)")
+    add_topic_arguments(parser, "ground truth, drawn if present")
 
 
 def _replay_in_memory(args: argparse.Namespace, tmpdir: str) -> Path:

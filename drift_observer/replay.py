@@ -422,6 +422,16 @@ def _run(
 # ----------------------------------------------------------------------------- CLI
 
 
+def add_topic_arguments(p: argparse.ArgumentParser, truth_help: str) -> None:
+    """``--model-topic``, ``--sensor-topic``, ``--truth-topic`` (replay and plot)."""
+    p.add_argument("--model-topic", default=MODEL_TOPIC, metavar="TOPIC",
+                   help="model input (default %(default)s; x and /x are the same topic)")
+    p.add_argument("--sensor-topic", default=SENSOR_TOPIC, metavar="TOPIC",
+                   help="sensor input (default %(default)s)")
+    p.add_argument("--truth-topic", default=TRUTH_TOPIC, metavar="TOPIC",
+                   help=f"{truth_help} (default %(default)s)")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``drift-observer replay``."""
     p = parser
@@ -432,12 +442,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--a", type=float, help="override the sensor pole a")
     p.add_argument("--tau", type=float, help="override the sensor delay tau (s)")
     p.add_argument("--noise-ratio", type=float, help="override noise_ratio")
-    p.add_argument("--model-topic", default=MODEL_TOPIC, metavar="TOPIC",
-                   help="model input (default %(default)s; x and /x are the same topic)")
-    p.add_argument("--sensor-topic", default=SENSOR_TOPIC, metavar="TOPIC",
-                   help="sensor input (default %(default)s)")
-    p.add_argument("--truth-topic", default=TRUTH_TOPIC, metavar="TOPIC",
-                   help="ground truth for the metrics, if the bag has it (default %(default)s)")
+    add_topic_arguments(p, "ground truth for the metrics, if the bag has it")
     p.add_argument("--metrics-skip", type=float, default=0.0, metavar="S",
                    help="leave the first S seconds out of the metrics (default 0)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
