@@ -504,14 +504,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "if tau needs it)")
 
 
-def base_params(path: str | None, **overrides: Any) -> tuple[Any, dict[str, Any]]:
-    """``(Params, node-only values)`` from the params file ``path`` (or the defaults) with
-    the ``overrides`` that are not None (command-line options) applied; ``ValueError``."""
-    from .params import NODE_ONLY_PARAMS, Params, load_params_yaml
+def param_values(path: str | None, **overrides: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(values, node-only values)`` given by the params file ``path`` (if any) with the
+    ``overrides`` that are not None (command-line options) applied; defaults not filled in."""
+    from .params import NODE_ONLY_PARAMS, load_params_yaml
 
     values = load_params_yaml(path, node_only=True) if path else {}
     node_only = {k: values.pop(k) for k in list(values) if k in NODE_ONLY_PARAMS}
     values.update({k: v for k, v in overrides.items() if v is not None})
+    return values, node_only
+
+
+def base_params(path: str | None, **overrides: Any) -> tuple[Any, dict[str, Any]]:
+    """``(Params, node-only values)`` from the params file ``path`` (or the defaults) with
+    the ``overrides`` that are not None (command-line options) applied; ``ValueError``."""
+    from .params import Params
+
+    values, node_only = param_values(path, **overrides)
     return Params.create(**values), node_only
 
 

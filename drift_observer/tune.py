@@ -406,18 +406,11 @@ def _sensor_model(args: argparse.Namespace,
                   grid_loader: Any) -> tuple[Any, dict[str, Any], str]:
     """Resolve (Params, node-only values of the params file, source) from
     --params/--a/--tau, identifying a and/or tau from the bag if absent."""
-    from .params import NODE_ONLY_PARAMS, Params, load_params_yaml
+    from .identify import param_values
+    from .params import Params
 
-    values: dict[str, Any] = {}
-    if args.params:
-        values.update(load_params_yaml(args.params, node_only=True))
-    node_only = {k: values.pop(k) for k in list(values) if k in NODE_ONLY_PARAMS}
-    if args.sample_period is not None:
-        values["sample_period"] = args.sample_period
-    if args.a is not None:
-        values["a"] = args.a
-    if args.tau is not None:
-        values["tau"] = args.tau
+    values, node_only = param_values(args.params, sample_period=args.sample_period,
+                                     a=args.a, tau=args.tau)
     source = "params" if args.params else "arguments"
     if "a" not in values or "tau" not in values:
         from .identify import identify_arrays, with_fit
