@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import random
 import statistics
 import subprocess
 import sys
@@ -58,8 +57,8 @@ def cpu_seconds(pid: int) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--domain", type=int, default=random.randint(60, 79),
-                    help="ROS_DOMAIN_ID for this run (default: random in 60..79)")
+    ap.add_argument("--domain", type=int, default=None,
+                    help="ROS_DOMAIN_ID for this run (default: the first free one in 60..79)")
     ap.add_argument("--rounds", type=int, default=6, help="interleaved latency rounds")
     ap.add_argument("--per-round", type=int, default=150, help="messages per round")
     ap.add_argument("--seconds", type=float, default=5.0, help="duration of the 1 kHz run")
@@ -73,6 +72,10 @@ def main() -> int:
 
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.pop("ROS_STATIC_PEERS", None)
+    if args.domain is None:
+        from drift_observer.io.domain_lock import claim_domain
+
+        args.domain = claim_domain(60, 79)
     os.environ["ROS_DOMAIN_ID"] = str(args.domain)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import shlex
 import signal
 import subprocess
@@ -75,7 +74,9 @@ def _ros_env() -> dict[str, str]:
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env.pop("ROS_STATIC_PEERS", None)
-    env["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(50, 59))  # tests use 1..49
+    from .io.domain_lock import claim_domain
+
+    env["ROS_DOMAIN_ID"] = str(claim_domain(50, 59))  # tests use 1..49; held while we run
     env["PYTHONUNBUFFERED"] = "1"
     return env
 

@@ -9,7 +9,18 @@ venv="${VENV:-$repo/.venv}"
 export PATH="$venv/bin:$PATH"
 # Loopback-only DDS and a domain of this run's own, should anything start a participant.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( 101 + $$ % 100 ))}"
+# The first id in 101..200 whose lock file (drift_observer/io/domain_lock.py) this shell can
+# flock; the lock is held on fd 9 until the script exits.
+if [ -z "${ROS_DOMAIN_ID:-}" ]; then
+    lockdir="${TMPDIR:-/tmp}/drift_observer-ros-domains"
+    mkdir -p "$lockdir"
+    for id in $(seq 101 200); do
+        exec 9>"$lockdir/$id.lock"
+        if flock -n 9; then export ROS_DOMAIN_ID=$id; break; fi
+        exec 9>&-
+    done
+    [ -n "${ROS_DOMAIN_ID:-}" ] || { echo "no free ROS_DOMAIN_ID in 101..200" >&2; exit 1; }
+fi
 
 command -v colcon >/dev/null || { echo "colcon not found: pip install -e '.[dev]'" >&2; exit 2; }
 

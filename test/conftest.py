@@ -7,10 +7,11 @@ process are set before anything imports rclpy; subprocesses inherit them (use ``
 from __future__ import annotations
 
 import os
-import random
 from pathlib import Path
 
 import pytest
+
+from drift_observer.io.domain_lock import claim_domain
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.pop("ROS_STATIC_PEERS", None)
@@ -18,8 +19,8 @@ if "DRIFT_OBSERVER_TEST_DOMAIN" in os.environ:
     os.environ["ROS_DOMAIN_ID"] = os.environ["DRIFT_OBSERVER_TEST_DOMAIN"]
 else:
     # 1..49 (the demo uses 50..59, bench_node 60..79, the colcon check 101..200): a domain
-    # of this run's own, so parallel runs do not cross-talk.
-    os.environ["ROS_DOMAIN_ID"] = str(random.Random(os.getpid()).randint(1, 49))
+    # of this run's own, claimed with a lock file, so parallel runs can never share one.
+    os.environ["ROS_DOMAIN_ID"] = str(claim_domain(1, 49))
 os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "1")
 
 
