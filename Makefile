@@ -14,7 +14,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 $(STAMP): setup.py setup.cfg package.xml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[ros,plot,test,dev]'
+	$(PY) -m pip install --quiet -e '.[ros,plot,test,dev,fleet]'
 	touch $(STAMP)
 
 setup: $(STAMP)

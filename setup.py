@@ -70,6 +70,8 @@ setup(
         "plot": ["matplotlib>=3.6,<4"],
         # ASAM MDF (MDF4/MDF3) bench recordings: drift-observer convert/export.
         "mdf": ["asammdf>=8,<9"],
+        # drift-observer fleet: many recordings on a Dask cluster (local or remote).
+        "fleet": ["dask[distributed]>=2024.1"],
         "test": [
             "pytest>=7",
             "hypothesis>=6.80",

@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("drift_observer.demo", "the end-to-end demo on a built-in synthetic bench"),
     "convert": ("drift_observer.tools.convert", "an MDF4/MDF3 or CSV bench recording as a bag"),
     "export": ("drift_observer.tools.export", "a bag's Float64 topics as MDF4 channels or CSV"),
+    "fleet": ("drift_observer.tools.fleet", "replay many recordings on Dask into one summary"),
 }
 
 

@@ -201,6 +201,9 @@ class ReplayResult:
     #: The drift map (None when it is off): grid, files, counters, coverage, and the learned
     #: map's error at the visited nodes when the bag carries the true map.
     drift_map: dict[str, Any] | None = None
+    #: ``nox/drift`` as written (finite values): ``{"n", "mean", "min", "max"}`` (the fleet
+    #: summary's drift columns); mean/min/max are None without a written value.
+    drift_stats: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         """Plain, JSON-serialisable dict."""
@@ -227,6 +230,7 @@ class ReplayResult:
             "final_drift_std": self.final_drift_std,
             "drift_std_coverage": self.drift_std_coverage,
             "drift_map": self.drift_map,
+            "drift_stats": self.drift_stats,
         }
 
 
@@ -513,6 +517,28 @@ def _finite(t: Int64Array, v: FloatArray) -> tuple[Series, int]:
     return Series(t[ok], v[ok]), int(ok.size - np.count_nonzero(ok))
 
 
+class _Extremes:
+    """Count, mean, min and max of the finite values seen (mean by a scaled running sum, as
+    :class:`ErrorStats` does, so it cannot overflow)."""
+
+    def __init__(self) -> None:
+        self.stats = ErrorStats()
+        self.lo = math.inf
+        self.hi = -math.inf
+
+    def add(self, values: FloatArray) -> None:
+        if values.size:
+            self.stats.add(values, np.zeros(values.size))
+            self.lo = min(self.lo, float(values.min()))
+            self.hi = max(self.hi, float(values.max()))
+
+    def as_dict(self) -> dict[str, Any]:
+        d = self.stats.as_dict()
+        n = int(d["n"])
+        return {"n": n, "mean": d["mean_error"],
+                "min": self.lo if n else None, "max": self.hi if n else None}
+
+
 class _Coverage:
     """Share of steps whose drift error lies within ±2 ``nox/drift_std``."""
 
@@ -576,6 +602,7 @@ class _Replay:
         self.last_in = bag.start_ns
         self.true_drift_last: float | None = None
         self.last_step_ns: int | None = None
+        self.drift_acc = _Extremes()
 
     # ----------------------------------------------------------------- per chunk
 
@@ -648,6 +675,7 @@ class _Replay:
                 series[topic], bad = _finite(series[topic].t_ns, series[topic].values)
                 if topic != self.topics.extra[0]:  # drift_std is NaN (unknown) by design
                     self.result.non_finite_outputs += bad  # before the first sensor update
+        self.drift_acc.add(series[self.topics.outputs[1]].values)
         if before is None and self.last_step_ns is not None:
             self._write_map(self.last_step_ns)  # the end: the final map, at the last step
         # Every later message is stamped >= now (later aligned values: >= now - d*T).
@@ -767,6 +795,7 @@ class _Replay:
         r.final_drift = theta if math.isfinite(theta) else None
         std = self.pipe.drift_std.value
         r.final_drift_std = std if math.isfinite(std) else None
+        r.drift_stats = self.drift_acc.as_dict()
         if self.coverage is not None:
             r.drift_std_coverage = self.coverage.as_dict()
         lr = self.pipe.learner
