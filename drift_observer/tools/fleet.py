@@ -56,7 +56,6 @@ from importlib.metadata import version as package_version
 from pathlib import Path
 from typing import Any, TextIO
 
-from .. import __version__
 from ..core.params import Params
 from ..core.pipeline import MapConfig
 from ..core.topics import FUEL_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, SPEED_TOPIC, TRUTH_TOPIC
@@ -102,6 +101,14 @@ OUT_ENTRIES = frozenset({"summary.csv", "summary.json", "fleet.png", "maps", "ru
 FAULT_KILL_ENV = "DRIFT_OBSERVER_FLEET_FAULT_KILL"
 #: Retries of a task whose worker died (Dask's ``allowed-failures``) on the local cluster.
 ALLOWED_FAILURES = 1
+def _own_version() -> str:
+    """This drift_observer's version (the installed distribution's)."""
+    try:
+        return package_version("drift_observer")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 #: Most worker processes ``--workers`` may ask for.
 MAX_WORKERS = 1024
 #: Seconds to wait for an existing scheduler to answer.
@@ -495,7 +502,7 @@ def worker_versions() -> dict[str, str]:
     pay for it) and says which drift_observer the worker has."""
     from . import replay  # noqa: F401
 
-    return {"drift_observer": __version__, "python": platform.python_version()}
+    return {"drift_observer": _own_version(), "python": platform.python_version()}
 
 
 def _ignore_sigint_plugin() -> Any:
@@ -628,7 +635,7 @@ class _Out:
     def document(self, complete: bool) -> dict[str, Any]:
         import numpy
 
-        versions = {"drift_observer": __version__, "python": platform.python_version(),
+        versions = {"drift_observer": _own_version(), "python": platform.python_version(),
                     "numpy": numpy.__version__}
         for dist in ("dask", "distributed"):
             with contextlib.suppress(PackageNotFoundError):
@@ -802,10 +809,10 @@ def _check_workers(client: Any) -> None:
     except Exception as exc:
         raise InputError(f"the workers cannot run drift_observer: {one_line(str(exc))}") from None
     other = {w: v["drift_observer"] for w, v in versions.items()
-             if v.get("drift_observer") != __version__}
+             if v.get("drift_observer") != _own_version()}
     if other:
         w, v = next(iter(other.items()))
-        raise InputError(f"worker {w} runs drift_observer {v}, this client {__version__}: "
+        raise InputError(f"worker {w} runs drift_observer {v}, this client {_own_version()}: "
                          "install the same version on every worker")
 
 
