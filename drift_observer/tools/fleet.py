@@ -109,6 +109,11 @@ def _own_version() -> str:
         return "unknown"
 
 
+#: Scheduler settings of the local cluster: one retry of a task whose worker died, and each
+#: worker holds only the task it runs (``worker-saturation`` 1: with more, a task queued
+#: behind one that kills the worker would die with it, and twice is a failed row).
+LOCAL_CONFIG: dict[str, Any] = {"distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
+                                "distributed.scheduler.worker-saturation": 1.0}
 #: Most worker processes ``--workers`` may ask for.
 MAX_WORKERS = 1024
 #: Seconds to wait for an existing scheduler to answer.
@@ -774,10 +779,10 @@ def _local_client(workers: int, local_dir: str) -> Iterator[Any]:
     import dask
 
     d = _distributed()
-    with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
-                          "distributed.worker.daemon": True}):
+    with dask.config.set(LOCAL_CONFIG):
         cluster = d.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                host="127.0.0.1", dashboard_address=None,
+                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                                silence_logs=logging.CRITICAL, local_directory=local_dir)
         try:
             client = d.Client(cluster)
