@@ -29,7 +29,7 @@ import pytest
 
 pytest.importorskip("distributed")
 
-from _fleet import (  # noqa: E402
+from _fleet import (
     KILL_NAME,
     assert_close,
     bad_recordings,
@@ -41,10 +41,10 @@ from _fleet import (  # noqa: E402
     synth,
 )
 
-from drift_observer.cli import main  # noqa: E402
-from drift_observer.errors import CliError, OutputError  # noqa: E402
-from drift_observer.io.bags import open_bag  # noqa: E402
-from drift_observer.tools.fleet import (  # noqa: E402
+from drift_observer.cli import main
+from drift_observer.errors import CliError, OutputError
+from drift_observer.io.bags import open_bag
+from drift_observer.tools.fleet import (
     COLUMNS,
     FAULT_KILL_ENV,
     FleetOptions,
