@@ -60,7 +60,7 @@ from ..core.params import Params
 from ..core.pipeline import MapConfig
 from ..core.topics import FUEL_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, SPEED_TOPIC, TRUTH_TOPIC
 from ..errors import CliError, DriftObserverError, InputError
-from ..io.atomic import atomic_file, termination_guard
+from ..io.atomic import atomic_file, creating_temporary, termination_guard
 from ..io.bags import open_bag
 from ..io.csv_table import CsvOptions, format_iso_ns, is_csv_path, parse_start
 from ..io.mdf import is_mdf_path
@@ -158,7 +158,7 @@ class FleetOptions:
     def row_options(self) -> dict[str, Any]:
         """The options that decide the rows (recorded in summary.json, checked on resume)."""
         d = asdict(self)
-        for k in ("workers", "scheduler", "resume", "force"):
+        for k in ("workers", "scheduler", "resume", "keep_outputs", "force"):
             d.pop(k)
         return d
 
@@ -779,12 +779,15 @@ def _local_client(workers: int, local_dir: str) -> Iterator[Any]:
     import dask
 
     d = _distributed()
+    cluster: Any = None
     with dask.config.set(LOCAL_CONFIG):
-        cluster = d.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               host="127.0.0.1", dashboard_address=None,
-                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                               silence_logs=logging.CRITICAL, local_directory=local_dir)
         try:
+            with creating_temporary():  # a SIGTERM meanwhile is raised once it can be closed
+                cluster = d.LocalCluster(
+                    n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                    dashboard_address=None,
+                    scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                    silence_logs=logging.CRITICAL, local_directory=local_dir)
             client = d.Client(cluster)
             try:
                 client.register_plugin(_ignore_sigint_plugin())
@@ -792,7 +795,8 @@ def _local_client(workers: int, local_dir: str) -> Iterator[Any]:
             finally:
                 client.close()
         finally:
-            cluster.close()
+            if cluster is not None:
+                cluster.close()
 
 
 @contextlib.contextmanager
