@@ -39,6 +39,13 @@ def benches(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+@pytest.fixture(scope="module")
+def client() -> Any:
+    """A loopback cluster of this process's own (for the resumed runs and the comparisons)."""
+    with local_cluster(2) as c:
+        yield c
+
+
 def _wait_rows(csv_path: Path, n: int, proc: subprocess.Popen[str], timeout: float) -> int:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -60,7 +67,7 @@ def _gone(procs: list[Any], timeout: float = 60.0) -> None:
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_signal_leaves_finished_rows_nothing_running_and_resume_completes(
-        benches: Path, tmp_path: Path, sig: signal.Signals, code: int) -> None:
+        benches: Path, tmp_path: Path, client: Any, sig: signal.Signals, code: int) -> None:
     out = tmp_path / "out"
     proc = subprocess.Popen([*FLEET, str(benches), str(out), "--workers", "1",
                              "--keep-outputs"], env=env_for_cli(), text=True,
@@ -89,9 +96,7 @@ def test_signal_leaves_finished_rows_nothing_running_and_resume_completes(
     stamps = {r["recording"]: (out / "runs" / f"{r['recording']}.replay" / "metadata.yaml")
               .stat().st_mtime_ns for r in before}
     # Resume (here on a cluster of this process's own): only the missing rows are made.
-    with local_cluster(2) as client:
-        s = run_fleet([benches], out, FleetOptions(keep_outputs=True, resume=True),
-                      client=client)
+    s = run_fleet([benches], out, FleetOptions(keep_outputs=True, resume=True), client=client)
     assert s.complete and s.total == 10 and s.failed == 0 and s.resumed == len(before)
     after = {r["recording"]: r for r in read_summary(out / "summary.csv")}
     assert len(after) == 10
@@ -106,8 +111,8 @@ def test_signal_leaves_finished_rows_nothing_running_and_resume_completes(
     assert len(r.stderr.strip().splitlines()) == 1
 
 
-def test_loopback_scheduler_and_two_workers_give_the_local_rows(benches: Path,
-                                                                tmp_path: Path) -> None:
+def test_loopback_scheduler_and_two_workers_give_the_local_rows(benches: Path, tmp_path: Path,
+                                                                client: Any) -> None:
     sched_file = tmp_path / "scheduler.json"
     env = env_for_cli()
     env["DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES"] = "1"
@@ -152,8 +157,7 @@ def test_loopback_scheduler_and_two_workers_give_the_local_rows(benches: Path,
                 p.kill()
                 p.wait()
     local = tmp_path / "local"
-    with local_cluster(2) as client:
-        run_fleet([tmp_path / "in"], local, FleetOptions(), client=client)
+    run_fleet([tmp_path / "in"], local, FleetOptions(), client=client)
     for row in read_summary(local / "summary.csv"):
         assert remote[row["recording"]] == row
 
