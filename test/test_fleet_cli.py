@@ -21,10 +21,10 @@ from typing import Any
 import pytest
 
 pytest.importorskip("distributed")
-import psutil  # noqa: E402 - a dependency of distributed
-from _fleet import bad_recordings, children_of, env_for_cli, local_cluster, synth  # noqa: E402
+import psutil
+from _fleet import bad_recordings, children_of, env_for_cli, local_cluster, synth
 
-from drift_observer.tools.fleet import FleetOptions, read_summary, run_fleet  # noqa: E402
+from drift_observer.tools.fleet import FleetOptions, read_summary, run_fleet
 
 BIN = Path(sys.executable).parent
 FLEET = [str(BIN / "drift-observer"), "fleet"]
