@@ -329,3 +329,35 @@ def test_progress_lines_when_piped_and_a_bar_on_a_terminal(fleet: dict[str, Path
     assert "ETA" in lines[0] and "\r" not in piped.getvalue()
     bar = tty.getvalue()
     assert bar.count("\r") == 2 and "[########################] 2/2 done" in bar
+
+
+def test_synth_fleet_demo_ages_per_bench_and_fleet_shows_it(client: Any,
+                                                           tmp_path: Path) -> None:
+    from drift_observer.io.bags import read_scenario
+    from drift_observer.tools.synth_fleet import write_fleet
+
+    root = tmp_path / "dept"
+    # Ten weeks between recordings: each bench's offset steps by 10 x its weekly ageing.
+    plan = write_fleet(root, 6, benches=2, duration=120.0, interval_days=70.0)
+    assert sorted(p.relative_to(root).as_posix() for p, _ in plan) == [
+        "bench-a/run-00000.mcap", "bench-a/run-00001.mcap", "bench-a/run-00002.mcap",
+        "bench-b/run-00000.mcap", "bench-b/run-00001.mcap", "bench-b/run-00002.mcap"]
+    sc = {p.relative_to(root).as_posix(): read_scenario(p) for p, _ in plan}
+    assert sc["bench-a/run-00002.mcap"]["drift"]["offset"] == pytest.approx(30.0)
+    assert sc["bench-b/run-00002.mcap"]["drift"]["offset"] == pytest.approx(-20.0)
+    assert sc["bench-a/run-00000.mcap"]["a"] != sc["bench-b/run-00000.mcap"]["a"]
+    out = tmp_path / "out"
+    run_fleet([root], out, FleetOptions(identify=True), client=client)
+    rows = _rows(out)
+    for bench, sign in (("bench-a", 1.0), ("bench-b", -1.0)):
+        means = [rows[f"{bench}/run-{j:05d}.mcap"]["drift_mean"] for j in range(3)]
+        assert sign * (means[1] - means[0]) > 5 and sign * (means[2] - means[1]) > 5, means
+        truth = sc[f"{bench}/run-00000.mcap"]
+        for j in range(3):
+            row = rows[f"{bench}/run-{j:05d}.mcap"]
+            assert abs(row["a"] - truth["a"]) < 0.03 and abs(row["tau"] - truth["tau"]) < 0.15
+    starts = [rows[f"bench-a/run-{j:05d}.mcap"]["start"] for j in range(3)]
+    assert starts == sorted(starts)
+    assert main(["synth", str(root), "--scenario", "soi-steps", "--fleet", "2",
+                 "--duration", "20", "--force"]) == 0
+    assert sorted(p.name for p in root.iterdir()) == ["bench-a", "bench-b"]

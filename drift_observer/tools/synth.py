@@ -114,6 +114,7 @@ class Scenario:
     drift_amplitude: float = 40.0  # ppm
     drift_period: float = 0.0  # s; 0 = random in [0.8, 1.2] x duration (>= 60 s)
     drift_phase: float = math.nan  # rad; NaN = random
+    drift_offset: float = 0.0  # ppm added to the drift (an aged sensor: synth --fleet)
     warmup: float = 10.0  # s of NaN sensor output at the start
     jitter: float = 0.002  # s, std of timestamp jitter (clipped to 0.4 periods)
     step_period: float = 8.0  # s between SOI steps (soi-steps)
@@ -134,6 +135,8 @@ class Scenario:
             v = getattr(self, name)
             if not (0.0 < v < math.inf):
                 raise ValueError(f"{name} must be in (0, inf), got {v!r}")
+        if not math.isfinite(self.drift_offset):
+            raise ValueError(f"drift_offset must be finite, got {self.drift_offset!r}")
         for name in ("model_noise", "sensor_noise", "drift_amplitude", "drift_period",
                      "warmup", "jitter", "tau"):
             v = getattr(self, name)
@@ -396,10 +399,10 @@ class _Signals:
 
     def drift(self, t_rel: FloatArray) -> FloatArray:
         own = self.kind.drift(t_rel)
-        if own is not None:
-            return own
         sc = self.sc
-        out: FloatArray = sc.drift_amplitude * np.sin(
+        if own is not None:
+            return own + sc.drift_offset if sc.drift_offset else own
+        out: FloatArray = sc.drift_offset + sc.drift_amplitude * np.sin(
             2.0 * np.pi * t_rel / sc.drift_period + sc.drift_phase
         )
         return out
@@ -543,7 +546,8 @@ class _Generator:
             time_constant=sc.time_constant,
             delay_steps=tau_to_steps(sc.tau, sc.sample_period),
             drift={
-                "form": "amplitude * sin(2 pi (t - start) / period + phase)",
+                "form": "offset + amplitude * sin(2 pi (t - start) / period + phase)",
+                "offset": sc.drift_offset,
                 "meaning": "theta = truth - model (without noise), the observer's drift",
                 "amplitude": sc.drift_amplitude,
                 "period": sc.drift_period,
@@ -614,6 +618,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="op-map: ageing of the drift, ppm per hour (default 10)")
     p.add_argument("--start", type=float, default=d.start,
                    help="first timestamp, s since the epoch (default %(default)s)")
+    p.add_argument("--fleet", type=int, metavar="N", default=None,
+                   help="write N recordings of several benches into the folder OUT (sensors "
+                        "with different a and tau, drifts that age; docs/fleet.md)")
+    p.add_argument("--benches", type=int, metavar="B", default=3,
+                   help="with --fleet: number of benches (default %(default)s)")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
 
 
@@ -622,6 +631,17 @@ def run(args: argparse.Namespace) -> int:
     duration = args.duration
     if duration is None:
         duration = SCENARIO_KINDS[args.scenario].default_duration
+    if args.fleet is not None:
+        from .synth_fleet import format_fleet, write_fleet
+
+        try:
+            fleet = write_fleet(args.out, args.fleet, benches=min(args.benches, args.fleet),
+                                scenario=args.scenario, duration=duration, seed=args.seed,
+                                start=args.start, force=args.force)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        print(format_fleet(args.out, fleet))
+        return 0
     sc = Scenario(
         scenario=args.scenario, duration=duration, seed=args.seed, start=args.start,
         model_rate=args.model_rate, sensor_rate=args.sensor_rate, engine_rate=args.engine_rate,
