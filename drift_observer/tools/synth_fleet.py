@@ -99,7 +99,7 @@ def write_fleet(
         sc = Scenario(scenario=scenario, duration=duration, seed=seed * 1_000_003 + i,
                       start=start + j * interval_days * _DAY_S + k * 3600.0, a=b.a,
                       tau=b.tau, drift_amplitude=10.0,
-                      drift_offset=b.ageing_ppm_per_week * age_weeks)
+                      drift_offset=b.ageing_ppm_per_week * age_weeks + 0.0)  # no -0
         sc.validate()
         plan.append((root / f"bench-{chr(ord('a') + k)}" / f"run-{j:05d}.mcap", sc))
     check_output(root, [], force, replaceable=_replaceable)
