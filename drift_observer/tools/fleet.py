@@ -992,9 +992,9 @@ def _plot(state: _Out, progress: TextIO | None) -> str | None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``drift-observer fleet``."""
     p = parser
-    p.add_argument("paths", nargs="+", metavar="IN... OUT",
-                   help="recordings (bags, .mcap, MDF4/MDF3, CSV) or folders searched "
-                        "recursively, then the output directory OUT")
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="IN... OUT: recordings (bags, .mcap, MDF4/MDF3, CSV) or folders "
+                        "searched recursively, then the output directory OUT")
     p.add_argument("--params", metavar="YAML", help="the node's params file (as replay)")
     p.add_argument("--a", type=float, help="override the sensor pole a")
     p.add_argument("--tau", type=float, help="override the sensor delay tau (s)")
