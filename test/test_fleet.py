@@ -42,7 +42,7 @@ from _fleet import (
 )
 
 from drift_observer.cli import main
-from drift_observer.errors import CliError, OutputError
+from drift_observer.errors import CliError, InputError, OutputError
 from drift_observer.io.bags import open_bag
 from drift_observer.tools.fleet import (
     COLUMNS,
@@ -361,3 +361,14 @@ def test_synth_fleet_demo_ages_per_bench_and_fleet_shows_it(client: Any,
     assert main(["synth", str(root), "--scenario", "soi-steps", "--fleet", "2",
                  "--duration", "20", "--force"]) == 0
     assert sorted(p.name for p in root.iterdir()) == ["bench-a", "bench-b"]
+
+
+def test_an_unreachable_scheduler_is_one_line_and_writes_nothing(
+        fleet: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import drift_observer.tools.fleet as fleet_mod
+
+    monkeypatch.setattr(fleet_mod, "CONNECT_TIMEOUT_S", 2.0)
+    with pytest.raises(InputError, match=r"scheduler tcp://127\.0\.0\.1:1: cannot connect"):
+        run_fleet([fleet["root"]], tmp_path / "out",
+                  FleetOptions(scheduler="tcp://127.0.0.1:1"))  # loopback, nobody listens
+    assert not (tmp_path / "out").exists()

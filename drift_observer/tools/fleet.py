@@ -825,9 +825,10 @@ def _check_workers(client: Any) -> None:
                          "install the same version on every worker")
 
 
-def _prepare_out(out: Path, inputs: Sequence[str | os.PathLike[str]], opts: FleetOptions) -> None:
-    """Guard OUT (never an input, inside one or holding one); replace it with ``force``;
-    check that a resumed OUT was made with the same row options."""
+def _check_out(out: Path, inputs: Sequence[str | os.PathLike[str]], opts: FleetOptions) -> bool:
+    """Guard OUT (never an input, inside one or holding one; replaced only with ``force``,
+    and only a fleet's OUT); a resumed OUT must have been made with the same row options.
+    True if OUT is to be continued (``resume`` of an existing OUT). Writes nothing."""
     if opts.resume and out.exists():
         check_output(out, inputs, force=True, replaceable=_fleet_out)
         doc_path = out / "summary.json"
@@ -842,13 +843,17 @@ def _prepare_out(out: Path, inputs: Sequence[str | os.PathLike[str]], opts: Flee
                           if (was or {}).get(k) != now.get(k))
             raise _usage(f"{out} was made with other options ({', '.join(diff)}): resume "
                          "with the same options, or start anew with force")
-        return
+        return True
     check_output(out, inputs, force=opts.force, replaceable=_fleet_out)
-    if out.exists() or out.is_symlink():
-        if out.is_dir() and not out.is_symlink():
-            shutil.rmtree(out)
-        else:
-            out.unlink()
+    return False
+
+
+def _clear_out(out: Path) -> None:
+    """Remove a fleet's OUT that ``force`` replaces (checked by :func:`_check_out`)."""
+    if out.is_dir() and not out.is_symlink():
+        shutil.rmtree(out)
+    elif out.exists() or out.is_symlink():
+        out.unlink()
 
 
 def run_fleet(
@@ -870,6 +875,8 @@ def run_fleet(
             to ``options.scheduler``.
         progress: where progress goes (a bar on a terminal, lines otherwise), or None.
 
+    Nothing is written to ``out`` before the cluster is up and its workers checked.
+
     Raises:
         CliError: a usage error (exit 2): options, an input that does not exist, no
             recordings found, an OUT to resume made with other options.
@@ -886,74 +893,78 @@ def run_fleet(
     if not recs:
         raise _usage("no recordings (bags, .mcap, MDF, CSV) found in "
                      f"{', '.join(map(str, inputs))}")
-    _prepare_out(out_p, inputs, opts)
-    state = _Out(out_p, root, opts, [str(p) for p in inputs])
+    resuming = _check_out(out_p, inputs, opts)
+    before = read_summary(out_p / "summary.csv") if (
+        resuming and (out_p / "summary.csv").exists()) else []
+    done = {r["recording"] for r in before}
     carry = opts.drift_map and opts.group_by == "folder"
-    state.open()
-    complete = False
+    todo = [t for t in _tasks(recs, carry) if not {r.name for r in t.recordings} <= done]
     t0 = time.perf_counter()
-    try:
-        done = {r["recording"] for r in state.rows}
-        tasks = _tasks(recs, carry)
-        todo = []
-        for t in tasks:
-            names = {r.name for r in t.recordings}
-            if names <= done:
-                continue
-            state.drop(names & done)  # a folder is redone as a whole (its map is carried)
-            todo.append(t)
-        known = {r.name for r in recs}
-        kept = [r for r in state.rows if r["recording"] in known]
-        bar = _Progress(progress, len(known), len(kept),
-                        sum(1 for r in kept if r["status"] != "ok"))
+    with contextlib.ExitStack() as stack:
+        if todo and client is None:
+            client = stack.enter_context(_client_for(opts))
         if todo:
-            _run_tasks(todo, settings, state, bar, opts, client)
-        bar.close()
-        complete = True
-    finally:
-        state.finish(complete)
-    plot = None
-    if complete:
-        plot = _plot(state, progress)
+            _check_workers(client)
+        if not resuming:
+            _clear_out(out_p)
+        state = _Out(out_p, root, opts, [str(p) for p in inputs])
+        state.open()
+        complete = False
+        try:
+            for t in todo:  # a folder is redone as a whole (its map is carried)
+                state.drop({r.name for r in t.recordings} & done)
+            known = {r.name for r in recs}
+            kept = [r for r in state.rows if r["recording"] in known]
+            bar = _Progress(progress, len(known), len(kept),
+                            sum(1 for r in kept if r["status"] != "ok"))
+            if todo:
+                _run_tasks(todo, settings, state, bar, client)
+            bar.close()
+            complete = True
+        finally:
+            state.finish(complete)
+    plot = _plot(state, progress) if complete else None
     doc = state.document(complete)
     counts = doc["counts"]
     return FleetSummary(str(out_p), counts["rows"], counts["ok"], counts["failed"],
                         state.resumed, time.perf_counter() - t0, complete, plot, doc)
 
 
+@contextlib.contextmanager
+def _client_for(opts: FleetOptions) -> Iterator[Any]:
+    """The client of ``--scheduler``, or of a local cluster started (and stopped) here."""
+    if opts.scheduler is not None:
+        with _remote_client(opts.scheduler) as client:
+            yield client
+        return
+    with tempfile.TemporaryDirectory(prefix="drift_observer_fleet_") as local:
+        n = opts.workers or len(os.sched_getaffinity(0)) or 1
+        with _local_client(n, local) as client:
+            yield client
+
+
 def _run_tasks(todo: list[_Task], settings: _Settings, state: _Out, bar: _Progress,
-               opts: FleetOptions, client: Any) -> None:
+               client: Any) -> None:
     """Submit the tasks, collect the rows as they complete."""
     d = _distributed()
-    with contextlib.ExitStack() as stack:
-        if client is None:
-            if opts.scheduler is not None:
-                client = stack.enter_context(_remote_client(opts.scheduler))
-            else:
-                local = stack.enter_context(
-                    tempfile.TemporaryDirectory(prefix="drift_observer_fleet_"))
-                n = opts.workers or len(os.sched_getaffinity(0)) or 1
-                client = stack.enter_context(_local_client(n, local))
-        _check_workers(client)
-        futures = {}
-        run_id = f"{os.getpid()}-{time.time_ns()}"
-        for i, task in enumerate(todo):
-            fut = client.submit(run_task, task, settings, pure=False, retries=0,
-                                key=f"drift-observer-fleet-{run_id}-{i}")
-            futures[fut.key] = (fut, task)
-        bar.running()
-        try:
-            for fut in d.as_completed([f for f, _ in futures.values()]):
-                _, task = futures.pop(fut.key)
-                rows, map_text = _collect(fut, task, d.KilledWorker)
-                state.add(rows)
-                if map_text is not None:
-                    state.write_map(task.recordings[0].group, map_text)
-                bar.update(rows)
-                del fut
-        finally:
-            if futures:
-                client.cancel([f for f, _ in futures.values()], force=True)
+    futures = {}
+    run_id = f"{os.getpid()}-{time.time_ns()}"
+    for i, task in enumerate(todo):
+        fut = client.submit(run_task, task, settings, pure=False, retries=0,
+                            key=f"drift-observer-fleet-{run_id}-{i}")
+        futures[fut.key] = (fut, task)
+    bar.running()
+    try:
+        for fut in d.as_completed([f for f, _ in futures.values()]):
+            _, task = futures.pop(fut.key)
+            rows, map_text = _collect(fut, task, d.KilledWorker)
+            state.add(rows)
+            if map_text is not None:
+                state.write_map(task.recordings[0].group, map_text)
+            bar.update(rows)
+    finally:
+        if futures:
+            client.cancel([f for f, _ in futures.values()], force=True)
 
 
 def _collect(fut: Any, task: _Task, killed: type[BaseException]) -> tuple[
