@@ -9,8 +9,10 @@ recordings. Printed as ratios from one run.
   other (what a shell loop over ``replay`` does, without its process start-ups).
 * ``1 worker`` / ``2 workers``: :func:`~drift_observer.tools.fleet.run_fleet` on a
   LocalCluster of that many single-threaded worker processes, started and warmed up
-  beforehand (its start-up is printed separately). Goals: 1 worker within 1.15x of the loop;
-  2 workers >= 1.7x the throughput of 1 on 2 cores.
+  beforehand (its start-up is printed separately). The time compared is the tasks' (from the
+  first submitted to the last result, ``FleetSummary.tasks_s``); the whole call, with
+  summary.json and fleet.png (matplotlib: a fixed 1-3 s), is printed beside it. Goals:
+  1 worker within 1.15x of the loop; 2 workers >= 1.7x the throughput of 1 on 2 cores.
 * ``client RSS``: peak RSS of the client process (``ru_maxrss`` of a fresh process that runs
   ``run_fleet`` with its own 2-worker cluster) for 40 and for 400 short recordings (10 s
   each). Flat: about equal.
@@ -87,7 +89,7 @@ def _cluster(workers: int) -> tuple[object, object, float]:
     return cluster, client, time.perf_counter() - t0
 
 
-def _fleet(root: Path, out: Path, workers: int) -> tuple[float, float]:
+def _fleet(root: Path, out: Path, workers: int) -> tuple[float, float, float]:
     from drift_observer.tools.fleet import FleetOptions, run_fleet
 
     cluster, client, startup = _cluster(workers)
@@ -99,7 +101,7 @@ def _fleet(root: Path, out: Path, workers: int) -> tuple[float, float]:
     finally:
         client.close()  # type: ignore[attr-defined]
         cluster.close()  # type: ignore[attr-defined]
-    return took, startup
+    return s.tasks_s, took, startup
 
 
 def _client_rss(root: str, out: str) -> None:
@@ -151,18 +153,19 @@ def main() -> int:
         t_a = _loop(recs, work)
         print(f"loop over replay_bag, in-process : {t_a:7.2f} s "
               f"({t_a / len(recs):.2f} s per recording)")
-        t1, s1 = _fleet(work / "fleet", work / "out1", 1)
-        print(f"fleet, 1 worker                  : {t1:7.2f} s (cluster start-up {s1:.1f} s, "
-              "not counted)")
-        t2, s2 = _fleet(work / "fleet", work / "out2", 2)
-        print(f"fleet, 2 workers                 : {t2:7.2f} s (cluster start-up {s2:.1f} s, "
-              "not counted)")
+        t1, w1, s1 = _fleet(work / "fleet", work / "out1", 1)
+        print(f"fleet, 1 worker, the tasks       : {t1:7.2f} s (run_fleet {w1:.2f} s with the "
+              f"summary and fleet.png; cluster start-up {s1:.1f} s)")
+        t2, w2, s2 = _fleet(work / "fleet", work / "out2", 2)
+        print(f"fleet, 2 workers, the tasks      : {t2:7.2f} s (run_fleet {w2:.2f} s with the "
+              f"summary and fleet.png; cluster start-up {s2:.1f} s)")
         t_b = _loop(recs, work)  # again: the two loops bracket the fleets on a shared machine
         t_loop = (t_a + t_b) / 2.0
         print(f"loop over replay_bag, again      : {t_b:7.2f} s (mean of both {t_loop:.2f} s)")
-        print(f"ratio 1 worker / loop            : {t1 / t_loop:7.3f}  (goal <= 1.15)")
+        print(f"ratio 1 worker / loop            : {t1 / t_loop:7.3f}  (goal <= 1.15; with the "
+              f"summary and plot {w1 / t_loop:.3f})")
         print(f"throughput 2 workers / 1 worker  : {t1 / t2:7.3f}  (goal >= 1.7 on 2 idle "
-              "cores)")
+              f"cores; with the summary and plot {w1 / w2:.3f})")
         print(f"per-task overhead, 1 worker      : {(t1 - t_loop) / len(recs) * 1e3:7.1f} ms")
         small = _rss_for(40, work)
         big = _rss_for(400, work)

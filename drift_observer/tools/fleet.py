@@ -740,10 +740,11 @@ class FleetSummary:
     ok: int
     failed: int
     resumed: int
-    elapsed_s: float
+    elapsed_s: float  # the whole call: cluster start-up, tasks, summary, plot
     complete: bool
     plot: str | None
     document: dict[str, Any]
+    tasks_s: float = 0.0  # from the first task submitted to the last result
 
     @property
     def exit_code(self) -> int:
@@ -812,7 +813,13 @@ def _remote_client(address: str) -> Iterator[Any]:
 
 
 def _check_workers(client: Any) -> None:
-    """Every worker has this drift_observer (the tasks run its code)."""
+    """At least one worker, and every worker has this drift_observer (the tasks run its
+    code)."""
+    try:
+        client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+    except (TimeoutError, OSError):
+        raise InputError(f"the scheduler has no workers (none came within "
+                         f"{CONNECT_TIMEOUT_S:g} s)") from None
     try:
         versions = client.run(worker_versions)
     except Exception as exc:
@@ -917,8 +924,7 @@ def run_fleet(
             kept = [r for r in state.rows if r["recording"] in known]
             bar = _Progress(progress, len(known), len(kept),
                             sum(1 for r in kept if r["status"] != "ok"))
-            if todo:
-                _run_tasks(todo, settings, state, bar, client)
+            tasks_s = _run_tasks(todo, settings, state, bar, client) if todo else 0.0
             bar.close()
             complete = True
         finally:
@@ -927,7 +933,7 @@ def run_fleet(
     doc = state.document(complete)
     counts = doc["counts"]
     return FleetSummary(str(out_p), counts["rows"], counts["ok"], counts["failed"],
-                        state.resumed, time.perf_counter() - t0, complete, plot, doc)
+                        state.resumed, time.perf_counter() - t0, complete, plot, doc, tasks_s)
 
 
 @contextlib.contextmanager
@@ -944,9 +950,10 @@ def _client_for(opts: FleetOptions) -> Iterator[Any]:
 
 
 def _run_tasks(todo: list[_Task], settings: _Settings, state: _Out, bar: _Progress,
-               client: Any) -> None:
-    """Submit the tasks, collect the rows as they complete."""
+               client: Any) -> float:
+    """Submit the tasks, collect the rows as they complete; the seconds that took."""
     d = _distributed()
+    t0 = time.perf_counter()
     futures = {}
     run_id = f"{os.getpid()}-{time.time_ns()}"
     for i, task in enumerate(todo):
@@ -965,6 +972,7 @@ def _run_tasks(todo: list[_Task], settings: _Settings, state: _Out, bar: _Progre
     finally:
         if futures:
             client.cancel([f for f, _ in futures.values()], force=True)
+    return time.perf_counter() - t0
 
 
 def _collect(fut: Any, task: _Task, killed: type[BaseException]) -> tuple[
