@@ -263,7 +263,7 @@ def _walk(top: Path, seen: set[tuple[int, int]]) -> Iterator[tuple[Path, bool, s
     if ident in seen:
         return
     seen.add(ident)
-    if (top / "metadata.yaml").is_file():
+    if os.path.lexists(top / "metadata.yaml"):  # a bag (replay says if it is a bad one)
         yield top, True, None
         return
     try:
@@ -308,7 +308,7 @@ def discover(inputs: Sequence[str | os.PathLike[str]]) -> tuple[Path, list[Fleet
             raise _usage(f"{p}: {exc.strerror or 'cannot be read'}") from None
         a = Path(os.path.abspath(p))
         if stat.S_ISDIR(st.st_mode):
-            is_bag = (p / "metadata.yaml").is_file()
+            is_bag = os.path.lexists(p / "metadata.yaml")
             tops.append(a.parent if is_bag else a)
             found += list(_walk(p, seen))
         else:
