@@ -109,11 +109,16 @@ def _own_version() -> str:
         return "unknown"
 
 
-#: Scheduler settings of the local cluster: one retry of a task whose worker died, and each
-#: worker holds only the task it runs (``worker-saturation`` 1: with more, a task queued
-#: behind one that kills the worker would die with it, and twice is a failed row).
+#: Settings of the local cluster: one retry of a task whose worker died; each worker holds
+#: only the task it runs (``worker-saturation`` 1: with more, a task queued behind one that
+#: kills the worker would die with it, and twice is a failed row); and the workers' own
+#: periodic chores (event-loop tick, system and memory monitors) woken less often, so they
+#: take the GIL from the replay less (docs/fleet.md: up to 1.5x faster on a loaded machine).
 LOCAL_CONFIG: dict[str, Any] = {"distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
-                                "distributed.scheduler.worker-saturation": 1.0}
+                                "distributed.scheduler.worker-saturation": 1.0,
+                                "distributed.admin.tick.interval": "1s",
+                                "distributed.admin.system-monitor.interval": "5s",
+                                "distributed.worker.memory.monitor-interval": "1s"}
 #: Most worker processes ``--workers`` may ask for.
 MAX_WORKERS = 1024
 #: Seconds to wait for an existing scheduler to answer.
