@@ -29,9 +29,9 @@ import numpy as np
 
 
 def _run(root: Path, seed: int, duration: float, model_noise: float) -> dict[str, float]:
-    from drift_observer.core.drift_map import load_map_yaml
     from drift_observer.core.params import Params
     from drift_observer.io.bags import read_scenario, read_series
+    from drift_observer.io.map_file import load_map_yaml
     from drift_observer.tools.map_metrics import map_error, true_map
     from drift_observer.tools.replay import replay_bag
     from drift_observer.tools.synth import Scenario, write_scenario_bag

@@ -228,7 +228,7 @@ def test_metadata_that_is_not_yaml_is_one_line(tmp_path: Path) -> None:
     with pytest.raises(BagError) as info:
         open_bag(tmp_path / "b")
     msg = str(info.value)
-    assert "\n" not in msg and "metadata.yaml: not valid YAML (line" in msg
+    assert "\n" not in msg and "metadata.yaml: not valid YAML: " in msg and "at line" in msg
 
 
 @pytest.mark.parametrize(("text", "reason"), [
@@ -236,7 +236,7 @@ def test_metadata_that_is_not_yaml_is_one_line(tmp_path: Path) -> None:
     ("rosbag2_bagfile_information: {version: 9}", "'storage_identifier' is missing"),
     ("rosbag2_bagfile_information: {version: 12}", "version 12 is not supported"),
     ("rosbag2_bagfile_information: {version: 9, storage_identifier: db}", "storage 'db'"),
-    (b"\xff\xfe\x00\x81", "not a text file"),
+    (b"\xff\xfe\x00\x81", "not UTF-8 text"),
     ("rosbag2_bagfile_information: {version: 9, storage_identifier: mcap, "
      "relative_file_paths: [], topics_with_message_count: [], message_count: -1, "
      "starting_time: {nanoseconds_since_epoch: 0}, duration: {nanoseconds: 0}}",

@@ -32,11 +32,10 @@ from drift_observer.core.drift_map import (
     MapSettings,
     StepStatus,
     lag_steps,
-    load_map_yaml,
-    save_map_yaml,
     settling_steps,
 )
 from drift_observer.estimator import DriftObserver, steady_state_gain
+from drift_observer.io.map_file import load_map_yaml, save_map_yaml
 
 SBP = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0)
 FBP = (5.0, 15.0, 25.0, 35.0, 45.0)
@@ -591,7 +590,7 @@ def test_other_grid_rejected(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=f"{path}: drift map grid differs"):
         load_map_yaml(path, SBP[:-1], FBP)
     path.write_text("values: [1, 2\n")
-    with pytest.raises(ValueError, match="not a valid YAML"):
+    with pytest.raises(ValueError, match="not valid YAML"):
         load_map_yaml(path)
     path.write_text("- 1\n- 2\n")
     with pytest.raises(ValueError, match="must be a mapping"):

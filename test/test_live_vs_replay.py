@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drift_observer.core.drift_map import load_map_yaml
 from drift_observer.core.params import Params
 from drift_observer.core.pipeline import MapConfig
 from drift_observer.io.bags import read_series
+from drift_observer.io.map_file import load_map_yaml
 from drift_observer.tools.replay import replay_bag
 from drift_observer.tools.synth import Scenario, write_scenario_bag
 

@@ -21,7 +21,8 @@ from rcl_interfaces.srv import SetParameters  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from test_node_live import call, pmsg  # noqa: E402
 
-from drift_observer.core.drift_map import DriftMap, save_map_yaml  # noqa: E402
+from drift_observer.core.drift_map import DriftMap  # noqa: E402
+from drift_observer.io.map_file import save_map_yaml  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -198,7 +199,7 @@ def test_drift_map_file_and_bad_grids(ctx: Context, tmp_path: Path) -> None:
         assert lr is not None and lr.map.values[2, 2] == pytest.approx(12.0)
     finally:
         h.close()
-    for content, why in (("values: [1, 2", "not a valid YAML map file"),
+    for content, why in (("values: [1, 2", "not valid YAML"),
                          (None, "grid differs")):
         bad = tmp_path / "bad.yaml"
         if content is None:

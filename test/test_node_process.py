@@ -126,7 +126,7 @@ _BAD_YAML = "drift_observer:\n  ros__parameters:\n    a: [0.5, 1\n    tau: 2\n"
     ("ros_args", "expected"),
     [
         (["--params-file", "/nonexistent/p.yaml"],
-         "cannot read params file /nonexistent/p.yaml: No such file or directory"),
+         "params file /nonexistent/p.yaml: no such file"),
         (["-p", "a"], "invalid ROS arguments: Couldn't parse parameter override rule: '-p a'"),
         (["-p", "a:=[1,"], "invalid ROS arguments: Couldn't parse parameter override rule"),
         (["--params-file", "{bad}"], "invalid ROS arguments: Couldn't parse params file"),

@@ -157,7 +157,7 @@ def test_a_large_file_is_not_read_whole_and_is_kept_aside(tmp_path: Path) -> Non
     f.write_bytes(b" " * (MAX_STATE_BYTES + 1))
     r = load_state(f)
     assert r.status == "corrupt"
-    assert r.reason == f"larger than {MAX_STATE_BYTES} bytes: not a checkpoint"
+    assert r.reason == f"state file {f}: larger than {MAX_STATE_BYTES} bytes (not read)"
     assert r.moved_to is not None and r.moved_to.stat().st_size == MAX_STATE_BYTES + 1
 
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from drift_observer.cli import main
-from drift_observer.core.drift_map import load_map_yaml
 from drift_observer.io.bags import read_scenario, read_series
+from drift_observer.io.map_file import load_map_yaml
 from drift_observer.tools.map_metrics import true_map
 from drift_observer.tools.synth import Scenario, write_scenario_bag
 

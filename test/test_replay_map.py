@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drift_observer.core.drift_map import DriftMap, load_map_yaml, save_map_yaml
+from drift_observer.core.drift_map import DriftMap
 from drift_observer.core.params import Params
 from drift_observer.core.pipeline import MapConfig
 from drift_observer.io.bags import (
@@ -26,6 +26,7 @@ from drift_observer.io.bags import (
     read_scenario,
     read_series,
 )
+from drift_observer.io.map_file import load_map_yaml, save_map_yaml
 from drift_observer.tools.map_metrics import map_error, true_map
 from drift_observer.tools.replay import replay_bag
 from drift_observer.tools.synth import Scenario, write_scenario_bag
@@ -154,8 +155,8 @@ def test_map_files_refused_with_a_reason(benches: dict[str, Path], tmp_path: Pat
     corrupt.write_text("speed_breakpoints: [1, 2]\nvalues: [")
     for path, why in ((other, "drift map grid differs: speed_breakpoints [0.0, 1.0] in the "
                               "map"),
-                      (corrupt, "not a valid YAML map file"),
-                      (tmp_path / "missing.yaml", "cannot read")):
+                      (corrupt, "not valid YAML"),
+                      (tmp_path / "missing.yaml", "missing.yaml: no such file")):
         proc = cli("replay", str(benches["b"]), str(tmp_path / "o"), "--map-in", str(path),
                    ok=False)
         assert proc.returncode == 1 and why in proc.stderr, proc.stderr
@@ -192,7 +193,7 @@ def test_drift_map_file_in_the_params(benches: dict[str, Path], tmp_path: Path) 
     f.write_text(f.read_text().replace(str(m), str(other)))
     proc = cli("replay", str(benches["b"]), str(tmp_path / "o4"), "--params", str(f), ok=False)
     assert proc.returncode == 1 and proc.stderr.startswith(
-        "drift-observer replay: error: drift_map.file ") and "grid differs" in proc.stderr
+        "drift-observer replay: error: drift_map.file: map file ") and "grid differs" in proc.stderr
 
 
 def test_params_file_nested_or_dotted_and_bad_grid(benches: dict[str, Path],

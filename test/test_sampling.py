@@ -240,7 +240,7 @@ def test_params_yaml_that_is_not_yaml_is_one_line_with_the_line_number(tmp_path:
     with pytest.raises(ValueError) as exc:
         load_params_yaml(out)
     msg = str(exc.value)
-    assert "\n" not in msg and "is not valid YAML" in msg and str(out) in msg
+    assert "\n" not in msg and ": not valid YAML" in msg and str(out) in msg
     assert "line 4" in msg
     out.write_text("a: b: c\n")
     with pytest.raises(ValueError, match=r"mapping values are not allowed here at line 1, "

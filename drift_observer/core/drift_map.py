@@ -94,22 +94,16 @@ last brought up to date, and ``min(p + n q_w, p_max)`` is the same as ``n`` capp
 from __future__ import annotations
 
 import bisect
-import contextlib
 import itertools
 import math
-import os
-import stat
-import tempfile
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import yaml
 
 __all__ = [
     "ARRAY_LABELS",
@@ -121,9 +115,7 @@ __all__ = [
     "MapSettings",
     "StepStatus",
     "lag_steps",
-    "load_map_yaml",
     "map_array",
-    "save_map_yaml",
     "settling_steps",
     "validate_breakpoints",
     "values_from_array",
@@ -708,66 +700,6 @@ def values_from_array(dims: Sequence[tuple[str, int, int]], data: Sequence[float
     if len(data) != n * m:
         raise ValueError(f"drift map array has {len(data)} values, {n} x {m} expected")
     return np.asarray(data, dtype=np.float64).reshape(n, m)
-
-
-# --------------------------------------------------------------------------- map files
-
-
-def save_map_yaml(path: str | os.PathLike[str], drift_map: DriftMap) -> None:
-    """Write ``drift_map`` as a YAML map file (:meth:`DriftMap.to_dict`; NaN as ``.nan``).
-
-    Atomic: written to a temporary file in the same directory, flushed to disk and renamed
-    over ``path`` (``os.replace``), so a reader sees the old file or the complete new one.
-
-    Raises:
-        OSError: the file cannot be written (e.g. its directory does not exist).
-    """
-    target = Path(path)
-    text = "# drift_observer operating-point drift map (DESIGN.md §8)\n" + yaml.safe_dump(
-        drift_map.to_dict(), sort_keys=False, default_flow_style=None, width=120
-    )
-    directory = target.parent if str(target.parent) else Path(".")
-    try:
-        mode = stat.S_IMODE(os.stat(target).st_mode)
-    except OSError:
-        mode = 0o644
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
-def load_map_yaml(
-    path: str | os.PathLike[str],
-    expected_speed_bp: Sequence[float] | None = None,
-    expected_fuel_bp: Sequence[float] | None = None,
-    settings: MapSettings | None = None,
-) -> DriftMap:
-    """Read a YAML map file written by :func:`save_map_yaml` (or by hand, same keys).
-
-    Raises:
-        ValueError: not YAML, not a map, another grid than expected, or corrupt; the message
-            starts with the path and gives the reason.
-        OSError: the file cannot be read.
-    """
-    p = Path(path)
-    text = p.read_text(encoding="utf-8")
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{p}: not a valid YAML map file ({exc})".replace("\n", " ")) from None
-    try:
-        return DriftMap.from_dict(data, expected_speed_bp, expected_fuel_bp, settings)
-    except ValueError as exc:
-        raise ValueError(f"{p}: {exc}") from None
 
 
 # --------------------------------------------------------------------------- learning windows

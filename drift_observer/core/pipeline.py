@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -56,7 +55,6 @@ from .drift_map import (
     DriftMap,
     MapLearner,
     MapSettings,
-    load_map_yaml,
     map_array,
 )
 from .drift_std import DEFAULT_WINDOW, DriftStd
@@ -102,15 +100,6 @@ class MapConfig:
     def new_map(self) -> DriftMap:
         """An empty map on this grid with these settings."""
         return DriftMap(self.speed_breakpoints, self.fuel_breakpoints, **self.settings.to_dict())
-
-    def load(self, path: str | os.PathLike[str]) -> DriftMap:
-        """A map file on this grid (its settings replaced by these).
-
-        Raises:
-            ValueError: another grid, corrupt (the reason, starting with the path).
-            OSError: the file cannot be read.
-        """
-        return load_map_yaml(path, self.speed_breakpoints, self.fuel_breakpoints, self.settings)
 
     @classmethod
     def from_params(cls, params: Params) -> MapConfig:

@@ -52,6 +52,7 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader
 
 from ..core.units import FloatArray, Int64Array
+from .safe_read import open_binary
 
 __all__ = [
     "CDR_LE",
@@ -155,20 +156,31 @@ def _check_records(ops: npt.NDArray[np.uint8], lens: npt.NDArray[np.uint64], off
 
 
 def _decompress(data: bytes, compression: str, size: int) -> bytes:
+    """A chunk's records, never more than ``size`` bytes (its header's uncompressed size).
+
+    The decompressors' errors as the installed libraries raise them: ``zstandard.ZstdError``
+    (an ``Exception``, not a ``RuntimeError``, in zstandard 0.26), lz4's ``RuntimeError``;
+    ``ValueError``/``MemoryError``/``OverflowError`` of either; all one :class:`CorruptMcap`.
+    """
     if compression == "":
         return data
+    import zstandard
+
     try:
         if compression == "zstd":
-            import zstandard
-
             return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
         if compression == "lz4":
             import lz4.frame  # type: ignore[import-untyped]
 
-            out: bytes = lz4.frame.decompress(data)
+            dec = lz4.frame.LZ4FrameDecompressor()
+            out: bytes = dec.decompress(data, max_length=size)
+            if not dec.eof and len(out) >= size:
+                raise CorruptMcap(f"an lz4 chunk inflates past its {size} bytes")
             return out
-    except (RuntimeError, ValueError) as exc:  # zstandard.ZstdError is a RuntimeError
-        raise CorruptMcap(f"a {compression} chunk does not decompress ({exc})") from None
+    except (zstandard.ZstdError, RuntimeError, ValueError, MemoryError, OverflowError,
+            EOFError) as exc:
+        reason = " ".join(str(exc).split())[:200] or type(exc).__name__
+        raise CorruptMcap(f"a {compression} chunk does not decompress ({reason})") from None
     raise CorruptMcap(f"unsupported chunk compression '{compression}'")
 
 
@@ -178,7 +190,7 @@ def decompress_payload(data: bytes) -> bytes:
 
     try:
         return zstandard.ZstdDecompressor().decompressobj().decompress(data)
-    except zstandard.ZstdError as exc:
+    except (zstandard.ZstdError, ValueError, MemoryError, OverflowError) as exc:
         raise CorruptMcap(f"a zstd-compressed message does not decompress ({exc})") from None
 
 
@@ -187,9 +199,9 @@ def decompress_stream(src: Path, dst: Path) -> None:
     import zstandard
 
     try:
-        with src.open("rb") as fin, dst.open("wb") as fout:
+        with open_binary(src, "compressed bag file") as fin, dst.open("wb") as fout:
             zstandard.ZstdDecompressor().copy_stream(fin, fout)
-    except zstandard.ZstdError as exc:
+    except (zstandard.ZstdError, ValueError, MemoryError, OverflowError) as exc:
         raise CorruptMcap(f"{src.name} does not decompress as zstd ({exc})") from None
 
 
@@ -240,7 +252,7 @@ class McapFile:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._f: BinaryIO = path.open("rb")
+        self._f: BinaryIO = open_binary(path)  # regular files only (safe_read)
         try:
             self._open()
         except BaseException:

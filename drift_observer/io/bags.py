@@ -34,7 +34,6 @@ Suspicious but readable bags (``.mcap`` files the metadata does not list) give a
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import shutil
 import struct
@@ -57,9 +56,10 @@ from rosbags.typesys.store import Typestore
 
 from ..core.topics import FLOAT64, MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
 from ..core.units import FloatArray, Int64Array
-from ..errors import FileFormatError
+from ..errors import DriftObserverError, FileFormatError
 from . import _mcap_codec as codec
 from .atomic import TerminationGuard, creating_temporary
+from .safe_read import parse_json, parse_yaml, read_yaml
 
 __all__ = [
     "FLOAT64",
@@ -214,17 +214,10 @@ def _read_metadata(bagdir: Path) -> _Metadata:
     """Parse and check ``bagdir/metadata.yaml``; one-line :class:`BagError` otherwise."""
     path = bagdir / "metadata.yaml"
     where = f"{path}"
-    try:
-        doc = yaml.safe_load(path.read_text("utf8"))
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or type(exc).__name__
-        raise BagError(f"{where}: not valid YAML{at}: {problem}") from None
-    except UnicodeDecodeError:
-        raise BagError(f"{where}: not a text file (not UTF-8)") from None
-    except OSError as exc:
-        raise BagError(f"{where}: cannot read: {exc.strerror or exc}") from None
+    try:  # regular file, capped, strict UTF-8, safe YAML (aliases, depth, integers)
+        doc = read_yaml(path)
+    except DriftObserverError as exc:
+        raise BagError(str(exc)) from None
     info = doc.get("rosbag2_bagfile_information") if isinstance(doc, dict) else None
     if not isinstance(info, dict):
         raise BagError(f"{where}: not rosbag2 metadata (no 'rosbag2_bagfile_information')")
@@ -353,8 +346,8 @@ def _rosbag2_record(mcap: codec.McapFile) -> dict[str, Any]:
     if not text:
         return {}
     try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError:  # the record is optional: unreadable means none
+        doc = parse_yaml(text, "the rosbag2 record")
+    except FileFormatError:  # the record is optional: unreadable means none
         return {}
     info = doc.get("rosbag2_bagfile_information", doc) if isinstance(doc, dict) else None
     return info if isinstance(info, dict) else {}
@@ -419,7 +412,7 @@ class Bag:
         self.start_ns = meta.start_ns if meta.message_count else 0
         self.end_ns = meta.start_ns + meta.duration_ns if meta.message_count else 0
         self.custom_data = dict(meta.custom_data)
-        missing = [f for f in meta.files if not (self.path / f).is_file()]
+        missing = [f for f in meta.files if not os.path.lexists(self.path / f)]
         if missing:
             raise BagError(f"{self.path}: files listed in metadata.yaml are missing: "
                            f"{', '.join(missing)}")
@@ -445,7 +438,7 @@ class Bag:
         dst = Path(self._tmp.name) / (src.stem if src.suffix == ".zstd" else src.name)
         try:
             codec.decompress_stream(src, dst)
-        except codec.CorruptMcap as exc:
+        except (codec.CorruptMcap, DriftObserverError) as exc:
             raise BagError(f"{self.path}: {exc}") from None
         return dst
 
@@ -453,7 +446,7 @@ class Bag:
         label = self.path if name is None else self.path / name
         try:
             mcap = codec.McapFile(path)
-        except (codec.CorruptMcap, OSError) as exc:
+        except (codec.CorruptMcap, OSError, DriftObserverError) as exc:
             raise BagError(f"{label}: cannot read bag: {_describe(exc)}") from None
         self._files.append(mcap)
         return mcap
@@ -785,9 +778,9 @@ def read_scenario(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     if text is None:
         return None
     try:
-        doc = json.loads(text)
-    except ValueError:
-        raise BagError(f"{path}: custom_data '{SCENARIO_KEY}' is not valid JSON") from None
+        doc = parse_json(text, f"{path}: custom_data '{SCENARIO_KEY}'")
+    except FileFormatError as exc:
+        raise BagError(str(exc)) from None
     return doc if isinstance(doc, dict) else None
 
 

@@ -38,6 +38,7 @@ import calendar
 import contextlib
 import csv
 import decimal
+import io
 import os
 import re
 import sys
@@ -58,7 +59,9 @@ from .recording import (
     Recording,
     RecordingError,
     Samples,
+    check_recording_file,
     one_line,
+    open_recording_file,
 )
 
 __all__ = [
@@ -261,14 +264,14 @@ class CsvRecording(Recording):
     def __init__(self, path: str | os.PathLike[str], options: CsvOptions | None = None) -> None:
         opts = options or CsvOptions()
         p = Path(path)
-        if not p.is_file():
-            raise RecordingError(f"{p}: no such file")
+        check_recording_file(p)  # a regular file (a FIFO named .csv is said so, not read)
         encodings = [opts.encoding] if opts.encoding else ["utf-8-sig", "cp1252"]
         for enc in encodings:
             self.notes: list[str] = []
             self.encoding = enc
             try:
-                with p.open(encoding=enc, newline="") as f:
+                with io.TextIOWrapper(open_recording_file(p), encoding=enc,
+                                      newline="") as f:
                     start, channels = self._parse(p, f, opts)
                 break
             except UnicodeDecodeError:

@@ -46,7 +46,9 @@ from .recording import (
     Recording,
     RecordingError,
     Samples,
+    check_recording_file,
     one_line,
+    open_recording_file,
 )
 
 __all__ = [
@@ -153,8 +155,7 @@ class MdfRecording(Recording):
     def __init__(self, path: str | os.PathLike[str], chunk_records: int | None = None) -> None:
         asammdf = require_asammdf()
         p = Path(path)
-        if not p.is_file():
-            raise RecordingError(f"{p}: no such file")
+        check_recording_file(p)  # regular files only: asammdf never sees a FIFO or device
         self.chunk_records = max(1, int(CHUNK_RECORDS if chunk_records is None else chunk_records))
         self.notes: list[str] = []
         self._mdf: Any = None
@@ -184,13 +185,13 @@ class MdfRecording(Recording):
         would memory-map whole (resident pages grow with the file); unfinalised MDF4 files
         (``UnFinMF``) by path, as asammdf finalises a copy of those."""
         try:
-            with path.open("rb") as f:
+            with open_recording_file(path) as f:
                 magic = f.read(8)
         except OSError as exc:
             raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from None
         if magic.startswith(b"UnFinMF"):
             return path
-        self._stream = path.open("rb")
+        self._stream = open_recording_file(path)
         return self._stream
 
     # ------------------------------------------------------------- structure

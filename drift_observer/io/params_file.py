@@ -9,7 +9,6 @@ from __future__ import annotations
 import difflib
 import os
 import re
-from pathlib import Path
 from typing import Any
 
 import yaml
@@ -17,6 +16,7 @@ import yaml
 from ..core.params import NODE_NAME, NODE_ONLY_PARAMS, SPECS, Params
 from ..errors import InputError
 from .atomic import atomic_file
+from .safe_read import read_yaml, yaml_error
 
 __all__ = [
     "base_params",
@@ -28,16 +28,6 @@ __all__ = [
     "write_params_yaml",
     "yaml_error",
 ]
-
-
-def yaml_error(exc: yaml.YAMLError) -> str:
-    """One line for a PyYAML error: the problem and where (1-based line and column)."""
-    problem = getattr(exc, "problem", None)
-    mark = getattr(exc, "problem_mark", None)
-    if problem is None:
-        problem = " ".join(str(exc).split())
-    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-    return f"{problem}{where}"
 
 
 def _sections(doc: dict[Any, Any], prefix: str = "") -> list[tuple[str, str, Any]]:
@@ -114,16 +104,7 @@ def load_params_yaml(
     with a one-line reason on unreadable or malformed files, unknown names, and, if
     ``require_section``, a file with no section for the node.
     """
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise ValueError(f"cannot read params file {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"params file {path} is not UTF-8 text") from None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ValueError(f"params file {path} is not valid YAML: {yaml_error(exc)}") from None
+    doc = read_yaml(path, "params file")  # regular file, capped, safe YAML; one line
     if not isinstance(doc, dict):
         raise ValueError(f"params file {path}: expected a mapping at the top level")
     fqn = "/" + node_name.strip("/")

@@ -32,8 +32,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError
+from ..errors import FileFormatError, InputError
 from .atomic import atomic_file, fsync_dir
+from .safe_read import (
+    FileMissing,
+    FileTooLarge,
+    NotRegularFile,
+    UnreadableFile,
+    file_kind,
+    parse_json,
+    read_bytes,
+)
 
 __all__ = [
     "FORMAT",
@@ -82,15 +91,6 @@ class LoadResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _kind(mode: int) -> str:
-    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISDIR, "a directory"),
-                       (stat.S_ISSOCK, "a socket")):
-        if test(mode):
-            return name
-    return "not a regular file"
-
-
 def unusable_reason(path: str | Path) -> str:
     """Why ``path`` cannot be a state file (it exists and is not a regular file, symlinks
     followed), or ``""`` if it can (a regular file, or nothing there yet)."""
@@ -102,7 +102,7 @@ def unusable_reason(path: str | Path) -> str:
         return f"{path}: {exc.strerror or exc}"
     if stat.S_ISREG(st.st_mode):
         return ""
-    return f"{path} is {_kind(st.st_mode)}, not a regular file"
+    return f"{path} is {file_kind(st.st_mode)}, not a regular file"
 
 
 def save_state(path: str | Path, drift: float, extra: dict[str, Any] | None = None) -> None:
@@ -128,8 +128,10 @@ def save_state(path: str | Path, drift: float, extra: dict[str, Any] | None = No
 
 def _parse(data: bytes, drift_bound: float) -> tuple[float, str, dict[str, Any]]:
     try:
-        doc = json.loads(data.decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        doc = parse_json(data.decode(), "checkpoint")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"not a JSON checkpoint ({exc})") from None
+    except FileFormatError as exc:
         raise ValueError(f"not a JSON checkpoint ({exc})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ValueError(f"not a {FORMAT} checkpoint")
@@ -162,34 +164,10 @@ def _keep_aside(target: Path) -> Path | None:
     return aside
 
 
-class _NotRegular(Exception):
-    pass
-
-
 def _read_capped(target: Path) -> bytes:
-    """The content of a regular file of at most MAX_STATE_BYTES (ValueError if larger).
-
-    Opened without blocking (a FIFO without a writer would block ``open``) and checked with
-    ``fstat`` on the open descriptor (no race with a rename between a check and the open).
-    """
-    fd = os.open(target, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise _NotRegular(f"{target} is {_kind(st.st_mode)}, not a regular file")
-        chunks: list[bytes] = []
-        size = 0
-        while size <= MAX_STATE_BYTES:
-            chunk = os.read(fd, MAX_STATE_BYTES + 1 - size)
-            if not chunk:
-                break
-            chunks.append(chunk)
-            size += len(chunk)
-        if size > MAX_STATE_BYTES:
-            raise ValueError(f"larger than {MAX_STATE_BYTES} bytes: not a checkpoint")
-        return b"".join(chunks)
-    finally:
-        os.close(fd)
+    """The content of a regular file of at most MAX_STATE_BYTES (:mod:`safe_read`, the one
+    reader of every file: opened without blocking, checked with ``fstat``, capped)."""
+    return read_bytes(target, "state file", MAX_STATE_BYTES)
 
 
 def load_state(path: str | Path, drift_bound: float = math.inf) -> LoadResult:
@@ -202,14 +180,14 @@ def load_state(path: str | Path, drift_bound: float = math.inf) -> LoadResult:
         return LoadResult("unusable", reason=reason)
     try:
         data = _read_capped(target)
-    except FileNotFoundError:
+    except FileMissing:
         return LoadResult("missing")
-    except _NotRegular as exc:
+    except NotRegularFile as exc:
         return LoadResult("unusable", reason=str(exc))
-    except ValueError as exc:
+    except FileTooLarge as exc:
         return LoadResult("corrupt", reason=str(exc), moved_to=_keep_aside(target))
-    except OSError as exc:
-        return LoadResult("corrupt", reason=f"cannot read {target}: {exc.strerror or exc}")
+    except UnreadableFile as exc:
+        return LoadResult("corrupt", reason=str(exc))
     try:
         drift, saved_at, extra = _parse(data, drift_bound)
     except ValueError as exc:
@@ -231,7 +209,7 @@ def copy_aside(path: str | Path, label: str) -> Path | None:
         data = _read_capped(target)
         with atomic_file(aside, durable=True) as tmp:
             tmp.write_bytes(data)
-    except (OSError, ValueError, _NotRegular):
+    except (OSError, ValueError):
         return None
     return aside
 

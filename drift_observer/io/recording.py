@@ -24,16 +24,19 @@ from __future__ import annotations
 
 import abc
 import difflib
+import os
 import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import BinaryIO
 
 import numpy as np
 import numpy.typing as npt
 
-from ..errors import FileFormatError, InputError
+from ..errors import DriftObserverError, FileFormatError, InputError
+from .safe_read import open_binary
 
 __all__ = [
     "NS_PER_S",
@@ -42,8 +45,10 @@ __all__ = [
     "Recording",
     "RecordingError",
     "Samples",
+    "check_recording_file",
     "concat_samples",
     "one_line",
+    "open_recording_file",
     "select_channel",
 ]
 
@@ -62,6 +67,24 @@ class RecordingError(FileFormatError):
 
 class ChannelSelectionError(InputError):
     """A channel selector that names no channel, or several (one line, closest names)."""
+
+
+def open_recording_file(path: str | os.PathLike[str]) -> BinaryIO:
+    """A recording opened for reading after the one reader's checks (:mod:`safe_read`): a
+    regular file (a FIFO, a device, a directory, a symlink to one: one line, never a hang).
+
+    Raises:
+        RecordingError: missing, not a regular file, unreadable; one line naming the file.
+    """
+    try:
+        return open_binary(path)
+    except DriftObserverError as exc:
+        raise RecordingError(str(exc)) from None
+
+
+def check_recording_file(path: str | os.PathLike[str]) -> None:
+    """:func:`open_recording_file`'s checks, for a library that opens the path itself."""
+    open_recording_file(path).close()
 
 
 def one_line(text: str) -> str:

@@ -111,6 +111,7 @@ from ..core.topics import (
     SPEED_TOPIC,
 )
 from ..errors import CliError
+from ..io.map_file import load_map
 from ..io.params_file import load_params_yaml, unknown_names_text
 from ..io.persistence import LoadResult, StateFileBusy, StateStore, copy_aside
 from .live import (
@@ -557,8 +558,8 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         if not params.drift_map_file:
             return
         try:
-            dm = MapConfig.from_params(params).load(params.drift_map_file)
-        except ValueError as exc:
+            dm = load_map(MapConfig.from_params(params), params.drift_map_file)
+        except ValueError as exc:  # one line naming the file (safe_read, map_file)
             log.warning(f"drift_map.file: {exc}; starting with an empty map")
         except OSError as exc:
             log.warning(f"drift_map.file {params.drift_map_file}: cannot read: "

@@ -57,7 +57,13 @@ from ..io.bags import BagWriter, Series
 from ..io.csv_table import CsvOptions, format_iso_ns, is_csv_path, open_csv, parse_start
 from ..io.mdf import MDF_SUFFIXES, is_mdf_path, open_mdf
 from ..io.outputs import check_output
-from ..io.recording import ChannelInfo, Recording, RecordingError, Samples
+from ..io.recording import (
+    ChannelInfo,
+    Recording,
+    RecordingError,
+    Samples,
+    open_recording_file,
+)
 
 __all__ = [
     "ROLES",
@@ -175,9 +181,7 @@ def open_recording(path: str | os.PathLike[str], csv: CsvOptions | None = None) 
         return open_mdf(p)
     if is_csv_path(p):
         return open_csv(p, csv)
-    if not p.is_file():
-        raise RecordingError(f"{p}: no such file")
-    with p.open("rb") as f:
+    with open_recording_file(p) as f:  # regular files only (io/safe_read.py)
         magic = f.read(8)
     if magic in _MDF_MAGIC:
         return open_mdf(p)

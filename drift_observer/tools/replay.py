@@ -48,7 +48,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from ..core.drift_map import DriftMap, map_array, save_map_yaml
+from ..core.drift_map import DriftMap, map_array
 from ..core.params import Params
 from ..core.pipeline import MapConfig, StepBatch, StepPipeline
 from ..core.sampling import OperatingPointSampler, SampledSteps, Sampler
@@ -78,6 +78,7 @@ from ..io.bags import (
     float64_multi_array,
     open_bag,
 )
+from ..io.map_file import load_map, save_map_yaml
 from ..io.outputs import check_output, file_with_suffix
 from ..io.params_file import load_params_yaml
 from .convert import (
@@ -492,9 +493,9 @@ def _load_map(cfg: MapConfig, map_in: str | Path | None, label: str = "map_in") 
     if map_in is None:
         return cfg.new_map()
     try:
-        return cfg.load(map_in)
+        return load_map(cfg, map_in)
     except ValueError as exc:
-        raise InputError(f"{label} {exc}") from None
+        raise InputError(f"{label}: {exc}") from None
     except OSError as exc:
         raise InputError(f"{label} {map_in}: cannot read: {exc.strerror or exc}") from None
 
