@@ -230,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
               f"into {live_bag}")
 
     print("\n== 5. plot ==", flush=True)
-    _cli("plot", str(replayed), str(plot))
+    _cli("plot", str(replayed), str(plot), "--force")
 
     print("\n== result ==")
     rows = [("model alone", metrics["model"]["rmse"]),
@@ -289,7 +289,7 @@ def _map_demo(out: Path, seed: int, rate: float, offline_only: bool) -> None:
          "--model-rate", f"{MAP_MODEL_RATE:g}", "--seed", str(seed), "--force")
     res = json.loads(_cli("replay", str(bag), str(replayed), "--drift-map", "--map-out",
                           str(map_file), "--force", "--json", capture=True))
-    _cli("plot", str(replayed), str(plot))
+    _cli("plot", str(replayed), str(plot), "--force")
     truth = read_series(bag, "nox/truth")
     rows = [("estimate m + drift, replay", _half_rmse(read_series(replayed, "nox/estimate"),
                                                       truth)),

@@ -474,6 +474,18 @@ def test_export_errors(tmp_path: Path, synth_bag: Path, capsys: pytest.CaptureFi
     assert main(["export", str(tmp_path / "nobag"), str(tmp_path / "n.csv")]) != 0
     _one_error_line(capsys.readouterr().err, "export")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o.mf4"]
+    # --force replaces only a file export wrote (its mark), never another .mf4/.csv
+    for name, content in (("o.mf4", "MDF     4.10 not ours"), ("notes.csv", "my notes\n")):
+        (tmp_path / name).write_text(content)
+        assert main(["export", str(synth_bag), str(tmp_path / name), "--force"]) != 0
+        assert "is not a file that export wrote" in _one_error_line(
+            capsys.readouterr().err, "export")
+        assert (tmp_path / name).read_text() == content
+    (tmp_path / "o.mf4").unlink()
+    assert main(["export", str(synth_bag), str(tmp_path / "notes.csv.csv")]) == 0
+    assert main(["export", str(synth_bag), str(tmp_path / "notes.csv.csv"), "--force"]) == 0
+    capsys.readouterr()
+    assert main(["export", str(synth_bag), str(tmp_path / "o.mf4")]) == 0
     assert main(["export", str(synth_bag), str(tmp_path / "o.mf4"), "--force",
                  "--compression", "2"]) == 0
     with open_mdf(tmp_path / "o.mf4") as rec:

@@ -63,7 +63,7 @@ def test_what_force_may_replace(tmp_path: Path) -> None:
     bag = _bag(tmp_path / "old")
     src = _bag(tmp_path / "src")
     assert check_output(bag, [src], True) == bag
-    assert "exists already (not replaced without force)" in _refused(bag, [src], force=False)
+    assert "exists already (not replaced without --force)" in _refused(bag, [src], force=False)
     single = tmp_path / "x.mcap"
     single.write_bytes(MCAP_MAGIC + b"rest")
     assert bag_content(single) is None

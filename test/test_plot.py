@@ -233,7 +233,7 @@ def test_plot_absolute_topic_names(bags: BagFactory, tmp_path: Path) -> None:
 def test_plot_output_is_checked_like_every_output(bags: BagFactory, tmp_path: Path,
                                                   capsys: pytest.CaptureFixture[str]) -> None:
     """Never inside the input bag, never over something that is not a PNG file; an existing
-    PNG is replaced."""
+    PNG is replaced with --force only."""
     import shutil
 
     path, _ = bags.get("soi-steps", 0)
@@ -246,10 +246,16 @@ def test_plot_output_is_checked_like_every_output(bags: BagFactory, tmp_path: Pa
     folder = tmp_path / "dir.png"
     folder.mkdir()
     assert main(["plot", str(bag), str(folder)]) == 1
+    assert f"{folder} exists already (not replaced without --force)" in capsys.readouterr().err
+    assert main(["plot", str(bag), str(folder), "--force"]) == 1
     assert f"{folder} is not a regular file: refusing to replace it" in capsys.readouterr().err
     old = tmp_path / "old.png"
     old.write_bytes(b"old")
-    assert main(["plot", str(bag), str(old)]) == 0
+    assert main(["plot", str(bag), str(old)]) == 1
+    assert capsys.readouterr().err == (f"drift-observer plot: error: {old} exists already "
+                                       "(not replaced without --force)\n")
+    assert old.read_bytes() == b"old"
+    assert main(["plot", str(bag), str(old), "--force"]) == 0
     _png(old)
     assert sorted(p.name for p in bag.iterdir()) == sorted(p.name for p in path.iterdir())
 

@@ -117,8 +117,13 @@ def test_learning_carries_across_bags(benches: dict[str, Path], tmp_path: Path) 
     replay_json(str(benches["a"]), str(tmp_path / "o1"), "--drift-map", "--map-out", str(m))
     before = load_map_yaml(m).values
     cold = replay_json(str(benches["b"]), str(tmp_path / "o2"), "--drift-map")
+    proc = cli("replay", str(benches["b"]), str(tmp_path / "o3"), "--map-in", str(m),
+               "--map-out", str(m), ok=False)  # an input: replaced only with --force
+    assert proc.returncode == 1 and "is map_in (not replaced without --force)" in proc.stderr
+    assert not (tmp_path / "o3").exists() and load_map_yaml(m).values.tobytes() == \
+        before.tobytes()
     warm = replay_json(str(benches["b"]), str(tmp_path / "o3"), "--map-in", str(m),
-                       "--map-out", str(m))  # updated in place
+                       "--map-out", str(m), "--force")  # updated in place
     # Bag b's bench has another map (another seed): the map from a does not fit b, so the
     # warm start is not better; what carries is the state. Here: the map file is the
     # start, every node learned in a starts learned in b (no fallback for them).

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -280,6 +281,17 @@ def _clean(spec: ParamSpec, value: object) -> Any:
     return _real(spec.name, value)
 
 
+def _same_path(a: str, b: str) -> bool:
+    """Whether two non-empty paths name one file (symlinks and hard links seen through when
+    both exist, else compared as absolute normalised paths)."""
+    if not a or not b:
+        return False
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):
+        return os.path.normpath(os.path.abspath(a)) == os.path.normpath(os.path.abspath(b))
+
+
 @dataclass(frozen=True)
 class Params:
     """A complete, validated parameter set (construct with :meth:`create` or :meth:`replace`).
@@ -386,6 +398,11 @@ class Params:
             raise ValueError(
                 f"max_delay / sample_period must be at most {MAX_HISTORY_STEPS} steps, got "
                 f"{self.max_delay_steps}"
+            )
+        if _same_path(self.state_file, self.drift_map_file):  # an input is never an output
+            raise ValueError(
+                f"state_file {self.state_file} is drift_map.file: the checkpoints would "
+                "overwrite the map it starts from; give state_file a path of its own"
             )
 
     @property

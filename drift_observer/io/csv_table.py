@@ -60,6 +60,7 @@ from .recording import (
     RecordingError,
     Samples,
     check_recording_file,
+    check_time_ns,
     one_line,
     open_recording_file,
 )
@@ -141,7 +142,7 @@ def parse_start(text: str) -> int:
     """
     ns = parse_iso_ns(text)
     if ns is not None:
-        return ns
+        return check_time_ns(ns, f"--start {text!r}")
     try:
         secs = decimal.Decimal(text.strip())  # exact: a float would round epoch ns
     except decimal.InvalidOperation:
@@ -150,7 +151,8 @@ def parse_start(text: str) -> int:
         raise ValueError(
             f"--start {text!r}: not an ISO 8601 time (2024-03-01T12:00:00Z) nor epoch seconds"
         )
-    return int((secs * NS_PER_S).to_integral_value(decimal.ROUND_HALF_EVEN))
+    ns = int((secs * NS_PER_S).to_integral_value(decimal.ROUND_HALF_EVEN))
+    return check_time_ns(ns, f"--start {text!r}")
 
 
 def format_iso_ns(t_ns: int) -> str:
@@ -284,6 +286,13 @@ class CsvRecording(Recording):
                 raise ValueError(f"--encoding {opts.encoding!r}: unknown encoding") from None
             except OSError as exc:
                 raise RecordingError(f"{p}: cannot read: {exc.strerror or exc}") from None
+            except csv.Error as exc:  # a cell past csv.field_size_limit(), a NUL byte, ...
+                raise RecordingError(f"{p}: not a readable CSV file: {one_line(str(exc))}"
+                                     ) from None
+            except (OverflowError, MemoryError, RecursionError) as exc:
+                why = "too large to read" if isinstance(exc, MemoryError) else one_line(
+                    str(exc) or type(exc).__name__)
+                raise RecordingError(f"{p}: not a readable CSV file: {why}") from None
         super().__init__(p, "CSV", start, channels)
 
     # ------------------------------------------------------------- parsing
@@ -322,9 +331,10 @@ class CsvRecording(Recording):
 
         sample = list(rows_of(head))
         header = sample[0]
-        while header and not header[-1].strip():  # trailing delimiter
-            header = header[:-1]
         width = len(header)
+        while width and not header[width - 1].strip():  # trailing delimiters (linear)
+            width -= 1
+        header = header[:width]
         if width < 2:
             raise RecordingError(
                 f"{path}:{numbers[0]}: the header has {width} column(s); a recording needs a "
@@ -476,7 +486,7 @@ class CsvRecording(Recording):
                         f"{path}:{lines[k]}: time {one_line(cell.strip())!r} in column "
                         f"{self.time_column!r} is not an ISO 8601 time stamp"
                     )
-                t_ns[k] = ns
+                t_ns[k] = check_time_ns(ns, f"{path}:{lines[k]}: column {self.time_column!r}")
             times.append(t_ns)
         else:
             t, ok = _float_cells(tcells, self.decimal)

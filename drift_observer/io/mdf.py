@@ -52,6 +52,7 @@ from .recording import (
 )
 
 __all__ = [
+    "MAX_INFLATED_BLOCK",
     "MDF_SUFFIXES",
     "MISSING_ASAMMDF",
     "Mdf4Writer",
@@ -63,6 +64,8 @@ __all__ = [
 
 #: File name suffixes read as MDF (case-insensitive).
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat")
+#: The largest compressed MDF4 data block inflated (asammdf writes blocks of at most 4 MiB).
+MAX_INFLATED_BLOCK = 64 * 1024 * 1024
 MISSING_ASAMMDF = "MDF support needs asammdf: pip install 'drift_observer[mdf]'"
 #: Records read per channel group at a time (at least one data block).
 CHUNK_RECORDS = 200_000
@@ -172,6 +175,11 @@ class MdfRecording(Recording):
         if error is not None:
             raise RecordingError(f"{p}: not a readable MDF file: {error}")
         try:
+            self._check_blocks(p)
+        except RecordingError:
+            self.close()
+            raise
+        try:
             self.version = str(self._mdf.version)
             start = self._start_ns()
             channels = self._channel_list()
@@ -195,6 +203,22 @@ class MdfRecording(Recording):
         return self._stream
 
     # ------------------------------------------------------------- structure
+
+    def _check_blocks(self, path: Path) -> None:
+        """Refuse a compressed data block that would inflate past :data:`MAX_INFLATED_BLOCK`
+        (asammdf inflates a ``##DZ`` block whole, whatever part of it is read: a 1.6 MB file
+        whose one block inflates to 768 MB took 5.5 GB). Uncompressed blocks are read in
+        record ranges and need no cap."""
+        for gi, grp in enumerate(getattr(self._mdf, "groups", ()) or ()):
+            for info in getattr(grp, "data_blocks", None) or ():
+                for block in (info, getattr(info, "invalidation_block", None)):
+                    if block is None or not int(getattr(block, "block_type", 0) or 0):
+                        continue
+                    size = int(getattr(block, "original_size", 0) or 0)
+                    if size > MAX_INFLATED_BLOCK:
+                        raise RecordingError(
+                            f"{path}: a compressed data block of channel group {gi} inflates "
+                            f"to {size} bytes, more than {MAX_INFLATED_BLOCK} (not read)")
 
     def _start_ns(self) -> int:
         header = self._mdf.header

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from ..errors import OutputError
 
-__all__ = ["bag_content", "check_output", "file_with_suffix"]
+__all__ = ["Replaceable", "bag_content", "check_output", "file_with_suffix"]
 
 #: First bytes of every MCAP file (the format's magic).
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -149,9 +149,13 @@ def check_output(
         how = _relation(path, Path(inp))
         if how is not None:
             raise OutputError(f"{path} {how} {inp}: write the output to another path")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():  # before anything is written: a command commits all or none
+        what = "does not exist" if not parent.exists() else "is not a directory"
+        raise OutputError(f"{path}: directory {parent} {what}")
     if path.exists() or path.is_symlink():
         if not force:
-            raise OutputError(f"{path} exists already (not replaced without force)")
+            raise OutputError(f"{path} exists already (not replaced without --force)")
         reason = replaceable(path)
         if reason is not None:
             raise OutputError(f"{path} {reason}: refusing to replace it")

@@ -26,6 +26,7 @@ import fcntl
 import json
 import math
 import os
+import re
 import stat
 import time
 from dataclasses import dataclass, field
@@ -55,6 +56,7 @@ __all__ = [
     "check_free",
     "copy_aside",
     "load_state",
+    "remove_orphan_temporaries",
     "save_state",
     "unusable_reason",
 ]
@@ -265,6 +267,45 @@ class StateLock:
             self._fd = None
 
 
+#: errno of a lock file that cannot be created because the disk takes no writes.
+_NO_WRITE_ERRNOS = frozenset({errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOSPC,
+                              errno.EDQUOT})
+#: How old an orphan temporary must be before it is removed (s): a writer that was killed
+#: (``kill -9`` during a checkpoint) left it; one that is alive holds the lock anyway.
+ORPHAN_AGE_S = 60.0
+
+
+def remove_orphan_temporaries(path: str | Path, min_age_s: float = ORPHAN_AGE_S) -> list[Path]:
+    """Remove the temporaries a killed checkpoint writer left beside ``path``; call it only
+    while holding the state file's lock (so no live writer of this file exists).
+
+    Only our own pattern (``.<name>.<8 random characters>.tmp``, what
+    :func:`~drift_observer.io.atomic.atomic_file` creates), only regular files (never a
+    symlink), only those of this user, only those older than ``min_age_s``. Returns them.
+    """
+    target = Path(path)
+    directory = target.parent if str(target.parent) else Path(".")
+    pattern = re.compile(rf"\.{re.escape(target.name)}\.[A-Za-z0-9_]{{8}}\.tmp")
+    removed: list[Path] = []
+    now = time.time()
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return removed
+    for entry in entries:
+        if not pattern.fullmatch(entry.name):
+            continue
+        try:
+            st = entry.stat(follow_symlinks=False)
+            if (stat.S_ISREG(st.st_mode) and st.st_uid == os.getuid()
+                    and now - st.st_mtime >= min_age_s):
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:
+            continue
+    return removed
+
+
 def check_free(path: str | Path) -> None:
     """Raise :class:`StateFileBusy` if another holder has the lock of ``path``."""
     probe = StateLock(path)
@@ -291,6 +332,10 @@ class StateStore:
         self.problem = ""
         self._last_saved: float | None = None
         self._lock = StateLock(self.path)
+        #: Why the state file is only read (a read-only or full disk), "" if it is not.
+        self.read_only = ""
+        #: Orphan temporaries of a killed writer removed when the file was taken.
+        self.removed_orphans: list[Path] = []
 
     @property
     def enabled(self) -> bool:
@@ -305,6 +350,7 @@ class StateStore:
             return
         lock = StateLock(path)
         problem = unusable_reason(path) if path else ""
+        read_only = ""
         if path and not problem:
             try:
                 lock.acquire()
@@ -312,11 +358,20 @@ class StateStore:
                 pass
             except StateFileBusy:
                 raise
-            except OSError as exc:  # a lock that is no regular file, a read-only directory
-                problem = f"cannot lock {lock.path}: {exc.strerror or exc}"
+            except OSError as exc:
+                why = f"cannot lock {lock.path}: {exc.strerror or exc}"
+                if exc.errno in _NO_WRITE_ERRNOS and os.path.isfile(path):
+                    # A read-only or full disk: the checkpoint there is still restored;
+                    # the writes fail (counted, said once) until the disk allows them.
+                    read_only = why
+                else:  # a lock that is no regular file
+                    problem = why
         self._lock.release()
         self._lock = lock
         self.path, self.problem, self._last_saved, self.last_error = path, problem, None, ""
+        self.read_only = read_only
+        if lock.held:
+            self.removed_orphans = remove_orphan_temporaries(path)
 
     def load(self) -> LoadResult:
         """Lock the state file and restore its checkpoint (see :func:`load_state`).

@@ -39,6 +39,7 @@ from ..errors import DriftObserverError, FileFormatError, InputError
 from .safe_read import open_binary
 
 __all__ = [
+    "MAX_TIME_NS",
     "NS_PER_S",
     "ChannelInfo",
     "ChannelSelectionError",
@@ -46,6 +47,7 @@ __all__ = [
     "RecordingError",
     "Samples",
     "check_recording_file",
+    "check_time_ns",
     "concat_samples",
     "one_line",
     "open_recording_file",
@@ -53,6 +55,24 @@ __all__ = [
 ]
 
 NS_PER_S = 1_000_000_000
+#: The latest time a bag holds: log times are ns since the epoch in an int64 (and >= 0).
+MAX_TIME_NS = 2**63 - 1
+#: The range of :data:`MAX_TIME_NS`, for messages.
+TIME_RANGE = "1970-01-01 .. 2262-04-11 (int64 ns since the epoch)"
+
+
+def check_time_ns(ns: float, what: str) -> int:
+    """``ns`` as an int if a bag can hold it (0 <= ns <= :data:`MAX_TIME_NS`), else a
+    one-line :class:`RecordingError` starting with ``what`` (the file, the channel).
+
+    Any number is accepted (an int beyond int64, a float such as 1e400 or NaN), and
+    nothing is converted before it is checked, so no OverflowError and no numpy warning.
+    """
+    ok = isinstance(ns, int) or (isinstance(ns, float) and ns == ns and abs(ns) != float("inf"))
+    if not ok or not 0 <= ns <= MAX_TIME_NS:
+        shown = f"{ns:.6g}" if isinstance(ns, float) else str(ns)
+        raise RecordingError(f"{what}: time {shown} ns is outside {TIME_RANGE}")
+    return int(ns)
 
 FloatArray = npt.NDArray[np.float64]
 Int64Array = npt.NDArray[np.int64]
@@ -139,15 +159,23 @@ class Samples:
     def __len__(self) -> int:
         return int(self.values.size)
 
-    def time_ns(self, start_ns: int) -> Int64Array:
+    def time_ns(self, start_ns: int, what: str = "time stamps") -> Int64Array:
         """Absolute time stamps (int64 ns since the epoch); ``start_ns`` anchors relative ones.
 
         Relative seconds are rounded to the nearest ns: float64 seconds resolve a ns exactly
-        for offsets below about 26 days (2**52 ns / 2), far beyond any one recording.
+        for offsets below about 26 days (2**52 ns / 2), far beyond any one recording. A time
+        a bag cannot hold (before 1970, after 2262, e.g. 1e12 s) is a one-line
+        :class:`RecordingError` starting with ``what`` (checked before any conversion).
         """
         if self.absolute:
             return self.time.astype(np.int64, copy=False)
-        rel = np.rint(self.time.astype(np.float64, copy=False) * 1e9)
+        start_ns = check_time_ns(start_ns, what)
+        sec = self.time.astype(np.float64, copy=False)
+        if sec.size:
+            lo, hi = float(sec.min()), float(sec.max())
+            for s in (lo, hi):  # in exact Python arithmetic: no overflow, no warning
+                check_time_ns(start_ns + s * 1e9, what)
+        rel = np.rint(sec * 1e9)
         out: Int64Array = rel.astype(np.int64) + np.int64(start_ns)
         return out
 
@@ -182,6 +210,8 @@ class Recording(abc.ABC):
     ) -> None:
         self.path = path
         self.kind = kind
+        if start_ns is not None:
+            check_time_ns(start_ns, f"{path}: the recording's start time")
         self.start_ns = start_ns
         self.channels: tuple[ChannelInfo, ...] = tuple(channels)
 

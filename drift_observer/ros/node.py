@@ -516,6 +516,12 @@ class DriftObserverNode(Node):  # type: ignore[misc]
             return LoadResult("missing")
         log = self.get_logger()
         result = store.load()  # StateFileBusy: another node holds it
+        if store.read_only:  # a read-only or full disk: restored, not written
+            log.warning(f"state_file {store.path}: {store.read_only}; its checkpoint is read, "
+                        "none is written until the disk takes writes")
+        if store.removed_orphans:
+            log.info(f"removed {len(store.removed_orphans)} orphan temporary file(s) of a "
+                     f"killed checkpoint writer beside {store.path}")
         if result.status == "ok":
             log.info(f"restored drift {result.drift:g} ppm from {store.path}")
             return result

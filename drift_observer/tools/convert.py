@@ -62,6 +62,7 @@ from ..io.recording import (
     Recording,
     RecordingError,
     Samples,
+    check_time_ns,
     open_recording_file,
 )
 
@@ -231,15 +232,20 @@ class _Anchor:
         self.start_ns = start_ns
         self.shift_ns = shift_ns
 
-    def __call__(self, s: Samples) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    def __call__(self, s: Samples, what: str = "time stamps"
+                 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
         values = s.values
         time_ = s.time
         if not s.absolute:
             ok = np.isfinite(time_)
-            if not bool(ok.all()):  # a sample without a time stamp is no sample
-                time_, values = time_[ok], values[ok]
-        t = Samples(time_, values).time_ns(self.start_ns)
-        if s.absolute and self.shift_ns:
+            if not bool(ok.all()):  # refused, as a CSV time cell that is not a number is
+                k = int(np.argmin(ok))
+                raise RecordingError(f"{what}: time stamp {float(time_[k])!r} of sample {k} "
+                                     "is not a finite number of seconds")
+        t = Samples(time_, values).time_ns(self.start_ns, what)
+        if s.absolute and self.shift_ns and t.size:
+            for end in (int(t.min()), int(t.max())):
+                check_time_ns(end + self.shift_ns, what)
             t = t + np.int64(self.shift_ns)
         return t, values
 
@@ -300,6 +306,11 @@ def convert_recording(
                 if role.topic in units:
                     writer.add_topic(role.topic)
             _merge(rec, chosen, summary, _Anchor(start, shift), writer)
+            if not any(t.samples for items in summary.values() for t in items):
+                # before the bag is committed: a recording of no samples (a header-only
+                # CSV) is refused naming the file, never an empty bag nor a temporary path
+                raise RecordingError(f"{src_p}: the selected channels hold no samples "
+                                     f"({rec.kind}: header only?)")
         for ch, items in summary.items():
             result.topics += items
             if items and items[0].samples == 0:
@@ -355,7 +366,7 @@ def _next_batch(
         return None
     batch: dict[str, Series] = {}
     for ch, s in item.items():
-        t, v = anchor(s)
+        t, v = anchor(s, f"{rec.path}: channel {ch.name!r}")
         if t.size == 0:
             continue
         prev = chan_last.get(ch)

@@ -39,7 +39,8 @@ from ..errors import CliError
 from ..io.bags import Bag, BagChunk, Series, open_bag
 from ..io.csv_table import CsvTableWriter
 from ..io.mdf import Mdf4Writer
-from ..io.outputs import check_output, file_with_suffix
+from ..io.outputs import Replaceable, check_output, file_with_suffix
+from ..io.safe_read import open_binary, parse_json
 from .convert import UNITS_KEY
 
 __all__ = ["ExportResult", "add_arguments", "export_bag", "run", "topic_comment", "topic_unit"]
@@ -100,10 +101,36 @@ def _recorded_units(bag: Bag) -> dict[str, str]:
     if not text:
         return {}
     with contextlib.suppress(ValueError):
-        doc = json.loads(text)
+        doc = parse_json(text, f"{bag.path}: custom_data {UNITS_KEY!r}")
         if isinstance(doc, dict):
             return {str(k): str(v) for k, v in doc.items()}
     return {}
+
+
+#: How an export marks its output: the CSV's first line, the MDF4 header comment.
+EXPORT_MARK = "drift_observer export of bag"
+
+
+def _written_by_export(fmt: str) -> Replaceable:
+    """``--force`` replaces only a file this command wrote: a ``.csv`` whose first line is
+    the export's comment, an MDF4 file whose header comment (in its first 64 KiB) is."""
+    by_suffix = file_with_suffix(fmt)
+
+    def check(path: Path) -> str | None:
+        why = by_suffix(path)
+        if why is not None or not path.exists():
+            return why
+        try:
+            with open_binary(path, "export output") as f:
+                head = f.read(64 * 1024)
+        except (OSError, ValueError):
+            return "cannot be read"
+        mark = EXPORT_MARK.encode()
+        ours = head.startswith(b"# " + mark) if fmt == ".csv" else (
+            head.startswith(b"MDF ") and mark in head)
+        return None if ours else "is not a file that export wrote"
+
+    return check
 
 
 def export_bag(
@@ -126,7 +153,7 @@ def export_bag(
     if fmt not in _FORMATS:
         raise CliError(f"{out_p}: OUT must end in .mf4 (MDF4) or .csv, not "
                        f"{out_p.suffix or 'no suffix'}")
-    check_output(out_p, [bag_in], overwrite, replaceable=file_with_suffix(fmt))
+    check_output(out_p, [bag_in], overwrite, replaceable=_written_by_export(fmt))
     with open_bag(bag_in) as bag:
         topics = _order([t for t in bag.float64_topics() if bag.topics[t].count > 0])
         if not topics:
@@ -135,7 +162,7 @@ def export_bag(
         units = {t: topic_unit(t, recorded) for t in topics}
         res = ExportResult(str(bag_in), str(out_p), "MDF4" if fmt == ".mf4" else "CSV",
                            bag.start_ns, dict.fromkeys(topics, 0), units)
-        comment = f"drift_observer export of bag {Path(bag_in).name}"
+        comment = f"{EXPORT_MARK} {Path(bag_in).name}"
         chunks = bag.chunks(topics, min_messages=chunk_messages)
         if fmt == ".mf4":
             with Mdf4Writer(out_p, bag.start_ns, comment=comment, compression=compression,

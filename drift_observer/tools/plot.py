@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
 import os
 import tempfile
@@ -39,6 +38,7 @@ from ..errors import CliError, InputError
 from ..io.atomic import atomic_file
 from ..io.bags import FLOAT64_MULTI_ARRAY, SCENARIO_KEY, Bag, BagError, Series, open_bag
 from ..io.outputs import check_output, file_with_suffix
+from ..io.safe_read import parse_json
 from .map_metrics import TrueMap, true_map
 from .options import add_topic_arguments
 from .replay import REPLAY_KEY, extra_output_topics, output_topics
@@ -107,7 +107,7 @@ def _last_map(bag: Bag, model: str, custom: dict[str, str]) -> _MapPanel | None:
     grid: dict[str, Any] = {}
     # The grid replay recorded (the message itself carries sizes only).
     with contextlib.suppress(KeyError, ValueError, TypeError, AttributeError):
-        grid = dict(json.loads(custom[REPLAY_KEY]).get("drift_map", {}))
+        grid = dict(parse_json(custom[REPLAY_KEY], REPLAY_KEY).get("drift_map", {}))
     sbp, fbp = grid.get("speed_breakpoints"), grid.get("fuel_breakpoints")
     if not (isinstance(sbp, list) and len(sbp) == values.shape[0]):
         sbp = None
@@ -135,7 +135,7 @@ def _read(
 def _true_map(custom: dict[str, str]) -> tuple[TrueMap, float] | None:
     """The true map a synthetic bag records and the run's length (s), or None."""
     try:
-        sc = json.loads(custom[SCENARIO_KEY])
+        sc = parse_json(custom[SCENARIO_KEY], SCENARIO_KEY)
         tm = true_map(sc)
         return (tm, float(sc["duration"])) if tm is not None else None
     except (KeyError, ValueError, TypeError):
@@ -191,7 +191,7 @@ def _decimate(s: Series, t0: int, max_points: int) -> tuple[FloatArray, FloatArr
 def _title(name: str, custom: dict[str, str]) -> str:
     """The bag's name and, for a replayed bag, the parameters replay recorded in it."""
     try:
-        params = dict(json.loads(custom[REPLAY_KEY]).get("params", {}))
+        params = dict(parse_json(custom[REPLAY_KEY], REPLAY_KEY).get("params", {}))
         return (f"{name}: a = {float(params['a']):.3f}, τ = {float(params['tau']):.2f} s, "
                 f"σw²/σv² = {float(params['noise_ratio']):.3g}, "
                 f"T = {float(params['sample_period']):g} s")
@@ -350,6 +350,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tau", type=float, help="sensor delay, s (raw bag)")
     parser.add_argument("--noise-ratio", type=float, help="noise ratio (raw bag)")
     parser.add_argument("--title", help="figure title (default: bag name and parameters)")
+    parser.add_argument("--force", action="store_true",
+                        help="replace OUT.png if it exists (a .png file only, never an input)")
     add_topic_arguments(parser, "ground truth, drawn if present")
 
 
@@ -369,7 +371,8 @@ def run(args: argparse.Namespace) -> int:
     _pyplot()  # fail early, before any work, if matplotlib is missing
     if not str(args.output).lower().endswith(".png"):
         raise CliError(f"{args.output}: the output must be a .png file")
-    check_output(args.output, [args.input], force=True, replaceable=file_with_suffix(".png"))
+    inputs = [args.input, *([] if args.params is None else [args.params])]
+    check_output(args.output, inputs, force=args.force, replaceable=file_with_suffix(".png"))
     topics = {"model_topic": args.model_topic, "sensor_topic": args.sensor_topic,
               "truth_topic": args.truth_topic}
     with open_bag(args.input) as bag:

@@ -81,6 +81,8 @@ from ..io.bags import (
 from ..io.map_file import load_map, save_map_yaml
 from ..io.outputs import check_output, file_with_suffix
 from ..io.params_file import load_params_yaml
+from ..io.recording import check_time_ns
+from ..io.safe_read import is_same_file, parse_json
 from .convert import (
     add_recording_arguments,
     bag_input,
@@ -405,6 +407,7 @@ def replay_bag(
     speed_topic: str = SPEED_TOPIC,
     fuel_topic: str = FUEL_TOPIC,
     map_period_s: float = MAP_PERIOD_S,
+    inputs: Sequence[str | Path] = (),
 ) -> ReplayResult:
     """Replay ``bag_in`` through the observer, write ``bag_out``; see the module docstring.
 
@@ -417,7 +420,9 @@ def replay_bag(
     ``drift_map.enabled``, else no map), starting from the map file ``map_in`` (default the
     parameters' ``drift_map.file``; on the same grid) or empty, learning from ``speed_topic`` and
     ``fuel_topic``; the learned map is written to ``map_out`` (atomically; it may be
-    ``map_in``) and to ``nox/drift_map`` every ``map_period_s`` of log time and at the end.
+    ``map_in`` only with ``overwrite``) and to ``nox/drift_map`` every ``map_period_s`` of log
+    time and at the end. ``inputs``: other files the run reads (the params file), which no
+    output may replace. Every output path is checked before anything is written.
 
     Raises:
         InputError: bad settings (``metrics_skip_s``, a grid too fine for ``model_timeout``),
@@ -441,11 +446,16 @@ def replay_bag(
             map_in, label = params.drift_map_file, "drift_map.file"
         start_map = _load_map(drift_map, map_in, label)
         if map_out is not None:
-            same = map_in is not None and Path(map_out).resolve() == Path(map_in).resolve()
-            check_output(map_out, [bag_in, bag_out], overwrite or same,
+            # Never an input (the params file, the bags); the map it starts from only with
+            # ``overwrite`` (learning carried on in place, a deliberate choice).
+            if map_in is not None and is_same_file(map_out, map_in) and not overwrite:
+                raise OutputError(f"map_out {map_out} is {label} (not replaced without "
+                                  "--force)")
+            check_output(map_out, [bag_in, bag_out, *inputs], overwrite,
                          replaceable=file_with_suffix(".yaml", ".yml"))
     with open_bag(bag_in) as bag:
-        check_output(bag_out, [bag_in], overwrite)
+        check_output(bag_out, [bag_in, *inputs, *([] if map_in is None else [map_in])],
+                     overwrite)
         result = ReplayResult(str(bag_in), str(bag_out), params.as_dict())
         result.metrics_skip_s = metrics_skip_s
         engine = (speed_topic, fuel_topic) if drift_map is not None else None
@@ -787,7 +797,8 @@ class _Replay:
             tm = true_map(read_scenario_of(self.bag))
             if tm is not None and self.last_step_ns is not None:
                 sc = read_scenario_of(self.bag) or {}
-                start = int(sc.get("start_ns", self.bag.start_ns))
+                start = check_time_ns(sc.get("start_ns", self.bag.start_ns),
+                                      f"{self.bag.path}: custom_data scenario 'start_ns'")
                 info["error_vs_true_map"] = map_error(
                     m, tm, (self.last_step_ns - start) / NS_PER_S).as_dict()
             r.drift_map = info
@@ -810,7 +821,7 @@ def read_scenario_of(bag: Bag) -> dict[str, Any] | None:
     if text is None:
         return None
     try:
-        doc = json.loads(text)
+        doc = parse_json(text, SCENARIO_KEY)  # depth, size and integers capped
     except ValueError:
         return None
     return doc if isinstance(doc, dict) else None
@@ -975,6 +986,7 @@ def run(args: argparse.Namespace) -> int:
             model_topic=args.model_topic, sensor_topic=args.sensor_topic,
             truth_topic=args.truth_topic, drift_map=map_cfg, map_in=args.map_in,
             map_out=args.map_out, speed_topic=args.speed_topic, fuel_topic=args.fuel_topic,
+            inputs=[] if args.params is None else [args.params],
         )
     if recording:
         res.input = str(args.input)

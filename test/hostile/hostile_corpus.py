@@ -1,0 +1,455 @@
+"""The hostile-input corpus: one entry per kind of hostile file, one per command that reads it.
+
+Two tables, both meant to be extended (docs/architecture.md, "New input surfaces join the
+corpus"):
+
+* :data:`FILES`: hostile files, each a :class:`Hostile` with the *surface* it attacks
+  (``recording`` = a command's IN: bag, .mcap, CSV, MDF; ``params`` = a params file;
+  ``map`` = a drift map file) and a function that makes it in a directory at test time.
+* :data:`COMMANDS`: for each surface, the command lines that read it (``{f}`` = the hostile
+  file, ``{out}`` = an output path that must not exist afterwards, ``{bag}``/``{params}``
+  = good inputs from :class:`Base`).
+
+A new input surface (a file, an option that names one) adds its command lines to
+:data:`COMMANDS`; a new kind of hostile file adds a :class:`Hostile`. The suite
+(``test_hostile_files.py``) runs every pair.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import struct
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+Maker = Callable[[Path, "Base"], Path]
+
+
+@dataclass(frozen=True)
+class Base:
+    """Good inputs the hostile ones are made from (written once per session)."""
+
+    bag: Path  # a small synthetic bag (directory)
+    params: Path  # a good params file
+    chunked: dict[str, Path]  # compression -> a chunked .mcap of several MB
+
+
+@dataclass(frozen=True)
+class Hostile:
+    """A hostile file: ``make(dir, base)`` creates it in ``dir`` and returns the path to
+    pass; the one error line must name it (its path, or the bag it is part of)."""
+
+    name: str
+    surface: str  # "recording", "params", "map"
+    make: Maker
+    #: commands for which a clean success is right too (they do not read the hostile
+    #: part, e.g. an optional custom_data entry); ``"*"`` = every command
+    tolerated: frozenset[str] = frozenset()
+
+
+# --------------------------------------------------------------------------- file kinds
+
+
+def _fifo(suffix: str) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        p = d / f"fifo{suffix}"
+        os.mkfifo(p)
+        return p
+    return make
+
+
+def _dev_zero(suffix: str) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        p = d / f"zero{suffix}"
+        p.symlink_to("/dev/zero")
+        return p
+    return make
+
+
+def _directory(suffix: str) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        p = d / f"dir{suffix}"
+        p.mkdir()
+        (p / "x").write_text("x")
+        return p
+    return make
+
+
+def _bytes(name: str, data: bytes | Callable[[], bytes]) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        p = d / name
+        p.write_bytes(data() if callable(data) else data)
+        return p
+    return make
+
+
+def alias_bomb(levels: int = 9, width: int = 10, as_list: bool = False) -> str:
+    """A "billion laughs" YAML document: ``width**levels`` nodes from a few hundred bytes."""
+    lines = ["l0: &l0 [" + ", ".join(["lol"] * width) + "]"]
+    for i in range(1, levels):
+        lines.append(f"l{i}: &l{i} [" + ", ".join([f"*l{i - 1}"] * width) + "]")
+    if as_list:
+        return "- " + "\n- ".join(line.split(": ", 1)[1] for line in lines) + "\n"
+    return "\n".join(lines) + "\n"
+
+
+def params_doc(extra: str) -> str:
+    return "drift_observer:\n  ros__parameters:\n" + extra
+
+
+BIG_INT = "9" * 400
+#: YAML documents hostile to any YAML reader (params, map, metadata.yaml), by name.
+YAML_BODIES: dict[str, bytes] = {
+    "alias_bomb": alias_bomb().encode(),
+    "alias_bomb_list": alias_bomb(as_list=True).encode(),
+    "deep_nesting": b"[" * 100_000,
+    "deep_mapping": b"a: " + b"{a: " * 5_000 + b"1" + b"}" * 5_000 + b"\n",
+    "int_400_digits": f"a: {BIG_INT}\n".encode(),
+    "int_5000_digits": ("a: " + "7" * 5000 + "\n").encode(),
+    "year_zero": b"a: 0000-01-01\n",
+    "non_utf8": b"a: \xff\xfe caf\xe9\n",
+    "oversize": b"# " + b"x" * (5 * 1024 * 1024) + b"\n",
+    "not_yaml": b"a: [1, 2\nb: }\n",
+}
+PARAMS_BODIES: dict[str, bytes] = {
+    "params_bomb_drift_map": params_doc(
+        "    drift_map:\n      speed_breakpoints: *l8\n").encode(),
+    "params_int_400": params_doc(f"    a: {BIG_INT}\n").encode(),
+    "params_bp_int_400": params_doc(
+        f"    drift_map:\n      speed_breakpoints: [1, {BIG_INT}]\n").encode(),
+}
+
+
+def _map_doc(values: str) -> bytes:
+    return (
+        "format: drift_observer.drift_map/1\nversion: 1\n"
+        "speed_breakpoints: [1000.0, 1500.0, 2000.0, 2500.0, 3000.0]\n"
+        "fuel_breakpoints: [5.0, 15.0, 25.0, 35.0, 45.0]\n"
+        f"values: {values}\n"
+    ).encode()
+
+
+MAP_BODIES: dict[str, bytes] = {
+    "map_values_int_400": _map_doc(f"[[{BIG_INT}, 1, 1, 1, 1]]"),
+    "map_values_deep": _map_doc("[" * 50_000),
+}
+
+
+# --------------------------------------------------------------------------- bags
+
+
+def _bag_with_metadata(name: str, body: bytes | None = None, fifo: bool = False) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        p = d / name
+        shutil.copytree(base.bag, p)
+        meta = p / "metadata.yaml"
+        meta.unlink()
+        if fifo:
+            os.mkfifo(meta)
+        else:
+            meta.write_bytes(body or b"")
+        return p
+    return make
+
+
+def _bag_with_custom(name: str, key: str, value: str) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        p = d / name
+        shutil.copytree(base.bag, p)
+        meta = p / "metadata.yaml"
+        doc = yaml.safe_load(meta.read_text())
+        doc["rosbag2_bagfile_information"].setdefault("custom_data", {})[key] = value
+        meta.write_text(yaml.safe_dump(doc, width=10**9))
+        return p
+    return make
+
+
+def _bag_mcap_fifo(d: Path, base: Base) -> Path:
+    p = d / "bag_mcap_fifo"
+    shutil.copytree(base.bag, p)
+    for f in p.glob("*.mcap"):
+        f.unlink()
+        os.mkfifo(f)
+    return p
+
+
+def randomised(src: Path, keep: int = 4096, seed: int = 1) -> bytes:
+    """``src`` with its first and last ``keep`` bytes kept and the rest random."""
+    data = bytearray(src.read_bytes())
+    rng = np.random.default_rng(seed)
+    data[keep:-keep] = rng.integers(0, 256, len(data) - 2 * keep, dtype=np.uint8).tobytes()
+    return bytes(data)
+
+
+def _mcap_randomised(compression: str) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        p = d / f"random_{compression}.mcap"
+        p.write_bytes(randomised(base.chunked[compression]))
+        return p
+    return make
+
+
+def _mcap_truncated(compression: str) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        p = d / f"truncated_{compression}.mcap"
+        data = base.chunked[compression].read_bytes()
+        p.write_bytes(data[: len(data) // 2])
+        return p
+    return make
+
+
+def write_chunked_mcap(path: Path, compression: str, n: int = 40_000) -> None:
+    """A chunked ros2 MCAP file of several MB (random values, so it barely compresses)."""
+    from mcap.writer import CompressionType, Writer
+
+    kind = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD,
+            "lz4": CompressionType.LZ4}[compression]
+    rng = np.random.default_rng(0)
+    model = 300 + 20 * rng.standard_normal(n)
+    t0 = 1_700_000_000 * 10**9
+    with path.open("wb") as f:
+        w = Writer(f, compression=kind, chunk_size=256 * 1024)
+        w.start(profile="ros2", library="hostile-corpus")
+        sid = w.register_schema("std_msgs/msg/Float64", "ros2msg", b"float64 data\n")
+        cm = w.register_channel("nox/model", "cdr", sid)
+        cs = w.register_channel("nox/sensor", "cdr", sid)
+        pad = b"\x00\x01\x00\x00"
+        for i in range(n):
+            t = t0 + i * 10_000_000
+            w.add_message(cm, log_time=t, data=pad + struct.pack("<d", model[i]),
+                          publish_time=t)
+            w.add_message(cs, log_time=t + 1000, data=pad + struct.pack("<d", model[i] + 5),
+                          publish_time=t + 1000)
+        w.finish()
+
+
+# --------------------------------------------------------------------------- CSV
+
+
+def _csv(name: str, text: str | Callable[[], str]) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        p = d / name
+        p.write_text(text() if callable(text) else text, encoding="utf-8")
+        return p
+    return make
+
+
+#: A CSV head a bench exports (start comment, header, units row): only the hostile part of
+#: each CSV below is wrong, so no other warning is due.
+CSV_HEAD = "# start: 2024-01-01T00:00:00Z\ntime,nox/model,nox/sensor\ns,ppm,ppm\n"
+
+
+def _csv_rows(n: int = 50, start: str = "2024-01-01T00:00:00Z",
+              time_scale: float = 1.0) -> str:
+    rows = "".join(f"{i * 0.1 * time_scale:.3f},{300 + i % 7},{305 + i % 5}\n"
+                   for i in range(n))
+    return CSV_HEAD.replace("2024-01-01T00:00:00Z", start) + rows
+
+
+def _csv_big_cell() -> str:
+    return CSV_HEAD + "0.0,300,301\n0.1," + "1" * 200_000 + ",302\n"
+
+
+def _csv_long_line() -> str:
+    names = ",".join(f"c{i}" for i in range(30_000))
+    return (f"# start: 2024-01-01T00:00:00Z\ntime,nox/model,nox/sensor,{names}\n"
+            "0.0,300,301\n")
+
+
+# --------------------------------------------------------------------------- MDF
+
+
+def mdf_deflate_bomb(path: Path, inflated: int = 256 * 1024 * 1024) -> None:
+    """An MDF4 file (written by asammdf) whose one deflate data block (##DZ) claims and
+    holds ``inflated`` bytes of zeros: a few hundred kB on disk."""
+    from asammdf import MDF, Signal
+
+    n = inflated // 16  # float64 time + float64 value per record
+    mdf = MDF(version="4.10")
+    # small real signal; the bomb replaces its data block
+    t = np.arange(1000, dtype=np.float64) * 0.01
+    mdf.append([Signal(300 + 0 * t, t, name="nox/model", unit="ppm"),
+                Signal(301 + 0 * t, t, name="nox/sensor", unit="ppm")])
+    tmp = path.with_suffix(".plain.mf4")
+    mdf.save(tmp, overwrite=True, compression=0)
+    mdf.close()
+    data = bytearray(tmp.read_bytes())
+    tmp.unlink()
+    # find the ##DT block of the records and replace it by a ##DZ block at the end
+    dt = data.find(b"##DT")
+    assert dt > 0
+    (length,) = struct.unpack_from("<Q", data, dt + 8)
+    raw = zlib.compress(b"\x00" * (1 << 20), 9)
+    comp = zlib.compressobj(1)
+    chunks = [comp.compress(b"\x00" * (1 << 20)) for _ in range(inflated >> 20)]
+    chunks.append(comp.flush())
+    payload = b"".join(chunks)
+    del raw
+    dz = bytearray(b"##DZ" + b"\x00" * 4)
+    body = b"DT" + bytes([0]) + b"\x00" + struct.pack("<I", 0) + struct.pack(
+        "<QQ", inflated, len(payload))
+    dz += struct.pack("<QQ", 24 + len(body) + len(payload), 0) + body + payload
+    while len(dz) % 8:
+        dz += b"\x00"
+    new_addr = len(data)
+    data += dz
+    # point every link at the old DT block to the DZ block
+    old = struct.pack("<Q", dt)
+    pos = 0
+    while True:
+        pos = data.find(old, pos)
+        if pos < 0 or pos >= new_addr:
+            break
+        if pos % 8 == 0:
+            data[pos:pos + 8] = struct.pack("<Q", new_addr)
+        pos += 8
+    # the channel group's record count follows from the inflated size
+    path.write_bytes(bytes(data))
+    _ = n, length
+
+
+def _mdf_bomb(d: Path, base: Base) -> Path:
+    p = d / "deflate_bomb.mf4"
+    mdf_deflate_bomb(p)
+    return p
+
+
+def _mdf_abs_time(value: int) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        from asammdf import MDF, Signal
+
+        p = d / f"abs_time_{value}.mf4"
+        t = np.arange(100, dtype=np.float64) * 0.1
+        mdf = MDF(version="4.10")
+        mdf.append([Signal(300 + 0 * t, t, name="nox/model", unit="ppm"),
+                    Signal(301 + 0 * t, t, name="nox/sensor", unit="ppm")])
+        mdf.save(p, overwrite=True)
+        mdf.close()
+        data = bytearray(p.read_bytes())
+        hd = data.find(b"##HD")
+        # HDBLOCK: id(4) res(4) len(8) links(8 * 6), then start_time_ns (u64)
+        (nlinks,) = struct.unpack_from("<Q", data, hd + 16)
+        struct.pack_into("<Q", data, hd + 24 + 8 * nlinks, value)
+        p.write_bytes(bytes(data))
+        return p
+    return make
+
+
+def _mdf_time(name: str, bad: float) -> Maker:
+    def make(d: Path, base: Base) -> Path:
+        from asammdf import MDF, Signal
+
+        p = d / f"{name}.mf4"
+        t = np.arange(100, dtype=np.float64) * 0.1
+        t[50] = bad
+        mdf = MDF(version="4.10")
+        mdf.append([Signal(np.full(t.size, 300.0), t, name="nox/model", unit="ppm"),
+                    Signal(np.full(t.size, 301.0), t, name="nox/sensor", unit="ppm")])
+        mdf.save(p, overwrite=True)
+        mdf.close()
+        return p
+    return make
+
+
+# --------------------------------------------------------------------------- the table
+
+
+def _files() -> list[Hostile]:
+    out: list[Hostile] = []
+    # every surface: what is not a regular file
+    for surface, suffix in (("recording", ".csv"), ("recording", ".mf4"),
+                            ("recording", ".mcap"), ("params", ".yaml"), ("map", ".yaml")):
+        tag = suffix.lstrip(".")
+        out += [Hostile(f"{surface}_{tag}_fifo", surface, _fifo(suffix)),
+                Hostile(f"{surface}_{tag}_dev_zero", surface, _dev_zero(suffix)),
+                Hostile(f"{surface}_{tag}_directory", surface, _directory(suffix))]
+    # YAML documents: params files, map files, and a bag's metadata.yaml
+    for name, body in YAML_BODIES.items():
+        out.append(Hostile(f"params_{name}", "params", _bytes(f"{name}.yaml", body)))
+        out.append(Hostile(f"map_{name}", "map", _bytes(f"{name}.yaml", body)))
+        out.append(Hostile(f"bag_metadata_{name}", "recording",
+                           _bag_with_metadata(f"bag_{name}", body)))
+    out += [Hostile(name, "params", _bytes(f"{name}.yaml", body))
+            for name, body in PARAMS_BODIES.items()]
+    out += [Hostile(name, "map", _bytes(f"{name}.yaml", body))
+            for name, body in MAP_BODIES.items()]
+    out.append(Hostile("bag_metadata_fifo", "recording",
+                       _bag_with_metadata("bag_meta_fifo", fifo=True)))
+    out.append(Hostile("bag_mcap_fifo", "recording", _bag_mcap_fifo))
+    # custom_data: the scenario JSON
+    # custom_data: the scenario JSON (optional: a command that needs it refuses it, one
+    # that does not may succeed, cleanly)
+    key, every = "drift_observer.scenario", frozenset({"*"})
+    out += [Hostile("bag_custom_deep", "recording",
+                    _bag_with_custom("bag_cdeep", key, "[" * 100_000), every),
+            Hostile("bag_custom_start_1e400", "recording",
+                    _bag_with_custom("bag_c1e400", key, json.dumps(
+                        {"scenario": "soi-steps"})[:-1] + ', "start_ns": 1e400}'), every),
+            Hostile("bag_custom_int_400", "recording",
+                    _bag_with_custom("bag_cint", key, '{"start_ns": ' + BIG_INT + "}"),
+                    every)]
+    # chunked MCAP, corrupt in every compression
+    for comp in ("none", "zstd", "lz4"):
+        out += [Hostile(f"mcap_randomised_{comp}", "recording", _mcap_randomised(comp)),
+                Hostile(f"mcap_truncated_{comp}", "recording", _mcap_truncated(comp))]
+    # CSV
+    out += [
+        Hostile("csv_big_cell", "recording", _csv("big_cell.csv", _csv_big_cell)),
+        Hostile("csv_unclosed_quote", "recording",
+                _csv("quote.csv", CSV_HEAD + '0.0,"300,301\n0.1,300,301\n')),
+        Hostile("csv_million_columns", "recording", _csv("cols.csv", "," * 1_000_000 + "\n")),
+        Hostile("csv_long_header", "recording", _csv("long.csv", _csv_long_line)),
+        Hostile("csv_header_only", "recording", _csv("header.csv", CSV_HEAD)),
+        Hostile("csv_start_year_1", "recording",
+                _csv("y1.csv", _csv_rows(start="0001-01-01T00:00:00Z"))),
+        Hostile("csv_start_year_9999", "recording",
+                _csv("y9999.csv", _csv_rows(start="9999-12-31T23:59:59Z"))),
+        Hostile("csv_time_1e12", "recording", _csv("t1e12.csv", _csv_rows(time_scale=1e12))),
+        Hostile("csv_non_utf8", "recording",
+                _bytes("latin.csv", CSV_HEAD.encode().replace(b"nox/model", b"nox/model\x81\x8d")
+                       + b"0.0,1,2\n")),
+    ]
+    # MDF
+    out += [
+        Hostile("mdf_not_mdf", "recording", _bytes("garbage.mf4", b"MDF     " + b"\x00" * 100)),
+        Hostile("mdf_deflate_bomb", "recording", _mdf_bomb),
+        Hostile("mdf_abs_time_max", "recording", _mdf_abs_time(2**64 - 1)),
+        Hostile("mdf_time_nan", "recording", _mdf_time("time_nan", float("nan"))),
+        Hostile("mdf_time_inf", "recording", _mdf_time("time_inf", float("inf"))),
+    ]
+    return out
+
+
+FILES: list[Hostile] = _files()
+
+#: surface -> (command name, argv template). ``{f}`` the hostile file, ``{out}`` an output.
+COMMANDS: dict[str, list[tuple[str, list[str]]]] = {
+    "recording": [
+        ("replay", ["replay", "{f}", "{out}"]),
+        ("identify", ["identify", "{f}"]),
+        ("tune", ["tune", "{f}"]),
+        ("plot", ["plot", "{f}", "{out}.png"]),
+        ("export", ["export", "{f}", "{out}.csv"]),
+        ("convert", ["convert", "{f}", "{out}"]),
+    ],
+    "params": [
+        ("replay --params", ["replay", "{bag}", "{out}", "--params", "{f}"]),
+        ("identify --params", ["identify", "{bag}", "--params", "{f}"]),
+        ("tune --params", ["tune", "{bag}", "--params", "{f}"]),
+        ("plot --params", ["plot", "{bag}", "{out}.png", "--params", "{f}"]),
+    ],
+    "map": [
+        ("replay --map-in", ["replay", "{bag}", "{out}", "--drift-map", "--map-in", "{f}"]),
+    ],
+}
+
+#: (file, command) pairs where reading the file is not the command's business: convert
+#: reads no bag (it converts recordings), so a bag given to it is refused for that reason.
+NOT_READ: set[tuple[str, str]] = set()
