@@ -23,9 +23,12 @@ channel names.
 from __future__ import annotations
 
 import abc
+import contextlib
 import difflib
 import os
 import re
+import signal
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -284,6 +287,110 @@ def _ambiguous(
     )
 
 
+#: A channel selector's regular expression sees at most this many characters of a name.
+MAX_MATCHED_NAME = 1024
+#: Wall time (s) the regular-expression matching of one selector may take (main thread).
+REGEX_BUDGET_S = 2.0
+
+
+def risky_pattern(pattern: str) -> str:
+    """Why a channel selector's regular expression is refused, or ``""``.
+
+    Catastrophic backtracking needs a repeated group that can itself match in many ways: a
+    quantified group holding a quantifier or an alternation (``(a+)+``, ``(a|aa)*``,
+    ``(\\w+\\s?)*``). Those are refused before matching (a static check: the pattern's
+    groups, character classes and escapes are scanned). What remains is polynomial, and
+    :func:`regex_budget` bounds it in time.
+    """
+    stack: list[list[bool]] = [[False, False]]  # per open group: [has repetition, has |]
+    last_group: list[bool] | None = None
+    i, n = 0, len(pattern)
+    while i < n:
+        c = pattern[i]
+        atom_group: list[bool] | None = None
+        if c == "\\":
+            i += 2
+        elif c == "[":
+            j = i + 1
+            if j < n and pattern[j] == "^":
+                j += 1
+            if j < n and pattern[j] == "]":
+                j += 1
+            while j < n and pattern[j] != "]":
+                j += 2 if pattern[j] == "\\" else 1
+            i = j + 1
+        elif c == "(":
+            stack.append([False, False])
+            i += 1
+            if i < n and pattern[i] == "?":  # (?:, (?P<name>, lookarounds: not a quantifier
+                i += 1
+        elif c == ")":
+            frame = stack.pop() if len(stack) > 1 else [False, False]
+            atom_group = frame
+            i += 1
+        elif c == "|":
+            stack[-1][1] = True
+            i += 1
+        elif c in "*+{":
+            repeat = True
+            if c == "{":
+                m = re.match(r"\{(\d*)(,?)(\d*)\}", pattern[i:])
+                if m is None:  # a literal brace
+                    i += 1
+                    continue
+                lo, comma, _ = m.groups()
+                repeat = bool(comma) or (lo not in ("", "0", "1"))
+                i += m.end()
+            else:
+                i += 1
+            if i < n and pattern[i] in "?+":  # lazy or possessive modifier
+                i += 1
+            if repeat and last_group is not None and (last_group[0] or last_group[1]):
+                return ("a repeated group that holds a repetition or an alternation can take "
+                        "exponential time to match; refused (write it without the nesting)")
+            if repeat:
+                stack[-1][0] = True
+            last_group = None
+            continue
+        else:
+            i += 1
+        if atom_group is not None and atom_group[0]:  # counts in its parent group too
+            stack[-1][0] = True
+        last_group = atom_group
+    return ""
+
+
+@contextlib.contextmanager
+def regex_budget(what: str, seconds: float = REGEX_BUDGET_S) -> Iterator[None]:
+    """Bound the time of regular-expression matching to ``seconds`` (main thread: an
+    interval timer's SIGALRM interrupts the match, which checks for signals as it runs;
+    another thread relies on :func:`risky_pattern` alone)."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getitimer(signal.ITIMER_REAL)[0] > 0):  # someone else's timer
+        yield
+        return
+
+    def expired(signum: int, frame: object) -> None:
+        raise _BudgetExpired
+
+    previous = signal.signal(signal.SIGALRM, expired)
+    try:
+        signal.setitimer(signal.ITIMER_REAL, seconds)
+        try:
+            yield
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+    except _BudgetExpired:
+        raise ChannelSelectionError(f"{what}: the regular expression takes more than "
+                                    f"{seconds:g} s to match the channel names") from None
+    finally:
+        signal.signal(signal.SIGALRM, previous)
+
+
+class _BudgetExpired(Exception):
+    pass
+
+
 def select_channel(
     channels: Sequence[ChannelInfo],
     selector: str,
@@ -308,16 +415,20 @@ def select_channel(
         return qualified[0]
     try:
         pattern: re.Pattern[str] | None = re.compile(selector)
-    except re.error:
+    except (re.error, RecursionError, OverflowError):
         pattern = None
     if pattern is not None:
+        why = risky_pattern(selector)
+        if why:
+            raise ChannelSelectionError(f"{option} {one_line(selector)!r}: {why}")
         tries = (("matches", pattern.fullmatch), ("is found in the names of", pattern.search))
-        for how, match in tries:
-            found = [c for c in channels if match(c.name)]
-            if len(found) == 1:
-                return found[0]
-            if found:
-                raise _ambiguous(option, selector, found, how)
+        with regex_budget(f"{option} {one_line(selector)!r}"):
+            for how, match in tries:
+                found = [c for c in channels if match(c.name[:MAX_MATCHED_NAME])]
+                if len(found) == 1:
+                    return found[0]
+                if found:
+                    raise _ambiguous(option, selector, found, how)
     raise ChannelSelectionError(
         f"{option} {one_line(selector)!r}: no such channel in {one_line(source)} (neither its "
         f"name nor a regular expression matching one); {_closest(selector, channels)}"

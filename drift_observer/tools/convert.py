@@ -480,6 +480,18 @@ def format_channels(rec: Recording) -> str:
     return "\n".join(lines)
 
 
+def channels_dict(rec: Recording) -> dict[str, object]:
+    """The ``--list --json`` document: the file, its format and start, and every channel."""
+    where = "column" if rec.kind == "CSV" else "group"
+    return {
+        "input": str(rec.path), "format": rec.kind,
+        "start": None if rec.start_ns is None else format_iso_ns(rec.start_ns),
+        "start_ns": rec.start_ns,
+        "channels": [{"name": c.name, "unit": c.unit, "comment": c.comment,
+                      where: c.qualifier, "qualified": c.qualified} for c in rec.channels],
+    }
+
+
 def format_result(res: ConvertResult) -> str:
     """Human-readable summary of a conversion."""
     lines = [f"converted {res.input} ({res.format}, start {format_iso_ns(res.start_ns)}) -> "
@@ -495,7 +507,8 @@ def run(args: argparse.Namespace) -> int:
     options = recording_options_from_args(args)
     if args.list:
         with open_recording(args.input, options.csv) as rec:
-            print(format_channels(rec))
+            print(json.dumps(channels_dict(rec), allow_nan=False) if args.json
+                  else format_channels(rec))
         return 0
     if args.output is None:
         raise CliError("OUT is required (or give --list to see the channels)")
