@@ -110,10 +110,11 @@ from ..core.topics import (
     SENSOR_TOPIC,
     SPEED_TOPIC,
 )
-from ..errors import CliError
+from ..errors import CliError, DriftObserverError
 from ..io.map_file import load_map
 from ..io.params_file import load_params_yaml, unknown_names_text
 from ..io.persistence import LoadResult, StateFileBusy, StateStore, copy_aside
+from ..io.safe_read import read_yaml
 from .live import (
     CLOCK,
     FUEL,
@@ -895,15 +896,14 @@ def _ros_arguments(argv: list[str]) -> tuple[list[str], list[str]]:
 
 
 def _check_params_files(files: list[str]) -> None:
-    """A ``--params-file`` that cannot be read: say why (rcl only says it cannot open it)."""
+    """A ``--params-file`` that cannot be read: say why, before rcl opens it (rcl only says
+    it cannot open it, blocks forever on a FIFO and expands a YAML alias bomb): the one
+    reader's rules (io/safe_read.py: a regular file, capped, safe YAML)."""
     for path in files:
         try:
-            with open(path, "rb"):
-                pass
-        except OSError as exc:
-            raise CliError(
-                f"cannot read params file {path}: {exc.strerror or exc}", 2
-            ) from None
+            read_yaml(path, "params file")
+        except DriftObserverError as exc:
+            raise CliError(str(exc), 2) from None
 
 
 def _run_node(argv: list[str]) -> int:
