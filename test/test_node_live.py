@@ -99,7 +99,7 @@ def test_converges_tracks_truth_and_retunes_over_services(ctx: Context) -> None:
         r = call(h, SetParameters, "set_parameters",
                  SetParameters.Request(parameters=[pmsg("a", 1.5)]))
         assert not r.results[0].successful
-        assert r.results[0].reason == "a must be in [0, 1), got 1.5"
+        assert r.results[0].reason == "a must be in [0, 0.999999999], got 1.5"
         r = call(h, SetParameters, "set_parameters",
                  SetParameters.Request(parameters=[pmsg("tau", 9.0)]))
         tau_reason = "tau must be in [0, 5] s (max_delay), got 9.0"
@@ -477,10 +477,10 @@ def test_descriptors_ranges_units_and_one_rejection_wording(ctx: Context) -> Non
                 assert d.additional_constraints, spec.name
             assert d.read_only == spec.read_only
         expected = {
-            "a": ((0.0, 1.0), "[0, 1): 1 is excluded"),
+            "a": ((0.0, 1.0 - 1e-9), "[0, 0.999999999]"),
             "max_delay": ((0.0, 60.0), "(0, 60] s: 0 is excluded"),
             "tau": ((0.0, 5.0), "[0, 5] s: bounds from max_delay"),
-            "noise_ratio": ((0.0, math.inf), "(0, inf): 0 is excluded"),
+            "noise_ratio": ((1e-12, 1e12), "[1e-12, 1e+12]"),
             "sensor_timeout": ((0.0, math.inf), "(0, inf) s: 0 is excluded"),
             "model_timeout": ((0.0, math.inf), "(0, inf) s: 0 is excluded"),
             "drift_limit": ((0.0, math.inf), "(0, inf) ppm: 0 is excluded"),
@@ -496,11 +496,12 @@ def test_descriptors_ranges_units_and_one_rejection_wording(ctx: Context) -> Non
         # One wording for every rejection: inside rclpy's closed range or outside it.
         for value in (1.0, 1.5, -0.1):
             res = set_params(h, a=value)[0]
-            assert not res.successful and res.reason == f"a must be in [0, 1), got {value!r}"
+            assert not res.successful
+            assert res.reason == f"a must be in [0, 0.999999999], got {value!r}"
         res = set_params(h, a="0.5")[0]
         assert res.reason == "a must be a number (double), got a string: '0.5'"
         res = set_params(h, noise_ratio=0)[0]  # an integer is a double; 0 is excluded
-        assert res.reason == "noise_ratio must be in (0, inf), got 0.0"
+        assert res.reason == "noise_ratio must be in [1e-12, 1e+12], got 0.0"
         assert h.dut.live.params.a == 0.9 and h.dut.get_parameter("a").value == 0.9
         # Setting every parameter to its value (param load of a dump) logs nothing.
         h.log.lines.clear()

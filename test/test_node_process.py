@@ -114,7 +114,7 @@ def test_bad_start_parameter_is_one_line_error(ros_env: dict[str, str]) -> None:
     with node_process(ros_env, "-p", "a:=1.5") as proc:
         out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 1
-    assert out.strip().splitlines()[-1].endswith("a must be in [0, 1), got 1.5")
+    assert out.strip().splitlines()[-1].endswith("a must be in [0, 0.999999999], got 1.5")
     assert "Traceback" not in out
 
 

@@ -175,7 +175,7 @@ def test_params_validation_and_yaml(tmp_path: object, repo_root: object) -> None
     assert (p.a, p.tau, p.delay_steps) == (0.8, 2.0, 20)
     assert Params(tau=0.65).delay_steps == 7
     for bad, match in [
-        ({"a": 1.0}, r"a must be in \[0, 1\)"),
+        ({"a": 1.0}, r"a must be in \[0, 0\.999999999\]"),
         ({"noise_ratio": 0}, "noise_ratio"),
         ({"tau": 6.0}, r"tau must be in \[0, 5\] s \(max_delay\)"),
         ({"sensor_timeout": -1}, "sensor_timeout"),
@@ -330,8 +330,8 @@ def test_every_rejection_has_one_wording_and_names_the_type() -> None:
     domain, 'NAME must be a number (double), got a string: ...' for a quoted string."""
     p = Params.create()
     cases = {
-        "a": (1.0, "a must be in [0, 1), got 1.0"),
-        "noise_ratio": (0.0, "noise_ratio must be in (0, inf), got 0.0"),
+        "a": (1.0, "a must be in [0, 0.999999999], got 1.0"),
+        "noise_ratio": (0.0, "noise_ratio must be in [1e-12, 1e+12], got 0.0"),
         "sample_period": (math.nan, "sample_period must be in [1e-09, 3600] s, got nan"),
         "sensor_timeout": (-1.0, "sensor_timeout must be in (0, inf) s, got -1.0"),
         "model_timeout": (math.inf, "model_timeout must be in (0, inf) s, got inf"),

@@ -233,7 +233,7 @@ def test_cli_tune_bad_inputs(bags: BagFactory, tmp_path,
     path, _ = bags.get("soi-steps", 0)
     assert main(["tune", str(path), "--a", "1.5", "--tau", "0.8"]) == 1
     err = capsys.readouterr().err
-    assert "a must be in [0, 1)" in err and len(err.strip().splitlines()) == 1
+    assert "a must be in [0, 0.999999999]" in err and len(err.strip().splitlines()) == 1
     assert main(["tune", str(tmp_path / "nope"), "--a", "0.9", "--tau", "0.8"]) == 1
     assert "no such file" in capsys.readouterr().err
     flat, _ = bags.get("soi-steps", 0, step_period=1000.0)
@@ -348,13 +348,13 @@ def test_search_range_stays_where_the_likelihood_is_computable(
     b = paper_bench(0, n=2000)
     for bad in ((300.0, 400.0), (-400.0, -300.0), (-16.0, 0.0), (1.0, 1.0),
                 (math.nan, 1.0)):
-        with pytest.raises(ValueError, match=r"must lie within \[-15, 15\]"):
+        with pytest.raises(ValueError, match=r"must lie within \[-12, 12\]"):
             tune_arrays(b.model, b.sensor, 0.9, 8, log10_range=bad)
-    res = tune_arrays(b.model, b.sensor, 0.9, 8, log10_range=(-15.0, 15.0))
-    assert res.curve[0].noise_ratio == pytest.approx(1e-15)
-    assert res.curve[-1].noise_ratio == pytest.approx(1e15)
+    res = tune_arrays(b.model, b.sensor, 0.9, 8, log10_range=(-12.0, 12.0))
+    assert res.curve[0].noise_ratio == pytest.approx(1e-12)
+    assert res.curve[-1].noise_ratio == pytest.approx(1e12)
     path, _ = bags.get("soi-steps", 0)
     assert main(["tune", str(path), "--a", "0.9", "--tau", "0.8", "--range", "300",
                  "400"]) == 1
     assert capsys.readouterr().err == ("drift-observer tune: error: --range: LO must be "
-                                       "below HI, both within [-15, 15], got 300 400\n")
+                                       "below HI, both within [-12, 12], got 300 400\n")

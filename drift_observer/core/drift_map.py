@@ -1023,6 +1023,11 @@ class MapLearner:
         return self._gain
 
     @property
+    def settle_tol(self) -> float:
+        """Residual share of a drift step accepted as settled (:func:`settling_steps`)."""
+        return self._settle_tol
+
+    @property
     def lag_steps(self) -> int:
         """``L``: the sensor lag's time constant in steps."""
         return self._lag

@@ -161,7 +161,7 @@ def _gain_parts(a: float, rho: float) -> tuple[float, float, float]:
     denom = 1.0 + a + delta + disc  # beta + sqrt(beta^2 - 4a)
     u = 2.0 / denom
     # 1 - u = (beta + disc - 2) / denom, with beta + disc - 2 written without cancellation.
-    one_minus_u = (delta + delta * (two_b + delta) / (disc + 1.0 - a)) / denom
+    one_minus_u = (delta + delta * (two_b + delta) / (disc + (1.0 - a))) / denom
     k2 = one_minus_u * (1.0 + u)
     return s * u, k2, u
 
@@ -222,18 +222,19 @@ def innovation_variance(a: float, noise_ratio: float, sigma_v2: float = 1.0) -> 
 # --------------------------------------------------------------------------- one step
 
 # Outcomes of _filter_step.
-_REJECTED, _PREDICTED, _UPDATED = 0, 1, 2
+_REJECTED, _PREDICTED, _UPDATED, _CLAMPED = 0, 1, 2, 3
 
 
 def _filter_step(
     theta: float, xf: float, u: float, y: float,
-    a: float, k1: float, k2: float, region: SafeRegion,
+    a: float, k1: float, k2: float, region: SafeRegion, bound: float = math.inf,
 ) -> tuple[float, float, int]:
     """One step, eq. (5a) and, with a finite sensor value ``y`` (NaN: none), eq. (5b).
 
     The one scalar implementation: :meth:`DriftObserver.step` and the scalar stretches of
     :meth:`DriftObserver.run` both call it, so their arithmetic is identical. Returns the new
-    state and the outcome; a rejected step returns the old state.
+    state and the outcome; a rejected step returns the old state. An update that takes
+    theta-hat beyond ``+-bound`` sets it to the bound (outcome ``_CLAMPED``, an update).
     """
     b = 1.0 - a
     xp = b * theta + a * xf + b * u  # (5a)
@@ -242,6 +243,9 @@ def _filter_step(
         new_theta = theta + k1 * e
         new_xf = xp + k2 * e
         outcome = _UPDATED
+        if not abs(new_theta) <= bound and abs(new_theta) < math.inf:
+            new_theta = math.copysign(bound, new_theta)  # projection onto |theta| <= bound
+            outcome = _CLAMPED
     else:
         new_theta, new_xf, outcome = theta, xp, _PREDICTED
     r = region.inner
@@ -348,6 +352,16 @@ class DriftObserver:
         initial_drift: starting drift estimate (ppm), finite.
         max_delay_steps: depth of the model history kept, so that :meth:`retune` can grow
             ``d`` up to it using history already held. Default ``max(delay_steps, 100)``.
+        drift_bound: largest plausible ``|theta|`` (ppm, > 0; default: none). A sensor update
+            that would take theta-hat beyond it sets theta-hat to the bound instead (counted
+            in :attr:`clamped_steps`): the projection of the estimate onto the known
+            constraint ``|theta| <= drift_bound`` (Simon and Chia 2002, "Kalman filtering
+            with state equality constraints", estimate projection). The node and replay
+            pass the span of ``valid_range``: a drift is sensor minus model, so with both in
+            the range it cannot be larger, and the transient of eq. (5b) can overshoot far
+            beyond it (about ``sqrt(rho / (2 (1 - a)))`` times a sensor step, for ``a`` near
+            1). The initial state is not clamped (``initial_drift`` is validated by the
+            caller).
     """
 
     def __init__(
@@ -357,6 +371,7 @@ class DriftObserver:
         noise_ratio: float = 1.0,
         initial_drift: float = 0.0,
         max_delay_steps: int | None = None,
+        drift_bound: float = math.inf,
     ) -> None:
         if max_delay_steps is None:
             if isinstance(delay_steps, (int, np.integer)) and not isinstance(delay_steps, bool):
@@ -374,6 +389,10 @@ class DriftObserver:
         self._d = _validate_delay_steps(delay_steps, self._max_delay)
         self._rho = validate_noise_ratio(noise_ratio)
         self._initial_drift = _validate_finite("initial_drift", initial_drift)
+        bound = _as_real("drift_bound", drift_bound)
+        if not bound > 0.0:
+            raise ValueError(f"drift_bound must be in (0, inf], got {drift_bound!r}")
+        self._bound = bound
         self._k1, self._k2, _ = _gain_parts(self._a, self._rho)
         self._region = safe_region(self._a, self._k1, self._k2)
         self._n = self._max_delay + 1  # ring length: current sample plus max history
@@ -382,6 +401,8 @@ class DriftObserver:
         self.rejected_model = 0
         self.rejected_sensor = 0
         self.rejected_steps = 0
+        #: Sensor updates whose theta-hat was set to ``+-drift_bound`` (see the class).
+        self.clamped_steps = 0
         self.steps = 0
         self.updates = 0
         self._theta = self._initial_drift
@@ -408,6 +429,11 @@ class DriftObserver:
     def max_delay_steps(self) -> int:
         """Largest delay :meth:`retune` accepts (depth of the model history)."""
         return self._max_delay
+
+    @property
+    def drift_bound(self) -> float:
+        """Largest ``|theta-hat|`` an update may reach (inf: none)."""
+        return self._bound
 
     @property
     def gain(self) -> tuple[float, float]:
@@ -538,14 +564,16 @@ class DriftObserver:
         self._pos = pos + 1 if pos + 1 < self._n else 0
         self.steps += 1
         theta, xf, outcome = _filter_step(
-            self._theta, self._xf, u, y, self._a, self._k1, self._k2, self._region
+            self._theta, self._xf, u, y, self._a, self._k1, self._k2, self._region,
+            self._bound,
         )
         if outcome == _REJECTED:
             self.rejected_steps += 1
             self._u = math.nan
             return theta
-        if outcome == _UPDATED:
+        if outcome >= _UPDATED:
             self.updates += 1
+            self.clamped_steps += outcome == _CLAMPED
         self._theta, self._xf, self._u = theta, xf, u
         return theta
 
@@ -705,6 +733,8 @@ class DriftObserver:
         """Vectorised steps ``pos .. end-1``, as far as they are certified (see
         :meth:`_stretch`); returns the step reached and the state there."""
         a, k1, k2 = self._a, self._k1, self._k2
+        # theta-hat must also stay within drift_bound, where the scalar step would clamp.
+        theta_lim = min(lim, self._bound)
         for _ in range(2):  # the whole run; if it fails its check, the part before
             sl = slice(pos, end)
             with np.errstate(all="ignore"):
@@ -714,7 +744,7 @@ class DriftObserver:
                 else:
                     state = _recurrence.time_invariant_run(a, k1, k2, u[sl], y[sl],
                                                            kind == "update", theta, xf, out[sl])
-                beyond = ~(np.abs(out[sl]) <= lim)
+                beyond = ~(np.abs(out[sl]) <= theta_lim)
             if not beyond.any() and all(abs(v) <= 2.0 * lim for v in state):
                 return end, state[0], state[1]
             end = pos + int(np.argmax(beyond)) if beyond.any() else end - 1
@@ -727,13 +757,15 @@ class DriftObserver:
         theta: float, xf: float, out: FloatArray, rejected: list[int], offset: int,
     ) -> tuple[float, float]:
         """The scalar step (:func:`_filter_step`) over a stretch; appends rejected indices."""
-        a, k1, k2, region = self._a, self._k1, self._k2, self._region
+        a, k1, k2, region, bound = self._a, self._k1, self._k2, self._region, self._bound
         nan = math.nan
         for i, (uk, yk, ok) in enumerate(zip(u.tolist(), y.tolist(), has_y.tolist())):
             theta, xf, outcome = _filter_step(theta, xf, uk, yk if ok else nan, a, k1, k2,
-                                              region)
+                                              region, bound)
             if outcome == _REJECTED:
                 rejected.append(offset + i)
+            elif outcome == _CLAMPED:
+                self.clamped_steps += 1
             out[i] = theta
         return theta, xf
 

@@ -24,12 +24,17 @@ from .estimator import tau_to_steps
 from .sampling import VALID_RANGE
 
 __all__ = [
+    "A_MAX",
+    "A_MAX_MAP",
     "DRIFT_STD_MAX_STEPS",
+    "MAP_MAX_LAG_STEPS",
     "MAX_BREAKPOINTS",
     "MAX_DELAY_LIMIT",
     "MAX_HISTORY_STEPS",
     "NODE_NAME",
     "NODE_ONLY_PARAMS",
+    "NOISE_RATIO_MAX",
+    "NOISE_RATIO_MIN",
     "PARAMS",
     "QOS_PARAM",
     "READ_ONLY",
@@ -54,6 +59,32 @@ MAX_HISTORY_STEPS = 1_000_000
 DRIFT_STD_MAX_STEPS = 10_000_000
 #: Most breakpoints per axis of the drift map (a 100 x 100 map checkpoints in ~1 MB).
 MAX_BREAKPOINTS = 100
+
+# The numerical domain of a and noise_ratio (docs/node.md#numerical-domain). DESIGN §2's
+# mathematical domain is 0 <= a < 1, rho > 0; in double precision the observer needs
+# margins, and these bounds are where it keeps every guarantee (test_params_domain.py checks
+# them against DARE in 80-digit arithmetic):
+# * 1 - a >= 1e-9: a double next to 1 is known to +-1.1e-16, so 1 - a (the sensor's step
+#   response per step, and the only path from the drift to the sensor model, eq. 1) keeps a
+#   relative precision of at least 1e-7;
+# * rho >= 1e-12: the closed loop's slowest pole is 1 - O(k1 (1 - a)) with k1 ~ sqrt(rho);
+#   with both bounds k1 (1 - a) >= 1e-15, about 5 units of rounding of 1, so the closed loop
+#   is stable in double (below it, 1 - k1 (1 - a) rounds to 1: the gain of rho = 1e-300 or of
+#   a = 0.99999999999999989 "does not give a stable observer" in floating point);
+# * rho <= 1e12: the posterior covariance p1 grows like rho; scaled by a sensor noise
+#   variance up to the valid_range span squared it stays 1e280 below overflow, and k2 stays
+#   distinguishable from 1 (1 - k2 ~ 1 / ((1 - a)^2 rho) >= 1e-12 for a <= 0.9).
+#: Largest ``a`` (also without the drift map).
+A_MAX = 1.0 - 1e-9
+#: Smallest and largest ``noise_ratio``.
+NOISE_RATIO_MIN = 1e-12
+NOISE_RATIO_MAX = 1e12
+#: With the drift map: the map learner keeps ``d + L`` operating points, ``L = round(-1 /
+#: ln a)`` the sensor's time constant in steps (core/drift_map.py); ``L`` is at most this,
+#: so the history is bounded (about 17 MB), which makes ``a`` at most :data:`A_MAX_MAP`.
+MAP_MAX_LAG_STEPS = 100_000
+#: Largest ``a`` with the drift map: ``lag_steps(0.99999)`` is 100000 (a test checks it).
+A_MAX_MAP = 0.99999
 
 #: The node's read-only QoS parameter (declared by the node, not part of :class:`Params`).
 QOS_PARAM = "qos_reliability"
@@ -109,7 +140,12 @@ class Bounds(NamedTuple):
 
 
 def _num(x: float) -> str:
-    return "inf" if x == math.inf else "-inf" if x == -math.inf else f"{x:g}"
+    if x == math.inf:
+        return "inf"
+    if x == -math.inf:
+        return "-inf"
+    short = f"{x:g}"
+    return short if float(short) == x else repr(x)  # 0.999999999 is not "1"
 
 
 #: The drift map estimator's defaults (core/drift_map.py), taken over by its parameters.
@@ -117,14 +153,17 @@ _MAP_SETTINGS = MapSettings()
 
 PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("a", float, 0.9, "",
-              "Discrete sensor pole at sample_period (first-order lag), eq. (2).",
-              lo=0.0, hi=1.0, hi_open=True),
+              "Discrete sensor pole at sample_period (first-order lag), eq. (2); at most "
+              "1 - 1e-9 (double precision), with the drift map at most 0.99999 (its "
+              "operating-point history).",
+              lo=0.0, hi=A_MAX),  # with drift_map.enabled: hi = A_MAX_MAP
     ParamSpec("tau", float, 0.75, "s",
               "Sensor pure delay; rounded to whole steps of sample_period, halves up.",
               lo=0.0),  # hi: max_delay
     ParamSpec("noise_ratio", float, 1.0, "",
-              "sigma_w^2 / sigma_v^2: drift random-walk variance over sensor noise variance.",
-              lo=0.0, lo_open=True, hi_open=True),
+              "sigma_w^2 / sigma_v^2: drift random-walk variance over sensor noise variance; "
+              "1e-12 .. 1e12 (double precision).",
+              lo=NOISE_RATIO_MIN, hi=NOISE_RATIO_MAX),
     ParamSpec("sample_period", float, 0.1, "s",
               "Filter step period on the node clock; steps at integer multiples of it "
               "(1 ns to 1 h).",
@@ -358,6 +397,9 @@ class Params:
             return Bounds(-b, b, False, False, "valid_range span")
         if name == "drift_map.initial_var":
             return Bounds(0.0, self.drift_map_max_var, True, False, "drift_map.max_var")
+        if name == "a" and self.drift_map_enabled:
+            return Bounds(0.0, A_MAX_MAP, False, False,
+                          f"drift map: sensor time constant at most {MAP_MAX_LAG_STEPS} steps")
         return Bounds(spec.lo, spec.hi, spec.lo_open, spec.hi_open)
 
     def validate(self) -> None:

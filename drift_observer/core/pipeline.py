@@ -56,8 +56,10 @@ from .drift_map import (
     DriftMap,
     MapLearner,
     MapSettings,
+    lag_steps,
     load_map_yaml,
     map_array,
+    settling_steps,
 )
 from .drift_std import DEFAULT_WINDOW, DriftStd
 from .estimator import DriftObserver
@@ -238,12 +240,15 @@ class StepPipeline:
         drift_std_window: int = DEFAULT_WINDOW,
         drift_map: DriftMap | None = None,
         map_options: MapOptions | None = None,
+        drift_bound: float = math.inf,
     ) -> StepPipeline:
         """A pipeline from the observer's parameters; with ``drift_map`` the map is enabled
-        (learned into in place, with ``map_options``)."""
+        (learned into in place, with ``map_options``); θ̂ is kept within ``±drift_bound``
+        (:class:`~drift_observer.core.estimator.DriftObserver`)."""
         obs = DriftObserver(
             a=a, delay_steps=delay_steps, noise_ratio=noise_ratio,
             initial_drift=initial_drift, max_delay_steps=max_delay_steps,
+            drift_bound=drift_bound,
         )
         learner = None
         if drift_map is not None:
@@ -265,14 +270,15 @@ class StepPipeline:
     ) -> StepPipeline:
         """The pipeline of a validated parameter set; θ̂ starts at ``initial_drift`` (a
         restored checkpoint) or ``params.initial_drift``; ``drift_map`` enables the map
-        (learned with ``map_options``, default those of the parameters)."""
+        (learned with ``map_options``, default those of the parameters). θ̂ stays within
+        ``±params.drift_bound`` (the span of ``valid_range``, what checkpoints accept)."""
         if drift_map is not None and map_options is None:
             map_options = MapConfig.from_params(params).options
         pipe = cls.create(
             a=params.a, delay_steps=params.delay_steps, noise_ratio=params.noise_ratio,
             initial_drift=params.initial_drift if initial_drift is None else initial_drift,
             max_delay_steps=params.max_delay_steps, drift_std_window=params.drift_std_steps,
-            drift_map=drift_map, map_options=map_options,
+            drift_map=drift_map, map_options=map_options, drift_bound=params.drift_bound,
         )
         pipe.hold = params.hold_drift
         return pipe
@@ -482,19 +488,34 @@ class StepPipeline:
         drift_std_window: int | None = None,
     ) -> None:
         """Change the observer's parameters (θ̂ kept) and follow them in ``drift_std`` and the
-        learner's windows. Everything is validated before anything changes."""
+        learner's windows. Everything is validated before anything changes (the checks of
+        :meth:`check_retune`); on ``ValueError`` nothing has changed."""
         obs = self.observer
         new_a = obs.a if a is None else a
         new_d = obs.delay_steps if delay_steps is None else delay_steps
         new_rho = obs.noise_ratio if noise_ratio is None else noise_ratio
-        # Validate on scratch objects first (each raises ValueError naming the parameter).
-        probe = DriftObserver(new_a, new_d, new_rho, max_delay_steps=obs.max_delay_steps)
-        DriftStd(new_a, new_rho, self.drift_std.window if drift_std_window is None
-                 else drift_std_window)
-        obs.retune(a=new_a, delay_steps=new_d, noise_ratio=new_rho)
+        gain = self.check_retune(new_a, new_d, new_rho, drift_std_window)
+        if self.learner is not None:  # validates everything before it changes anything
+            self.learner.retune(a=new_a, delay_steps=new_d, gain=gain)
+        obs.retune(a=new_a, delay_steps=new_d, noise_ratio=new_rho)  # checked: cannot fail
         self.drift_std.retune(new_a, new_rho, drift_std_window)
-        if self.learner is not None:
-            self.learner.retune(a=new_a, delay_steps=new_d, gain=probe.gain)
+
+    def check_retune(
+        self, a: float, delay_steps: int, noise_ratio: float,
+        drift_std_window: int | None = None,
+    ) -> tuple[float, float]:
+        """Raise ``ValueError`` (naming the parameter) if :meth:`retune` with these values
+        would fail; change nothing. Returns the new gain ``(k1, k2)``."""
+        obs = self.observer
+        # Scratch objects (each raises ValueError naming the parameter).
+        probe = DriftObserver(a, delay_steps, noise_ratio, max_delay_steps=obs.max_delay_steps,
+                              drift_bound=obs.drift_bound)
+        DriftStd(a, noise_ratio, self.drift_std.window if drift_std_window is None
+                 else drift_std_window)
+        if self.learner is not None:  # the learner's windows (MapLearner.retune's checks)
+            lag_steps(a)
+            settling_steps(a, probe.gain, self.learner.settle_tol)
+        return probe.gain
 
     def reset(self, initial_drift: float) -> None:
         """``~/reset``: θ̂ back to ``initial_drift``, delay line and start-up state cleared,

@@ -437,13 +437,22 @@ class LiveObserver:
 
     # ----------------------------------------------------------------- parameters
 
+    def check_update(self, **changes: Any) -> Params:
+        """The parameter set :meth:`update` would apply, changing nothing: raises
+        ``ValueError`` with the reason wherever :meth:`update` would (the parameters'
+        domains, read-only, and the estimator, ``drift_std`` and map learner's own checks).
+        The node rejects a set with it, so nothing can fail once a set is accepted."""
+        new = self.params.runtime_change(**changes)
+        self.pipeline.check_retune(new.a, new.delay_steps, new.noise_ratio, new.drift_std_steps)
+        return new
+
     def update(self, **changes: Any) -> Params:
         """Validate ``changes`` and apply them from the next step, keeping theta-hat.
 
         Raises ``ValueError`` with the reason, and then nothing changes; a read-only
         parameter cannot change (:meth:`Params.runtime_change`).
         """
-        new = self.params.runtime_change(**changes)
+        new = self.check_update(**changes)
         self.pipeline.retune(a=new.a, delay_steps=new.delay_steps, noise_ratio=new.noise_ratio,
                              drift_std_window=new.drift_std_steps)
         self.sampler.set_timeouts(new.sensor_timeout, new.model_timeout)

@@ -301,9 +301,10 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         self._sim = bool(self.get_parameter(_USE_SIM_TIME).value)
         if self._sim:
             _drop_rclpy_clock_subscription(self)
+        file_values: dict[str, Any] = {}
         for path in params_files:  # one rule with replay: typos in this node's section
-            load_params_yaml(path, self._fqn, require_section=False)
-        params, reliability = self._declare_parameters(given)
+            file_values.update(load_params_yaml(path, self._fqn, require_section=False))
+        params, reliability = self._declare_parameters(given, file_values)
         self._throttle = Throttle(THROTTLE_S)
 
         self._store = StateStore(params.state_file, params.drift_bound)
@@ -391,8 +392,14 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         self.undeclare_parameter(name)
         return value
 
-    def _declare_parameters(self, given: Sequence[str]) -> tuple[Params, str]:
-        """Validate the start-up values (overrides or defaults), then declare them."""
+    def _declare_parameters(self, given: Sequence[str],
+                            file_values: dict[str, Any] | None = None) -> tuple[Params, str]:
+        """Validate the start-up values (overrides or defaults), then declare them.
+
+        A value rcl cannot type (an empty list, ``-p NAME:=[]`` or ``NAME: []`` in a params
+        file) reaches rclpy as "not set"; it is validated as given (the params file's value,
+        else ``[]``), so the node refuses it with replay's words instead of starting with the
+        default."""
         unknown = sorted({n for n in given if n not in SPECS and n not in NODE_ONLY_PARAMS})
         if unknown:
             # -p applies to every node of the process: a warning, not an error (a params
@@ -402,6 +409,12 @@ class DriftObserverNode(Node):  # type: ignore[misc]
                 "this node)"
             )
         values = {name: self._start_value(name) for name in SPECS}
+        file_values = file_values or {}
+        for name in SPECS:
+            if values[name] is None and name in given:  # -p NAME:=[]
+                values[name] = []
+            elif values[name] is None and name in file_values:
+                values[name] = file_values[name]
         params = Params.create(**{k: v for k, v in values.items() if v is not None})
         reliability = self._start_value(QOS_PARAM)
         if reliability is None:
@@ -445,11 +458,13 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         if not changes:
             return ""
         try:
-            new = self._live.params.runtime_change(**changes)
+            new = self._live.check_update(**changes)
             if self._store is not None and new.state_file != self._live.params.state_file:
                 self._store.check(new.state_file)
         except ValueError as exc:  # includes StateFileBusy (an InputError)
             return str(exc)
+        except Exception as exc:  # a bug: still a rejection with a reason, never a crash
+            return f"{', '.join(sorted(changes))}: cannot be applied ({type(exc).__name__}: {exc})"
         return ""
 
     def _pre_set(self, parameters: list[Parameter]) -> list[Parameter]:
@@ -477,13 +492,24 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         return SetParametersResult(successful=True)
 
     def _apply_set(self, parameters: list[Parameter]) -> None:
+        """Apply an accepted change (:meth:`_apply`). Nothing raises out of it: rclpy would
+        end the node (an exception in a post-set callback leaves the executor). The set was
+        checked in full by :meth:`_check_set`, so this is defence in depth."""
+        try:
+            self._apply(parameters)
+        except Exception as exc:
+            names = ", ".join(sorted(p.name for p in parameters))
+            self.get_logger().error(f"parameters {names} not applied: "
+                                    f"{type(exc).__name__}: {exc}")
+
+    def _apply(self, parameters: list[Parameter]) -> None:
         """Apply an accepted change from the next step on; θ̂ is kept. Only real changes
         are logged (``param load`` of a dump sets every parameter to its value)."""
         changes = {p.name: p.value for p in parameters if p.name in SPECS}
         if not changes:
             return
         old = self._live.params
-        params = self._live.update(**changes)
+        params = self._live.update(**changes)  # checked by _check_set: cannot fail
         if params.state_file != old.state_file and self._store is not None:
             try:
                 self._store.set_path(params.state_file)

@@ -56,7 +56,7 @@ from scipy.optimize import minimize_scalar
 from scipy.signal import lfilter
 
 from ..core.estimator import DriftObserver, steady_state_gain, validate_a
-from ..core.params import Params
+from ..core.params import NOISE_RATIO_MAX, NOISE_RATIO_MIN, Params
 from ..core.units import FloatArray
 from ..errors import CliError, InputError
 from ..io.params_file import param_values, with_fit
@@ -86,11 +86,11 @@ RMSE_RISE = 0.05
 #: Innovations at or below this fraction of the data's largest value are rounding, not
 #: sensor noise (see _require_identifiable).
 ROUNDING_FLOOR = 1e-9
-#: Widest searchable range of log10(rho). Below 1e-15 the drift update ``k1 e`` (``k1`` about
-#: ``sqrt(rho)``) is lost in the rounding of theta-hat, so the innovations recovered from it
-#: are noise; above 1e15 the filter follows the sensor completely (``k2 = 1`` to double
-#: precision).
-LOG10_RHO_LIMITS = (-15.0, 15.0)
+#: Widest searchable range of log10(rho): the domain of the noise_ratio parameter
+#: (core/params.py: below 1e-12 the closed loop is no longer stable in double precision for
+#: every allowed a, above 1e12 its covariance nears overflow), so a tuned value is always
+#: one the node and replay accept.
+LOG10_RHO_LIMITS = (math.log10(NOISE_RATIO_MIN), math.log10(NOISE_RATIO_MAX))
 
 
 class TuningError(InputError):
