@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shlex
 import signal
@@ -37,6 +38,25 @@ from .io.bags import BagWriter, Series, read_scenario, read_series
 from .io.params_file import load_params_yaml
 
 OUTPUTS = ("nox/estimate", "nox/drift", "nox/estimate_aligned")
+#: Live (sim time, play --clock) and replay of one bag are equal to rounding (docs/node.md):
+#: a larger difference, or a missing message, fails the demo.
+EXACT_PPM = 1e-9
+
+
+def _compare_exact(what: str, unit: str, got: npt.NDArray[np.float64],
+                   ref: npt.NDArray[np.float64], missing_last: bool = False) -> str:
+    """Print the live vs replay comparison of ``what``; return why it is not exact ("" if
+    it is). ``missing_last``: the node may not reach replay's last step."""
+    n = min(got.size, ref.size)
+    diff = float(np.max(np.abs(got[:n] - ref[:n]))) if n else math.inf
+    print(f"live vs offline replay, {what}: max |diff| {diff:.3g} ppm over {n} {unit} "
+          f"(replay: {ref.size})")
+    low = ref.size - 1 if missing_last else ref.size
+    if not low <= got.size <= ref.size:
+        return f"{what}: live has {got.size} {unit}, replay {ref.size}"
+    if not diff < EXACT_PPM:  # also NaN
+        return f"{what}: max |diff| {diff:.3g} ppm (exact means < {EXACT_PPM:g} ppm)"
+    return ""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -218,6 +238,7 @@ def run(args: argparse.Namespace) -> int:
     metrics = res["metrics"]
 
     live: dict[str, Series] | None = None
+    not_exact: list[str] = []
     if not args.offline_only:
         print("\n== 4. live: node (sim time) + play --clock ==", flush=True)
         live = _record_live(bag, ["--params-file", str(params)], args.rate, args.duration,
@@ -243,13 +264,9 @@ def run(args: argparse.Namespace) -> int:
         lm = _live_metrics(bag, live, d_s, skip)
         rows += [("estimate m + drift (real time), live", lm["estimate_rmse"]),
                  ("aligned estimate (eq. 26), live", lm["aligned_rmse"])]
-        rep = read_series(replayed, "nox/drift").values
-        ld = live["nox/drift"].values
-        n = min(ld.size, rep.size)  # step by step; the node may not reach the last step
-        if n:
-            diff = np.abs(ld[:n] - rep[:n])
-            print(f"live vs offline replay, nox/drift step by step: max |diff| "
-                  f"{np.max(diff):.3g} ppm over {n} steps (replay: {rep.size} steps)")
+        # Step by step; the node may not reach the last step.
+        not_exact.append(_compare_exact("nox/drift step by step", "steps", live["nox/drift"].values,
+                                        read_series(replayed, "nox/drift").values, True))
     print("RMSE against the ground truth (ppm):")
     for name, v in rows:
         print(f"  {name:<42} {v:8.2f}")
@@ -259,8 +276,11 @@ def run(args: argparse.Namespace) -> int:
           + f"; outputs in {out}/")
     print(f"plot: {plot.resolve()}")
     if not args.no_map:
-        _map_demo(out, args.seed, args.map_rate, args.offline_only)
+        not_exact.append(_map_demo(out, args.seed, args.map_rate, args.offline_only))
     print(f"demo took {time.monotonic() - started:.0f} s")
+    failed = [x for x in not_exact if x]
+    if failed:
+        raise CliError("live and replay are not equal: " + "; ".join(failed))
     return 0
 
 
@@ -280,8 +300,9 @@ def _half_rmse(s: Series, truth: Series) -> float:
     return _rmse(s.values[keep][ok] - truth.values[i[ok]])
 
 
-def _map_demo(out: Path, seed: int, rate: float, offline_only: bool) -> None:
-    """6.: the drift map on an op-map bench, offline and live (see the module docstring)."""
+def _map_demo(out: Path, seed: int, rate: float, offline_only: bool) -> str:
+    """6.: the drift map on an op-map bench, offline and live (see the module docstring).
+    Returns why live and replay's map estimates are not equal ("" if they are)."""
     bag, replayed = out / "op_map", out / "op_map_replayed"
     map_file, plot = out / "drift_map.yaml", out / "drift_map.png"
     print("\n== 6. the operating-point drift map on an op-map bench ==", flush=True)
@@ -307,14 +328,11 @@ def _map_demo(out: Path, seed: int, rate: float, offline_only: bool) -> None:
     print("RMSE against the ground truth, second half of the run (ppm):")
     for name, v in rows:
         print(f"  {name:<42} {v:8.2f}")
+    not_exact = ""
     if live is not None:
-        ref = read_series(replayed, "nox/estimate_map").values
-        got = live["nox/estimate_map"].values
-        n = min(ref.size, got.size)
-        if n:
-            print(f"live vs offline replay, nox/estimate_map message by message: max |diff| "
-                  f"{np.max(np.abs(got[:n] - ref[:n])):.3g} ppm over {n} messages "
-                  f"(replay: {ref.size})")
+        not_exact = _compare_exact("nox/estimate_map message by message", "messages",
+                                   live["nox/estimate_map"].values,
+                                   read_series(replayed, "nox/estimate_map").values)
     dm = res["drift_map"]
     err = dm.get("error_vs_true_map") or {}
     line = (f"learned map: {dm['learned_nodes']} of "
@@ -322,3 +340,4 @@ def _map_demo(out: Path, seed: int, rate: float, offline_only: bool) -> None:
     if err.get("rmse") is not None:
         line += f", RMSE {err['rmse']:.2f} ppm against the true map at the visited nodes"
     print(line + f"; map file {map_file}, plot {plot.resolve()}")
+    return not_exact

@@ -25,7 +25,7 @@ from rclpy.context import Context  # noqa: E402
 from rclpy.qos import ReliabilityPolicy  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 
-from drift_observer.ros.node import INPUT_DEPTH  # noqa: E402
+from drift_observer.ros.node import INPUT_DEPTH, SIM_INPUT_DEPTH  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -296,7 +296,7 @@ def test_sim_time_and_backwards_clock_jump(ctx: Context) -> None:
         (ti, wi), (tj, wj) = p.diag_times[i], p.diag_times[j]
         rate = float({kv.key: kv.value for kv in p.diagnostics[j].values}["model_rate_hz"])
         received = rate * (tj - ti)
-        assert received <= 100 * (tj - ti) + 1 + INPUT_DEPTH + 2  # 100 Hz of sim time sent
+        assert received <= 100 * (tj - ti) + 1 + SIM_INPUT_DEPTH + 2  # 100 Hz of sim time sent
         assert rate >= 1.5 * received / (wj - wi)  # not the wall-clock rate (<= half of it)
         assert rate >= 50  # most of what was sent arrived
         n = len(p.drift)

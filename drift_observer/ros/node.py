@@ -141,15 +141,22 @@ PASS_THROUGH = True
 #: Task part of the diagnostic status name, ``"<fully qualified node name>: NOx drift observer"``.
 DIAGNOSTIC_NAME = "NOx drift observer"
 
-#: Depth of the input subscriptions' queues.
+#: Depth of the input subscriptions' queues on the wall clock (a message is stamped when its
+#: callback runs, so a backlog has no use).
 INPUT_DEPTH = 10
+#: ... and under sim time, where every message is stamped with the /clock value that arrived
+#: before it, so a backlog is processed exactly: a keep-last queue of 10 lost messages
+#: whenever the node fell ten messages behind (a loaded machine, the first steps), and live
+#: then differed from replay. 1000 messages is 10 s of a 100 Hz input (a few tens of kB).
+SIM_INPUT_DEPTH = 1000
 #: Longest time (s) the spin loop waits before it looks at the stop flag (signal latency).
 SPIN_TIMEOUT = 0.1
 #: Wall-clock period (s) of /diagnostics, the state_file checkpoint and the graph check.
 DIAGNOSTICS_PERIOD = 1.0
 #: Depth of the node's own /clock subscription (sim time; best effort, so it matches both
-#: best-effort and reliable clock publishers). Deep, so no update is lost while busy.
-CLOCK_DEPTH = 100
+#: best-effort and reliable clock publishers). Deep, so no update is lost while busy (a
+#: lost update would stamp the input after it with the previous clock value).
+CLOCK_DEPTH = 1000
 #: Repeated warnings of one kind (clock jitter, jumps, invalid /clock) at most this often (s).
 THROTTLE_S = 10.0
 
@@ -159,8 +166,8 @@ _DOUBLE_PARAMS = frozenset(p.name for p in PARAMS if p.type is float)
 _ARRAY_PARAMS = frozenset(p.name for p in PARAMS if p.type in (tuple, list))
 
 
-def input_qos(reliability: str = "best_effort") -> QoSProfile:
-    """QoS of the input subscriptions: keep last ``INPUT_DEPTH``, volatile, best effort or
+def input_qos(reliability: str = "best_effort", depth: int = INPUT_DEPTH) -> QoSProfile:
+    """QoS of the input subscriptions: keep last ``depth``, volatile, best effort or
     reliable. A best-effort subscription matches both best-effort and reliable publishers."""
     if reliability not in ("best_effort", "reliable"):
         raise ValueError(
@@ -168,7 +175,7 @@ def input_qos(reliability: str = "best_effort") -> QoSProfile:
         )
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
-        depth=INPUT_DEPTH,
+        depth=depth,
         reliability=(
             ReliabilityPolicy.BEST_EFFORT
             if reliability == "best_effort"
@@ -336,7 +343,7 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         self._estimate_msg = Float64()
         self._estimate_map_msg = Float64()
         self._now = self.get_clock().now
-        qos = input_qos(reliability)
+        qos = input_qos(reliability, SIM_INPUT_DEPTH if self._sim else INPUT_DEPTH)
         self._arrivals = ArrivalOrder(self._live)
         self._subs: list[tuple[int, Subscription]] = []
         if self._sim:  # /clock and the inputs in their order of arrival (module docs)
@@ -676,12 +683,23 @@ class DriftObserverNode(Node):  # type: ignore[misc]
     def _take_arrivals(self, kind: int, msg: Any, info: dict[str, int]) -> None:
         """Sim time: this message and every one already received on /clock and the inputs
         (the executor hands over one per subscription and wait, in no particular order),
-        applied in arrival order; publish the estimates and the steps."""
+        applied in arrival order; publish the estimates and the steps.
+
+        The subscriptions are drained one after the other, so a message can arrive on one
+        already drained while a later one is taken from the next: an input taken without the
+        /clock update that arrived just before it would be stamped with the previous clock
+        value (used one step early). So the drain is repeated until a whole pass finds
+        nothing: every message received before the newest one taken is then in the batch
+        (the middleware makes messages takeable in the order they are received)."""
         self._add_arrival(kind, msg, info)
         if self._drain:
-            for k, sub in self._subs:
-                for m, i in _take_pending(sub):
-                    self._add_arrival(k, m, i)
+            took = True
+            while took:
+                took = False
+                for k, sub in self._subs:
+                    for m, i in _take_pending(sub):
+                        self._add_arrival(k, m, i)
+                        took = True
         estimates, out = self._arrivals.process()
         m = self._estimate_msg
         for e in estimates:
