@@ -12,9 +12,11 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from _signals import as_from_a_terminal, as_under_nohup
 
 from drift_observer.io.atomic import Terminated, atomic_file, termination_guard
 from drift_observer.io.bags import BagWriter, read_series
@@ -51,11 +53,14 @@ def _env() -> dict[str, str]:
     return env
 
 
-def _run_and_signal(args: list[str], sig: int, ready: object, cwd: Path) -> int:
-    """Start ``args``, wait until ``ready()`` is true (or the process prints 'ready'), send
-    ``sig``, return the exit status."""
+def _run_and_signal(args: list[str], sig: int, ready: object, cwd: Path,
+                    preexec: Callable[[], None] = as_from_a_terminal,
+                    ignored: tuple[int, ...] = ()) -> int:
+    """Start ``args`` (as from a terminal, or with ``preexec``), wait until ``ready()`` is
+    true (or the process prints 'ready'), send the ``ignored`` signals (the process must
+    carry on), then ``sig``; return the exit status."""
     proc = subprocess.Popen(args, cwd=cwd, env=_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=preexec)
     try:
         if ready == "stdout":
             assert proc.stdout is not None
@@ -67,6 +72,10 @@ def _run_and_signal(args: list[str], sig: int, ready: object, cwd: Path) -> int:
                 assert proc.poll() is None, proc.communicate()
                 assert time.monotonic() < deadline, "the command never started writing"
                 time.sleep(0.02)
+        for other in ignored:
+            proc.send_signal(other)
+            time.sleep(0.3)
+            assert proc.poll() is None, f"{signal.Signals(other).name} was not ignored"
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
     finally:
@@ -107,9 +116,38 @@ def test_synth_command_cleans_up_on_sigterm(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+def test_under_nohup_sighup_is_ignored_and_sigterm_still_cleans_up(tmp_path: Path) -> None:
+    """``nohup drift-observer synth ... &``: SIGHUP and SIGINT inherited as ignored stay
+    ignored (what nohup and a background job ask for), SIGTERM still stops the command
+    cleanly: exit 143, no temporary left."""
+
+    def writing() -> bool:
+        return any(p.name.startswith(".long.") for p in tmp_path.iterdir())
+
+    args = [sys.executable, "-m", "drift_observer.cli", "synth", "long", "--scenario", "eudc",
+            "--duration", "200000"]
+    code = _run_and_signal(args, signal.SIGTERM, writing, tmp_path, preexec=as_under_nohup,
+                           ignored=(signal.SIGHUP, signal.SIGINT))
+    assert code == 128 + signal.SIGTERM
+    assert list(tmp_path.iterdir()) == []
+
+
 # --------------------------------------------------------------------------- handler rules
 
 
+@pytest.fixture
+def default_signals() -> Iterator[None]:
+    """SIGTERM and SIGHUP at their default, as from a terminal (under ``nohup`` the suite
+    inherits SIGHUP ignored); the previous dispositions are restored after the test."""
+    old = {sig: signal.signal(sig, signal.SIG_DFL) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+@pytest.mark.usefixtures("default_signals")
 def test_guard_raises_terminated_and_restores_the_default() -> None:
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
     with pytest.raises(Terminated) as info, termination_guard():

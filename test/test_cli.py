@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _signals import as_from_a_terminal
 
 #: A child that calls cli.main with one step (importing the command module, or parsing the
 #: arguments) made slow, and says when it is in it: SIGINT then lands exactly there.
@@ -35,7 +36,7 @@ def test_sigint_while_the_command_starts_is_exit_130(stage: str) -> None:
     """(Was: the command module was imported, and the arguments parsed, outside main's
     handler: a KeyboardInterrupt traceback in the first 0.2 s of any command.)"""
     proc = subprocess.Popen([sys.executable, "-c", CHILD, stage], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=as_from_a_terminal)
     try:
         assert proc.stdout is not None
         assert proc.stdout.readline() == "ready\n"
@@ -58,7 +59,7 @@ def test_sigint_right_after_start_is_exit_130(tmp_path: Path) -> None:
     write_scenario_bag(bag, Scenario(duration=600.0, seed=0))
     proc = subprocess.Popen([sys.executable, "-m", "drift_observer.cli", "replay", str(bag),
                              str(tmp_path / "out")], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=as_from_a_terminal)
     time.sleep(0.3)  # the stimulus only: the interpreter is up, the command starting
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)

@@ -371,3 +371,27 @@ def test_drift_map_survives_kill_9(ros_env: dict[str, str], tmp_path: Path,
         out, _ = proc.communicate(timeout=15)
     assert proc.returncode == 0 and "Traceback" not in out
     assert "restored the drift map (1 node(s) learned)" in out
+
+
+def test_sigint_stops_the_node_even_if_inherited_as_ignored(ros_env: dict[str, str]) -> None:
+    """Issue 15 item 10: a node started from a script in the background or under nohup
+    inherits SIGINT ignored, and ros2 launch stops its nodes with SIGINT: the node installs
+    its handler regardless and shuts down cleanly (SIGHUP stays ignored)."""
+    from _signals import as_under_nohup
+
+    proc = subprocess.Popen(node_cmd(), env=ros_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, preexec_fn=as_under_nohup)
+    try:
+        lines = Lines(proc)
+        lines.until(lambda s: "noise_ratio=" in s, 30, "the start-up line")
+        proc.send_signal(signal.SIGHUP)
+        time.sleep(0.5)
+        assert proc.poll() is None, "SIGHUP was not ignored"
+        proc.send_signal(signal.SIGINT)
+        out = lines.rest(15)
+        assert proc.wait(timeout=15) == 0, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert "SIGINT received, shutting down" in out and "Traceback" not in out

@@ -19,6 +19,7 @@ import contextlib
 import itertools
 
 from _ros_probe import recorder
+from _signals import as_from_a_terminal
 
 pytestmark = pytest.mark.ros
 CLI = [sys.executable, "-m", "drift_observer.cli"]
@@ -83,7 +84,8 @@ def test_ctrl_c_stops_cleanly(tmp_path: Path, ros_env: dict[str, str]) -> None:
     bag = tmp_path / "b.mcap"
     write_scenario_bag(bag, Scenario(duration=60.0, seed=1))
     proc = subprocess.Popen([*CLI, "play", str(bag), "--clock"], env=ros_env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=as_from_a_terminal)
     try:
         with contextlib.suppress(subprocess.TimeoutExpired):
             proc.wait(timeout=2.5)
@@ -141,3 +143,32 @@ def test_hostile_arguments_are_one_line(
     err = capsys.readouterr().err
     assert code != 0
     assert err.count("\n") == 1 and reason in err, err
+
+
+def test_sigint_stops_play_even_if_inherited_as_ignored(tmp_path: Path,
+                                                        ros_env: dict[str, str]) -> None:
+    """Issue 15 item 10: started from a script in the background (or under nohup), play
+    inherits SIGINT ignored; ros2 launch still stops its processes with SIGINT, so play
+    installs its handler regardless (SIGHUP stays ignored)."""
+    from _signals import as_under_nohup
+
+    bag = tmp_path / "b.mcap"
+    write_scenario_bag(bag, Scenario(duration=60.0, seed=1))
+    proc = subprocess.Popen([*CLI, "play", str(bag), "--clock"], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=as_under_nohup)
+    try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=2.5)
+        proc.send_signal(signal.SIGHUP)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=0.5)
+        assert proc.poll() is None  # still playing: SIGHUP ignored
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err and "published" in err

@@ -282,7 +282,9 @@ def run(args: argparse.Namespace) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     ros_args = list(getattr(args, "ros_args", []) or [])
-    previous = signal.signal(signal.SIGTERM, _sigterm)
+    # SIGINT and SIGTERM stop playing, also where SIGINT was inherited as ignored (a
+    # background job of a script, nohup): ros2 launch stops its processes with SIGINT.
+    previous = {s: signal.signal(s, _sigterm) for s in (signal.SIGINT, signal.SIGTERM)}
     rclpy.init(args=["drift-observer-play", *ros_args],
                signal_handler_options=SignalHandlerOptions.NO)
     node: Any = None
@@ -301,7 +303,8 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
         if node is not None:
             node.destroy_node()
         rclpy.utilities.try_shutdown()
