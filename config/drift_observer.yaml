@@ -6,9 +6,9 @@
 # name is an error naming the closest known one.
 /**:
   ros__parameters:
-    a: 0.9                # discrete sensor pole at sample_period, [0, 1)
+    a: 0.9                # discrete sensor pole at sample_period, [0, 0.999999999]
     tau: 0.75             # sensor pure delay (s), [0, max_delay]
-    noise_ratio: 1.0      # sigma_w^2 / sigma_v^2, > 0
+    noise_ratio: 1.0      # sigma_w^2 / sigma_v^2, [1e-12, 1e12]
     sample_period: 0.1    # filter step (s), read-only at runtime
     sensor_timeout: 1.0   # older sensor samples are not used (s)
     model_timeout: 0.5    # older model samples stop the filter (s)

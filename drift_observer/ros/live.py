@@ -570,6 +570,7 @@ class LiveObserver:
             "steps": str(self._steps_run),
             "sensor_updates": str(obs.updates),
             "bad_steps": str(self.bad_steps),
+            "clamped_steps": str(obs.clamped_steps),
             "time_jumps": str(self.time_jumps),
             "last_time_jump": self.last_jump,
             "clock_jitter": str(self.clock_jitter),
