@@ -72,8 +72,8 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.signal import lfilter
 
+from ._iir import lfilter
 from .estimator import steady_state_covariance, steady_state_gain, validate_a, validate_noise_ratio
 from .units import FloatArray
 

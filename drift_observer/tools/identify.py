@@ -38,15 +38,15 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy import sparse
-from scipy.linalg import cho_factor, cho_solve
-from scipy.optimize import minimize_scalar
-from scipy.signal import lfilter
 
+if TYPE_CHECKING:  # scipy is imported where the fit needs it (start-up, see cli.py)
+    from scipy import sparse
+
+from ..core._iir import lfilter
 from ..core.estimator import tau_to_steps
 from ..core.units import FloatArray, Int64Array
 from ..errors import InputError
@@ -167,6 +167,8 @@ def _hat_basis(k: Int64Array, spacing: int) -> sparse.csr_matrix:
 
     Sparse (two non-zeros per row); the functions sum to one, so constants are in the span.
     """
+    from scipy import sparse
+
     k0, k1 = int(k[0]), int(k[-1])
     n_knots = max(2, -(-(k1 - k0) // spacing) + 1)
     pos = (k - k0) / spacing
@@ -203,6 +205,8 @@ class _ProjectedFit:
 
     def __init__(self, um: FloatArray, y_rows: FloatArray, rows: Int64Array,
                  spacing: int, d_max: int) -> None:
+        from scipy.linalg import cho_factor
+
         self.um = um
         self.rows = rows
         self.d_max = d_max
@@ -223,6 +227,8 @@ class _ProjectedFit:
 
         ``v - B (B^T B)^-1 B^T v`` with the sparse basis ``B``: no dense matrix products.
         """
+        from scipy.linalg import cho_solve
+
         # Sparse products are not checked by numpy's floating-point state: check here.
         rhs = self.basis_t @ v
         if not np.isfinite(rhs).all():
@@ -283,6 +289,8 @@ def _refine(fun: Callable[[float], float], grid: FloatArray, i: int) -> tuple[fl
     hi = min(hi, A_MAX)
     if hi <= lo:
         return float(grid[i]), float(fun(float(grid[i])))
+    from scipy.optimize import minimize_scalar
+
     res = minimize_scalar(fun, bounds=(lo, hi), method="bounded",
                           options={"xatol": 1e-7})
     best_a, best_v = float(res.x), float(res.fun)

@@ -44,8 +44,8 @@ from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
-from scipy.signal import lfilter
 
+from ..core._iir import lfilter
 from ..core.estimator import tau_to_steps
 from ..core.topics import (
     FUEL_TOPIC,

@@ -52,9 +52,8 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import minimize_scalar
-from scipy.signal import lfilter
 
+from ..core._iir import lfilter
 from ..core.estimator import DriftObserver, steady_state_gain, validate_a
 from ..core.params import Params
 from ..core.units import FloatArray
@@ -299,6 +298,8 @@ def _optimise(ev: _NoiseRatioCurve, grid: FloatArray, score: Any) -> float:
     if i in (0, grid.size - 1):
         return float(grid[i])
     lo, hi = math.log(grid[i - 1]), math.log(grid[i + 1])
+    from scipy.optimize import minimize_scalar  # here, not at start-up (cli.py)
+
     res = minimize_scalar(lambda x: score(ev(math.exp(x))), bounds=(lo, hi),
                           method="bounded", options={"xatol": 1e-3})
     best = math.exp(float(res.x))
