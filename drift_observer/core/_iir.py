@@ -56,8 +56,8 @@ def _scan(h: FloatArray, c: float) -> FloatArray:
     ends = _scan(np.ascontiguousarray(r[:, -1]), float(powers[BLOCK]))
     carry = np.concatenate(([0.0], ends[:-1]))  # y just before each block
     r += carry[:, None] * powers[1:][None, :]
-    out: FloatArray = r.reshape(-1)[:n]
-    return out
+    y: FloatArray = r.reshape(-1)[:n]
+    return y
 
 
 def first_order(b0: float, c: float, x: npt.ArrayLike, zi: float = 0.0) -> FloatArray:
