@@ -71,8 +71,9 @@ def _main(args: list[str]) -> int:
     import importlib
 
     module = importlib.import_module(COMMANDS[command][0])
+    # No prefix matching: "--model" is the model channel, never "--model-topic" (issue 16).
     parser = argparse.ArgumentParser(
-        prog=f"{PROG} {command}", description=COMMANDS[command][1]
+        prog=f"{PROG} {command}", description=COMMANDS[command][1], allow_abbrev=False
     )
     module.add_arguments(parser)
     if getattr(module, "PASS_THROUGH", False):

@@ -79,7 +79,13 @@ def test_convert_mdf(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
                "--speed", "n_e.*", "--fuel", "m_fuel"])
     cap = capsys.readouterr()
     assert rc == 0, cap.err
-    assert cap.err == ""  # NOx channels in ppm: no warning
+    # NOx channels in ppm: no warning; speed in 1/min and fuel in mg/hub are rpm and
+    # mg/stroke, accepted with one note each saying so
+    assert cap.err.splitlines() == [
+        "drift-observer convert: note: --speed channel 'n_eng' (engine/speed): unit '1/min' "
+        "taken as rpm (revolutions per minute)",
+        "drift-observer convert: note: --fuel channel 'm_fuel' (engine/fuel_mass): unit "
+        "'mg/hub' taken as mg/stroke (mg per Hub (stroke))"]
     assert "nox/sensor        <- 'NOx_sens' [ppm] 200 samples (22 invalid)" in cap.out
     fast, slow, engine = groups["fast"], groups["slow"], groups["engine"]
     for topic, ch in (("nox/model", fast[0]), ("nox/sensor", slow[0]),

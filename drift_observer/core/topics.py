@@ -6,6 +6,7 @@ identify, tune, the demo and the MDF/CSV converters (DESIGN §5, §8).
 
 from __future__ import annotations
 
+import re
 from typing import NamedTuple
 
 __all__ = [
@@ -28,6 +29,7 @@ __all__ = [
     "TRUTH_TOPIC",
     "Topic",
     "find_topic",
+    "is_topic_name",
     "unit_of",
 ]
 
@@ -94,3 +96,12 @@ def unit_of(topic: str) -> str:
     """The unit of a package topic (``x``, ``/x``, ``/ns/x`` alike); ``""`` if unknown."""
     t = find_topic(topic)
     return t.unit if t is not None else ""
+
+
+_TOPIC_NAME = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)+")
+
+
+def is_topic_name(name: str) -> bool:
+    """True for a ROS topic name with a namespace (``nox/estimate``, ``/bench/nox/drift``):
+    how ``export`` names its channels, so ``convert`` carries such channels as topics."""
+    return _TOPIC_NAME.fullmatch(name) is not None

@@ -51,7 +51,16 @@ from typing import TextIO
 import numpy as np
 import numpy.typing as npt
 
-from ..core.topics import FUEL_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, SPEED_TOPIC, TRUTH_TOPIC
+from ..core.topics import (
+    FUEL_TOPIC,
+    MODEL_TOPIC,
+    SENSOR_TOPIC,
+    SPEED_TOPIC,
+    TRUE_DRIFT_TOPIC,
+    TRUTH_TOPIC,
+    is_topic_name,
+)
+from ..core.unit_names import unit_status
 from ..errors import CliError
 from ..io.bags import BagWriter, Series
 from ..io.csv_table import CsvOptions, format_iso_ns, is_csv_path, open_csv, parse_start
@@ -102,6 +111,7 @@ ROLES: tuple[ChannelRole, ...] = (
     ChannelRole("speed", "--speed", SPEED_TOPIC, False, False),
     ChannelRole("fuel", "--fuel", FUEL_TOPIC, False, False),
     ChannelRole("truth", "--truth", TRUTH_TOPIC, False, True),
+    ChannelRole("true_drift", "--true-drift", TRUE_DRIFT_TOPIC, False, True),
 )
 
 
@@ -137,6 +147,10 @@ class ConvertResult:
     start_ns: int
     topics: list[TopicSummary] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    #: remarks that are not problems (a unit accepted as a known equivalent)
+    notices: list[str] = field(default_factory=list)
+    #: channels not converted (no channel option names them and their name is no topic)
+    skipped: int = 0
     elapsed_s: float = 0.0
 
     def as_dict(self) -> dict[str, object]:
@@ -153,6 +167,8 @@ class ConvertResult:
                 for t in self.topics
             },
             "warnings": self.warnings,
+            "notices": self.notices,
+            "skipped_channels": self.skipped,
             "elapsed_s": self.elapsed_s,
         }
 
@@ -209,13 +225,36 @@ def _select(rec: Recording, options: RecordingOptions) -> dict[ChannelInfo, list
     return chosen
 
 
-def _is_ppm(unit: str) -> bool:
-    return unit.strip().strip("[]").strip().lower() in ("ppm", "ppmv")
+def _extras(rec: Recording, chosen: dict[ChannelInfo, list[ChannelRole]]
+            ) -> tuple[dict[ChannelInfo, list[ChannelRole]], list[str]]:
+    """The channels carried on their own name as a topic: every channel named like a ROS
+    topic (``a/b``: what ``export`` writes, e.g. ``nox/estimate``, ``/bench/nox/drift``) that
+    no channel option took and whose topic no option feeds. Returns them and why others
+    named like a topic were left out."""
+    taken = {r.topic.lstrip("/") for roles in chosen.values() for r in roles}
+    extras: dict[ChannelInfo, list[ChannelRole]] = {}
+    why: list[str] = []
+    seen: set[str] = set()
+    for ch in rec.channels:
+        if ch in chosen or not is_topic_name(ch.name):
+            continue
+        bare = ch.name.lstrip("/")
+        if bare in taken:
+            why.append(f"channel {ch.qualified!r} not converted: its topic {ch.name} is fed by "
+                       "a channel option")
+            continue
+        if bare in seen:
+            why.append(f"channel {ch.qualified!r} not converted: the recording has another "
+                       f"channel named {ch.name!r} (name it with a channel option)")
+            continue
+        seen.add(bare)
+        extras[ch] = [ChannelRole(f"topic:{ch.name}", "", ch.name, False, False)]
+    return extras, why
 
 
-def _warn(out: TextIO | None, text: str) -> None:
+def _warn(out: TextIO | None, text: str, prog: str = _PROG, kind: str = "warning") -> None:
     if out is not None:
-        out.write(f"{_PROG}: warning: {text}\n")
+        out.write(f"{prog}: {kind}: {text}\n")
         out.flush()
 
 
@@ -247,6 +286,7 @@ def convert_recording(
     *,
     overwrite: bool = False,
     warnings: TextIO | None = None,
+    prog: str = _PROG,
 ) -> ConvertResult:
     """Convert a recording to a bag (see the module docstring); warnings (non-ppm NOx unit,
     no start time, an empty channel) go to ``warnings`` as they arise and into the result.
@@ -274,17 +314,28 @@ def convert_recording(
             start, shift = 0, 0
             notes.append("the recording has no absolute start time (relative seconds only); "
                          "log times count from 1970-01-01T00:00:00Z (give --start)")
-        summary = {ch: [TopicSummary(r.topic, ch.name, ch.unit) for r in roles]
-                   for ch, roles in chosen.items()}
+        notices: list[str] = []
         for ch, roles in chosen.items():
             for r in roles:
-                if r.nox and not _is_ppm(ch.unit):
-                    what = f"unit {ch.unit!r}" if ch.unit else "no unit"
-                    notes.append(f"{r.option} channel {ch.name!r} ({r.topic}) has {what}, not "
-                                 "ppm; its values are copied as they are")
-        result = ConvertResult(str(src_p), str(out_p), rec.kind, start, warnings=notes)
+                ok, reason = unit_status(r.topic, ch.unit)
+                if reason is None:
+                    continue
+                what = f"{r.option} channel {ch.name!r} ({r.topic})"
+                if ok:
+                    notices.append(f"{what}: {reason}")
+                else:
+                    notes.append(f"{what} {reason}; its values are copied as they are")
+        extras, left_out = _extras(rec, chosen)
+        result = ConvertResult(str(src_p), str(out_p), rec.kind, start, warnings=notes,
+                               notices=notices + left_out)
+        result.skipped = len(rec.channels) - len(chosen) - len(extras)
+        chosen = {**chosen, **extras}
+        summary = {ch: [TopicSummary(r.topic, ch.name, ch.unit) for r in roles]
+                   for ch, roles in chosen.items()}
         for text in notes:
-            _warn(warnings, text)
+            _warn(warnings, text, prog)
+        for text in result.notices:
+            _warn(warnings, text, prog, "note")
         with BagWriter(out_p, overwrite=overwrite) as writer:
             units = {r.topic: ch.unit for ch, roles in chosen.items() for r in roles}
             source = {"file": str(src_p), "format": rec.kind, "start": format_iso_ns(start),
@@ -292,18 +343,17 @@ def convert_recording(
                                    for r in roles}}
             writer.set_custom_data(UNITS_KEY, json.dumps(units, sort_keys=True))
             writer.set_custom_data(SOURCE_KEY, json.dumps(source, sort_keys=True))
-            for role in ROLES:
-                if role.topic in units:
-                    writer.add_topic(role.topic)
+            for topic in units:
+                writer.add_topic(topic)
             _merge(rec, chosen, summary, _Anchor(start, shift), writer)
         for ch, items in summary.items():
             result.topics += items
             if items and items[0].samples == 0:
                 text = f"channel {ch.name!r} ({items[0].topic}) has no samples"
                 result.warnings.append(text)
-                _warn(warnings, text)
+                _warn(warnings, text, prog)
     order = {r.topic: i for i, r in enumerate(ROLES)}
-    result.topics.sort(key=lambda t: order[t.topic])
+    result.topics.sort(key=lambda t: (order.get(t.topic, len(order)), t.topic))
     result.elapsed_s = time.perf_counter() - t0
     return result
 
@@ -377,11 +427,12 @@ def open_recording_as_bag(
     options: RecordingOptions,
     tmpdir: str | os.PathLike[str],
     warnings: TextIO | None = sys.stderr,
+    prog: str = _PROG,
 ) -> Path:
     """Convert a recording into a bag inside ``tmpdir`` (which the caller removes) and return
     the bag's path: how ``replay`` takes an MDF/CSV file as IN (same channel options)."""
     out = Path(tmpdir) / f"{Path(path).name}.bag"
-    convert_recording(path, out, options, overwrite=True, warnings=warnings)
+    convert_recording(path, out, options, overwrite=True, warnings=warnings, prog=prog)
     return out
 
 

@@ -34,13 +34,14 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from ..core.topics import TOPICS, find_topic
+from ..core.topics import FLOAT64, TOPICS, find_topic
 from ..errors import CliError
 from ..io.bags import Bag, BagChunk, Series, open_bag
 from ..io.csv_table import CsvTableWriter
 from ..io.mdf import Mdf4Writer
 from ..io.outputs import check_output, file_with_suffix
 from .convert import UNITS_KEY
+from .inputs import add_input_arguments, input_bag
 
 __all__ = ["ExportResult", "add_arguments", "export_bag", "run", "topic_comment", "topic_unit"]
 
@@ -81,13 +82,15 @@ class ExportResult:
     samples: dict[str, int] = field(default_factory=dict)
     units: dict[str, str] = field(default_factory=dict)
     rows: int = 0  # CSV only
+    #: topics not written, and why (another message type, or no messages)
+    skipped: dict[str, str] = field(default_factory=dict)
     elapsed_s: float = 0.0
 
     def as_dict(self) -> dict[str, object]:
         """Plain, JSON-serialisable dict."""
         return {"input": self.input, "output": self.output, "format": self.format,
                 "start_ns": self.start_ns, "samples": self.samples, "units": self.units,
-                "rows": self.rows, "elapsed_s": self.elapsed_s}
+                "rows": self.rows, "skipped": self.skipped, "elapsed_s": self.elapsed_s}
 
 
 def _order(topics: list[str]) -> list[str]:
@@ -135,6 +138,12 @@ def export_bag(
         units = {t: topic_unit(t, recorded) for t in topics}
         res = ExportResult(str(bag_in), str(out_p), "MDF4" if fmt == ".mf4" else "CSV",
                            bag.start_ns, dict.fromkeys(topics, 0), units)
+        for name, info in sorted(bag.topics.items()):
+            if name in res.samples:
+                continue
+            kinds = info.msgtype or " and ".join(info.msgtypes)
+            res.skipped[name] = (f"{kinds}, not std_msgs/msg/Float64" if info.msgtype != FLOAT64
+                                 else "no messages")
         comment = f"drift_observer export of bag {Path(bag_in).name}"
         chunks = bag.chunks(topics, min_messages=chunk_messages)
         if fmt == ".mf4":
@@ -217,12 +226,14 @@ def _join(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``drift-observer export``."""
     p = parser
-    p.add_argument("input", type=Path, metavar="IN", help="bag (directory or .mcap)")
+    p.add_argument("input", type=Path, metavar="IN",
+                   help="bag (directory or .mcap), or an MDF4/MDF3 or CSV recording")
     p.add_argument("output", type=Path, metavar="OUT", help="OUT.mf4 (MDF4) or OUT.csv")
     p.add_argument("--compression", type=int, choices=(0, 1, 2), default=0,
                    help="MDF4 data blocks: 0 none (default), 1 deflate, 2 transposed deflate")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    add_input_arguments(p)
 
 
 def format_result(res: ExportResult) -> str:
@@ -231,12 +242,19 @@ def format_result(res: ExportResult) -> str:
              + (f", {res.rows} rows" if res.format == "CSV" else "")]
     for t, n in res.samples.items():
         lines.append(f"  {t:<22} [{res.units[t] or '-'}] {n} samples")
+    for t, why in res.skipped.items():
+        lines.append(f"  not exported: {t} ({why})")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
     """``drift-observer export``."""
-    res = export_bag(args.input, args.output, overwrite=args.force,
-                     compression=args.compression)
+    fmt = Path(args.output).suffix.lower()
+    if fmt in _FORMATS:  # before a recording is converted (export_bag checks the rest)
+        check_output(args.output, [args.input], args.force, replaceable=file_with_suffix(fmt))
+    with input_bag(args, "export") as bag:
+        res = export_bag(bag, args.output, overwrite=args.force,
+                         compression=args.compression)
+    res.input = str(args.input)
     print(json.dumps(res.as_dict()) if args.json else format_result(res))
     return 0

@@ -52,6 +52,7 @@ from ..core.units import FloatArray, Int64Array
 from ..errors import InputError
 from ..io.params_file import base_params, with_fit
 from .grid import load_grid
+from .inputs import add_input_arguments, input_bag
 from .numerics import overflow_refused
 from .options import add_topic_arguments
 from .report import add_report_arguments, check_report_output, emit_report
@@ -602,8 +603,10 @@ def identify_arrays(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``drift-observer identify``."""
-    parser.add_argument("input", metavar="IN", help="rosbag2 directory or .mcap file")
+    parser.add_argument("input", metavar="IN", help="bag (directory or .mcap), or an "
+                        "MDF4/MDF3 or CSV recording (see the channel options)")
     add_topic_arguments(parser)
+    add_input_arguments(parser)
     parser.add_argument("--params", metavar="YAML",
                         help="params file of the node (sample period, timeouts, max delay); "
                         "its other values are kept in --out")
@@ -641,8 +644,9 @@ def run(args: argparse.Namespace) -> int:
         args.params, sample_period=args.sample_period, sensor_timeout=args.sensor_timeout
     )
     scan = base.max_delay if args.max_delay is None else args.max_delay
-    grid = load_grid(args.input, base, model_topic=args.model_topic,
-                     sensor_topic=args.sensor_topic, truth_topic=None)
+    with input_bag(args, "identify") as bag:
+        grid = load_grid(bag, base, model_topic=args.model_topic,
+                         sensor_topic=args.sensor_topic, truth_topic=None)
     try:
         res = identify_arrays(grid.model, grid.sensor, base.sample_period, max_delay=scan,
                               drift_window=args.drift_window, subsample=not args.no_subsample)

@@ -38,10 +38,12 @@ from ..core.units import NS_PER_S, FloatArray
 from ..errors import CliError, InputError
 from ..io.atomic import atomic_file
 from ..io.bags import FLOAT64_MULTI_ARRAY, SCENARIO_KEY, Bag, BagError, Series, open_bag
+from ..io.csv_table import parse_iso_ns
 from ..io.outputs import check_output, file_with_suffix
+from .inputs import add_input_arguments, input_bag
 from .map_metrics import TrueMap, true_map
 from .options import add_topic_arguments
-from .replay import REPLAY_KEY, extra_output_topics, output_topics
+from .replay import REPLAY_KEY, SUMMARY_KEY, extra_output_topics, output_topics
 
 __all__ = ["add_arguments", "build_figure", "plot_bag", "run"]
 
@@ -51,6 +53,8 @@ _NO_STEPS = "no filter steps (no valid model samples)"
 #: Largest magnitude drawn: matplotlib's axis scaling overflows for values near the largest
 #: double (1.8e308); such values (no NOx signal has them) are gaps, counted in the title.
 PLOT_LIMIT = 1e300
+#: Largest |--from| / |--to| in seconds (the int64 ns range of a log time).
+MAX_WINDOW_S = 9e9
 
 
 def _drawable(v: FloatArray) -> npt.NDArray[np.bool_]:
@@ -91,11 +95,15 @@ class _MapPanel:
         self.t_ns, self.values, self.sbp, self.fbp = t_ns, values, sbp, fbp
 
 
-def _last_map(bag: Bag, model: str, custom: dict[str, str]) -> _MapPanel | None:
-    """The last map message of the bag (None without one; a malformed one is an error)."""
+def _last_map(bag: Bag, model: str, custom: dict[str, str],
+              end_ns: int | None = None) -> _MapPanel | None:
+    """The last map message of the bag, or the last one at or before ``end_ns`` (None without
+    one; a malformed one is an error)."""
     real_model = bag.resolve(model)
     assert real_model is not None
     msgs = bag.messages(extra_output_topics(real_model)[2], FLOAT64_MULTI_ARRAY)
+    if end_ns is not None:
+        msgs = [m for m in msgs if m[0] <= end_ns] or msgs[:1]
     if not msgs:
         return None
     t, msg = msgs[-1]
@@ -117,19 +125,65 @@ def _last_map(bag: Bag, model: str, custom: dict[str, str]) -> _MapPanel | None:
 
 
 def _read(
-    path: str | os.PathLike[str], model: str, sensor: str, truth: str
-) -> tuple[dict[str, Series], dict[str, str], set[str], _MapPanel | None]:
-    """Series by role (those with messages), custom_data, the roles the bag names, and the
-    last learned map (if the bag has one)."""
+    path: str | os.PathLike[str], model: str, sensor: str, truth: str,
+    window: tuple[str | None, str | None] = (None, None),
+) -> tuple[dict[str, Series], dict[str, str], set[str], _MapPanel | None, int, tuple[int, int]]:
+    """Series by role (those with messages, cut to the time window), custom_data, the roles
+    the bag names, the last learned map in the window (if the bag has one), the time axis'
+    origin (ns) and the window (ns)."""
     with open_bag(path) as bag:
         roles = _roles(bag, model, sensor, truth)
         series = {r: bag.series(t) for r, t in roles.items() if bag.has(t)}
         custom = dict(bag.custom_data)
+        firsts = [series[r].t_ns[0] for r in _INPUTS if r in series and series[r].t_ns.size]
+        t0 = int(min(firsts)) if firsts else int(bag.start_ns)
+        lo, hi = _window_ns(window, t0)
+        if window != (None, None):
+            series = {r: _cut(x, lo, hi) for r, x in series.items()}
+            if not any(x.t_ns.size for r, x in series.items() if r in _INPUTS):
+                raise InputError(f"{path}: no input message in the time window "
+                                 f"{_describe_window(window)}")
         try:
-            panel = _last_map(bag, model, custom)
+            panel = _last_map(bag, model, custom, None if window[1] is None else hi)
         except BagError as exc:
             raise InputError(str(exc)) from None
-        return series, custom, set(roles), panel
+        return series, custom, set(roles), panel, t0, (lo, hi)
+
+
+def _window_bound(text: str, t0: int, option: str) -> int:
+    """A window bound as ns: seconds from the time axis' origin (a plain number), or an ISO
+    8601 time (no zone = UTC)."""
+    try:
+        secs = float(text)
+    except ValueError:
+        ns = parse_iso_ns(text)
+        if ns is None:
+            raise InputError(f"{option} {text!r}: neither seconds from the start (300) nor an "
+                             "ISO 8601 time (2024-03-01T12:05:00Z)") from None
+        return ns
+    if not math.isfinite(secs) or abs(secs) > MAX_WINDOW_S:
+        raise InputError(f"{option} {text!r}: seconds must be finite, within "
+                         f"±{MAX_WINDOW_S:.0e}")
+    return t0 + round(secs * NS_PER_S)
+
+
+def _window_ns(window: tuple[str | None, str | None], t0: int) -> tuple[int, int]:
+    lo = -(2**63) if window[0] is None else _window_bound(window[0], t0, "--from")
+    hi = 2**63 - 1 if window[1] is None else _window_bound(window[1], t0, "--to")
+    if hi <= lo:
+        raise InputError(f"the time window {_describe_window(window)} is empty (--to must be "
+                         "later than --from)")
+    return lo, hi
+
+
+def _describe_window(window: tuple[str | None, str | None]) -> str:
+    return f"[{window[0] or 'start'}, {window[1] or 'end'}]"
+
+
+def _cut(s: Series, lo: int, hi: int) -> Series:
+    i = int(np.searchsorted(s.t_ns, lo, side="left"))
+    j = int(np.searchsorted(s.t_ns, hi, side="right"))
+    return Series(s.t_ns[i:j], s.values[i:j])
 
 
 def _true_map(custom: dict[str, str]) -> tuple[TrueMap, float] | None:
@@ -208,21 +262,25 @@ def build_figure(
     model_topic: str = MODEL_TOPIC,
     sensor_topic: str = SENSOR_TOPIC,
     truth_topic: str = TRUTH_TOPIC,
+    time_from: str | None = None,
+    time_to: str | None = None,
 ) -> Any:
     """The Figs. 7/8 panels of a replayed bag as a matplotlib Figure (close it after use).
 
     The time axis starts at the first input message (model, sensor or truth; the aligned
     estimate describes earlier times than it is computed at, so it does not set it).
+    ``time_from``/``time_to`` (``--from``/``--to``) show a window of it: seconds on that
+    axis, or ISO 8601 times; the heat map is then the last map in the window.
     """
     plt = _pyplot()
-    series, custom, named, panel = _read(path, model_topic, sensor_topic, truth_topic)
+    series, custom, named, panel, t0, (w_lo, w_hi) = _read(
+        path, model_topic, sensor_topic, truth_topic, (time_from, time_to))
     if "drift" not in series:
         if "drift" in named:  # replayed, but no step had a model value
             raise InputError(f"{name or path}: {_NO_STEPS}")
         raise InputError(f"{path}: no '{DRIFT_TOPIC}' topic: replay the bag first (or plot "
                          "the raw bag through 'drift-observer plot', which replays it in "
                          "memory)")
-    t0 = int(min(series[r].t_ns[0] for r in _INPUTS if r in series and series[r].t_ns.size))
     if panel is None:
         fig, (ax1, ax2) = plt.subplots(
             2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]}
@@ -273,6 +331,9 @@ def build_figure(
     ax2.set_xlabel("time [s]")
     ax2.grid(True, alpha=0.3)
     ax2.legend(loc="upper right", fontsize=8)
+    if time_from is not None or time_to is not None:
+        ax2.set_xlim((w_lo - t0) / NS_PER_S if time_from is not None else None,
+                     (w_hi - t0) / NS_PER_S if time_to is not None else None)
     if panel is not None:
         _map_row(fig, grid, panel, custom, t0)
     if title is None:
@@ -287,7 +348,8 @@ def build_figure(
 
 
 def _map_row(fig: Any, grid: Any, panel: _MapPanel, custom: dict[str, str], t0: int) -> None:
-    """The bottom row: the learned map and, when the bag records it, the true one."""
+    """The bottom row: the learned map and, when the bag records it, the true one beside it
+    (without a true map the learned one has the row to itself)."""
     truth = _true_map(custom)
     true_vals = None
     if truth is not None:
@@ -298,17 +360,35 @@ def _map_row(fig: Any, grid: Any, panel: _MapPanel, custom: dict[str, str], t0: 
     fin = np.concatenate([x[np.isfinite(x)] for x in both])
     lim = float(np.max(np.abs(fin))) if fin.size else 1.0
     t_s = (panel.t_ns - t0) / NS_PER_S
-    ax = fig.add_subplot(grid[2, 0])
+    ax = fig.add_subplot(grid[2, 0] if true_vals is not None else grid[2, :])
     _heat_map(fig, ax, panel.values, panel.sbp, panel.fbp,
               f"learned drift map (at {t_s:.0f} s)", -lim, lim)
-    ax_t = fig.add_subplot(grid[2, 1])
+    if not bool(np.isfinite(panel.values).any()):
+        ax.text(0.5, 0.5, nothing_learned(custom), transform=ax.transAxes, ha="center",
+                va="center", fontsize=8, wrap=True,
+                bbox={"boxstyle": "round", "facecolor": "white", "alpha": 0.9})
     if true_vals is not None:
+        ax_t = fig.add_subplot(grid[2, 1])
         _heat_map(fig, ax_t, true_vals, panel.sbp, panel.fbp,
                   "true drift map (with ageing at the end)", -lim, lim)
-    else:
-        ax_t.axis("off")
-        ax_t.text(0.5, 0.5, "no true map in this bag", ha="center", va="center",
-                  fontsize=9, color="0.4")
+
+
+def nothing_learned(custom: dict[str, str]) -> str:
+    """Why a map has no learned node, from the counters replay records in its output
+    (``drift_map.counters`` of :data:`~drift_observer.tools.replay.SUMMARY_KEY`, read
+    generically: every non-zero counter, largest first)."""
+    counters: dict[str, Any] = {}
+    with contextlib.suppress(KeyError, ValueError, TypeError, AttributeError):
+        counters = dict(json.loads(custom[SUMMARY_KEY])["drift_map"]["counters"])
+    shown = sorted(((k, v) for k, v in counters.items()
+                    if isinstance(v, (int, float)) and not isinstance(v, bool) and v),
+                   key=lambda kv: (-float(kv[1]), kv[0]))
+    if not shown:
+        if counters:
+            return "no node learned (every counter of the replay is zero)"
+        return "no node learned (the bag records no replay counters)"
+    lines = [f"{k.replace('_', ' ')}: {v:g}" for k, v in shown[:6]]
+    return "no node learned; the replay counted\n" + "\n".join(lines)
 
 
 def plot_bag(
@@ -322,6 +402,8 @@ def plot_bag(
     model_topic: str = MODEL_TOPIC,
     sensor_topic: str = SENSOR_TOPIC,
     truth_topic: str = TRUTH_TOPIC,
+    time_from: str | None = None,
+    time_to: str | None = None,
 ) -> Path:
     """Draw :func:`build_figure` of a replayed bag into ``out`` (PNG, written atomically; an
     existing PNG is replaced, never the input nor anything that is not a ``.png`` file)."""
@@ -329,7 +411,7 @@ def plot_bag(
     plt = _pyplot()
     fig = build_figure(path, title=title, name=name, max_points=max_points,
                        model_topic=model_topic, sensor_topic=sensor_topic,
-                       truth_topic=truth_topic)
+                       truth_topic=truth_topic, time_from=time_from, time_to=time_to)
     try:
         with atomic_file(target, suffix=".png") as tmp:
             fig.savefig(tmp, dpi=dpi, format="png")
@@ -343,21 +425,28 @@ def plot_bag(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``drift-observer plot``."""
-    parser.add_argument("input", metavar="IN", help="replayed (or raw) bag")
+    parser.add_argument("input", metavar="IN", help="replayed (or raw) bag, or an MDF4/MDF3 "
+                        "or CSV recording (replayed in memory; see the channel options)")
     parser.add_argument("output", metavar="OUT.png", help="PNG file to write")
     parser.add_argument("--params", metavar="YAML", help="params for replaying a raw bag")
     parser.add_argument("--a", type=float, help="sensor pole (raw bag)")
     parser.add_argument("--tau", type=float, help="sensor delay, s (raw bag)")
     parser.add_argument("--noise-ratio", type=float, help="noise ratio (raw bag)")
     parser.add_argument("--title", help="figure title (default: bag name and parameters)")
+    parser.add_argument("--from", dest="time_from", metavar="T",
+                        help="show from T: seconds on the plot's time axis (from the first "
+                        "input message), or an ISO 8601 time (no zone = UTC)")
+    parser.add_argument("--to", dest="time_to", metavar="T",
+                        help="show up to T (as --from); the heat map is the last map up to T")
     add_topic_arguments(parser, "ground truth, drawn if present")
+    add_input_arguments(parser)
 
 
-def _replay_in_memory(args: argparse.Namespace, tmpdir: str) -> Path:
+def _replay_in_memory(args: argparse.Namespace, bag: Path, tmpdir: str) -> Path:
     from .replay import params_from_args, replay_bag
 
     out = Path(tmpdir) / "replayed"
-    res = replay_bag(args.input, out, params_from_args(args), model_topic=args.model_topic,
+    res = replay_bag(bag, out, params_from_args(args), model_topic=args.model_topic,
                      sensor_topic=args.sensor_topic, truth_topic=args.truth_topic)
     if res.steps == 0:
         raise InputError(f"{args.input}: {_NO_STEPS}")
@@ -370,17 +459,21 @@ def run(args: argparse.Namespace) -> int:
     if not str(args.output).lower().endswith(".png"):
         raise CliError(f"{args.output}: the output must be a .png file")
     check_output(args.output, [args.input], force=True, replaceable=file_with_suffix(".png"))
-    topics = {"model_topic": args.model_topic, "sensor_topic": args.sensor_topic,
-              "truth_topic": args.truth_topic}
-    with open_bag(args.input) as bag:
-        replayed = "drift" in {r for r, t in _roles(bag, args.model_topic, args.sensor_topic,
-                                                    args.truth_topic).items() if bag.has(t)}
-    if replayed:
-        plot_bag(args.input, args.output, title=args.title, **topics)
-    else:
-        with tempfile.TemporaryDirectory(prefix="drift_observer_plot_") as tmp:
-            bag_path = _replay_in_memory(args, tmp)
-            plot_bag(bag_path, args.output, title=args.title,
-                     name=f"{Path(args.input).name} (replayed)", **topics)
+    topics: dict[str, Any] = {
+        "model_topic": args.model_topic, "sensor_topic": args.sensor_topic,
+        "truth_topic": args.truth_topic, "time_from": args.time_from, "time_to": args.time_to}
+    with input_bag(args, "plot", hint="; the time window is --from/--to") as src:
+        with open_bag(src) as bag:
+            replayed = "drift" in {r for r, t in _roles(bag, args.model_topic,
+                                                        args.sensor_topic,
+                                                        args.truth_topic).items()
+                                   if bag.has(t)}
+        if replayed:
+            plot_bag(src, args.output, title=args.title, name=Path(args.input).name, **topics)
+        else:
+            with tempfile.TemporaryDirectory(prefix="drift_observer_plot_") as tmp:
+                bag_path = _replay_in_memory(args, src, tmp)
+                plot_bag(bag_path, args.output, title=args.title,
+                         name=f"{Path(args.input).name} (replayed)", **topics)
     print(f"wrote {args.output}")
     return 0

@@ -80,12 +80,7 @@ from ..io.bags import (
 )
 from ..io.outputs import check_output, file_with_suffix
 from ..io.params_file import load_params_yaml
-from .convert import (
-    add_recording_arguments,
-    bag_input,
-    is_recording_path,
-    recording_options_from_args,
-)
+from .inputs import add_input_arguments, input_bag, is_recording_path
 from .map_metrics import map_error, true_map
 from .options import add_topic_arguments
 from .report import to_json
@@ -93,6 +88,7 @@ from .report import to_json
 __all__ = [
     "MAX_METRICS_SKIP_S",
     "REPLAY_KEY",
+    "SUMMARY_KEY",
     "ErrorStats",
     "ReplayResult",
     "add_arguments",
@@ -107,6 +103,9 @@ __all__ = [
 
 #: custom_data key of the replay settings in OUT (JSON).
 REPLAY_KEY = "drift_observer.tools.replay"
+#: custom_data key of the replay's summary in OUT (strict JSON: ``drift_map`` as in
+#: ``--json``, with the map's counters; what ``plot`` shows when the map learned nothing).
+SUMMARY_KEY = "drift_observer.tools.replay.summary"
 METRIC_STREAMS = ("model", "sensor", "estimate", "aligned")
 #: Largest ``metrics_skip_s``: the int64 nanosecond range of a log time.
 MAX_METRICS_SKIP_S = (2**63 - 1) / NS_PER_S
@@ -451,7 +450,7 @@ def replay_bag(
         topics = _topics(bag, model_topic, sensor_topic, truth_topic, result, engine)
         with BagWriter(bag_out, overwrite=overwrite) as writer:
             for key, value in bag.custom_data.items():
-                if key != REPLAY_KEY:
+                if key not in (REPLAY_KEY, SUMMARY_KEY):
                     writer.set_custom_data(key, value)
             settings: dict[str, Any] = {
                 "input": str(bag_in), "params": params.as_dict(),
@@ -477,6 +476,7 @@ def replay_bag(
                 if progress is not None:
                     _progress(progress, run.done, run.total, t_start)
             run.finish()
+            writer.set_custom_data(SUMMARY_KEY, to_json({"drift_map": result.drift_map}))
             if progress is not None:
                 progress.write("\n")
         # The bag is complete: only now the map file (a failed replay leaves the old one).
@@ -849,7 +849,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="engine speed input, rpm (default %(default)s)")
     m.add_argument("--fuel-topic", default=FUEL_TOPIC, metavar="TOPIC",
                    help="injected fuel mass input, mg/stroke (default %(default)s)")
-    add_recording_arguments(p)
+    add_input_arguments(p)
 
 
 def map_config_from_args(args: argparse.Namespace, params: Params) -> MapConfig | None:
@@ -967,7 +967,7 @@ def run(args: argparse.Namespace) -> int:
         # The converted bag lives in a temporary folder: guard OUT against the recording itself.
         check_output(args.output, [args.input], args.force)
     map_cfg = map_config_from_args(args, params)
-    with bag_input(args.input, recording_options_from_args(args)) as bag_in:
+    with input_bag(args, "replay") as bag_in:
         res = replay_bag(
             bag_in, args.output, params, overwrite=args.force,
             metrics_skip_s=args.metrics_skip, progress=progress,

@@ -48,6 +48,7 @@ import argparse
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -61,6 +62,7 @@ from ..errors import CliError, InputError
 from ..io.params_file import param_values, with_fit
 from .grid import GridData, load_grid
 from .identify import identify_arrays
+from .inputs import add_input_arguments, input_bag
 from .numerics import overflow_refused
 from .options import add_topic_arguments
 from .report import add_report_arguments, check_report_output, emit_report
@@ -499,7 +501,8 @@ def _truth_optimum(curve: _NoiseRatioCurve, grid: FloatArray) -> tuple[
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``drift-observer tune``."""
-    parser.add_argument("input", metavar="IN", help="rosbag2 directory or .mcap file")
+    parser.add_argument("input", metavar="IN", help="bag (directory or .mcap), or an "
+                        "MDF4/MDF3 or CSV recording (see the channel options)")
     parser.add_argument("--params", metavar="YAML",
                         help="params file (a, tau, sample_period, timeouts), e.g. from identify")
     parser.add_argument("--a", type=float, help="sensor pole (overrides --params)")
@@ -507,6 +510,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sample-period", type=float,
                         help="step period in s (default: the params file's, else 0.1)")
     add_topic_arguments(parser, "ground truth, used when present")
+    add_input_arguments(parser)
     parser.add_argument("--range", nargs=2, type=float, metavar=("LO", "HI"),
                         default=list(LOG10_RHO_RANGE),
                         help="log10 range of noise_ratio searched (default: %(default)s)")
@@ -521,15 +525,16 @@ class _GridCache:
     """The bag on the step grid of a parameter set, loaded once per grid (sample period and
     timeouts): identifying a and tau and tuning on the same grid read the bag once."""
 
-    def __init__(self, args: argparse.Namespace) -> None:
+    def __init__(self, args: argparse.Namespace, bag: Path) -> None:
         self.args = args
+        self.bag = bag
         self.grids: dict[tuple[float, float, float], GridData] = {}
 
     def __call__(self, p: Params) -> GridData:
         key = (p.sample_period, p.sensor_timeout, p.model_timeout)
         if key not in self.grids:
             a = self.args
-            self.grids[key] = load_grid(a.input, p, model_topic=a.model_topic,
+            self.grids[key] = load_grid(self.bag, p, model_topic=a.model_topic,
                                         sensor_topic=a.sensor_topic, truth_topic=a.truth_topic)
         return self.grids[key]
 
@@ -577,9 +582,10 @@ def run(args: argparse.Namespace) -> int:
     if not (lim_lo <= lo < hi <= lim_hi):
         raise CliError(f"--range: LO must be below HI, both within [{lim_lo:g}, {lim_hi:g}], "
                        f"got {lo:g} {hi:g}")
-    grids = _GridCache(args)
-    params, node_only, source = _sensor_model(args, grids)
-    grid = grids(params)
+    with input_bag(args, "tune") as bag:
+        grids = _GridCache(args, bag)
+        params, node_only, source = _sensor_model(args, grids)
+        grid = grids(params)
     delay = None if args.integer_delay else params.tau / params.sample_period
     try:
         res = tune_arrays(grid.model, grid.sensor, params.a, params.delay_steps,

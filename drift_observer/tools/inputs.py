@@ -1,0 +1,118 @@
+"""The one input path of every tool that reads a recording (DESIGN §9, last paragraph).
+
+``replay``, ``identify``, ``tune``, ``plot`` and ``export`` take as IN a rosbag2 bag (a
+directory), a bare ``.mcap``, an MDF4/MDF3 file or a CSV file, with the same options:
+
+* the channel options of ``convert`` (``--model``, ``--sensor``, ``--speed``, ``--fuel``,
+  ``--truth``, ``--true-drift``: a channel of an MDF/CSV recording, exact name or regular
+  expression) and its CSV and start options (``--delimiter``, ``--decimal``,
+  ``--time-column``, ``--encoding``, ``--start``);
+* the topic options (``--model-topic``, ``--sensor-topic``, ``--truth-topic``): a topic of a
+  bag.
+
+A recording is converted (:func:`~drift_observer.tools.convert.convert_recording`, the code
+``convert`` runs) into a temporary bag that the tool reads exactly as it reads a bag, and
+that is removed when the tool is done; so a tool gives the same result for a recording as
+for the bag ``convert`` makes of it. Options that do not apply to IN are refused with one
+line rather than ignored: a channel or CSV option with a bag, a topic option other than the
+default with a recording (the converted bag has the default topics). Error messages name IN,
+never the temporary bag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TextIO
+
+from ..core.topics import MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
+from ..errors import CliError, DriftObserverError
+from .convert import (
+    ROLES,
+    add_recording_arguments,
+    is_recording_path,
+    open_recording_as_bag,
+    recording_options_from_args,
+)
+
+__all__ = ["CSV_OPTIONS", "add_input_arguments", "input_bag", "is_recording_path"]
+
+#: The CSV/start options: (argparse dest, option).
+CSV_OPTIONS: tuple[tuple[str, str], ...] = (
+    ("delimiter", "--delimiter"), ("decimal", "--decimal"), ("time_column", "--time-column"),
+    ("encoding", "--encoding"), ("start", "--start"),
+)
+_TOPIC_OPTIONS = (("model_topic", "--model-topic", MODEL_TOPIC),
+                  ("sensor_topic", "--sensor-topic", SENSOR_TOPIC),
+                  ("truth_topic", "--truth-topic", TRUTH_TOPIC))
+
+
+def add_input_arguments(p: argparse.ArgumentParser) -> None:
+    """The channel, CSV and start options of an MDF/CSV IN (the same as ``convert``'s)."""
+    add_recording_arguments(p)
+
+
+def _given(args: argparse.Namespace) -> list[str]:
+    """The recording options given on the command line."""
+    given = [r.option for r in ROLES if getattr(args, f"ch_{r.name}", None) is not None]
+    given += [opt for dest, opt in CSV_OPTIONS if getattr(args, dest, None) is not None]
+    return given
+
+
+def _check_options(args: argparse.Namespace, recording: bool, hint: str) -> None:
+    if recording:
+        for dest, opt, default in _TOPIC_OPTIONS:
+            value = getattr(args, dest, default)
+            if value is not None and value.lstrip("/") != default:
+                role = opt.removesuffix("-topic")
+                raise CliError(f"{opt} names a topic of a bag; {args.input} is an MDF/CSV "
+                               f"recording: name its channel with {role}")
+        return
+    given = _given(args)
+    if given:
+        raise CliError(f"{', '.join(given)}: for an MDF/CSV recording; {args.input} is a bag "
+                       f"(name its topics with --model-topic, --sensor-topic, --truth-topic)"
+                       + hint)
+
+
+@contextlib.contextmanager
+def input_bag(
+    args: argparse.Namespace,
+    command: str,
+    *,
+    warnings: TextIO | None = sys.stderr,
+    hint: str = "",
+) -> Iterator[Path]:
+    """The bag a tool reads for ``args.input`` (see the module docstring).
+
+    ``command`` names the tool in the conversion's warnings and notes (``drift-observer
+    identify: warning: ...``); ``hint`` is added to the refusal of recording options with a
+    bag (``plot``: where its time window options are).
+
+    Raises:
+        CliError: an option that does not apply to IN.
+        DriftObserverError: what reading or converting IN raises, naming IN.
+    """
+    src = Path(args.input)
+    recording = is_recording_path(src)
+    _check_options(args, recording, hint)
+    if not recording:
+        yield src
+        return
+    options = recording_options_from_args(args)
+    with tempfile.TemporaryDirectory(prefix="drift_observer_") as tmp:
+        bag = open_recording_as_bag(src, options, tmp, warnings=warnings,
+                                    prog=f"drift-observer {command}")
+        try:
+            yield bag
+        except DriftObserverError as exc:
+            text = str(exc)
+            if str(bag) not in text:
+                raise
+            err = type(exc)(text.replace(str(bag), str(src)))
+            err.exit_code = exc.exit_code
+            raise err from None
