@@ -15,8 +15,12 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 from .errors import DriftObserverError
+
+if TYPE_CHECKING:
+    import argparse
 
 PROG = "drift-observer"
 
@@ -59,6 +63,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 141  # 128 + SIGPIPE, as a shell reports it
 
 
+def build_parser(command: str) -> tuple[Any, argparse.ArgumentParser]:
+    """The module of ``command`` and its argument parser (the module is imported here)."""
+    import argparse
+    import importlib
+
+    module = importlib.import_module(COMMANDS[command][0])
+    # No prefix matching: "--model" is the model channel, never "--model-topic", and
+    # "--sensor" is no "ambiguous option" (issue 16).
+    parser = argparse.ArgumentParser(
+        prog=f"{PROG} {command}", description=COMMANDS[command][1], allow_abbrev=False
+    )
+    module.add_arguments(parser)
+    return module, parser
+
+
 def _main(args: list[str]) -> int:
     if not args or args[0] in ("-h", "--help"):
         print(_usage())
@@ -67,15 +86,7 @@ def _main(args: list[str]) -> int:
     if command not in COMMANDS:
         print(f"{PROG}: error: unknown command '{command}'\n\n{_usage()}", file=sys.stderr)
         return 2
-    import argparse
-    import importlib
-
-    module = importlib.import_module(COMMANDS[command][0])
-    # No prefix matching: "--model" is the model channel, never "--model-topic" (issue 16).
-    parser = argparse.ArgumentParser(
-        prog=f"{PROG} {command}", description=COMMANDS[command][1], allow_abbrev=False
-    )
-    module.add_arguments(parser)
+    module, parser = build_parser(command)
     if getattr(module, "PASS_THROUGH", False):
         ns, extra = parser.parse_known_args(rest)
         ns.ros_args = extra

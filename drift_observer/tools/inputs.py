@@ -70,13 +70,13 @@ def _check_options(args: argparse.Namespace, recording: bool, hint: str) -> None
             if value is not None and value.lstrip("/") != default:
                 role = opt.removesuffix("-topic")
                 raise CliError(f"{opt} names a topic of a bag; {args.input} is an MDF/CSV "
-                               f"recording: name its channel with {role}")
+                               f"recording: name its channel with {role}", exit_code=2)
         return
     given = _given(args)
     if given:
         raise CliError(f"{', '.join(given)}: for an MDF/CSV recording; {args.input} is a bag "
                        f"(name its topics with --model-topic, --sensor-topic, --truth-topic)"
-                       + hint)
+                       + hint, exit_code=2)
 
 
 @contextlib.contextmanager
@@ -84,17 +84,18 @@ def input_bag(
     args: argparse.Namespace,
     command: str,
     *,
-    warnings: TextIO | None = sys.stderr,
+    warnings: TextIO | None = None,
     hint: str = "",
 ) -> Iterator[Path]:
     """The bag a tool reads for ``args.input`` (see the module docstring).
 
     ``command`` names the tool in the conversion's warnings and notes (``drift-observer
-    identify: warning: ...``); ``hint`` is added to the refusal of recording options with a
+    identify: warning: ...``), written to ``warnings`` (default: ``sys.stderr`` at the
+    time of the call); ``hint`` is added to the refusal of recording options with a
     bag (``plot``: where its time window options are).
 
     Raises:
-        CliError: an option that does not apply to IN.
+        CliError: an option that does not apply to IN (a usage error: exit code 2).
         DriftObserverError: what reading or converting IN raises, naming IN.
     """
     src = Path(args.input)
@@ -105,7 +106,8 @@ def input_bag(
         return
     options = recording_options_from_args(args)
     with tempfile.TemporaryDirectory(prefix="drift_observer_") as tmp:
-        bag = open_recording_as_bag(src, options, tmp, warnings=warnings,
+        bag = open_recording_as_bag(src, options, tmp,
+                                    warnings=sys.stderr if warnings is None else warnings,
                                     prog=f"drift-observer {command}")
         try:
             yield bag

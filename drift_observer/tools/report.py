@@ -23,9 +23,12 @@ from ..core.params import Params
 from ..io.outputs import check_output, file_with_suffix
 from ..io.params_file import write_params_file
 
-__all__ = ["add_report_arguments", "check_report_output", "emit_report", "to_json"]
+__all__ = ["PARAMS_SECTION", "add_report_arguments", "check_report_output", "emit_report",
+           "to_json"]
 
 _YAML_FILE = file_with_suffix(".yaml", ".yml")
+#: The section the params files of ``identify``/``tune --out`` are written under.
+PARAMS_SECTION = "/**"
 
 
 def _params_file(path: Path) -> str | None:
@@ -90,7 +93,9 @@ def emit_report(
     print ``payload`` as JSON (``--json``, with ``params_file`` and ``params`` when written)
     or the human-readable ``text``."""
     if args.out:
-        write_params_file(args.out, params, dict(node_only))
+        # '/**', as config/drift_observer.yaml: the file applies to the node under any
+        # namespace and name (launch namespace:=bench1, two_benches), not only /drift_observer.
+        write_params_file(args.out, params, dict(node_only), node_name=PARAMS_SECTION)
     if args.json:
         out = dict(payload)
         if args.out:
