@@ -43,23 +43,23 @@ import warnings
 from collections import defaultdict
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path, PurePath
 from types import TracebackType
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 import yaml
 from rosbags.rosbag2 import Reader, ReaderError
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
 
 from ..core.topics import FLOAT64, MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
 from ..core.units import FloatArray, Int64Array
 from ..errors import FileFormatError
 from . import _mcap_codec as codec
 from .atomic import TerminationGuard, creating_temporary
+
+if TYPE_CHECKING:  # the typestore is built (and rosbags.typesys imported) on first use
+    from rosbags.typesys.store import Typestore
 
 __all__ = [
     "FLOAT64",
@@ -102,6 +102,8 @@ def typestore() -> Typestore:
     """The ROS 2 Jazzy typestore (created once)."""
     global _TYPESTORE
     if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+
         _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
     return _TYPESTORE
 
@@ -823,6 +825,8 @@ def _not_a_bag(path: Path) -> str | None:
 
 
 def _library() -> str:
+    from importlib.metadata import PackageNotFoundError, version  # 0.1 s: only when writing
+
     try:
         return f"drift_observer-{version('drift_observer')}"
     except PackageNotFoundError:
