@@ -383,6 +383,10 @@ def test_model_is_never_model_topic(recordings: dict[str, tuple[Path, list[str]]
     assert rc == 2
     assert ("--sensor-topic names a topic of a bag; " + str(csv) + " is an MDF/CSV recording: "
             "name its channel with --sensor") in err
+    rc, _, err = _run(capsys, "replay", str(csv), str(tmp_path / "r"), "--drift-map",
+                      "--fuel-topic", "/bench/engine/fuel_mass")
+    assert rc == 2 and "name its channel with --fuel" in err
+    assert not (tmp_path / "r").exists()
 
 
 def test_bad_channel_options_on_every_reader(recordings: dict[str, tuple[Path, list[str]]],

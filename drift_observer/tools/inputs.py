@@ -29,7 +29,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TextIO
 
-from ..core.topics import MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
+from ..core.topics import FUEL_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, SPEED_TOPIC, TRUTH_TOPIC
 from ..errors import CliError, DriftObserverError
 from .convert import (
     ROLES,
@@ -48,7 +48,9 @@ CSV_OPTIONS: tuple[tuple[str, str], ...] = (
 )
 _TOPIC_OPTIONS = (("model_topic", "--model-topic", MODEL_TOPIC),
                   ("sensor_topic", "--sensor-topic", SENSOR_TOPIC),
-                  ("truth_topic", "--truth-topic", TRUTH_TOPIC))
+                  ("truth_topic", "--truth-topic", TRUTH_TOPIC),
+                  ("speed_topic", "--speed-topic", SPEED_TOPIC),
+                  ("fuel_topic", "--fuel-topic", FUEL_TOPIC))
 
 
 def add_input_arguments(p: argparse.ArgumentParser) -> None:
