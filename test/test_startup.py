@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -91,3 +92,38 @@ def test_first_order_lfilter_matches_the_loop_and_scipy_beyond_its_fast_path() -
         acc = 0.7 * acc + 0.3 * v
         loop.append(acc)
     np.testing.assert_allclose(lfilter([0.3], [1.0, -0.7], y), loop, rtol=1e-13)
+
+
+def test_reading_an_mcap_bag_loads_no_rosbags_reader(tmp_path: Path) -> None:
+    """rosbags' Reader (0.1 s to import) comes only for a SQLite3 bag; its errors are still
+    one-line BagErrors (the lazily bound ReaderError)."""
+    from drift_observer.cli import main
+
+    bag = tmp_path / "b"
+    assert main(["synth", str(bag), "--scenario", "soi-steps", "--duration", "5"]) == 0
+    loaded = _loaded_modules(f"from drift_observer.io.bags import read_series\n"
+                             f"read_series({str(bag)!r}, 'nox/model')")
+    assert "drift_observer.io.bags" in loaded
+    assert "rosbags.rosbag2.reader" not in loaded
+    from rosbags.rosbag2 import Writer
+    from rosbags.rosbag2.enums import StoragePlugin
+    from rosbags.typesys import Stores, get_typestore
+
+    from drift_observer.io.bags import BagError, open_bag
+
+    db = tmp_path / "db"
+    with Writer(db, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        conn = w.add_connection("nox/model", "std_msgs/msg/Float64",
+                                typestore=get_typestore(Stores.ROS2_JAZZY))
+        w.write(conn, 1, b"\x00\x01\x00\x00" + b"\x00" * 8)
+    (f,) = list(db.glob("*.db3"))
+    f.write_bytes(b"this is not sqlite" * 10)
+    with pytest.raises(BagError, match=f"{db}: cannot read bag"):
+        open_bag(db)
+
+
+def _loaded_modules(code: str) -> set[str]:
+    script = f"{code}\nimport json, sys\nprint(json.dumps(sorted(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         check=True, timeout=120)
+    return set(json.loads(out.stdout.splitlines()[-1]))

@@ -50,7 +50,6 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 import yaml
-from rosbags.rosbag2 import Reader, ReaderError
 
 from ..core.topics import FLOAT64, MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
 from ..core.units import FloatArray, Int64Array
@@ -59,7 +58,26 @@ from . import _mcap_codec as codec
 from .atomic import TerminationGuard, creating_temporary
 
 if TYPE_CHECKING:  # the typestore is built (and rosbags.typesys imported) on first use
+    from rosbags.rosbag2 import Reader
     from rosbags.typesys.store import Typestore
+
+
+class _NotRaised(Exception):
+    """Stands for rosbags' ``ReaderError`` until a SQLite bag needs rosbags' Reader (0.1 s
+    to import; an MCAP bag never does): nothing raises it."""
+
+
+ReaderError: type[Exception] = _NotRaised
+
+
+def _rosbags_reader(path: Path) -> Reader:
+    """rosbags' Reader for a SQLite3 bag (imported here; ``ReaderError`` becomes its)."""
+    global ReaderError
+    from rosbags.rosbag2 import Reader
+    from rosbags.rosbag2 import ReaderError as RosbagsReaderError
+
+    ReaderError = RosbagsReaderError
+    return Reader(path)
 
 __all__ = [
     "FLOAT64",
@@ -427,7 +445,7 @@ class Bag:
                            f"{', '.join(missing)}")
         if meta.storage == "sqlite3":
             try:
-                self._sqlite = Reader(self.path)
+                self._sqlite = _rosbags_reader(self.path)
                 self._sqlite.open()
             except (ReaderError, OSError, ValueError, KeyError) as exc:
                 self._sqlite = None
