@@ -523,6 +523,9 @@ def format_result(res: ConvertResult) -> str:
     for t in res.topics:
         lines.append(f"  {t.topic:<17} <- {t.channel!r} [{t.unit or '-'}] {t.samples} samples"
                      + (f" ({t.invalid} invalid)" if t.invalid else ""))
+    if res.skipped:
+        lines.append(f"  {res.skipped} other channel(s) not converted: no channel option names "
+                     "them and their names are no topics (a/b)")
     return "\n".join(lines)
 
 
