@@ -5,9 +5,10 @@ the node's first ``nox/estimate`` (issue 16 item 10).
 
 The baseline (default: 0.1.0, commit 506b135, the last of the first release) is unpacked
 with ``git archive`` into a temporary folder and run from there with ``PYTHONPATH`` (same
-interpreter, same site-packages); this checkout runs the same way. Every figure is the median
-of ``N`` fresh processes, measured in interleaved order (baseline, current, baseline, ...)
-so both see the same machine load:
+interpreter, same site-packages); this checkout runs the same way. Every figure is the best
+of ``N`` fresh processes (the least disturbed by other load; ``--median`` for the median),
+measured in interleaved order (baseline, current, baseline, ...) so both see the same
+machine load:
 
 * ``--help``: the whole process (``python -c 'main(["--help"])'``), wall time;
 * imports of each command: the ``import`` of the command's module inside the process
@@ -129,6 +130,7 @@ def main() -> int:
     ap.add_argument("--baseline", default=BASELINE, help="git revision (default: 0.1.0)")
     ap.add_argument("--repeats", type=int, default=3, help="processes per figure (default 3)")
     ap.add_argument("--no-node", action="store_true", help="skip the node's first estimate")
+    ap.add_argument("--median", action="store_true", help="medians instead of the best runs")
     args = ap.parse_args()
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     sys.path.insert(0, str(ROOT))
@@ -166,9 +168,11 @@ def main() -> int:
                 if not args.no_node:
                     res[k].setdefault("node: first estimate", []).append(
                         _node_first_estimate(env, cwd))
-        med = {k: {m: _median(v) for m, v in res[k].items()} for k in names}
+        pick = _median if args.median else min
+        med = {k: {m: pick(v) for m, v in res[k].items()} for k in names}
     b, c = names
-    print(f"start-up, median of {args.repeats} processes each; {b} = {args.baseline}, current "
+    how = "median" if args.median else "best"
+    print(f"start-up, {how} of {args.repeats} processes each; {b} = {args.baseline}, current "
           "= this checkout")
     print(f"  {'':<26} {b:>9} {c:>9} {'ratio':>7}  goal")
     rows = ["--help", *common, "replay 10 s bag"]
