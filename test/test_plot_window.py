@@ -145,6 +145,12 @@ def test_nothing_learned_without_counters() -> None:
     (["--from", "1e300"], "--from '1e300': seconds must be finite, within"),
     (["--from", "50", "--to", "20"], "the time window [50, 20] is empty"),
     (["--from", "5000"], "no input message in the time window [5000, end]"),
+    (["--from", "9e9"], "no input message in the time window [9e9, end]"),
+    (["--from", "9999-12-31T23:59:59Z"], "--from '9999-12-31T23:59:59Z': outside the time "
+     "range of a recording"),
+    (["--to", "1000-01-01T00:00:00Z"], "--to '1000-01-01T00:00:00Z': outside the time range"),
+    (["--to", "1900-01-01T00:00:00Z"], "no input message in the time window [start, "
+     "1900-01-01T00:00:00Z]"),
     (["--start", "30"], "--start: for an MDF/CSV recording"),
 ])
 def test_bad_window_is_one_line(benches: dict[str, Path], tmp_path: Path,

@@ -160,6 +160,9 @@ def _window_bound(text: str, t0: int, option: str) -> int:
         if ns is None:
             raise InputError(f"{option} {text!r}: neither seconds from the start (300) nor an "
                              "ISO 8601 time (2024-03-01T12:05:00Z)") from None
+        if not -(2**63) <= ns < 2**63:
+            raise InputError(f"{option} {text!r}: outside the time range of a recording "
+                             "(1677-09-21 .. 2262-04-11, int64 ns)")
         return ns
     if not math.isfinite(secs) or abs(secs) > MAX_WINDOW_S:
         raise InputError(f"{option} {text!r}: seconds must be finite, within "
@@ -170,7 +173,7 @@ def _window_bound(text: str, t0: int, option: str) -> int:
 def _window_ns(window: tuple[str | None, str | None], t0: int) -> tuple[int, int]:
     lo = -(2**63) if window[0] is None else _window_bound(window[0], t0, "--from")
     hi = 2**63 - 1 if window[1] is None else _window_bound(window[1], t0, "--to")
-    if hi <= lo:
+    if None not in window and hi <= lo:
         raise InputError(f"the time window {_describe_window(window)} is empty (--to must be "
                          "later than --from)")
     return lo, hi
