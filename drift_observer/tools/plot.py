@@ -162,7 +162,7 @@ def _window_bound(text: str, t0: int, option: str) -> int:
                              "ISO 8601 time (2024-03-01T12:05:00Z)") from None
         if not -(2**63) <= ns < 2**63:
             raise InputError(f"{option} {text!r}: outside the time range of a recording "
-                             "(1677-09-21 .. 2262-04-11, int64 ns)")
+                             "(1677-09-21 .. 2262-04-11, int64 ns)") from None
         return ns
     if not math.isfinite(secs) or abs(secs) > MAX_WINDOW_S:
         raise InputError(f"{option} {text!r}: seconds must be finite, within "
