@@ -189,3 +189,19 @@ def test_without_the_bound_theta_overshoots_and_the_clamp_counts() -> None:
     d = bounded.run(m, y).drift
     assert np.abs(d).max() == 5500.0 and bounded.clamped_steps > 0
     assert bounded.updates == n  # a clamped step is still an update
+
+
+def test_a_clock_jump_enumerates_a_bounded_number_of_steps() -> None:
+    """model_timeout 1e300 was allowed: one model message then fed every step of a clock
+    jumping ahead (3e8 steps for a jump of a year at 10 Hz: the node and replay hung, the
+    memory grew by gigabytes). Its domain ends at 1e6 steps of sample_period."""
+    from drift_observer.core.sampling import Sampler
+
+    p = Params()
+    with pytest.raises(ValueError, match=r"model_timeout must be in \(0, 100000\] s"):
+        p.replace(model_timeout=1e300)
+    hi = p.bounds("model_timeout").hi  # type: ignore[union-attr]
+    s = Sampler(p.sample_period, p.sensor_timeout, hi, p.valid_range)
+    s.add_model(0, 100.0)
+    steps = s.advance(365 * 86400 * 10**9)  # a year later
+    assert steps.t_ns.size == 1_000_001 and np.isfinite(steps.model).all()

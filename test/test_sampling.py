@@ -334,7 +334,8 @@ def test_every_rejection_has_one_wording_and_names_the_type() -> None:
         "noise_ratio": (0.0, "noise_ratio must be in [1e-12, 1e+12], got 0.0"),
         "sample_period": (math.nan, "sample_period must be in [1e-09, 3600] s, got nan"),
         "sensor_timeout": (-1.0, "sensor_timeout must be in (0, inf) s, got -1.0"),
-        "model_timeout": (math.inf, "model_timeout must be in (0, inf) s, got inf"),
+        "model_timeout": (math.inf, "model_timeout must be in (0, 100000] s (1000000 steps of "
+                                     "sample_period), got inf"),
         "max_delay": (0.0, "max_delay must be in (0, 60] s, got 0.0"),
         "tau": (6.0, "tau must be in [0, 5] s (max_delay), got 6.0"),
         "drift_limit": (0.0, "drift_limit must be in (0, inf) ppm, got 0.0"),

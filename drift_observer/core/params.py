@@ -172,8 +172,9 @@ PARAMS: tuple[ParamSpec, ...] = (
               "A sensor sample older than this is not used (prediction only).",
               lo=0.0, lo_open=True, hi_open=True),
     ParamSpec("model_timeout", float, 0.5, "s",
-              "A model sample older than this stops the filter (no estimate).",
-              lo=0.0, lo_open=True, hi_open=True),
+              "A model sample older than this stops the filter (no estimate); at most 1e6 "
+              "steps of sample_period (the steps one model message can feed).",
+              lo=0.0, lo_open=True, hi_open=True),  # hi: MAX_HISTORY_STEPS * sample_period
     ParamSpec("initial_drift", float, 0.0, "ppm",
               "Drift estimate at start-up when no state_file checkpoint is restored, and "
               "after ~/reset."),  # bounds: +-(valid_range span)
@@ -395,6 +396,12 @@ class Params:
         if name == "initial_drift":
             b = self.drift_bound
             return Bounds(-b, b, False, False, "valid_range span")
+        if name == "model_timeout":
+            # One model message feeds the steps within model_timeout of it: a clock that
+            # jumps ahead (a gap in a bag, a paused simulation) enumerates them all, so they
+            # are bounded like the model history (1e300 s hung the node and replay).
+            return Bounds(0.0, MAX_HISTORY_STEPS * self.sample_period, True, False,
+                          f"{MAX_HISTORY_STEPS} steps of sample_period")
         if name == "drift_map.initial_var":
             return Bounds(0.0, self.drift_map_max_var, True, False, "drift_map.max_var")
         if name == "a" and self.drift_map_enabled:
@@ -416,7 +423,7 @@ class Params:
                                  f"[{lo!r}, {hi!r}]")
         # The static domains first: a dynamic one (tau's) is only meaningful once its
         # source (max_delay) is valid.
-        dynamic = ("tau", "initial_drift", "drift_map.initial_var")
+        dynamic = ("tau", "initial_drift", "drift_map.initial_var", "model_timeout")
         for spec in sorted(PARAMS, key=lambda s: s.name in dynamic):
             b = self.bounds(spec.name)
             v = self.value(spec.name)
