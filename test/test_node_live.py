@@ -482,7 +482,7 @@ def test_descriptors_ranges_units_and_one_rejection_wording(ctx: Context) -> Non
             "tau": ((0.0, 5.0), "[0, 5] s: bounds from max_delay"),
             "noise_ratio": ((1e-12, 1e12), "[1e-12, 1e+12]"),
             "sensor_timeout": ((0.0, math.inf), "(0, inf) s: 0 is excluded"),
-            "model_timeout": ((0.0, 5e4), "(0, 50000] s: 0 is excluded; bounds from 1000000 "
+            "model_timeout": ((0.0, 1e5), "(0, 100000] s: 0 is excluded; bounds from 1000000 "
                                               "steps of sample_period"),
             "drift_limit": ((0.0, math.inf), "(0, inf) ppm: 0 is excluded"),
             "initial_drift": ((-5500.0, 5500.0),
