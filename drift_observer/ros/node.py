@@ -110,9 +110,11 @@ from ..core.topics import (
     SENSOR_TOPIC,
     SPEED_TOPIC,
 )
-from ..errors import CliError
+from ..errors import CliError, DriftObserverError
+from ..io.map_file import load_map
 from ..io.params_file import load_params_yaml, unknown_names_text
 from ..io.persistence import LoadResult, StateFileBusy, StateStore, copy_aside
+from ..io.safe_read import read_yaml
 from .live import (
     CLOCK,
     FUEL,
@@ -548,6 +550,12 @@ class DriftObserverNode(Node):  # type: ignore[misc]
             return LoadResult("missing")
         log = self.get_logger()
         result = store.load()  # StateFileBusy: another node holds it
+        if store.read_only:  # a read-only or full disk: restored, not written
+            log.warning(f"state_file {store.path}: {store.read_only}; its checkpoint is read, "
+                        "none is written until the disk takes writes")
+        if store.removed_orphans:
+            log.info(f"removed {len(store.removed_orphans)} orphan temporary file(s) of a "
+                     f"killed checkpoint writer beside {store.path}")
         if result.status == "ok":
             log.info(f"restored drift {result.drift:g} ppm from {store.path}")
             return result
@@ -590,8 +598,8 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         if not params.drift_map_file:
             return
         try:
-            dm = MapConfig.from_params(params).load(params.drift_map_file)
-        except ValueError as exc:
+            dm = load_map(MapConfig.from_params(params), params.drift_map_file)
+        except ValueError as exc:  # one line naming the file (safe_read, map_file)
             log.warning(f"drift_map.file: {exc}; starting with an empty map")
         except OSError as exc:
             log.warning(f"drift_map.file {params.drift_map_file}: cannot read: "
@@ -932,15 +940,14 @@ def _ros_arguments(argv: list[str]) -> tuple[list[str], list[str]]:
 
 
 def _check_params_files(files: list[str]) -> None:
-    """A ``--params-file`` that cannot be read: say why (rcl only says it cannot open it)."""
+    """A ``--params-file`` that cannot be read: say why, before rcl opens it (rcl only says
+    it cannot open it, blocks forever on a FIFO and expands a YAML alias bomb): the one
+    reader's rules (io/safe_read.py: a regular file, capped, safe YAML)."""
     for path in files:
         try:
-            with open(path, "rb"):
-                pass
-        except OSError as exc:
-            raise CliError(
-                f"cannot read params file {path}: {exc.strerror or exc}", 2
-            ) from None
+            read_yaml(path, "params file")
+        except DriftObserverError as exc:
+            raise CliError(str(exc), 2) from None
 
 
 def _run_node(argv: list[str]) -> int:
