@@ -100,10 +100,8 @@ import math
 import os
 import stat
 import tempfile
-from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -113,13 +111,16 @@ import yaml
 
 __all__ = [
     "ARRAY_LABELS",
+    "BLOCK_STEPS",
     "DEFAULT_FUEL_BREAKPOINTS",
     "DEFAULT_SPEED_BREAKPOINTS",
+    "DEFAULT_VALUE_LIMIT",
     "MAP_FORMAT",
+    "VAR_MAX",
+    "VAR_MIN",
     "DriftMap",
     "MapLearner",
     "MapSettings",
-    "StepStatus",
     "lag_steps",
     "load_map_yaml",
     "map_array",
@@ -144,6 +145,16 @@ _MAP_VERSION = 1
 
 # settling_steps gives up (and returns this) for observers slower than this many steps.
 _MAX_SETTLE_STEPS = 200_000
+
+#: Domain of every variance setting and node variance (ppm²). Above ``VAR_MAX`` (a standard
+#: deviation of 10 000 ppm, beyond any valid_range span) a variance says nothing more than
+#: "unknown", and ``1 / p`` must stay far from underflow; below ``VAR_MIN`` the inverse
+#: ``1 / p`` of the information form (:meth:`DriftMap._learn_block`) loses its precision. Both
+#: bounds keep the update finite and > 0 for every allowed setting (issue 15 item 4).
+VAR_MIN = 1e-6
+VAR_MAX = 1e8
+#: Default bound of a node value, ``±`` the default valid_range span (ppm).
+DEFAULT_VALUE_LIMIT = 5500.0
 
 
 # --------------------------------------------------------------------------- validation
@@ -236,15 +247,17 @@ class MapSettings:
         w0 = _real("init_weight", self.init_weight)
         if not (0.0 <= w0 <= 0.25):
             raise ValueError(f"init_weight must be in [0, 0.25], got {self.init_weight!r}")
-        if not (0.0 <= q < math.inf):
-            raise ValueError(f"process_var must be in [0, inf), got {self.process_var!r}")
-        if not (0.0 < r < math.inf):
-            raise ValueError(f"measurement_var must be in (0, inf), got {self.measurement_var!r}")
-        if not (0.0 < pmax < math.inf):
-            raise ValueError(f"max_var must be in (0, inf), got {self.max_var!r}")
-        if not (0.0 < p0 <= pmax):
+        if not (0.0 <= q <= VAR_MAX):
+            raise ValueError(f"process_var must be in [0, {VAR_MAX:g}], got {self.process_var!r}")
+        if not (VAR_MIN <= r <= VAR_MAX):
+            raise ValueError(f"measurement_var must be in [{VAR_MIN:g}, {VAR_MAX:g}], "
+                             f"got {self.measurement_var!r}")
+        if not (VAR_MIN <= pmax <= VAR_MAX):
+            raise ValueError(f"max_var must be in [{VAR_MIN:g}, {VAR_MAX:g}], got {self.max_var!r}")
+        if not (VAR_MIN <= p0 <= pmax):
             raise ValueError(
-                f"initial_var must be in (0, max_var = {pmax!r}], got {self.initial_var!r}"
+                f"initial_var must be in [{VAR_MIN:g}, max_var = {pmax!r}], "
+                f"got {self.initial_var!r}"
             )
         for field_name, v in (("process_var", q), ("measurement_var", r),
                               ("initial_var", p0), ("max_var", pmax), ("init_weight", w0)):
@@ -319,18 +332,26 @@ class DriftMap:
         initial_var: float = MapSettings.initial_var,
         max_var: float = MapSettings.max_var,
         init_weight: float = MapSettings.init_weight,
+        value_limit: float = DEFAULT_VALUE_LIMIT,
     ) -> None:
         self._sbp = validate_breakpoints("speed_breakpoints", speed_breakpoints)
         self._fbp = validate_breakpoints("fuel_breakpoints", fuel_breakpoints)
         self._settings = MapSettings(
             process_var, measurement_var, initial_var, max_var, init_weight
         )
+        lim = _real("value_limit", value_limit)
+        if not (0.0 < lim <= 1e12):
+            raise ValueError(f"value_limit must be in (0, 1e12] ppm, got {value_limit!r}")
+        #: Every node value stays within ``±value_limit`` (ppm; the valid_range span).
+        self.value_limit = lim
         self._nf = len(self._fbp)
         self._size = len(self._sbp) * self._nf
-        self._val: list[float] = []
-        self._var: list[float] = []
-        self._cnt: list[int] = []
-        self._t: list[int] = []
+        self._sbp_a = np.asarray(self._sbp, dtype=np.float64)
+        self._fbp_a = np.asarray(self._fbp, dtype=np.float64)
+        self._val: FloatArray = np.empty(0)
+        self._var: FloatArray = np.empty(0)
+        self._cnt: IntArray = np.empty(0, dtype=np.int64)
+        self._t: IntArray = np.empty(0, dtype=np.int64)
         self._now = 0
         self.reset()
 
@@ -359,39 +380,46 @@ class DriftMap:
     def reset(self) -> None:
         """Empty the map: every node never learned (NaN), variance ``initial_var``, count 0."""
         n = self._size
-        self._val = [math.nan] * n
-        self._var = [self._settings.initial_var] * n
-        self._cnt = [0] * n
-        self._t = [0] * n
+        self._val = np.full(n, math.nan)
+        self._var = np.full(n, self._settings.initial_var)
+        self._cnt = np.zeros(n, dtype=np.int64)
+        self._t = np.zeros(n, dtype=np.int64)
         self._now = 0
 
     # ----------------------------------------------------------------- node state
 
     def _var_now(self, k: int) -> float:
         """Variance of node ``k`` after the ageing (P) accumulated since its last update."""
-        p = self._var[k]
+        p = float(self._var[k])
         if self._val[k] != self._val[k]:  # never learned: the prior, not aged
             return p
-        p += (self._now - self._t[k]) * self._settings.process_var
+        p += int(self._now - self._t[k]) * self._settings.process_var
         pmax = self._settings.max_var
         return pmax if p > pmax else p
+
+    def _vars_now(self) -> FloatArray:
+        """:meth:`_var_now` of every node (vectorised)."""
+        st = self._settings
+        aged = np.minimum(self._var + (self._now - self._t) * st.process_var, st.max_var)
+        out: FloatArray = np.where(np.isnan(self._val), self._var, aged)
+        return out
 
     @property
     def values(self) -> FloatArray:
         """Node values (ppm), NaN for nodes never learned; a copy, speed-major."""
-        return np.array(self._val, dtype=np.float64).reshape(self.shape)
+        out: FloatArray = self._val.reshape(self.shape).copy()
+        return out
 
     @property
     def variances(self) -> FloatArray:
         """Node variances (ppm²) as of now (ageing included); a copy, speed-major."""
-        return np.array(
-            [self._var_now(k) for k in range(self._size)], dtype=np.float64
-        ).reshape(self.shape)
+        return self._vars_now().reshape(self.shape)
 
     @property
     def counts(self) -> IntArray:
         """Number of updates each node received (with non-zero weight); a copy."""
-        return np.array(self._cnt, dtype=np.int64).reshape(self.shape)
+        out: IntArray = self._cnt.reshape(self.shape).copy()
+        return out
 
     @property
     def learned(self) -> npt.NDArray[np.bool_]:
@@ -401,7 +429,7 @@ class DriftMap:
     @property
     def coverage(self) -> float:
         """Share of nodes that have learned, in [0, 1]."""
-        return sum(1 for v in self._val if v == v) / self._size
+        return int(np.count_nonzero(np.isfinite(self._val))) / self._size
 
     # ----------------------------------------------------------------- interpolation
 
@@ -463,14 +491,62 @@ class DriftMap:
         or the point is not finite."""
         if not (_isfinite(speed) and _isfinite(fuel)):
             return math.nan
-        sup = self._support(float(speed), float(fuel))
-        if sup is None:
-            return math.nan
-        val = self._val
-        acc = 0.0
-        for k, h in sup:
-            acc += h * val[k]
-        return acc
+        return float(self.values_at(np.array([float(speed)]), np.array([float(fuel)]))[0])
+
+    def corners(
+        self, speed: FloatArray, fuel: FloatArray
+    ) -> tuple[IntArray, FloatArray]:
+        """Vectorised bilinear corners: node indices ``(n, 4)`` and weights ``(n, 4)`` of nodes
+        ``(i, j), (i, j+1), (i+1, j), (i+1, j+1)`` (module docstring; clamped outside the
+        grid). Non-finite points get weights 0 (and node 0)."""
+        ok = np.isfinite(speed) & np.isfinite(fuel)
+        s = np.where(ok, speed, self._sbp[0])
+        f = np.where(ok, fuel, self._fbp[0])
+        sb, fb = self._sbp_a, self._fbp_a
+        i = np.minimum(np.maximum(np.searchsorted(sb, s, side="right") - 1, 0), sb.size - 2)
+        j = np.minimum(np.maximum(np.searchsorted(fb, f, side="right") - 1, 0), fb.size - 2)
+        t = np.minimum(np.maximum((s - sb[i]) / (sb[i + 1] - sb[i]), 0.0), 1.0)
+        u = np.minimum(np.maximum((f - fb[j]) / (fb[j + 1] - fb[j]), 0.0), 1.0)
+        k = (i * self._nf + j).astype(np.int64)
+        nf = self._nf
+        idx = np.empty((k.size, 4), dtype=np.int64)
+        idx[:, 0] = k
+        idx[:, 1] = k + 1
+        idx[:, 2] = k + nf
+        idx[:, 3] = k + nf + 1
+        w = np.empty((k.size, 4))
+        t1, u1 = 1.0 - t, 1.0 - u
+        w[:, 0] = t1 * u1
+        w[:, 1] = t1 * u
+        w[:, 2] = t * u1
+        w[:, 3] = t * u
+        w[~ok] = 0.0
+        return idx, w
+
+    def values_at(self, speed: FloatArray, fuel: FloatArray) -> FloatArray:
+        """Vectorised :meth:`value`: Θ̂ at each point (NaN: not finite, or a needed node never
+        learned). Element-wise, so one point gives the same number alone or in a batch."""
+        if speed.size == 0:
+            return np.empty(0)
+        idx, w = self.corners(speed, fuel)
+        return self._interpolate(self._val[idx], w)[0]
+
+    def _interpolate(self, v: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Θ̂ from the corner values ``v`` (NaN: never learned) and weights ``w`` (all 0: no
+        point), both ``(n, 4)``: the support rule of the module docstring, element-wise; and
+        the renormalised weights ``h`` (0 off the support)."""
+        unlearned = np.isnan(v)
+        pos = w > 0.0
+        used = pos & ~unlearned
+        missing = (pos & unlearned & (w >= self._settings.init_weight)).any(axis=1)
+        wu = np.where(used, w, 0.0)
+        total = ((wu[:, 0] + wu[:, 1]) + wu[:, 2]) + wu[:, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h = np.where((total != 1.0)[:, None], wu / total[:, None], wu)
+            terms = np.where(used, h * v, 0.0)
+        acc = ((terms[:, 0] + terms[:, 1]) + terms[:, 2]) + terms[:, 3]
+        out: FloatArray = np.where(missing | (total == 0.0), math.nan, acc)
+        return out, h
 
     def std(self, speed: float, fuel: float) -> float:
         """Standard deviation of Θ̂(speed, fuel), ``sqrt(Σ h_q² p_q)``; NaN where
@@ -549,8 +625,9 @@ class DriftMap:
         for k, w, v, p in nodes:
             h = w / total
             hp = h * p
-            val[k] = v + (hp / s) * e  # (U3), (U4)
-            var[k] = p - hp * hp / s  # (U5)
+            lim = self.value_limit
+            val[k] = min(max(v + (hp / s) * e, -lim), lim)  # (U3), (U4), bounded
+            var[k] = max(p - hp * hp / s, VAR_MIN)  # (U5), > 0
             tt[k] = now
             cnt[k] += 1
 
@@ -563,16 +640,18 @@ class DriftMap:
         ``variances``, ``counts``, ``settings`` (the five :class:`MapSettings` values).
         """
         nf = self._nf
-        var = [self._var_now(k) for k in range(self._size)]
+        var = self._vars_now().tolist()
+        val = self._val.tolist()
+        cnt = self._cnt.tolist()
         rows = range(len(self._sbp))
         return {
             "format": MAP_FORMAT,
             "version": _MAP_VERSION,
             "speed_breakpoints": list(self._sbp),
             "fuel_breakpoints": list(self._fbp),
-            "values": [self._val[i * nf:(i + 1) * nf] for i in rows],
+            "values": [val[i * nf:(i + 1) * nf] for i in rows],
             "variances": [var[i * nf:(i + 1) * nf] for i in rows],
-            "counts": [self._cnt[i * nf:(i + 1) * nf] for i in rows],
+            "counts": [cnt[i * nf:(i + 1) * nf] for i in rows],
             "settings": self._settings.to_dict(),
         }
 
@@ -583,14 +662,16 @@ class DriftMap:
         expected_speed_bp: Sequence[float] | None = None,
         expected_fuel_bp: Sequence[float] | None = None,
         settings: MapSettings | None = None,
+        value_limit: float = DEFAULT_VALUE_LIMIT,
     ) -> DriftMap:
         """A map from :meth:`to_dict` data (e.g. a YAML map file), validated.
 
         Required keys: ``speed_breakpoints``, ``fuel_breakpoints``, ``values``, ``variances``,
         ``counts``. ``settings`` is optional (defaults for missing entries); an explicit
-        ``settings`` argument replaces the file's. Values are finite or NaN (never learned);
-        variances finite and > 0 (above ``max_var`` they are capped); counts integers >= 0, and
-        0 where the value is NaN. Nodes never learned get variance ``initial_var``.
+        ``settings`` argument replaces the file's. Values are NaN (never learned) or finite and
+        within ``±value_limit`` (the valid_range span); variances finite and > 0 (outside
+        ``[VAR_MIN, max_var]`` they are clamped into it); counts integers >= 0, and 0 where the
+        value is NaN. Nodes never learned get variance ``initial_var``.
 
         Raises:
             ValueError: the grid differs from ``expected_speed_bp`` / ``expected_fuel_bp``, or
@@ -625,8 +706,9 @@ class DriftMap:
         counts = _grid("counts", d["counts"], shape)
         for k, v in enumerate(values):
             where = f"[{k // shape[1]}][{k % shape[1]}]"
-            if math.isinf(v):
-                raise ValueError(f"values{where} must be finite or NaN, got {v!r}")
+            if math.isinf(v) or abs(v) > value_limit:
+                raise ValueError(f"values{where} must be NaN or within ±{value_limit:g} ppm "
+                                 f"(the valid_range span), got {v!r}")
             p = variances[k]
             if not (0.0 < p < math.inf):
                 raise ValueError(f"variances{where} must be finite and > 0, got {p!r}")
@@ -635,21 +717,22 @@ class DriftMap:
                 raise ValueError(f"counts{where} must be an integer >= 0, got {n!r}")
             if v != v and n != 0:
                 raise ValueError(f"values{where} is NaN (never learned) but counts{where} is {n:g}")
-        out = cls(sbp, fbp, **settings.to_dict())
-        out._val = values
-        out._var = [
-            settings.initial_var if v != v else min(p, settings.max_var)
+        out = cls(sbp, fbp, **settings.to_dict(), value_limit=value_limit)
+        out._val = np.array(values, dtype=np.float64)
+        out._var = np.array([
+            settings.initial_var if v != v else min(max(p, VAR_MIN), settings.max_var)
             for v, p in zip(values, variances)
-        ]
-        out._cnt = [int(n) for n in counts]
+        ], dtype=np.float64)
+        out._cnt = np.array([int(n) for n in counts], dtype=np.int64)
         return out
 
     def load_state(self, d: object) -> None:
         """Replace this map's nodes with those of ``d`` (:meth:`from_dict` data) on the same
         grid, keeping this map's settings. On ``ValueError`` nothing changes."""
-        other = DriftMap.from_dict(d, self._sbp, self._fbp, settings=self._settings)
+        other = DriftMap.from_dict(d, self._sbp, self._fbp, settings=self._settings,
+                                   value_limit=self.value_limit)
         self._val, self._var, self._cnt = other._val, other._var, other._cnt
-        self._t = [0] * self._size
+        self._t = np.zeros(self._size, dtype=np.int64)
         self._now = 0
 
 
@@ -750,6 +833,7 @@ def load_map_yaml(
     expected_speed_bp: Sequence[float] | None = None,
     expected_fuel_bp: Sequence[float] | None = None,
     settings: MapSettings | None = None,
+    value_limit: float = DEFAULT_VALUE_LIMIT,
 ) -> DriftMap:
     """Read a YAML map file written by :func:`save_map_yaml` (or by hand, same keys).
 
@@ -765,7 +849,8 @@ def load_map_yaml(
     except yaml.YAMLError as exc:
         raise ValueError(f"{p}: not a valid YAML map file ({exc})".replace("\n", " ")) from None
     try:
-        return DriftMap.from_dict(data, expected_speed_bp, expected_fuel_bp, settings)
+        return DriftMap.from_dict(data, expected_speed_bp, expected_fuel_bp, settings,
+                                  value_limit)
     except ValueError as exc:
         raise ValueError(f"{p}: {exc}") from None
 
@@ -847,59 +932,84 @@ def settling_steps(a: float, gain: Sequence[float], tol: float = 0.02) -> int:
 # --------------------------------------------------------------------------- learner
 
 
-class StepStatus(str, Enum):
-    """What :meth:`MapLearner.step` did with a step's θ̂ (each step has exactly one)."""
-
-    LEARNED = "learned"  #: attributed to the map
-    GATED = "gated"  #: the operating point was not steady over the window (or warm-up)
-    INVALID_OP = "invalid_op"  #: no / invalid / implausible operating point in the window
-    INVALID_THETA = "invalid_theta"  #: θ̂ not finite
-    FROZEN = "frozen"  #: would have learned, but learning is off
-
-
-_Entry = tuple[float, float, int, int]  # speed, fuel, steady run length, valid run length
-_NEVER_INVALID = 1 << 62
+#: Steps per learning block of :class:`MapLearner` (the map is updated once per block).
+BLOCK_STEPS = 32
+# Lag-filtered weights below this are folded into the known part of the prediction (exact: the
+# node's value at that time), so the active set stays the recently visited nodes.
+_G_TINY = 1e-9
+# A step counts as an update of a node when its lag-filtered weight is at least this.
+_COUNT_WEIGHT = 1e-3
 
 
 class MapLearner:
-    r"""Learns a :class:`DriftMap` causally from the drift observer's per-step output.
+    r"""Learns a :class:`DriftMap` causally from what the sensor says (the innovation through
+    the sensor's delay and lag; Guardiola, Pla, Blanco-Rodríguez, Eriksson 2013).
 
-    Call :meth:`step` once per filter step ``k`` with θ̂_k and the operating point ``(n_k, m_f,k)``
-    sampled at that step (NaN when unknown or stale). Nothing looks ahead.
+    Call :meth:`run` with consecutive filter steps ``k``: the observer's θ̂_k, its filter input
+    ``u_k = m_{k-d}`` (the delayed model), the sensor value ``y_k`` where it updated the observer
+    (NaN elsewhere) and the operating point ``(n_k, m_f,k)`` sampled at step ``k`` (NaN when
+    unknown, stale or implausible). Nothing looks ahead.
 
-    Attribution. θ̂_k describes the engine as the sensor saw it: ``d`` steps earlier and through
-    the sensor's lag. It is attributed to the operating point at ``k - d - L``, with ``L`` =
-    :func:`lag_steps` ``(a)`` the lag's time constant in steps.
+    Measurement model. The sensor shows, through its pure delay ``d`` and its first-order lag
+    ``a`` (paper eqs. 1-2), the true NOx of step ``k - d``, which is the model value plus the
+    drift at the operating point the engine had then::
 
-    Steadiness gating. A change of operating point at step ``j`` reaches θ̂ at ``j + d`` and has
-    settled (to ``settle_tol``) ``S`` = :func:`settling_steps` ``(a, K, settle_tol)`` steps later.
-    θ̂_k is learned only if the operating point was steady over the whole window that influences
-    it, steps ``k - d - L - S .. k - d`` (``W = L + S + 1`` samples; ``S`` alone would do for a
-    sensor exactly as modelled, ``L`` is a margin of one lag time constant for a slower sensor or
-    a delay off by a fraction of a step). "Steady" means: every point of the window is finite,
-    within ``valid_speed`` / ``valid_fuel``, and within ``±steady_tol`` times the grid spacing
-    of the point that started the current steady run (per axis; the spacing is the smaller of
-    the two cells next to the breakpoint nearest to that point). For ``a = 0.9``, ``d = 8``,
-    ``ρ = 1``: ``L = 9``, ``S = 17``, ``W = 27`` steps, and learning at the new point starts
-    ``d + L + S = 34`` steps (3.4 s at 10 Hz) after a change. The windows follow from ``a``,
-    ``d`` and ``K``; :meth:`retune` recomputes them.
+        x_f,k = a x_f,k-1 + (1 - a) (m_{k-d} + Θ(op_{k-d})),     y_k = x_f,k + v_k       (M1)
 
-    Per step, with ``learning`` on, the map first ages by one step (eq. P), then is updated
-    (eqs. U) if the step qualifies. With ``learning`` off the map is frozen (no ageing, no
-    update) but :meth:`estimate` still uses it.
+    With the map's node values ``θ`` (vector over all nodes) and the bilinear weights
+    ``h_k = h(op_{k-d})`` (zeros off the four corners), ``Θ(op_{k-d}) = h_kᵀ θ``. Where the map
+    cannot say (the operating point invalid, or a corner never learned) the observer's θ̂_k
+    stands in for that share ``s_k = 1 - Σ h_k`` (it is known, not estimated). Taking θ constant
+    over the lag's memory, (M1) is linear in θ::
+
+        ŷ_k = z_k + g_kᵀ θ                                                              (M2)
+        z_k = a z_k-1 + (1 - a) (m_{k-d} + s_k θ̂_k)          known part
+        g_k = a g_k-1 + (1 - a) h_k                           lag-filtered weights (the row)
+
+    so the measurement row of the sensor at step ``k`` is ``g_k``: the weights of the operating
+    points of the last few lag time constants, each with its share of the sensor's response.
+    A point the engine only passed through in a transient still gets its share; nothing needs
+    the engine to dwell or θ̂ to settle, and the noise ratio of the observer does not enter.
+    Start (and after a clock jump): ``z`` = the first sensor value, ``g = 0`` (as the observer
+    starts its ``x_f`` at the sensor, DESIGN §3).
+
+    Update (a Kalman filter over the node values, random walk ``θ_k = θ_k-1 + η``,
+    ``η ~ N(0, q_w I)``; measurement (M2) with noise ``r`` = ``measurement_var``). For speed the
+    measurements are taken in blocks of ``B`` = :data:`BLOCK_STEPS` steps: per block, with ``G``
+    the rows ``g_k`` of its steps with a sensor sample (restricted to the active nodes ``A``,
+    those with a non-zero weight), ``e = y - z - G θ_A`` the innovations and ``P`` the prior
+    (diagonal, aged: ``p <- min(p + n q_w, p_max)``, eq. P of the module docstring)::
+
+        J   = P⁻¹ + Gᵀ G / r                      information                         (B1)
+        θ_A <- θ_A + J⁻¹ Gᵀ e / r                                                      (B2)
+        p_A <- diag(J⁻¹)                          covariance kept diagonal (SKF)       (B3)
+
+    (B1)-(B3) are the exact Kalman update of the block's measurements taken together from a
+    diagonal prior; keeping only the diagonal afterwards is the simplified Kalman filter of
+    Guardiola et al. 2013 (each node carries its own variance), the variance cap ``p_max`` and the
+    random-walk forgetting are those of Höckerdal, Eriksson and Frisk 2012. Numerically (B1) is
+    solved in the scaled form ``J' = I + D Gᵀ G D / r``, ``D = P^½`` (eigenvalues >= 1); values
+    are kept within ``±value_limit`` and variances within ``[VAR_MIN, p_max]``, and a block whose
+    solution is not finite is dropped (counted in ``numeric_skips``).
+
+    A node never learned starts when a step of the block weighs it with at least
+    ``init_weight`` (w_0): prior mean θ̂ (the observer's drift at the block's first step, the
+    best global guess), prior variance ``initial_var``. The map is updated at the end of each
+    block (every ``B`` steps; at 10 Hz 3.2 s); :meth:`run` returns, for each step, Θ̂ at that
+    step's own (current, not delayed) operating point from the map as it was before the step
+    (blocks completed at earlier steps), the same for any way the steps are cut into calls, so
+    the node (one step per call) and replay (thousands) give the same numbers.
+
+    Cost: per block a handful of numpy operations on ``B x |A|`` arrays (``|A|`` about 4-12
+    nodes), independent of the grid's size but for an O(N M) scaling of the carried weights.
 
     Args:
         drift_map: the table to learn into (shared: the learner updates it in place).
         a: sensor pole, ``0 <= a < 1``.
         delay_steps: the observer's delay ``d`` (steps), ``>= 0``.
-        gain: the observer's steady-state gain ``(k1, k2)``.
-        steady_tol: steadiness tolerance as a fraction of the grid spacing, ``> 0``
-            (default 0.1).
-        settle_tol: residual share of a drift step accepted as settled, in (0, 1)
-            (default 0.02).
-        learning: learn (True) or keep the map frozen.
-        valid_speed, valid_fuel: inclusive plausible ranges; points outside are invalid
-            (default ``[0, inf)``: negative speed or fuel is implausible).
+        learning: learn (True) or keep the map frozen (the prediction is still carried).
+        valid_speed, valid_fuel: inclusive plausible ranges; points outside are invalid.
+        block_steps: ``B``, >= 1.
 
     Raises:
         ValueError: any argument out of its domain, naming it.
@@ -911,61 +1021,55 @@ class MapLearner:
         *,
         a: float,
         delay_steps: int,
-        gain: Sequence[float],
-        steady_tol: float = 0.1,
-        settle_tol: float = 0.02,
         learning: bool = True,
         valid_speed: tuple[float, float] = (0.0, math.inf),
         valid_fuel: tuple[float, float] = (0.0, math.inf),
+        block_steps: int = BLOCK_STEPS,
+        common_var: float | None = None,
     ) -> None:
         if not isinstance(drift_map, DriftMap):
             raise ValueError(f"drift_map must be a DriftMap, got {type(drift_map).__name__}")
         self._map = drift_map
-        tol = _real("steady_tol", steady_tol)
-        if not (0.0 < tol < math.inf):
-            raise ValueError(f"steady_tol must be in (0, inf), got {steady_tol!r}")
-        self._steady_tol = tol
         self._speed_lo, self._speed_hi = _range("valid_speed", valid_speed)
         self._fuel_lo, self._fuel_hi = _range("valid_fuel", valid_fuel)
-        self._tol_speed = _node_tolerances(drift_map.speed_breakpoints, tol)
-        self._tol_fuel = _node_tolerances(drift_map.fuel_breakpoints, tol)
+        if isinstance(block_steps, bool) or not isinstance(block_steps, (int, np.integer)) \
+                or not 1 <= block_steps <= 100_000:
+            raise ValueError(f"block_steps must be an integer in [1, 100000], got {block_steps!r}")
+        self._block = int(block_steps)
+        cv = drift_map.settings.process_var if common_var is None else _real("common_var",
+                                                                               common_var)
+        if not (0.0 <= cv <= VAR_MAX):
+            raise ValueError(f"common_var must be in [0, {VAR_MAX:g}], got {common_var!r}")
+        self._common_var = cv
         self.learning = bool(learning)
         self._a = 0.0
         self._d = 0
-        self._gain = (0.0, 0.0)
-        self._settle_tol = 0.02
-        self._lag = 0
-        self._settle = 0
-        self._window = 1
-        self._hist: deque[_Entry] = deque(maxlen=1)
-        self._retune(a, delay_steps, gain, settle_tol)
-        # Steady-run tracker of the newest operating point.
-        self._anchor_ok = False
-        self._anchor_speed = math.nan
-        self._anchor_fuel = math.nan
-        self._anchor_tol_speed = 0.0
-        self._anchor_tol_fuel = 0.0
-        self._run = 0
-        self._valid_run = _NEVER_INVALID
-        self.last_status = StepStatus.GATED
-        #: Steps whose θ̂ entered the map.
+        self._hist_s: FloatArray = np.empty(0)
+        self._hist_f: FloatArray = np.empty(0)
+        self._retune(a, delay_steps)
+        self._pending: list[tuple[Any, ...]] = []
+        self._n_pending = 0
+        self._started = False
+        self._z = 0.0
+        self._g: FloatArray = np.zeros(drift_map._size)
+        self._spread = math.inf  # σ_θ² of eq. (E): inf = the map alone
+        #: Steps whose sensor sample entered the map.
         self.learned_steps = 0
-        #: Steps refused because the operating point was not steady over the window (or the
-        #: history was still too short).
-        self.gated_steps = 0
-        #: Steps refused because the window held a missing/non-finite/implausible point.
+        #: Steps without a sensor sample (warm-up, outage, hold_drift): nothing to learn from.
+        self.no_sensor_steps = 0
+        #: Steps whose delayed operating point was missing, stale or implausible (θ̂ stands in).
         self.invalid_op_steps = 0
-        #: Steps with a non-finite θ̂.
-        self.invalid_theta_steps = 0
-        #: Steps that qualified while learning was off.
+        #: Steps with a sensor sample while learning was off.
         self.frozen_steps = 0
-        #: :meth:`estimate` calls answered from the map / with the fallback.
+        #: Blocks dropped because their solution was not finite.
+        self.numeric_skips = 0
+        #: Estimates answered from the map / with the fallback (counted by the pipeline).
         self.map_estimates = 0
         self.fallback_estimates = 0
 
     # ----------------------------------------------------------------- configuration
 
-    def _retune(self, a: object, delay_steps: object, gain: object, settle_tol: object) -> None:
+    def _retune(self, a: object, delay_steps: object) -> None:
         a_ = _real("a", a)
         if not (0.0 <= a_ < 1.0):
             raise ValueError(f"a must be in [0, 1), got {a!r}")
@@ -974,33 +1078,25 @@ class MapLearner:
         d = int(delay_steps)
         if d < 0:
             raise ValueError(f"delay_steps must be >= 0, got {d}")
-        k = _check_gain(a_, gain)
-        stol = _real("settle_tol", settle_tol)
-        lag = lag_steps(a_)
-        settle = settling_steps(a_, k, stol)
-        self._a, self._d, self._gain = a_, d, k
-        self._settle_tol = stol
-        self._lag, self._settle = lag, settle
-        self._window = lag + settle + 1
-        self._hist = deque(self._hist, maxlen=d + lag + 1)
+        self._a, self._d = a_, d
+        # The operating points of the last d steps (NaN: unknown), oldest first.
+        keep_s, keep_f = self._hist_s[self._hist_s.size - d:], self._hist_f[self._hist_f.size - d:]
+        if d == 0:
+            keep_s = keep_f = np.empty(0)
+        pad = d - keep_s.size
+        self._hist_s = np.concatenate((np.full(pad, math.nan), keep_s))
+        self._hist_f = np.concatenate((np.full(pad, math.nan), keep_f))
+        b = self._block
+        k = np.arange(b)
+        lag = np.subtract.outer(k, k)
+        with np.errstate(over="ignore", under="ignore"):
+            self._pow = a_ ** (k + 1.0)  # a^(k+1)
+            self._tri = np.where(lag >= 0, (1.0 - a_) * a_ ** np.maximum(lag, 0), 0.0)
 
-    def retune(
-        self,
-        a: float | None = None,
-        delay_steps: int | None = None,
-        gain: Sequence[float] | None = None,
-    ) -> None:
-        """Change any subset of ``a``, ``delay_steps``, ``gain`` and recompute the windows.
-
-        The map and the recent operating points are kept. All values are checked first: on
-        ``ValueError`` nothing changes.
-        """
-        self._retune(
-            self._a if a is None else a,
-            self._d if delay_steps is None else delay_steps,
-            self._gain if gain is None else gain,
-            self._settle_tol,
-        )
+    def retune(self, a: float | None = None, delay_steps: int | None = None) -> None:
+        """Change ``a`` and/or ``delay_steps``; the map and the carried prediction are kept.
+        Validated first: on ``ValueError`` nothing changes."""
+        self._retune(self._a if a is None else a, self._d if delay_steps is None else delay_steps)
 
     @property
     def map(self) -> DriftMap:
@@ -1009,51 +1105,52 @@ class MapLearner:
 
     @property
     def a(self) -> float:
-        """Sensor pole the windows were derived from."""
+        """Sensor pole of the measurement model (M1)."""
         return self._a
 
     @property
     def delay_steps(self) -> int:
-        """The observer's delay ``d`` (steps)."""
+        """The sensor's delay ``d`` (steps)."""
         return self._d
 
     @property
-    def gain(self) -> tuple[float, float]:
-        """The observer gain ``(k1, k2)`` the windows were derived from."""
-        return self._gain
+    def block_steps(self) -> int:
+        """``B``: steps per map update."""
+        return self._block
 
     @property
-    def lag_steps(self) -> int:
-        """``L``: the sensor lag's time constant in steps."""
-        return self._lag
-
-    @property
-    def settle_steps(self) -> int:
-        """``S``: θ̂'s settling time after a drift step, in steps."""
-        return self._settle
-
-    @property
-    def window_steps(self) -> int:
-        """``W = L + S + 1``: samples that must be steady (steps ``k-d-L-S .. k-d``)."""
-        return self._window
-
-    @property
-    def attribution_steps(self) -> int:
-        """``d + L``: θ̂_k is attributed to the operating point of step ``k - d - L``."""
-        return self._d + self._lag
+    def pending_steps(self) -> int:
+        """Steps waiting for the current block to complete."""
+        return self._n_pending
 
     @property
     def counters(self) -> dict[str, int]:
         """All counters by name."""
         return {
             "learned_steps": self.learned_steps,
-            "gated_steps": self.gated_steps,
+            "no_sensor_steps": self.no_sensor_steps,
             "invalid_op_steps": self.invalid_op_steps,
-            "invalid_theta_steps": self.invalid_theta_steps,
             "frozen_steps": self.frozen_steps,
+            "numeric_skips": self.numeric_skips,
             "map_estimates": self.map_estimates,
             "fallback_estimates": self.fallback_estimates,
         }
+
+    def status(self) -> str:
+        """One line: what the map learned, and if nothing, why."""
+        m = self._map
+        n = int(np.count_nonzero(m.learned))
+        if n:
+            return f"{n} of {m._size} nodes learned from {self.learned_steps} sensor samples"
+        if not self.learning and self.frozen_steps:
+            return "nothing learned: learning is off (drift_map.learning false)"
+        seen = self.learned_steps + self.no_sensor_steps + self.frozen_steps
+        if self.invalid_op_steps >= seen > 0:
+            return ("nothing learned: no valid operating point (engine/speed, engine/fuel_mass "
+                    "missing, stale or outside drift_map.speed_range / fuel_range)")
+        if self.no_sensor_steps >= seen > 0:
+            return "nothing learned: no sensor sample updated the observer (outage or hold)"
+        return "nothing learned yet"
 
     # ----------------------------------------------------------------- per step
 
@@ -1066,107 +1163,244 @@ class MapLearner:
             and self._fuel_lo <= fuel <= self._fuel_hi
         )
 
-    def step(self, theta: float, speed: float, fuel: float) -> StepStatus:
-        """One filter step: θ̂_k and the operating point at step k (NaN if unknown/stale).
+    def valid_points(self, speed: FloatArray, fuel: FloatArray) -> npt.NDArray[np.bool_]:
+        """Vectorised :meth:`operating_point_valid`."""
+        with np.errstate(invalid="ignore"):
+            out: npt.NDArray[np.bool_] = (
+                np.isfinite(speed) & np.isfinite(fuel)
+                & (speed >= self._speed_lo) & (speed <= self._speed_hi)
+                & (fuel >= self._fuel_lo) & (fuel <= self._fuel_hi)
+            )
+        return out
 
-        Returns what was done (also in :attr:`last_status`, and counted).
-        """
-        # 1. The newest operating point and its steady run.
-        if self.operating_point_valid(speed, fuel):
-            sp, fu = float(speed), float(fuel)
-            if (
-                self._anchor_ok
-                and abs(sp - self._anchor_speed) <= self._anchor_tol_speed
-                and abs(fu - self._anchor_fuel) <= self._anchor_tol_fuel
-            ):
-                self._run += 1
-            else:
-                self._anchor_ok = True
-                self._anchor_speed, self._anchor_fuel = sp, fu
-                self._anchor_tol_speed = _nearest_tol(
-                    self._map.speed_breakpoints, self._tol_speed, sp
-                )
-                self._anchor_tol_fuel = _nearest_tol(
-                    self._map.fuel_breakpoints, self._tol_fuel, fu
-                )
-                self._run = 1
-            self._valid_run += 1
+    def run(
+        self, theta: FloatArray, u: FloatArray, y: FloatArray, speed: FloatArray,
+        fuel: FloatArray, marks: Sequence[int] = (),
+    ) -> tuple[FloatArray, list[tuple[tuple[tuple[str, int, int], ...], list[float]]]]:
+        """Consecutive steps (class docstring); returns Θ̂ at each step's operating point from
+        the map before the step (NaN: invalid point, or a needed node never learned), and the
+        map (:func:`map_array` fields) after the first ``k`` steps for each ``k`` in the
+        sorted ``marks``."""
+        n = theta.size
+        snaps: list[tuple[tuple[tuple[str, int, int], ...], list[float]]] = []
+        pend = [k for k in marks if k <= 0]
+        for _ in pend:
+            snaps.append(map_array(self._map))
+        todo = [min(int(k), n) for k in marks if k > 0]
+        if n == 0:
+            for _ in todo:
+                snaps.append(map_array(self._map))
+            return np.empty(0), snaps
+        m = self._map
+        ok = self.valid_points(speed, fuel)
+        sp = np.where(ok, speed, math.nan)
+        fu = np.where(ok, fuel, math.nan)
+        d = self._d
+        if d:
+            hs = np.concatenate((self._hist_s, sp))
+            hf = np.concatenate((self._hist_f, fu))
+            s_del, f_del = hs[:n], hf[:n]
+            self._hist_s, self._hist_f = hs[n:], hf[n:]
         else:
-            sp = fu = math.nan
-            self._anchor_ok = False
-            self._run = 0
-            self._valid_run = 0
-        hist = self._hist
-        hist.append((sp, fu, self._run, self._valid_run))
-        if self.learning:
-            self._map._now += 1  # ageing (P) of one step, lazily (DriftMap.age(1))
-        # 2. What to do with theta-hat.
-        if not _isfinite(theta):
-            self.invalid_theta_steps += 1
-            status = StepStatus.INVALID_THETA
-        elif len(hist) <= self._d + self._lag:
-            self.gated_steps += 1
-            status = StepStatus.GATED
-        else:
-            _, _, run, valid_run = hist[-1 - self._d]
-            if valid_run < self._window:
-                self.invalid_op_steps += 1
-                status = StepStatus.INVALID_OP
-            elif run < self._window:
-                self.gated_steps += 1
-                status = StepStatus.GATED
-            elif not self.learning:
-                self.frozen_steps += 1
-                status = StepStatus.FROZEN
-            else:
-                s_att, f_att, _, _ = hist[-1 - self._d - self._lag]
-                self._map._update(s_att, f_att, float(theta), 1.0)
-                self.learned_steps += 1
-                status = StepStatus.LEARNED
-        self.last_status = status
-        return status
+            s_del, f_del = sp, fu
+        idx_now, w_now = m.corners(sp, fu)
+        idx_del, w_del = m.corners(s_del, f_del)
+        have_y = np.isfinite(y)
+        op_ok = np.isfinite(s_del)
+        corner_vals = np.empty((n, 4))
+        corner_vars = np.empty((n, 4))
+        spread = np.empty(n)
+        st = m._settings
+        b = self._block
+        i = 0
+        ti = 0
+        while i < n:
+            j = min(n, i + b - self._n_pending)
+            if ti < len(todo):
+                j = min(j, todo[ti])
+            ci = idx_now[i:j]
+            corner_vals[i:j] = m._val[ci]  # the map before these steps
+            corner_vars[i:j] = np.minimum(m._var[ci] + (m._now - m._t[ci]) * st.process_var,
+                                          st.max_var)
+            spread[i:j] = self._spread
+            self._pending.append((theta[i:j], u[i:j], y[i:j], idx_del[i:j], w_del[i:j],
+                                  have_y[i:j], op_ok[i:j]))
+            self._n_pending += j - i
+            if self._n_pending == b:
+                parts = self._pending
+                self._pending = []
+                self._n_pending = 0
+                if len(parts) == 1:
+                    self._learn_block(*parts[0])
+                else:
+                    self._learn_block(*(np.concatenate([p[c] for p in parts])
+                                        for c in range(7)))
+            i = j
+            while ti < len(todo) and todo[ti] <= i:
+                snaps.append(map_array(m))
+                ti += 1
+        value, h = m._interpolate(corner_vals, w_now)
+        var = (h * h * corner_vars).sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            blend = (value * spread + theta * var) / (spread + var)  # (E)
+        out: FloatArray = np.where(np.isfinite(spread) & np.isfinite(value), blend, value)
+        return out, snaps
 
-    def estimate(
-        self, model: float, speed: float, fuel: float, theta_fallback: float
-    ) -> tuple[float, bool]:
-        """The causal map estimate ``m + Θ̂(n, m_f)`` at the current point, and whether it came
-        from the map.
+    def _learn_block(
+        self, th: FloatArray, u: FloatArray, y: FloatArray, idx: IntArray, w: FloatArray,
+        have_y: npt.NDArray[np.bool_], op_ok: npt.NDArray[np.bool_],
+    ) -> None:
+        """Eqs. (M2), (B1)-(B3) over one block of ``B`` steps (class docstring)."""
+        m = self._map
+        st = m._settings
+        n = th.size
+        ny = int(np.count_nonzero(have_y))
+        self.invalid_op_steps += n - int(np.count_nonzero(op_ok))
+        self.no_sensor_steps += n - ny
+        if not self._started:
+            first = np.flatnonzero(have_y)
+            if first.size == 0:
+                return
+            k0 = int(first[0])
+            self._started = True
+            self._z = float(y[k0])
+            self._g = np.zeros(m._size)
+            ny -= 1
+            k0 += 1
+            if k0 == n:
+                return
+            th, u, y, idx, w, have_y = th[k0:], u[k0:], y[k0:], idx[k0:], w[k0:], have_y[k0:]
+            n -= k0
+        val = m._val
+        learning = self.learning
+        vi = val[idx]
+        if learning:
+            m._now += n  # ageing (P) of the block's steps, lazily
+            need = (w >= st.init_weight) & (w > 0.0) & np.isnan(vi)
+            if need.any():
+                new = np.unique(idx[need])
+                val[new] = min(max(float(th[0]), -m.value_limit), m.value_limit)
+                m._var[new] = st.initial_var
+                m._t[new] = m._now
+                vi = val[idx]
+        mapped = (w > 0.0) & ~np.isnan(vi)
+        wm = np.where(mapped, w, 0.0)
+        x = u + (1.0 - wm.sum(axis=1)) * th  # known input: θ̂ for the share the map lacks
+        g = self._g
+        mask = g != 0.0
+        mi = idx[mapped]
+        mask[mi] = True
+        act = np.flatnonzero(mask)
+        tri = self._tri[:n, :n]
+        pw = self._pow[:n]
+        zz = pw * self._z + tri @ x
+        g_end = g * pw[-1]
+        if act.size:
+            h = np.zeros((n, act.size))
+            h[np.nonzero(mapped)[0], np.searchsorted(act, mi)] = wm[mapped]
+            gg = np.multiply.outer(pw, g[act]) + tri @ h
+            if ny and learning:
+                self._update(act, gg[have_y], y[have_y] - zz[have_y], ny, n)
+            elif ny:
+                self.frozen_steps += ny
+            g_end[act] = gg[-1]
+        elif not learning:
+            self.frozen_steps += ny
+        z_end = float(zz[-1])
+        tiny = (g_end != 0.0) & (g_end < _G_TINY)
+        if tiny.any():
+            z_end += float(g_end[tiny] @ val[tiny])
+            g_end[tiny] = 0.0
+        self._z = z_end
+        self._g = g_end
+        self._spread = self._theta_spread(float(th[-1]))
 
-        Fallback (documented): where the operating point is invalid (non-finite, implausible,
-        stale = NaN) or Θ̂ is NaN there (a needed node never learned), the result is
-        ``m + θ_fallback`` (the caller passes θ̂, so the fallback is the observer's ``m + θ̂``)
-        and the flag is False. Both cases are counted.
-        """
-        if self.operating_point_valid(speed, fuel):
-            v = self._map.value(speed, fuel)
-            if v == v:
-                self.map_estimates += 1
-                return model + v, True
-        self.fallback_estimates += 1
-        return model + theta_fallback, False
+    def _theta_spread(self, theta: float) -> float:
+        """σ_θ² of eq. (E): how far θ̂ is, as an estimate, from the drift at a node —
+        ``mean (θ_q - θ̂)² - mean p_q`` over the nodes that learned (``p_q`` as of their last
+        update; >= 0; inf with fewer than two such nodes)."""
+        m = self._map
+        use = np.flatnonzero(m._cnt)
+        nq = use.size
+        if nq < 2 or not math.isfinite(theta):
+            return math.inf
+        dev = m._val[use] - theta
+        return max((float(dev @ dev) - float(m._var[use].sum())) / nq, 0.0)
+
+    def _update(self, act: IntArray, gv: FloatArray, ey: FloatArray, ny: int, n: int) -> None:
+        """(B1)-(B3) on the active nodes ``act`` and the block's common offset ``c``: rows
+        ``gv``, ``ey = y - z``, ``n`` steps in the block (class docstring)."""
+        m = self._map
+        st = m._settings
+        val = m._val
+        va = val[act]
+        e = ey - gv @ va
+        p = np.minimum(m._var[act] + (m._now - m._t[act]) * st.process_var, st.max_var)
+        na = act.size
+        pc = n * self._common_var
+        sq = np.sqrt(np.append(p, pc))
+        gs = np.empty((gv.shape[0], na + 1))
+        gs[:, :na] = gv
+        gs[:, na] = gv.sum(axis=1)  # the common offset enters with the row's whole weight
+        gs *= sq
+        r = st.measurement_var
+        jj = gs.T @ gs
+        jj /= r
+        jj.flat[:: na + 2] += 1.0  # J' = I + D Gᵀ G D / r
+        with np.errstate(all="ignore"):
+            try:
+                jinv = np.linalg.inv(jj)
+            except np.linalg.LinAlgError:
+                self.numeric_skips += 1
+                return
+            delta = sq * (jinv @ (gs.T @ e)) / r  # (B2)
+            pnew = p * np.diag(jinv)[:na]  # (B3)
+        if not (np.isfinite(delta).all() and np.isfinite(pnew).all()):
+            self.numeric_skips += 1
+            return
+        lim = m.value_limit
+        if pc > 0.0:  # (B4): the common offset moves every node that has a value
+            learned = ~np.isnan(val)
+            val[learned] = np.minimum(np.maximum(val[learned] + delta[na], -lim), lim)
+            va = val[act]
+        val[act] = np.minimum(np.maximum(va + delta[:na], -lim), lim)
+        m._var[act] = np.minimum(np.maximum(pnew, VAR_MIN), st.max_var)
+        m._t[act] = m._now
+        m._cnt[act] += np.count_nonzero(gv >= _COUNT_WEIGHT, axis=0)
+        self.learned_steps += ny
 
     def reset(self) -> None:
-        """Empty the map (every node never learned). The recent operating points (gating) and
-        the counters are kept: they describe the steps, not the map."""
+        """Empty the map (every node never learned); the carried prediction's map part moves
+        to its known part. The counters are kept: they describe the steps, not the map."""
+        g = self._g
+        if self._started and g.any():
+            val = self._map._val
+            fin = g != 0.0
+            self._z += float(g[fin] @ val[fin])
+        self._g = np.zeros(self._map._size)
+        self._spread = math.inf
         self._map.reset()
 
     def restart(self) -> None:
-        """Forget the recent operating points (a clock jump: they belong to another time
-        line); learning resumes once a window of steady points has been seen again. The map
-        and the counters are kept."""
-        self._hist.clear()
-        self._anchor_ok = False
-        self._run = 0
-        self._valid_run = _NEVER_INVALID
+        """Forget the delayed operating points and the carried prediction (a clock jump: they
+        belong to another time line); the next sensor sample starts the prediction again. The
+        map and the counters are kept."""
+        self._hist_s = np.full(self._d, math.nan)
+        self._hist_f = np.full(self._d, math.nan)
+        self._pending = []
+        self._n_pending = 0
+        self._started = False
+        self._z = 0.0
+        self._g = np.zeros(self._map._size)
+        self._spread = math.inf
 
     # ----------------------------------------------------------------- checkpoints
 
     def to_dict(self) -> dict[str, Any]:
         """State needed to continue: the map (:meth:`DriftMap.to_dict`) and the counters.
 
-        The operating-point history is not included: after a restore, learning resumes once a
-        window of steady points has been seen again.
-        """
+        The carried prediction is not included: after a restore, the next sensor sample starts
+        it again (:meth:`restart`)."""
         return {"map": self._map.to_dict(), "counters": self.counters}
 
     def load_dict(self, d: object) -> None:
@@ -1186,6 +1420,8 @@ class MapLearner:
         known = self.counters
         new: dict[str, int] = {}
         for name, v in counters.items():
+            if name in _OLD_COUNTERS:
+                continue  # a checkpoint of the 0.2 learner
             if name not in known:
                 raise ValueError(f"map learner counters: unknown name {name!r}")
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
@@ -1194,6 +1430,11 @@ class MapLearner:
         self._map.load_state(d["map"])  # validates fully before changing anything
         for name, v in new.items():
             setattr(self, name, v)
+        self.restart()
+
+
+#: Counter names of the 0.2 learner (gating on a settled θ̂), accepted and ignored on restore.
+_OLD_COUNTERS = frozenset({"gated_steps", "invalid_theta_steps"})
 
 
 def _range(name: str, value: object) -> tuple[float, float]:

@@ -9,9 +9,11 @@
   sensor value if there is one (none while ``hold``: θ̂ is held, the state is only predicted);
 * ``aligned = u_k + θ̂_k`` (eq. 26, for step ``k - d``);
 * :class:`~drift_observer.core.drift_std.DriftStd` gives the standard deviation of θ̂;
-* with a drift map, the :class:`~drift_observer.core.drift_map.MapLearner` learns from θ̂_k and
-  the operating point sampled at step ``k``, and the map's value at that point is kept for the
-  estimates until the next step.
+* with a drift map, the :class:`~drift_observer.core.drift_map.MapLearner` learns from the
+  sensor value of the step (its innovation against the map's prediction through the delay and
+  the lag, eqs. M1-M2 and B1-B3 there), the filter input ``u_k = m_{k-d}``, θ̂_k (for the share
+  of the prediction the map cannot give) and the operating point sampled at step ``k``; the
+  map's value at that point is kept for the estimates until the next step.
 
 Estimates (per model message, no added latency): ``m + θ̂`` and, with the map,
 ``m + Θ̂(n, m_f)``. Both use the state after the last step *strictly before* the message (the
@@ -21,21 +23,15 @@ steps, is interpolated once per step instead of once per model message, and the 
 agree exactly. Fallback (documented in ``docs/drift-map.md``): where the operating point is
 missing, stale (older than ``op_timeout`` at the step), non-finite or implausible, or the map has
 no value there (a needed node never learned), the map estimate is ``m + θ̂``; both cases are
-counted (``fallback_estimates``).
+counted (``fallback_estimates``). The map estimate is kept within ``valid_range`` (a value
+outside it is no plausible NOx; issue 15 item 4).
 
-θ̂ as a measurement for the map. θ̂ carries information only while the sensor updates it: during
-the sensor's warm-up, an outage or ``hold``, and until it has settled after one, it is the old
-value. An *outage* is a run of more than ``L`` consecutive steps without a sensor update (``L``
-= :attr:`MapLearner.lag_steps`, the sensor's time constant in steps, at least 1; a step or two
-without a fresh sample barely moves θ̂); the start counts as one. A step's θ̂ goes to the map
-only from ``W`` steps after the end of the last outage on (``W`` =
-:attr:`MapLearner.window_steps`, the settling window the operating point must also be steady
-over); before, the learner gets NaN (counted as its ``invalid_theta_steps``, and as
-``unsettled_steps`` here) and keeps its operating-point history.
+The map learns only from steps whose sensor value updated the observer (not during the sensor's
+warm-up, an outage or ``hold``): nothing else says what the drift is.
 
 Cost: the observer and ``drift_std`` are vectorised over a batch of steps (replay processes a
-chunk at once); the map learner is a loop over the steps (a few µs each), only when the map is
-enabled.
+chunk at once); the map learner works on blocks of steps with a few numpy operations each
+(:class:`MapLearner`), only when the map is enabled.
 """
 
 from __future__ import annotations
@@ -53,11 +49,11 @@ import numpy.typing as npt
 from .drift_map import (
     DEFAULT_FUEL_BREAKPOINTS,
     DEFAULT_SPEED_BREAKPOINTS,
+    DEFAULT_VALUE_LIMIT,
     DriftMap,
     MapLearner,
     MapSettings,
     load_map_yaml,
-    map_array,
 )
 from .drift_std import DEFAULT_WINDOW, DriftStd
 from .estimator import DriftObserver
@@ -82,8 +78,6 @@ class MapOptions:
     """How the pipeline runs the map learner (see :class:`MapLearner` for the meanings)."""
 
     learning: bool = True
-    steady_tol: float = 0.1
-    settle_tol: float = 0.02
     valid_speed: tuple[float, float] = (0.0, math.inf)
     valid_fuel: tuple[float, float] = (0.0, math.inf)
 
@@ -98,10 +92,13 @@ class MapConfig:
     settings: MapSettings = field(default_factory=MapSettings)
     options: MapOptions = field(default_factory=MapOptions)
     op_timeout: float = 0.5
+    #: Node values stay within ``±value_limit`` ppm (the valid_range span).
+    value_limit: float = DEFAULT_VALUE_LIMIT
 
     def new_map(self) -> DriftMap:
         """An empty map on this grid with these settings."""
-        return DriftMap(self.speed_breakpoints, self.fuel_breakpoints, **self.settings.to_dict())
+        return DriftMap(self.speed_breakpoints, self.fuel_breakpoints, **self.settings.to_dict(),
+                        value_limit=self.value_limit)
 
     def load(self, path: str | os.PathLike[str]) -> DriftMap:
         """A map file on this grid (its settings replaced by these).
@@ -110,7 +107,8 @@ class MapConfig:
             ValueError: another grid, corrupt (the reason, starting with the path).
             OSError: the file cannot be read.
         """
-        return load_map_yaml(path, self.speed_breakpoints, self.fuel_breakpoints, self.settings)
+        return load_map_yaml(path, self.speed_breakpoints, self.fuel_breakpoints, self.settings,
+                             self.value_limit)
 
     @classmethod
     def from_params(cls, params: Params) -> MapConfig:
@@ -120,9 +118,9 @@ class MapConfig:
             p.drift_map_speed_breakpoints, p.drift_map_fuel_breakpoints,
             MapSettings(p.drift_map_process_var, p.drift_map_measurement_var,
                         p.drift_map_initial_var, p.drift_map_max_var, p.drift_map_init_weight),
-            MapOptions(p.drift_map_learning, p.drift_map_steady_tol, p.drift_map_settle_tol,
-                       p.drift_map_speed_range, p.drift_map_fuel_range),
+            MapOptions(p.drift_map_learning, p.drift_map_speed_range, p.drift_map_fuel_range),
             p.drift_map_op_timeout,
+            float(p.valid_range[1] - p.valid_range[0]),
         )
 
     def grid_dict(self) -> dict[str, list[float]]:
@@ -187,8 +185,6 @@ def map_from_jsonable(d: object) -> object:
     return conv(d)
 
 
-#: Gap state meaning "in an outage" (the start, after a reset or a clock jump).
-_OUTAGE = 1 << 30
 #: Batches of at most this many steps are filtered step by step (:meth:`StepPipeline._filter`).
 _LOOP_STEPS = 48
 
@@ -217,11 +213,8 @@ class StepPipeline:
         self.bad_steps = 0
         self._good_drift = observer.drift
         self._map_value = math.nan
-        self._gap = _OUTAGE  # steps since the last sensor update (the start is an outage)
-        self._since = 0  # steps since the end of the last outage
-        #: Steps whose θ̂ did not go to the map because the sensor had not informed it long
-        #: enough (warm-up, outage, hold).
-        self.unsettled_steps = 0
+        #: ``(lo, hi)``: the map estimate is kept within it (``valid_range``); None: unbounded.
+        self.value_range: tuple[float, float] | None = None
         #: Operating point of the last step (NaN: none, stale or invalid).
         self.speed = math.nan
         self.fuel = math.nan
@@ -249,8 +242,7 @@ class StepPipeline:
         if drift_map is not None:
             o = map_options or MapOptions()
             learner = MapLearner(
-                drift_map, a=a, delay_steps=delay_steps, gain=obs.gain,
-                steady_tol=o.steady_tol, settle_tol=o.settle_tol, learning=o.learning,
+                drift_map, a=a, delay_steps=delay_steps, learning=o.learning,
                 valid_speed=o.valid_speed, valid_fuel=o.valid_fuel,
             )
         return cls(obs, drift_std_window, learner)
@@ -275,6 +267,7 @@ class StepPipeline:
             drift_map=drift_map, map_options=map_options,
         )
         pipe.hold = params.hold_drift
+        pipe.value_range = (float(params.valid_range[0]), float(params.valid_range[1]))
         return pipe
 
     # ----------------------------------------------------------------- state
@@ -321,9 +314,10 @@ class StepPipeline:
             e = np.empty(0)
             return StepBatch(t_ns, e, e, e, e, theta0, map0)
         y = np.full(t_ns.size, np.nan) if self.hold else sensor
-        drift, aligned, updated, kept = self._filter(model, y)
+        drift, aligned, updated, kept, u = self._filter(model, y)
         if kept is not None:  # steps whose result was not finite: dropped (not published)
             t_ns, drift, aligned, updated = t_ns[kept], drift[kept], aligned[kept], updated[kept]
+            u, y = u[kept], y[kept]
             speed = None if speed is None else speed[kept]
             fuel = None if fuel is None else fuel[kept]
             if t_ns.size == 0:
@@ -337,15 +331,16 @@ class StepPipeline:
         else:
             sp = np.full(n, np.nan) if speed is None else speed
             fu = np.full(n, np.nan) if fuel is None else fuel
-            mv, snaps = self._learn(t_ns, drift, updated, sp, fu, snapshot_ns)
+            ys = np.where(updated, y, np.nan)
+            mv, snaps = self._learn(t_ns, drift, u, ys, sp, fu, snapshot_ns)
         return StepBatch(t_ns, drift, aligned, std, mv, theta0, map0, tuple(snaps))
 
     def _filter(
         self, model: FloatArray, y: FloatArray
-    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray | None]:
+    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray | None, FloatArray]:
         """The observer over the steps: θ̂, the aligned value (eq. 26; NaN at a step the
-        observer rejected), whether the sensor updated θ̂, and which steps are kept (None:
-        all).
+        observer rejected), whether the sensor updated θ̂, which steps are kept (None:
+        all) and the filter input ``u_k = m_{k-d}`` of each step.
 
         Batches of more than :data:`_LOOP_STEPS` run vectorised (:meth:`DriftObserver.run`);
         the node's ticks (one step or a few) and any batch whose result was not finite run
@@ -364,12 +359,14 @@ class StepPipeline:
                 self._good_drift = theta
                 # A sensor update happened where there was a sample and the step was not
                 # rejected (a rejected step has no filter input: delayed_model NaN).
-                return out.drift, aligned, np.isfinite(y) & np.isfinite(out.delayed_model), None
+                return (out.drift, aligned, np.isfinite(y) & np.isfinite(out.delayed_model),
+                        None, out.delayed_model)
             self.observer = obs = snapshot
         drift = np.empty(n)
         aligned = np.empty(n)
         updated = np.zeros(n, dtype=bool)
         kept = np.ones(n, dtype=bool)
+        u = np.empty(n)
         for i, (m, yi) in enumerate(zip(model.tolist(), y.tolist())):
             before = obs.updates
             obs.step(m, yi)
@@ -383,54 +380,24 @@ class StepPipeline:
             drift[i] = theta
             aligned[i] = obs.estimate_aligned
             updated[i] = obs.updates > before
-        return drift, aligned, updated, None if bool(kept.all()) else kept
+            u[i] = obs.delayed_model
+        return drift, aligned, updated, None if bool(kept.all()) else kept, u
 
     def _learn(
-        self, t_ns: Int64Array, drift: FloatArray, updated: BoolArray, speed: FloatArray,
-        fuel: FloatArray, snapshot_ns: Sequence[int],
+        self, t_ns: Int64Array, drift: FloatArray, u: FloatArray, y: FloatArray,
+        speed: FloatArray, fuel: FloatArray, snapshot_ns: Sequence[int],
     ) -> tuple[FloatArray, list[MapSnapshot]]:
+        """The learner over the steps (``y`` NaN where the sensor did not update θ̂), cut at
+        the snapshot times (the learner gives the same for any cut)."""
         lr = self.learner
         assert lr is not None
-        outage = max(lr.lag_steps, 1)  # a gap longer than this is an outage
-        window = lr.window_steps
-        gap, since = self._gap, self._since
-        unsettled = 0
-        mv = np.empty(drift.size)
-        value = lr.map.value
-        valid = lr.operating_point_valid
-        step = lr.step
-        nan = math.nan
-        snaps: list[MapSnapshot] = []
-        pending = sorted(snapshot_ns)
-        next_snap = pending.pop(0) if pending else None
-        ok = False
-        for i, (t, th, up, s, f) in enumerate(
-            zip(t_ns.tolist(), drift.tolist(), updated.tolist(), speed.tolist(), fuel.tolist())
-        ):
-            while next_snap is not None and t > next_snap:  # the map after steps <= it
-                snaps.append(MapSnapshot(next_snap, *map_array(lr.map)))
-                next_snap = pending.pop(0) if pending else None
-            if up:
-                if gap > outage:
-                    since = 0
-                gap = 0
-                since += 1
-            else:
-                gap += 1
-                since = 0 if gap > outage else since + 1
-            if since < window:
-                th = nan
-                unsettled += 1
-            ok = valid(s, f)
-            step(th, s, f)
-            mv[i] = value(s, f) if ok else nan
-        while next_snap is not None:
-            snaps.append(MapSnapshot(next_snap, *map_array(lr.map)))
-            next_snap = pending.pop(0) if pending else None
-        self._gap, self._since = min(gap, _OUTAGE), since
-        self.unsettled_steps += unsettled
+        times = sorted(int(ts) for ts in snapshot_ns)
+        marks = np.searchsorted(t_ns, np.asarray(times, dtype=np.int64), side="right").tolist()
+        mv, arrays = lr.run(drift, u, y, speed, fuel, marks)  # marks: steps <= each time
+        snaps = [MapSnapshot(ts, dims, data) for ts, (dims, data) in zip(times, arrays)]
         self._map_value = float(mv[-1])
-        self.speed, self.fuel = (float(speed[-1]), float(fuel[-1])) if ok else (nan, nan)
+        ok = lr.operating_point_valid(float(speed[-1]), float(fuel[-1]))
+        self.speed, self.fuel = (float(speed[-1]), float(fuel[-1])) if ok else (math.nan, math.nan)
         return mv, snaps
 
     # ----------------------------------------------------------------- estimates
@@ -445,7 +412,10 @@ class StepPipeline:
         v = self._map_value
         if v == v:
             lr.map_estimates += 1
-            return model + theta, model + v
+            est = model + v
+            if self.value_range is not None:
+                est = min(max(est, self.value_range[0]), self.value_range[1])
+            return model + theta, est
         lr.fallback_estimates += 1
         return model + theta, model + theta
 
@@ -470,7 +440,10 @@ class StepPipeline:
         n_map = int(np.count_nonzero(from_map))
         lr.map_estimates += n_map
         lr.fallback_estimates += int(t_ns.size) - n_map
-        return est, np.where(from_map, model + mv, est)
+        em = model + mv
+        if self.value_range is not None:
+            em = np.clip(em, self.value_range[0], self.value_range[1])
+        return est, np.where(from_map, em, est)
 
     # ----------------------------------------------------------------- control
 
@@ -488,13 +461,13 @@ class StepPipeline:
         new_d = obs.delay_steps if delay_steps is None else delay_steps
         new_rho = obs.noise_ratio if noise_ratio is None else noise_ratio
         # Validate on scratch objects first (each raises ValueError naming the parameter).
-        probe = DriftObserver(new_a, new_d, new_rho, max_delay_steps=obs.max_delay_steps)
+        DriftObserver(new_a, new_d, new_rho, max_delay_steps=obs.max_delay_steps)
         DriftStd(new_a, new_rho, self.drift_std.window if drift_std_window is None
                  else drift_std_window)
         obs.retune(a=new_a, delay_steps=new_d, noise_ratio=new_rho)
         self.drift_std.retune(new_a, new_rho, drift_std_window)
         if self.learner is not None:
-            self.learner.retune(a=new_a, delay_steps=new_d, gain=probe.gain)
+            self.learner.retune(a=new_a, delay_steps=new_d)
 
     def reset(self, initial_drift: float) -> None:
         """``~/reset``: θ̂ back to ``initial_drift``, delay line and start-up state cleared,
@@ -502,7 +475,8 @@ class StepPipeline:
         self.observer.reset(initial_drift)
         self._good_drift = initial_drift
         self.drift_std.reset()
-        self._gap, self._since = _OUTAGE, 0
+        if self.learner is not None:
+            self.learner.restart()  # the delay line restarts: so does the map's prediction
 
     def reset_map(self) -> bool:
         """``~/reset_drift_map``: the map back to empty; False without a map."""
@@ -517,7 +491,6 @@ class StepPipeline:
         no innovation or settled run spans the jump."""
         self.observer.reset(None)
         self.drift_std.restart()
-        self._gap, self._since = _OUTAGE, 0
         if self.learner is not None:
             self.learner.restart()
 

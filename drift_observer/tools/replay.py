@@ -777,7 +777,10 @@ class _Replay:
                 **self.map_cfg.grid_dict(),
                 "coverage": m.coverage,
                 "learned_nodes": int(np.count_nonzero(m.learned)),
-                "counters": {**lr.counters, "unsettled_steps": self.pipe.unsettled_steps},
+                "counters": lr.counters,
+                "status": lr.status(),
+                "learner": {"block_steps": lr.block_steps, "a": lr.a,
+                            "delay_steps": lr.delay_steps},
                 "speed_msgs": self.ops.speed_msgs, "fuel_msgs": self.ops.fuel_msgs,
                 "rejected_speed": self.ops.rejected_speed,
                 "rejected_fuel": self.ops.rejected_fuel,
@@ -937,10 +940,10 @@ def format_result(res: ReplayResult) -> str:
         c = dm["counters"]
         lines.append(
             f"  drift map {len(dm['speed_breakpoints'])} x {len(dm['fuel_breakpoints'])}: "
-            f"{dm['learned_nodes']} nodes learned ({100.0 * dm['coverage']:.0f} %); steps "
-            f"learned {c['learned_steps']}, gated {c['gated_steps']}, invalid operating "
-            f"point {c['invalid_op_steps']}, drift not settled {c['unsettled_steps']}; "
-            f"estimates from the map {c['map_estimates']}, fallback {c['fallback_estimates']}")
+            f"{dm['status']}; steps learned from {c['learned_steps']}, without a sensor "
+            f"sample {c['no_sensor_steps']}, invalid operating point {c['invalid_op_steps']}, "
+            f"frozen {c['frozen_steps']}; estimates from the map {c['map_estimates']}, "
+            f"fallback {c['fallback_estimates']}")
         err = dm.get("error_vs_true_map")
         if err is not None and err.get("rmse") is not None:
             lines.append(f"  learned map vs the true one: RMSE {err['rmse']:.3f} ppm at "
