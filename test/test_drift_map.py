@@ -6,11 +6,14 @@
   per-node law equals exactly; and the closed-form weighted mean it reduces to at one node
   without forgetting;
 * forgetting and the variance cap;
-* the learner's attribution and gating on a synthetic θ̂ sequence (exact step indices), and its
-  windows against a brute-force step response of the real ``DriftObserver``;
+* the learner (learning from the sensor's innovation through the delay and lag): each node
+  learns its own drift from a noiseless sensor while the engine never dwells long enough for
+  θ̂ to settle, at any noise ratio; the same numbers for any cut of the steps into calls;
+  non-finite input, learning off, checkpoints; bounded values and variances at the extreme
+  settings;
 * an end-to-end bench: dwells and ramps over the grid, a true drift map plus ageing, a lagged
   delayed noisy sensor simulated on a fine time grid, ``DriftObserver`` and ``MapLearner``;
-* bad input: breakpoints, NaN/inf, map files with another grid or corrupt.
+* bad input: breakpoints, NaN/inf, map files with another grid, corrupt or out of bounds.
 """
 
 from __future__ import annotations
@@ -29,8 +32,9 @@ from hypothesis import strategies as st
 from drift_observer.core.drift_map import (
     DriftMap,
     MapLearner,
+    VAR_MAX,
+    VAR_MIN,
     MapSettings,
-    StepStatus,
     lag_steps,
     load_map_yaml,
     save_map_yaml,
@@ -327,76 +331,134 @@ def test_settling_steps_against_the_real_observer(a: float, rho: float) -> None:
     assert s == (outside[-1] + 1 if outside.size else 0)
 
 
-def test_window_sizes() -> None:
+def test_lag_steps() -> None:
     assert lag_steps(0.9) == 9 and lag_steps(0.0) == 0 and lag_steps(0.5) == 1
-    gain = steady_state_gain(0.9, 1.0)
-    assert settling_steps(0.9, gain) == 17
-    lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8, gain=gain)
-    assert (lr.lag_steps, lr.settle_steps, lr.window_steps, lr.attribution_steps) == (9, 17, 27, 17)
-    lr.retune(a=0.5, delay_steps=3, gain=steady_state_gain(0.5, 1.0))
-    assert lr.lag_steps == 1 and lr.attribution_steps == 4
-    assert lr.window_steps == 1 + settling_steps(0.5, steady_state_gain(0.5, 1.0)) + 1
-    with pytest.raises(ValueError, match="stable"):
-        lr.retune(gain=(-1.0, 0.3))
-    assert lr.lag_steps == 1  # unchanged on error
-    with pytest.raises(ValueError, match="delay_steps"):
-        lr.retune(delay_steps=-1)
+    assert settling_steps(0.9, steady_state_gain(0.9, 1.0)) == 17
 
 
-# --------------------------------------------------------------------------- attribution
+# --------------------------------------------------------------------------- the learner
 
 
-def test_attribution_after_delay_and_lag_and_gating_of_the_transient() -> None:
-    """Operating point A for steps 0..k0-1, then B. θ̂ is θ_A until k0 + d + 4 (a little after
-    the change reaches the observer), then ramps to θ_B over 6 steps. A learns only θ_A values,
-    B only θ_B values, and B's first update is exactly at k0 + d + L + S."""
-    a, d = 0.9, 8
-    gain = steady_state_gain(a, 1.0)
-    m = DriftMap(SBP, FBP)
-    lr = MapLearner(m, a=a, delay_steps=d, gain=gain)
-    L, S = lr.lag_steps, lr.settle_steps
-    th_a, th_b = 10.0, -20.0
-    k0, n = 100, 220
-    A, B = (1500.0, 15.0), (2500.0, 35.0)
-    first: dict[str, int] = {}
-    for k in range(n):
-        op = A if k < k0 else B
-        j = k - (k0 + d + 4)
-        theta = th_a if j < 0 else th_b if j >= 6 else th_a + (th_b - th_a) * j / 6
-        status = lr.step(theta, *op)
-        if status is StepStatus.LEARNED:
-            node = "A" if k < k0 + d else "B"
-            first.setdefault(node, k)
-            # only the settled value of the attributed point's own node ever enters the map
-            assert m.values[1, 1] == pytest.approx(th_a)
-            if node == "B":
-                assert m.values[3, 3] == pytest.approx(th_b)
-        else:
-            assert k0 + d <= k < k0 + d + L + S or k < d + L + S
-    assert first["A"] == d + L + S  # the first window of A: steps 0 .. S + L
-    assert first["B"] == k0 + d + L + S
-    assert m.counts[1, 1] == k0 + d - (d + L + S)  # learned up to k0 + d - 1
-    assert m.counts[3, 3] == n - (k0 + d + L + S)
-    assert m.values[1, 1] == pytest.approx(th_a) and m.values[3, 3] == pytest.approx(th_b)
-    assert lr.learned_steps == m.counts[1, 1] + m.counts[3, 3]
-    assert lr.gated_steps == n - lr.learned_steps
-    assert m.coverage == pytest.approx(2 / 25)
+def lagged_sensor(truth: np.ndarray, a: float, d: int) -> np.ndarray:
+    """The sensor of the paper's model (eqs. 1-2) on the step grid, written independently:
+    y_k = a y_k-1 + (1 - a) truth_{k-d}, starting in steady state."""
+    y = np.empty(truth.size)
+    prev = truth[0]
+    for k in range(truth.size):
+        prev = a * prev + (1.0 - a) * truth[max(k - d, 0)]
+        y[k] = prev
+    return y
 
 
-def test_gating_refuses_ramps_and_small_wander_is_steady() -> None:
-    gain = steady_state_gain(0.9, 1.0)
-    m = DriftMap(SBP, FBP)
-    lr = MapLearner(m, a=0.9, delay_steps=8, gain=gain, steady_tol=0.1)
-    rng = np.random.default_rng(0)
-    # A slow ramp: 2 rpm per step is 54 rpm over a window, beyond 10 % of 500 rpm.
-    for k in range(300):
-        assert lr.step(5.0, 1200.0 + 2.0 * k, 20.0) is not StepStatus.LEARNED
-    assert m.coverage == 0.0
-    # Noise of a few rpm / 0.1 mg around a node is steady.
-    for _ in range(100):
-        lr.step(5.0, 2000.0 + rng.normal(0, 5.0), 25.0 + rng.normal(0, 0.2))
-    assert lr.last_status is StepStatus.LEARNED
-    assert m.values[2, 2] == pytest.approx(5.0)
+def run_learner(lr: MapLearner, theta: np.ndarray, model: np.ndarray, sensor: np.ndarray,
+                speed: np.ndarray, fuel: np.ndarray, d: int) -> np.ndarray:
+    u = np.concatenate((np.full(d, model[0]), model[:model.size - d])) if d else model
+    return lr.run(theta, u, sensor, speed, fuel)[0]
+
+
+def test_each_node_learns_its_own_drift_without_settling() -> None:
+    """Two operating points at nodes, 2.5 s each in turn (shorter than the delay, lag and any
+    settling of θ̂ at a small noise ratio: the 0.2 learner learned nothing here). The drift is
+    +10 ppm at A and -20 ppm at B; the sensor is noiseless. θ̂ is held at the global mean (as
+    a slow observer gives it). Each node converges to its own drift."""
+    a, d, n = 0.9, 8, 6000
+    k = np.arange(n)
+    at_a = (k // 25) % 2 == 0
+    speed = np.where(at_a, 1500.0, 2500.0)
+    fuel = np.where(at_a, 15.0, 35.0)
+    truth = 300.0 + 40.0 * np.sin(k / 37.0)
+    drift = np.where(at_a, 10.0, -20.0)
+    model = truth - drift
+    sensor = lagged_sensor(truth, a, d)
+    lr = MapLearner(DriftMap(SBP, FBP, process_var=1e-4, measurement_var=1.0), a=a,
+                    delay_steps=d)
+    run_learner(lr, np.full(n, -5.0), model, sensor, speed, fuel, d)
+    v = lr.map.values
+    assert v[1, 1] == pytest.approx(10.0, abs=0.05)
+    assert v[3, 3] == pytest.approx(-20.0, abs=0.05)
+    assert lr.map.coverage == pytest.approx(2 / 25)
+    # every sensor sample but the first (it starts z) and those of the incomplete block
+    assert lr.learned_steps == n - 1 - lr.pending_steps
+    assert lr.no_sensor_steps == 0 and lr.invalid_op_steps == d  # the delay line at the start
+    assert lr.status().startswith("2 of 25 nodes learned")
+
+
+def test_interpolated_points_and_transients_learn_the_nodes() -> None:
+    """A smooth trajectory across a cell (never at a node, always moving): the four corners
+    learn the bilinear truth."""
+    a, d, n = 0.85, 6, 20000
+    k = np.arange(n)
+    speed = 1750.0 + 200.0 * np.sin(k / 53.0)
+    fuel = 20.0 + 4.0 * np.cos(k / 71.0)
+    corners = np.array([[4.0, -6.0], [12.0, 1.0]])  # nodes (1,1) (1,2) (2,1) (2,2)
+    tt = np.clip((speed - 1500.0) / 500.0, 0, 1)
+    uu = np.clip((fuel - 15.0) / 10.0, 0, 1)
+    drift = ((1 - tt) * (1 - uu) * corners[0, 0] + (1 - tt) * uu * corners[0, 1]
+             + tt * (1 - uu) * corners[1, 0] + tt * uu * corners[1, 1])
+    truth = 250.0 + 30.0 * np.sin(k / 11.0)
+    sensor = lagged_sensor(truth, a, d) + np.random.default_rng(0).normal(0.0, 0.5, n)
+    lr = MapLearner(DriftMap(SBP, FBP, process_var=1e-5, measurement_var=0.25), a=a,
+                    delay_steps=d)
+    run_learner(lr, np.zeros(n), truth - drift, sensor, speed, fuel, d)
+    np.testing.assert_allclose(lr.map.values[1:3, 1:3], corners, atol=0.3)
+
+
+def test_any_cut_of_the_steps_gives_the_same_numbers() -> None:
+    rng = np.random.default_rng(4)
+    n = 700
+    speed = 2000.0 + 600.0 * np.sin(np.arange(n) / 40.0)
+    speed[100:130] = np.nan
+    fuel = 25.0 + 15.0 * np.cos(np.arange(n) / 61.0)
+    theta = rng.normal(3.0, 0.5, n)
+    u = 200.0 + rng.normal(0.0, 5.0, n)
+    y = u + 3.0 + rng.normal(0.0, 2.0, n)
+    y[rng.random(n) < 0.1] = np.nan
+
+    def make() -> MapLearner:
+        return MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8)
+
+    one = make()
+    whole, snaps = one.run(theta, u, y, speed, fuel, marks=[0, 5, 300, 700])
+    assert len(snaps) == 4
+    pieces = make()
+    cuts = [0, 1, 2, 3, 40, 41, 200, 333, 699, 700]
+    got = np.concatenate([pieces.run(*(x[i:j] for x in (theta, u, y, speed, fuel)))[0]
+                          for i, j in zip(cuts, cuts[1:])])
+    np.testing.assert_array_equal(got, whole)
+    np.testing.assert_array_equal(pieces.map.values, one.map.values)
+    np.testing.assert_array_equal(pieces.map.variances, one.map.variances)
+    assert pieces.counters == one.counters
+    stepwise = make()
+    got1 = np.concatenate([stepwise.run(*(x[i:i + 1] for x in (theta, u, y, speed, fuel)))[0]
+                           for i in range(n)])
+    np.testing.assert_array_equal(got1, whole)
+    np.testing.assert_array_equal(np.array(snaps[-1][1]), one.map.values.ravel())
+
+
+def test_learner_bounds_at_the_extreme_settings() -> None:
+    """Every allowed max_var / initial_var / measurement_var / process_var, and absurd sensor
+    values: values stay within ±value_limit, variances finite within [VAR_MIN, max_var], no
+    numpy warning (issue 15 item 4: 1e300 gave a math domain error and a -inf variance)."""
+    rng = np.random.default_rng(5)
+    n = 3000
+    speed = 2000.0 + 900.0 * np.sin(np.arange(n) / 30.0)
+    fuel = 25.0 + 19.0 * np.cos(np.arange(n) / 47.0)
+    for kw in ({"max_var": VAR_MAX, "initial_var": VAR_MAX},
+               {"max_var": VAR_MAX, "initial_var": VAR_MAX, "measurement_var": VAR_MIN},
+               {"max_var": VAR_MIN, "initial_var": VAR_MIN, "measurement_var": VAR_MAX},
+               {"process_var": VAR_MAX, "max_var": VAR_MAX, "initial_var": 1.0},
+               {"measurement_var": VAR_MIN, "process_var": 0.0}):
+        for y_scale in (1.0, 1e6, 1e300):
+            m = DriftMap(SBP, FBP, value_limit=5500.0, **kw)  # type: ignore[arg-type]
+            lr = MapLearner(m, a=0.9, delay_steps=8)
+            y = y_scale * rng.choice([-1.0, 1.0], n) * rng.random(n)
+            with np.errstate(all="raise"):
+                lr.run(np.zeros(n), np.full(n, 100.0), y, speed, fuel)
+            v = m.values[np.isfinite(m.values)]
+            assert v.size and np.all(np.abs(v) <= 5500.0), kw
+            p = m.variances
+            assert np.all(np.isfinite(p)) and np.all(p >= VAR_MIN) and np.all(p <= m.settings.max_var)
+            DriftMap.from_dict(m.to_dict(), SBP, FBP)  # what --map-out writes, --map-in reads
 
 
 # --------------------------------------------------------------------------- bad input
@@ -451,50 +513,42 @@ def test_non_finite_inputs_never_change_the_map() -> None:
     with pytest.raises(ValueError, match="weight"):
         m.update(2000.0, 25.0, 1.0, weight=-1.0)
 
-    gain = steady_state_gain(0.9, 1.0)
-    lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8, gain=gain)
-    for _ in range(100):
-        lr.step(NAN, 2000.0, 25.0)
-    assert lr.invalid_theta_steps == 100 and lr.map.coverage == 0.0
-    for _ in range(60):
-        lr.step(3.0, 2000.0, 25.0)
-    assert lr.learned_steps > 0
-    # An invalid point (NaN, inf, negative = implausible) stops learning for exactly the W
-    # steps whose window contains it, and never enters the map itself (a clamped (-5, 25)
-    # would start node (0, 2), a clamped (2000, inf) node (2, 4)).
-    d, w = lr.delay_steps, lr.window_steps
+    # The learner: no sensor sample -> nothing learned; an invalid operating point (NaN, inf,
+    # negative = implausible) never enters the map (a clamped (-5, 25) would start node (0, 2),
+    # a clamped (2000, inf) node (2, 4)).
+    lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8)
+    n = 320
+    ones = np.ones(n)
+    lr.run(3.0 * ones, 100.0 * ones, np.full(n, NAN), 2000.0 * ones, 25.0 * ones)
+    assert lr.map.coverage == 0.0 and lr.learned_steps == 0
+    assert lr.no_sensor_steps == n - lr.pending_steps
+    assert "no sensor sample" in lr.status()
+    lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8)
     for bad in [(NAN, 25.0), (2000.0, math.inf), (-5.0, 25.0), (2000.0, -1.0)]:
-        statuses = [lr.step(3.0, *bad)] + [lr.step(3.0, 2000.0, 25.0) for _ in range(d + w + 5)]
-        assert statuses[:d] == [StepStatus.LEARNED] * d  # θ̂ of the steady point before it
-        assert statuses[d:d + w] == [StepStatus.INVALID_OP] * w
-        assert statuses[d + w:] == [StepStatus.LEARNED] * 6
-        assert lr.map.coverage == pytest.approx(1 / 25)
-        assert lr.map.values[2, 2] == pytest.approx(3.0)
-    assert lr.invalid_op_steps == 4 * w
-    # estimate: invalid point -> fallback m + θ̂
-    assert lr.estimate(100.0, NAN, 25.0, 7.0) == (107.0, False)
-    assert lr.estimate(100.0, -3.0, 25.0, 7.0) == (107.0, False)
-    v, used = lr.estimate(100.0, 2000.0, 25.0, 7.0)
-    assert used and v == pytest.approx(103.0)
-    assert lr.estimate(100.0, 1000.0, 5.0, 7.0) == (107.0, False)  # node never learned
-    assert lr.fallback_estimates == 3 and lr.map_estimates == 1
+        out = lr.run(3.0 * ones, 100.0 * ones, 103.0 * ones, bad[0] * ones, bad[1] * ones)[0]
+        assert lr.map.coverage == 0.0 and np.isnan(out).all()
+    assert lr.invalid_op_steps >= 4 * n - 2 * 32
+    assert "no valid operating point" in lr.status()
+    lr.run(3.0 * ones, 100.0 * ones, 103.0 * ones, 2000.0 * ones, 25.0 * ones)
+    assert lr.map.coverage == pytest.approx(1 / 25)
+    assert lr.map.values[2, 2] == pytest.approx(3.0, abs=0.05)
 
 
 def test_learning_off_freezes_the_map_but_it_is_still_used() -> None:
-    gain = steady_state_gain(0.9, 1.0)
-    lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8, gain=gain)
-    for _ in range(100):
-        lr.step(4.0, 2000.0, 25.0)
+    lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8)
+    n = 320
+    ones = np.ones(n)
+    lr.run(0.0 * ones, 100.0 * ones, 104.0 * ones, 2000.0 * ones, 25.0 * ones)
+    assert lr.map.values[2, 2] == pytest.approx(4.0, abs=0.05)
     lr.learning = False
     snap = lr.map.to_dict()
-    for _ in range(100):
-        assert lr.step(50.0, 2000.0, 25.0) is StepStatus.FROZEN
+    out = lr.run(0.0 * ones, 100.0 * ones, 150.0 * ones, 2000.0 * ones, 25.0 * ones)[0]
     assert lr.map.to_dict() == snap  # values, variances (no ageing) and counts
-    assert lr.frozen_steps == 100
-    assert lr.estimate(100.0, 2000.0, 25.0, 50.0) == (pytest.approx(104.0), True)
+    assert lr.frozen_steps >= n - 32
+    assert np.isfinite(out).all()
     lr.learning = True
-    lr.step(50.0, 2000.0, 25.0)
-    assert lr.last_status is StepStatus.LEARNED and lr.map.values[2, 2] > 4.0
+    lr.run(0.0 * ones, 100.0 * ones, 150.0 * ones, 2000.0 * ones, 25.0 * ones)
+    assert lr.map.values[2, 2] > 4.0
     lr.reset()
     assert lr.map.coverage == 0.0 and lr.learned_steps > 0  # counters describe the steps
 
@@ -560,7 +614,9 @@ def corrupt(edit: Any) -> dict[str, Any]:
         (lambda d: d["variances"][0].__setitem__(0, math.inf), "variances.*finite"),
         (lambda d: d["variances"][0].__setitem__(0, -1.0), "variances.*> 0"),
         (lambda d: d["variances"][0].__setitem__(0, NAN), "variances.*finite"),
-        (lambda d: d["values"][0].__setitem__(0, math.inf), "values.*finite or NaN"),
+        (lambda d: d["values"][0].__setitem__(0, math.inf), "values.*NaN or within"),
+        (lambda d: d["values"][0].__setitem__(0, 1e308), r"values\[0\]\[0\] must be NaN or within ±5500"),
+        (lambda d: d["values"][1].__setitem__(1, -5501.0), "within ±5500 ppm"),
         (lambda d: d["values"][2].__setitem__(3, "x"), "real number"),
         (lambda d: d["counts"][0].__setitem__(0, -2), "counts.*integer >= 0"),
         (lambda d: d["counts"][0].__setitem__(0, 1.5), "counts.*integer"),
@@ -603,24 +659,25 @@ def test_other_grid_rejected(tmp_path: Path) -> None:
 
 
 def test_learner_checkpoint_round_trip() -> None:
-    gain = steady_state_gain(0.9, 1.0)
-    lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8, gain=gain)
-    for k in range(400):
-        op = (2000.0, 25.0) if k < 200 else (1000.0, 45.0)
-        lr.step(3.0 if k < 200 else -6.0, *op)
+    lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8)
+    n = 400
+    k = np.arange(n)
+    sp = np.where(k < 200, 2000.0, 1000.0)
+    fu = np.where(k < 200, 25.0, 45.0)
+    lr.run(np.zeros(n), np.full(n, 100.0), np.where(k < 200, 103.0, 94.0), sp, fu)
     state = yaml.safe_load(yaml.safe_dump(lr.to_dict()))  # through YAML, as in a state file
-    lr2 = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8, gain=gain)
+    lr2 = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8)
     lr2.load_dict(state)
     np.testing.assert_array_equal(lr2.map.values, lr.map.values)
     np.testing.assert_allclose(lr2.map.variances, lr.map.variances)
     np.testing.assert_array_equal(lr2.map.counts, lr.map.counts)
     assert lr2.counters == lr.counters
-    # The history is not in the checkpoint: the restored learner resumes after a full window.
-    statuses = [lr2.step(-6.0, 1000.0, 45.0) for _ in range(40)]
-    first = statuses.index(StepStatus.LEARNED)
-    assert first == lr2.attribution_steps + lr2.settle_steps
-    assert lr2.learned_steps == lr.learned_steps + 40 - first
-    other = MapLearner(DriftMap(SBP[:3], FBP), a=0.9, delay_steps=8, gain=gain)
+    assert lr2.map.values[0, 4] == pytest.approx(-6.0, abs=0.1)
+    # A 0.2 checkpoint's counters load (the old names are ignored).
+    old = dict(state, counters={"learned_steps": 5, "gated_steps": 7, "invalid_theta_steps": 1})
+    lr2.load_dict(old)
+    assert lr2.learned_steps == 5
+    other = MapLearner(DriftMap(SBP[:3], FBP), a=0.9, delay_steps=8)
     with pytest.raises(ValueError, match="grid differs"):
         other.load_dict(state)
     bad = dict(state, counters={"learned_steps": -1})
@@ -628,6 +685,10 @@ def test_learner_checkpoint_round_trip() -> None:
         lr2.load_dict(bad)
     with pytest.raises(ValueError, match="lacks the key: map"):
         lr2.load_dict({"counters": {}})
+    huge = yaml.safe_load(yaml.safe_dump(lr.to_dict()))
+    huge["map"]["values"][2][2] = 1e308
+    with pytest.raises(ValueError, match=r"values\[2\]\[2\] must be NaN or within"):
+        lr2.load_dict(huge)
 
 
 # --------------------------------------------------------------------------- end to end
@@ -644,7 +705,7 @@ def true_nodes(seed: int) -> np.ndarray:
 
 def bench(
     seed: int, model_noise: float, sensor_noise: float = 4.0, duration: float = 1200.0,
-    ageing: float = 10.0,
+    ageing: float = 10.0, noise_ratio: float = 1.0,
 ) -> dict[str, float]:
     """Dwell 8-15 s at random grid nodes, 1-2 s ramps between them; true drift = bilinear of a
     true node table at the true point + a uniform ageing ramp of ``ageing`` ppm over the run.
@@ -691,17 +752,20 @@ def bench(
         x_lag = e * x_lag + (1.0 - e) * u
         z[i] = x_lag
     sensor = z[sub - 1::sub] + rng.normal(0.0, sensor_noise, steps)
-    obs = DriftObserver(a=a, delay_steps=d, noise_ratio=1.0)
-    lr = MapLearner(DriftMap(SBP, FBP), a=a, delay_steps=d, gain=obs.gain)
+    obs = DriftObserver(a=a, delay_steps=d, noise_ratio=noise_ratio)
+    lr = MapLearner(DriftMap(SBP, FBP), a=a, delay_steps=d)
     sp_meas = sp + rng.normal(0.0, 3.0, steps)
     fu_meas = fu + rng.normal(0.0, 0.1, steps)
-    est_obs, est_map = np.empty(steps), np.empty(steps)
+    thetas, us = np.empty(steps), np.empty(steps)
     for i in range(steps):
-        m_i, n_i, f_i = float(model[i]), float(sp_meas[i]), float(fu_meas[i])
-        theta = obs.step(m_i, float(sensor[i]))
-        lr.step(theta, n_i, f_i)
-        est_obs[i] = m_i + theta
-        est_map[i] = lr.estimate(m_i, n_i, f_i, theta)[0]
+        thetas[i] = obs.step(float(model[i]), float(sensor[i]))
+        us[i] = obs.delayed_model
+    mv = lr.run(thetas, us, sensor, sp_meas, fu_meas)[0]
+    # The estimate of step i's model value uses the state after step i - 1 (as the node).
+    th_prev = np.concatenate(([0.0], thetas[:-1]))
+    mv_prev = np.concatenate(([NAN], mv[:-1]))
+    est_obs = model + th_prev
+    est_map = np.where(np.isfinite(mv_prev), model + mv_prev, est_obs)
     half = steps // 2
     post = np.zeros(steps, dtype=bool)
     for c in changes:
@@ -718,13 +782,15 @@ def bench(
         "post_obs": float(np.median(np.abs(err_obs[post]))),
         "post_map": float(np.median(np.abs(err_map[post]))),
         "map_rmse": rms(map_err), "map_nan": float(np.isnan(map_err).sum()),
-        "learned_share": lr.learned_steps / steps,
+        "learned_share": lr.learned_steps / steps, "dwelled": float(dwelled.sum()),
     }
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_end_to_end_map_beats_the_observer(seed: int) -> None:
-    r = bench(seed, model_noise=1.0)
+@pytest.mark.parametrize("seed,rho", [(0, 1.0), (1, 1.0), (2, 1.0), (0, 7e-5)])
+def test_end_to_end_map_beats_the_observer(seed: int, rho: float) -> None:
+    """Also at the small noise ratio tune picks for a slow drift (7e-5: θ̂ settles over
+    minutes, longer than any dwell), where the 0.2 learner learned 0 nodes."""
+    r = bench(seed, model_noise=1.0, noise_ratio=rho)
     print(seed, {k: round(v, 3) for k, v in r.items()})
     assert r["map_nan"] == 0
     assert r["map_rmse"] < 5.0  # ppm, incl. ageing of nodes not visited lately

@@ -36,8 +36,7 @@ def inputs(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 def test_steps_equal_a_hand_loop_of_the_parts() -> None:
     """drift, aligned (eq. 26), drift_std and map value per step equal the parts looped by
     hand: skip a step without a model value, DriftObserver.step, u + theta, DriftStd.step,
-    MapLearner.step with theta only W steps after the end of an outage (> L steps without a
-    sensor update; the start is one), DriftMap.value."""
+    MapLearner.run one step at a time with the sensor value only where it updated θ̂."""
     x = inputs(1500)
     pipe = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
     got = pipe.run_steps(x["t"], x["model"], x["sensor"], x["speed"], x["fuel"])
@@ -45,28 +44,23 @@ def test_steps_equal_a_hand_loop_of_the_parts() -> None:
     obs = DriftObserver(0.9, 8, 1.0, max_delay_steps=50)
     ds = DriftStd(0.9, 1.0)
     dm = DriftMap(SBP, FBP)
-    lr = MapLearner(dm, a=0.9, delay_steps=8, gain=obs.gain)
+    lr = MapLearner(dm, a=0.9, delay_steps=8)
     ref: dict[str, list[float]] = {"t": [], "drift": [], "aligned": [], "std": [], "map": []}
-    gap, since = 10**9, 0
     for t, m, y, s, f in zip(*(x[k].tolist() for k in ("t", "model", "sensor", "speed",
                                                          "fuel"))):
         if m != m:
             continue
         before = obs.drift
+        n_before = obs.updates
         obs.step(m, y)
-        updated = y == y
-        if updated:
-            since = 1 if gap > lr.lag_steps else since + 1
-            gap = 0
-        else:
-            gap += 1
-            since = 0 if gap > lr.lag_steps else since + 1
-        lr.step(obs.drift if since >= lr.window_steps else math.nan, s, f)
+        updated = obs.updates > n_before
+        mv = lr.run(np.array([obs.drift]), np.array([obs.delayed_model]),
+                    np.array([y if updated else math.nan]), np.array([s]), np.array([f]))[0]
         ref["t"].append(t)
         ref["drift"].append(obs.drift)
         ref["aligned"].append(obs.delayed_model + obs.drift)
         ref["std"].append(ds.step(before, obs.drift, updated))
-        ref["map"].append(dm.value(s, f))
+        ref["map"].append(float(mv[0]))
     np.testing.assert_array_equal(got.t_ns, ref["t"])
     np.testing.assert_allclose(got.drift, ref["drift"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.aligned, ref["aligned"], rtol=0, atol=1e-9)
@@ -111,23 +105,25 @@ def test_hold_keeps_theta_and_predicts() -> None:
     assert np.all(np.diff(out.drift_std) > 0) and out.drift_std[0] > std  # uncertainty grows
 
 
-def test_no_learning_from_a_theta_the_sensor_has_not_informed() -> None:
-    """Warm-up (sensor NaN) at a steady operating point: theta-hat is initial_drift, not a
-    measurement; nothing is learned until the sensor has updated it for W steps."""
+def test_learning_from_the_sensor_at_a_tiny_noise_ratio() -> None:
+    """Warm-up (sensor NaN) at a steady operating point: nothing is learned. Then at
+    noise_ratio 1e-5 θ̂ gets less than half way in 150 steps, yet the map learns the 40 ppm the
+    sensor shows at the point (the 0.2 learner waited for θ̂ to settle: nothing)."""
     n = 300
     t = np.arange(n, dtype=np.int64) * P
     model = np.full(n, 100.0)
     sensor = np.full(n, 140.0)
     sensor[:150] = np.nan
-    pipe = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
+    pipe = StepPipeline.from_params(Params.create(noise_ratio=1e-5),
+                                    drift_map=DriftMap(SBP, FBP))
     lr = pipe.learner
     assert lr is not None
     pipe.run_steps(t[:150], model[:150], sensor[:150], np.full(150, 2000.0), np.full(150, 25.0))
-    assert lr.learned_steps == 0 and pipe.unsettled_steps == 150
-    assert math.isnan(lr.map.values[1, 1])
+    assert lr.learned_steps == 0 and math.isnan(lr.map.values[1, 1])
     pipe.run_steps(t[150:], model[150:], sensor[150:], np.full(150, 2000.0), np.full(150, 25.0))
-    assert lr.learned_steps == 150 - lr.window_steps + 1
-    assert lr.map.values[1, 1] == pytest.approx(40.0, abs=1.0)  # the settled drift only
+    assert abs(pipe.drift) < 20.0  # far from settled at 40
+    assert lr.learned_steps > 100
+    assert lr.map.values[1, 1] == pytest.approx(40.0, abs=1.0)
 
 
 def test_estimates_use_the_last_step_strictly_before_and_fall_back() -> None:
@@ -163,21 +159,16 @@ def test_bad_operating_point_no_learning_and_fallback(bad: float) -> None:
     lr = pipe.learner
     assert lr is not None
     pipe.run_steps(t[:200], model[:200], sensor[:200], speed[:200], np.full(200, 25.0))
-    learned = lr.learned_steps
-    assert learned > 0
+    assert lr.learned_steps > 0
     speed[200:] = bad
-    d = pipe.observer.delay_steps
-    # theta-hat of the next d steps still describes the points before the bad input.
-    out1 = pipe.run_steps(t[200:200 + d], model[200:200 + d], sensor[200:200 + d],
-                          speed[200:200 + d], np.full(d, 25.0))
-    assert lr.learned_steps == learned + d
     before = lr.map.values.copy()
-    out2 = pipe.run_steps(t[200 + d:], model[200 + d:], sensor[200 + d:], speed[200 + d:],
-                          np.full(200 - d, 25.0))
-    assert lr.learned_steps == learned + d
-    assert lr.invalid_op_steps == 200 - d
-    np.testing.assert_array_equal(lr.map.values, before)
-    assert np.isnan(out1.map_value).all() and np.isnan(out2.map_value).all()
+    invalid = lr.invalid_op_steps
+    out = pipe.run_steps(t[200:], model[200:], sensor[200:], speed[200:], np.full(200, 25.0))
+    # Only the one node seen before learns (from the sensor's memory of it); no other starts.
+    assert lr.map.coverage == pytest.approx(1 / 9)
+    assert lr.map.values[1, 1] == pytest.approx(before[1, 1], abs=0.5)
+    assert lr.invalid_op_steps - invalid >= 200 - lr.block_steps - pipe.observer.delay_steps
+    assert np.isnan(out.map_value).all()
     _, est_map = pipe.estimate(100.0)
     assert est_map == 100.0 + pipe.drift  # the documented fallback
     assert lr.fallback_estimates == 1
@@ -198,16 +189,15 @@ def test_retune_validates_everything_first() -> None:
     pipe = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
     lr = pipe.learner
     assert lr is not None
-    window = lr.window_steps
     with pytest.raises(ValueError, match="noise_ratio"):
         pipe.retune(a=0.5, noise_ratio=0.0)
-    assert pipe.observer.a == 0.9 and lr.a == 0.9 and lr.window_steps == window
+    assert pipe.observer.a == 0.9 and lr.a == 0.9
     with pytest.raises(ValueError, match="drift_std_window"):
         pipe.retune(a=0.5, drift_std_window=1)
     assert pipe.observer.a == 0.9
     pipe.retune(a=0.8, delay_steps=5, noise_ratio=0.5)
     assert (pipe.observer.a, pipe.observer.delay_steps, pipe.observer.noise_ratio) == (0.8, 5, 0.5)
-    assert lr.a == 0.8 and lr.delay_steps == 5 and lr.gain == pipe.observer.gain
+    assert lr.a == 0.8 and lr.delay_steps == 5
 
 
 def test_checkpoint_is_json_and_restores_the_map() -> None:

@@ -71,7 +71,9 @@ def test_outputs_metrics_and_the_learned_map(benches: dict[str, Path], tmp_path:
     dm = res["drift_map"]
     assert dm["map_out"] == str(m) and dm["coverage"] > 0.8
     c = dm["counters"]
-    assert c["learned_steps"] > 1000 and c["gated_steps"] > 0 and c["invalid_op_steps"] == 0
+    assert c["learned_steps"] > 1000 and c["no_sensor_steps"] > 0
+    assert c["invalid_op_steps"] == res["drift_map"]["learner"]["delay_steps"]  # the start
+    assert dm["status"].startswith(f"{dm['learned_nodes']} of 25 nodes learned")
     with open_bag(benches["a"]) as bag:
         n_model = bag.topics["nox/model"].count
     assert c["map_estimates"] + c["fallback_estimates"] == n_model  # one per model message

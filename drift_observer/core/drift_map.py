@@ -641,7 +641,7 @@ class DriftMap:
         """
         nf = self._nf
         var = self._vars_now().tolist()
-        val = self._val.tolist()
+        val = _nan_list(self._val)
         cnt = self._cnt.tolist()
         rows = range(len(self._sbp))
         return {
@@ -736,6 +736,12 @@ class DriftMap:
         self._now = 0
 
 
+def _nan_list(values: FloatArray) -> list[float]:
+    """``values`` as a list of floats, every NaN the one ``math.nan`` object (so two lists of
+    the same map compare equal)."""
+    return [math.nan if v != v else v for v in values.tolist()]
+
+
 def _grid(name: str, rows: object, shape: tuple[int, int]) -> list[float]:
     """``rows`` (a list of ``shape[0]`` lists of ``shape[1]`` numbers) flattened, speed-major."""
     if not isinstance(rows, (Sequence, np.ndarray)) or isinstance(rows, (str, bytes)):
@@ -772,7 +778,7 @@ def map_array(drift_map: DriftMap) -> tuple[tuple[tuple[str, int, int], ...], li
     """
     n, m = drift_map.shape
     dims = ((ARRAY_LABELS[0], n, n * m), (ARRAY_LABELS[1], m, m))
-    return dims, [float(v) for v in drift_map.values.ravel()]
+    return dims, _nan_list(drift_map._val)
 
 
 def values_from_array(dims: Sequence[tuple[str, int, int]], data: Sequence[float]) -> FloatArray:
@@ -1053,6 +1059,8 @@ class MapLearner:
         self._z = 0.0
         self._g: FloatArray = np.zeros(drift_map._size)
         self._spread = math.inf  # σ_θ² of eq. (E): inf = the map alone
+        #: Steps processed (in completed blocks).
+        self.steps = 0
         #: Steps whose sensor sample entered the map.
         self.learned_steps = 0
         #: Steps without a sensor sample (warm-up, outage, hold_drift): nothing to learn from.
@@ -1127,6 +1135,7 @@ class MapLearner:
     def counters(self) -> dict[str, int]:
         """All counters by name."""
         return {
+            "steps": self.steps,
             "learned_steps": self.learned_steps,
             "no_sensor_steps": self.no_sensor_steps,
             "invalid_op_steps": self.invalid_op_steps,
@@ -1144,7 +1153,7 @@ class MapLearner:
             return f"{n} of {m._size} nodes learned from {self.learned_steps} sensor samples"
         if not self.learning and self.frozen_steps:
             return "nothing learned: learning is off (drift_map.learning false)"
-        seen = self.learned_steps + self.no_sensor_steps + self.frozen_steps
+        seen = self.steps
         if self.invalid_op_steps >= seen > 0:
             return ("nothing learned: no valid operating point (engine/speed, engine/fuel_mass "
                     "missing, stale or outside drift_map.speed_range / fuel_range)")
@@ -1255,6 +1264,7 @@ class MapLearner:
         st = m._settings
         n = th.size
         ny = int(np.count_nonzero(have_y))
+        self.steps += n
         self.invalid_op_steps += n - int(np.count_nonzero(op_ok))
         self.no_sensor_steps += n - ny
         if not self._started:

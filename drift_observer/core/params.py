@@ -16,6 +16,8 @@ from typing import Any, NamedTuple
 from .drift_map import (
     DEFAULT_FUEL_BREAKPOINTS,
     DEFAULT_SPEED_BREAKPOINTS,
+    VAR_MAX,
+    VAR_MIN,
     MapSettings,
     validate_breakpoints,
 )
@@ -179,26 +181,30 @@ PARAMS: tuple[ParamSpec, ...] = (
               "falls back to m + drift.", lo=0.0, lo_open=True, hi_open=True),
     ParamSpec("drift_map.process_var", float, _MAP_SETTINGS.process_var, "ppm^2",
               "Random-walk variance added to every node per filter step (forgetting: how "
-              "fast the map follows ageing).", read_only=True, lo=0.0, hi_open=True),
+              "fast the map follows ageing); also the common offset's per step. At most 1e8 "
+              "ppm^2 (a variance beyond the valid_range span squared says nothing more).",
+              read_only=True, lo=0.0, hi=VAR_MAX),
     ParamSpec("drift_map.measurement_var", float, _MAP_SETTINGS.measurement_var, "ppm^2",
-              "Variance of the drift estimate as a measurement of a node.", read_only=True,
-              lo=0.0, lo_open=True, hi_open=True),
+              "Variance of a sensor sample about the map's prediction (sensor noise and model "
+              "error through the lag); 1e-6 .. 1e8 ppm^2 keeps the update's information form "
+              "finite.", read_only=True, lo=VAR_MIN, hi=VAR_MAX),
     ParamSpec("drift_map.initial_var", float, _MAP_SETTINGS.initial_var, "ppm^2",
-              "Prior variance of a node's first value.", read_only=True,
-              lo=0.0, lo_open=True),  # hi: max_var
+              "Prior variance of a node's first value (1e-6 .. max_var).", read_only=True,
+              lo=VAR_MIN),  # hi: max_var
     ParamSpec("drift_map.max_var", float, _MAP_SETTINGS.max_var, "ppm^2",
-              "Cap of every node's variance (bounded forgetting).", read_only=True,
-              lo=0.0, lo_open=True, hi_open=True),
+              "Cap of every node's variance (bounded forgetting), 1e-6 .. 1e8 ppm^2.",
+              read_only=True, lo=VAR_MIN, hi=VAR_MAX),
     ParamSpec("drift_map.init_weight", float, _MAP_SETTINGS.init_weight, "",
               "Interpolation weight from which a node that has never learned is needed "
               "(the map estimate then falls back) and is started by a measurement.",
               read_only=True, lo=0.0, hi=0.25),
     ParamSpec("drift_map.steady_tol", float, 0.1, "",
-              "Steadiness band of the operating point for learning, as a share of the grid "
-              "spacing.", read_only=True, lo=0.0, lo_open=True, hi_open=True),
+              "Unused since 0.3 (the map learns from the sensor's innovation, without "
+              "steadiness gating); accepted so older params files load.", read_only=True,
+              lo=0.0, lo_open=True, hi_open=True),
     ParamSpec("drift_map.settle_tol", float, 0.02, "",
-              "Residual share of a drift step after which the drift estimate counts as "
-              "settled (sets the learning window).", read_only=True,
+              "Unused since 0.3 (no settling window); accepted so older params files load.",
+              read_only=True,
               lo=0.0, hi=1.0, lo_open=True, hi_open=True),
     ParamSpec("drift_map.speed_range", tuple, (0.0, 10000.0), "rpm",
               "[lo, hi]: plausible engine speeds; others: no learning, fallback (counted).",
@@ -357,7 +363,7 @@ class Params:
             b = self.drift_bound
             return Bounds(-b, b, False, False, "valid_range span")
         if name == "drift_map.initial_var":
-            return Bounds(0.0, self.drift_map_max_var, True, False, "drift_map.max_var")
+            return Bounds(VAR_MIN, self.drift_map_max_var, False, False, "drift_map.max_var")
         return Bounds(spec.lo, spec.hi, spec.lo_open, spec.hi_open)
 
     def validate(self) -> None:
