@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 from pathlib import Path
@@ -30,10 +31,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drift_observer.core.drift_map import (
-    DriftMap,
-    MapLearner,
     VAR_MAX,
     VAR_MIN,
+    DriftMap,
+    MapLearner,
     MapSettings,
     lag_steps,
     load_map_yaml,
@@ -423,7 +424,7 @@ def test_any_cut_of_the_steps_gives_the_same_numbers() -> None:
     pieces = make()
     cuts = [0, 1, 2, 3, 40, 41, 200, 333, 699, 700]
     got = np.concatenate([pieces.run(*(x[i:j] for x in (theta, u, y, speed, fuel)))[0]
-                          for i, j in zip(cuts, cuts[1:])])
+                          for i, j in itertools.pairwise(cuts)])
     np.testing.assert_array_equal(got, whole)
     np.testing.assert_array_equal(pieces.map.values, one.map.values)
     np.testing.assert_array_equal(pieces.map.variances, one.map.variances)
@@ -457,7 +458,8 @@ def test_learner_bounds_at_the_extreme_settings() -> None:
             v = m.values[np.isfinite(m.values)]
             assert v.size and np.all(np.abs(v) <= 5500.0), kw
             p = m.variances
-            assert np.all(np.isfinite(p)) and np.all(p >= VAR_MIN) and np.all(p <= m.settings.max_var)
+            assert np.all(np.isfinite(p)) and np.all(p >= VAR_MIN)
+            assert np.all(p <= m.settings.max_var)
             DriftMap.from_dict(m.to_dict(), SBP, FBP)  # what --map-out writes, --map-in reads
 
 
@@ -615,7 +617,8 @@ def corrupt(edit: Any) -> dict[str, Any]:
         (lambda d: d["variances"][0].__setitem__(0, -1.0), "variances.*> 0"),
         (lambda d: d["variances"][0].__setitem__(0, NAN), "variances.*finite"),
         (lambda d: d["values"][0].__setitem__(0, math.inf), "values.*NaN or within"),
-        (lambda d: d["values"][0].__setitem__(0, 1e308), r"values\[0\]\[0\] must be NaN or within ±5500"),
+        (lambda d: d["values"][0].__setitem__(0, 1e308),
+         r"values\[0\]\[0\] must be NaN or within ±5500"),
         (lambda d: d["values"][1].__setitem__(1, -5501.0), "within ±5500 ppm"),
         (lambda d: d["values"][2].__setitem__(3, "x"), "real number"),
         (lambda d: d["counts"][0].__setitem__(0, -2), "counts.*integer >= 0"),
