@@ -943,6 +943,8 @@ BLOCK_STEPS = 32
 # Lag-filtered weights below this are folded into the known part of the prediction (exact: the
 # node's value at that time), so the active set stays the recently visited nodes.
 _G_TINY = 1e-9
+#: Sensor samples in the exponential window of the combination weight λ (eq. C).
+_COMBINE_WINDOW = 1000
 # A step counts as an update of a node when its lag-filtered weight is at least this.
 _COUNT_WEIGHT = 1e-3
 
@@ -1058,7 +1060,11 @@ class MapLearner:
         self._started = False
         self._z = 0.0
         self._g: FloatArray = np.zeros(drift_map._size)
-        self._spread = math.inf  # σ_θ² of eq. (E): inf = the map alone
+        self._zo = 0.0  # the observer-like predictor of eq. (C)
+        self._th_prev = 0.0
+        self._ca = 0.0  # the sums of eq. (C)
+        self._cb = 0.0
+        self._lam = 1.0  # λ of eq. (E)
         #: Steps processed (in completed blocks).
         self.steps = 0
         #: Steps whose sensor sample entered the map.
@@ -1218,7 +1224,7 @@ class MapLearner:
         op_ok = np.isfinite(s_del)
         corner_vals = np.empty((n, 4))
         corner_vars = np.empty((n, 4))
-        spread = np.empty(n)
+        lam = np.empty(n)
         st = m._settings
         b = self._block
         i = 0
@@ -1231,7 +1237,7 @@ class MapLearner:
             corner_vals[i:j] = m._val[ci]  # the map before these steps
             corner_vars[i:j] = np.minimum(m._var[ci] + (m._now - m._t[ci]) * st.process_var,
                                           st.max_var)
-            spread[i:j] = self._spread
+            lam[i:j] = self._lam
             self._pending.append((theta[i:j], u[i:j], y[i:j], idx_del[i:j], w_del[i:j],
                                   have_y[i:j], op_ok[i:j]))
             self._n_pending += j - i
@@ -1248,11 +1254,8 @@ class MapLearner:
             while ti < len(todo) and todo[ti] <= i:
                 snaps.append(map_array(m))
                 ti += 1
-        value, h = m._interpolate(corner_vals, w_now)
-        var = (h * h * corner_vars).sum(axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            blend = (value * spread + theta * var) / (spread + var)  # (E)
-        out: FloatArray = np.where(np.isfinite(spread) & np.isfinite(value), blend, value)
+        value, _ = m._interpolate(corner_vals, w_now)
+        out: FloatArray = np.where(lam == 1.0, value, lam * value + (1.0 - lam) * theta)  # (E)
         return out, snaps
 
     def _learn_block(
@@ -1273,7 +1276,8 @@ class MapLearner:
                 return
             k0 = int(first[0])
             self._started = True
-            self._z = float(y[k0])
+            self._z = self._zo = float(y[k0])
+            self._th_prev = float(th[k0])
             self._g = np.zeros(m._size)
             ny -= 1
             k0 += 1
@@ -1305,10 +1309,16 @@ class MapLearner:
         pw = self._pow[:n]
         zz = pw * self._z + tri @ x
         g_end = g * pw[-1]
+        th_prev = np.empty(n)
+        th_prev[0] = self._th_prev
+        th_prev[1:] = th[:-1]
+        zo = pw * self._zo + tri @ (u + th_prev)  # eq. (C): the same lag fed with θ̂
+        pred = zz
         if act.size:
             h = np.zeros((n, act.size))
             h[np.nonzero(mapped)[0], np.searchsorted(act, mi)] = wm[mapped]
             gg = np.multiply.outer(pw, g[act]) + tri @ h
+            pred = zz + gg @ val[act]  # the map's prediction before the block's update
             if ny and learning:
                 self._update(act, gg[have_y], y[have_y] - zz[have_y], ny, n)
             elif ny:
@@ -1323,19 +1333,18 @@ class MapLearner:
             g_end[tiny] = 0.0
         self._z = z_end
         self._g = g_end
-        self._spread = self._theta_spread(float(th[-1]))
-
-    def _theta_spread(self, theta: float) -> float:
-        """σ_θ² of eq. (E): how far θ̂ is, as an estimate, from the drift at a node —
-        ``mean (θ_q - θ̂)² - mean p_q`` over the nodes that learned (``p_q`` as of their last
-        update; >= 0; inf with fewer than two such nodes)."""
-        m = self._map
-        use = np.flatnonzero(m._cnt)
-        nq = use.size
-        if nq < 2 or not math.isfinite(theta):
-            return math.inf
-        dev = m._val[use] - theta
-        return max((float(dev @ dev) - float(m._var[use].sum())) / nq, 0.0)
+        self._zo = float(zo[-1])
+        self._th_prev = float(th[-1])
+        if ny:
+            yv = y[have_y]
+            e_obs = yv - zo[have_y]
+            diff = pred[have_y] - zo[have_y]  # = e_obs - e_map: the sensor noise cancels
+            beta = (1.0 - 1.0 / _COMBINE_WINDOW) ** ny
+            ca = beta * self._ca + float(e_obs @ diff)
+            cb = beta * self._cb + float(diff @ diff)
+            if math.isfinite(ca) and math.isfinite(cb):
+                self._ca, self._cb = ca, cb
+                self._lam = min(max(ca / cb, 0.0), 1.0) if cb > 0.0 else 1.0
 
     def _update(self, act: IntArray, gv: FloatArray, ey: FloatArray, ny: int, n: int) -> None:
         """(B1)-(B3) on the active nodes ``act`` and the block's common offset ``c``: rows
@@ -1388,7 +1397,8 @@ class MapLearner:
             fin = g != 0.0
             self._z += float(g[fin] @ val[fin])
         self._g = np.zeros(self._map._size)
-        self._spread = math.inf
+        self._ca = self._cb = 0.0
+        self._lam = 1.0
         self._map.reset()
 
     def restart(self) -> None:
@@ -1402,7 +1412,6 @@ class MapLearner:
         self._started = False
         self._z = 0.0
         self._g = np.zeros(self._map._size)
-        self._spread = math.inf
 
     # ----------------------------------------------------------------- checkpoints
 
