@@ -1053,6 +1053,7 @@ class MapLearner:
         self._a = 0.0
         self._d = 0
         self._hist_s: FloatArray = np.empty(0)
+        self._hist_th: FloatArray = np.empty(0)
         self._hist_f: FloatArray = np.empty(0)
         self._retune(a, delay_steps)
         self._pending: list[tuple[Any, ...]] = []
@@ -1061,7 +1062,6 @@ class MapLearner:
         self._z = 0.0
         self._g: FloatArray = np.zeros(drift_map._size)
         self._zo = 0.0  # the observer-like predictor of eq. (C)
-        self._th_prev = 0.0
         self._ca = 0.0  # the sums of eq. (C)
         self._cb = 0.0
         self._lam = 1.0  # λ of eq. (E)
@@ -1095,11 +1095,13 @@ class MapLearner:
         self._a, self._d = a_, d
         # The operating points of the last d steps (NaN: unknown), oldest first.
         keep_s, keep_f = self._hist_s[self._hist_s.size - d:], self._hist_f[self._hist_f.size - d:]
+        keep_t = self._hist_th[self._hist_th.size - d:]
         if d == 0:
-            keep_s = keep_f = np.empty(0)
+            keep_s = keep_f = keep_t = np.empty(0)
         pad = d - keep_s.size
         self._hist_s = np.concatenate((np.full(pad, math.nan), keep_s))
         self._hist_f = np.concatenate((np.full(pad, math.nan), keep_f))
+        self._hist_th = np.concatenate((np.full(d - keep_t.size, math.nan), keep_t))
         b = self._block
         k = np.arange(b)
         lag = np.subtract.outer(k, k)
@@ -1214,10 +1216,11 @@ class MapLearner:
         if d:
             hs = np.concatenate((self._hist_s, sp))
             hf = np.concatenate((self._hist_f, fu))
-            s_del, f_del = hs[:n], hf[:n]
-            self._hist_s, self._hist_f = hs[n:], hf[n:]
+            ht = np.concatenate((self._hist_th, theta))
+            s_del, f_del, th_del = hs[:n], hf[:n], ht[:n]
+            self._hist_s, self._hist_f, self._hist_th = hs[n:], hf[n:], ht[n:]
         else:
-            s_del, f_del = sp, fu
+            s_del, f_del, th_del = sp, fu, theta
         idx_now, w_now = m.corners(sp, fu)
         idx_del, w_del = m.corners(s_del, f_del)
         have_y = np.isfinite(y)
@@ -1239,7 +1242,7 @@ class MapLearner:
                                           st.max_var)
             lam[i:j] = self._lam
             self._pending.append((theta[i:j], u[i:j], y[i:j], idx_del[i:j], w_del[i:j],
-                                  have_y[i:j], op_ok[i:j]))
+                                  have_y[i:j], op_ok[i:j], th_del[i:j]))
             self._n_pending += j - i
             if self._n_pending == b:
                 parts = self._pending
@@ -1249,7 +1252,7 @@ class MapLearner:
                     self._learn_block(*parts[0])
                 else:
                     self._learn_block(*(np.concatenate([p[c] for p in parts])
-                                        for c in range(7)))
+                                        for c in range(8)))
             i = j
             while ti < len(todo) and todo[ti] <= i:
                 snaps.append(map_array(m))
@@ -1260,7 +1263,7 @@ class MapLearner:
 
     def _learn_block(
         self, th: FloatArray, u: FloatArray, y: FloatArray, idx: IntArray, w: FloatArray,
-        have_y: npt.NDArray[np.bool_], op_ok: npt.NDArray[np.bool_],
+        have_y: npt.NDArray[np.bool_], op_ok: npt.NDArray[np.bool_], th_del: FloatArray,
     ) -> None:
         """Eqs. (M2), (B1)-(B3) over one block of ``B`` steps (class docstring)."""
         m = self._map
@@ -1277,13 +1280,13 @@ class MapLearner:
             k0 = int(first[0])
             self._started = True
             self._z = self._zo = float(y[k0])
-            self._th_prev = float(th[k0])
             self._g = np.zeros(m._size)
             ny -= 1
             k0 += 1
             if k0 == n:
                 return
             th, u, y, idx, w, have_y = th[k0:], u[k0:], y[k0:], idx[k0:], w[k0:], have_y[k0:]
+            th_del = th_del[k0:]
             n -= k0
         val = m._val
         learning = self.learning
@@ -1309,10 +1312,8 @@ class MapLearner:
         pw = self._pow[:n]
         zz = pw * self._z + tri @ x
         g_end = g * pw[-1]
-        th_prev = np.empty(n)
-        th_prev[0] = self._th_prev
-        th_prev[1:] = th[:-1]
-        zo = pw * self._zo + tri @ (u + th_prev)  # eq. (C): the same lag fed with θ̂
+        # Eq. (C): the same lag fed with the causal m + θ̂ of the time the sensor shows.
+        zo = pw * self._zo + tri @ (u + np.where(np.isnan(th_del), th, th_del))
         pred = zz
         if act.size:
             h = np.zeros((n, act.size))
@@ -1334,7 +1335,6 @@ class MapLearner:
         self._z = z_end
         self._g = g_end
         self._zo = float(zo[-1])
-        self._th_prev = float(th[-1])
         if ny:
             yv = y[have_y]
             e_obs = yv - zo[have_y]
@@ -1407,6 +1407,7 @@ class MapLearner:
         map and the counters are kept."""
         self._hist_s = np.full(self._d, math.nan)
         self._hist_f = np.full(self._d, math.nan)
+        self._hist_th = np.full(self._d, math.nan)
         self._pending = []
         self._n_pending = 0
         self._started = False
