@@ -11,9 +11,11 @@ the outputs:
   of each ramp, second half);
 * the learned map (``--map-out``) against the true one at the visited nodes, at the end (RMSE,
   ppm; the true drift there includes the ageing up to the end);
-* replay throughput (input messages per second) with the map on and off.
+* replay throughput (input messages per second) with the map on and off, the fastest of
+  ``--repeats`` alternating runs of each (goal: with the map >= 0.8x of without).
 
     .venv/bin/python benchmarks/bench_map.py [--seeds 0 1 2] [--duration 1200] [--model-noise 1]
+        [--repeats 3]
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _run(root: Path, seed: int, duration: float, model_noise: float) -> dict[str, float]:
+def _run(root: Path, seed: int, duration: float, model_noise: float,
+         repeats: int = 3) -> dict[str, float]:
     from drift_observer.core.drift_map import load_map_yaml
     from drift_observer.core.params import Params
     from drift_observer.io.bags import read_scenario, read_series
@@ -41,13 +44,16 @@ def _run(root: Path, seed: int, duration: float, model_noise: float) -> dict[str
                                      model_noise=model_noise))
     off = Params()
     on = Params.create(**{"drift_map.enabled": True})
-    t0 = time.perf_counter()
-    r_off = replay_bag(bag, root / f"off-{seed}", off)
-    t_off = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    r_on = replay_bag(bag, root / f"on-{seed}", on, map_out=root / f"map-{seed}.yaml")
-    t_on = time.perf_counter() - t0
-    out = root / f"on-{seed}"
+    # Alternating runs, the fastest of each (the machine is shared: the least disturbed run).
+    t_off = t_on = float("inf")
+    for rep in range(repeats):
+        t0 = time.perf_counter()
+        r_off = replay_bag(bag, root / f"off-{seed}-{rep}", off)
+        t_off = min(t_off, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        r_on = replay_bag(bag, root / f"on-{seed}-{rep}", on, map_out=root / f"map-{seed}.yaml")
+        t_on = min(t_on, time.perf_counter() - t0)
+    out = root / f"on-{seed}-{repeats - 1}"
     truth = read_series(out, "nox/truth")
     est = read_series(out, "nox/estimate")
     est_map = read_series(out, "nox/estimate_map")
@@ -95,6 +101,7 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--duration", type=float, default=1200.0)
     ap.add_argument("--model-noise", type=float, default=1.0)
+    ap.add_argument("--repeats", type=int, default=3, help="timed replays per mode (3)")
     ap.add_argument("--keep", type=Path, help="build the bags here and keep them")
     args = ap.parse_args()
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench_map."))
@@ -108,7 +115,7 @@ def main() -> int:
         print(f"{'':>4} | {'m+θ̂':>7} {'map':>6} {'ratio':>6} | {'m+θ̂':>9} {'map':>8} "
               f"{'ratio':>8} | {'RMSE':>6} {'nodes':>9} | {'map off':>10} {'on':>10}")
         for seed in args.seeds:
-            r = _run(root, seed, args.duration, args.model_noise)
+            r = _run(root, seed, args.duration, args.model_noise, max(1, args.repeats))
             rows.append(r)
             print(f"{seed:>4} | {r['rmse_obs']:7.2f} {r['rmse_map']:6.2f} "
                   f"{r['rmse_map'] / r['rmse_obs']:6.2f} | {r['post_obs']:9.2f} "
@@ -124,7 +131,7 @@ def main() -> int:
               f"{med('post_map'):8.2f} {med('post_map') / med('post_obs'):8.2f} | "
               f"{med('map_rmse'):6.2f} {'':>9} | {med('thr_off'):10,.0f} {med('thr_on'):10,.0f}")
         print(f"replay throughput with the map: {med('thr_on') / med('thr_off'):.2f}x of "
-              "without")
+              "without (goal >= 0.8x)")
     finally:
         if args.keep is None:
             shutil.rmtree(root, ignore_errors=True)

@@ -1310,15 +1310,25 @@ class MapLearner:
         act = np.flatnonzero(mask)
         tri = self._tri[:n, :n]
         pw = self._pow[:n]
-        zz = pw * self._z + tri @ x
-        g_end = g * pw[-1]
-        # Eq. (C): the same lag fed with the causal m + θ̂ of the time the sensor shows.
-        zo = pw * self._zo + tri @ (u + np.where(np.isnan(th_del), th, th_del))
-        pred = zz
-        if act.size:
-            h = np.zeros((n, act.size))
+        na = act.size
+        # One lag filter for the rows g (na columns), the known part z and, eq. (C), the same
+        # lag fed with the causal m + θ̂ of the time the sensor shows.
+        h = np.zeros((n, na + 2))
+        if na:
             h[np.nonzero(mapped)[0], np.searchsorted(act, mi)] = wm[mapped]
-            gg = np.multiply.outer(pw, g[act]) + tri @ h
+        h[:, na] = x
+        h[:, na + 1] = u + np.where(np.isnan(th_del), th, th_del)
+        start = np.empty(na + 2)
+        start[:na] = g[act]
+        start[na] = self._z
+        start[na + 1] = self._zo
+        lagged = np.multiply.outer(pw, start) + tri @ h
+        zz = lagged[:, na]
+        zo = lagged[:, na + 1]
+        g_end = g * pw[-1]
+        pred = zz
+        if na:
+            gg = lagged[:, :na]
             pred = zz + gg @ val[act]  # the map's prediction before the block's update
             if ny and learning:
                 self._update(act, gg[have_y], y[have_y] - zz[have_y], ny, n)
