@@ -24,6 +24,10 @@ replay and the node run) with the drift map on, and from its outputs:
 * ``nox/drift_std`` coverage: share of steps after the first window with |θ̂ - θ| <= 2 std
   (goal 90-98 %; θ the drift at the operating point the sensor saw).
 
+A third bench per recording, ``global+c``, adds to the global one a model error that is not
+white (AR(1), 3 ppm, time constant 2 s): it reproduces the low drift_std coverage of issue 16
+item 9 (the error model of core/drift_std.py assumes white noises).
+
     .venv/bin/python benchmarks/real_bench.py [--data DIR] [--json]
 
 Skips with a message (exit 0) when the data folder is absent.
@@ -89,7 +93,8 @@ def bilinear(values: np.ndarray, speed: np.ndarray, fuel: np.ndarray) -> np.ndar
 def scenario(truth: np.ndarray, speed: np.ndarray, fuel: np.ndarray, kind: str,
              seed: int = 0, a: float = A, tau: float = TAU, period: float = PERIOD,
              sensor_noise: float = SENSOR_NOISE, model_noise: float = MODEL_NOISE,
-             amplitude: float = 20.0, ageing_per_hour: float = 10.0) -> dict[str, Any]:
+             amplitude: float = 20.0, ageing_per_hour: float = 10.0,
+             coloured: float = 0.0, coloured_tc: float = 20.0) -> dict[str, Any]:
     """Model, sensor and the true drift of a bench on the step grid (module docstring)."""
     from drift_observer.core.estimator import tau_to_steps
 
@@ -107,6 +112,12 @@ def scenario(truth: np.ndarray, speed: np.ndarray, fuel: np.ndarray, kind: str,
     else:
         raise ValueError(f"kind must be global or op, got {kind!r}")
     model = truth - theta + rng.normal(0.0, model_noise, n)
+    if coloured:  # a model error that is not white: AR(1), time constant coloured_tc steps
+        from scipy.signal import lfilter as _lf
+
+        b = 1.0 - math.exp(-1.0 / coloured_tc)
+        col = _lf([b], [1.0, -(1.0 - b)], rng.normal(0.0, 1.0, n))
+        model = model + coloured * col / col.std()
     d = tau_to_steps(tau, period)
     delayed = np.concatenate((np.full(d, truth[0]), truth[:n - d])) if d else truth.copy()
     from scipy.signal import lfilter
@@ -189,22 +200,23 @@ def main() -> int:
     rows = []
     for f in FILES:
         truth, speed, fuel = load_trace(args.data / f)
-        for kind in ("global", "op"):
-            sc = scenario(truth, speed, fuel, kind)
+        for kind, coloured in (("global", 0.0), ("op", 0.0), ("global", 3.0)):
+            sc = scenario(truth, speed, fuel, kind, coloured=coloured)
             rho = tuned_rho(sc)
-            r = {"recording": f.split("_")[1], "drift": kind, **evaluate(sc, rho)}
+            name = kind if not coloured else f"{kind}+c"
+            r = {"recording": f.split("_")[1], "drift": name, **evaluate(sc, rho)}
             rows.append(r)
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
     print(f"real-trace benches (gengine1, a {A}, tau {TAU} s, sensor noise {SENSOR_NOISE} ppm, "
           f"model noise {MODEL_NOISE} ppm; noise_ratio as tune picks it)")
-    print(f"{'rec':>6} {'drift':>6} {'rho':>9} | {'RMSE m+θ̂':>9} {'map':>6} {'ratio':>6} | "
+    print(f"{'rec':>6} {'drift':>8} {'rho':>9} | {'RMSE m+θ̂':>9} {'map':>6} {'ratio':>6} | "
           f"{'learned/visited>=2%':>19} {'max|map-true|':>13} | {'drift_std cov':>13} "
           f"{'median std':>10} {'rms err':>8}")
     for r in rows:
         mx = r.get("map_max_abs_err")
-        print(f"{r['recording']:>6} {r['drift']:>6} {r['noise_ratio']:9.2e} | "
+        print(f"{r['recording']:>6} {r['drift']:>8} {r['noise_ratio']:9.2e} | "
               f"{r['rmse_obs']:9.2f} {r['rmse_map']:6.2f} {r['ratio']:6.2f} | "
               f"{r['learned_of_visited']:>9}/{r['visited_2pct']:<9} "
               f"{'-' if mx is None else f'{mx:.2f}':>13} | "
