@@ -51,7 +51,8 @@ def _run(root: Path, seed: int, duration: float, model_noise: float,
         r_off = replay_bag(bag, root / f"off-{seed}-{rep}", off)
         t_off = min(t_off, time.perf_counter() - t0)
         t0 = time.perf_counter()
-        r_on = replay_bag(bag, root / f"on-{seed}-{rep}", on, map_out=root / f"map-{seed}.yaml")
+        r_on = replay_bag(bag, root / f"on-{seed}-{rep}", on,
+                          map_out=root / f"map-{seed}-{rep}.yaml")
         t_on = min(t_on, time.perf_counter() - t0)
     out = root / f"on-{seed}-{repeats - 1}"
     truth = read_series(out, "nox/truth")
@@ -80,7 +81,7 @@ def _run(root: Path, seed: int, duration: float, model_noise: float,
             post |= (t_rel >= c) & (t_rel < c + 3.0)
     tmap = true_map(sc)
     assert tmap is not None
-    learned = load_map_yaml(root / f"map-{seed}.yaml")
+    learned = load_map_yaml(root / f"map-{seed}-{repeats - 1}.yaml")
     merr = map_error(learned, tmap, duration)
 
     def rms(x: np.ndarray) -> float:
