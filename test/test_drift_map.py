@@ -523,7 +523,7 @@ def test_non_finite_inputs_never_change_the_map() -> None:
     ones = np.ones(n)
     lr.run(3.0 * ones, 100.0 * ones, np.full(n, NAN), 2000.0 * ones, 25.0 * ones)
     assert lr.map.coverage == 0.0 and lr.learned_steps == 0
-    assert lr.no_sensor_steps == n - lr.pending_steps
+    assert lr.no_sensor_steps == n  # counted as the steps arrive
     assert "no sensor sample" in lr.status()
     lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8)
     for bad in [(NAN, 25.0), (2000.0, math.inf), (-5.0, 25.0), (2000.0, -1.0)]:

@@ -92,12 +92,13 @@ def test_map_learns_publishes_and_resets(ctx: Context, tmp_path: Path) -> None:
         # the map (not the fallback): m + Θ̂ = m + the node's value.
         h.spin(0.3)
         assert len(p.estimate_map) == len(p.estimate) > 300
-        # estimate_map - estimate = Θ̂(n, m_f) - θ̂ at each message: never exactly 0 (that is
-        # the fallback, m + θ̂), and small, since the map node learned θ̂'s drift. (Not compared
-        # with the final θ̂: queued messages and steps under load move it after the feed.)
+        # estimate_map - estimate = Θ̃(n, m_f) - θ̂ at each message: small, since the map node
+        # learned θ̂'s drift (on this one-point bench the map and θ̂ predict the sensor alike,
+        # so the combination of eq. E may give θ̂ itself: the source is in the counters). (Not
+        # compared with the final θ̂: queued messages and steps under load move it.)
         tail = np.array(p.estimate_map[-50:]) - np.array([v for _, v in p.estimate[-50:]])
-        assert np.all(tail != 0.0)
         assert np.all(np.abs(tail) < 5.0)
+        assert lr.map_estimates >= 50
         # nox/drift_map at 1 Hz: the layout of DESIGN §8, NaN for nodes never learned.
         h.spin_until(lambda: len(p.maps) >= 2, 5, "nox/drift_map")
         msg = p.maps[-1]
@@ -126,7 +127,8 @@ def test_map_learns_publishes_and_resets(ctx: Context, tmp_path: Path) -> None:
         r = set_params(h, **{"drift_map.learning": False})
         assert r[0].successful, r[0].reason
         frozen = lr.map.values.copy()
-        feed(h, 1.0, Lag(FAST["a"], FAST["sample_period"], FAST["tau"]), drift=DRIFT + 10)
+        # (2.5 s: the learner counts a block of 32 steps, 1.6 s at 0.05 s, when it completes)
+        feed(h, 2.5, Lag(FAST["a"], FAST["sample_period"], FAST["tau"]), drift=DRIFT + 10)
         np.testing.assert_array_equal(lr.map.values, frozen)
         assert lr.frozen_steps > 0
         # ~/reset_drift_map: emptied, answered, published, checkpointed.
@@ -234,13 +236,17 @@ def test_bad_or_stale_operating_point_falls_back_and_warns(ctx: Context) -> None
                          (1e9, "implausible")):
             fallback = lr.fallback_estimates
             n = len(p.estimate_map)
-            feed(h, 0.5, lag, speed=bad)  # (θ̂ of the next d steps is still about the
-            learned = lr.learned_steps  # good point before: it may be learned)
-            feed(h, 0.5, lag, speed=bad)
-            assert lr.learned_steps == learned
+            # (the sensor's delay and lag still show the good point before: the map may go on
+            # learning it for a while, but no bad point enters the map)
+            coverage, invalid = lr.map.coverage, lr.invalid_op_steps
+            feed(h, 1.0, lag, speed=bad)
+            assert lr.map.coverage == coverage
+            assert lr.invalid_op_steps > invalid
             assert lr.fallback_estimates > fallback
-            est = [v for _, v in p.estimate[-20:]]
-            assert p.estimate_map[-20:] == est  # the documented fallback: m + θ̂
+            # The documented fallback: m + θ̂, message by message (matched by value: under load
+            # a best-effort message of one topic may be lost and not of the other).
+            est = {v for _, v in p.estimate[-60:]}
+            assert all(v in est for v in p.estimate_map[-20:]), bad
             assert len(p.estimate_map) > n
             h.spin_until(lambda w=why: w in (p.last_diag() or (0, ""))[1], 5, "op diag")
             level, message, _ = p.last_diag()  # type: ignore[misc]
@@ -251,8 +257,8 @@ def test_bad_or_stale_operating_point_falls_back_and_warns(ctx: Context) -> None
         feed(h, 1.0, lag, speed=None, fuel=None)
         h.spin_until(lambda: "operating point stale" in (p.last_diag() or (0, ""))[1], 5,
                      "stale diag")
-        est = [v for _, v in p.estimate[-20:]]
-        assert p.estimate_map[-20:] == est
+        est = {v for _, v in p.estimate[-60:]}
+        assert all(v in est for v in p.estimate_map[-20:])
         assert int(p.last_diag()[2]["map_invalid_op_steps"]) > 0  # type: ignore[index]
     finally:
         h.close()

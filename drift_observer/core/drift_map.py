@@ -1065,7 +1065,7 @@ class MapLearner:
         self._ca = 0.0  # the sums of eq. (C)
         self._cb = 0.0
         self._lam = 1.0  # λ of eq. (E)
-        #: Steps processed (in completed blocks).
+        #: Steps seen.
         self.steps = 0
         #: Steps whose sensor sample entered the map.
         self.learned_steps = 0
@@ -1225,6 +1225,11 @@ class MapLearner:
         idx_del, w_del = m.corners(s_del, f_del)
         have_y = np.isfinite(y)
         op_ok = np.isfinite(s_del)
+        self.steps += n  # counted as they arrive (the diagnostics are current)
+        self.invalid_op_steps += n - int(np.count_nonzero(op_ok))
+        self.no_sensor_steps += n - int(np.count_nonzero(have_y))
+        # Eq. (C)'s input: the causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
+        xo = u + np.where(np.isnan(th_del), theta, th_del)
         corner_vals = np.empty((n, 4))
         corner_vars = np.empty((n, 4))
         lam = np.empty(n)
@@ -1242,7 +1247,7 @@ class MapLearner:
                                           st.max_var)
             lam[i:j] = self._lam
             self._pending.append((theta[i:j], u[i:j], y[i:j], idx_del[i:j], w_del[i:j],
-                                  have_y[i:j], op_ok[i:j], th_del[i:j]))
+                                  have_y[i:j], op_ok[i:j], xo[i:j]))
             self._n_pending += j - i
             if self._n_pending == b:
                 parts = self._pending
@@ -1263,16 +1268,13 @@ class MapLearner:
 
     def _learn_block(
         self, th: FloatArray, u: FloatArray, y: FloatArray, idx: IntArray, w: FloatArray,
-        have_y: npt.NDArray[np.bool_], op_ok: npt.NDArray[np.bool_], th_del: FloatArray,
+        have_y: npt.NDArray[np.bool_], op_ok: npt.NDArray[np.bool_], xo: FloatArray,
     ) -> None:
         """Eqs. (M2), (B1)-(B3) over one block of ``B`` steps (class docstring)."""
         m = self._map
         st = m._settings
         n = th.size
         ny = int(np.count_nonzero(have_y))
-        self.steps += n
-        self.invalid_op_steps += n - int(np.count_nonzero(op_ok))
-        self.no_sensor_steps += n - ny
         if not self._started:
             first = np.flatnonzero(have_y)
             if first.size == 0:
@@ -1286,7 +1288,7 @@ class MapLearner:
             if k0 == n:
                 return
             th, u, y, idx, w, have_y = th[k0:], u[k0:], y[k0:], idx[k0:], w[k0:], have_y[k0:]
-            th_del = th_del[k0:]
+            xo = xo[k0:]
             n -= k0
         val = m._val
         learning = self.learning
@@ -1317,7 +1319,7 @@ class MapLearner:
         if na:
             h[np.nonzero(mapped)[0], np.searchsorted(act, mi)] = wm[mapped]
         h[:, na] = x
-        h[:, na + 1] = u + np.where(np.isnan(th_del), th, th_del)
+        h[:, na + 1] = xo
         start = np.empty(na + 2)
         start[:na] = g[act]
         start[na] = self._z
@@ -1384,15 +1386,15 @@ class MapLearner:
                 return
             delta = sq * (jinv @ (gs.T @ e)) / r  # (B2)
             pnew = p * np.diag(jinv)[:na]  # (B3)
-        if not (np.isfinite(delta).all() and np.isfinite(pnew).all()):
+        if not math.isfinite(float(delta.sum()) + float(pnew.sum())):  # (an overflow too)
             self.numeric_skips += 1
             return
         lim = m.value_limit
-        if pc > 0.0:  # (B4): the common offset moves every node that has a value
-            learned = ~np.isnan(val)
-            val[learned] = np.minimum(np.maximum(val[learned] + delta[na], -lim), lim)
+        if pc > 0.0:  # (B4): the common offset moves every node that has a value (NaN stays)
+            val += delta[na]
             va = val[act]
-        val[act] = np.minimum(np.maximum(va + delta[:na], -lim), lim)
+        val[act] = va + delta[:na]
+        np.minimum(np.maximum(val, -lim, out=val), lim, out=val)
         m._var[act] = np.minimum(np.maximum(pnew, VAR_MIN), st.max_var)
         m._t[act] = m._now
         m._cnt[act] += np.count_nonzero(gv >= _COUNT_WEIGHT, axis=0)
