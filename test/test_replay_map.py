@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 
 from drift_observer.core.drift_map import DriftMap, load_map_yaml, save_map_yaml
 from drift_observer.core.params import Params
@@ -154,9 +155,14 @@ def test_map_files_refused_with_a_reason(benches: dict[str, Path], tmp_path: Pat
     save_map_yaml(other, DriftMap([0.0, 1.0], [0.0, 1.0]))
     corrupt = tmp_path / "corrupt.yaml"
     corrupt.write_text("speed_breakpoints: [1, 2]\nvalues: [")
+    huge = tmp_path / "huge.yaml"  # issue 15: 1e308 was accepted, estimate_map -1.8e308
+    d = MapConfig().new_map().to_dict()
+    d["values"][1][2], d["counts"][1][2] = 1e308, 1
+    huge.write_text(yaml.safe_dump(d))
     for path, why in ((other, "drift map grid differs: speed_breakpoints [0.0, 1.0] in the "
                               "map"),
                       (corrupt, "not a valid YAML map file"),
+                      (huge, "values[1][2] must be NaN or within ±5500 ppm"),
                       (tmp_path / "missing.yaml", "cannot read")):
         proc = cli("replay", str(benches["b"]), str(tmp_path / "o"), "--map-in", str(path),
                    ok=False)
@@ -175,6 +181,22 @@ def test_map_files_refused_with_a_reason(benches: dict[str, Path], tmp_path: Pat
     cli("replay", str(benches["b"]), str(tmp_path / "o"), "--map-in", str(m), "--map-out",
         str(m))
     assert np.isfinite(load_map_yaml(m).values).any()
+
+
+def test_variance_settings_outside_their_domain_refused(benches: dict[str, Path],
+                                                        tmp_path: Path) -> None:
+    """Issue 15: max_var = initial_var = 1e300 gave a math domain error and a -inf variance;
+    now outside the domain, refused in one line naming the parameter."""
+    params = tmp_path / "p.yaml"
+    params.write_text("drift_observer:\n  ros__parameters:\n    drift_map:\n      enabled: true\n"
+                      "      max_var: 1.0e+300\n      initial_var: 1.0e+300\n")
+    before = params.read_bytes()
+    proc = cli("replay", str(benches["b"]), str(tmp_path / "o"), "--params", str(params),
+               ok=False)
+    assert proc.returncode != 0 and "max_var" in proc.stderr and "1e+08" in proc.stderr, \
+        proc.stderr
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+    assert not (tmp_path / "o").exists() and params.read_bytes() == before
 
 
 def test_drift_map_file_in_the_params(benches: dict[str, Path], tmp_path: Path) -> None:
