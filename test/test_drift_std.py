@@ -165,7 +165,7 @@ def test_start_value_then_fit() -> None:
         e2 = (1 - 1 / 500) * e2 + e[i] ** 2 / 500
         if ds.samples < ds.min_samples:  # start value: the filter's own model, eq. (6c)
             assert got == pytest.approx(math.sqrt(p1 * e2 / w_sum * (1.0 - k2)), rel=1e-9)
-    assert ds.min_samples == 100 and ds.samples == 200 - LAGS
+    assert ds.min_samples == 100 and ds.samples == 200 - max(LAGS, ds.warmup_updates)
 
 
 def test_gap_grows_then_decays() -> None:
@@ -203,7 +203,8 @@ def test_retune_resets_on_a_new_gain_keeps_on_a_new_window() -> None:
     ds.run(0.0, theta, np.ones(300, dtype=bool))
     v = ds.value
     ds.retune(window=200)
-    assert ds.window == 200 and ds.value == v and ds.samples == 300 - LAGS
+    assert ds.window == 200 and ds.value == v
+    assert ds.samples == 300 - max(LAGS, DriftStd(0.9, 1.0, window=100).warmup_updates)
     ds.retune(noise_ratio=0.5)
     assert math.isnan(ds.value) and ds.samples == 0
     with pytest.raises(ValueError, match="noise_ratio"):
@@ -285,3 +286,37 @@ def test_coverage_on_synthetic_benches(tmp_path: Path, scenario: str, rho: float
         covs.append(cov)
         assert 0.88 <= cov <= 0.99, (seed, cov)
     assert 0.92 <= float(np.mean(covs)) <= 0.98, covs
+
+
+def test_band_tracks_the_error_after_a_start_transient() -> None:
+    """Issue 16 item 9: θ̂ starts 15 ppm off at a small noise ratio (as tune picks it for a slow
+    drift); the start-up transient decays over minutes. Its innovations are left out of the
+    fit, so after it the band is the size of the actual error (it was 6x wider for a window)."""
+    from drift_observer.core.estimator import DriftObserver
+
+    a, d, rho, n = 0.85, 6, 2e-4, 6000
+    rng = np.random.default_rng(3)
+    k = np.arange(n)
+    truth = 400.0 + 100.0 * np.sin(k / 50.0)
+    drift = 15.0 + 2.0 * np.sin(2 * np.pi * k / n)
+    model = truth - drift
+    delayed = np.concatenate((np.full(d, truth[0]), truth[:-d]))
+    y = np.empty(n)
+    prev = truth[0]
+    for i in range(n):
+        prev = a * prev + (1 - a) * delayed[i]
+        y[i] = prev
+    sensor = y + rng.normal(0.0, 3.0, n)
+    obs = DriftObserver(a=a, delay_steps=d, noise_ratio=rho)
+    ds = DriftStd(a, rho, window=1000)
+    assert 0 < ds.warmup_updates <= 1000
+    std, err = np.empty(n), np.empty(n)
+    for i in range(n):
+        before = obs.drift
+        obs.step(float(model[i]), float(sensor[i]))
+        std[i] = ds.step(before, obs.drift, True)
+        err[i] = obs.drift - drift[max(i - d, 0)]
+    after = slice(ds.warmup_updates + 300, n)
+    ratio = float(np.median(std[after]) / np.sqrt(np.mean(err[after] ** 2)))
+    assert 0.6 < ratio < 2.0, ratio
+    assert np.mean(np.abs(err[after]) <= 2 * std[after]) >= 0.9

@@ -43,6 +43,14 @@ samples, 100 s at 10 Hz), normalised by the sum of the weights (so it is the pla
 fewer than ``N`` samples exist). Because (V) is linear only ``w · ĉ`` (and ``r̂``, below) are
 averaged: two multiply-adds per lag and step.
 
+Start-up transient. The first innovations after a start (or a reset) carry the error of the
+start state (θ̂ = initial_drift, perhaps far from the drift), which the closed loop removes as
+``λ^k`` (``λ`` below); with a small noise ratio that takes minutes, and lag products of that
+transient would dominate ĉ for a whole window (the band was then several times the actual
+error long after it had gone). The first :attr:`DriftStd.warmup_updates` innovations
+(``ceil(ln 0.01 / ln λ)``, at most one window: the transient down to 1 %) are therefore left
+out of the fit (V); the start value below covers them.
+
 Start value. Before the first innovation the standard deviation is NaN (unknown: no sensor
 sample has informed θ̂ yet). Until :attr:`DriftStd.min_samples` (``max(L + 1, N // 5)``) complete
 samples exist it is the steady-state value of the filter's own model, ``sqrt(p1 σ̂v²)``,
@@ -163,6 +171,11 @@ class DriftStd:
         self._wl = self._w.tolist()
         self._mrl = self._mr.tolist()
         self._lam2 = lam * lam
+        # Start-up transient: the first updates' innovations carry the error of the start
+        # state (θ̂ = initial_drift), which decays as λ^k; they are left out of the fit (V) until
+        # it has decayed to 1 % (at most one window).
+        self._warm = (min(self._window, math.ceil(math.log(0.01) / math.log(lam)))
+                      if 0.0 < lam < 1.0 else 0)
         self._p1 = float(steady_state_covariance(self._a, self._rho)[0, 0])
         self._alpha = 1.0 / self._window
         self._min = max(LAGS + 1, self._window // 5)
@@ -193,6 +206,12 @@ class DriftStd:
     def window(self) -> int:
         """``N`` (complete samples)."""
         return self._window
+
+    @property
+    def warmup_updates(self) -> int:
+        """Innovations at the start (after a reset) left out of the fit (V): the start-up
+        transient, until ``λ^k`` is below 1 % (at most one window)."""
+        return self._warm
 
     @property
     def min_samples(self) -> int:
@@ -271,7 +290,7 @@ class DriftStd:
             self._updates += 1
             self._num_s = beta * self._num_s + self._alpha * e * e
             self._den_s = beta * self._den_s + self._alpha
-            if self._run > LAGS:
+            if self._run > LAGS and self._updates > self._warm:
                 zv = zr = 0.0
                 wl, mrl = self._wl, self._mrl
                 for j in range(LAGS + 1):
@@ -330,7 +349,8 @@ class DriftStd:
         hist = list(self._hist)
         ext = np.concatenate((np.asarray(hist, dtype=np.float64), np.where(upd, e_all, 0.0)))
         off = len(hist)
-        comp = run > LAGS
+        n_upd = self._updates + np.cumsum(upd)  # innovations so far, at each step
+        comp = (run > LAGS) & (n_upd > self._warm)
         ci = np.flatnonzero(comp)
         zv = np.zeros(ci.size)
         zr = np.zeros(ci.size)
