@@ -26,14 +26,24 @@ import fcntl
 import json
 import math
 import os
+import re
 import stat
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError
+from ..errors import FileFormatError, InputError
 from .atomic import atomic_file, fsync_dir
+from .safe_read import (
+    FileMissing,
+    FileTooLarge,
+    NotRegularFile,
+    UnreadableFile,
+    file_kind,
+    parse_json,
+    read_bytes,
+)
 
 __all__ = [
     "FORMAT",
@@ -46,6 +56,7 @@ __all__ = [
     "check_free",
     "copy_aside",
     "load_state",
+    "remove_orphan_temporaries",
     "save_state",
     "unusable_reason",
 ]
@@ -82,15 +93,6 @@ class LoadResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _kind(mode: int) -> str:
-    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISDIR, "a directory"),
-                       (stat.S_ISSOCK, "a socket")):
-        if test(mode):
-            return name
-    return "not a regular file"
-
-
 def unusable_reason(path: str | Path) -> str:
     """Why ``path`` cannot be a state file (it exists and is not a regular file, symlinks
     followed), or ``""`` if it can (a regular file, or nothing there yet)."""
@@ -102,7 +104,7 @@ def unusable_reason(path: str | Path) -> str:
         return f"{path}: {exc.strerror or exc}"
     if stat.S_ISREG(st.st_mode):
         return ""
-    return f"{path} is {_kind(st.st_mode)}, not a regular file"
+    return f"{path} is {file_kind(st.st_mode)}, not a regular file"
 
 
 def save_state(path: str | Path, drift: float, extra: dict[str, Any] | None = None) -> None:
@@ -128,8 +130,10 @@ def save_state(path: str | Path, drift: float, extra: dict[str, Any] | None = No
 
 def _parse(data: bytes, drift_bound: float) -> tuple[float, str, dict[str, Any]]:
     try:
-        doc = json.loads(data.decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        doc = parse_json(data.decode(), "checkpoint")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"not a JSON checkpoint ({exc})") from None
+    except FileFormatError as exc:
         raise ValueError(f"not a JSON checkpoint ({exc})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ValueError(f"not a {FORMAT} checkpoint")
@@ -162,34 +166,10 @@ def _keep_aside(target: Path) -> Path | None:
     return aside
 
 
-class _NotRegular(Exception):
-    pass
-
-
 def _read_capped(target: Path) -> bytes:
-    """The content of a regular file of at most MAX_STATE_BYTES (ValueError if larger).
-
-    Opened without blocking (a FIFO without a writer would block ``open``) and checked with
-    ``fstat`` on the open descriptor (no race with a rename between a check and the open).
-    """
-    fd = os.open(target, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise _NotRegular(f"{target} is {_kind(st.st_mode)}, not a regular file")
-        chunks: list[bytes] = []
-        size = 0
-        while size <= MAX_STATE_BYTES:
-            chunk = os.read(fd, MAX_STATE_BYTES + 1 - size)
-            if not chunk:
-                break
-            chunks.append(chunk)
-            size += len(chunk)
-        if size > MAX_STATE_BYTES:
-            raise ValueError(f"larger than {MAX_STATE_BYTES} bytes: not a checkpoint")
-        return b"".join(chunks)
-    finally:
-        os.close(fd)
+    """The content of a regular file of at most MAX_STATE_BYTES (:mod:`safe_read`, the one
+    reader of every file: opened without blocking, checked with ``fstat``, capped)."""
+    return read_bytes(target, "state file", MAX_STATE_BYTES)
 
 
 def load_state(path: str | Path, drift_bound: float = math.inf) -> LoadResult:
@@ -202,14 +182,14 @@ def load_state(path: str | Path, drift_bound: float = math.inf) -> LoadResult:
         return LoadResult("unusable", reason=reason)
     try:
         data = _read_capped(target)
-    except FileNotFoundError:
+    except FileMissing:
         return LoadResult("missing")
-    except _NotRegular as exc:
+    except NotRegularFile as exc:
         return LoadResult("unusable", reason=str(exc))
-    except ValueError as exc:
+    except FileTooLarge as exc:
         return LoadResult("corrupt", reason=str(exc), moved_to=_keep_aside(target))
-    except OSError as exc:
-        return LoadResult("corrupt", reason=f"cannot read {target}: {exc.strerror or exc}")
+    except UnreadableFile as exc:
+        return LoadResult("corrupt", reason=str(exc))
     try:
         drift, saved_at, extra = _parse(data, drift_bound)
     except ValueError as exc:
@@ -231,7 +211,7 @@ def copy_aside(path: str | Path, label: str) -> Path | None:
         data = _read_capped(target)
         with atomic_file(aside, durable=True) as tmp:
             tmp.write_bytes(data)
-    except (OSError, ValueError, _NotRegular):
+    except (OSError, ValueError):
         return None
     return aside
 
@@ -287,6 +267,45 @@ class StateLock:
             self._fd = None
 
 
+#: errno of a lock file that cannot be created because the disk takes no writes.
+_NO_WRITE_ERRNOS = frozenset({errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOSPC,
+                              errno.EDQUOT})
+#: How old an orphan temporary must be before it is removed (s): a writer that was killed
+#: (``kill -9`` during a checkpoint) left it; one that is alive holds the lock anyway.
+ORPHAN_AGE_S = 60.0
+
+
+def remove_orphan_temporaries(path: str | Path, min_age_s: float = ORPHAN_AGE_S) -> list[Path]:
+    """Remove the temporaries a killed checkpoint writer left beside ``path``; call it only
+    while holding the state file's lock (so no live writer of this file exists).
+
+    Only our own pattern (``.<name>.<8 random characters>.tmp``, what
+    :func:`~drift_observer.io.atomic.atomic_file` creates), only regular files (never a
+    symlink), only those of this user, only those older than ``min_age_s``. Returns them.
+    """
+    target = Path(path)
+    directory = target.parent if str(target.parent) else Path(".")
+    pattern = re.compile(rf"\.{re.escape(target.name)}\.[A-Za-z0-9_]{{8}}\.tmp")
+    removed: list[Path] = []
+    now = time.time()
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return removed
+    for entry in entries:
+        if not pattern.fullmatch(entry.name):
+            continue
+        try:
+            st = entry.stat(follow_symlinks=False)
+            if (stat.S_ISREG(st.st_mode) and st.st_uid == os.getuid()
+                    and now - st.st_mtime >= min_age_s):
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:
+            continue
+    return removed
+
+
 def check_free(path: str | Path) -> None:
     """Raise :class:`StateFileBusy` if another holder has the lock of ``path``."""
     probe = StateLock(path)
@@ -313,6 +332,10 @@ class StateStore:
         self.problem = ""
         self._last_saved: float | None = None
         self._lock = StateLock(self.path)
+        #: Why the state file is only read (a read-only or full disk), "" if it is not.
+        self.read_only = ""
+        #: Orphan temporaries of a killed writer removed when the file was taken.
+        self.removed_orphans: list[Path] = []
 
     @property
     def enabled(self) -> bool:
@@ -327,6 +350,7 @@ class StateStore:
             return
         lock = StateLock(path)
         problem = unusable_reason(path) if path else ""
+        read_only = ""
         if path and not problem:
             try:
                 lock.acquire()
@@ -334,11 +358,20 @@ class StateStore:
                 pass
             except StateFileBusy:
                 raise
-            except OSError as exc:  # a lock that is no regular file, a read-only directory
-                problem = f"cannot lock {lock.path}: {exc.strerror or exc}"
+            except OSError as exc:
+                why = f"cannot lock {lock.path}: {exc.strerror or exc}"
+                if exc.errno in _NO_WRITE_ERRNOS and os.path.isfile(path):
+                    # A read-only or full disk: the checkpoint there is still restored;
+                    # the writes fail (counted, said once) until the disk allows them.
+                    read_only = why
+                else:  # a lock that is no regular file
+                    problem = why
         self._lock.release()
         self._lock = lock
         self.path, self.problem, self._last_saved, self.last_error = path, problem, None, ""
+        self.read_only = read_only
+        if lock.held:
+            self.removed_orphans = remove_orphan_temporaries(path)
 
     def load(self) -> LoadResult:
         """Lock the state file and restore its checkpoint (see :func:`load_state`).

@@ -57,7 +57,14 @@ from ..io.bags import BagWriter, Series
 from ..io.csv_table import CsvOptions, format_iso_ns, is_csv_path, open_csv, parse_start
 from ..io.mdf import MDF_SUFFIXES, is_mdf_path, open_mdf
 from ..io.outputs import check_output
-from ..io.recording import ChannelInfo, Recording, RecordingError, Samples
+from ..io.recording import (
+    ChannelInfo,
+    Recording,
+    RecordingError,
+    Samples,
+    check_time_ns,
+    open_recording_file,
+)
 
 __all__ = [
     "ROLES",
@@ -175,9 +182,7 @@ def open_recording(path: str | os.PathLike[str], csv: CsvOptions | None = None) 
         return open_mdf(p)
     if is_csv_path(p):
         return open_csv(p, csv)
-    if not p.is_file():
-        raise RecordingError(f"{p}: no such file")
-    with p.open("rb") as f:
+    with open_recording_file(p) as f:  # regular files only (io/safe_read.py)
         magic = f.read(8)
     if magic in _MDF_MAGIC:
         return open_mdf(p)
@@ -227,15 +232,20 @@ class _Anchor:
         self.start_ns = start_ns
         self.shift_ns = shift_ns
 
-    def __call__(self, s: Samples) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    def __call__(self, s: Samples, what: str = "time stamps"
+                 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
         values = s.values
         time_ = s.time
         if not s.absolute:
             ok = np.isfinite(time_)
-            if not bool(ok.all()):  # a sample without a time stamp is no sample
-                time_, values = time_[ok], values[ok]
-        t = Samples(time_, values).time_ns(self.start_ns)
-        if s.absolute and self.shift_ns:
+            if not bool(ok.all()):  # refused, as a CSV time cell that is not a number is
+                k = int(np.argmin(ok))
+                raise RecordingError(f"{what}: time stamp {float(time_[k])!r} of sample {k} "
+                                     "is not a finite number of seconds")
+        t = Samples(time_, values).time_ns(self.start_ns, what)
+        if s.absolute and self.shift_ns and t.size:
+            for end in (int(t.min()), int(t.max())):
+                check_time_ns(end + self.shift_ns, what)
             t = t + np.int64(self.shift_ns)
         return t, values
 
@@ -296,6 +306,11 @@ def convert_recording(
                 if role.topic in units:
                     writer.add_topic(role.topic)
             _merge(rec, chosen, summary, _Anchor(start, shift), writer)
+            if not any(t.samples for items in summary.values() for t in items):
+                # before the bag is committed: a recording of no samples (a header-only
+                # CSV) is refused naming the file, never an empty bag nor a temporary path
+                raise RecordingError(f"{src_p}: the selected channels hold no samples "
+                                     f"({rec.kind}: header only?)")
         for ch, items in summary.items():
             result.topics += items
             if items and items[0].samples == 0:
@@ -351,7 +366,7 @@ def _next_batch(
         return None
     batch: dict[str, Series] = {}
     for ch, s in item.items():
-        t, v = anchor(s)
+        t, v = anchor(s, f"{rec.path}: channel {ch.name!r}")
         if t.size == 0:
             continue
         prev = chan_last.get(ch)
@@ -465,6 +480,18 @@ def format_channels(rec: Recording) -> str:
     return "\n".join(lines)
 
 
+def channels_dict(rec: Recording) -> dict[str, object]:
+    """The ``--list --json`` document: the file, its format and start, and every channel."""
+    where = "column" if rec.kind == "CSV" else "group"
+    return {
+        "input": str(rec.path), "format": rec.kind,
+        "start": None if rec.start_ns is None else format_iso_ns(rec.start_ns),
+        "start_ns": rec.start_ns,
+        "channels": [{"name": c.name, "unit": c.unit, "comment": c.comment,
+                      where: c.qualifier, "qualified": c.qualified} for c in rec.channels],
+    }
+
+
 def format_result(res: ConvertResult) -> str:
     """Human-readable summary of a conversion."""
     lines = [f"converted {res.input} ({res.format}, start {format_iso_ns(res.start_ns)}) -> "
@@ -480,7 +507,8 @@ def run(args: argparse.Namespace) -> int:
     options = recording_options_from_args(args)
     if args.list:
         with open_recording(args.input, options.csv) as rec:
-            print(format_channels(rec))
+            print(json.dumps(channels_dict(rec), allow_nan=False) if args.json
+                  else format_channels(rec))
         return 0
     if args.output is None:
         raise CliError("OUT is required (or give --list to see the channels)")
