@@ -18,7 +18,7 @@ from pathlib import Path
 
 import yaml
 
-from ..core.drift_map import DriftMap, MapSettings
+from ..core.drift_map import DEFAULT_VALUE_LIMIT, DriftMap, MapSettings
 from ..core.pipeline import MapConfig
 from ..errors import FileFormatError
 from .safe_read import read_yaml
@@ -72,8 +72,10 @@ def load_map_yaml(
     expected_speed_bp: Sequence[float] | None = None,
     expected_fuel_bp: Sequence[float] | None = None,
     settings: MapSettings | None = None,
+    value_limit: float = DEFAULT_VALUE_LIMIT,
 ) -> DriftMap:
-    """Read a YAML map file written by :func:`save_map_yaml` (or by hand, same keys).
+    """Read a YAML map file written by :func:`save_map_yaml` (or by hand, same keys); its
+    values must lie within ``±value_limit`` (the valid_range span).
 
     Raises:
         InputError: not a regular file, missing, unreadable, too large, not UTF-8, not YAML
@@ -82,11 +84,13 @@ def load_map_yaml(
     """
     data = read_yaml(path, WHAT)
     try:
-        return DriftMap.from_dict(data, expected_speed_bp, expected_fuel_bp, settings)
+        return DriftMap.from_dict(data, expected_speed_bp, expected_fuel_bp, settings,
+                                  value_limit)
     except (ValueError, TypeError, OverflowError) as exc:
         raise FileFormatError(f"{WHAT} {os.fspath(path)}: {exc}") from None
 
 
 def load_map(cfg: MapConfig, path: str | os.PathLike[str]) -> DriftMap:
     """A map file on the grid of ``cfg`` (its settings replaced by those of ``cfg``)."""
-    return load_map_yaml(path, cfg.speed_breakpoints, cfg.fuel_breakpoints, cfg.settings)
+    return load_map_yaml(path, cfg.speed_breakpoints, cfg.fuel_breakpoints, cfg.settings,
+                         cfg.value_limit)
