@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("drift_observer.tools.synth", "write a synthetic bench bag with ground truth"),
     "replay": ("drift_observer.tools.replay", "run the observer over a bag, write the outputs"),
     "play": ("drift_observer.ros.play", "publish a bag into the ROS graph (optionally /clock)"),
+    "record": ("drift_observer.ros.record", "record live topics into a rosbag2 MCAP bag"),
     "identify": ("drift_observer.tools.identify", "fit the sensor's a and tau from a step test"),
     "tune": ("drift_observer.tools.tune", "choose noise_ratio from data"),
     "plot": ("drift_observer.tools.plot", "plot a replayed bag (the paper's Figs. 7/8)"),

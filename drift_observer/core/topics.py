@@ -12,6 +12,7 @@ __all__ = [
     "ALIGNED_TOPIC",
     "CLOCK_TOPIC",
     "DIAGNOSTICS_TOPIC",
+    "DIAGNOSTIC_ARRAY",
     "DRIFT_MAP_TOPIC",
     "DRIFT_STD_TOPIC",
     "DRIFT_TOPIC",
@@ -33,6 +34,7 @@ __all__ = [
 
 FLOAT64 = "std_msgs/msg/Float64"
 FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 
 # Inputs.
 MODEL_TOPIC = "nox/model"

@@ -238,20 +238,25 @@ class McapFile:
             it is read whole.
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, salvage: bool = False) -> None:
         self.path = path
+        #: Bytes at the end of the file that salvage mode left unread (a cut-off record).
+        self.salvaged_tail = 0
         self._f: BinaryIO = path.open("rb")
         try:
-            self._open()
+            self._open(salvage)
         except BaseException:
             self._f.close()
             raise
 
-    def _open(self) -> None:
+    def _open(self, salvage: bool) -> None:
         try:
             reader = make_reader(self._f)
             summary = reader.get_summary()
         except (McapError, struct.error, UnicodeDecodeError, ValueError, OSError) as exc:
+            if salvage:
+                self._salvage()
+                return
             raise CorruptMcap(_reason(exc, "cannot read its summary")) from None
         self.metadata: dict[str, dict[str, str]] = {}
         self.channels: dict[int, ChannelInfo] = {}
@@ -343,6 +348,83 @@ class McapFile:
                     counts[cid] += len(ts)
                     t_min, t_max = min(t_min, min(ts)), max(t_max, max(ts))
         self.counts = dict(counts)
+        self.message_count = sum(counts.values())
+        self.start_ns, self.end_ns = (t_min, t_max) if self.message_count else (0, 0)
+
+    def _salvage(self) -> None:
+        """A file whose writer was killed (no summary, no footer, maybe a record cut off):
+        walk its top-level records from the start and keep every complete chunk.
+
+        Each chunk is checked (length, decompression, CRC) and indexed here, so the file is
+        then read chunk by chunk like an indexed one (memory flat in its length). The walk
+        stops at the first record that runs past the end of the file or does not check out;
+        :attr:`salvaged_tail` is how many bytes that left unread.
+        """
+        self.metadata, self.channels, self.counts, self._chunks = {}, {}, {}, []
+        schemas: dict[int, str] = {}
+        counts: dict[int, int] = defaultdict(int)
+        t_min, t_max = 2**64, -1
+        f = self._f
+        size = f.seek(0, io.SEEK_END)
+        f.seek(0)
+        if f.read(len(MAGIC)) != MAGIC:
+            raise CorruptMcap("not an MCAP file (no magic bytes)")
+        pos = len(MAGIC)
+        while pos + 9 <= size:
+            f.seek(pos)
+            op, length = struct.unpack("<BQ", f.read(9))
+            end = pos + 9 + length
+            if end > size or length > _MAX_CHUNK:
+                break
+            if op in (Opcode.DATA_END, Opcode.FOOTER):
+                pos = size
+                break
+            body = f.read(length)
+            stream = ReadDataStream(io.BytesIO(body))
+            try:
+                if op == Opcode.SCHEMA:
+                    sch = Schema.read(stream)
+                    schemas[sch.id] = sch.name
+                elif op == Opcode.CHANNEL:
+                    ch = Channel.read(stream)
+                    self.channels[ch.id] = ChannelInfo(
+                        ch.id, ch.topic, schemas.get(ch.schema_id, ""), ch.message_encoding)
+                elif op == Opcode.METADATA:
+                    md = Metadata.read(stream)
+                    self.metadata[md.name] = dict(md.metadata)
+                elif op == Opcode.MESSAGE:
+                    raise CorruptMcap("messages outside chunks cannot be salvaged")
+                elif op == Opcode.CHUNK:
+                    chunk = Chunk.read(stream)
+                    data = self._chunk_data(chunk)
+                    for r in _chunk_definitions(data):
+                        if isinstance(r, Schema):
+                            schemas[r.id] = r.name
+                        else:
+                            self.channels[r.id] = ChannelInfo(
+                                r.id, r.topic, schemas.get(r.schema_id, ""), r.message_encoding)
+                    _, times = _walk_records(data, set(range(65536)))
+                    for cid, ts in times.items():
+                        counts[cid] += len(ts)
+                        t_min, t_max = min(t_min, min(ts)), max(t_max, max(ts))
+                    self._chunks.append(ChunkIndex(
+                        chunk_length=9 + length, chunk_start_offset=pos,
+                        compression=chunk.compression, compressed_size=len(chunk.data),
+                        message_end_time=chunk.message_end_time, message_index_length=0,
+                        message_index_offsets={}, message_start_time=chunk.message_start_time,
+                        uncompressed_size=chunk.uncompressed_size))
+            except CorruptMcap:
+                if op == Opcode.MESSAGE:
+                    raise
+                break  # a chunk cut off or garbled by the kill: the end of what is there
+            except (McapError, struct.error, UnicodeDecodeError, ValueError, EOFError):
+                break
+            pos = end
+        self.salvaged_tail = max(size - pos, 0)
+        self.indexed = True
+        self.counts = dict(counts)
+        for cid in self.channels:
+            self.counts.setdefault(cid, 0)
         self.message_count = sum(counts.values())
         self.start_ns, self.end_ns = (t_min, t_max) if self.message_count else (0, 0)
 
@@ -621,6 +703,17 @@ class McapWriter:
         self._parts, self._size = [], 0
         self._index = defaultdict(list)
         self._chunk_t = (2**64, -1)
+
+    def close_chunk(self) -> None:
+        """Write the pending chunk now and hand the file's buffer to the OS: what is
+        written up to here survives the process being killed (a recorder's periodic flush)."""
+        self._close_chunk()
+        self._f.flush()
+
+    @property
+    def pending_bytes(self) -> int:
+        """Size of the chunk not yet written."""
+        return self._size
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._close_chunk()

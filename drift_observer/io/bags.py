@@ -383,15 +383,22 @@ class Bag:
         self._message_compression = False
         if not self.path.exists():
             raise BagError(f"{self.path}: no such file or directory")
+        #: A bag directory without metadata.yaml read from its storage files (see
+        #: :meth:`_open_unfinished`): a recorder that was killed.
+        self.unfinished = False
         if self.path.is_dir():
             if not (self.path / "metadata.yaml").is_file():
-                raise BagError(f"{self.path}: not a rosbag2 directory (no metadata.yaml)")
+                if not _unfinished_files(self.path):
+                    raise BagError(f"{self.path}: not a rosbag2 directory (no metadata.yaml)")
+                self.unfinished = True
         elif self.path.suffix != ".mcap":
             raise BagError(
                 f"{self.path}: not a bag (expected a rosbag2 directory or an .mcap file)"
             )
         try:
-            if self.path.is_dir():
+            if self.unfinished:
+                self._open_unfinished()
+            elif self.path.is_dir():
                 self._open_directory()
             else:
                 self._open_mcap()
@@ -437,6 +444,39 @@ class Bag:
             if meta.compression_mode == "file":
                 src = self._decompressed(src)
             self._open_file(src, name)
+
+    def _open_unfinished(self) -> None:
+        """A bag directory with MCAP files and no metadata.yaml: what ``drift-observer
+        record`` (or ``ros2 bag record``) leaves when it is killed before it finishes. Each
+        file is read up to its last complete chunk (:class:`~._mcap_codec.McapFile` in salvage
+        mode), with a :class:`BagWarning` saying so; ``ros2 bag reindex`` is rosbag2's tool
+        for the same situation."""
+        names = _unfinished_files(self.path)
+        lost = 0
+        for name in names:
+            try:
+                mcap = codec.McapFile(self.path / name, salvage=True)
+            except (codec.CorruptMcap, OSError) as exc:
+                raise BagError(f"{self.path / name}: cannot read bag: {_describe(exc)}") from None
+            self._files.append(mcap)
+            lost += mcap.salvaged_tail
+        counts: dict[tuple[str, str], int] = defaultdict(int)
+        for mcap in self._files:
+            for c in mcap.channels.values():
+                counts[(c.topic, c.msgtype)] += mcap.counts.get(c.id, 0)
+        self.topics = _topic_infos((t, m, n) for (t, m), n in counts.items())
+        self.message_count = sum(m.message_count for m in self._files)
+        have = [m for m in self._files if m.message_count]
+        self.start_ns = min((m.start_ns for m in have), default=0)
+        self.end_ns = max((m.end_ns for m in have), default=0)
+        info = _rosbag2_record(self._files[0]) if self._files else {}
+        self.custom_data = _custom_data_of(info)
+        warnings.warn(
+            f"{self.path}: no metadata.yaml (a recorder that did not finish): read "
+            f"{', '.join(names)} up to the last complete chunk, {self.message_count} "
+            f"message(s)" + (f"; {lost} byte(s) of a cut-off chunk at the end skipped"
+                             if lost else ""),
+            BagWarning, stacklevel=3)
 
     def _decompressed(self, src: Path) -> Path:
         """A file-compressed storage file (``x.mcap.zstd``), decompressed to a temporary."""
@@ -796,6 +836,21 @@ def read_scenario(path: str | os.PathLike[str]) -> dict[str, Any] | None:
 
 #: Files a rosbag2 directory may hold (storage files, compressed or not, SQLite journals).
 _BAG_FILE_SUFFIXES = (".mcap", ".db3", ".zstd", ".db3-shm", ".db3-wal", ".db3-journal")
+
+
+def _unfinished_files(path: Path) -> list[str]:
+    """The ``.mcap`` files of a directory without metadata.yaml, if it holds nothing but
+    them (an unfinished recording), else []."""
+    try:
+        entries = list(path.iterdir())
+    except OSError:
+        return []
+    # A hidden temporary is a metadata.yaml that was being written when the kill came.
+    entries = [e for e in entries if not (e.name.startswith(".metadata.yaml.")
+                                          and e.name.endswith(".tmp"))]
+    if not entries or any(not e.is_file() or e.suffix != ".mcap" for e in entries):
+        return []
+    return sorted(e.name for e in entries)
 
 
 def _not_a_bag(path: Path) -> str | None:

@@ -17,11 +17,12 @@ each input with the clock value that arrived before it (the drift observer node)
 stamps it with exactly its log time.
 
 ``--loop`` starts over at the end (the clock then jumps back, like ``ros2 bag play --loop``).
-``--wait-subscribers N`` holds the start until every topic has N matched subscribers (at most
-``--wait-timeout`` s, default 60; then it warns on stderr, naming the topics still short of
-subscribers, and plays anyway), ``--delay S`` for S more seconds (the clock stays at the
-bag's start meanwhile). Ctrl-C and SIGTERM stop cleanly. rclpy is imported inside
-:func:`run` only, so the other commands stay ROS-free.
+``--wait-subscribers N`` holds the start until every topic that has subscribers has N matched
+subscribers (topics nobody subscribes to are left out once the counts have been steady for
+:data:`SETTLE_S`; at most ``--wait-timeout`` s, default 60; then it warns on stderr, naming
+the topics still short of subscribers, and plays anyway), ``--delay S`` for S more seconds
+(the clock stays at the bag's start meanwhile). Ctrl-C and SIGTERM stop cleanly. rclpy is
+imported inside :func:`run` only, so the other commands stay ROS-free.
 
 Arguments are checked before anything is published: rates within
 [:data:`MIN_RATE`, :data:`MAX_RATE`], and with ``--clock`` every log time must fit a
@@ -63,6 +64,9 @@ PASS_THROUGH = True
 #: Default of ``--wait-timeout``: how long ``--wait-subscribers`` waits before it warns and
 #: plays anyway (s).
 WAIT_SUBSCRIBERS_S = 60.0
+#: ``--wait-subscribers``: once the subscriber counts have not changed for this long (s), the
+#: topics without any subscriber are no longer waited for.
+SETTLE_S = 1.0
 #: Range of ``--rate`` and ``--clock-rate``.
 MIN_RATE = 1e-6
 MAX_RATE = 1e9
@@ -107,7 +111,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--delay", type=float, default=0.0, metavar="S",
                    help="wait S seconds after start-up before the first message (discovery)")
     p.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
-                   help="before playing, wait until every topic has N subscribers (up to "
+                   help="before playing, wait until every topic that has subscribers has N "
+                        "(topics nobody subscribes to are not waited for; up to "
                         "--wait-timeout, then warn on stderr and play anyway)")
     p.add_argument("--wait-timeout", type=float, default=WAIT_SUBSCRIBERS_S, metavar="S",
                    help="longest wait for --wait-subscribers, s (default %(default)g)")
@@ -195,26 +200,49 @@ class _Player:
             self.clock_msg.clock.sec, self.clock_msg.clock.nanosec = divmod(int(t_ns), NS_PER_S)
             self.clock_pub.publish(self.clock_msg)
 
-    def _short(self) -> list[str]:
+    def _short(self, ignore: frozenset[str] = frozenset()) -> list[str]:
         n = self.args.wait_subscribers
-        return [t for t, p in self.pubs.items() if p.get_subscription_count() < n]
+        return [t for t, p in self.pubs.items()
+                if t not in ignore and p.get_subscription_count() < n]
 
     def wait_for_subscribers(self) -> None:
-        """``--wait-subscribers``: hold the start (the clock at the bag's start), at most
-        ``--wait-timeout``, then warn and play anyway."""
+        """``--wait-subscribers N``: hold the start (the clock at the bag's start) until every
+        topic that has subscribers has N, at most ``--wait-timeout``, then warn and play
+        anyway.
+
+        A topic nobody subscribes to (a bag's ``nox/truth`` with only the node listening) is
+        not waited for: once some topic has a subscriber and no topic's count has changed for
+        :data:`SETTLE_S` (discovery of one node's subscriptions takes well under that), the
+        topics still at 0 are left out (said once on stderr)."""
         args = self.args
         give_up = time.perf_counter() + args.wait_timeout
         self.send_clock(self.plan.start_ns)
-        while args.wait_subscribers and self._short():
-            if time.perf_counter() >= give_up:
+        counts = self._counts()
+        stable_since = time.perf_counter()
+        ignore: frozenset[str] = frozenset()
+        while args.wait_subscribers and self._short(ignore):
+            now = time.perf_counter()
+            if now >= give_up:
                 lacking = ", ".join(f"{t} ({self.pubs[t].get_subscription_count()})"
-                                    for t in self._short())
+                                    for t in self._short(ignore))
                 print(f"drift-observer play: warning: gave up waiting after "
                       f"{args.wait_timeout:g} s for {args.wait_subscribers} subscriber(s) "
                       f"on: {lacking}; playing anyway", file=sys.stderr)
                 return
             time.sleep(min(self.clock_period, _SLICE_S))
             self.send_clock(self.plan.start_ns)
+            new = self._counts()
+            if new != counts:
+                counts, stable_since = new, time.perf_counter()
+            elif not ignore and any(counts.values()) and \
+                    time.perf_counter() - stable_since >= SETTLE_S:
+                ignore = frozenset(t for t, c in counts.items() if c == 0)
+                if ignore:
+                    print(f"drift-observer play: no subscriber on {', '.join(sorted(ignore))}"
+                          f": not waiting for them", file=sys.stderr)
+
+    def _counts(self) -> dict[str, int]:
+        return {t: p.get_subscription_count() for t, p in self.pubs.items()}
 
     def hold(self, seconds: float) -> None:
         """``--delay``: wait with the clock at the bag's start."""

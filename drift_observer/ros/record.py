@@ -1,0 +1,286 @@
+# rclpy is only partly annotated; its untyped calls are fine here.
+# mypy: disallow-untyped-calls=False
+"""``drift-observer record OUT``: record live topics into a rosbag2 MCAP bag.
+
+The stand-in for ``ros2 bag record -s mcap`` where rosbag2 is not installed (it is not on
+PyPI). ``OUT`` is a new rosbag2 directory (``OUT/OUT_0.mcap`` and, when the recording ends,
+``OUT/metadata.yaml``, version 9) that ``replay``, ``plot``, ``export`` and ``ros2 bag info``
+read (:mod:`drift_observer.io.live_bag`).
+
+Topics: by default every input and output of the node (the table of
+:mod:`drift_observer.core.topics`: ``nox/model``, ``nox/sensor``, ``engine/speed``,
+``engine/fuel_mass``, ``nox/estimate``, ``nox/drift``, ``nox/estimate_aligned``,
+``nox/drift_std``, ``nox/estimate_map``, ``nox/drift_map``, and ``/diagnostics``); relative
+names resolve under the recorder's namespace (``--ros-args -r __ns:=/bench1``), and the bag
+stores the fully qualified names, as ``ros2 bag record`` does. ``--topics`` records the
+topics named instead, of any message type the typestore knows (rosbags' Jazzy store: the
+standard message packages); the type is the one the topic's publishers offer.
+
+A topic is subscribed once it has a publisher (the graph is looked at every 0.1 s, so a node
+started after the recorder is recorded from its first messages on), with the publishers'
+QoS: reliable if every publisher is reliable (then no message is lost while the recorder
+keeps up; the queue holds :data:`RECORD_DEPTH` messages), best effort otherwise. The
+subscriptions are raw: the middleware's serialised CDR bytes go into the bag as they are,
+nothing is deserialised. Log times are the middleware's receive times (wall clock); with
+``--use-sim-time`` the node clock under ``use_sim_time`` (the ``/clock`` time at receipt),
+like ``ros2 bag record --use-sim-time``.
+
+Ctrl-C, SIGTERM, SIGHUP and the end of ``--duration`` finish the bag (last chunk, MCAP
+summary, metadata.yaml). A recorder killed with SIGKILL leaves the data up to its last
+written chunk (chunks are written at least every second), which ``replay`` and the other
+readers read with a warning.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.utilities import ok, try_shutdown
+
+from ..core.topics import DIAGNOSTIC_ARRAY, DIAGNOSTICS_TOPIC, TOPICS, find_topic
+from ..errors import CliError
+from ..io.bags import BagError
+from ..io.live_bag import LiveBagWriter
+
+__all__ = ["DEFAULT_TOPICS", "PASS_THROUGH", "RECORD_DEPTH", "Recorder", "add_arguments",
+           "message_class", "run"]
+
+#: The CLI passes ``--ros-args ...`` through to rclpy.
+PASS_THROUGH = True
+#: Every input and output of the node (the truth topics of synthetic bags are not live).
+DEFAULT_TOPICS: tuple[str, ...] = (
+    *(t.name for t in TOPICS if t.name not in ("nox/truth", "nox/true_drift")),
+    DIAGNOSTICS_TOPIC,
+)
+#: Depth of the subscriptions' queues (keep last): bursts of this many messages per topic are
+#: held while the recorder is busy.
+RECORD_DEPTH = 1000
+#: How often (s) the graph is looked at for publishers of topics not yet subscribed.
+DISCOVERY_PERIOD_S = 0.1
+#: Longest wait (s) of one spin: the stop flag and the flush timer are checked this often.
+SPIN_TIMEOUT_S = 0.05
+#: Longest ``--duration``.
+MAX_DURATION_S = 1e9
+NODE_NAME = "drift_observer_recorder"
+
+
+def message_class(msgtype: str) -> Any:
+    """The Python message class of ``pkg/msg/Name`` (the generated module, public API)."""
+    parts = msgtype.split("/")
+    if len(parts) != 3 or parts[1] != "msg" or not all(parts):
+        raise ValueError(f"not a message type name: {msgtype!r}")
+    try:
+        module = importlib.import_module(f"{parts[0]}.msg")
+        return getattr(module, parts[2])
+    except (ImportError, AttributeError):
+        raise ValueError(f"message type {msgtype} is not installed") from None
+
+
+def _known_type(topic: str) -> str | None:
+    """The message type of a package topic (default topics), None for others."""
+    if topic.lstrip("/") == DIAGNOSTICS_TOPIC.lstrip("/"):
+        return DIAGNOSTIC_ARRAY
+    t = find_topic(topic)
+    return t.type if t is not None else None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``drift-observer record``."""
+    p = parser
+    p.add_argument("output", type=Path, metavar="OUT", help="the bag directory to create")
+    p.add_argument("--topics", nargs="+", metavar="TOPIC",
+                   help="record these topics, of any standard message type (default: the "
+                        "node's inputs and outputs and /diagnostics)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="stop after S seconds (default: until Ctrl-C or SIGTERM)")
+    p.add_argument("--use-sim-time", action="store_true",
+                   help="stamp messages with /clock instead of the wall clock")
+    p.epilog = ("ROS arguments go after --ros-args (e.g. --ros-args -r __ns:=/bench1). "
+                f"Default topics: {', '.join(DEFAULT_TOPICS)}.")
+
+
+class _StopFlag:
+    def __init__(self) -> None:
+        self.signal: int | None = None
+
+    def __call__(self, signum: int, frame: FrameType | None) -> None:
+        self.signal = signum
+
+
+class Recorder:
+    """Subscribes to the wanted topics as their publishers appear and writes every message.
+
+    Args:
+        node: the rclpy node to subscribe with.
+        writer: the bag.
+        topics: the topic names (relative or absolute).
+        sim_time: stamp with the node clock (``use_sim_time``) instead of the receive time.
+        say: where to report each subscription and warning (one line each).
+    """
+
+    def __init__(self, node: Node, writer: LiveBagWriter, topics: Sequence[str],
+                 sim_time: bool, say: Callable[[str], None]) -> None:
+        self.node = node
+        self.writer = writer
+        self.sim_time = sim_time
+        self._say = say
+        self._clock = node.get_clock()
+        self.wanted: dict[str, str | None] = {}  # fully qualified name -> expected type
+        for t in topics:
+            try:
+                fqn = node.resolve_topic_name(t)
+            except Exception as exc:  # rclpy raises its own types for invalid names
+                raise CliError(f"invalid topic name {t!r}: "
+                               f"{' '.join(str(exc).split()) or type(exc).__name__}") from None
+            self.wanted.setdefault(fqn, _known_type(t))
+        self.subscribed: dict[str, Any] = {}
+        self._refused: set[str] = set()
+
+    def discover(self) -> None:
+        """Subscribe to each wanted topic that now has publishers."""
+        for fqn, expected in self.wanted.items():
+            if fqn in self.subscribed or fqn in self._refused:
+                continue
+            infos = self.node.get_publishers_info_by_topic(fqn)
+            if not infos:
+                continue
+            types = sorted({i.topic_type for i in infos})
+            msgtype: str = expected if expected is not None and expected in types else types[0]
+            if len(types) > 1:
+                self._say(f"warning: {fqn} is published with {len(types)} types "
+                          f"({', '.join(types)}): recording {msgtype} only")
+            if expected is not None and expected not in types:
+                self._say(f"warning: {fqn} is published as {msgtype}, not {expected}")
+            try:
+                cls = message_class(msgtype)
+                cid = self.writer.add_topic(fqn, msgtype)
+            except (ValueError, BagError) as exc:
+                self._refused.add(fqn)
+                self._say(f"warning: {fqn} not recorded: {exc}")
+                continue
+            pubs = [i.qos_profile for i in infos if i.topic_type == msgtype]
+            reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in pubs)
+            latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in pubs)
+            qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=RECORD_DEPTH,
+                reliability=(ReliabilityPolicy.RELIABLE if reliable
+                             else ReliabilityPolicy.BEST_EFFORT),
+                durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                            else DurabilityPolicy.VOLATILE))
+            self.subscribed[fqn] = self.node.create_subscription(
+                cls, fqn, self._callback(cid), qos, raw=True)  # type: ignore[arg-type]
+            self._say(f"recording {fqn} [{msgtype}, "
+                      f"{'reliable' if reliable else 'best effort'}]")
+
+    def _callback(self, cid: int) -> Callable[[bytes, Any], None]:
+        write = self.writer.write
+        if self.sim_time:
+            now = self._clock.now
+
+            def on_sim(data: bytes, info: Any) -> None:
+                write(cid, now().nanoseconds, data)
+            return on_sim
+
+        def on_message(data: bytes, info: Any) -> None:
+            t = info.get("received_timestamp", 0) if isinstance(info, dict) else 0
+            write(cid, t or time.time_ns(), data)
+        return on_message
+
+
+def _check(args: argparse.Namespace) -> None:
+    d = args.duration
+    if d is not None and not (0.0 < d <= MAX_DURATION_S and math.isfinite(d)):
+        raise CliError(f"--duration must be in (0, {MAX_DURATION_S:g}] s, got {d!r}", 2)
+    if args.topics is not None:
+        bad = [t for t in args.topics if not t.strip("/")]
+        if bad:
+            raise CliError(f"--topics: not a topic name: {bad[0]!r}", 2)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``drift-observer record OUT [--topics T ...] [--duration S] [--use-sim-time]``."""
+    _check(args)
+    ros_args = list(getattr(args, "ros_args", []))
+    if ros_args and ros_args[0] != "--ros-args":
+        raise CliError(f"unrecognized arguments: {' '.join(ros_args)} (ROS arguments go "
+                       "after --ros-args)", 2)
+    topics = list(args.topics or DEFAULT_TOPICS)
+    stop = _StopFlag()
+    guarded = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    old = {s: signal.signal(s, stop) for s in guarded}
+    try:
+        writer = LiveBagWriter(args.output)  # refuses an existing OUT before any ROS work
+        try:
+            return _record(args, ros_args, topics, writer, stop)
+        finally:
+            writer.finish()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _say(text: str) -> None:
+    print(text, flush=True)
+
+
+def _record(args: argparse.Namespace, ros_args: list[str], topics: list[str],
+            writer: LiveBagWriter, stop: _StopFlag) -> int:
+    try:
+        rclpy.init(args=["drift-observer-record", *ros_args],
+                   signal_handler_options=SignalHandlerOptions.NO)
+    except RuntimeError as exc:
+        raise CliError(f"invalid ROS arguments: {' '.join(str(exc).split())}", 2) from None
+    node: Node | None = None
+    try:
+        overrides = [Parameter("use_sim_time", value=True)] if args.use_sim_time else []
+        node = rclpy.create_node(NODE_NAME, parameter_overrides=overrides)
+        rec = Recorder(node, writer, topics, args.use_sim_time, _say)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        start = time.monotonic()
+        end = None if args.duration is None else start + args.duration
+        next_discovery = start
+        _say(f"recording into {writer.out} ({len(rec.wanted)} topic(s); Ctrl-C to stop)")
+        with contextlib.suppress(ExternalShutdownException):
+            while stop.signal is None and ok():
+                now = time.monotonic()
+                if end is not None and now >= end:
+                    break
+                if now >= next_discovery:
+                    rec.discover()
+                    next_discovery = now + DISCOVERY_PERIOD_S
+                executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+                writer.flush_due()
+        counts = writer.counts
+        why = (signal.Signals(stop.signal).name if stop.signal is not None
+               else "--duration reached" if end is not None else "shutdown")
+        missing = sorted(set(rec.wanted) - set(rec.subscribed))
+        print(f"{why}: recorded {sum(counts.values())} message(s) on {len(counts)} topic(s) "
+              f"into {writer.out}" + (f"; no publisher seen for {', '.join(missing)}"
+                                      if missing else ""), file=sys.stderr, flush=True)
+        if writer.clamped:
+            print(f"warning: {writer.clamped} receive time(s) went backwards and were held "
+                  "at the topic's last time", file=sys.stderr)
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        try_shutdown()
+
+
