@@ -3,7 +3,8 @@
 1. ``synth``: a bench bag with ground truth (default: the EUDC segment, Fig. 8);
 2. ``identify`` and ``tune``: a, tau and noise_ratio from the bag alone (no truth used);
 3. live: the node with ``use_sim_time``, ``play --clock`` of the bag into it, the node's
-   outputs recorded from the ROS graph (loopback DDS, a domain of this run's own);
+   outputs recorded from the ROS graph by ``record --use-sim-time`` (loopback DDS, a domain
+   of this run's own);
 4. offline ``replay`` of the same bag with the same parameters;
 5. accuracy of both against the truth, their agreement, and ``plot``;
 6. the operating-point drift map (docs/drift-map.md) on an ``op-map`` bench: learned offline
@@ -20,10 +21,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -33,7 +38,7 @@ import numpy.typing as npt
 
 from .core.params import Params
 from .errors import CliError
-from .io.bags import BagWriter, Series, read_scenario, read_series
+from .io.bags import BagWriter, Series, open_bag, read_scenario, read_series
 from .io.params_file import load_params_yaml
 
 OUTPUTS = ("nox/estimate", "nox/drift", "nox/estimate_aligned")
@@ -85,74 +90,67 @@ def _record_live(bag: Path, node_args: list[str], rate: float, duration_s: float
                  env: dict[str, str], outputs: tuple[str, ...] = OUTPUTS,
                  play_topics: tuple[str, ...] = ("nox/model", "nox/sensor"),
                  ) -> dict[str, Series]:
-    """Node (sim time, ``node_args`` after ``--ros-args``) + play --clock; returns the node's
-    ``outputs`` stamped in sim time."""
-    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import Float64
-
+    """Node (sim time, ``node_args`` after ``--ros-args``) + ``record --use-sim-time`` + play
+    --clock; returns the node's ``outputs`` as recorded (stamped in sim time)."""
     ros_args = [*node_args, "-p", "use_sim_time:=true", "-p", "qos_reliability:=reliable"]
-    node_cmd = [sys.executable, "-m", "drift_observer.cli", "node", "--ros-args", *ros_args]
-    print(f"$ drift-observer node --ros-args {shlex.join(ros_args)} &", flush=True)
-    node_proc = subprocess.Popen(node_cmd, env=env, stdout=subprocess.DEVNULL)
-    play_proc: subprocess.Popen[bytes] | None = None
-    rclpy.init()
-    rec = rclpy.create_node("drift_observer_demo_recorder",
-                            parameter_overrides=[Parameter("use_sim_time", value=True)])  # type: ignore[no-untyped-call]
-    data: dict[str, tuple[list[int], list[float]]] = {t: ([], []) for t in outputs}
+    rec_bag = Path(tempfile.mkdtemp(prefix="live_", dir=bag.parent)) / "recorded"
+    procs: list[subprocess.Popen[str]] = []
 
-    def make_cb(topic: str) -> Any:
-        def cb(msg: Float64) -> None:
-            # sim time of receipt (0 until the recorder's first /clock message)
-            data[topic][0].append(rec.get_clock().now().nanoseconds)
-            data[topic][1].append(float(msg.data))
-        return cb
+    def start(args: list[str], **kw: Any) -> subprocess.Popen[str]:
+        print(f"$ drift-observer {shlex.join(args)} &", flush=True)
+        proc = subprocess.Popen([sys.executable, "-m", "drift_observer.cli", *args], env=env,
+                                text=True, **kw)
+        procs.append(proc)
+        return proc
 
-    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)  # type: ignore[no-untyped-call]
-    for topic in outputs:
-        rec.create_subscription(Float64, topic, make_cb(topic), qos)
-    ex = SingleThreadedExecutor()
-    ex.add_node(rec)
     try:
+        recorder = start(["record", str(rec_bag), "--use-sim-time", "--topics", *outputs],
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        lines: queue.Queue[str] = queue.Queue()
+
+        def read_lines() -> None:
+            for x in recorder.stdout or ():
+                lines.put(x)
+        threading.Thread(target=read_lines, daemon=True).start()
+        node = start(["node", "--ros-args", *ros_args], stdout=subprocess.DEVNULL)
+        # The recorder says "recording /TOPIC [...]" once it has subscribed to a topic the
+        # node publishes: then nothing the node publishes is missed.
+        waiting = {f"/{t}" for t in outputs}
         deadline = time.monotonic() + 30.0
-        while rec.count_publishers("nox/drift") == 0:  # wait for the node to come up
-            if node_proc.poll() is not None or time.monotonic() > deadline:
-                raise CliError("the node did not start")
-            ex.spin_once(timeout_sec=0.1)
-        print(f"$ drift-observer play {bag} --clock --rate {rate:g} "
-              f"--topics {' '.join(play_topics)} --wait-subscribers 1 --delay 1", flush=True)
-        play_proc = subprocess.Popen(
-            [sys.executable, "-m", "drift_observer.cli", "play", str(bag), "--clock",
-             "--rate", str(rate), "--topics", *play_topics, "--wait-subscribers", "1",
-             "--delay", "1"],
-            env=env, stdout=subprocess.DEVNULL)
-        deadline = time.monotonic() + 60.0 + 3.0 * duration_s / rate
-        while play_proc.poll() is None:
-            if time.monotonic() > deadline:
-                raise CliError("play did not finish in time")
-            ex.spin_once(timeout_sec=0.05)
-        if play_proc.returncode != 0:
-            raise CliError(f"play exited with {play_proc.returncode}")
-        end = time.monotonic() + 1.0  # the last outputs in flight
-        while time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.05)
+        while waiting:
+            if node.poll() is not None or recorder.poll() is not None:
+                raise CliError("the node or the recorder did not start")
+            try:
+                line = lines.get(timeout=max(deadline - time.monotonic(), 0.01))
+            except queue.Empty:
+                raise CliError("the node did not start (no outputs to record)") from None
+            if line.startswith("recording /"):
+                waiting.discard(line.split()[1])
+        play = start(["play", str(bag), "--clock", "--rate", f"{rate:g}", "--topics",
+                      *play_topics, "--wait-subscribers", "1", "--delay", "1"],
+                     stdout=subprocess.DEVNULL)
+        try:
+            play.wait(timeout=60.0 + 3.0 * duration_s / rate)
+        except subprocess.TimeoutExpired:
+            raise CliError("play did not finish in time") from None
+        if play.returncode != 0:
+            raise CliError(f"play exited with {play.returncode}")
+        time.sleep(1.0)  # the last outputs in flight
+        recorder.send_signal(signal.SIGINT)
+        if recorder.wait(timeout=30) != 0:
+            raise CliError(f"record exited with {recorder.returncode}")
+        with open_bag(rec_bag) as b:
+            return {t: b.series(t) for t in outputs}
     finally:
-        for proc in (play_proc, node_proc):
-            if proc is not None and proc.poll() is None:
+        for proc in reversed(procs):
+            if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
                 try:
                     proc.wait(timeout=10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait()
-        ex.shutdown()
-        rec.destroy_node()  # type: ignore[no-untyped-call]
-        rclpy.shutdown()
-    return {t: Series(np.array(ts, dtype=np.int64), np.array(vs)) for t, (ts, vs)
-            in data.items()}
+        shutil.rmtree(rec_bag.parent, ignore_errors=True)
 
 
 def _rmse(err: npt.NDArray[np.float64]) -> float:

@@ -24,6 +24,7 @@ from .estimator import tau_to_steps
 from .sampling import VALID_RANGE
 
 __all__ = [
+    "AUTOSTART_PARAM",
     "DRIFT_STD_MAX_STEPS",
     "MAX_BREAKPOINTS",
     "MAX_DELAY_LIMIT",
@@ -60,7 +61,10 @@ QOS_PARAM = "qos_reliability"
 #: Parameters the live node declares besides :data:`PARAMS` (its own ``qos_reliability`` and
 #: the ones rclpy declares on every node). A params file may set them; the offline tools
 #: accept and ignore them.
-NODE_ONLY_PARAMS = frozenset({QOS_PARAM, "use_sim_time", "start_type_description_service"})
+#: The managed node's (``--lifecycle``) read-only switch: configure and activate at start-up.
+AUTOSTART_PARAM = "autostart"
+NODE_ONLY_PARAMS = frozenset({QOS_PARAM, AUTOSTART_PARAM, "use_sim_time",
+                              "start_type_description_service"})
 
 
 @dataclass(frozen=True)

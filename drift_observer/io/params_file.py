@@ -22,6 +22,7 @@ __all__ = [
     "base_params",
     "load_params_yaml",
     "param_values",
+    "params_file_sections",
     "unknown_names_text",
     "with_fit",
     "write_params_file",
@@ -156,6 +157,23 @@ def load_params_yaml(
         found.update({str(k): v for k, v in values.items()})
     keep = SPECS.keys() | (NODE_ONLY_PARAMS if node_only else frozenset())
     return {k: v for k, v in found.items() if k in keep}
+
+
+def params_file_sections(path: str | os.PathLike[str], node_name: str
+                         ) -> tuple[list[str], list[str]]:
+    """``(the sections that apply to node_name, every section)`` of a params file, each as
+    the fully qualified pattern rcl matches (``/**``, ``/bench1/drift_observer``), in file
+    order. A file that cannot be read or parsed gives ``([], [])`` (reading it is
+    :func:`load_params_yaml`'s job, which says why)."""
+    try:
+        doc = yaml.safe_load(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        return [], []
+    if not isinstance(doc, dict):
+        return [], []
+    fqn = "/" + node_name.strip("/")
+    names = [name for name, _, _ in _sections(doc)]
+    return [n for n in names if _pattern(n).fullmatch(fqn)], names
 
 
 def write_params_yaml(

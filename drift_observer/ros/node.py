@@ -69,6 +69,7 @@ from rclpy.clock import Clock, ROSClock
 from rclpy.clock_type import ClockType
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (
@@ -87,6 +88,7 @@ from std_srvs.srv import Trigger  # type: ignore[import-untyped]
 
 from ..core.drift_map import map_array
 from ..core.params import (
+    AUTOSTART_PARAM,
     NODE_NAME,
     NODE_ONLY_PARAMS,
     PARAMS,
@@ -111,7 +113,7 @@ from ..core.topics import (
     SPEED_TOPIC,
 )
 from ..errors import CliError
-from ..io.params_file import load_params_yaml, unknown_names_text
+from ..io.params_file import load_params_yaml, params_file_sections, unknown_names_text
 from ..io.persistence import LoadResult, StateFileBusy, StateStore, copy_aside
 from .live import (
     CLOCK,
@@ -129,6 +131,7 @@ __all__ = [
     "DIAGNOSTIC_NAME",
     "PASS_THROUGH",
     "DriftObserverNode",
+    "ManagedDriftObserverNode",
     "add_arguments",
     "input_qos",
     "main",
@@ -265,18 +268,30 @@ def _take_pending(sub: Subscription) -> list[tuple[Any, dict[str, int]]]:
             got.append(taken)
 
 
-class DriftObserverNode(Node):  # type: ignore[misc]
-    """The ``drift_observer`` node. Keyword arguments go to :class:`rclpy.node.Node`.
+class _Adapter(Node):  # type: ignore[misc]
+    """The adapter of the ``drift_observer`` node, shared by the plain node
+    (:class:`DriftObserverNode`) and the managed one (:class:`ManagedDriftObserverNode`).
+
+    Its life has the phases of a ROS 2 managed node, each one method here; the plain node
+    runs the first two at construction, the managed node on its lifecycle transitions:
+
+    * :meth:`_configure`: parameters declared and validated (first time: from the start-up
+      values; again after a cleanup: their current values), the state restored from
+      ``state_file``, publishers, services, parameter callbacks;
+    * :meth:`_activate`: subscriptions and timers: inputs are taken, steps run, outputs and
+      diagnostics go out;
+    * :meth:`_deactivate`: subscriptions and timers removed (no step, no output), a
+      checkpoint written;
+    * :meth:`_release`: final checkpoint, the state file's lock released, publishers and
+      services destroyed (parameters stay declared, with their values).
+
+    Keyword arguments go to :class:`rclpy.node.Node`.
 
     Args:
         node_name: the node's name.
         params_files: the ``--params-file`` files the process was started with: an unknown
             name in this node's section of one is an error (as for ``replay --params``).
         cli_params: the names given with ``-p NAME:=VALUE`` (unknown ones are warned about).
-
-    Raises ``ValueError`` if a parameter given at start-up (``-p``, params file, overrides)
-    is invalid, and :class:`~drift_observer.io.persistence.StateFileBusy` if another process
-    holds the ``state_file``.
     """
 
     def __init__(self, node_name: str = NODE_NAME, *, params_files: Sequence[str] = (),
@@ -287,23 +302,49 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         except InvalidParameterTypeException as exc:
             raise ValueError(_override_type_error(exc)) from None
         self._store: StateStore | None = None
-        try:
-            self._setup(params_files, given)
-        except BaseException:
-            if self._store is not None:
-                self._store.close()
-            self.destroy_node()
-            raise
-
-    def _setup(self, params_files: Sequence[str], given: Sequence[str]) -> None:
-        log = self.get_logger()
+        self._params_files = tuple(params_files)
+        self._given = tuple(given)
+        self._declared = False
+        self._configured = False
+        self._pubs: list[Any] = []
+        self._subs: list[tuple[int, Subscription]] = []
+        self._timers: list[Any] = []
+        self._triggers: dict[str, Any] = {}
         self._fqn = self.get_fully_qualified_name()
         self._sim = bool(self.get_parameter(_USE_SIM_TIME).value)
         if self._sim:
             _drop_rclpy_clock_subscription(self)
-        for path in params_files:  # one rule with replay: typos in this node's section
+
+    def _publisher(self, msg_type: Any, topic: str) -> Any:
+        """An output publisher (the managed node's are lifecycle publishers)."""
+        return self.create_publisher(msg_type, topic, 10)
+
+    def _destroy_publisher(self, pub: Any) -> None:
+        self.destroy_publisher(pub)
+
+    def _report_sections(self, path: str) -> None:
+        """Say which sections of a params file apply to this node (INFO), or WARN that none
+        does, naming the sections the file has: a file keyed ``drift_observer:`` does not
+        reach ``/bench1/drift_observer``, and the node would silently run on defaults."""
+        applied, sections = params_file_sections(path, self._fqn)
+        log = self.get_logger()
+        if applied:
+            log.info(f"params file {path}: section(s) {', '.join(applied)} apply to "
+                     f"{self._fqn}")
+        else:
+            log.warning(f"params file {path} has no section that applies to {self._fqn} "
+                        f"(its sections: {', '.join(sections) or 'none'}); key it '/**:' or "
+                        f"'{self._fqn}:'")
+
+    def _configure(self) -> None:
+        """Parameters, state restore, publishers, services (see the class)."""
+        log = self.get_logger()
+        for path in self._params_files:  # one rule with replay: typos in this node's section
             load_params_yaml(path, self._fqn, require_section=False)
-        params, reliability = self._declare_parameters(given)
+            if not self._declared:
+                self._report_sections(path)
+        params, reliability = self._declare_parameters(self._given)
+        self._reliability = reliability
         self._throttle = Throttle(THROTTLE_S)
 
         self._store = StateStore(params.state_file, params.drift_bound)
@@ -323,21 +364,53 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         self._live.on_jitter = self._on_jitter
         self._duplicates = 1
 
-        self._pub_estimate = self.create_publisher(Float64, ESTIMATE_TOPIC, 10)
-        self._pub_drift = self.create_publisher(Float64, DRIFT_TOPIC, 10)
-        self._pub_aligned = self.create_publisher(Float64, ALIGNED_TOPIC, 10)
-        self._pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
-        self._pub_std = self.create_publisher(Float64, DRIFT_STD_TOPIC, 10)
+        self._pub_estimate = self._publisher(Float64, ESTIMATE_TOPIC)
+        self._pub_drift = self._publisher(Float64, DRIFT_TOPIC)
+        self._pub_aligned = self._publisher(Float64, ALIGNED_TOPIC)
+        self._pub_diag = self._publisher(DiagnosticArray, DIAGNOSTICS_TOPIC)
+        self._pub_std = self._publisher(Float64, DRIFT_STD_TOPIC)
+        self._pubs = [self._pub_estimate, self._pub_drift, self._pub_aligned, self._pub_diag,
+                      self._pub_std]
         self._map_on = params.drift_map_enabled
         if self._map_on:
-            self._pub_estimate_map = self.create_publisher(Float64, ESTIMATE_MAP_TOPIC, 10)
-            self._pub_map = self.create_publisher(Float64MultiArray, DRIFT_MAP_TOPIC, 10)
+            self._pub_estimate_map = self._publisher(Float64, ESTIMATE_MAP_TOPIC)
+            self._pub_map = self._publisher(Float64MultiArray, DRIFT_MAP_TOPIC)
+            self._pubs += [self._pub_estimate_map, self._pub_map]
         self._estimate_msg = Float64()
         self._estimate_map_msg = Float64()
         self._now = self.get_clock().now
-        qos = input_qos(reliability)
         self._arrivals = ArrivalOrder(self._live)
-        self._subs: list[tuple[int, Subscription]] = []
+        # Services, by name; ~/reset_drift_map with the map.
+        services: list[tuple[str, Callable[[Any, Any], Any]]] = [("~/reset", self._on_reset)]
+        if self._map_on:
+            services.append(("~/reset_drift_map", self._on_reset_map))
+        self._triggers = {
+            name: self.create_service(Trigger, name, handler) for name, handler in services
+        }
+        if not self._declared:
+            self.add_pre_set_parameters_callback(self._pre_set)
+            self.add_on_set_parameters_callback(self._validate_set)
+            self.add_post_set_parameters_callback(self._apply_set)
+            self._declared = True
+        self._configured = True
+        self._diag_name = f"{self._fqn}: {DIAGNOSTIC_NAME}"
+        k1, k2 = self._live.observer.gain
+        log.info(
+            f"a={params.a:g} tau={params.tau:g} s (d={params.delay_steps}) "
+            f"noise_ratio={params.noise_ratio:g} -> k1={k1:.6g} k2={k2:.6g}; "
+            f"sample_period={params.sample_period:g} s; inputs {reliability}; "
+            f"{'sim time (/clock)' if self._sim else 'wall clock'}; "
+            f"drift={self._live.drift:g} ppm"
+            + ("" if (lr := self._live.pipeline.learner) is None else
+               f"; drift map {lr.map.shape[0]} x {lr.map.shape[1]}, "
+               f"{int(lr.map.learned.sum())} node(s) learned")
+        )
+
+    def _activate(self) -> None:
+        """Subscriptions and timers: inputs, steps, outputs and diagnostics live."""
+        log = self.get_logger()
+        qos = input_qos(self._reliability)
+        self._subs = []
         if self._sim:  # /clock and the inputs in their order of arrival (module docs)
             self._subs.append((CLOCK, self._subscribe(
                 ClockMsg, CLOCK_TOPIC, self._on_clock,
@@ -353,33 +426,43 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         if self._sim and not self._drain:
             log.info("this rclpy cannot take pending messages: sim-time inputs are ordered "
                      "per executor batch only")
+        self._timers = []
         if not self._sim:
-            self._step_timer = self.create_timer(params.sample_period, self._on_step)
-        self._diag_timer = self.create_timer(
+            self._timers.append(self.create_timer(self._live.params.sample_period,
+                                                  self._on_step))
+        self._timers.append(self.create_timer(
             DIAGNOSTICS_PERIOD, self._on_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME)
-        )
-        # Services, by name; ~/reset_drift_map with the map.
-        services: list[tuple[str, Callable[[Any, Any], Any]]] = [("~/reset", self._on_reset)]
-        if self._map_on:
-            services.append(("~/reset_drift_map", self._on_reset_map))
-        self._triggers = {
-            name: self.create_service(Trigger, name, handler) for name, handler in services
-        }
-        self.add_pre_set_parameters_callback(self._pre_set)
-        self.add_on_set_parameters_callback(self._validate_set)
-        self.add_post_set_parameters_callback(self._apply_set)
-        self._diag_name = f"{self._fqn}: {DIAGNOSTIC_NAME}"
-        k1, k2 = self._live.observer.gain
-        log.info(
-            f"a={params.a:g} tau={params.tau:g} s (d={params.delay_steps}) "
-            f"noise_ratio={params.noise_ratio:g} -> k1={k1:.6g} k2={k2:.6g}; "
-            f"sample_period={params.sample_period:g} s; inputs {reliability}; "
-            f"{'sim time (/clock)' if self._sim else 'wall clock'}; "
-            f"drift={self._live.drift:g} ppm"
-            + ("" if (lr := self._live.pipeline.learner) is None else
-               f"; drift map {lr.map.shape[0]} x {lr.map.shape[1]}, "
-               f"{int(lr.map.learned.sum())} node(s) learned")
-        )
+        ))
+
+    def _stop_io(self) -> None:
+        for _, sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        for timer in self._timers:
+            self.destroy_timer(timer)
+        self._timers = []
+
+    def _deactivate(self) -> None:
+        """No more inputs, steps or outputs; a checkpoint."""
+        self._stop_io()
+        store = self._store
+        if store is not None and store.path and self.checkpoint(force=True):
+            self.get_logger().info(f"checkpoint written: drift {self._live.drift:g} ppm -> "
+                                   f"{store.path}")
+
+    def _release(self) -> None:
+        """Final checkpoint, state file released, publishers and services destroyed."""
+        self._stop_io()
+        self.close()
+        self._store = None
+        for pub in self._pubs:
+            self._destroy_publisher(pub)
+        self._pubs = []
+        for srv in self._triggers.values():
+            self.destroy_service(srv)
+        self._triggers = {}
+        self._configured = False
+
 
     # ----------------------------------------------------------------- parameters
 
@@ -401,6 +484,9 @@ class DriftObserverNode(Node):  # type: ignore[misc]
                 f"ignoring unknown parameter(s) {unknown_names_text(unknown)} (not declared by "
                 "this node)"
             )
+        if self._declared:  # configured again (managed node): the current values
+            values = {name: self.get_parameter(name).value for name in SPECS}
+            return Params.create(**values), str(self.get_parameter(QOS_PARAM).value)
         values = {name: self._start_value(name) for name in SPECS}
         params = Params.create(**{k: v for k, v in values.items() if v is not None})
         reliability = self._start_value(QOS_PARAM)
@@ -823,6 +909,161 @@ class DriftObserverNode(Node):  # type: ignore[misc]
         store.close()
 
 
+class DriftObserverNode(_Adapter):
+    """The ``drift_observer`` node, configured and active from its construction (the
+    default). Keyword arguments go to :class:`rclpy.node.Node`; the arguments are those of
+    :class:`_Adapter`.
+
+    Raises ``ValueError`` if a parameter given at start-up (``-p``, params file, overrides)
+    is invalid, and :class:`~drift_observer.io.persistence.StateFileBusy` if another process
+    holds the ``state_file``.
+    """
+
+    def __init__(self, node_name: str = NODE_NAME, *, params_files: Sequence[str] = (),
+                 cli_params: Sequence[str] = (), **kwargs: Any) -> None:
+        super().__init__(node_name, params_files=params_files, cli_params=cli_params,
+                         **kwargs)
+        try:
+            self._configure()
+            self._activate()
+        except BaseException:
+            if self._store is not None:
+                self._store.close()
+            self.destroy_node()
+            raise
+
+
+class ManagedDriftObserverNode(_Adapter, LifecycleNode):  # type: ignore[misc]
+    """The managed (lifecycle) ``drift_observer`` node: ``drift-observer node --lifecycle``.
+
+    It starts unconfigured; the standard services ``~/change_state``, ``~/get_state``,
+    ``~/get_available_transitions`` (what ``ros2 lifecycle`` uses) drive it:
+
+    * configure: parameters and state restore (:meth:`_Adapter._configure`); an invalid
+      parameter or a ``state_file`` another process holds fails the transition (ERROR log,
+      the node stays unconfigured);
+    * activate: inputs and outputs live (the publishers are lifecycle publishers);
+    * deactivate: no step, no output, a checkpoint;
+    * cleanup, shutdown: everything released (final checkpoint, the state file's lock,
+      publishers, services); a configure after a cleanup starts again from the checkpoint
+      and the parameters' current values.
+
+    With the read-only parameter ``autostart:=true`` (the launch files' default) the node
+    configures and activates itself at start-up, so launch files need no lifecycle event
+    handlers (the XML launch format has none).
+    """
+
+    def __init__(self, node_name: str = NODE_NAME, *, params_files: Sequence[str] = (),
+                 cli_params: Sequence[str] = (), **kwargs: Any) -> None:
+        super().__init__(node_name, params_files=params_files, cli_params=cli_params,
+                         **kwargs)
+        self._active = False
+        self._starting = False
+        self._failure: BaseException | None = None
+        try:
+            self.autostart = bool(self.declare_parameter(
+                AUTOSTART_PARAM, False, ParameterDescriptor(
+                    description="configure and activate at start-up (the launch files' "
+                                "default); false: start unconfigured, for a lifecycle manager",
+                    read_only=True)).value)
+        except InvalidParameterTypeException as exc:
+            self.destroy_node()
+            raise ValueError(_override_type_error(exc)) from None
+        for srv in self.services:
+            if srv.srv_name.endswith("/change_state"):
+                srv.callback = self._refusing_invalid(srv.callback)
+
+    def _refusing_invalid(self, handler: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+        """~/change_state: rclpy 7.1 raises out of the executor on a transition the current
+        state does not have (``cleanup`` while active), which would end the process and
+        leave the caller without an answer; here it is refused (``success: false``, WARN)."""
+        def handle(request: Any, response: Any) -> Any:
+            try:
+                return handler(request, response)
+            except RuntimeError as exc:  # rclpy's RCLError
+                t = request.transition
+                self.get_logger().warning(
+                    f"transition {t.label or t.id} refused: {' '.join(str(exc).split())}")
+                response.success = False
+                return response
+        return handle
+
+    def _publisher(self, msg_type: Any, topic: str) -> Any:
+        return self.create_lifecycle_publisher(msg_type, topic, 10)
+
+    def _destroy_publisher(self, pub: Any) -> None:
+        self.destroy_lifecycle_publisher(pub)
+
+    def _transition(self, what: str, action: Callable[[], None]) -> TransitionCallbackReturn:
+        try:
+            action()
+        except (ValueError, OSError) as exc:  # StateFileBusy is a ValueError (InputError)
+            self._failure = exc
+            if not self._starting:  # start() raises it: one line from the command
+                self.get_logger().error(f"{what} failed: {exc}")
+            with contextlib.suppress(Exception):
+                self._release()
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = self._transition("configure", self._configure)
+        if ret == TransitionCallbackReturn.SUCCESS:
+            self.get_logger().info("configured (inactive: no inputs taken, no outputs)")
+        return ret
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = self._transition("activate", self._activate)
+        if ret != TransitionCallbackReturn.SUCCESS:
+            return ret
+        self._active = True
+        self.get_logger().info("active")
+        return super().on_activate(state)  # enables the lifecycle publishers
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._deactivate()
+        self._active = False
+        self.get_logger().info("deactivated (inactive: no inputs taken, no outputs)")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        self.get_logger().info("cleaned up (unconfigured: state file released)")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self._active:
+            super().on_deactivate(state)
+            self._active = False
+        if self._configured:
+            self._release()
+            self.get_logger().info("shut down")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._active = False
+        if self._configured:
+            with contextlib.suppress(Exception):
+                self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def start(self) -> None:
+        """``autostart``: configure and activate now. Raises ``ValueError`` (the reason is
+        logged) if a transition fails, so the process ends as the plain node's does."""
+        self._starting = True
+        try:
+            for trigger in (self.trigger_configure, self.trigger_activate):
+                self._failure = None
+                if trigger() != TransitionCallbackReturn.SUCCESS:
+                    failure = self._failure
+                    if isinstance(failure, ValueError):
+                        raise failure
+                    raise ValueError(f"{trigger.__name__.removeprefix('trigger_')} failed: "
+                                     f"{failure}")
+        finally:
+            self._starting = False
+
+
 # --------------------------------------------------------------------------- entry points
 
 
@@ -838,17 +1079,24 @@ class _StopFlag:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``drift-observer node``: every argument after ``--ros-args`` goes to rclpy."""
-    parser.usage = "drift-observer node [--ros-args -p NAME:=VALUE --params-file FILE ...]"
+    parser.usage = ("drift-observer node [--lifecycle] [--ros-args -p NAME:=VALUE "
+                    "--params-file FILE ...]")
+    parser.add_argument("--lifecycle", action="store_true",
+                        help="run as a managed (lifecycle) node: it starts unconfigured "
+                             "unless -p autostart:=true; drive it with ros2 lifecycle set "
+                             "/drift_observer configure|activate|deactivate|cleanup|shutdown")
     parser.epilog = (
         "Parameters: "
         + ", ".join(p.name for p in PARAMS)
-        + f", {QOS_PARAM}, use_sim_time. Same as 'ros2 run drift_observer drift_observer_node'."
+        + f", {QOS_PARAM}, use_sim_time, {AUTOSTART_PARAM} (--lifecycle). Same as 'ros2 run "
+        "drift_observer drift_observer_node'."
     )
 
 
 def run(args: argparse.Namespace) -> int:
-    """``drift-observer node [--ros-args ...]``."""
-    return _run_node(["drift-observer", *getattr(args, "ros_args", [])])
+    """``drift-observer node [--lifecycle] [--ros-args ...]``."""
+    lifecycle = ["--lifecycle"] if getattr(args, "lifecycle", False) else []
+    return _run_node(["drift-observer", *lifecycle, *getattr(args, "ros_args", [])])
 
 
 def _ros_error_text(exc: BaseException) -> str:
@@ -899,9 +1147,17 @@ def _check_params_files(files: list[str]) -> None:
             ) from None
 
 
+def _split_lifecycle(argv: list[str]) -> tuple[bool, list[str]]:
+    """``--lifecycle`` (before ``--ros-args``) taken out of ``argv``."""
+    end = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+    head = [a for a in argv[:end] if a != "--lifecycle"]
+    return len(head) != end, head + argv[end:]
+
+
 def _run_node(argv: list[str]) -> int:
     # Bad --ros-args (a malformed -p, an unreadable or invalid params file) make rcl raise
     # from remove_ros_args and init: one line and exit 2, no traceback.
+    lifecycle, argv = _split_lifecycle(argv)
     files, names = _ros_arguments(argv)
     _check_params_files(files)
     try:
@@ -921,10 +1177,16 @@ def _run_node(argv: list[str]) -> int:
             rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
         except RuntimeError as exc:  # rcl's RCLError for bad --ros-args
             raise CliError(f"invalid ROS arguments: {_ros_error_text(exc)}", 2) from None
-        node: DriftObserverNode | None = None
+        node: _Adapter | None = None
         try:
             try:
-                node = DriftObserverNode(params_files=files, cli_params=names)
+                if lifecycle:
+                    managed = ManagedDriftObserverNode(params_files=files, cli_params=names)
+                    node = managed
+                    if managed.autostart:
+                        managed.start()
+                else:
+                    node = DriftObserverNode(params_files=files, cli_params=names)
             except StateFileBusy as exc:
                 raise CliError(str(exc)) from None
             except ValueError as exc:
@@ -940,6 +1202,9 @@ def _run_node(argv: list[str]) -> int:
                 )
             return 0
         finally:
+            if isinstance(node, ManagedDriftObserverNode):
+                with contextlib.suppress(Exception):  # final checkpoint, whatever the state
+                    node.trigger_shutdown()
             if node is not None:
                 node.close()
                 node.destroy_node()
