@@ -32,6 +32,8 @@ ARGUMENTS: dict[str, str] = {
     "node_name": PACKAGE,
     "use_sim_time": "false",
     "log_level": "info",
+    "lifecycle": "false",
+    "autostart": "true",
 }
 
 
@@ -51,18 +53,29 @@ def test_xml_declares_exactly_the_documented_arguments_and_defaults() -> None:
 
 
 def test_xml_node_uses_every_argument() -> None:
-    (node,) = _xml().iter("node")
-    assert node.get("pkg") == PACKAGE
-    assert node.get("exec") == EXECUTABLE
-    assert node.get("name") == "$(var node_name)"
-    assert node.get("namespace") == "$(var namespace)"
-    assert node.get("ros_args") == "--log-level $(var log_level)"
-    params = list(node.iter("param"))
-    # The file first, then use_sim_time: the later value wins, so the argument overrides
-    # a use_sim_time in the file.
-    assert [p.attrib for p in params] == [
-        {"from": "$(var params_file)"},
+    plain, managed = _xml().iter("node")
+    for node in (plain, managed):
+        assert node.get("pkg") == PACKAGE
+        assert node.get("exec") == EXECUTABLE
+        assert node.get("name") == "$(var node_name)"
+        assert node.get("namespace") == "$(var namespace)"
+        # The params file as a ROS argument, not <param from=...>: launch_ros drops a
+        # missing param file with a warning (the node then silently ran on defaults, found
+        # with the real ros2 launch); as --params-file the node refuses it with one line.
+        assert node.get("ros_args") == (
+            "--log-level $(var log_level) --params-file $(var params_file)")
+    # The plain node unless lifecycle, the managed one (--lifecycle) if it: never both.
+    assert plain.get("unless") == "$(var lifecycle)" and plain.get("if") is None
+    assert managed.get("if") == "$(var lifecycle)" and managed.get("unless") is None
+    assert plain.get("args") is None and managed.get("args") == "--lifecycle"
+    # use_sim_time as a param element: launch_ros passes those after the ROS arguments, so
+    # the argument overrides a use_sim_time in the file; autostart for the managed node.
+    assert [p.attrib for p in plain.iter("param")] == [
         {"name": "use_sim_time", "value": "$(var use_sim_time)"},
+    ]
+    assert [p.attrib for p in managed.iter("param")] == [
+        {"name": "use_sim_time", "value": "$(var use_sim_time)"},
+        {"name": "autostart", "value": "$(var autostart)"},
     ]
     text = (LAUNCH / "drift_observer.launch.xml").read_text()
     used = set(re.findall(r"\$\(var (\w+)\)", text))
@@ -155,26 +168,79 @@ def test_py_declares_the_same_arguments_and_defaults_as_the_xml() -> None:
 
 def test_py_and_xml_start_the_same_executable_with_the_same_arguments() -> None:
     mod = _Module(LAUNCH / "drift_observer.launch.py")
-    (node,) = mod.calls("Node")
-    kw = _keywords(node)
-    assert mod.render(kw["package"]) == PACKAGE
-    assert mod.render(kw["executable"]) == EXECUTABLE
-    assert mod.render(kw["name"]) == "$(var node_name)"
-    assert mod.render(kw["namespace"]) == "$(var namespace)"
-    assert [mod.render(e) for e in kw["ros_arguments"].elts] == [
-        "--log-level",
-        "$(var log_level)",
-    ]
-    params = kw["parameters"].elts
-    assert len(params) == 2
-    assert mod.render(params[0]) == "$(var params_file)"
-    assert isinstance(params[1], ast.Dict)
-    assert {mod.render(k): mod.render(v) for k, v in zip(params[1].keys, params[1].values)} == {
-        "use_sim_time": "$(var use_sim_time)"
-    }
+    plain, managed = mod.calls("Node")
+    for node in (plain, managed):
+        kw = _keywords(node)
+        assert mod.render(kw["package"]) == PACKAGE
+        assert mod.render(kw["executable"]) == EXECUTABLE
+        assert mod.render(kw["name"]) == "$(var node_name)"
+        assert mod.render(kw["namespace"]) == "$(var namespace)"
+        assert [mod.render(e) for e in kw["ros_arguments"].elts] == [
+            "--log-level",
+            "$(var log_level)",
+        ]
+        params = kw["parameters"].elts
+        assert len(params) == 2
+        assert mod.render(params[0]) == "$(var params_file)"
+        assert isinstance(params[1], ast.Dict)
+    conditions = {}
+    for node in (plain, managed):
+        cond = _keywords(node)["condition"]
+        assert isinstance(cond, ast.Call) and isinstance(cond.func, ast.Name)
+        conditions[cond.func.id] = mod.render(cond.args[0])
+    assert conditions == {"UnlessCondition": "$(var lifecycle)",
+                          "IfCondition": "$(var lifecycle)"}
+    assert _keywords(plain)["condition"].func.id == "UnlessCondition"  # type: ignore[attr-defined]
+    assert "arguments" not in _keywords(plain)
+    assert [mod.render(e) for e in _keywords(managed)["arguments"].elts] == ["--lifecycle"]
+
+    def sim(node: ast.Call) -> dict[str, str]:
+        d = _keywords(node)["parameters"].elts[1]
+        return {mod.render(k): mod.render(v) for k, v in zip(d.keys, d.values)}
+    assert sim(plain) == {"use_sim_time": "$(var use_sim_time)"}
+    assert sim(managed) == {"use_sim_time": "$(var use_sim_time)",
+                            "autostart": "$(var autostart)"}
+    # The missing params file check runs before the nodes (an OpaqueFunction).
+    (opaque,) = mod.calls("OpaqueFunction")
+    func = _keywords(opaque)["function"]
+    assert isinstance(func, ast.Name) and func.id == "check_params_file"
+    first_node = min(n.lineno for n in (plain, managed))
+    assert opaque.lineno < first_node
     # And the XML agrees (its own test checks the XML side in full).
-    (xml_node,) = _xml().iter("node")
-    assert (xml_node.get("pkg"), xml_node.get("exec")) == (PACKAGE, EXECUTABLE)
+    for xml_node in _xml().iter("node"):
+        assert (xml_node.get("pkg"), xml_node.get("exec")) == (PACKAGE, EXECUTABLE)
+
+
+def test_py_params_file_check_refuses_a_missing_file(tmp_path: Path) -> None:
+    """The .launch.py's check, run as launch runs it (the function, with a context whose
+    launch configuration has the argument): a missing or unreadable file is one line."""
+    import types
+
+    src = (LAUNCH / "drift_observer.launch.py").read_text()
+    tree = ast.parse(src)
+    (func,) = [f for f in tree.body if isinstance(f, ast.FunctionDef)
+               and f.name == "check_params_file"]
+    ns: dict[str, Any] = {"os": __import__("os")}
+
+    class _Config:
+        def __init__(self, name: str) -> None:
+            self.name = name
+
+        def perform(self, context: Any) -> str:
+            return str(context.launch_configurations[self.name])
+
+    ns["LaunchConfiguration"] = _Config
+    exec(compile(ast.Module(body=[func], type_ignores=[]), "launch", "exec"), ns)
+    check = ns["check_params_file"]
+    good = tmp_path / "p.yaml"
+    good.write_text("/**:\n  ros__parameters: {}\n")
+    assert check(types.SimpleNamespace(launch_configurations={"params_file": str(good)})) == []
+    for path, words in ((tmp_path / "missing.yaml", "no such file"),
+                        (tmp_path, "not a regular file")):
+        ctx = types.SimpleNamespace(launch_configurations={"params_file": str(path)})
+        with pytest.raises(RuntimeError) as err:
+            check(ctx)
+        assert str(err.value) == f"params_file {path}: {words}"
 
 
 def test_the_executable_is_a_console_script_installed_where_ros2_run_looks() -> None:

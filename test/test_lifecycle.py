@@ -159,8 +159,8 @@ def test_transitions_by_service_calls(tmp_path: Path, ros_env: dict[str, str]) -
         assert not mgr.set(Transition.TRANSITION_CLEANUP)
         assert mgr.state() == "active"
         assert mgr.set(Transition.TRANSITION_ACTIVE_SHUTDOWN)
-        assert mgr.state() == "finalized"
         assert rec.spin_until(lambda: rec.node.count_publishers("nox/drift") == 0, 10.0)
+        proc.wait(timeout=20)  # finalized: the process ends by itself
     assert proc.returncode == 0
     final = yaml.safe_load(state_file.read_text())
     assert np.isfinite(final["drift"])

@@ -958,6 +958,7 @@ class ManagedDriftObserverNode(_Adapter, LifecycleNode):  # type: ignore[misc]
         super().__init__(node_name, params_files=params_files, cli_params=cli_params,
                          **kwargs)
         self._active = False
+        self.finalized = False
         self._starting = False
         self._failure: BaseException | None = None
         try:
@@ -1038,6 +1039,7 @@ class ManagedDriftObserverNode(_Adapter, LifecycleNode):  # type: ignore[misc]
         if self._configured:
             self._release()
             self.get_logger().info("shut down")
+        self.finalized = True  # the process ends (nothing is left to do in this state)
         return TransitionCallbackReturn.SUCCESS
 
     def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -1194,7 +1196,7 @@ def _run_node(argv: list[str]) -> int:
             executor = SingleThreadedExecutor()
             executor.add_node(node)
             with contextlib.suppress(ExternalShutdownException):
-                while stop.signal is None and ok():
+                while stop.signal is None and ok() and not getattr(node, "finalized", False):
                     executor.spin_once(timeout_sec=SPIN_TIMEOUT)
             if stop.signal is not None:
                 node.get_logger().info(
@@ -1202,7 +1204,7 @@ def _run_node(argv: list[str]) -> int:
                 )
             return 0
         finally:
-            if isinstance(node, ManagedDriftObserverNode):
+            if isinstance(node, ManagedDriftObserverNode) and not node.finalized:
                 with contextlib.suppress(Exception):  # final checkpoint, whatever the state
                     node.trigger_shutdown()
             if node is not None:
