@@ -13,6 +13,8 @@ DATA_FILES = [
     (f"share/{PACKAGE}", ["package.xml"]),
     (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
     (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py") + glob("launch/*.launch.xml"))),
+    # Viewer layouts (docs/viewers.md): PlotJuggler and Lichtblick / Foxglove.
+    (f"share/{PACKAGE}/layouts", sorted(glob("layouts/*.xml") + glob("layouts/*.json"))),
 ]
 # `ros2 run` looks for executables in <prefix>/lib/<package>. colcon puts the console script
 # there (setup.cfg); a wheel puts console scripts in <prefix>/bin, so wheels also carry a
