@@ -57,6 +57,7 @@ from ..core.topics import DIAGNOSTIC_ARRAY, DIAGNOSTICS_TOPIC, TOPICS, find_topi
 from ..errors import CliError
 from ..io.bags import BagError
 from ..io.live_bag import LiveBagWriter
+from .node import _take_pending as take_pending
 
 __all__ = ["DEFAULT_TOPICS", "PASS_THROUGH", "RECORD_DEPTH", "Recorder", "add_arguments",
            "message_class", "run"]
@@ -177,29 +178,45 @@ class Recorder:
             pubs = [i.qos_profile for i in infos if i.topic_type == msgtype]
             reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in pubs)
             latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in pubs)
+            # Reliable: keep all, so a burst the recorder is slow to take waits in the
+            # middleware's queue instead of overwriting older messages (keep last would lose
+            # them, reliable or not). Best effort: keep the last RECORD_DEPTH.
             qos = QoSProfile(
-                history=HistoryPolicy.KEEP_LAST, depth=RECORD_DEPTH,
+                history=HistoryPolicy.KEEP_ALL if reliable else HistoryPolicy.KEEP_LAST,
+                depth=RECORD_DEPTH,
                 reliability=(ReliabilityPolicy.RELIABLE if reliable
                              else ReliabilityPolicy.BEST_EFFORT),
                 durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
                             else DurabilityPolicy.VOLATILE))
-            self.subscribed[fqn] = self.node.create_subscription(
-                cls, fqn, self._callback(cid), qos, raw=True)  # type: ignore[arg-type]
+            holder: list[Any] = []
+            sub = self.node.create_subscription(
+                cls, fqn, self._callback(cid, holder), qos, raw=True)  # type: ignore[arg-type]
+            holder.append(sub)
+            self.subscribed[fqn] = sub
             self._say(f"recording {fqn} [{msgtype}, "
                       f"{'reliable' if reliable else 'best effort'}]")
 
-    def _callback(self, cid: int) -> Callable[[bytes, Any], None]:
+    def _callback(self, cid: int, holder: list[Any]) -> Callable[[bytes, Any], None]:
+        """The subscription's callback: this message, then every one already waiting in the
+        subscription's queue, taken in one go with the package's one private rclpy call
+        (:func:`drift_observer.ros.node._take_pending`, where this rclpy has it): the
+        executor's per-message overhead would otherwise cap the rate near 1 kHz on a loaded
+        machine."""
         write = self.writer.write
-        if self.sim_time:
-            now = self._clock.now
+        now = self._clock.now
+        sim = self.sim_time
 
-            def on_sim(data: bytes, info: Any) -> None:
-                write(cid, now().nanoseconds, data)
-            return on_sim
+        def stamp(info: Any) -> int:
+            if sim:
+                return int(now().nanoseconds)
+            t = info.get("received_timestamp", 0) if isinstance(info, dict) else 0
+            return int(t) or time.time_ns()
 
         def on_message(data: bytes, info: Any) -> None:
-            t = info.get("received_timestamp", 0) if isinstance(info, dict) else 0
-            write(cid, t or time.time_ns(), data)
+            write(cid, stamp(info), data)
+            if holder and callable(getattr(holder[0].handle, "take_message", None)):
+                for more, more_info in take_pending(holder[0]):
+                    write(cid, stamp(more_info), more)
         return on_message
 
 
