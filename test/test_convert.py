@@ -79,7 +79,13 @@ def test_convert_mdf(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
                "--speed", "n_e.*", "--fuel", "m_fuel"])
     cap = capsys.readouterr()
     assert rc == 0, cap.err
-    assert cap.err == ""  # NOx channels in ppm: no warning
+    # NOx channels in ppm: no warning; speed in 1/min and fuel in mg/hub are rpm and
+    # mg/stroke, accepted with one note each saying so
+    assert cap.err.splitlines() == [
+        "drift-observer convert: note: --speed channel 'n_eng' (engine/speed): unit '1/min' "
+        "taken as rpm (revolutions per minute)",
+        "drift-observer convert: note: --fuel channel 'm_fuel' (engine/fuel_mass): unit "
+        "'mg/hub' taken as mg/stroke (mg per Hub (stroke))"]
     assert "nox/sensor        <- 'NOx_sens' [ppm] 200 samples (22 invalid)" in cap.out
     fast, slow, engine = groups["fast"], groups["slow"], groups["engine"]
     for topic, ch in (("nox/model", fast[0]), ("nox/sensor", slow[0]),
@@ -474,6 +480,18 @@ def test_export_errors(tmp_path: Path, synth_bag: Path, capsys: pytest.CaptureFi
     assert main(["export", str(tmp_path / "nobag"), str(tmp_path / "n.csv")]) != 0
     _one_error_line(capsys.readouterr().err, "export")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o.mf4"]
+    # --force replaces only a file export wrote (its mark), never another .mf4/.csv
+    for name, content in (("o.mf4", "MDF     4.10 not ours"), ("notes.csv", "my notes\n")):
+        (tmp_path / name).write_text(content)
+        assert main(["export", str(synth_bag), str(tmp_path / name), "--force"]) != 0
+        assert "is not a file that export wrote" in _one_error_line(
+            capsys.readouterr().err, "export")
+        assert (tmp_path / name).read_text() == content
+    (tmp_path / "o.mf4").unlink()
+    assert main(["export", str(synth_bag), str(tmp_path / "notes.csv.csv")]) == 0
+    assert main(["export", str(synth_bag), str(tmp_path / "notes.csv.csv"), "--force"]) == 0
+    capsys.readouterr()
+    assert main(["export", str(synth_bag), str(tmp_path / "o.mf4")]) == 0
     assert main(["export", str(synth_bag), str(tmp_path / "o.mf4"), "--force",
                  "--compression", "2"]) == 0
     with open_mdf(tmp_path / "o.mf4") as rec:

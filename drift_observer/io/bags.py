@@ -34,7 +34,6 @@ Suspicious but readable bags (``.mcap`` files the metadata does not list) give a
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import shutil
 import struct
@@ -43,23 +42,42 @@ import warnings
 from collections import defaultdict
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path, PurePath
 from types import TracebackType
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 import yaml
-from rosbags.rosbag2 import Reader, ReaderError
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
 
 from ..core.topics import FLOAT64, MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
 from ..core.units import FloatArray, Int64Array
-from ..errors import FileFormatError
+from ..errors import DriftObserverError, FileFormatError
 from . import _mcap_codec as codec
 from .atomic import TerminationGuard, creating_temporary
+from .safe_read import parse_json, parse_yaml, read_yaml
+
+if TYPE_CHECKING:  # the typestore is built (and rosbags.typesys imported) on first use
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys.store import Typestore
+
+
+class _NotRaised(Exception):
+    """Stands for rosbags' ``ReaderError`` until a SQLite bag needs rosbags' Reader (0.1 s
+    to import; an MCAP bag never does): nothing raises it."""
+
+
+ReaderError: type[Exception] = _NotRaised
+
+
+def _rosbags_reader(path: Path) -> Reader:
+    """rosbags' Reader for a SQLite3 bag (imported here; ``ReaderError`` becomes its)."""
+    global ReaderError
+    from rosbags.rosbag2 import Reader
+    from rosbags.rosbag2 import ReaderError as RosbagsReaderError
+
+    ReaderError = RosbagsReaderError
+    return Reader(path)
 
 __all__ = [
     "FLOAT64",
@@ -102,6 +120,8 @@ def typestore() -> Typestore:
     """The ROS 2 Jazzy typestore (created once)."""
     global _TYPESTORE
     if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+
         _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
     return _TYPESTORE
 
@@ -214,17 +234,10 @@ def _read_metadata(bagdir: Path) -> _Metadata:
     """Parse and check ``bagdir/metadata.yaml``; one-line :class:`BagError` otherwise."""
     path = bagdir / "metadata.yaml"
     where = f"{path}"
-    try:
-        doc = yaml.safe_load(path.read_text("utf8"))
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or type(exc).__name__
-        raise BagError(f"{where}: not valid YAML{at}: {problem}") from None
-    except UnicodeDecodeError:
-        raise BagError(f"{where}: not a text file (not UTF-8)") from None
-    except OSError as exc:
-        raise BagError(f"{where}: cannot read: {exc.strerror or exc}") from None
+    try:  # regular file, capped, strict UTF-8, safe YAML (aliases, depth, integers)
+        doc = read_yaml(path)
+    except DriftObserverError as exc:
+        raise BagError(str(exc)) from None
     info = doc.get("rosbag2_bagfile_information") if isinstance(doc, dict) else None
     if not isinstance(info, dict):
         raise BagError(f"{where}: not rosbag2 metadata (no 'rosbag2_bagfile_information')")
@@ -353,8 +366,8 @@ def _rosbag2_record(mcap: codec.McapFile) -> dict[str, Any]:
     if not text:
         return {}
     try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError:  # the record is optional: unreadable means none
+        doc = parse_yaml(text, "the rosbag2 record")
+    except FileFormatError:  # the record is optional: unreadable means none
         return {}
     info = doc.get("rosbag2_bagfile_information", doc) if isinstance(doc, dict) else None
     return info if isinstance(info, dict) else {}
@@ -426,13 +439,13 @@ class Bag:
         self.start_ns = meta.start_ns if meta.message_count else 0
         self.end_ns = meta.start_ns + meta.duration_ns if meta.message_count else 0
         self.custom_data = dict(meta.custom_data)
-        missing = [f for f in meta.files if not (self.path / f).is_file()]
+        missing = [f for f in meta.files if not os.path.lexists(self.path / f)]
         if missing:
             raise BagError(f"{self.path}: files listed in metadata.yaml are missing: "
                            f"{', '.join(missing)}")
         if meta.storage == "sqlite3":
             try:
-                self._sqlite = Reader(self.path)
+                self._sqlite = _rosbags_reader(self.path)
                 self._sqlite.open()
             except (ReaderError, OSError, ValueError, KeyError) as exc:
                 self._sqlite = None
@@ -485,7 +498,7 @@ class Bag:
         dst = Path(self._tmp.name) / (src.stem if src.suffix == ".zstd" else src.name)
         try:
             codec.decompress_stream(src, dst)
-        except codec.CorruptMcap as exc:
+        except (codec.CorruptMcap, DriftObserverError) as exc:
             raise BagError(f"{self.path}: {exc}") from None
         return dst
 
@@ -493,7 +506,7 @@ class Bag:
         label = self.path if name is None else self.path / name
         try:
             mcap = codec.McapFile(path)
-        except (codec.CorruptMcap, OSError) as exc:
+        except (codec.CorruptMcap, OSError, DriftObserverError) as exc:
             raise BagError(f"{label}: cannot read bag: {_describe(exc)}") from None
         self._files.append(mcap)
         return mcap
@@ -825,9 +838,9 @@ def read_scenario(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     if text is None:
         return None
     try:
-        doc = json.loads(text)
-    except ValueError:
-        raise BagError(f"{path}: custom_data '{SCENARIO_KEY}' is not valid JSON") from None
+        doc = parse_json(text, f"{path}: custom_data '{SCENARIO_KEY}'")
+    except FileFormatError as exc:
+        raise BagError(str(exc)) from None
     return doc if isinstance(doc, dict) else None
 
 
@@ -878,6 +891,8 @@ def _not_a_bag(path: Path) -> str | None:
 
 
 def _library() -> str:
+    from importlib.metadata import PackageNotFoundError, version  # 0.1 s: only when writing
+
     try:
         return f"drift_observer-{version('drift_observer')}"
     except PackageNotFoundError:

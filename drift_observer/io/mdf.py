@@ -46,10 +46,13 @@ from .recording import (
     Recording,
     RecordingError,
     Samples,
+    check_recording_file,
     one_line,
+    open_recording_file,
 )
 
 __all__ = [
+    "MAX_INFLATED_BLOCK",
     "MDF_SUFFIXES",
     "MISSING_ASAMMDF",
     "Mdf4Writer",
@@ -61,6 +64,8 @@ __all__ = [
 
 #: File name suffixes read as MDF (case-insensitive).
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat")
+#: The largest compressed MDF4 data block inflated (asammdf writes blocks of at most 4 MiB).
+MAX_INFLATED_BLOCK = 64 * 1024 * 1024
 MISSING_ASAMMDF = "MDF support needs asammdf: pip install 'drift_observer[mdf]'"
 #: Records read per channel group at a time (at least one data block).
 CHUNK_RECORDS = 200_000
@@ -153,8 +158,7 @@ class MdfRecording(Recording):
     def __init__(self, path: str | os.PathLike[str], chunk_records: int | None = None) -> None:
         asammdf = require_asammdf()
         p = Path(path)
-        if not p.is_file():
-            raise RecordingError(f"{p}: no such file")
+        check_recording_file(p)  # regular files only: asammdf never sees a FIFO or device
         self.chunk_records = max(1, int(CHUNK_RECORDS if chunk_records is None else chunk_records))
         self.notes: list[str] = []
         self._mdf: Any = None
@@ -171,6 +175,11 @@ class MdfRecording(Recording):
         if error is not None:
             raise RecordingError(f"{p}: not a readable MDF file: {error}")
         try:
+            self._check_blocks(p)
+        except RecordingError:
+            self.close()
+            raise
+        try:
             self.version = str(self._mdf.version)
             start = self._start_ns()
             channels = self._channel_list()
@@ -184,16 +193,32 @@ class MdfRecording(Recording):
         would memory-map whole (resident pages grow with the file); unfinalised MDF4 files
         (``UnFinMF``) by path, as asammdf finalises a copy of those."""
         try:
-            with path.open("rb") as f:
+            with open_recording_file(path) as f:
                 magic = f.read(8)
         except OSError as exc:
             raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from None
         if magic.startswith(b"UnFinMF"):
             return path
-        self._stream = path.open("rb")
+        self._stream = open_recording_file(path)
         return self._stream
 
     # ------------------------------------------------------------- structure
+
+    def _check_blocks(self, path: Path) -> None:
+        """Refuse a compressed data block that would inflate past :data:`MAX_INFLATED_BLOCK`
+        (asammdf inflates a ``##DZ`` block whole, whatever part of it is read: a 1.6 MB file
+        whose one block inflates to 768 MB took 5.5 GB). Uncompressed blocks are read in
+        record ranges and need no cap."""
+        for gi, grp in enumerate(getattr(self._mdf, "groups", ()) or ()):
+            for info in getattr(grp, "data_blocks", None) or ():
+                for block in (info, getattr(info, "invalidation_block", None)):
+                    if block is None or not int(getattr(block, "block_type", 0) or 0):
+                        continue
+                    size = int(getattr(block, "original_size", 0) or 0)
+                    if size > MAX_INFLATED_BLOCK:
+                        raise RecordingError(
+                            f"{path}: a compressed data block of channel group {gi} inflates "
+                            f"to {size} bytes, more than {MAX_INFLATED_BLOCK} (not read)")
 
     def _start_ns(self) -> int:
         header = self._mdf.header

@@ -112,9 +112,11 @@ from ..core.topics import (
     SENSOR_TOPIC,
     SPEED_TOPIC,
 )
-from ..errors import CliError
+from ..errors import CliError, DriftObserverError
+from ..io.map_file import load_map
 from ..io.params_file import load_params_yaml, params_file_sections, unknown_names_text
 from ..io.persistence import LoadResult, StateFileBusy, StateStore, copy_aside
+from ..io.safe_read import read_yaml
 from .live import (
     CLOCK,
     FUEL,
@@ -144,15 +146,22 @@ PASS_THROUGH = True
 #: Task part of the diagnostic status name, ``"<fully qualified node name>: NOx drift observer"``.
 DIAGNOSTIC_NAME = "NOx drift observer"
 
-#: Depth of the input subscriptions' queues.
+#: Depth of the input subscriptions' queues on the wall clock (a message is stamped when its
+#: callback runs, so a backlog has no use).
 INPUT_DEPTH = 10
+#: ... and under sim time, where every message is stamped with the /clock value that arrived
+#: before it, so a backlog is processed exactly: a keep-last queue of 10 lost messages
+#: whenever the node fell ten messages behind (a loaded machine, the first steps), and live
+#: then differed from replay. 1000 messages is 10 s of a 100 Hz input (a few tens of kB).
+SIM_INPUT_DEPTH = 1000
 #: Longest time (s) the spin loop waits before it looks at the stop flag (signal latency).
 SPIN_TIMEOUT = 0.1
 #: Wall-clock period (s) of /diagnostics, the state_file checkpoint and the graph check.
 DIAGNOSTICS_PERIOD = 1.0
 #: Depth of the node's own /clock subscription (sim time; best effort, so it matches both
-#: best-effort and reliable clock publishers). Deep, so no update is lost while busy.
-CLOCK_DEPTH = 100
+#: best-effort and reliable clock publishers). Deep, so no update is lost while busy (a
+#: lost update would stamp the input after it with the previous clock value).
+CLOCK_DEPTH = 1000
 #: Repeated warnings of one kind (clock jitter, jumps, invalid /clock) at most this often (s).
 THROTTLE_S = 10.0
 
@@ -162,8 +171,8 @@ _DOUBLE_PARAMS = frozenset(p.name for p in PARAMS if p.type is float)
 _ARRAY_PARAMS = frozenset(p.name for p in PARAMS if p.type in (tuple, list))
 
 
-def input_qos(reliability: str = "best_effort") -> QoSProfile:
-    """QoS of the input subscriptions: keep last ``INPUT_DEPTH``, volatile, best effort or
+def input_qos(reliability: str = "best_effort", depth: int = INPUT_DEPTH) -> QoSProfile:
+    """QoS of the input subscriptions: keep last ``depth``, volatile, best effort or
     reliable. A best-effort subscription matches both best-effort and reliable publishers."""
     if reliability not in ("best_effort", "reliable"):
         raise ValueError(
@@ -171,7 +180,7 @@ def input_qos(reliability: str = "best_effort") -> QoSProfile:
         )
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
-        depth=INPUT_DEPTH,
+        depth=depth,
         reliability=(
             ReliabilityPolicy.BEST_EFFORT
             if reliability == "best_effort"
@@ -339,11 +348,12 @@ class _Adapter(Node):  # type: ignore[misc]
     def _configure(self) -> None:
         """Parameters, state restore, publishers, services (see the class)."""
         log = self.get_logger()
+        file_values: dict[str, Any] = {}
         for path in self._params_files:  # one rule with replay: typos in this node's section
-            load_params_yaml(path, self._fqn, require_section=False)
+            file_values.update(load_params_yaml(path, self._fqn, require_section=False))
             if not self._declared:
                 self._report_sections(path)
-        params, reliability = self._declare_parameters(self._given)
+        params, reliability = self._declare_parameters(self._given, file_values)
         self._reliability = reliability
         self._throttle = Throttle(THROTTLE_S)
 
@@ -409,7 +419,7 @@ class _Adapter(Node):  # type: ignore[misc]
     def _activate(self) -> None:
         """Subscriptions and timers: inputs, steps, outputs and diagnostics live."""
         log = self.get_logger()
-        qos = input_qos(self._reliability)
+        qos = input_qos(self._reliability, SIM_INPUT_DEPTH if self._sim else INPUT_DEPTH)
         self._subs = []
         if self._sim:  # /clock and the inputs in their order of arrival (module docs)
             self._subs.append((CLOCK, self._subscribe(
@@ -474,8 +484,17 @@ class _Adapter(Node):  # type: ignore[misc]
         self.undeclare_parameter(name)
         return value
 
-    def _declare_parameters(self, given: Sequence[str]) -> tuple[Params, str]:
-        """Validate the start-up values (overrides or defaults), then declare them."""
+    def _declare_parameters(self, given: Sequence[str],
+                            file_values: dict[str, Any] | None = None) -> tuple[Params, str]:
+        """Validate the start-up values (overrides or defaults), then declare them.
+
+        A value rcl cannot type (an empty list, ``-p NAME:=[]`` or ``NAME: []`` in a params
+        file) reaches rclpy as "not set"; it is validated as given (the params file's value,
+        else ``[]``), so the node refuses it with replay's words instead of starting with the
+        default."""
+        if self._declared:  # configured again (managed node): the current values
+            values = {name: self.get_parameter(name).value for name in SPECS}
+            return Params.create(**values), str(self.get_parameter(QOS_PARAM).value)
         unknown = sorted({n for n in given if n not in SPECS and n not in NODE_ONLY_PARAMS})
         if unknown:
             # -p applies to every node of the process: a warning, not an error (a params
@@ -484,10 +503,13 @@ class _Adapter(Node):  # type: ignore[misc]
                 f"ignoring unknown parameter(s) {unknown_names_text(unknown)} (not declared by "
                 "this node)"
             )
-        if self._declared:  # configured again (managed node): the current values
-            values = {name: self.get_parameter(name).value for name in SPECS}
-            return Params.create(**values), str(self.get_parameter(QOS_PARAM).value)
         values = {name: self._start_value(name) for name in SPECS}
+        file_values = file_values or {}
+        for name in SPECS:
+            if values[name] is None and name in given:  # -p NAME:=[]
+                values[name] = []
+            elif values[name] is None and name in file_values:
+                values[name] = file_values[name]
         params = Params.create(**{k: v for k, v in values.items() if v is not None})
         reliability = self._start_value(QOS_PARAM)
         if reliability is None:
@@ -531,11 +553,13 @@ class _Adapter(Node):  # type: ignore[misc]
         if not changes:
             return ""
         try:
-            new = self._live.params.runtime_change(**changes)
+            new = self._live.check_update(**changes)
             if self._store is not None and new.state_file != self._live.params.state_file:
                 self._store.check(new.state_file)
         except ValueError as exc:  # includes StateFileBusy (an InputError)
             return str(exc)
+        except Exception as exc:  # a bug: still a rejection with a reason, never a crash
+            return f"{', '.join(sorted(changes))}: cannot be applied ({type(exc).__name__}: {exc})"
         return ""
 
     def _pre_set(self, parameters: list[Parameter]) -> list[Parameter]:
@@ -563,13 +587,24 @@ class _Adapter(Node):  # type: ignore[misc]
         return SetParametersResult(successful=True)
 
     def _apply_set(self, parameters: list[Parameter]) -> None:
+        """Apply an accepted change (:meth:`_apply`). Nothing raises out of it: rclpy would
+        end the node (an exception in a post-set callback leaves the executor). The set was
+        checked in full by :meth:`_check_set`, so this is defence in depth."""
+        try:
+            self._apply(parameters)
+        except Exception as exc:
+            names = ", ".join(sorted(p.name for p in parameters))
+            self.get_logger().error(f"parameters {names} not applied: "
+                                    f"{type(exc).__name__}: {exc}")
+
+    def _apply(self, parameters: list[Parameter]) -> None:
         """Apply an accepted change from the next step on; θ̂ is kept. Only real changes
         are logged (``param load`` of a dump sets every parameter to its value)."""
         changes = {p.name: p.value for p in parameters if p.name in SPECS}
         if not changes:
             return
         old = self._live.params
-        params = self._live.update(**changes)
+        params = self._live.update(**changes)  # checked by _check_set: cannot fail
         if params.state_file != old.state_file and self._store is not None:
             try:
                 self._store.set_path(params.state_file)
@@ -601,6 +636,12 @@ class _Adapter(Node):  # type: ignore[misc]
             return LoadResult("missing")
         log = self.get_logger()
         result = store.load()  # StateFileBusy: another node holds it
+        if store.read_only:  # a read-only or full disk: restored, not written
+            log.warning(f"state_file {store.path}: {store.read_only}; its checkpoint is read, "
+                        "none is written until the disk takes writes")
+        if store.removed_orphans:
+            log.info(f"removed {len(store.removed_orphans)} orphan temporary file(s) of a "
+                     f"killed checkpoint writer beside {store.path}")
         if result.status == "ok":
             log.info(f"restored drift {result.drift:g} ppm from {store.path}")
             return result
@@ -643,8 +684,8 @@ class _Adapter(Node):  # type: ignore[misc]
         if not params.drift_map_file:
             return
         try:
-            dm = MapConfig.from_params(params).load(params.drift_map_file)
-        except ValueError as exc:
+            dm = load_map(MapConfig.from_params(params), params.drift_map_file)
+        except ValueError as exc:  # one line naming the file (safe_read, map_file)
             log.warning(f"drift_map.file: {exc}; starting with an empty map")
         except OSError as exc:
             log.warning(f"drift_map.file {params.drift_map_file}: cannot read: "
@@ -736,12 +777,23 @@ class _Adapter(Node):  # type: ignore[misc]
     def _take_arrivals(self, kind: int, msg: Any, info: dict[str, int]) -> None:
         """Sim time: this message and every one already received on /clock and the inputs
         (the executor hands over one per subscription and wait, in no particular order),
-        applied in arrival order; publish the estimates and the steps."""
+        applied in arrival order; publish the estimates and the steps.
+
+        The subscriptions are drained one after the other, so a message can arrive on one
+        already drained while a later one is taken from the next: an input taken without the
+        /clock update that arrived just before it would be stamped with the previous clock
+        value (used one step early). So the drain is repeated until a whole pass finds
+        nothing: every message received before the newest one taken is then in the batch
+        (the middleware makes messages takeable in the order they are received)."""
         self._add_arrival(kind, msg, info)
         if self._drain:
-            for k, sub in self._subs:
-                for m, i in _take_pending(sub):
-                    self._add_arrival(k, m, i)
+            took = True
+            while took:
+                took = False
+                for k, sub in self._subs:
+                    for m, i in _take_pending(sub):
+                        self._add_arrival(k, m, i)
+                        took = True
         estimates, out = self._arrivals.process()
         m = self._estimate_msg
         for e in estimates:
@@ -1138,15 +1190,14 @@ def _ros_arguments(argv: list[str]) -> tuple[list[str], list[str]]:
 
 
 def _check_params_files(files: list[str]) -> None:
-    """A ``--params-file`` that cannot be read: say why (rcl only says it cannot open it)."""
+    """A ``--params-file`` that cannot be read: say why, before rcl opens it (rcl only says
+    it cannot open it, blocks forever on a FIFO and expands a YAML alias bomb): the one
+    reader's rules (io/safe_read.py: a regular file, capped, safe YAML)."""
     for path in files:
         try:
-            with open(path, "rb"):
-                pass
-        except OSError as exc:
-            raise CliError(
-                f"cannot read params file {path}: {exc.strerror or exc}", 2
-            ) from None
+            read_yaml(path, "params file")
+        except DriftObserverError as exc:
+            raise CliError(str(exc), 2) from None
 
 
 def _split_lifecycle(argv: list[str]) -> tuple[bool, list[str]]:

@@ -34,13 +34,15 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from ..core.topics import TOPICS, find_topic
+from ..core.topics import FLOAT64, TOPICS, find_topic
 from ..errors import CliError
 from ..io.bags import Bag, BagChunk, Series, open_bag
 from ..io.csv_table import CsvTableWriter
 from ..io.mdf import Mdf4Writer
-from ..io.outputs import check_output, file_with_suffix
+from ..io.outputs import Replaceable, check_output, file_with_suffix
+from ..io.safe_read import open_binary, parse_json
 from .convert import UNITS_KEY
+from .inputs import add_input_arguments, input_bag
 
 __all__ = ["ExportResult", "add_arguments", "export_bag", "run", "topic_comment", "topic_unit"]
 
@@ -81,13 +83,15 @@ class ExportResult:
     samples: dict[str, int] = field(default_factory=dict)
     units: dict[str, str] = field(default_factory=dict)
     rows: int = 0  # CSV only
+    #: topics not written, and why (another message type, or no messages)
+    skipped: dict[str, str] = field(default_factory=dict)
     elapsed_s: float = 0.0
 
     def as_dict(self) -> dict[str, object]:
         """Plain, JSON-serialisable dict."""
         return {"input": self.input, "output": self.output, "format": self.format,
                 "start_ns": self.start_ns, "samples": self.samples, "units": self.units,
-                "rows": self.rows, "elapsed_s": self.elapsed_s}
+                "rows": self.rows, "skipped": self.skipped, "elapsed_s": self.elapsed_s}
 
 
 def _order(topics: list[str]) -> list[str]:
@@ -100,10 +104,36 @@ def _recorded_units(bag: Bag) -> dict[str, str]:
     if not text:
         return {}
     with contextlib.suppress(ValueError):
-        doc = json.loads(text)
+        doc = parse_json(text, f"{bag.path}: custom_data {UNITS_KEY!r}")
         if isinstance(doc, dict):
             return {str(k): str(v) for k, v in doc.items()}
     return {}
+
+
+#: How an export marks its output: the CSV's first line, the MDF4 header comment.
+EXPORT_MARK = "drift_observer export of bag"
+
+
+def _written_by_export(fmt: str) -> Replaceable:
+    """``--force`` replaces only a file this command wrote: a ``.csv`` whose first line is
+    the export's comment, an MDF4 file whose header comment (in its first 64 KiB) is."""
+    by_suffix = file_with_suffix(fmt)
+
+    def check(path: Path) -> str | None:
+        why = by_suffix(path)
+        if why is not None or not path.exists():
+            return why
+        try:
+            with open_binary(path, "export output") as f:
+                head = f.read(64 * 1024)
+        except (OSError, ValueError):
+            return "cannot be read"
+        mark = EXPORT_MARK.encode()
+        ours = head.startswith(b"# " + mark) if fmt == ".csv" else (
+            head.startswith(b"MDF ") and mark in head)
+        return None if ours else "is not a file that export wrote"
+
+    return check
 
 
 def export_bag(
@@ -126,7 +156,7 @@ def export_bag(
     if fmt not in _FORMATS:
         raise CliError(f"{out_p}: OUT must end in .mf4 (MDF4) or .csv, not "
                        f"{out_p.suffix or 'no suffix'}")
-    check_output(out_p, [bag_in], overwrite, replaceable=file_with_suffix(fmt))
+    check_output(out_p, [bag_in], overwrite, replaceable=_written_by_export(fmt))
     with open_bag(bag_in) as bag:
         topics = _order([t for t in bag.float64_topics() if bag.topics[t].count > 0])
         if not topics:
@@ -135,7 +165,13 @@ def export_bag(
         units = {t: topic_unit(t, recorded) for t in topics}
         res = ExportResult(str(bag_in), str(out_p), "MDF4" if fmt == ".mf4" else "CSV",
                            bag.start_ns, dict.fromkeys(topics, 0), units)
-        comment = f"drift_observer export of bag {Path(bag_in).name}"
+        for name, info in sorted(bag.topics.items()):
+            if name in res.samples:
+                continue
+            kinds = info.msgtype or " and ".join(info.msgtypes)
+            res.skipped[name] = (f"{kinds}, not std_msgs/msg/Float64" if info.msgtype != FLOAT64
+                                 else "no messages")
+        comment = f"{EXPORT_MARK} {Path(bag_in).name}"
         chunks = bag.chunks(topics, min_messages=chunk_messages)
         if fmt == ".mf4":
             with Mdf4Writer(out_p, bag.start_ns, comment=comment, compression=compression,
@@ -217,12 +253,14 @@ def _join(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``drift-observer export``."""
     p = parser
-    p.add_argument("input", type=Path, metavar="IN", help="bag (directory or .mcap)")
+    p.add_argument("input", type=Path, metavar="IN",
+                   help="bag (directory or .mcap), or an MDF4/MDF3 or CSV recording")
     p.add_argument("output", type=Path, metavar="OUT", help="OUT.mf4 (MDF4) or OUT.csv")
     p.add_argument("--compression", type=int, choices=(0, 1, 2), default=0,
                    help="MDF4 data blocks: 0 none (default), 1 deflate, 2 transposed deflate")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    add_input_arguments(p)
 
 
 def format_result(res: ExportResult) -> str:
@@ -231,12 +269,19 @@ def format_result(res: ExportResult) -> str:
              + (f", {res.rows} rows" if res.format == "CSV" else "")]
     for t, n in res.samples.items():
         lines.append(f"  {t:<22} [{res.units[t] or '-'}] {n} samples")
+    for t, why in res.skipped.items():
+        lines.append(f"  not exported: {t} ({why})")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
     """``drift-observer export``."""
-    res = export_bag(args.input, args.output, overwrite=args.force,
-                     compression=args.compression)
+    fmt = Path(args.output).suffix.lower()
+    if fmt in _FORMATS:  # before a recording is converted (export_bag checks the rest)
+        check_output(args.output, [args.input], args.force, replaceable=file_with_suffix(fmt))
+    with input_bag(args, "export") as bag:
+        res = export_bag(bag, args.output, overwrite=args.force,
+                         compression=args.compression)
+    res.input = str(args.input)
     print(json.dumps(res.as_dict()) if args.json else format_result(res))
     return 0
