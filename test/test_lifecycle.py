@@ -230,3 +230,16 @@ def test_autostart_is_active_at_once(ros_env: dict[str, str]) -> None:
         assert rec.spin_until(lambda: rec.node.count_subscribers("nox/model") == 1, 10.0)
     assert proc.returncode == 0
     assert State.PRIMARY_STATE_ACTIVE == 3
+
+
+@pytest.mark.parametrize("value, kind", [("hello", "string"), ("1", "integer")])
+def test_autostart_of_another_type_is_one_line(ros_env: dict[str, str], value: str,
+                                               kind: str) -> None:
+    """Hostile values of the managed node's own parameter: one line, exit 1, no traceback."""
+    res = subprocess.run([*CLI, "node", "--lifecycle", "--ros-args", "-p",
+                          f"autostart:={value}"], env=ros_env, capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 1
+    assert res.stderr.strip().splitlines() == [
+        "drift-observer node: error: invalid parameter: autostart must be true or false "
+        f"(bool), got {kind}: '{value}'"]

@@ -479,6 +479,10 @@ class Bag:
                 counts[(c.topic, c.msgtype)] += mcap.counts.get(c.id, 0)
         self.topics = _topic_infos((t, m, n) for (t, m), n in counts.items())
         self.message_count = sum(m.message_count for m in self._files)
+        if not self.message_count:
+            raise BagError(f"{self.path}: no metadata.yaml and no complete chunk in "
+                           f"{', '.join(names)} (a recording killed before its first chunk, "
+                           "or not a bag)")
         have = [m for m in self._files if m.message_count]
         self.start_ns = min((m.start_ns for m in have), default=0)
         self.end_ns = max((m.end_ns for m in have), default=0)

@@ -196,6 +196,23 @@ def _mcap_randomised(compression: str) -> Maker:
     return make
 
 
+def randomised_bytes(n: int = 65536, seed: int = 7) -> bytes:
+    """``n`` random bytes, the same every run."""
+    import random
+
+    return random.Random(seed).randbytes(n)
+
+
+def _unfinished(name: str, data: Callable[[], bytes]) -> Maker:
+    """A bag directory holding ``<name>_0.mcap`` and no metadata.yaml."""
+    def make(d: Path, base: Base) -> Path:
+        p = d / name
+        p.mkdir()
+        (p / f"{name}_0.mcap").write_bytes(data())
+        return p
+    return make
+
+
 def _mcap_truncated(compression: str) -> Maker:
     def make(d: Path, base: Base) -> Path:
         p = d / f"truncated_{compression}.mcap"
@@ -395,6 +412,17 @@ def _files() -> list[Hostile]:
             Hostile("bag_custom_int_400", "recording",
                     _bag_with_custom("bag_cint", key, '{"start_ns": ' + BIG_INT + "}"),
                     every)]
+    # a bag directory without metadata.yaml (what a killed recorder leaves, ros/record.py):
+    # read up to the last complete chunk, so garbage after the magic must end the walk
+    out += [Hostile("bag_unfinished_garbage", "recording",
+                    _unfinished("u_garbage", lambda: b"\x89MCAP0\r\n" + randomised_bytes())),
+            Hostile("bag_unfinished_not_mcap", "recording",
+                    _unfinished("u_notmcap", lambda: b"not an mcap file at all\n" * 100)),
+            Hostile("bag_unfinished_huge_record", "recording",
+                    _unfinished("u_huge", lambda: b"\x89MCAP0\r\n" + b"\x06"
+                                + (1 << 40).to_bytes(8, "little") + b"\x00" * 64)),
+            Hostile("bag_unfinished_magic_only", "recording",
+                    _unfinished("u_magic", lambda: b"\x89MCAP0\r\n"))]
     # chunked MCAP, corrupt in every compression
     for comp in ("none", "zstd", "lz4"):
         out += [Hostile(f"mcap_randomised_{comp}", "recording", _mcap_randomised(comp)),
