@@ -34,7 +34,6 @@ Suspicious but readable bags (``.mcap`` files the metadata does not list) give a
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import shutil
 import struct
@@ -43,23 +42,42 @@ import warnings
 from collections import defaultdict
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path, PurePath
 from types import TracebackType
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 import yaml
-from rosbags.rosbag2 import Reader, ReaderError
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
 
 from ..core.topics import FLOAT64, MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
 from ..core.units import FloatArray, Int64Array
-from ..errors import FileFormatError
+from ..errors import DriftObserverError, FileFormatError
 from . import _mcap_codec as codec
 from .atomic import TerminationGuard, creating_temporary
+from .safe_read import parse_json, parse_yaml, read_yaml
+
+if TYPE_CHECKING:  # the typestore is built (and rosbags.typesys imported) on first use
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys.store import Typestore
+
+
+class _NotRaised(Exception):
+    """Stands for rosbags' ``ReaderError`` until a SQLite bag needs rosbags' Reader (0.1 s
+    to import; an MCAP bag never does): nothing raises it."""
+
+
+ReaderError: type[Exception] = _NotRaised
+
+
+def _rosbags_reader(path: Path) -> Reader:
+    """rosbags' Reader for a SQLite3 bag (imported here; ``ReaderError`` becomes its)."""
+    global ReaderError
+    from rosbags.rosbag2 import Reader
+    from rosbags.rosbag2 import ReaderError as RosbagsReaderError
+
+    ReaderError = RosbagsReaderError
+    return Reader(path)
 
 __all__ = [
     "FLOAT64",
@@ -102,6 +120,8 @@ def typestore() -> Typestore:
     """The ROS 2 Jazzy typestore (created once)."""
     global _TYPESTORE
     if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+
         _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
     return _TYPESTORE
 
@@ -214,17 +234,10 @@ def _read_metadata(bagdir: Path) -> _Metadata:
     """Parse and check ``bagdir/metadata.yaml``; one-line :class:`BagError` otherwise."""
     path = bagdir / "metadata.yaml"
     where = f"{path}"
-    try:
-        doc = yaml.safe_load(path.read_text("utf8"))
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or type(exc).__name__
-        raise BagError(f"{where}: not valid YAML{at}: {problem}") from None
-    except UnicodeDecodeError:
-        raise BagError(f"{where}: not a text file (not UTF-8)") from None
-    except OSError as exc:
-        raise BagError(f"{where}: cannot read: {exc.strerror or exc}") from None
+    try:  # regular file, capped, strict UTF-8, safe YAML (aliases, depth, integers)
+        doc = read_yaml(path)
+    except DriftObserverError as exc:
+        raise BagError(str(exc)) from None
     info = doc.get("rosbag2_bagfile_information") if isinstance(doc, dict) else None
     if not isinstance(info, dict):
         raise BagError(f"{where}: not rosbag2 metadata (no 'rosbag2_bagfile_information')")
@@ -353,8 +366,8 @@ def _rosbag2_record(mcap: codec.McapFile) -> dict[str, Any]:
     if not text:
         return {}
     try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError:  # the record is optional: unreadable means none
+        doc = parse_yaml(text, "the rosbag2 record")
+    except FileFormatError:  # the record is optional: unreadable means none
         return {}
     info = doc.get("rosbag2_bagfile_information", doc) if isinstance(doc, dict) else None
     return info if isinstance(info, dict) else {}
@@ -383,15 +396,22 @@ class Bag:
         self._message_compression = False
         if not self.path.exists():
             raise BagError(f"{self.path}: no such file or directory")
+        #: A bag directory without metadata.yaml read from its storage files (see
+        #: :meth:`_open_unfinished`): a recorder that was killed.
+        self.unfinished = False
         if self.path.is_dir():
             if not (self.path / "metadata.yaml").is_file():
-                raise BagError(f"{self.path}: not a rosbag2 directory (no metadata.yaml)")
+                if not _unfinished_files(self.path):
+                    raise BagError(f"{self.path}: not a rosbag2 directory (no metadata.yaml)")
+                self.unfinished = True
         elif self.path.suffix != ".mcap":
             raise BagError(
                 f"{self.path}: not a bag (expected a rosbag2 directory or an .mcap file)"
             )
         try:
-            if self.path.is_dir():
+            if self.unfinished:
+                self._open_unfinished()
+            elif self.path.is_dir():
                 self._open_directory()
             else:
                 self._open_mcap()
@@ -419,13 +439,13 @@ class Bag:
         self.start_ns = meta.start_ns if meta.message_count else 0
         self.end_ns = meta.start_ns + meta.duration_ns if meta.message_count else 0
         self.custom_data = dict(meta.custom_data)
-        missing = [f for f in meta.files if not (self.path / f).is_file()]
+        missing = [f for f in meta.files if not os.path.lexists(self.path / f)]
         if missing:
             raise BagError(f"{self.path}: files listed in metadata.yaml are missing: "
                            f"{', '.join(missing)}")
         if meta.storage == "sqlite3":
             try:
-                self._sqlite = Reader(self.path)
+                self._sqlite = _rosbags_reader(self.path)
                 self._sqlite.open()
             except (ReaderError, OSError, ValueError, KeyError) as exc:
                 self._sqlite = None
@@ -438,6 +458,43 @@ class Bag:
                 src = self._decompressed(src)
             self._open_file(src, name)
 
+    def _open_unfinished(self) -> None:
+        """A bag directory with MCAP files and no metadata.yaml: what ``drift-observer
+        record`` (or ``ros2 bag record``) leaves when it is killed before it finishes. Each
+        file is read up to its last complete chunk (:class:`~._mcap_codec.McapFile` in salvage
+        mode), with a :class:`BagWarning` saying so; ``ros2 bag reindex`` is rosbag2's tool
+        for the same situation."""
+        names = _unfinished_files(self.path)
+        lost = 0
+        for name in names:
+            try:
+                mcap = codec.McapFile(self.path / name, salvage=True)
+            except (codec.CorruptMcap, OSError) as exc:
+                raise BagError(f"{self.path / name}: cannot read bag: {_describe(exc)}") from None
+            self._files.append(mcap)
+            lost += mcap.salvaged_tail
+        counts: dict[tuple[str, str], int] = defaultdict(int)
+        for mcap in self._files:
+            for c in mcap.channels.values():
+                counts[(c.topic, c.msgtype)] += mcap.counts.get(c.id, 0)
+        self.topics = _topic_infos((t, m, n) for (t, m), n in counts.items())
+        self.message_count = sum(m.message_count for m in self._files)
+        if not self.message_count:
+            raise BagError(f"{self.path}: no metadata.yaml and no complete chunk in "
+                           f"{', '.join(names)} (a recording killed before its first chunk, "
+                           "or not a bag)")
+        have = [m for m in self._files if m.message_count]
+        self.start_ns = min((m.start_ns for m in have), default=0)
+        self.end_ns = max((m.end_ns for m in have), default=0)
+        info = _rosbag2_record(self._files[0]) if self._files else {}
+        self.custom_data = _custom_data_of(info)
+        warnings.warn(
+            f"{self.path}: no metadata.yaml (a recorder that did not finish): read "
+            f"{', '.join(names)} up to the last complete chunk, {self.message_count} "
+            f"message(s)" + (f"; {lost} byte(s) of a cut-off chunk at the end skipped"
+                             if lost else ""),
+            BagWarning, stacklevel=3)
+
     def _decompressed(self, src: Path) -> Path:
         """A file-compressed storage file (``x.mcap.zstd``), decompressed to a temporary."""
         if self._tmp is None:
@@ -445,7 +502,7 @@ class Bag:
         dst = Path(self._tmp.name) / (src.stem if src.suffix == ".zstd" else src.name)
         try:
             codec.decompress_stream(src, dst)
-        except codec.CorruptMcap as exc:
+        except (codec.CorruptMcap, DriftObserverError) as exc:
             raise BagError(f"{self.path}: {exc}") from None
         return dst
 
@@ -453,7 +510,7 @@ class Bag:
         label = self.path if name is None else self.path / name
         try:
             mcap = codec.McapFile(path)
-        except (codec.CorruptMcap, OSError) as exc:
+        except (codec.CorruptMcap, OSError, DriftObserverError) as exc:
             raise BagError(f"{label}: cannot read bag: {_describe(exc)}") from None
         self._files.append(mcap)
         return mcap
@@ -785,9 +842,9 @@ def read_scenario(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     if text is None:
         return None
     try:
-        doc = json.loads(text)
-    except ValueError:
-        raise BagError(f"{path}: custom_data '{SCENARIO_KEY}' is not valid JSON") from None
+        doc = parse_json(text, f"{path}: custom_data '{SCENARIO_KEY}'")
+    except FileFormatError as exc:
+        raise BagError(str(exc)) from None
     return doc if isinstance(doc, dict) else None
 
 
@@ -796,6 +853,21 @@ def read_scenario(path: str | os.PathLike[str]) -> dict[str, Any] | None:
 
 #: Files a rosbag2 directory may hold (storage files, compressed or not, SQLite journals).
 _BAG_FILE_SUFFIXES = (".mcap", ".db3", ".zstd", ".db3-shm", ".db3-wal", ".db3-journal")
+
+
+def _unfinished_files(path: Path) -> list[str]:
+    """The ``.mcap`` files of a directory without metadata.yaml, if it holds nothing but
+    them (an unfinished recording), else []."""
+    try:
+        entries = list(path.iterdir())
+    except OSError:
+        return []
+    # A hidden temporary is a metadata.yaml that was being written when the kill came.
+    entries = [e for e in entries if not (e.name.startswith(".metadata.yaml.")
+                                          and e.name.endswith(".tmp"))]
+    if not entries or any(not e.is_file() or e.suffix != ".mcap" for e in entries):
+        return []
+    return sorted(e.name for e in entries)
 
 
 def _not_a_bag(path: Path) -> str | None:
@@ -823,6 +895,8 @@ def _not_a_bag(path: Path) -> str | None:
 
 
 def _library() -> str:
+    from importlib.metadata import PackageNotFoundError, version  # 0.1 s: only when writing
+
     try:
         return f"drift_observer-{version('drift_observer')}"
     except PackageNotFoundError:

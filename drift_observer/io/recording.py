@@ -23,31 +23,59 @@ channel names.
 from __future__ import annotations
 
 import abc
+import contextlib
 import difflib
+import os
 import re
+import signal
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import BinaryIO
 
 import numpy as np
 import numpy.typing as npt
 
-from ..errors import FileFormatError, InputError
+from ..errors import DriftObserverError, FileFormatError, InputError
+from .safe_read import open_binary
 
 __all__ = [
+    "MAX_TIME_NS",
     "NS_PER_S",
     "ChannelInfo",
     "ChannelSelectionError",
     "Recording",
     "RecordingError",
     "Samples",
+    "check_recording_file",
+    "check_time_ns",
     "concat_samples",
     "one_line",
+    "open_recording_file",
     "select_channel",
 ]
 
 NS_PER_S = 1_000_000_000
+#: The latest time a bag holds: log times are ns since the epoch in an int64 (and >= 0).
+MAX_TIME_NS = 2**63 - 1
+#: The range of :data:`MAX_TIME_NS`, for messages.
+TIME_RANGE = "1970-01-01 .. 2262-04-11 (int64 ns since the epoch)"
+
+
+def check_time_ns(ns: float, what: str) -> int:
+    """``ns`` as an int if a bag can hold it (0 <= ns <= :data:`MAX_TIME_NS`), else a
+    one-line :class:`RecordingError` starting with ``what`` (the file, the channel).
+
+    Any number is accepted (an int beyond int64, a float such as 1e400 or NaN), and
+    nothing is converted before it is checked, so no OverflowError and no numpy warning.
+    """
+    ok = isinstance(ns, int) or (isinstance(ns, float) and ns == ns and abs(ns) != float("inf"))
+    if not ok or not 0 <= ns <= MAX_TIME_NS:
+        shown = f"{ns:.6g}" if isinstance(ns, float) else str(ns)
+        raise RecordingError(f"{what}: time {shown} ns is outside {TIME_RANGE}")
+    return int(ns)
 
 FloatArray = npt.NDArray[np.float64]
 Int64Array = npt.NDArray[np.int64]
@@ -62,6 +90,24 @@ class RecordingError(FileFormatError):
 
 class ChannelSelectionError(InputError):
     """A channel selector that names no channel, or several (one line, closest names)."""
+
+
+def open_recording_file(path: str | os.PathLike[str]) -> BinaryIO:
+    """A recording opened for reading after the one reader's checks (:mod:`safe_read`): a
+    regular file (a FIFO, a device, a directory, a symlink to one: one line, never a hang).
+
+    Raises:
+        RecordingError: missing, not a regular file, unreadable; one line naming the file.
+    """
+    try:
+        return open_binary(path)
+    except DriftObserverError as exc:
+        raise RecordingError(str(exc)) from None
+
+
+def check_recording_file(path: str | os.PathLike[str]) -> None:
+    """:func:`open_recording_file`'s checks, for a library that opens the path itself."""
+    open_recording_file(path).close()
 
 
 def one_line(text: str) -> str:
@@ -116,15 +162,23 @@ class Samples:
     def __len__(self) -> int:
         return int(self.values.size)
 
-    def time_ns(self, start_ns: int) -> Int64Array:
+    def time_ns(self, start_ns: int, what: str = "time stamps") -> Int64Array:
         """Absolute time stamps (int64 ns since the epoch); ``start_ns`` anchors relative ones.
 
         Relative seconds are rounded to the nearest ns: float64 seconds resolve a ns exactly
-        for offsets below about 26 days (2**52 ns / 2), far beyond any one recording.
+        for offsets below about 26 days (2**52 ns / 2), far beyond any one recording. A time
+        a bag cannot hold (before 1970, after 2262, e.g. 1e12 s) is a one-line
+        :class:`RecordingError` starting with ``what`` (checked before any conversion).
         """
         if self.absolute:
             return self.time.astype(np.int64, copy=False)
-        rel = np.rint(self.time.astype(np.float64, copy=False) * 1e9)
+        start_ns = check_time_ns(start_ns, what)
+        sec = self.time.astype(np.float64, copy=False)
+        if sec.size:
+            lo, hi = float(sec.min()), float(sec.max())
+            for s in (lo, hi):  # in exact Python arithmetic: no overflow, no warning
+                check_time_ns(start_ns + s * 1e9, what)
+        rel = np.rint(sec * 1e9)
         out: Int64Array = rel.astype(np.int64) + np.int64(start_ns)
         return out
 
@@ -159,6 +213,8 @@ class Recording(abc.ABC):
     ) -> None:
         self.path = path
         self.kind = kind
+        if start_ns is not None:
+            check_time_ns(start_ns, f"{path}: the recording's start time")
         self.start_ns = start_ns
         self.channels: tuple[ChannelInfo, ...] = tuple(channels)
 
@@ -231,6 +287,110 @@ def _ambiguous(
     )
 
 
+#: A channel selector's regular expression sees at most this many characters of a name.
+MAX_MATCHED_NAME = 1024
+#: Wall time (s) the regular-expression matching of one selector may take (main thread).
+REGEX_BUDGET_S = 2.0
+
+
+def risky_pattern(pattern: str) -> str:
+    """Why a channel selector's regular expression is refused, or ``""``.
+
+    Catastrophic backtracking needs a repeated group that can itself match in many ways: a
+    quantified group holding a quantifier or an alternation (``(a+)+``, ``(a|aa)*``,
+    ``(\\w+\\s?)*``). Those are refused before matching (a static check: the pattern's
+    groups, character classes and escapes are scanned). What remains is polynomial, and
+    :func:`regex_budget` bounds it in time.
+    """
+    stack: list[list[bool]] = [[False, False]]  # per open group: [has repetition, has |]
+    last_group: list[bool] | None = None
+    i, n = 0, len(pattern)
+    while i < n:
+        c = pattern[i]
+        atom_group: list[bool] | None = None
+        if c == "\\":
+            i += 2
+        elif c == "[":
+            j = i + 1
+            if j < n and pattern[j] == "^":
+                j += 1
+            if j < n and pattern[j] == "]":
+                j += 1
+            while j < n and pattern[j] != "]":
+                j += 2 if pattern[j] == "\\" else 1
+            i = j + 1
+        elif c == "(":
+            stack.append([False, False])
+            i += 1
+            if i < n and pattern[i] == "?":  # (?:, (?P<name>, lookarounds: not a quantifier
+                i += 1
+        elif c == ")":
+            frame = stack.pop() if len(stack) > 1 else [False, False]
+            atom_group = frame
+            i += 1
+        elif c == "|":
+            stack[-1][1] = True
+            i += 1
+        elif c in "*+{":
+            repeat = True
+            if c == "{":
+                m = re.match(r"\{(\d*)(,?)(\d*)\}", pattern[i:])
+                if m is None:  # a literal brace
+                    i += 1
+                    continue
+                lo, comma, _ = m.groups()
+                repeat = bool(comma) or (lo not in ("", "0", "1"))
+                i += m.end()
+            else:
+                i += 1
+            if i < n and pattern[i] in "?+":  # lazy or possessive modifier
+                i += 1
+            if repeat and last_group is not None and (last_group[0] or last_group[1]):
+                return ("a repeated group that holds a repetition or an alternation can take "
+                        "exponential time to match; refused (write it without the nesting)")
+            if repeat:
+                stack[-1][0] = True
+            last_group = None
+            continue
+        else:
+            i += 1
+        if atom_group is not None and atom_group[0]:  # counts in its parent group too
+            stack[-1][0] = True
+        last_group = atom_group
+    return ""
+
+
+@contextlib.contextmanager
+def regex_budget(what: str, seconds: float = REGEX_BUDGET_S) -> Iterator[None]:
+    """Bound the time of regular-expression matching to ``seconds`` (main thread: an
+    interval timer's SIGALRM interrupts the match, which checks for signals as it runs;
+    another thread relies on :func:`risky_pattern` alone)."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getitimer(signal.ITIMER_REAL)[0] > 0):  # someone else's timer
+        yield
+        return
+
+    def expired(signum: int, frame: object) -> None:
+        raise _BudgetExpired
+
+    previous = signal.signal(signal.SIGALRM, expired)
+    try:
+        signal.setitimer(signal.ITIMER_REAL, seconds)
+        try:
+            yield
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+    except _BudgetExpired:
+        raise ChannelSelectionError(f"{what}: the regular expression takes more than "
+                                    f"{seconds:g} s to match the channel names") from None
+    finally:
+        signal.signal(signal.SIGALRM, previous)
+
+
+class _BudgetExpired(Exception):
+    pass
+
+
 def select_channel(
     channels: Sequence[ChannelInfo],
     selector: str,
@@ -255,16 +415,20 @@ def select_channel(
         return qualified[0]
     try:
         pattern: re.Pattern[str] | None = re.compile(selector)
-    except re.error:
+    except (re.error, RecursionError, OverflowError):
         pattern = None
     if pattern is not None:
+        why = risky_pattern(selector)
+        if why:
+            raise ChannelSelectionError(f"{option} {one_line(selector)!r}: {why}")
         tries = (("matches", pattern.fullmatch), ("is found in the names of", pattern.search))
-        for how, match in tries:
-            found = [c for c in channels if match(c.name)]
-            if len(found) == 1:
-                return found[0]
-            if found:
-                raise _ambiguous(option, selector, found, how)
+        with regex_budget(f"{option} {one_line(selector)!r}"):
+            for how, match in tries:
+                found = [c for c in channels if match(c.name[:MAX_MATCHED_NAME])]
+                if len(found) == 1:
+                    return found[0]
+                if found:
+                    raise _ambiguous(option, selector, found, how)
     raise ChannelSelectionError(
         f"{option} {one_line(selector)!r}: no such channel in {one_line(source)} (neither its "
         f"name nor a regular expression matching one); {_closest(selector, channels)}"

@@ -51,13 +51,29 @@ from typing import TextIO
 import numpy as np
 import numpy.typing as npt
 
-from ..core.topics import FUEL_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, SPEED_TOPIC, TRUTH_TOPIC
+from ..core.topics import (
+    FUEL_TOPIC,
+    MODEL_TOPIC,
+    SENSOR_TOPIC,
+    SPEED_TOPIC,
+    TRUE_DRIFT_TOPIC,
+    TRUTH_TOPIC,
+    is_topic_name,
+)
+from ..core.unit_names import unit_status
 from ..errors import CliError
 from ..io.bags import BagWriter, Series
 from ..io.csv_table import CsvOptions, format_iso_ns, is_csv_path, open_csv, parse_start
 from ..io.mdf import MDF_SUFFIXES, is_mdf_path, open_mdf
 from ..io.outputs import check_output
-from ..io.recording import ChannelInfo, Recording, RecordingError, Samples
+from ..io.recording import (
+    ChannelInfo,
+    Recording,
+    RecordingError,
+    Samples,
+    check_time_ns,
+    open_recording_file,
+)
 
 __all__ = [
     "ROLES",
@@ -102,6 +118,7 @@ ROLES: tuple[ChannelRole, ...] = (
     ChannelRole("speed", "--speed", SPEED_TOPIC, False, False),
     ChannelRole("fuel", "--fuel", FUEL_TOPIC, False, False),
     ChannelRole("truth", "--truth", TRUTH_TOPIC, False, True),
+    ChannelRole("true_drift", "--true-drift", TRUE_DRIFT_TOPIC, False, True),
 )
 
 
@@ -137,6 +154,10 @@ class ConvertResult:
     start_ns: int
     topics: list[TopicSummary] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    #: remarks that are not problems (a unit accepted as a known equivalent)
+    notices: list[str] = field(default_factory=list)
+    #: channels not converted (no channel option names them and their name is no topic)
+    skipped: int = 0
     elapsed_s: float = 0.0
 
     def as_dict(self) -> dict[str, object]:
@@ -153,6 +174,8 @@ class ConvertResult:
                 for t in self.topics
             },
             "warnings": self.warnings,
+            "notices": self.notices,
+            "skipped_channels": self.skipped,
             "elapsed_s": self.elapsed_s,
         }
 
@@ -175,9 +198,7 @@ def open_recording(path: str | os.PathLike[str], csv: CsvOptions | None = None) 
         return open_mdf(p)
     if is_csv_path(p):
         return open_csv(p, csv)
-    if not p.is_file():
-        raise RecordingError(f"{p}: no such file")
-    with p.open("rb") as f:
+    with open_recording_file(p) as f:  # regular files only (io/safe_read.py)
         magic = f.read(8)
     if magic in _MDF_MAGIC:
         return open_mdf(p)
@@ -209,13 +230,36 @@ def _select(rec: Recording, options: RecordingOptions) -> dict[ChannelInfo, list
     return chosen
 
 
-def _is_ppm(unit: str) -> bool:
-    return unit.strip().strip("[]").strip().lower() in ("ppm", "ppmv")
+def _extras(rec: Recording, chosen: dict[ChannelInfo, list[ChannelRole]]
+            ) -> tuple[dict[ChannelInfo, list[ChannelRole]], list[str]]:
+    """The channels carried on their own name as a topic: every channel named like a ROS
+    topic (``a/b``: what ``export`` writes, e.g. ``nox/estimate``, ``/bench/nox/drift``) that
+    no channel option took and whose topic no option feeds. Returns them and why others
+    named like a topic were left out."""
+    taken = {r.topic.lstrip("/") for roles in chosen.values() for r in roles}
+    extras: dict[ChannelInfo, list[ChannelRole]] = {}
+    why: list[str] = []
+    seen: set[str] = set()
+    for ch in rec.channels:
+        if ch in chosen or not is_topic_name(ch.name):
+            continue
+        bare = ch.name.lstrip("/")
+        if bare in taken:
+            why.append(f"channel {ch.qualified!r} not converted: its topic {ch.name} is fed by "
+                       "a channel option")
+            continue
+        if bare in seen:
+            why.append(f"channel {ch.qualified!r} not converted: the recording has another "
+                       f"channel named {ch.name!r} (name it with a channel option)")
+            continue
+        seen.add(bare)
+        extras[ch] = [ChannelRole(f"topic:{ch.name}", "", ch.name, False, False)]
+    return extras, why
 
 
-def _warn(out: TextIO | None, text: str) -> None:
+def _warn(out: TextIO | None, text: str, prog: str = _PROG, kind: str = "warning") -> None:
     if out is not None:
-        out.write(f"{_PROG}: warning: {text}\n")
+        out.write(f"{prog}: {kind}: {text}\n")
         out.flush()
 
 
@@ -227,15 +271,20 @@ class _Anchor:
         self.start_ns = start_ns
         self.shift_ns = shift_ns
 
-    def __call__(self, s: Samples) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    def __call__(self, s: Samples, what: str = "time stamps"
+                 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
         values = s.values
         time_ = s.time
         if not s.absolute:
             ok = np.isfinite(time_)
-            if not bool(ok.all()):  # a sample without a time stamp is no sample
-                time_, values = time_[ok], values[ok]
-        t = Samples(time_, values).time_ns(self.start_ns)
-        if s.absolute and self.shift_ns:
+            if not bool(ok.all()):  # refused, as a CSV time cell that is not a number is
+                k = int(np.argmin(ok))
+                raise RecordingError(f"{what}: time stamp {float(time_[k])!r} of sample {k} "
+                                     "is not a finite number of seconds")
+        t = Samples(time_, values).time_ns(self.start_ns, what)
+        if s.absolute and self.shift_ns and t.size:
+            for end in (int(t.min()), int(t.max())):
+                check_time_ns(end + self.shift_ns, what)
             t = t + np.int64(self.shift_ns)
         return t, values
 
@@ -247,6 +296,7 @@ def convert_recording(
     *,
     overwrite: bool = False,
     warnings: TextIO | None = None,
+    prog: str = _PROG,
 ) -> ConvertResult:
     """Convert a recording to a bag (see the module docstring); warnings (non-ppm NOx unit,
     no start time, an empty channel) go to ``warnings`` as they arise and into the result.
@@ -274,17 +324,28 @@ def convert_recording(
             start, shift = 0, 0
             notes.append("the recording has no absolute start time (relative seconds only); "
                          "log times count from 1970-01-01T00:00:00Z (give --start)")
-        summary = {ch: [TopicSummary(r.topic, ch.name, ch.unit) for r in roles]
-                   for ch, roles in chosen.items()}
+        notices: list[str] = []
         for ch, roles in chosen.items():
             for r in roles:
-                if r.nox and not _is_ppm(ch.unit):
-                    what = f"unit {ch.unit!r}" if ch.unit else "no unit"
-                    notes.append(f"{r.option} channel {ch.name!r} ({r.topic}) has {what}, not "
-                                 "ppm; its values are copied as they are")
-        result = ConvertResult(str(src_p), str(out_p), rec.kind, start, warnings=notes)
+                ok, reason = unit_status(r.topic, ch.unit)
+                if reason is None:
+                    continue
+                what = f"{r.option} channel {ch.name!r} ({r.topic})"
+                if ok:
+                    notices.append(f"{what}: {reason}")
+                else:
+                    notes.append(f"{what} {reason}; its values are copied as they are")
+        extras, left_out = _extras(rec, chosen)
+        result = ConvertResult(str(src_p), str(out_p), rec.kind, start, warnings=notes,
+                               notices=notices + left_out)
+        result.skipped = len(rec.channels) - len(chosen) - len(extras)
+        chosen = {**chosen, **extras}
+        summary = {ch: [TopicSummary(r.topic, ch.name, ch.unit) for r in roles]
+                   for ch, roles in chosen.items()}
         for text in notes:
-            _warn(warnings, text)
+            _warn(warnings, text, prog)
+        for text in result.notices:
+            _warn(warnings, text, prog, "note")
         with BagWriter(out_p, overwrite=overwrite) as writer:
             units = {r.topic: ch.unit for ch, roles in chosen.items() for r in roles}
             source = {"file": str(src_p), "format": rec.kind, "start": format_iso_ns(start),
@@ -292,18 +353,22 @@ def convert_recording(
                                    for r in roles}}
             writer.set_custom_data(UNITS_KEY, json.dumps(units, sort_keys=True))
             writer.set_custom_data(SOURCE_KEY, json.dumps(source, sort_keys=True))
-            for role in ROLES:
-                if role.topic in units:
-                    writer.add_topic(role.topic)
+            for topic in units:
+                writer.add_topic(topic)
             _merge(rec, chosen, summary, _Anchor(start, shift), writer)
+            if not any(t.samples for items in summary.values() for t in items):
+                # before the bag is committed: a recording of no samples (a header-only
+                # CSV) is refused naming the file, never an empty bag nor a temporary path
+                raise RecordingError(f"{src_p}: the selected channels hold no samples "
+                                     f"({rec.kind}: header only?)")
         for ch, items in summary.items():
             result.topics += items
             if items and items[0].samples == 0:
                 text = f"channel {ch.name!r} ({items[0].topic}) has no samples"
                 result.warnings.append(text)
-                _warn(warnings, text)
+                _warn(warnings, text, prog)
     order = {r.topic: i for i, r in enumerate(ROLES)}
-    result.topics.sort(key=lambda t: order[t.topic])
+    result.topics.sort(key=lambda t: (order.get(t.topic, len(order)), t.topic))
     result.elapsed_s = time.perf_counter() - t0
     return result
 
@@ -351,7 +416,7 @@ def _next_batch(
         return None
     batch: dict[str, Series] = {}
     for ch, s in item.items():
-        t, v = anchor(s)
+        t, v = anchor(s, f"{rec.path}: channel {ch.name!r}")
         if t.size == 0:
             continue
         prev = chan_last.get(ch)
@@ -377,11 +442,12 @@ def open_recording_as_bag(
     options: RecordingOptions,
     tmpdir: str | os.PathLike[str],
     warnings: TextIO | None = sys.stderr,
+    prog: str = _PROG,
 ) -> Path:
     """Convert a recording into a bag inside ``tmpdir`` (which the caller removes) and return
     the bag's path: how ``replay`` takes an MDF/CSV file as IN (same channel options)."""
     out = Path(tmpdir) / f"{Path(path).name}.bag"
-    convert_recording(path, out, options, overwrite=True, warnings=warnings)
+    convert_recording(path, out, options, overwrite=True, warnings=warnings, prog=prog)
     return out
 
 
@@ -465,6 +531,18 @@ def format_channels(rec: Recording) -> str:
     return "\n".join(lines)
 
 
+def channels_dict(rec: Recording) -> dict[str, object]:
+    """The ``--list --json`` document: the file, its format and start, and every channel."""
+    where = "column" if rec.kind == "CSV" else "group"
+    return {
+        "input": str(rec.path), "format": rec.kind,
+        "start": None if rec.start_ns is None else format_iso_ns(rec.start_ns),
+        "start_ns": rec.start_ns,
+        "channels": [{"name": c.name, "unit": c.unit, "comment": c.comment,
+                      where: c.qualifier, "qualified": c.qualified} for c in rec.channels],
+    }
+
+
 def format_result(res: ConvertResult) -> str:
     """Human-readable summary of a conversion."""
     lines = [f"converted {res.input} ({res.format}, start {format_iso_ns(res.start_ns)}) -> "
@@ -472,6 +550,9 @@ def format_result(res: ConvertResult) -> str:
     for t in res.topics:
         lines.append(f"  {t.topic:<17} <- {t.channel!r} [{t.unit or '-'}] {t.samples} samples"
                      + (f" ({t.invalid} invalid)" if t.invalid else ""))
+    if res.skipped:
+        lines.append(f"  {res.skipped} other channel(s) not converted: no channel option names "
+                     "them and their names are no topics (a/b)")
     return "\n".join(lines)
 
 
@@ -480,7 +561,8 @@ def run(args: argparse.Namespace) -> int:
     options = recording_options_from_args(args)
     if args.list:
         with open_recording(args.input, options.csv) as rec:
-            print(format_channels(rec))
+            print(json.dumps(channels_dict(rec), allow_nan=False) if args.json
+                  else format_channels(rec))
         return 0
     if args.output is None:
         raise CliError("OUT is required (or give --list to see the channels)")

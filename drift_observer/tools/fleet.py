@@ -439,13 +439,18 @@ def _replay_one(rec: FleetItem, settings: _Settings, work: Path, map_in: Path | 
                 name = bag.resolve(topic)
                 counts.append(None if name is None else bag.topics[name].count)
         params = settings.params
-        if opts.identify or opts.tune:
-            params = _fit(bag_path, params, opts)
-        res = replay_bag(
-            bag_path, out, params, overwrite=True, metrics_skip_s=opts.metrics_skip,
-            model_topic=opts.model_topic, sensor_topic=opts.sensor_topic,
-            truth_topic=opts.truth_topic, drift_map=settings.map_cfg, map_in=map_in,
-            map_out=map_out, speed_topic=opts.speed_topic, fuel_topic=opts.fuel_topic)
+        try:
+            if opts.identify or opts.tune:
+                params = _fit(bag_path, params, opts)
+            res = replay_bag(
+                bag_path, out, params, overwrite=True, metrics_skip_s=opts.metrics_skip,
+                model_topic=opts.model_topic, sensor_topic=opts.sensor_topic,
+                truth_topic=opts.truth_topic, drift_map=settings.map_cfg, map_in=map_in,
+                map_out=map_out, speed_topic=opts.speed_topic, fuel_topic=opts.fuel_topic)
+        except DriftObserverError as exc:  # name the recording, not its converted bag
+            if str(bag_path) == rec.path or str(bag_path) not in str(exc):
+                raise
+            raise type(exc)(str(exc).replace(str(bag_path), rec.path)) from None
     if settings.runs_dir is None:
         shutil.rmtree(out, ignore_errors=True)
     stats = res.drift_stats

@@ -48,7 +48,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from ..core.drift_map import DriftMap, map_array, save_map_yaml
+from ..core.drift_map import DriftMap, map_array
 from ..core.params import Params
 from ..core.pipeline import MapConfig, StepBatch, StepPipeline
 from ..core.sampling import OperatingPointSampler, SampledSteps, Sampler
@@ -78,14 +78,12 @@ from ..io.bags import (
     float64_multi_array,
     open_bag,
 )
+from ..io.map_file import load_map, save_map_yaml
 from ..io.outputs import check_output, file_with_suffix
 from ..io.params_file import load_params_yaml
-from .convert import (
-    add_recording_arguments,
-    bag_input,
-    is_recording_path,
-    recording_options_from_args,
-)
+from ..io.recording import check_time_ns
+from ..io.safe_read import is_same_file, parse_json
+from .inputs import add_input_arguments, input_bag, is_recording_path
 from .map_metrics import map_error, true_map
 from .options import add_topic_arguments
 from .report import to_json
@@ -93,6 +91,7 @@ from .report import to_json
 __all__ = [
     "MAX_METRICS_SKIP_S",
     "REPLAY_KEY",
+    "SUMMARY_KEY",
     "ErrorStats",
     "ReplayResult",
     "add_arguments",
@@ -107,6 +106,9 @@ __all__ = [
 
 #: custom_data key of the replay settings in OUT (JSON).
 REPLAY_KEY = "drift_observer.tools.replay"
+#: custom_data key of the replay's summary in OUT (strict JSON: ``drift_map`` as in
+#: ``--json``, with the map's counters; what ``plot`` shows when the map learned nothing).
+SUMMARY_KEY = "drift_observer.tools.replay.summary"
 METRIC_STREAMS = ("model", "sensor", "estimate", "aligned")
 #: Largest ``metrics_skip_s``: the int64 nanosecond range of a log time.
 MAX_METRICS_SKIP_S = (2**63 - 1) / NS_PER_S
@@ -408,6 +410,7 @@ def replay_bag(
     speed_topic: str = SPEED_TOPIC,
     fuel_topic: str = FUEL_TOPIC,
     map_period_s: float = MAP_PERIOD_S,
+    inputs: Sequence[str | Path] = (),
 ) -> ReplayResult:
     """Replay ``bag_in`` through the observer, write ``bag_out``; see the module docstring.
 
@@ -420,7 +423,9 @@ def replay_bag(
     ``drift_map.enabled``, else no map), starting from the map file ``map_in`` (default the
     parameters' ``drift_map.file``; on the same grid) or empty, learning from ``speed_topic`` and
     ``fuel_topic``; the learned map is written to ``map_out`` (atomically; it may be
-    ``map_in``) and to ``nox/drift_map`` every ``map_period_s`` of log time and at the end.
+    ``map_in`` only with ``overwrite``) and to ``nox/drift_map`` every ``map_period_s`` of log
+    time and at the end. ``inputs``: other files the run reads (the params file), which no
+    output may replace. Every output path is checked before anything is written.
 
     Raises:
         InputError: bad settings (``metrics_skip_s``, a grid too fine for ``model_timeout``),
@@ -444,18 +449,23 @@ def replay_bag(
             map_in, label = params.drift_map_file, "drift_map.file"
         start_map = _load_map(drift_map, map_in, label)
         if map_out is not None:
-            same = map_in is not None and Path(map_out).resolve() == Path(map_in).resolve()
-            check_output(map_out, [bag_in, bag_out], overwrite or same,
+            # Never an input (the params file, the bags); the map it starts from only with
+            # ``overwrite`` (learning carried on in place, a deliberate choice).
+            if map_in is not None and is_same_file(map_out, map_in) and not overwrite:
+                raise OutputError(f"map_out {map_out} is {label} (not replaced without "
+                                  "--force)")
+            check_output(map_out, [bag_in, bag_out, *inputs], overwrite,
                          replaceable=file_with_suffix(".yaml", ".yml"))
     with open_bag(bag_in) as bag:
-        check_output(bag_out, [bag_in], overwrite)
+        check_output(bag_out, [bag_in, *inputs, *([] if map_in is None else [map_in])],
+                     overwrite)
         result = ReplayResult(str(bag_in), str(bag_out), params.as_dict())
         result.metrics_skip_s = metrics_skip_s
         engine = (speed_topic, fuel_topic) if drift_map is not None else None
         topics = _topics(bag, model_topic, sensor_topic, truth_topic, result, engine)
         with BagWriter(bag_out, overwrite=overwrite) as writer:
             for key, value in bag.custom_data.items():
-                if key != REPLAY_KEY:
+                if key not in (REPLAY_KEY, SUMMARY_KEY):
                     writer.set_custom_data(key, value)
             settings: dict[str, Any] = {
                 "input": str(bag_in), "params": params.as_dict(),
@@ -481,6 +491,7 @@ def replay_bag(
                 if progress is not None:
                     _progress(progress, run.done, run.total, t_start)
             run.finish()
+            writer.set_custom_data(SUMMARY_KEY, to_json({"drift_map": result.drift_map}))
             if progress is not None:
                 progress.write("\n")
         # The bag is complete: only now the map file (a failed replay leaves the old one).
@@ -496,9 +507,9 @@ def _load_map(cfg: MapConfig, map_in: str | Path | None, label: str = "map_in") 
     if map_in is None:
         return cfg.new_map()
     try:
-        return cfg.load(map_in)
+        return load_map(cfg, map_in)
     except ValueError as exc:
-        raise InputError(f"{label} {exc}") from None
+        raise InputError(f"{label}: {exc}") from None
     except OSError as exc:
         raise InputError(f"{label} {map_in}: cannot read: {exc.strerror or exc}") from None
 
@@ -806,7 +817,10 @@ class _Replay:
                 **self.map_cfg.grid_dict(),
                 "coverage": m.coverage,
                 "learned_nodes": int(np.count_nonzero(m.learned)),
-                "counters": {**lr.counters, "unsettled_steps": self.pipe.unsettled_steps},
+                "counters": lr.counters,
+                "status": lr.status(),
+                "learner": {"block_steps": lr.block_steps, "a": lr.a,
+                            "delay_steps": lr.delay_steps},
                 "speed_msgs": self.ops.speed_msgs, "fuel_msgs": self.ops.fuel_msgs,
                 "rejected_speed": self.ops.rejected_speed,
                 "rejected_fuel": self.ops.rejected_fuel,
@@ -815,7 +829,8 @@ class _Replay:
             tm = true_map(read_scenario_of(self.bag))
             if tm is not None and self.last_step_ns is not None:
                 sc = read_scenario_of(self.bag) or {}
-                start = int(sc.get("start_ns", self.bag.start_ns))
+                start = check_time_ns(sc.get("start_ns", self.bag.start_ns),
+                                      f"{self.bag.path}: custom_data scenario 'start_ns'")
                 info["error_vs_true_map"] = map_error(
                     m, tm, (self.last_step_ns - start) / NS_PER_S).as_dict()
             r.drift_map = info
@@ -838,7 +853,7 @@ def read_scenario_of(bag: Bag) -> dict[str, Any] | None:
     if text is None:
         return None
     try:
-        doc = json.loads(text)
+        doc = parse_json(text, SCENARIO_KEY)  # depth, size and integers capped
     except ValueError:
         return None
     return doc if isinstance(doc, dict) else None
@@ -878,7 +893,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="engine speed input, rpm (default %(default)s)")
     m.add_argument("--fuel-topic", default=FUEL_TOPIC, metavar="TOPIC",
                    help="injected fuel mass input, mg/stroke (default %(default)s)")
-    add_recording_arguments(p)
+    add_input_arguments(p)
 
 
 def map_config_from_args(args: argparse.Namespace, params: Params) -> MapConfig | None:
@@ -966,10 +981,10 @@ def format_result(res: ReplayResult) -> str:
         c = dm["counters"]
         lines.append(
             f"  drift map {len(dm['speed_breakpoints'])} x {len(dm['fuel_breakpoints'])}: "
-            f"{dm['learned_nodes']} nodes learned ({100.0 * dm['coverage']:.0f} %); steps "
-            f"learned {c['learned_steps']}, gated {c['gated_steps']}, invalid operating "
-            f"point {c['invalid_op_steps']}, drift not settled {c['unsettled_steps']}; "
-            f"estimates from the map {c['map_estimates']}, fallback {c['fallback_estimates']}")
+            f"{dm['status']}; steps learned from {c['learned_steps']}, without a sensor "
+            f"sample {c['no_sensor_steps']}, invalid operating point {c['invalid_op_steps']}, "
+            f"frozen {c['frozen_steps']}; estimates from the map {c['map_estimates']}, "
+            f"fallback {c['fallback_estimates']}")
         err = dm.get("error_vs_true_map")
         if err is not None and err.get("rmse") is not None:
             lines.append(f"  learned map vs the true one: RMSE {err['rmse']:.3f} ppm at "
@@ -996,13 +1011,14 @@ def run(args: argparse.Namespace) -> int:
         # The converted bag lives in a temporary folder: guard OUT against the recording itself.
         check_output(args.output, [args.input], args.force)
     map_cfg = map_config_from_args(args, params)
-    with bag_input(args.input, recording_options_from_args(args)) as bag_in:
+    with input_bag(args, "replay") as bag_in:
         res = replay_bag(
             bag_in, args.output, params, overwrite=args.force,
             metrics_skip_s=args.metrics_skip, progress=progress,
             model_topic=args.model_topic, sensor_topic=args.sensor_topic,
             truth_topic=args.truth_topic, drift_map=map_cfg, map_in=args.map_in,
             map_out=args.map_out, speed_topic=args.speed_topic, fuel_topic=args.fuel_topic,
+            inputs=[] if args.params is None else [args.params],
         )
     if recording:
         res.input = str(args.input)
