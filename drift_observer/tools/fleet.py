@@ -326,8 +326,8 @@ def discover(inputs: Sequence[str | os.PathLike[str]]) -> tuple[Path, list[Fleet
     for p, is_dir, problem in found:
         a = Path(os.path.abspath(p))
         key = os.path.realpath(a)
-        if key in real:  # the same recording reached twice (symlinks, overlapping inputs)
-            continue
+        if problem is None and key in real:  # the same recording reached twice (symlinks,
+            continue  # overlapping inputs); a FIFO or device gets its row under each name
         real.add(key)
         name = a.relative_to(root).as_posix()
         folder = a.parent.relative_to(root).as_posix()

@@ -472,6 +472,9 @@ COMMANDS: dict[str, list[tuple[str, list[str]]]] = {
         ("identify --params", ["identify", "{bag}", "--params", "{f}"]),
         ("tune --params", ["tune", "{bag}", "--params", "{f}"]),
         ("plot --params", ["plot", "{bag}", "{out}.png", "--params", "{f}"]),
+        # fleet reads --params on the client, before any cluster or output (exit 2); its
+        # recordings are test_hostile_fleet.py's: each a failed row, the fleet goes on.
+        ("fleet --params", ["fleet", "{bag}", "{out}", "--params", "{f}"]),
     ],
     "map": [
         ("replay --map-in", ["replay", "{bag}", "{out}", "--drift-map", "--map-in", "{f}"]),
