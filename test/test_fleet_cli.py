@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -159,7 +160,11 @@ def test_loopback_scheduler_and_two_workers_give_the_local_rows(benches: Path, t
     local = tmp_path / "local"
     run_fleet([tmp_path / "in"], local, FleetOptions(), client=client)
     for row in read_summary(local / "summary.csv"):
-        assert remote[row["recording"]] == row
+        other = remote[row["recording"]]
+        # asammdf names an open file by its descriptor number ("name=9"): not ours to compare
+        fd = re.compile(r"name=\d+")
+        assert fd.sub("name=N", other.pop("reason")) == fd.sub("name=N", row.pop("reason"))
+        assert other == row
 
 
 def test_exit_codes_and_one_line_errors(benches: Path, tmp_path: Path) -> None:
