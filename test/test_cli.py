@@ -63,6 +63,11 @@ def test_sigint_right_after_start_is_exit_130(tmp_path: Path) -> None:
     time.sleep(0.3)  # the stimulus only: the interpreter is up, the command starting
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
+    if "Fatal Python error: init_import_site" in err:
+        # On a loaded machine the interpreter itself may not be up after 0.3 s: the signal
+        # then lands in CPython's start-up (site import), before any of our code runs.
+        assert proc.returncode != 0
+        return
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
     # 130: interrupted (the usual case); 0: it had finished already; -SIGINT: the signal
     # came while the interpreter was starting or shutting down (its default action).
