@@ -40,6 +40,10 @@
   <!-- `drift-observer convert/export` of MDF4/MDF3 recordings: `asammdf` has no rosdep key
        (not in rosdistro's python.yaml, no Debian/Ubuntu package): it is the optional pip
        extra `pip install 'drift_observer[mdf]'`, i.e. `pip install 'asammdf>=8,<9'`. -->
+  <!-- `drift-observer fleet` runs on Dask: `dask` and `distributed` are the optional extra
+       `pip install 'drift_observer[fleet]'`, i.e. `pip install 'dask[distributed]>=2024.1'`
+       (`distributed` comes with it, as `pip install 'distributed>=2024.1'` would give it),
+       installed the same way on every worker of the cluster; not an exec_depend, as the node and the other tools never import them. -->
   <!-- `drift-observer plot` -->
   <exec_depend>python3-matplotlib</exec_depend>
 

@@ -56,6 +56,8 @@ MODULE_KEYS: dict[str, str] = {
 NO_ROSDEP_KEY: dict[str, str] = {
     "mcap": "not in rosdistro's rosdep/python.yaml and not packaged by Debian/Ubuntu: pip",
     "asammdf": "the optional [mdf] extra; no rosdep key and no Debian/Ubuntu package: pip",
+    "dask": "the optional [fleet] extra (drift-observer fleet): pip, as the cluster's workers",
+    "distributed": "the optional [fleet] extra (drift-observer fleet), with dask: pip",
 }
 #: Declared but not imported by Python code: why each is needed.
 NOT_IMPORTED: dict[str, str] = {

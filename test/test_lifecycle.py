@@ -183,7 +183,7 @@ def test_autostart_bad_parameter_is_one_line(ros_env: dict[str, str]) -> None:
                          timeout=60)
     assert res.returncode == 1
     assert res.stderr.strip().splitlines() == [
-        "drift-observer node: error: invalid parameter: a must be in [0, 1), got 2.0"]
+        "drift-observer node: error: invalid parameter: a must be in [0, 0.999999999], got 2.0"]
 
 
 def test_active_managed_node_matches_replay_like_the_plain_node(

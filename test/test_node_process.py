@@ -129,7 +129,7 @@ _BAD_YAML = "drift_observer:\n  ros__parameters:\n    a: [0.5, 1\n    tau: 2\n"
          "params file /nonexistent/p.yaml: no such file"),
         (["-p", "a"], "invalid ROS arguments: Couldn't parse parameter override rule: '-p a'"),
         (["-p", "a:=[1,"], "invalid ROS arguments: Couldn't parse parameter override rule"),
-        (["--params-file", "{bad}"], "invalid ROS arguments: Couldn't parse params file"),
+        (["--params-file", "{bad}"], "params file {bad}: not valid YAML"),
         (["--params-file"], "invalid ROS arguments: Couldn't parse trailing --params-file"),
         (["-r", "foo"], "invalid ROS arguments: Couldn't parse remap rule"),
     ],
@@ -151,7 +151,7 @@ def test_bad_ros_args_are_one_line_and_exit_2(
     lines = r.stderr.strip().splitlines()
     prog = "drift-observer node" if entry == "drift-observer node" else "drift_observer_node"
     assert len(lines) == 1 and lines[0].startswith(f"{prog}: error: "), r.stderr
-    assert expected in lines[0] and ".c:" not in lines[0]
+    assert expected.replace("{bad}", str(bad)) in lines[0] and ".c:" not in lines[0]
 
 
 def test_unknown_start_parameter_is_warned_about(ros_env: dict[str, str]) -> None:

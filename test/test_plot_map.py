@@ -59,8 +59,8 @@ def test_plot_with_the_map(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
 
 
 def test_plot_without_a_true_map(tmp_path: Path) -> None:
-    """A map but no true one (not an op-map bag): the learned map alone, the other axes
-    says so."""
+    """A map but no true one (not an op-map bag): the learned map alone, with no half row
+    saying there is no true map (issue 16 item 5)."""
     from drift_observer.tools.plot import build_figure
 
     bag, out = tmp_path / "bench", tmp_path / "replayed"
@@ -69,8 +69,8 @@ def test_plot_without_a_true_map(tmp_path: Path) -> None:
     fig = build_figure(out)
     titles = [ax.get_title() for ax in fig.axes]
     assert any(t.startswith("learned drift map") for t in titles)
-    assert any(txt.get_text() == "no true map in this bag" for ax in fig.axes
-               for txt in ax.texts)
+    assert not any(t.startswith("true drift map") for t in titles)
+    assert not any("true map" in txt.get_text() for ax in fig.axes for txt in ax.texts)
     import matplotlib.pyplot as plt
 
     plt.close(fig)

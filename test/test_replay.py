@@ -713,11 +713,13 @@ def test_metrics_skip_out_of_range_is_one_line(benches: dict[str, Path], tmp_pat
 
 def test_a_grid_too_fine_for_the_model_timeout_is_refused(benches: dict[str, Path],
                                                          tmp_path: Path) -> None:
-    """sample_period 1e-9 s (accepted by the parameter table with a tiny max_delay) would
-    give 5e8 steps per model message: refused before anything is read or written."""
-    p = Params.create(sample_period=1e-9, max_delay=1e-4, tau=0.0)
-    with pytest.raises(InputError, match=r"model_timeout 0\.5 s spans 5e\+08 steps"):
-        replay_bag(benches["soi0"], tmp_path / "out", p)
+    """sample_period 1e-9 s with the default model_timeout (0.5 s) would give 5e8 steps per
+    model message: the parameter table refuses it (model_timeout at most 1e6 steps of
+    sample_period), so nothing is read or written."""
+    with pytest.raises(ValueError, match=r"model_timeout must be in \(0, 0\.001\] s"):
+        Params.create(sample_period=1e-9, max_delay=1e-4, tau=0.0)
+    with pytest.raises(ValueError, match="model_timeout"):
+        replay_bag(benches["soi0"], tmp_path / "out", Params.create(model_timeout=1e300))
     assert list(tmp_path.iterdir()) == []
 
 
