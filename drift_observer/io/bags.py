@@ -42,17 +42,13 @@ import warnings
 from collections import defaultdict
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path, PurePath
 from types import TracebackType
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 import yaml
-from rosbags.rosbag2 import Reader, ReaderError
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
 
 from ..core.topics import FLOAT64, MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
 from ..core.units import FloatArray, Int64Array
@@ -60,6 +56,28 @@ from ..errors import DriftObserverError, FileFormatError
 from . import _mcap_codec as codec
 from .atomic import TerminationGuard, creating_temporary
 from .safe_read import parse_json, parse_yaml, read_yaml
+
+if TYPE_CHECKING:  # the typestore is built (and rosbags.typesys imported) on first use
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys.store import Typestore
+
+
+class _NotRaised(Exception):
+    """Stands for rosbags' ``ReaderError`` until a SQLite bag needs rosbags' Reader (0.1 s
+    to import; an MCAP bag never does): nothing raises it."""
+
+
+ReaderError: type[Exception] = _NotRaised
+
+
+def _rosbags_reader(path: Path) -> Reader:
+    """rosbags' Reader for a SQLite3 bag (imported here; ``ReaderError`` becomes its)."""
+    global ReaderError
+    from rosbags.rosbag2 import Reader
+    from rosbags.rosbag2 import ReaderError as RosbagsReaderError
+
+    ReaderError = RosbagsReaderError
+    return Reader(path)
 
 __all__ = [
     "FLOAT64",
@@ -102,6 +120,8 @@ def typestore() -> Typestore:
     """The ROS 2 Jazzy typestore (created once)."""
     global _TYPESTORE
     if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+
         _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
     return _TYPESTORE
 
@@ -418,7 +438,7 @@ class Bag:
                            f"{', '.join(missing)}")
         if meta.storage == "sqlite3":
             try:
-                self._sqlite = Reader(self.path)
+                self._sqlite = _rosbags_reader(self.path)
                 self._sqlite.open()
             except (ReaderError, OSError, ValueError, KeyError) as exc:
                 self._sqlite = None
@@ -816,6 +836,8 @@ def _not_a_bag(path: Path) -> str | None:
 
 
 def _library() -> str:
+    from importlib.metadata import PackageNotFoundError, version  # 0.1 s: only when writing
+
     try:
         return f"drift_observer-{version('drift_observer')}"
     except PackageNotFoundError:

@@ -83,12 +83,7 @@ from ..io.outputs import check_output, file_with_suffix
 from ..io.params_file import load_params_yaml
 from ..io.recording import check_time_ns
 from ..io.safe_read import is_same_file, parse_json
-from .convert import (
-    add_recording_arguments,
-    bag_input,
-    is_recording_path,
-    recording_options_from_args,
-)
+from .inputs import add_input_arguments, input_bag, is_recording_path
 from .map_metrics import map_error, true_map
 from .options import add_topic_arguments
 from .report import to_json
@@ -96,6 +91,7 @@ from .report import to_json
 __all__ = [
     "MAX_METRICS_SKIP_S",
     "REPLAY_KEY",
+    "SUMMARY_KEY",
     "ErrorStats",
     "ReplayResult",
     "add_arguments",
@@ -110,6 +106,9 @@ __all__ = [
 
 #: custom_data key of the replay settings in OUT (JSON).
 REPLAY_KEY = "drift_observer.tools.replay"
+#: custom_data key of the replay's summary in OUT (strict JSON: ``drift_map`` as in
+#: ``--json``, with the map's counters; what ``plot`` shows when the map learned nothing).
+SUMMARY_KEY = "drift_observer.tools.replay.summary"
 METRIC_STREAMS = ("model", "sensor", "estimate", "aligned")
 #: Largest ``metrics_skip_s``: the int64 nanosecond range of a log time.
 MAX_METRICS_SKIP_S = (2**63 - 1) / NS_PER_S
@@ -462,7 +461,7 @@ def replay_bag(
         topics = _topics(bag, model_topic, sensor_topic, truth_topic, result, engine)
         with BagWriter(bag_out, overwrite=overwrite) as writer:
             for key, value in bag.custom_data.items():
-                if key != REPLAY_KEY:
+                if key not in (REPLAY_KEY, SUMMARY_KEY):
                     writer.set_custom_data(key, value)
             settings: dict[str, Any] = {
                 "input": str(bag_in), "params": params.as_dict(),
@@ -488,6 +487,7 @@ def replay_bag(
                 if progress is not None:
                     _progress(progress, run.done, run.total, t_start)
             run.finish()
+            writer.set_custom_data(SUMMARY_KEY, to_json({"drift_map": result.drift_map}))
             if progress is not None:
                 progress.write("\n")
         # The bag is complete: only now the map file (a failed replay leaves the old one).
@@ -788,7 +788,10 @@ class _Replay:
                 **self.map_cfg.grid_dict(),
                 "coverage": m.coverage,
                 "learned_nodes": int(np.count_nonzero(m.learned)),
-                "counters": {**lr.counters, "unsettled_steps": self.pipe.unsettled_steps},
+                "counters": lr.counters,
+                "status": lr.status(),
+                "learner": {"block_steps": lr.block_steps, "a": lr.a,
+                            "delay_steps": lr.delay_steps},
                 "speed_msgs": self.ops.speed_msgs, "fuel_msgs": self.ops.fuel_msgs,
                 "rejected_speed": self.ops.rejected_speed,
                 "rejected_fuel": self.ops.rejected_fuel,
@@ -861,7 +864,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="engine speed input, rpm (default %(default)s)")
     m.add_argument("--fuel-topic", default=FUEL_TOPIC, metavar="TOPIC",
                    help="injected fuel mass input, mg/stroke (default %(default)s)")
-    add_recording_arguments(p)
+    add_input_arguments(p)
 
 
 def map_config_from_args(args: argparse.Namespace, params: Params) -> MapConfig | None:
@@ -949,10 +952,10 @@ def format_result(res: ReplayResult) -> str:
         c = dm["counters"]
         lines.append(
             f"  drift map {len(dm['speed_breakpoints'])} x {len(dm['fuel_breakpoints'])}: "
-            f"{dm['learned_nodes']} nodes learned ({100.0 * dm['coverage']:.0f} %); steps "
-            f"learned {c['learned_steps']}, gated {c['gated_steps']}, invalid operating "
-            f"point {c['invalid_op_steps']}, drift not settled {c['unsettled_steps']}; "
-            f"estimates from the map {c['map_estimates']}, fallback {c['fallback_estimates']}")
+            f"{dm['status']}; steps learned from {c['learned_steps']}, without a sensor "
+            f"sample {c['no_sensor_steps']}, invalid operating point {c['invalid_op_steps']}, "
+            f"frozen {c['frozen_steps']}; estimates from the map {c['map_estimates']}, "
+            f"fallback {c['fallback_estimates']}")
         err = dm.get("error_vs_true_map")
         if err is not None and err.get("rmse") is not None:
             lines.append(f"  learned map vs the true one: RMSE {err['rmse']:.3f} ppm at "
@@ -979,7 +982,7 @@ def run(args: argparse.Namespace) -> int:
         # The converted bag lives in a temporary folder: guard OUT against the recording itself.
         check_output(args.output, [args.input], args.force)
     map_cfg = map_config_from_args(args, params)
-    with bag_input(args.input, recording_options_from_args(args)) as bag_in:
+    with input_bag(args, "replay") as bag_in:
         res = replay_bag(
             bag_in, args.output, params, overwrite=args.force,
             metrics_skip_s=args.metrics_skip, progress=progress,
