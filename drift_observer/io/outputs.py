@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from ..errors import OutputError
+from .safe_read import open_binary
 
 __all__ = ["Replaceable", "bag_content", "check_output", "file_with_suffix"]
 
@@ -39,9 +40,9 @@ def _is_mcap_file(path: Path) -> bool:
     if path.suffix != ".mcap":
         return False
     try:
-        with open(path, "rb") as f:
+        with open_binary(path) as f:  # a FIFO named x.mcap is no MCAP file (and no hang)
             head = f.read(len(MCAP_MAGIC))
-    except OSError:
+    except (OSError, ValueError):
         return False
     return head in (b"", MCAP_MAGIC)
 
