@@ -243,3 +243,29 @@ def test_polynomial_backtracking_is_bounded_in_time() -> None:
     assert time.monotonic() - t0 < 30
     # and the budget is gone afterwards: an ordinary selection still works
     assert select(chans, "x", "--model").name == "x"
+
+
+# --------------------------------------------------------------------------- full disk
+
+
+def test_a_full_disk_names_the_file_not_the_temporary(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    from drift_observer.core.drift_map import DriftMap
+    from drift_observer.io import map_file
+    from drift_observer.io.atomic import atomic_file
+
+    target = tmp_path / "out.csv"
+    with pytest.raises(OSError) as info, atomic_file(target) as tmp:
+        tmp.write_text("x")
+        raise OSError(errno.ENOSPC, "No space left on device")  # what write() gives then
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(target)
+    assert str(target) in str(info.value) and os.listdir(tmp_path) == []
+
+    def full(fd: int) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(map_file.os, "fsync", full)
+    m = tmp_path / "map.yaml"
+    with pytest.raises(OSError) as info2:
+        map_file.save_map_yaml(m, DriftMap([0.0, 1.0], [0.0, 1.0]))
+    assert info2.value.filename == str(m) and os.listdir(tmp_path) == []

@@ -26,6 +26,7 @@ __all__ = [
     "atomic_file",
     "creating_temporary",
     "fsync_dir",
+    "named_os_error",
     "termination_guard",
 ]
 
@@ -161,6 +162,14 @@ def fsync_dir(directory: str | os.PathLike[str]) -> None:
             os.close(fd)
 
 
+def named_os_error(exc: OSError, path: Path, tmp: Path | None = None) -> OSError:
+    """``exc`` naming ``path`` (a full disk's ``write`` error names no file, and one about
+    the temporary would name a path the user never gave); the same type (errno kept)."""
+    if exc.filename not in (None, str(tmp) if tmp is not None else None):
+        return exc
+    return OSError(exc.errno, exc.strerror or str(exc), str(path))
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -200,6 +209,10 @@ def atomic_file(
                 with open(tmp, "rb+") as f:
                     os.fsync(f.fileno())
             os.replace(tmp, path)
+        except OSError as exc:
+            if tmp is not None:
+                tmp.unlink(missing_ok=True)
+            raise named_os_error(exc, path, tmp) from None
         except BaseException:
             if tmp is not None:
                 tmp.unlink(missing_ok=True)

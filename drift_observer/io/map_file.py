@@ -21,6 +21,7 @@ import yaml
 from ..core.drift_map import DEFAULT_VALUE_LIMIT, DriftMap, MapSettings
 from ..core.pipeline import MapConfig
 from ..errors import FileFormatError
+from .atomic import named_os_error
 from .safe_read import read_yaml
 
 __all__ = ["WHAT", "load_map", "load_map_yaml", "map_yaml_text", "save_map_yaml"]
@@ -61,6 +62,10 @@ def save_map_yaml(path: str | os.PathLike[str], drift_map: DriftMap) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, mode)
         os.replace(tmp, target)
+    except OSError as exc:  # a full disk: named (the target, not the temporary)
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise named_os_error(exc, target, Path(tmp)) from None
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
