@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("drift_observer.tools.synth", "write a synthetic bench bag with ground truth"),
     "replay": ("drift_observer.tools.replay", "run the observer over a bag, write the outputs"),
     "play": ("drift_observer.ros.play", "publish a bag into the ROS graph (optionally /clock)"),
+    "record": ("drift_observer.ros.record", "record live topics into a rosbag2 MCAP bag"),
     "identify": ("drift_observer.tools.identify", "fit the sensor's a and tau from a step test"),
     "tune": ("drift_observer.tools.tune", "choose noise_ratio from data"),
     "plot": ("drift_observer.tools.plot", "plot a replayed bag (the paper's Figs. 7/8)"),
@@ -37,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("drift_observer.demo", "the end-to-end demo on a built-in synthetic bench"),
     "convert": ("drift_observer.tools.convert", "an MDF4/MDF3 or CSV bench recording as a bag"),
     "export": ("drift_observer.tools.export", "a bag's Float64 topics as MDF4 channels or CSV"),
+    "fleet": ("drift_observer.tools.fleet", "replay many recordings on Dask into one summary"),
 }
 
 

@@ -27,6 +27,7 @@ from .estimator import tau_to_steps
 from .sampling import VALID_RANGE
 
 __all__ = [
+    "AUTOSTART_PARAM",
     "A_MAX",
     "A_MAX_MAP",
     "DRIFT_STD_MAX_STEPS",
@@ -94,7 +95,10 @@ QOS_PARAM = "qos_reliability"
 #: Parameters the live node declares besides :data:`PARAMS` (its own ``qos_reliability`` and
 #: the ones rclpy declares on every node). A params file may set them; the offline tools
 #: accept and ignore them.
-NODE_ONLY_PARAMS = frozenset({QOS_PARAM, "use_sim_time", "start_type_description_service"})
+#: The managed node's (``--lifecycle``) read-only switch: configure and activate at start-up.
+AUTOSTART_PARAM = "autostart"
+NODE_ONLY_PARAMS = frozenset({QOS_PARAM, AUTOSTART_PARAM, "use_sim_time",
+                              "start_type_description_service"})
 
 
 @dataclass(frozen=True)
