@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import io
 import json
 import os
 import re
@@ -175,7 +176,9 @@ def check_regular(path: str | os.PathLike[str], what: str = "") -> int:
 def open_binary(path: str | os.PathLike[str], what: str = "") -> BinaryIO:
     """``path`` opened for binary reading, after the regular-file checks (no size cap: the
     caller reads it in bounded pieces)."""
-    return cast(BinaryIO, os.fdopen(_open_fd(path, what), "rb"))
+    raw = io.FileIO(_open_fd(path, what), "rb", closefd=True)
+    raw.name = os.fspath(path)  # messages (asammdf's too) name the path, not the descriptor
+    return cast(BinaryIO, io.BufferedReader(raw))
 
 
 def read_bytes(path: str | os.PathLike[str], what: str = "",
