@@ -204,7 +204,7 @@ def test_drift_map_carried_through_a_folder_in_start_order(client: Any, tmp_path
     chain = tmp_path / "chain.yaml"
     for i, name in enumerate(starts):
         extra = ["--drift-map", "--map-out", str(chain)] + (
-            ["--map-in", str(chain)] if i else [])
+            ["--map-in", str(chain), "--force"] if i else [])  # in place: --force
         doc = replay_json(root / "bench1" / name, tmp_path / f"r{i}.mcap", *extra)
         assert_close(rows[f"bench1/{name}"], replay_numbers(doc))
     assert (out / "maps" / "bench1.yaml").read_text() == chain.read_text()
