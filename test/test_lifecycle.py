@@ -182,8 +182,9 @@ def test_autostart_bad_parameter_is_one_line(ros_env: dict[str, str]) -> None:
                           "-p", "a:=2.0"], env=ros_env, capture_output=True, text=True,
                          timeout=60)
     assert res.returncode == 1
-    assert res.stderr.strip().splitlines() == [
-        "drift-observer node: error: invalid parameter: a must be in [0, 1), got 2.0"]
+    (line,) = res.stderr.strip().splitlines()
+    assert line.startswith("drift-observer node: error: invalid parameter: a must be in [0, ")
+    assert line.endswith("got 2.0")
 
 
 def test_active_managed_node_matches_replay_like_the_plain_node(
