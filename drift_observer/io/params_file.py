@@ -9,6 +9,7 @@ from __future__ import annotations
 import difflib
 import os
 import re
+from collections.abc import Mapping
 from typing import Any
 
 import yaml
@@ -199,6 +200,18 @@ def param_values(
     return values, node_only
 
 
+def value_error(
+    exc: ValueError, path: str | os.PathLike[str] | None, from_file: Mapping[str, Any]
+) -> InputError:
+    """A parameter value's rejection as an :class:`InputError`, naming the params file
+    ``path`` when the rejected parameter (the message's first word) came from it."""
+    text = str(exc)
+    name = text.split(" ", 1)[0]
+    if path is not None and name in from_file:
+        return InputError(f"params file {os.fspath(path)}: {text}")
+    return InputError(text)
+
+
 def base_params(
     path: str | os.PathLike[str] | None, **overrides: Any
 ) -> tuple[Params, dict[str, Any]]:
@@ -209,10 +222,12 @@ def base_params(
         InputError: a value outside its domain (the message names the parameter).
     """
     values, node_only = param_values(path, **overrides)
+    set_by_options = {k for k, v in overrides.items() if v is not None}
     try:
         return Params.create(**values), node_only
     except ValueError as exc:
-        raise InputError(str(exc)) from None
+        file_keys = {k: v for k, v in values.items() if k not in set_by_options}
+        raise value_error(exc, path, file_keys) from None
 
 
 def with_fit(base: Params, a: float, tau: float, scan_max_delay: float | None = None) -> Params:

@@ -80,7 +80,7 @@ from ..io.bags import (
 )
 from ..io.map_file import load_map, save_map_yaml
 from ..io.outputs import check_output, file_with_suffix
-from ..io.params_file import load_params_yaml
+from ..io.params_file import load_params_yaml, value_error
 from ..io.recording import check_time_ns
 from ..io.safe_read import is_same_file, parse_json
 from .convert import (
@@ -890,13 +890,15 @@ def params_from_args(args: argparse.Namespace) -> Params:
     values: dict[str, Any] = {}
     if args.params is not None:
         values.update(load_params_yaml(args.params))
+    from_file = dict(values)
     for name, arg in (("a", args.a), ("tau", args.tau), ("noise_ratio", args.noise_ratio)):
         if arg is not None:
             values[name] = arg
+            from_file.pop(name, None)
     try:
         return Params.create(**values)
     except ValueError as exc:
-        raise InputError(str(exc)) from None
+        raise value_error(exc, args.params, from_file) from None
 
 
 def _num(x: float | int | None, width: int = 0, decimals: int = 3) -> str:

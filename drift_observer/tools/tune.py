@@ -59,7 +59,7 @@ from ..core.estimator import DriftObserver, steady_state_gain, validate_a
 from ..core.params import Params
 from ..core.units import FloatArray
 from ..errors import CliError, InputError
-from ..io.params_file import param_values, with_fit
+from ..io.params_file import param_values, value_error, with_fit
 from .grid import GridData, load_grid
 from .identify import identify_arrays
 from .numerics import overflow_refused
@@ -543,7 +543,10 @@ def _sensor_model(args: argparse.Namespace,
     try:
         params = Params.create(**values)
     except ValueError as exc:
-        raise InputError(str(exc)) from None
+        given = {k for k, v in (("sample_period", args.sample_period), ("a", args.a),
+                                ("tau", args.tau)) if v is not None}
+        raise value_error(exc, args.params,
+                          {k: v for k, v in values.items() if k not in given}) from None
     if "a" in values and "tau" in values:
         return params, node_only, source
     grid = grids(params)

@@ -122,6 +122,11 @@ PARAMS_BODIES: dict[str, bytes] = {
     "params_bomb_drift_map": params_doc(
         "    drift_map:\n      speed_breakpoints: *l8\n").encode(),
     "params_int_400": params_doc(f"    a: {BIG_INT}\n").encode(),
+    # issue 15 item 4: valid numbers outside the map's variance domain [1e-6, 1e8] (1e300
+    # gave a math domain error and a -inf variance in the checkpoint)
+    "params_map_var_1e300": params_doc(
+        "    drift_map:\n      enabled: true\n      max_var: 1.0e+300\n"
+        "      initial_var: 1.0e+300\n").encode(),
     "params_bp_int_400": params_doc(
         f"    drift_map:\n      speed_breakpoints: [1, {BIG_INT}]\n").encode(),
 }
@@ -136,9 +141,29 @@ def _map_doc(values: str) -> bytes:
     ).encode()
 
 
+def _map_content(value: str, variance: str = "1.0") -> bytes:
+    """A well-formed 5 x 5 map file but for node [1][2]: ``value`` and ``variance``."""
+    rows = [["1.0"] * 5 for _ in range(5)]
+    var = [["1.0"] * 5 for _ in range(5)]
+    rows[1][2], var[1][2] = value, variance
+    grid = lambda g: "[" + ", ".join("[" + ", ".join(r) + "]" for r in g) + "]"  # noqa: E731
+    return (
+        "format: drift_observer/drift_map\nversion: 1\n"
+        "speed_breakpoints: [1000.0, 1500.0, 2000.0, 2500.0, 3000.0]\n"
+        "fuel_breakpoints: [5.0, 15.0, 25.0, 35.0, 45.0]\n"
+        f"values: {grid(rows)}\nvariances: {grid(var)}\n"
+        f"counts: {grid([['1'] * 5 for _ in range(5)])}\n"
+    ).encode()
+
+
 MAP_BODIES: dict[str, bytes] = {
     "map_values_int_400": _map_doc(f"[[{BIG_INT}, 1, 1, 1, 1]]"),
     "map_values_deep": _map_doc("[" * 50_000),
+    # issue 15 item 4: content outside the map's bounds (the file itself is well-formed)
+    "map_value_1e308": _map_content("1.0e+308"),
+    "map_value_beyond_span": _map_content("-5501.0"),
+    "map_variance_inf": _map_content("1.0", ".inf"),
+    "map_variance_zero": _map_content("1.0", "0.0"),
 }
 
 
