@@ -13,6 +13,8 @@ DATA_FILES = [
     (f"share/{PACKAGE}", ["package.xml"]),
     (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
     (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py") + glob("launch/*.launch.xml"))),
+    # Viewer layouts (docs/viewers.md): PlotJuggler and Lichtblick / Foxglove.
+    (f"share/{PACKAGE}/layouts", sorted(glob("layouts/*.xml") + glob("layouts/*.json"))),
 ]
 # `ros2 run` looks for executables in <prefix>/lib/<package>. colcon puts the console script
 # there (setup.cfg); a wheel puts console scripts in <prefix>/bin, so wheels also carry a
@@ -70,6 +72,8 @@ setup(
         "plot": ["matplotlib>=3.6,<4"],
         # ASAM MDF (MDF4/MDF3) bench recordings: drift-observer convert/export.
         "mdf": ["asammdf>=8,<9"],
+        # drift-observer fleet: many recordings on a Dask cluster (local or remote).
+        "fleet": ["dask[distributed]>=2024.1"],
         "test": [
             "pytest>=7",
             "hypothesis>=6.80",

@@ -42,17 +42,13 @@ import warnings
 from collections import defaultdict
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path, PurePath
 from types import TracebackType
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 import yaml
-from rosbags.rosbag2 import Reader, ReaderError
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
 
 from ..core.topics import FLOAT64, MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
 from ..core.units import FloatArray, Int64Array
@@ -60,6 +56,28 @@ from ..errors import DriftObserverError, FileFormatError
 from . import _mcap_codec as codec
 from .atomic import TerminationGuard, creating_temporary
 from .safe_read import parse_json, parse_yaml, read_yaml
+
+if TYPE_CHECKING:  # the typestore is built (and rosbags.typesys imported) on first use
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys.store import Typestore
+
+
+class _NotRaised(Exception):
+    """Stands for rosbags' ``ReaderError`` until a SQLite bag needs rosbags' Reader (0.1 s
+    to import; an MCAP bag never does): nothing raises it."""
+
+
+ReaderError: type[Exception] = _NotRaised
+
+
+def _rosbags_reader(path: Path) -> Reader:
+    """rosbags' Reader for a SQLite3 bag (imported here; ``ReaderError`` becomes its)."""
+    global ReaderError
+    from rosbags.rosbag2 import Reader
+    from rosbags.rosbag2 import ReaderError as RosbagsReaderError
+
+    ReaderError = RosbagsReaderError
+    return Reader(path)
 
 __all__ = [
     "FLOAT64",
@@ -102,6 +120,8 @@ def typestore() -> Typestore:
     """The ROS 2 Jazzy typestore (created once)."""
     global _TYPESTORE
     if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+
         _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
     return _TYPESTORE
 
@@ -376,15 +396,22 @@ class Bag:
         self._message_compression = False
         if not self.path.exists():
             raise BagError(f"{self.path}: no such file or directory")
+        #: A bag directory without metadata.yaml read from its storage files (see
+        #: :meth:`_open_unfinished`): a recorder that was killed.
+        self.unfinished = False
         if self.path.is_dir():
             if not (self.path / "metadata.yaml").is_file():
-                raise BagError(f"{self.path}: not a rosbag2 directory (no metadata.yaml)")
+                if not _unfinished_files(self.path):
+                    raise BagError(f"{self.path}: not a rosbag2 directory (no metadata.yaml)")
+                self.unfinished = True
         elif self.path.suffix != ".mcap":
             raise BagError(
                 f"{self.path}: not a bag (expected a rosbag2 directory or an .mcap file)"
             )
         try:
-            if self.path.is_dir():
+            if self.unfinished:
+                self._open_unfinished()
+            elif self.path.is_dir():
                 self._open_directory()
             else:
                 self._open_mcap()
@@ -418,7 +445,7 @@ class Bag:
                            f"{', '.join(missing)}")
         if meta.storage == "sqlite3":
             try:
-                self._sqlite = Reader(self.path)
+                self._sqlite = _rosbags_reader(self.path)
                 self._sqlite.open()
             except (ReaderError, OSError, ValueError, KeyError) as exc:
                 self._sqlite = None
@@ -430,6 +457,43 @@ class Bag:
             if meta.compression_mode == "file":
                 src = self._decompressed(src)
             self._open_file(src, name)
+
+    def _open_unfinished(self) -> None:
+        """A bag directory with MCAP files and no metadata.yaml: what ``drift-observer
+        record`` (or ``ros2 bag record``) leaves when it is killed before it finishes. Each
+        file is read up to its last complete chunk (:class:`~._mcap_codec.McapFile` in salvage
+        mode), with a :class:`BagWarning` saying so; ``ros2 bag reindex`` is rosbag2's tool
+        for the same situation."""
+        names = _unfinished_files(self.path)
+        lost = 0
+        for name in names:
+            try:
+                mcap = codec.McapFile(self.path / name, salvage=True)
+            except (codec.CorruptMcap, OSError) as exc:
+                raise BagError(f"{self.path / name}: cannot read bag: {_describe(exc)}") from None
+            self._files.append(mcap)
+            lost += mcap.salvaged_tail
+        counts: dict[tuple[str, str], int] = defaultdict(int)
+        for mcap in self._files:
+            for c in mcap.channels.values():
+                counts[(c.topic, c.msgtype)] += mcap.counts.get(c.id, 0)
+        self.topics = _topic_infos((t, m, n) for (t, m), n in counts.items())
+        self.message_count = sum(m.message_count for m in self._files)
+        if not self.message_count:
+            raise BagError(f"{self.path}: no metadata.yaml and no complete chunk in "
+                           f"{', '.join(names)} (a recording killed before its first chunk, "
+                           "or not a bag)")
+        have = [m for m in self._files if m.message_count]
+        self.start_ns = min((m.start_ns for m in have), default=0)
+        self.end_ns = max((m.end_ns for m in have), default=0)
+        info = _rosbag2_record(self._files[0]) if self._files else {}
+        self.custom_data = _custom_data_of(info)
+        warnings.warn(
+            f"{self.path}: no metadata.yaml (a recorder that did not finish): read "
+            f"{', '.join(names)} up to the last complete chunk, {self.message_count} "
+            f"message(s)" + (f"; {lost} byte(s) of a cut-off chunk at the end skipped"
+                             if lost else ""),
+            BagWarning, stacklevel=3)
 
     def _decompressed(self, src: Path) -> Path:
         """A file-compressed storage file (``x.mcap.zstd``), decompressed to a temporary."""
@@ -791,6 +855,21 @@ def read_scenario(path: str | os.PathLike[str]) -> dict[str, Any] | None:
 _BAG_FILE_SUFFIXES = (".mcap", ".db3", ".zstd", ".db3-shm", ".db3-wal", ".db3-journal")
 
 
+def _unfinished_files(path: Path) -> list[str]:
+    """The ``.mcap`` files of a directory without metadata.yaml, if it holds nothing but
+    them (an unfinished recording), else []."""
+    try:
+        entries = list(path.iterdir())
+    except OSError:
+        return []
+    # A hidden temporary is a metadata.yaml that was being written when the kill came.
+    entries = [e for e in entries if not (e.name.startswith(".metadata.yaml.")
+                                          and e.name.endswith(".tmp"))]
+    if not entries or any(not e.is_file() or e.suffix != ".mcap" for e in entries):
+        return []
+    return sorted(e.name for e in entries)
+
+
 def _not_a_bag(path: Path) -> str | None:
     """Why ``path`` is not a bag that ``--force`` may replace (None: it is one).
 
@@ -816,6 +895,8 @@ def _not_a_bag(path: Path) -> str | None:
 
 
 def _library() -> str:
+    from importlib.metadata import PackageNotFoundError, version  # 0.1 s: only when writing
+
     try:
         return f"drift_observer-{version('drift_observer')}"
     except PackageNotFoundError:

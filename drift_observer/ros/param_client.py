@@ -28,9 +28,8 @@ import math
 import os
 from typing import Any
 
-import yaml
-
-from ..errors import CliError
+from ..errors import CliError, FileFormatError, InputError
+from ..io.safe_read import parse_yaml
 
 __all__ = [
     "EXIT_NOT_FOUND",
@@ -59,10 +58,13 @@ TYPE_NAMES = {
 
 def parse_value(text: str) -> tuple[int, Any]:
     """``(parameter type, value)`` for a command-line VALUE, the way ``ros2 param set`` does."""
-    try:
-        v = yaml.safe_load(text)
-    except yaml.YAMLError:
-        return STRING, text
+    where = "VALUE"
+    try:  # the package's capped YAML parser: an alias bomb or 400 digits is one line
+        v = parse_yaml(text, where)
+    except FileFormatError as exc:
+        if str(exc).startswith(f"{where}: not valid YAML"):
+            return STRING, text  # as ros2 param set: what is not YAML is a string
+        raise InputError(str(exc)) from None
     if isinstance(v, bool):
         return BOOL, v
     if isinstance(v, int):

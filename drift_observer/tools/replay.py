@@ -83,12 +83,7 @@ from ..io.outputs import check_output, file_with_suffix
 from ..io.params_file import load_params_yaml, value_error
 from ..io.recording import check_time_ns
 from ..io.safe_read import is_same_file, parse_json
-from .convert import (
-    add_recording_arguments,
-    bag_input,
-    is_recording_path,
-    recording_options_from_args,
-)
+from .inputs import add_input_arguments, input_bag, is_recording_path
 from .map_metrics import map_error, true_map
 from .options import add_topic_arguments
 from .report import to_json
@@ -96,6 +91,7 @@ from .report import to_json
 __all__ = [
     "MAX_METRICS_SKIP_S",
     "REPLAY_KEY",
+    "SUMMARY_KEY",
     "ErrorStats",
     "ReplayResult",
     "add_arguments",
@@ -110,6 +106,9 @@ __all__ = [
 
 #: custom_data key of the replay settings in OUT (JSON).
 REPLAY_KEY = "drift_observer.tools.replay"
+#: custom_data key of the replay's summary in OUT (strict JSON: ``drift_map`` as in
+#: ``--json``, with the map's counters; what ``plot`` shows when the map learned nothing).
+SUMMARY_KEY = "drift_observer.tools.replay.summary"
 METRIC_STREAMS = ("model", "sensor", "estimate", "aligned")
 #: Largest ``metrics_skip_s``: the int64 nanosecond range of a log time.
 MAX_METRICS_SKIP_S = (2**63 - 1) / NS_PER_S
@@ -204,6 +203,9 @@ class ReplayResult:
     #: The drift map (None when it is off): grid, files, counters, coverage, and the learned
     #: map's error at the visited nodes when the bag carries the true map.
     drift_map: dict[str, Any] | None = None
+    #: ``nox/drift`` as written (finite values): ``{"n", "mean", "min", "max"}`` (the fleet
+    #: summary's drift columns); mean/min/max are None without a written value.
+    drift_stats: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         """Plain, JSON-serialisable dict."""
@@ -230,6 +232,7 @@ class ReplayResult:
             "final_drift_std": self.final_drift_std,
             "drift_std_coverage": self.drift_std_coverage,
             "drift_map": self.drift_map,
+            "drift_stats": self.drift_stats,
         }
 
 
@@ -462,7 +465,7 @@ def replay_bag(
         topics = _topics(bag, model_topic, sensor_topic, truth_topic, result, engine)
         with BagWriter(bag_out, overwrite=overwrite) as writer:
             for key, value in bag.custom_data.items():
-                if key != REPLAY_KEY:
+                if key not in (REPLAY_KEY, SUMMARY_KEY):
                     writer.set_custom_data(key, value)
             settings: dict[str, Any] = {
                 "input": str(bag_in), "params": params.as_dict(),
@@ -488,6 +491,7 @@ def replay_bag(
                 if progress is not None:
                     _progress(progress, run.done, run.total, t_start)
             run.finish()
+            writer.set_custom_data(SUMMARY_KEY, to_json({"drift_map": result.drift_map}))
             if progress is not None:
                 progress.write("\n")
         # The bag is complete: only now the map file (a failed replay leaves the old one).
@@ -522,6 +526,28 @@ def _finite(t: Int64Array, v: FloatArray) -> tuple[Series, int]:
     if bool(ok.all()):
         return Series(t, v), 0
     return Series(t[ok], v[ok]), int(ok.size - np.count_nonzero(ok))
+
+
+class _Extremes:
+    """Count, mean, min and max of the finite values seen (mean by a scaled running sum, as
+    :class:`ErrorStats` does, so it cannot overflow)."""
+
+    def __init__(self) -> None:
+        self.stats = ErrorStats()
+        self.lo = math.inf
+        self.hi = -math.inf
+
+    def add(self, values: FloatArray) -> None:
+        if values.size:
+            self.stats.add(values, np.zeros(values.size))
+            self.lo = min(self.lo, float(values.min()))
+            self.hi = max(self.hi, float(values.max()))
+
+    def as_dict(self) -> dict[str, Any]:
+        d = self.stats.as_dict()
+        n = int(d["n"])
+        return {"n": n, "mean": d["mean_error"],
+                "min": self.lo if n else None, "max": self.hi if n else None}
 
 
 class _Coverage:
@@ -587,6 +613,7 @@ class _Replay:
         self.last_in = bag.start_ns
         self.true_drift_last: float | None = None
         self.last_step_ns: int | None = None
+        self.drift_acc = _Extremes()
 
     # ----------------------------------------------------------------- per chunk
 
@@ -659,6 +686,7 @@ class _Replay:
                 series[topic], bad = _finite(series[topic].t_ns, series[topic].values)
                 if topic != self.topics.extra[0]:  # drift_std is NaN (unknown) by design
                     self.result.non_finite_outputs += bad  # before the first sensor update
+        self.drift_acc.add(series[self.topics.outputs[1]].values)
         if before is None and self.last_step_ns is not None:
             self._write_map(self.last_step_ns)  # the end: the final map, at the last step
         # Every later message is stamped >= now (later aligned values: >= now - d*T).
@@ -778,6 +806,7 @@ class _Replay:
         r.final_drift = theta if math.isfinite(theta) else None
         std = self.pipe.drift_std.value
         r.final_drift_std = std if math.isfinite(std) else None
+        r.drift_stats = self.drift_acc.as_dict()
         if self.coverage is not None:
             r.drift_std_coverage = self.coverage.as_dict()
         lr = self.pipe.learner
@@ -864,7 +893,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="engine speed input, rpm (default %(default)s)")
     m.add_argument("--fuel-topic", default=FUEL_TOPIC, metavar="TOPIC",
                    help="injected fuel mass input, mg/stroke (default %(default)s)")
-    add_recording_arguments(p)
+    add_input_arguments(p)
 
 
 def map_config_from_args(args: argparse.Namespace, params: Params) -> MapConfig | None:
@@ -984,7 +1013,7 @@ def run(args: argparse.Namespace) -> int:
         # The converted bag lives in a temporary folder: guard OUT against the recording itself.
         check_output(args.output, [args.input], args.force)
     map_cfg = map_config_from_args(args, params)
-    with bag_input(args.input, recording_options_from_args(args)) as bag_in:
+    with input_bag(args, "replay") as bag_in:
         res = replay_bag(
             bag_in, args.output, params, overwrite=args.force,
             metrics_skip_s=args.metrics_skip, progress=progress,
