@@ -69,8 +69,9 @@ def test_plot_without_a_true_map(tmp_path: Path) -> None:
     fig = build_figure(out)
     titles = [ax.get_title() for ax in fig.axes]
     assert any(t.startswith("learned drift map") for t in titles)
-    assert any(txt.get_text() == "no true map in this bag" for ax in fig.axes
-               for txt in ax.texts)
+    # issue 16 item 5: no half row saying "no true map"; the learned map has the row alone
+    assert not any("true map" in txt.get_text() for ax in fig.axes for txt in ax.texts)
+    assert not any(t.startswith("true drift map") for t in titles)
     import matplotlib.pyplot as plt
 
     plt.close(fig)
