@@ -250,5 +250,6 @@ def test_an_empty_breakpoint_list_is_refused_by_node_and_replay(
     res = subprocess.run([sys.executable, "-m", "drift_observer.cli", "replay", str(bag),
                           str(tmp_path / "out"), "--params", str(yaml_file), "--drift-map"],
                          capture_output=True, text=True, timeout=120)
-    assert res.returncode == 1 and res.stderr == f"drift-observer replay: error: {reason}\n"
+    assert res.returncode == 1 and res.stderr == (
+        f"drift-observer replay: error: params file {yaml_file}: {reason}\n")
     assert not (tmp_path / "out").exists() and yaml_file.read_bytes() == before
