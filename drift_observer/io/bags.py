@@ -304,6 +304,20 @@ def _read_metadata(bagdir: Path) -> _Metadata:
     )
 
 
+def _finish_mcap(mcap: Any, file_name: str, topics: list[tuple[str, str, int, str]],
+                 custom: dict[str, str]) -> dict[str, Any]:
+    """Embed the rosbag2 metadata document in ``mcap`` (as ``ros2 bag record`` does), write
+    its summary, and return the document for ``metadata.yaml``. ``topics`` are
+    ``(name, type digest, message count, type)``."""
+    n = sum(t[2] for t in topics)
+    t0 = mcap.start_ns if n else 0
+    dur = mcap.end_ns - t0 if n else 0
+    doc = _metadata_document([(file_name, t0, dur, n)], topics, custom)
+    mcap.add_metadata("rosbag2", {"serialized_metadata": _dump_yaml(doc)})
+    mcap.finish()
+    return doc
+
+
 def _metadata_document(
     files: list[tuple[str, int, int, int]],
     topics: list[tuple[str, str, int, str]],
@@ -1085,12 +1099,7 @@ class BagWriter:
         counts = mcap.counts
         topics = [(topic, self._digests[self._types[topic]], counts.get(cid, 0),
                    self._types[topic]) for topic, cid in self._channels.items()]
-        n = sum(t[2] for t in topics)
-        t0 = mcap.start_ns if n else 0
-        dur = mcap.end_ns - t0 if n else 0
-        doc = _metadata_document([(self._file.name, t0, dur, n)], topics, self._custom)
-        mcap.add_metadata("rosbag2", {"serialized_metadata": _dump_yaml(doc)})
-        mcap.finish()
+        doc = _finish_mcap(mcap, self._file.name, topics, self._custom)
         if self.out.suffix != ".mcap":
             text = _dump_yaml({"rosbag2_bagfile_information": doc})
             (self._bagdir / "metadata.yaml").write_text(text, "utf8")

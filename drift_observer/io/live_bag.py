@@ -36,8 +36,8 @@ from .bags import (
     MAX_LOG_TIME,
     BagError,
     _dump_yaml,
+    _finish_mcap,
     _library,
-    _metadata_document,
     typestore,
 )
 
@@ -170,12 +170,7 @@ class LiveBagWriter:
         counts = mcap.counts
         topics = [(topic, digest, counts.get(cid, 0), msgtype)
                   for topic, (cid, msgtype, digest) in self._topics.items()]
-        n = sum(t[2] for t in topics)
-        t0 = mcap.start_ns if n else 0
-        dur = mcap.end_ns - t0 if n else 0
-        doc = _metadata_document([(self.file.name, t0, dur, n)], topics, self._custom)
-        mcap.add_metadata("rosbag2", {"serialized_metadata": _dump_yaml(doc)})
-        mcap.finish()
+        doc = _finish_mcap(mcap, self.file.name, topics, self._custom)
         with atomic_file(self.out / "metadata.yaml") as tmp:
             tmp.write_text(_dump_yaml({"rosbag2_bagfile_information": doc}), "utf8")
         fsync_dir(self.out)
