@@ -48,14 +48,13 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
-import yaml
 
 from ..core.topics import FLOAT64, MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
 from ..core.units import FloatArray, Int64Array
 from ..errors import DriftObserverError, FileFormatError
 from . import _mcap_codec as codec
 from .atomic import TerminationGuard, creating_temporary
-from .safe_read import parse_json, parse_yaml, read_yaml
+from .safe_read import dump_yaml, parse_json, parse_yaml, read_yaml
 
 if TYPE_CHECKING:  # the typestore is built (and rosbags.typesys imported) on first use
     from rosbags.rosbag2 import Reader
@@ -368,7 +367,7 @@ def _metadata_document(
 
 
 def _dump_yaml(doc: Mapping[str, Any]) -> str:
-    return yaml.safe_dump(dict(doc), sort_keys=False, default_flow_style=False, width=1000)
+    return dump_yaml(dict(doc), sort_keys=False, default_flow_style=False, width=1000)
 
 
 # ----------------------------------------------------------------------------- reading

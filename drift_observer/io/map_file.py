@@ -16,13 +16,11 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-import yaml
-
 from ..core.drift_map import DEFAULT_VALUE_LIMIT, DriftMap, MapSettings
 from ..core.pipeline import MapConfig
 from ..errors import FileFormatError
 from .atomic import named_os_error
-from .safe_read import read_yaml
+from .safe_read import dump_yaml, read_yaml
 
 __all__ = ["WHAT", "load_map", "load_map_yaml", "map_yaml_text", "save_map_yaml"]
 
@@ -34,8 +32,8 @@ HEADER = "# drift_observer operating-point drift map (DESIGN.md §8)\n"
 
 def map_yaml_text(drift_map: DriftMap) -> str:
     """The text of a map file (:meth:`DriftMap.to_dict`; NaN as ``.nan``)."""
-    return HEADER + yaml.safe_dump(drift_map.to_dict(), sort_keys=False,
-                                   default_flow_style=None, width=120)
+    return HEADER + dump_yaml(drift_map.to_dict(), sort_keys=False,
+                               default_flow_style=None, width=120)
 
 
 def save_map_yaml(path: str | os.PathLike[str], drift_map: DriftMap) -> None:

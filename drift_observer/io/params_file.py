@@ -12,12 +12,10 @@ import re
 from collections.abc import Mapping
 from typing import Any
 
-import yaml
-
 from ..core.params import NODE_NAME, NODE_ONLY_PARAMS, SPECS, Params
 from ..errors import InputError
 from .atomic import atomic_file
-from .safe_read import read_yaml, yaml_error
+from .safe_read import dump_yaml, read_yaml, yaml_error
 
 __all__ = [
     "base_params",
@@ -176,7 +174,7 @@ def write_params_yaml(
         node[leaf] = value
     doc = {node_name: {"ros__parameters": nested}}
     with atomic_file(path, suffix=".yaml") as tmp:
-        tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
+        tmp.write_text(dump_yaml(doc, sort_keys=False))
 
 
 def write_params_file(

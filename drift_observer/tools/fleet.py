@@ -119,6 +119,10 @@ LOCAL_CONFIG: dict[str, Any] = {"distributed.scheduler.allowed-failures": ALLOWE
                                 "distributed.admin.tick.interval": "1s",
                                 "distributed.admin.system-monitor.interval": "5s",
                                 "distributed.worker.memory.monitor-interval": "1s",
+                                # Dask's statistical profiler samples every thread's stack
+                                # every 10 ms, holding the GIL the replay needs: 1 worker
+                                # took ~1.25x the in-process loop with it on.
+                                "distributed.worker.profile.enabled": False,
                                 # Dask's default also sets MALLOC_TRIM_THRESHOLD_=65536 in each
                                 # worker, which turns off glibc's dynamic mmap threshold: every
                                 # large numpy array is then mmap'ed and page-faulted anew, and a
