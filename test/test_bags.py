@@ -16,6 +16,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from drift_observer.core.topics import FLOAT64
 from drift_observer.io.bags import (
+    FLOAT64_SCHEMA,
     SCENARIO_KEY,
     BagError,
     BagWriter,
@@ -351,3 +352,9 @@ def test_overwrite_replaces_only_a_bag(tmp_path: Path) -> None:
         with BagWriter(tmp_path / name, overwrite=True) as w:
             w.write({"nox/model": _series(7, 1000)})
         assert read_series(tmp_path / name, "nox/model").t_ns.size == 7
+
+
+def test_float64_schema_is_the_typestores() -> None:
+    """The Float64 schema written without the typestore is the one rosbags generates."""
+    msgdef, _ = TS.generate_msgdef(FLOAT64, ros_version=2)
+    assert (msgdef, TS.hash_rihs01(FLOAT64)) == FLOAT64_SCHEMA

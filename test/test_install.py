@@ -306,3 +306,12 @@ def test_pip_prefix_executable_runs_the_node_from_the_prefix(
     errors = [ln for ln in run.stderr.splitlines() if ln.startswith("drift_observer_node:")]
     assert len(errors) == 1, run.stderr[-2000:]
     assert "invalid parameter" in errors[0] and re.search(r"\ba\b", errors[0]), errors
+
+
+
+def test_version_is_the_packages() -> None:
+    """``__version__`` (written into every bag's MCAP header) is setup.py's version."""
+    import drift_observer
+
+    setup = (REPO / "setup.py").read_text()
+    assert re.search(rf'version="{re.escape(drift_observer.__version__)}"', setup)

@@ -81,6 +81,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from ._iir import lfilter
 from .estimator import steady_state_covariance, steady_state_gain, validate_a, validate_noise_ratio
 from .units import FloatArray
 
@@ -334,8 +335,6 @@ class DriftStd:
                 few[i] = self.step(th_prev, th, bool(up))
                 th_prev = th
             return few
-        from scipy.signal import lfilter  # heavy: only where the batch path needs it
-
         alpha, beta = self._alpha, 1.0 - self._alpha
         upd = np.asarray(updated, dtype=bool)
         prev = np.concatenate(([theta_before], theta[:-1]))

@@ -125,6 +125,11 @@ def typestore() -> Typestore:
     return _TYPESTORE
 
 
+#: The ros2msg schema text and RIHS01 type hash of std_msgs/msg/Float64, as the typestore
+#: generates them (a test checks): a bag of Float64 topics is written without building it.
+FLOAT64_SCHEMA = ("float64 data\n",
+                  "RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe790182a")
+
 #: std_msgs/msg/Float64MultiArray (``nox/drift_map``).
 FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
 
@@ -908,12 +913,11 @@ def _not_a_bag(path: Path) -> str | None:
 
 
 def _library() -> str:
-    from importlib.metadata import PackageNotFoundError, version  # 0.1 s: only when writing
+    """The MCAP header's library: this package and its version (``__version__``, which
+    ``test_install`` checks against the installed distribution's)."""
+    from .. import __version__
 
-    try:
-        return f"drift_observer-{version('drift_observer')}"
-    except PackageNotFoundError:
-        return "drift_observer"
+    return f"drift_observer-{__version__}"
 
 
 class BagWriter:
@@ -998,9 +1002,12 @@ class BagWriter:
         mcap = self._writer()
         schema = self._schemas.get(msgtype)
         if schema is None:
-            ts = typestore()
-            msgdef, _ = ts.generate_msgdef(msgtype, ros_version=2)
-            self._digests[msgtype] = ts.hash_rihs01(msgtype)
+            if msgtype == FLOAT64:
+                msgdef, self._digests[msgtype] = FLOAT64_SCHEMA
+            else:
+                ts = typestore()
+                msgdef, _ = ts.generate_msgdef(msgtype, ros_version=2)
+                self._digests[msgtype] = ts.hash_rihs01(msgtype)
             schema = self._schemas[msgtype] = mcap.add_schema(msgtype, "ros2msg",
                                                               msgdef.encode())
         self._channels[topic] = mcap.add_channel(topic, schema, {
