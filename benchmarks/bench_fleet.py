@@ -3,7 +3,7 @@ against a plain in-process loop over replay, and the client's memory from 40 to 
 recordings. Printed as ratios from one run.
 
 * A fleet of ``--recordings`` (default 40) synthetic recordings (soi-steps, ``--duration``
-  s each, default 900 s: about 200 000 messages, >= 1 s of replay each), four different
+  s each, default 9000 s: about 2.2 million messages, >= 1 s of replay each), four different
   benches copied round-robin.
 * ``loop``: ``bag_input`` + ``replay_bag`` over the recordings in this process, one after the
   other (what a shell loop over ``replay`` does, without its process start-ups).
@@ -13,11 +13,15 @@ recordings. Printed as ratios from one run.
   first submitted to the last result, ``FleetSummary.tasks_s``); the whole call, with
   summary.json and fleet.png (matplotlib: a fixed 1-3 s), is printed beside it. Goals:
   1 worker within 1.15x of the loop; 2 workers >= 1.7x the throughput of 1 on 2 cores.
+* ``--rounds`` (default 3) rounds of loop, 1 worker, 2 workers, one after the other, both
+  clusters up throughout: each round's ratios come from minutes of the same machine state,
+  and the medians of the rounds are the figures (on a shared 2-core machine one pass of the
+  loop alone varied by 30 % between two passes).
 * ``client RSS``: peak RSS of the client process (``ru_maxrss`` of a fresh process that runs
   ``run_fleet`` with its own 2-worker cluster) for 40 and for 400 short recordings (10 s
   each). Flat: about equal.
 
-    .venv/bin/python benchmarks/bench_fleet.py [--recordings 40] [--duration 900]
+    .venv/bin/python benchmarks/bench_fleet.py [--recordings 40] [--duration 9000] [--rounds 3]
 
 The machine this runs on may be shared: the figures are what this run measured.
 """
@@ -29,6 +33,7 @@ import json
 import os
 import resource
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -78,6 +83,7 @@ def _cluster(workers: int) -> tuple[object, object, float]:
 
     from drift_observer.tools.fleet import LOCAL_CONFIG, worker_versions
 
+    logging.getLogger("distributed").setLevel(logging.ERROR)  # the clusters' closing INFO
     t0 = time.perf_counter()
     with dask.config.set(LOCAL_CONFIG):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
@@ -89,19 +95,16 @@ def _cluster(workers: int) -> tuple[object, object, float]:
     return cluster, client, time.perf_counter() - t0
 
 
-def _fleet(root: Path, out: Path, workers: int) -> tuple[float, float, float]:
+def _fleet(root: Path, out: Path, client: object) -> tuple[float, float]:
+    """One fleet over ``root`` on the running ``client``: (tasks_s, whole run_fleet s)."""
     from drift_observer.tools.fleet import FleetOptions, run_fleet
 
-    cluster, client, startup = _cluster(workers)
-    try:
-        t0 = time.perf_counter()
-        s = run_fleet([root], out, FleetOptions(), client=client)
-        took = time.perf_counter() - t0
-        assert s.failed == 0, s.document["rows"][:3]
-    finally:
-        client.close()  # type: ignore[attr-defined]
-        cluster.close()  # type: ignore[attr-defined]
-    return s.tasks_s, took, startup
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    s = run_fleet([root], out, FleetOptions(), client=client)
+    took = time.perf_counter() - t0
+    assert s.failed == 0, s.document["rows"][:3]
+    return s.tasks_s, took
 
 
 def _client_rss(root: str, out: str) -> None:
@@ -132,7 +135,9 @@ def _rss_for(n: int, work: Path) -> dict[str, float]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--recordings", type=int, default=40)
-    ap.add_argument("--duration", type=float, default=900.0)
+    ap.add_argument("--duration", type=float, default=9000.0)
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="rounds of loop, 1 worker, 2 workers (interleaved; medians printed)")
     ap.add_argument("--client-rss", nargs=2, metavar=("ROOT", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.client_rss:
@@ -150,23 +155,36 @@ def main() -> int:
         with open_bag(recs[0]) as b:
             msgs = b.message_count
         print(f"fleet: {len(recs)} recordings of {args.duration:g} s ({msgs} messages each)")
-        t_a = _loop(recs, work)
-        print(f"loop over replay_bag, in-process : {t_a:7.2f} s "
-              f"({t_a / len(recs):.2f} s per recording)")
-        t1, w1, s1 = _fleet(work / "fleet", work / "out1", 1)
-        print(f"fleet, 1 worker, the tasks       : {t1:7.2f} s (run_fleet {w1:.2f} s with the "
-              f"summary and fleet.png; cluster start-up {s1:.1f} s)")
-        t2, w2, s2 = _fleet(work / "fleet", work / "out2", 2)
-        print(f"fleet, 2 workers, the tasks      : {t2:7.2f} s (run_fleet {w2:.2f} s with the "
-              f"summary and fleet.png; cluster start-up {s2:.1f} s)")
-        t_b = _loop(recs, work)  # again: the two loops bracket the fleets on a shared machine
-        t_loop = (t_a + t_b) / 2.0
-        print(f"loop over replay_bag, again      : {t_b:7.2f} s (mean of both {t_loop:.2f} s)")
-        print(f"ratio 1 worker / loop            : {t1 / t_loop:7.3f}  (goal <= 1.15; with the "
-              f"summary and plot {w1 / t_loop:.3f})")
-        print(f"throughput 2 workers / 1 worker  : {t1 / t2:7.3f}  (goal >= 1.7 on 2 idle "
-              f"cores; with the summary and plot {w1 / w2:.3f})")
-        print(f"per-task overhead, 1 worker      : {(t1 - t_loop) / len(recs) * 1e3:7.1f} ms")
+        c1, cl1, s1 = _cluster(1)
+        c2, cl2, s2 = _cluster(2)
+        print(f"cluster start-up (warmed up)     : 1 worker {s1:.1f} s, 2 workers {s2:.1f} s")
+        loops, ones, twos, ones_all, twos_all = [], [], [], [], []
+        try:
+            for r in range(args.rounds):
+                loops.append(_loop(recs, work))
+                t1, w1 = _fleet(work / "fleet", work / "out1", cl1)
+                t2, w2 = _fleet(work / "fleet", work / "out2", cl2)
+                ones.append(t1)
+                twos.append(t2)
+                ones_all.append(w1)
+                twos_all.append(w2)
+                print(f"round {r + 1}: loop {loops[-1]:6.2f} s, 1 worker {t1:6.2f} s "
+                      f"(run_fleet {w1:.2f} s), 2 workers {t2:6.2f} s (run_fleet {w2:.2f} s)"
+                      f"  -> 1 worker / loop {t1 / loops[-1]:.3f}, 2 / 1 {t1 / t2:.3f}",
+                      flush=True)
+        finally:
+            for c in (cl1, cl2, c1, c2):
+                c.close()  # type: ignore[attr-defined]
+        r1 = statistics.median(o / lp for o, lp in zip(ones, loops))
+        r2 = statistics.median(o / t for o, t in zip(ones, twos))
+        r1w = statistics.median(o / lp for o, lp in zip(ones_all, loops))
+        r2w = statistics.median(o / t for o, t in zip(ones_all, twos_all))
+        print(f"ratio 1 worker / loop            : {r1:7.3f}  (median of {args.rounds} rounds; "
+              f"goal <= 1.15; with the summary and plot {r1w:.3f})")
+        print(f"throughput 2 workers / 1 worker  : {r2:7.3f}  (median of {args.rounds} rounds; "
+              f"goal >= 1.7 on 2 idle cores; with the summary and plot {r2w:.3f})")
+        over = statistics.median((o - lp) / len(recs) * 1e3 for o, lp in zip(ones, loops))
+        print(f"per-task overhead, 1 worker      : {over:7.1f} ms (median)")
         small = _rss_for(40, work)
         big = _rss_for(400, work)
         for n, d in ((40, small), (400, big)):

@@ -372,3 +372,39 @@ def test_an_unreachable_scheduler_is_one_line_and_writes_nothing(
         run_fleet([fleet["root"]], tmp_path / "out",
                   FleetOptions(scheduler="tcp://127.0.0.1:1"))  # loopback, nobody listens
     assert not (tmp_path / "out").exists()
+
+
+def _flat(doc: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Dask's dotted keys of a config document (pre-spawn-environ, a dict value, whole)."""
+    out: dict[str, Any] = {}
+    for key, value in doc.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict) and not path.endswith("pre-spawn-environ"):
+            out.update(_flat(value, path + "."))
+        else:
+            out[path] = value
+    return out
+
+
+def test_shipped_dask_config_is_the_local_clusters() -> None:
+    """config/dask-fleet.yaml (for a cluster of one's own, docs/fleet.md) is LOCAL_CONFIG."""
+    import yaml
+
+    from drift_observer.tools.fleet import LOCAL_CONFIG
+
+    shipped = Path(__file__).resolve().parent.parent / "config" / "dask-fleet.yaml"
+    assert _flat(yaml.safe_load(shipped.read_text())) == LOCAL_CONFIG
+
+
+def test_local_cluster_workers_run_without_the_profiler_and_malloc_trim(
+        tmp_path: Path) -> None:
+    """The command's own cluster: no MALLOC_TRIM_THRESHOLD_ (Dask's default sets 65536) and
+    no statistical profiler in the workers (docs/benchmarks.md: both slowed a replay)."""
+    from drift_observer.tools.fleet import _local_client
+
+    with _local_client(1, str(tmp_path)) as c:
+        facts = c.run(lambda: (
+            __import__("os").environ.get("MALLOC_TRIM_THRESHOLD_"),
+            __import__("os").environ.get("OMP_NUM_THREADS"),
+            __import__("dask").config.get("distributed.worker.profile.enabled")))
+    assert list(facts.values()) == [(None, "1", False)]

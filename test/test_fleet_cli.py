@@ -22,12 +22,14 @@ from typing import Any
 import pytest
 
 pytest.importorskip("distributed")
+import distributed
 import psutil
 from _fleet import bad_recordings, children_of, env_for_cli, local_cluster, synth
 
 from drift_observer.tools.fleet import FleetOptions, read_summary, run_fleet
 
 BIN = Path(sys.executable).parent
+REPO = Path(__file__).resolve().parent.parent
 FLEET = [str(BIN / "drift-observer"), "fleet"]
 
 
@@ -116,8 +118,7 @@ def test_loopback_scheduler_and_two_workers_give_the_local_rows(benches: Path, t
                                                                 client: Any) -> None:
     sched_file = tmp_path / "scheduler.json"
     env = env_for_cli()
-    env["DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES"] = "1"
-    env["DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION"] = "1.0"
+    env["DASK_CONFIG"] = str(REPO / "config" / "dask-fleet.yaml")  # as docs/fleet.md says
     procs: list[subprocess.Popen[bytes]] = []
     try:
         procs.append(subprocess.Popen(
@@ -145,6 +146,12 @@ def test_loopback_scheduler_and_two_workers_give_the_local_rows(benches: Path, t
         doc = json.loads(r.stdout)
         assert doc["counts"] == {"rows": 8, "ok": 5, "failed": 3}
         remote = {x["recording"]: x for x in doc["rows"]}
+        with distributed.Client(address, timeout=60) as remote_client:
+            facts = remote_client.run(lambda: (
+                __import__("os").environ.get("MALLOC_TRIM_THRESHOLD_"),
+                __import__("dask").config.get("distributed.worker.profile.enabled"),
+                __import__("dask").config.get("distributed.scheduler.allowed-failures")))
+        assert list(facts.values()) == [(None, False, 1)] * 2, facts
         kids = [psutil.Process(p.pid) for p in procs]
         for p in kids:
             assert p.is_running()  # fleet leaves a cluster it did not start running

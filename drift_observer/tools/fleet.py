@@ -114,6 +114,7 @@ def _own_version() -> str:
 #: kills the worker would die with it, and twice is a failed row); and the workers' own
 #: periodic chores (event-loop tick, system and memory monitors) woken less often, so they
 #: take the GIL from the replay less (docs/fleet.md: up to 1.5x faster on a loaded machine).
+#: config/dask-fleet.yaml holds the same for a cluster of one's own (a test keeps them equal).
 LOCAL_CONFIG: dict[str, Any] = {"distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
                                 "distributed.scheduler.worker-saturation": 1.0,
                                 "distributed.admin.tick.interval": "1s",
@@ -127,7 +128,9 @@ LOCAL_CONFIG: dict[str, Any] = {"distributed.scheduler.allowed-failures": ALLOWE
                                 # worker, which turns off glibc's dynamic mmap threshold: every
                                 # large numpy array is then mmap'ed and page-faulted anew, and a
                                 # replay took 1.7x as long (0.61 -> 1.02 s for a 6000 s bag).
+                                # None: not set (Dask's own way of unsetting one).
                                 "distributed.nanny.pre-spawn-environ": {
+                                    "MALLOC_TRIM_THRESHOLD_": None,
                                     "OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1,
                                     "OPENBLAS_NUM_THREADS": 1}}
 #: Most worker processes ``--workers`` may ask for.
