@@ -130,7 +130,7 @@ _BAD_YAML = "drift_observer:\n  ros__parameters:\n    a: [0.5, 1\n    tau: 2\n"
         (["-p", "a"], "invalid ROS arguments: Couldn't parse parameter override rule: '-p a'"),
         (["-p", "a:=[1,"], "invalid ROS arguments: Couldn't parse parameter override rule"),
         # read by the one reader before rcl sees it: the file, the line and the column
-        (["--params-file", "{bad}"], "bad.yaml: not valid YAML: expected ',' or ']'"),
+        (["--params-file", "{bad}"], "bad.yaml: not valid YAML: did not find expected ',' or ']'"),
         (["--params-file"], "invalid ROS arguments: Couldn't parse trailing --params-file"),
         (["-r", "foo"], "invalid ROS arguments: Couldn't parse remap rule"),
     ],
