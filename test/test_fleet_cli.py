@@ -43,6 +43,18 @@ def benches(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
+def long_benches(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Ten recordings of 3000 s (about 0.4 s of replay each on an idle core): the 8 a signal
+    is to interrupt take seconds, so it lands mid-way also when a busy machine delays this
+    process's polling."""
+    root = tmp_path_factory.mktemp("cli-long") / "benches"
+    for i in range(10):
+        synth(root / f"bench{i % 2}" / f"r{i}.mcap", scenario="soi-steps", duration=3000.0,
+              seed=40 + i, start=1_700_000_000.0 + 3600.0 * i)
+    return root
+
+
+@pytest.fixture(scope="module")
 def client() -> Any:
     """A loopback cluster of this process's own (for the resumed runs and the comparisons)."""
     with local_cluster(2) as c:
@@ -70,7 +82,8 @@ def _gone(procs: list[Any], timeout: float = 60.0) -> None:
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_signal_leaves_finished_rows_nothing_running_and_resume_completes(
-        benches: Path, tmp_path: Path, client: Any, sig: signal.Signals, code: int) -> None:
+        long_benches: Path, tmp_path: Path, client: Any, sig: signal.Signals, code: int) -> None:
+    benches = long_benches
     out = tmp_path / "out"
     proc = subprocess.Popen([*FLEET, str(benches), str(out), "--workers", "1",
                              "--keep-outputs"], env=env_for_cli(), text=True,

@@ -115,7 +115,9 @@ def test_layer_rules(path: Path) -> None:
         tlayer = _layer(target)
         if layer in ALLOWED:
             if tlayer is not None:
-                assert tlayer in ALLOWED[layer] | {layer, "errors"}, f"{where}: upward import"
+                # the package root's __version__ (the root imports no layer: below)
+                assert tlayer in ALLOWED[layer] | {layer, "errors", "", "__version__"}, \
+                    f"{where}: upward import"
             if layer == "core" and tlayer is None and top not in sys.stdlib_module_names:
                 assert top in CORE_THIRD_PARTY, f"{where}: core is numpy/scipy/yaml only"
         elif mod == "drift_observer.estimator":

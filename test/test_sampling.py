@@ -243,8 +243,9 @@ def test_params_yaml_that_is_not_yaml_is_one_line_with_the_line_number(tmp_path:
     assert "\n" not in msg and ": not valid YAML" in msg and str(out) in msg
     assert "line 4" in msg
     out.write_text("a: b: c\n")
-    with pytest.raises(ValueError, match=r"mapping values are not allowed here at line 1, "
-                                         r"column 5$"):
+    # libyaml's wording ("in this context"; PyYAML's own parser says "here")
+    with pytest.raises(ValueError, match=r"mapping values are not allowed (here|in this "
+                                         r"context) at line 1, column 5$"):
         load_params_yaml(out)
 
 

@@ -17,8 +17,8 @@ each input with the clock value that arrived before it (the drift observer node)
 stamps it with exactly its log time.
 
 ``--loop`` starts over at the end (the clock then jumps back, like ``ros2 bag play --loop``).
-``--wait-subscribers N`` holds the start until every topic that has subscribers has N matched
-subscribers (topics nobody subscribes to are left out once the counts have been steady for
+``--wait-subscribers N`` holds the start until every topic that has subscribers (with
+``--clock``, /clock too) has N matched subscribers (topics nobody subscribes to are left out once the counts have been steady for
 :data:`SETTLE_S`; at most ``--wait-timeout`` s, default 60; then it warns on stderr, naming
 the topics still short of subscribers, and plays anyway), ``--delay S`` for S more seconds
 (the clock stays at the bag's start meanwhile). Ctrl-C and SIGTERM stop cleanly. rclpy is
@@ -200,9 +200,17 @@ class _Player:
             self.clock_msg.clock.sec, self.clock_msg.clock.nanosec = divmod(int(t_ns), NS_PER_S)
             self.clock_pub.publish(self.clock_msg)
 
+    def _waited(self) -> dict[str, Any]:
+        """The publishers ``--wait-subscribers`` counts: the bag's topics and, with
+        ``--clock``, /clock (a sim-time node that has not matched it yet would miss the
+        bag's start)."""
+        if self.clock_pub is None:
+            return self.pubs
+        return {**self.pubs, CLOCK_TOPIC: self.clock_pub}
+
     def _short(self, ignore: frozenset[str] = frozenset()) -> list[str]:
         n = self.args.wait_subscribers
-        return [t for t, p in self.pubs.items()
+        return [t for t, p in self._waited().items()
                 if t not in ignore and p.get_subscription_count() < n]
 
     def wait_for_subscribers(self) -> None:
@@ -223,7 +231,8 @@ class _Player:
         while args.wait_subscribers and self._short(ignore):
             now = time.perf_counter()
             if now >= give_up:
-                lacking = ", ".join(f"{t} ({self.pubs[t].get_subscription_count()})"
+                waited = self._waited()
+                lacking = ", ".join(f"{t} ({waited[t].get_subscription_count()})"
                                     for t in self._short(ignore))
                 print(f"drift-observer play: warning: gave up waiting after "
                       f"{args.wait_timeout:g} s for {args.wait_subscribers} subscriber(s) "
@@ -242,7 +251,7 @@ class _Player:
                           f": not waiting for them", file=sys.stderr)
 
     def _counts(self) -> dict[str, int]:
-        return {t: p.get_subscription_count() for t, p in self.pubs.items()}
+        return {t: p.get_subscription_count() for t, p in self._waited().items()}
 
     def hold(self, seconds: float) -> None:
         """``--delay``: wait with the clock at the bag's start."""
