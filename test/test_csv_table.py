@@ -149,6 +149,26 @@ def test_trailing_empty_fields_are_not_ragged(tmp_path: Path) -> None:
         np.testing.assert_array_equal(_values(rec, "a")[1], [1.0, 2.0])
 
 
+def test_a_line_is_read_up_to_the_cap_then_refused(tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """A line longer than MAX_LINE_CHARS is one line naming the file and the line (at most
+    that much of it read: a 300 MB line without a newline costs no 300 MB); a line of
+    exactly the cap is read."""
+    import drift_observer.io.csv_table as ct
+
+    monkeypatch.setattr(ct, "MAX_LINE_CHARS", 64)
+    row = "0.1," + "1" * (64 - len("0.1,,2\n")) + ",2\n"
+    assert len(row) == 64
+    with open_csv(_write(tmp_path, "time,a,b\n0.0,1,2\n" + row)) as rec:
+        assert rec.rows == 2
+    p = _write(tmp_path, "# c\ntime,a,b\n0.0,1,2\n" + "1," * 10_000, name="long.csv")
+    with pytest.raises(RecordingError, match=r"long\.csv:4: a line longer than 64 char"):
+        open_csv(p)
+    p = _write(tmp_path, "1," * 10_000, name="nohead.csv")
+    with pytest.raises(RecordingError, match=r"nohead\.csv:1: a line longer than 64 char"):
+        open_csv(p)
+
+
 def test_iso_and_start_parsing() -> None:
     base = 1_709_294_400 * NS  # 2024-03-01T12:00:00Z
     assert parse_iso_ns("2024-03-01T12:00:00Z") == base

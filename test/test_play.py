@@ -172,3 +172,39 @@ def test_sigint_stops_play_even_if_inherited_as_ignored(tmp_path: Path,
             proc.wait(timeout=10)
     assert proc.returncode == 0, err
     assert "Traceback" not in err and "published" in err
+
+
+def test_a_bag_corrupt_half_way_fails_before_rclpy(tmp_path: Path,
+                                                   ros_env: dict[str, str]) -> None:
+    """play reads the bag through before it starts rclpy: a chunk corrupt half-way (the
+    start and the summary intact) is one line naming the bag, exit 1, nothing joined the
+    graph (rclpy never imported), the bag unchanged."""
+    import struct
+
+    from mcap.writer import CompressionType, Writer
+
+    bag = tmp_path / "late.mcap"
+    with bag.open("wb") as f:
+        w = Writer(f, compression=CompressionType.NONE, chunk_size=64 * 1024)
+        w.start(profile="ros2", library="test")
+        sid = w.register_schema("std_msgs/msg/Float64", "ros2msg", b"float64 data\n")
+        cid = w.register_channel("nox/model", "cdr", sid)
+        for i in range(40_000):
+            t = 1_700_000_000 * 10**9 + i * 10_000_000
+            w.add_message(cid, log_time=t, publish_time=t,
+                          data=b"\x00\x01\x00\x00" + struct.pack("<d", 300.0 + i % 7))
+        w.finish()
+    data = bytearray(bag.read_bytes())
+    at = int(len(data) * 0.6)  # a chunk's records, whatever lies there, over 16 KiB
+    data[at:at + 16384] = np.random.default_rng(0).integers(0, 256, 16384, np.uint8).tobytes()
+    bag.write_bytes(bytes(data))
+    before = bag.read_bytes()
+    code = ("import sys; from drift_observer import cli; rc = cli.main(sys.argv[1:]); "
+            "print('rclpy' in sys.modules); sys.exit(rc)")
+    proc = subprocess.run([sys.executable, "-c", code, "play", str(bag), "--rate", "1e6"],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1, proc.stderr
+    assert len(lines) == 1 and str(bag) in lines[0] and "corrupt" in lines[0], proc.stderr
+    assert proc.stdout.strip() == "False", "rclpy was imported before the bag was refused"
+    assert bag.read_bytes() == before

@@ -25,7 +25,9 @@ Reading (:class:`CsvRecording`) detects the dialect from the file and takes over
 Cells: an empty cell is no sample of that channel at that row (outer-joined exports leave the
 channels that were not sampled empty); a cell that is not a number (``nan``, ``---``,
 ``ERR``) is an invalid sample, NaN. A row with fewer fields than the header, or more non-empty
-ones, is an error naming its line. The table is parsed once when opened (8 bytes per cell).
+ones, is an error naming its line, and so is a line longer than :data:`MAX_LINE_CHARS` (1 MiB;
+at most that much of it is read) or a cell past ``csv.field_size_limit()`` (128 KiB). The table
+is parsed once when opened (8 bytes per cell).
 
 Writing (:class:`CsvTableWriter`): ``,`` delimiter, ``.`` decimal, header ``time,<names>``, a
 units row, ``# start:`` comment, time in s since the start with exactly 9 decimals' worth of ns
@@ -67,6 +69,7 @@ from .recording import (
 
 __all__ = [
     "CSV_SUFFIXES",
+    "MAX_LINE_CHARS",
     "CsvOptions",
     "CsvRecording",
     "CsvTableWriter",
@@ -82,6 +85,14 @@ CSV_SUFFIXES = (".csv", ".tsv", ".txt")
 #: Rows per :class:`Samples` run of :meth:`CsvRecording.streams`.
 CHUNK_ROWS = 200_000
 _SNIFF_LINES = 50
+#: Longest line read (characters, end of line included): 1 MiB, some 40 000 channels of
+#: 25 characters. A longer line is refused with one line naming the file and the line
+#: number, after reading at most this much of it (a cell is capped lower, at
+#: ``csv.field_size_limit()``, 128 KiB).
+MAX_LINE_CHARS = 1024 * 1024
+#: Cells parsed as text before they are converted to arrays (bounds the memory of a wide
+#: table's block of rows: Python strings take ~50 bytes a cell, the arrays 9).
+CHUNK_CELLS = 2_000_000
 _DELIMITERS = (";", "\t", ",")
 _TIME_NAME = re.compile(
     r"^(t|time|zeit|timestamp|time[ _]?stamp|date[ _/]?time|abs[ _]?time|time[ _]?s|t[ _]?s"
@@ -297,8 +308,20 @@ class CsvRecording(Recording):
 
     # ------------------------------------------------------------- parsing
 
-    def _lines(self, f: IO[str], numbers: list[int], start: list[int | None]) -> Iterator[str]:
-        for no, line in enumerate(f, start=1):
+    def _lines(self, path: Path, f: IO[str], numbers: list[int],
+               start: list[int | None]) -> Iterator[str]:
+        no = 0
+        while True:
+            # never more than MAX_LINE_CHARS (+1) characters in memory for one line, so a
+            # file without newlines is refused after 1 MiB, not read whole
+            line = f.readline(MAX_LINE_CHARS + 1)
+            if not line:
+                return
+            no += 1
+            if len(line) > MAX_LINE_CHARS:
+                raise RecordingError(
+                    f"{path}:{no}: a line longer than {MAX_LINE_CHARS} characters (the most a "
+                    "CSV line may have; not read further)")
             s = line.strip()
             if not s:
                 continue
@@ -315,7 +338,7 @@ class CsvRecording(Recording):
     ) -> tuple[int | None, list[ChannelInfo]]:
         numbers: list[int] = []
         start_comment: list[int | None] = [None]
-        lines = self._lines(f, numbers, start_comment)
+        lines = self._lines(path, f, numbers, start_comment)
         head: list[str] = []
         for line in lines:
             head.append(line)
@@ -377,7 +400,7 @@ class CsvRecording(Recording):
                 row = row[:width]
             block.append(row)
             row_lines.append(line_no)
-            if len(block) >= CHUNK_ROWS:
+            if len(block) >= CHUNK_ROWS or len(block) * width >= CHUNK_CELLS:
                 absolute = self._take(path, block, row_lines, tcol, cols, times, absolute)
                 block, row_lines = [], []
         if block:

@@ -24,7 +24,9 @@ the topics still short of subscribers, and plays anyway), ``--delay S`` for S mo
 (the clock stays at the bag's start meanwhile). Ctrl-C and SIGTERM stop cleanly. rclpy is
 imported inside :func:`run` only, so the other commands stay ROS-free.
 
-Arguments are checked before anything is published: rates within
+The bag is read through once before rclpy starts (chunk by chunk): a bag that cannot be read
+fails with one line naming it, before anything joins the ROS graph. Arguments are checked
+before anything is published too: rates within
 [:data:`MIN_RATE`, :data:`MAX_RATE`], and with ``--clock`` every log time must fit a
 ``builtin_interfaces/Time`` (seconds are int32: up to 2038-01-19). Every wait is slept in
 short slices, so no rate or time can overflow a sleep.
@@ -156,6 +158,12 @@ def _plan(args: argparse.Namespace) -> _Plan:
             raise BagError(f"{args.input}: no {FLOAT64} topics to play")
         bag.require(topics)
         plan = _Plan(topics, bag.start_ns, bag.end_ns)
+        # Read it through once before rclpy starts: a bag that cannot be read (a corrupt
+        # chunk, time stamps going backwards) fails with one line before anything joins
+        # the graph, not half-way through playing. Chunk by chunk, so memory stays bounded;
+        # it costs about what a replay's reading does (~1 s for hours of 100 Hz data).
+        for _ in bag.chunks(topics, min_messages=20_000):
+            pass
     if args.clock and plan.end_ns > _MAX_CLOCK_NS:
         raise BagError(f"{args.input}: log times after 2038-01-19 ({plan.end_ns} ns) cannot "
                        f"be published on {CLOCK_TOPIC} (its seconds are int32)")

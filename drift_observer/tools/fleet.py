@@ -66,6 +66,7 @@ from ..io.csv_table import CsvOptions, format_iso_ns, is_csv_path, parse_start
 from ..io.mdf import is_mdf_path
 from ..io.outputs import check_output
 from ..io.recording import one_line
+from ..io.safe_read import describe, read_bytes, read_json
 from .convert import ROLES, RecordingOptions, add_recording_arguments, bag_input
 from .options import add_topic_arguments
 from .report import to_json
@@ -582,18 +583,49 @@ def _fleet_out(path: Path) -> str | None:
     return None
 
 
+#: Largest ``summary.csv`` read back (``--resume``): a row is about 300 bytes, so this holds
+#: some 200 000 recordings. One byte more and the resume is refused, never read whole.
+MAX_SUMMARY_BYTES = 64 * 1024 * 1024
+
+
 def read_summary(path: Path) -> list[dict[str, Any]]:
-    """The rows of a ``summary.csv`` (typed as written); a torn last line is dropped."""
-    raw = path.read_bytes()
+    """The rows of a ``summary.csv`` (typed as written); a torn last line is dropped.
+
+    Read through :mod:`~drift_observer.io.safe_read` (a regular file of at most
+    :data:`MAX_SUMMARY_BYTES`); anything else (not UTF-8, a cell the CSV reader refuses, a
+    number that does not parse, a row of other length) is one line naming the file (and the
+    line), exit 2."""
+    where = describe(path, "fleet summary")
+    try:
+        raw = read_bytes(path, "fleet summary", cap=MAX_SUMMARY_BYTES)
+    except DriftObserverError as exc:
+        raise _usage(str(exc)) from None
     if raw and not raw.endswith(b"\r\n"):
         raw = raw[: raw.rfind(b"\r\n") + 2] if b"\r\n" in raw else b""
-    reader = csv.reader(io.StringIO(raw.decode("utf-8"), newline=""))
-    header = next(reader, None)
-    if header is None:
-        return []
-    if tuple(header) != COLUMNS:
-        raise _usage(f"{path}: not a fleet summary (other columns)")
-    return [{c: _parse(c, v) for c, v in zip(COLUMNS, r)} for r in reader if len(r) == len(COLUMNS)]
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise _usage(f"{where}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset "
+                     f"{exc.start})") from None
+    # strict: after the torn line is cut off every row is whole, so a quote left open or a
+    # row of other length is a damaged file (refused, not silently redone)
+    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    try:
+        header = next(reader, None)
+        if header is None:
+            return []
+        if tuple(header) != COLUMNS:
+            raise _usage(f"{where}: not a fleet summary (other columns)")
+        rows = []
+        for r in reader:
+            if len(r) != len(COLUMNS):
+                raise _usage(f"{where}:{reader.line_num}: {len(r)} fields, a fleet summary "
+                             f"row has {len(COLUMNS)}")
+            rows.append({c: _parse(c, v) for c, v in zip(COLUMNS, r)})
+    except (csv.Error, ValueError, OverflowError) as exc:
+        reason = " ".join(str(exc).split())[:200] or type(exc).__name__
+        raise _usage(f"{where}:{reader.line_num}: not a fleet summary row: {reason}") from None
+    return rows
 
 
 class _Out:
@@ -862,11 +894,10 @@ def _check_out(out: Path, inputs: Sequence[str | os.PathLike[str]], opts: FleetO
     True if OUT is to be continued (``resume`` of an existing OUT). Writes nothing."""
     if opts.resume and out.exists():
         check_output(out, inputs, force=True, replaceable=_fleet_out)
-        doc_path = out / "summary.json"
         try:
-            doc = json.loads(doc_path.read_text())
-        except (OSError, ValueError):
-            raise _usage(f"{out}: no readable summary.json to resume from") from None
+            doc = read_json(out / "summary.json", "fleet summary")
+        except DriftObserverError as exc:  # one line naming the file (safe_read)
+            raise _usage(f"cannot resume: {exc}") from None
         was = doc.get("options") if isinstance(doc, dict) else None
         now = json.loads(json.dumps(opts.row_options()))
         if was != now:

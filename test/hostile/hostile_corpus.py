@@ -5,7 +5,8 @@ corpus"):
 
 * :data:`FILES`: hostile files, each a :class:`Hostile` with the *surface* it attacks
   (``recording`` = a command's IN: bag, .mcap, CSV, MDF; ``params`` = a params file;
-  ``map`` = a drift map file) and a function that makes it in a directory at test time.
+  ``map`` = a drift map file; ``fleet_out`` = an interrupted fleet OUT, read back by
+  ``fleet --resume``) and a function that makes it in a directory at test time.
 * :data:`COMMANDS`: for each surface, the command lines that read it (``{f}`` = the hostile
   file, ``{out}`` = an output path that must not exist afterwards, ``{bag}``/``{params}``
   = good inputs from :class:`Base`).
@@ -52,6 +53,8 @@ class Hostile:
     #: commands for which a clean success is right too (they do not read the hostile
     #: part, e.g. an optional custom_data entry); ``"*"`` = every command
     tolerated: frozenset[str] = frozenset()
+    #: a tighter bound on the peak RSS of every command reading it (MB; None: the suite's)
+    max_rss_mb: float | None = None
 
 
 # --------------------------------------------------------------------------- file kinds
@@ -299,6 +302,23 @@ def _csv_big_cell() -> str:
     return CSV_HEAD + "0.0,300,301\n0.1," + "1" * 200_000 + ",302\n"
 
 
+#: issue 15 item 7: one 200 MB line without a newline, of short fields (``1,1,1,...``).
+#: Read whole it took 430-620 MB of RSS (2.7 GB and 18 s with ``--delimiter ,``); a CSV line
+#: is now read up to 1 MiB (csv_table.MAX_LINE_CHARS), so the bound is the process's own.
+HUGE_LINE_BYTES = 200 * 1024 * 1024
+HUGE_LINE_RSS_MB = 250.0
+
+
+def _csv_huge_line(d: Path, base: Base) -> Path:
+    p = d / "huge_line.csv"
+    piece = b"1," * (1 << 19)  # 1 MiB
+    with p.open("wb") as f:
+        f.write(CSV_HEAD.encode())
+        for _ in range(HUGE_LINE_BYTES // len(piece)):
+            f.write(piece)
+    return p
+
+
 def _csv_long_line() -> str:
     names = ",".join(f"c{i}" for i in range(30_000))
     return (f"# start: 2024-01-01T00:00:00Z\ntime,nox/model,nox/sensor,{names}\n"
@@ -400,6 +420,80 @@ def _mdf_time(name: str, bad: float) -> Maker:
     return make
 
 
+# --------------------------------------------------------------------------- fleet OUT
+
+
+def _fleet_row_options() -> str:
+    """summary.json's ``options`` for ``fleet BAG OUT --resume`` (so a resume gets as far as
+    reading summary.csv)."""
+    from drift_observer.cli import build_parser
+    from drift_observer.tools.fleet import options_from_args
+
+    _, parser = build_parser("fleet")
+    opts = options_from_args(parser.parse_args(["in", "out", "--resume"]))
+    return json.dumps({"options": opts.row_options()})
+
+
+def _fleet_out(json_body: bytes | None = None, csv_body: bytes | None = None,
+               special: tuple[str, str] | None = None) -> Maker:
+    """A fleet OUT (what ``--resume`` reads back): summary.json and summary.csv, good but
+    for ``json_body`` / ``csv_body``, or with ``special = (file, "fifo" | "dev_zero")``."""
+    def make(d: Path, base: Base) -> Path:
+        from drift_observer.tools.fleet import COLUMNS
+
+        p = d / "fleet_out"
+        p.mkdir()
+        bodies = {"summary.json": json_body or _fleet_row_options().encode(),
+                  "summary.csv": csv_body or (",".join(COLUMNS) + "\r\n").encode()}
+        for name, body in bodies.items():
+            if special and special[0] == name:
+                if special[1] == "fifo":
+                    os.mkfifo(p / name)
+                else:
+                    (p / name).symlink_to("/dev/zero")
+            else:
+                (p / name).write_bytes(body)
+        return p
+    return make
+
+
+def _summary_csv(row: Callable[[list[str]], list[str]] | None = None,
+                 tail: bytes = b"") -> bytes:
+    """summary.csv with one row, changed by ``row`` (a list of cells), and ``tail`` after."""
+    from drift_observer.tools.fleet import COLUMNS
+
+    cells = ["zz/good_bag", "zz", "bag", "ok", ""] + ["1"] * (len(COLUMNS) - 5)
+    cells = row(cells) if row else cells
+    return (",".join(COLUMNS) + "\r\n" + ",".join(cells) + "\r\n").encode() + tail
+
+
+def _cell(i: int, value: str) -> Callable[[list[str]], list[str]]:
+    def change(cells: list[str]) -> list[str]:
+        cells[i] = value
+        return cells
+    return change
+
+
+def _fleet_files() -> list[Hostile]:
+    from_json = {"deep_nesting": b"[" * 100_000, "int_400_digits": f"[{BIG_INT}]".encode(),
+                 "non_utf8": b'{"options": "caf\xe9"}', "not_json": b"{options",
+                 "oversize": b'"' + b"x" * (5 * 1024 * 1024) + b'"'}
+    out = [Hostile(f"fleet_json_{k}", "fleet_out", _fleet_out(json_body=v))
+           for k, v in from_json.items()]
+    out += [Hostile(f"fleet_{f.split('.')[1]}_{kind}", "fleet_out", _fleet_out(special=(f, kind)))
+            for f in ("summary.json", "summary.csv") for kind in ("fifo", "dev_zero")]
+    from_csv = {
+        "big_cell": _summary_csv(_cell(4, "x" * 200_000)),
+        "non_utf8": _summary_csv().replace(b"zz/good_bag", b"caf\xe9"),
+        "not_a_number": _summary_csv(_cell(7, "lots")),
+        "int_5000_digits": _summary_csv(_cell(7, "7" * 5000)),
+        "unclosed_quote": _summary_csv(_cell(4, '"never closed')),
+    }
+    out += [Hostile(f"fleet_csv_{k}", "fleet_out", _fleet_out(csv_body=v))
+            for k, v in from_csv.items()]
+    return out
+
+
 # --------------------------------------------------------------------------- the table
 
 
@@ -458,6 +552,7 @@ def _files() -> list[Hostile]:
         Hostile("csv_unclosed_quote", "recording",
                 _csv("quote.csv", CSV_HEAD + '0.0,"300,301\n0.1,300,301\n')),
         Hostile("csv_million_columns", "recording", _csv("cols.csv", "," * 1_000_000 + "\n")),
+        Hostile("csv_huge_line", "recording", _csv_huge_line, max_rss_mb=HUGE_LINE_RSS_MB),
         Hostile("csv_long_header", "recording", _csv("long.csv", _csv_long_line)),
         Hostile("csv_header_only", "recording", _csv("header.csv", CSV_HEAD)),
         Hostile("csv_start_year_1", "recording",
@@ -477,6 +572,8 @@ def _files() -> list[Hostile]:
         Hostile("mdf_time_nan", "recording", _mdf_time("time_nan", float("nan"))),
         Hostile("mdf_time_inf", "recording", _mdf_time("time_inf", float("inf"))),
     ]
+    # a fleet OUT that --resume reads back (summary.json, summary.csv)
+    out += _fleet_files()
     return out
 
 
@@ -491,6 +588,9 @@ COMMANDS: dict[str, list[tuple[str, list[str]]]] = {
         ("plot", ["plot", "{f}", "{out}.png"]),
         ("export", ["export", "{f}", "{out}.csv"]),
         ("convert", ["convert", "{f}", "{out}"]),
+        # play reads the whole bag before rclpy starts (a hostile bag: one line, no DDS);
+        # the rate only keeps a bag the corpus tolerates from taking its 30 s
+        ("play", ["play", "{f}", "--rate", "1e6"]),
     ],
     "params": [
         ("replay --params", ["replay", "{bag}", "{out}", "--params", "{f}"]),
@@ -503,6 +603,10 @@ COMMANDS: dict[str, list[tuple[str, list[str]]]] = {
     ],
     "map": [
         ("replay --map-in", ["replay", "{bag}", "{out}", "--drift-map", "--map-in", "{f}"]),
+    ],
+    # what `fleet --resume` reads back from an interrupted OUT; refused before any cluster
+    "fleet_out": [
+        ("fleet --resume", ["fleet", "{bag}", "{f}", "--resume"]),
     ],
 }
 

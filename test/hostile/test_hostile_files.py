@@ -7,9 +7,9 @@ runs take a minute or two, not ten). Each pair asserts the failure-behaviour pro
 
 * exit status not 0, and exactly one line on stderr, naming the file;
 * no ``Traceback`` and no numpy ``RuntimeWarning`` (nor any other warning);
-* bounded wall time (:data:`TIMEOUT_S`) and peak RSS (:data:`MAX_RSS_MB`, the child's
-  ``ru_maxrss`` from ``wait4``; an address-space limit keeps a runaway child from hurting
-  the machine);
+* bounded wall time (:data:`TIMEOUT_S`) and peak RSS (:data:`MAX_RSS_MB`, or the file's
+  own tighter ``Hostile.max_rss_mb``; the child's ``ru_maxrss`` from ``wait4``; an
+  address-space limit keeps a runaway child from hurting the machine);
 * the inputs byte-identical afterwards, nothing new beside them;
 * no output left behind (the command's working directory, where OUT goes, stays empty).
 
@@ -170,7 +170,7 @@ def test_hostile_file(run: Run, case: tuple[Hostile, str, list[str]]) -> None:
     assert not o.timed_out, f"no answer within {TIMEOUT_S} s: {what}"
     assert "Traceback" not in o.stderr, what
     assert not re.search(r"\w+Warning\b", o.stderr), what
-    assert o.maxrss_mb < MAX_RSS_MB, what
+    assert o.maxrss_mb < (h.max_rss_mb or MAX_RSS_MB), what
     assert h.name not in run.changed_inputs, f"input {run.changed_inputs.get(h.name)}: {what}"
     if o.rc == 0 and (command in h.tolerated or "*" in h.tolerated):
         return  # it does not read the hostile part, and says nothing about it
