@@ -244,6 +244,21 @@ def test_not_mdf_and_truncated(tmp_path: Path, mf4: tuple[Path, dict]) -> None: 
         open_mdf(tmp_path / "missing.mf4")
 
 
+@pytest.mark.parametrize("head", [b"NOTMDF  4.10    ", b"MDF     9.99    "])
+def test_reasons_name_the_path_not_a_stream(tmp_path: Path, head: bytes) -> None:
+    """asammdf names the stream it was given (``<_io.BufferedReader name=...>``, a descriptor
+    number at times): the reason names the path instead, the same line every run."""
+    from drift_observer.io.mdf import _describe
+
+    p = tmp_path / "odd.mf4"
+    p.write_bytes(head + b"\x00" * 64)
+    with pytest.raises(RecordingError) as ei:
+        open_mdf(p)
+    assert "_io." not in str(ei.value) and str(ei.value).count(str(p)) == 2, str(ei.value)
+    for shown in ("<_io.BufferedReader name=7>", "<_io.FileIO name='x' mode='rb'>"):
+        assert _describe(ValueError(f'"{shown}" is bad'), p) == f'"{p}" is bad'
+
+
 def test_missing_asammdf_names_the_extra(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, mf4: tuple[Path, dict]  # type: ignore[type-arg]
 ) -> None:

@@ -94,8 +94,16 @@ def is_mdf_path(path: str | os.PathLike[str]) -> bool:
     return Path(path).suffix.lower() in MDF_SUFFIXES
 
 
-def _describe(exc: BaseException) -> str:
+#: How asammdf names a stream it was given: ``<_io.BufferedReader name='x.mf4'>``, or with
+#: a descriptor number (``name=7``) that changes from run to run.
+_STREAM_REPR = re.compile(r"""<_io\.\w+ name=(?:'[^']*'|"[^"]*"|-?\d+)(?: mode='\w+')?>""")
+
+
+def _describe(exc: BaseException, path: str | os.PathLike[str] | None = None) -> str:
+    """asammdf's reason as one line; a stream's repr in it becomes ``path`` (stable text)."""
     text = " ".join(str(a) for a in exc.args) if exc.args else ""
+    if path is not None:
+        text = _STREAM_REPR.sub(lambda m: os.fspath(path), text)
     return one_line(text.strip().rstrip(".")) or type(exc).__name__
 
 
@@ -168,7 +176,7 @@ class MdfRecording(Recording):
             try:
                 self._mdf = asammdf.MDF(self._source(p))
             except Exception as exc:  # asammdf raises many kinds for a file it cannot parse
-                error = _describe(exc)
+                error = _describe(exc, p)
             if error is not None:
                 self.close()
                 gc.collect()  # the half-built reader's __del__ fails: keep it off stderr
@@ -185,7 +193,7 @@ class MdfRecording(Recording):
             channels = self._channel_list()
         except Exception as exc:
             self.close()
-            raise RecordingError(f"{p}: corrupt MDF file ({_describe(exc)})") from None
+            raise RecordingError(f"{p}: corrupt MDF file ({_describe(exc, p)})") from None
         super().__init__(p, f"MDF {self.version}", start, channels)
 
     def _source(self, path: Path) -> Path | BinaryIO:
@@ -323,7 +331,7 @@ class MdfRecording(Recording):
             except Exception as exc:
                 raise RecordingError(
                     f"{self.path}: cannot read channel(s) {names} of group {group} (corrupt or "
-                    f"truncated MDF data: {_describe(exc)})"
+                    f"truncated MDF data: {_describe(exc, self.path)})"
                 ) from None
             yield {c: self._samples(c, s) for c, s in zip(chans, sigs)}
 
