@@ -7,7 +7,10 @@ process are set before anything imports rclpy; subprocesses inherit them (use ``
 from __future__ import annotations
 
 import os
+import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -22,6 +25,9 @@ else:
     # of this run's own, claimed with a lock file, so parallel runs can never share one.
     os.environ["ROS_DOMAIN_ID"] = str(claim_domain(1, 49))
 os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "1")
+# The hostile-input tables (test/hostile/hostile_corpus.py: FILES, COMMANDS, PARAMS) are
+# iterated by tests outside test/hostile too (test_node_params_domain.py).
+sys.path.insert(0, str(Path(__file__).resolve().parent / "hostile"))
 
 
 @pytest.fixture
@@ -31,6 +37,16 @@ def ros_env() -> dict[str, str]:
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["PYTHONUNBUFFERED"] = "1"
     return env
+
+
+@pytest.fixture
+def ctx() -> Iterator[Any]:
+    """A private rclpy context for in-process node tests (``node_support.ros_context``)."""
+    pytest.importorskip("rclpy")
+    from node_support import ros_context
+
+    with ros_context() as c:
+        yield c
 
 
 @pytest.fixture

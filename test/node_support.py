@@ -14,6 +14,9 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -190,6 +193,51 @@ class Harness:
         self.dut.close()
         self.dut.destroy_node()
         self.probe_node.destroy_node()
+
+
+#: A node that reacts within a second (50 ms steps, short timeouts): the live tests' base.
+FAST = {"sample_period": 0.05, "a": 0.8, "tau": 0.2, "model_timeout": 0.3,
+        "sensor_timeout": 0.5}
+
+
+def param_msg(name: str, value: Any) -> ParameterMsg:
+    """An rcl_interfaces Parameter: bool, int, float, a list of floats or a string."""
+    if isinstance(value, bool):
+        v = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+    elif isinstance(value, int):
+        v = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+    elif isinstance(value, float):
+        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    elif isinstance(value, list):
+        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
+                           double_array_value=[float(x) for x in value])
+    else:
+        v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+    return ParameterMsg(name=name, value=v)
+
+
+def call(h: Harness, srv: Any, name: str, request: Any, node: str = "/drift_observer") -> Any:
+    """Call the service ``<node>/<name>`` of type ``srv`` from the probe node; its response."""
+    client = h.probe_node.create_client(srv, f"{node}/{name}")
+    assert client.wait_for_service(timeout_sec=10.0)
+    future = client.call_async(request)
+    h.spin_until(future.done, 10.0, name)
+    h.probe_node.destroy_client(client)
+    return future.result()
+
+
+def set_params(h: Harness, **values: Any) -> list[Any]:
+    """``set_parameters`` over the node's service: one SetParametersResult per value."""
+    r = call(h, SetParameters, "set_parameters",
+             SetParameters.Request(parameters=[param_msg(k, v) for k, v in values.items()]))
+    return list(r.results)
+
+
+def set_one(h: Harness, name: str, value: Any) -> Any:
+    """``set_parameters`` of one (dotted) name: its SetParametersResult."""
+    r = call(h, SetParameters, "set_parameters",
+             SetParameters.Request(parameters=[param_msg(name, value)]))
+    return r.results[0]
 
 
 @contextmanager

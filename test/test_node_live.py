@@ -6,16 +6,15 @@ from __future__ import annotations
 import math
 import re
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from node_support import Harness, Lag, ros_context  # noqa: E402
-from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402
-from rcl_interfaces.msg import ParameterType, ParameterValue  # noqa: E402
+from node_support import FAST, Harness, Lag, call, set_params  # noqa: E402
+from node_support import param_msg as pmsg  # noqa: E402
+from rcl_interfaces.msg import ParameterType  # noqa: E402
 from rcl_interfaces.srv import (  # noqa: E402
     GetParameters,
     SetParameters,
@@ -30,18 +29,10 @@ from drift_observer.ros.node import INPUT_DEPTH, SIM_INPUT_DEPTH  # noqa: E402
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 DRIFT = 25.0
-FAST = {"sample_period": 0.05, "a": 0.8, "tau": 0.2, "model_timeout": 0.3,
-        "sensor_timeout": 0.5}
 
 
 def truth(t: float) -> float:
     return 100.0 + 15.0 * math.sin(2 * math.pi * 0.1 * t)
-
-
-@pytest.fixture
-def ctx() -> Iterator[Context]:
-    with ros_context() as c:
-        yield c
 
 
 def feed(h: Harness, seconds: float, lag: Lag, sensor: bool = True, model: bool = True,
@@ -58,27 +49,6 @@ def feed(h: Harness, seconds: float, lag: Lag, sensor: bool = True, model: bool 
             h.probe.publish(sensor=y)
             next_s += 1.0 / sensor_hz
         h.executor.spin_once(timeout_sec=0.002)
-
-
-def call(h: Harness, srv: Any, name: str, request: Any) -> Any:
-    client = h.probe_node.create_client(srv, f"/drift_observer/{name}")
-    assert client.wait_for_service(timeout_sec=10.0)
-    future = client.call_async(request)
-    h.spin_until(future.done, 10.0, name)
-    h.probe_node.destroy_client(client)
-    return future.result()
-
-
-def pmsg(name: str, value: Any) -> ParameterMsg:
-    if isinstance(value, bool):
-        v = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
-    elif isinstance(value, int):
-        v = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
-    elif isinstance(value, float):
-        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-    else:
-        v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
-    return ParameterMsg(name=name, value=v)
 
 
 def test_converges_tracks_truth_and_retunes_over_services(ctx: Context) -> None:
@@ -321,12 +291,6 @@ def clock_msg(sec: int, nanosec: int = 0) -> Clock:
     msg = Clock()
     msg.clock.sec, msg.clock.nanosec = sec, nanosec
     return msg
-
-
-def set_params(h: Harness, **values: Any) -> list[Any]:
-    r = call(h, SetParameters, "set_parameters",
-             SetParameters.Request(parameters=[pmsg(k, v) for k, v in values.items()]))
-    return list(r.results)
 
 
 def test_sim_time_survives_invalid_clock_and_treats_small_steps_back_as_jitter(

@@ -7,27 +7,21 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from node_support import Harness, Lag, ros_context  # noqa: E402
-from rcl_interfaces.srv import SetParameters  # noqa: E402
+from node_support import FAST, Harness, Lag, call, set_params  # noqa: E402
 from rclpy.context import Context  # noqa: E402
-from test_node_live import call, pmsg  # noqa: E402
 
 from drift_observer.core.drift_map import DriftMap  # noqa: E402
 from drift_observer.io.map_file import save_map_yaml  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
-FAST = {"sample_period": 0.05, "a": 0.8, "tau": 0.2, "model_timeout": 0.3,
-        "sensor_timeout": 0.5}
 MAP = {**FAST, "drift_map.enabled": True}
 DRIFT = 25.0
 SPEED, FUEL = 2000.0, 25.0  # a grid node: (2, 2) of the default 5 x 5 grid, index 12
@@ -35,12 +29,6 @@ SPEED, FUEL = 2000.0, 25.0  # a grid node: (2, 2) of the default 5 x 5 grid, ind
 
 def truth(t: float) -> float:
     return 150.0 + 10.0 * math.sin(2 * math.pi * 0.2 * t)
-
-
-@pytest.fixture
-def ctx() -> Iterator[Context]:
-    with ros_context() as c:
-        yield c
 
 
 def feed(h: Harness, seconds: float, lag: Lag, speed: float | None = SPEED,
@@ -58,12 +46,6 @@ def feed(h: Harness, seconds: float, lag: Lag, speed: float | None = SPEED,
             h.probe.publish(sensor=y, speed=speed, fuel=fuel)
             next_s += 0.05
         h.executor.spin_once(timeout_sec=0.002)
-
-
-def set_params(h: Harness, **values: Any) -> list[Any]:
-    r = call(h, SetParameters, "set_parameters",
-             SetParameters.Request(parameters=[pmsg(k, v) for k, v in values.items()]))
-    return list(r.results)
 
 
 def discovered(h: Harness) -> None:

@@ -9,28 +9,27 @@ parameter goes back, and the outputs must keep coming. Read-only parameters: eac
 start-up; the node starts and runs, or refuses with exactly the words replay's ``--params``
 uses (one validation function, ``Params.create``).
 
-Also the hostile cases of these surfaces (named for the hostile-input suite): the reproducers
-``noise_ratio 1e-300``, ``a 0.99999999999999989`` and ``a 0.9999999999``, an empty
-breakpoint list, a type mismatch, NaN and inf for every double."""
+The hostile values are the hostile-input suite's: ``hostile_corpus.PARAMS`` (the reproducers
+``noise_ratio 1e-300``, ``a 0.99999999999999989`` and ``a 0.9999999999``, a type mismatch, a
+read-only set, an empty breakpoint list, variances of 1e300) and ``domain_values`` (the sweep,
+with NaN and inf for every double)."""
 
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from node_support import Harness, make_node, node_process, ros_context  # noqa: E402
-from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402
-from rcl_interfaces.msg import ParameterType, ParameterValue  # noqa: E402
-from rcl_interfaces.srv import SetParameters  # noqa: E402
+from hostile_corpus import PARAMS as HOSTILE  # noqa: E402
+from hostile_corpus import HostileParam, domain_values  # noqa: E402
+from node_support import FAST, Harness, make_node, node_process, set_one  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 
 from drift_observer.core.params import PARAMS, Params  # noqa: E402
@@ -38,49 +37,22 @@ from drift_observer.tools.synth import Scenario, write_scenario_bag  # noqa: E40
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
-BASE = {"sample_period": 0.05, "a": 0.8, "tau": 0.2, "model_timeout": 0.3,
-        "sensor_timeout": 0.5}
+BASE = FAST
 MAP = {"drift_map.enabled": True}
 RUNTIME = [p for p in PARAMS if p.type is float and not p.read_only]
 READ_ONLY = [p for p in PARAMS if p.type is float and p.read_only]
 
 
-@pytest.fixture
-def ctx() -> Iterator[Context]:
-    with ros_context() as c:
-        yield c
-
-
-def _msg(name: str, value: Any) -> ParameterMsg:
-    if isinstance(value, bool):
-        v = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
-    elif isinstance(value, float):
-        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-    elif isinstance(value, list):
-        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY, double_array_value=value)
-    else:
-        v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
-    return ParameterMsg(name=name, value=v)
-
-
 def values_for(name: str, params: Params) -> list[float]:
-    """Both bounds (a huge or tiny finite value for an infinite or open end), a point
-    inside, the first doubles outside, NaN and inf."""
+    """:func:`hostile_corpus.domain_values` of the parameter's domain in ``params``."""
     b = params.bounds(name)
     assert b is not None
-    lo = b.lo if math.isfinite(b.lo) else -1e300
-    hi = b.hi if math.isfinite(b.hi) else 1e300
-    ins_lo = math.nextafter(lo, math.inf) if b.lo_open else lo
-    if b.lo_open and lo == 0.0:
-        ins_lo = 1e-300
-    ins_hi = math.nextafter(hi, -math.inf) if b.hi_open and math.isfinite(b.hi) else hi
-    mid = math.sqrt(ins_lo * ins_hi) if ins_lo > 0 else 0.5 * (ins_lo + ins_hi)
-    out = [ins_lo, mid, ins_hi, math.nan, math.inf]
-    if math.isfinite(b.lo):
-        out.append(b.lo if b.lo_open else math.nextafter(b.lo, -math.inf))
-    if math.isfinite(b.hi):
-        out.append(b.hi if b.hi_open else math.nextafter(b.hi, math.inf))
-    return out
+    return domain_values(b.lo, b.hi, b.lo_open, b.hi_open)
+
+
+def hostile(when: str, map_on: bool) -> list[HostileParam]:
+    """The corpus's hostile values that apply (``when``; the map-only ones with the map)."""
+    return [p for p in HOSTILE if p.when == when and (map_on or not p.map_only)]
 
 
 class Bench:
@@ -102,15 +74,6 @@ class Bench:
                 if int(now * 100) % 5 == 0:
                     h.probe.publish(sensor=m + 25.0)
             h.executor.spin_once(timeout_sec=0.002)  # re-raises anything a callback raised
-
-
-def set_one(h: Harness, name: str, value: Any) -> Any:
-    client = h.probe_node.create_client(SetParameters, "/drift_observer/set_parameters")
-    assert client.wait_for_service(timeout_sec=10.0)
-    future = client.call_async(SetParameters.Request(parameters=[_msg(name, value)]))
-    h.spin_until(future.done, 10.0, f"set {name}")
-    h.probe_node.destroy_client(client)
-    return future.result().results[0]
 
 
 def publishing(h: Harness, bench: Bench, map_on: bool) -> None:
@@ -160,26 +123,22 @@ def test_every_runtime_parameter_over_its_domain(ctx: Context, map_on: bool) -> 
                 assert set_one(h, name, original).successful
                 publishing(h, bench, map_on)
         assert tried >= 6 * len(RUNTIME)
-        # The reproducers of issue 15 and a type mismatch: rejected with the reason.
-        for name, value, reason in (
-            ("noise_ratio", 1e-300, "noise_ratio must be in [1e-12, 1e+12], got 1e-300"),
-            ("a", 0.99999999999999989, "a must be in [0, 0.99999"),
-            ("a", 0.9999999999, "a must be in [0, 0.99999"),
-            ("a", "0.5", "a must be a number (double), got a string: '0.5'"),
-        ):
-            res = set_one(h, name, value)
-            assert not res.successful and res.reason.startswith(reason), res.reason
+        # The corpus's hostile values (the reproducers of issue 15, a type mismatch, a
+        # read-only parameter): rejected with the reason, nothing changed, still publishing.
+        cases = hostile("runtime", map_on)
+        assert len(cases) >= (6 if map_on else 5)
+        for hp in cases:
+            before = h.dut.live.params
+            res = set_one(h, hp.name, hp.value)
+            assert not res.successful and re.match(hp.reason, res.reason), (hp, res.reason)
+            assert h.dut.live.params == before
+            publishing(h, bench, map_on)
         if map_on:
-            res = set_one(h, "a", 0.999995)
-            assert not res.successful and "(drift map: sensor time constant" in res.reason
-            assert set_one(h, "a", 0.99999).successful  # its bound: the learner's windows
+            assert set_one(h, "a", 0.99999).successful  # A_MAX_MAP itself is inside
         for flag in ("hold_drift", "drift_map.learning"):
             for v in (True, False):
                 assert set_one(h, flag, v).successful
                 publishing(h, bench, map_on)
-        res = set_one(h, "drift_map.speed_breakpoints", [])  # read-only: refused
-        assert not res.successful and "read-only" in res.reason
-        publishing(h, bench, map_on)
         assert not h.log.texts("error"), h.log.texts("error")
     finally:
         h.close()
@@ -226,13 +185,35 @@ def test_read_only_parameters_at_start_up(ctx: Context, map_on: bool) -> None:
     assert started >= 3 and refused >= 3
 
 
+@pytest.mark.parametrize("map_on", [False, True], ids=["map_off", "map_on"])
+def test_hostile_start_up_values_are_refused_with_the_reason(ctx: Context,
+                                                             map_on: bool) -> None:
+    """The corpus's start-up values: the node refuses to start with the words replay's
+    ``--params`` uses (Params.create), and a good node starts after each in the context."""
+    base = {**BASE, **(MAP if map_on else {})}
+    cases = hostile("startup", map_on)
+    assert len(cases) >= (4 if map_on else 0)
+    for hp in cases:
+        with pytest.raises(ValueError) as want:
+            Params.create(**{**base, hp.name: hp.value})
+        assert re.match(hp.reason, str(want.value)), (hp, str(want.value))
+        with pytest.raises(ValueError) as got:
+            make_node(ctx, {**base, hp.name: hp.value})
+        assert str(got.value) == str(want.value)
+    node = make_node(ctx, base)
+    node.close()
+    node.destroy_node()
+
+
 @pytest.mark.parametrize("how", ["-p", "params_file"])
 def test_an_empty_breakpoint_list_is_refused_by_node_and_replay(
     how: str, tmp_path: Path, ros_env: dict[str, str]
 ) -> None:
     """Issue 15 item 8: rcl cannot type ``[]``, so the node saw "not set" and started with
     the default grid, while replay refused. Both now refuse, with the same words."""
+    (hp,) = [p for p in HOSTILE if p.when == "startup" and p.value == []]
     reason = "drift_map.speed_breakpoints must have at least 2 values, got 0"
+    assert re.match(hp.reason, reason)  # the corpus's entry, end to end
     yaml_file = tmp_path / "p.yaml"
     yaml_file.write_text("drift_observer:\n  ros__parameters:\n    drift_map:\n"
                          "      enabled: true\n      speed_breakpoints: []\n")

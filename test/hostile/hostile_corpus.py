@@ -1,6 +1,7 @@
-"""The hostile-input corpus: one entry per kind of hostile file, one per command that reads it.
+"""The hostile-input corpus: one entry per kind of hostile file, one per command that reads it,
+and the node's hostile parameter values.
 
-Two tables, both meant to be extended (docs/architecture.md, "New input surfaces join the
+Three tables, all meant to be extended (docs/architecture.md, "New input surfaces join the
 corpus"):
 
 * :data:`FILES`: hostile files, each a :class:`Hostile` with the *surface* it attacks
@@ -10,10 +11,14 @@ corpus"):
 * :data:`COMMANDS`: for each surface, the command lines that read it (``{f}`` = the hostile
   file, ``{out}`` = an output path that must not exist afterwards, ``{bag}``/``{params}``
   = good inputs from :class:`Base`).
+* :data:`PARAMS`: parameter values hostile to the node (set at run time, or given at
+  start-up), each with the reason it must be refused with; plus :func:`domain_values`, the
+  points of every parameter's domain (``test/test_node_params_domain.py`` runs both).
 
 A new input surface (a file, an option that names one) adds its command lines to
 :data:`COMMANDS`; a new kind of hostile file adds a :class:`Hostile`. The suite
-(``test_hostile_files.py``) runs every pair.
+(``test_hostile_files.py``) runs every pair. A new parameter with a hostile value adds a
+:class:`HostileParam`.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -609,6 +615,71 @@ COMMANDS: dict[str, list[tuple[str, list[str]]]] = {
         ("fleet --resume", ["fleet", "{bag}", "{f}", "--resume"]),
     ],
 }
+
+# --------------------------------------------------------------------------- parameters
+
+
+@dataclass(frozen=True)
+class HostileParam:
+    """A parameter value hostile to the node (issue 15 item 3): valid-looking, or a
+    reproducer that once killed or hung it. It must be refused with a reason matching
+    ``reason`` (a regular expression, matched at the start), the node alive and unchanged.
+
+    ``when``: ``"runtime"`` (set on a running node over ``set_parameters``) or ``"startup"``
+    (``-p`` / a params file: the node refuses to start, replay's ``--params`` says the
+    same, one rule: ``Params.create``). ``map_only``: hostile with the drift map on only."""
+
+    name: str
+    value: Any
+    reason: str
+    when: str = "runtime"
+    map_only: bool = False
+
+
+#: The node's hostile parameter values, by name. The sweep of every parameter over its
+#: domain (both bounds, a point inside, the first doubles outside, NaN, inf) is
+#: :func:`domain_values`; ``test_node_params_domain.py`` runs both, map on and off.
+PARAMS: list[HostileParam] = [
+    HostileParam("noise_ratio", 1e-300,
+                 r"noise_ratio must be in \[1e-12, 1e\+12\], got 1e-300"),
+    HostileParam("a", 0.99999999999999989, r"a must be in \[0, 0\.99999"),
+    HostileParam("a", 0.9999999999, r"a must be in \[0, 0\.99999"),
+    HostileParam("a", "0.5", r"a must be a number \(double\), got a string: '0\.5'"),
+    HostileParam("a", 0.999995, r"a must be .*\(drift map: sensor time constant",
+                 map_only=True),
+    HostileParam("drift_map.speed_breakpoints", [], r".*read-only"),
+    HostileParam("drift_map.speed_breakpoints", [],
+                 r"drift_map\.speed_breakpoints must have at least 2 values, got 0",
+                 when="startup", map_only=True),
+    HostileParam("drift_map.speed_breakpoints", [1000.0, 1000.0],
+                 r"drift_map\.speed_breakpoints must be strictly increasing",
+                 when="startup", map_only=True),
+    HostileParam("drift_map.max_var", 1e300, r"drift_map\.max_var must be",
+                 when="startup", map_only=True),
+    HostileParam("drift_map.initial_var", 1e300, r"drift_map\.initial_var must be",
+                 when="startup", map_only=True),
+]
+
+
+def domain_values(lo: float, hi: float, lo_open: bool, hi_open: bool) -> list[float]:
+    """A domain's hostile and inside points: both bounds (a huge or tiny finite value for an
+    infinite or open end), a point inside, the first doubles outside, NaN and inf."""
+    import math
+
+    lo_f = lo if math.isfinite(lo) else -1e300
+    hi_f = hi if math.isfinite(hi) else 1e300
+    ins_lo = math.nextafter(lo_f, math.inf) if lo_open else lo_f
+    if lo_open and lo_f == 0.0:
+        ins_lo = 1e-300
+    ins_hi = math.nextafter(hi_f, -math.inf) if hi_open and math.isfinite(hi) else hi_f
+    mid = math.sqrt(ins_lo * ins_hi) if ins_lo > 0 else 0.5 * (ins_lo + ins_hi)
+    out = [ins_lo, mid, ins_hi, math.nan, math.inf]
+    if math.isfinite(lo):
+        out.append(lo if lo_open else math.nextafter(lo, -math.inf))
+    if math.isfinite(hi):
+        out.append(hi if hi_open else math.nextafter(hi, math.inf))
+    return out
+
 
 #: (file, command) pairs where reading the file is not the command's business: convert
 #: reads no bag (it converts recordings), so a bag given to it is refused for that reason.
