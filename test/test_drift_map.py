@@ -808,3 +808,34 @@ def test_end_to_end_with_the_synth_default_noise() -> None:
     assert r["map_rmse"] < 1.5  # no ageing: the map is the drift to noise averaging
     assert r["rmse_map"] <= 0.65 * r["rmse_obs"]
     assert r["post_map"] <= 0.5 * r["post_obs"]
+
+
+@pytest.mark.parametrize("a", [0.99999, 0.9999999, 1.0 - 1e-9])
+def test_the_learner_stays_bounded_up_to_a_max(a: float) -> None:
+    """A_MAX_MAP (0.99999) is a conservative bound (core/params.py): nothing numerical goes
+    wrong above it, up to A_MAX = 1 - 1e-9. A random walk over a 20 x 20 grid with noisy
+    sensor samples: values finite within ±value_limit, variances in [VAR_MIN, max_var], no
+    block dropped, and the learner's memory (its delayed points) is d whatever a is."""
+    from drift_observer.core.drift_map import VAR_MIN, MapLearner
+    from drift_observer.core.params import A_MAX, A_MAX_MAP
+
+    assert A_MAX_MAP < a <= A_MAX or a == A_MAX_MAP
+    rng = np.random.default_rng(0)
+    n = 4000
+    m = DriftMap(list(np.linspace(1000, 3000, 20)), list(np.linspace(5, 45, 20)),
+                 value_limit=5000.0)
+    learner = MapLearner(m, a=a, delay_steps=5)
+    speed = np.clip(2000 + np.cumsum(rng.normal(0, 15, n)), 1000, 3000)
+    fuel = np.clip(25 + np.cumsum(rng.normal(0, 0.3, n)), 5, 45)
+    y = np.full(n, np.nan)
+    y[::2] = 310.0 + rng.normal(0, 2, n)[::2]
+    for i in range(0, n, 400):
+        s = slice(i, i + 400)
+        est, _ = learner.run(np.full(400, 10.0), np.full(400, 300.0), y[s], speed[s], fuel[s])
+        assert not np.any(np.isinf(est))
+    learned = m.learned
+    assert learned.sum() > 10 and learner.numeric_skips == 0
+    v, var = m.values[learned], m.variances[learned]
+    assert np.all(np.isfinite(v)) and np.all(np.abs(v) <= 5000.0)
+    assert np.all(var >= VAR_MIN) and np.all(var <= m.settings.max_var)
+    assert learner._hist_s.size == 5  # the d delayed operating points, not d + lag

@@ -83,11 +83,21 @@ A_MAX = 1.0 - 1e-9
 #: Smallest and largest ``noise_ratio``.
 NOISE_RATIO_MIN = 1e-12
 NOISE_RATIO_MAX = 1e12
-#: With the drift map: the map learner keeps ``d + L`` operating points, ``L = round(-1 /
-#: ln a)`` the sensor's time constant in steps (core/drift_map.py); ``L`` is at most this,
-#: so the history is bounded (about 17 MB), which makes ``a`` at most :data:`A_MAX_MAP`.
+#: With the drift map: the longest sensor time constant, ``round(-1 / ln a)`` steps
+#: (``drift_map.lag_steps``), the map accepts; it is ``lag_steps(A_MAX_MAP)``.
 MAP_MAX_LAG_STEPS = 100_000
 #: Largest ``a`` with the drift map: ``lag_steps(0.99999)`` is 100000 (a test checks it).
+#:
+#: A conservative bound, not a numerical one. The map learner (``core/drift_map.py``,
+#: ``MapLearner``) carries the sensor's lag recursively (its rows ``g_k = a g_k-1 + (1 - a)
+#: h_k``) and keeps only the ``d`` delayed operating points, so no memory grows with ``a``;
+#: up to ``A_MAX`` (1 - 1e-9) the map stays finite, within ±valid_range span, with variances
+#: in [VAR_MIN, max_var] and no dropped block. What goes wrong near 1 is learning itself: a
+#: lag of 1e5 steps (2.8 h at 10 Hz; a NOx sensor has about 1 s) is far longer than a node's
+#: memory (``sqrt(measurement_var / process_var)``, about 91 steps by default), so the sensor
+#: cannot tell the operating points apart and the map learns next to nothing, while every
+#: node visited in the last ~21 / (1 - a) steps stays in the learner's active set (each
+#: block's solve grows with it). The bound keeps the map to sensors it can learn from.
 A_MAX_MAP = 0.99999
 
 #: The node's read-only QoS parameter (declared by the node, not part of :class:`Params`).
