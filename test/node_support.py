@@ -216,12 +216,20 @@ def param_msg(name: str, value: Any) -> ParameterMsg:
     return ParameterMsg(name=name, value=v)
 
 
-def call(h: Harness, srv: Any, name: str, request: Any, node: str = "/drift_observer") -> Any:
-    """Call the service ``<node>/<name>`` of type ``srv`` from the probe node; its response."""
+def call(h: Harness, srv: Any, name: str, request: Any, node: str = "/drift_observer",
+         spin: Callable[[Callable[[], bool], float], None] | None = None) -> Any:
+    """Call the service ``<node>/<name>`` of type ``srv`` from the probe node; its response.
+
+    ``spin(done, timeout)`` spins the executor until ``done()`` (default: spin only; a test
+    that keeps inputs flowing meanwhile passes its own)."""
     client = h.probe_node.create_client(srv, f"{node}/{name}")
     assert client.wait_for_service(timeout_sec=10.0)
     future = client.call_async(request)
-    h.spin_until(future.done, 10.0, name)
+    if spin is None:
+        h.spin_until(future.done, 10.0, name)
+    else:
+        spin(future.done, 10.0)
+        assert future.done(), f"no answer from {name} within 10 s"
     h.probe_node.destroy_client(client)
     return future.result()
 

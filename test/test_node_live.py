@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import re
 import time
+from collections.abc import Callable
 from typing import Any
 
 import pytest
@@ -36,11 +37,13 @@ def truth(t: float) -> float:
 
 
 def feed(h: Harness, seconds: float, lag: Lag, sensor: bool = True, model: bool = True,
-         model_hz: float = 100.0, sensor_hz: float = 20.0) -> None:
-    """Publish model (= truth - drift) and lagged, delayed sensor on wall time."""
+         model_hz: float = 100.0, sensor_hz: float = 20.0,
+         until: Callable[[], bool] | None = None) -> None:
+    """Publish model (= truth - drift) and lagged, delayed sensor on wall time, for
+    ``seconds`` (or until ``until()`` is true, if given, at most ``seconds``)."""
     end = time.monotonic() + seconds
     next_m = next_s = time.monotonic()
-    while (now := time.monotonic()) < end:
+    while (now := time.monotonic()) < end and not (until is not None and until()):
         y = lag(now, truth(now))
         if model and now >= next_m:
             h.probe.publish(model=truth(now) - DRIFT)
@@ -56,8 +59,12 @@ def test_converges_tracks_truth_and_retunes_over_services(ctx: Context) -> None:
     try:
         lag = Lag(FAST["a"], FAST["sample_period"], FAST["tau"])
         h.spin_until(lambda: h.probe.pub_model.get_subscription_count() > 0, 10, "discovery")
-        feed(h, 4.0, lag)
         p = h.probe
+        # 4 s of inputs, and on a loaded machine on until the node has stepped 40 times
+        # with a full second of estimates (its steps, not the wall time, are what converge)
+        feed(h, 4.0, lag)
+        feed(h, 30.0, lag, until=lambda: len(p.drift) > 40 and sum(
+            t > time.monotonic() - 1.0 for t, _ in p.estimate) > 50)
         assert len(p.drift) > 40 and len(p.aligned) == len(p.drift)
         assert abs(p.drift[0]) < 10  # started from initial_drift 0 ...
         assert abs(p.drift[-1] - DRIFT) < 1.0  # ... and converged to the true drift
@@ -65,36 +72,42 @@ def test_converges_tracks_truth_and_retunes_over_services(ctx: Context) -> None:
         recent = [abs(v - truth(t)) for t, v in p.estimate if t > time.monotonic() - 1.0]
         assert max(first) > 15 and len(recent) > 50 and max(recent) < 2.0
 
+        def fed(srv: Any, name: str, request: Any) -> Any:
+            """A service call with the inputs flowing meanwhile (as a bench's would be): on
+            a loaded machine the calls take long, and a gap of inputs moved the drift."""
+            return call(h, srv, name, request, spin=lambda done, timeout: feed(
+                h, timeout, lag, until=done))
+
         # Rejections change nothing; the reason names the domain / the max_delay limit.
-        r = call(h, SetParameters, "set_parameters",
-                 SetParameters.Request(parameters=[pmsg("a", 1.5)]))
+        r = fed(SetParameters, "set_parameters",
+                SetParameters.Request(parameters=[pmsg("a", 1.5)]))
         assert not r.results[0].successful
         assert r.results[0].reason == "a must be in [0, 0.999999999], got 1.5"
-        r = call(h, SetParameters, "set_parameters",
-                 SetParameters.Request(parameters=[pmsg("tau", 9.0)]))
+        r = fed(SetParameters, "set_parameters",
+                SetParameters.Request(parameters=[pmsg("tau", 9.0)]))
         tau_reason = "tau must be in [0, 5] s (max_delay), got 9.0"
         assert not r.results[0].successful and r.results[0].reason == tau_reason
-        r = call(h, SetParametersAtomically, "set_parameters_atomically",
-                 SetParametersAtomically.Request(parameters=[pmsg("a", 0.5), pmsg("tau", 9.0)]))
+        r = fed(SetParametersAtomically, "set_parameters_atomically",
+                SetParametersAtomically.Request(parameters=[pmsg("a", 0.5), pmsg("tau", 9.0)]))
         assert not r.result.successful and r.result.reason == tau_reason
-        r = call(h, SetParameters, "set_parameters",
-                 SetParameters.Request(parameters=[pmsg("sample_period", 0.2)]))
+        r = fed(SetParameters, "set_parameters",
+                SetParameters.Request(parameters=[pmsg("sample_period", 0.2)]))
         assert not r.results[0].successful
         assert r.results[0].reason == "Trying to set a read-only parameter: sample_period."
         assert h.dut.live.observer.a == 0.8 and h.dut.live.observer.delay_steps == 4
 
         # An integer for a double (what `ros2 param set noise_ratio 2` sends) is accepted.
-        r = call(h, SetParameters, "set_parameters",
-                 SetParameters.Request(parameters=[pmsg("noise_ratio", 2)]))
+        r = fed(SetParameters, "set_parameters",
+                SetParameters.Request(parameters=[pmsg("noise_ratio", 2)]))
         assert r.results[0].successful, r.results[0].reason
-        g = call(h, GetParameters, "get_parameters", GetParameters.Request(names=["noise_ratio"]))
+        g = fed(GetParameters, "get_parameters", GetParameters.Request(names=["noise_ratio"]))
         assert g.values[0].type == ParameterType.PARAMETER_DOUBLE
         assert g.values[0].double_value == 2.0 and h.dut.live.observer.noise_ratio == 2.0
 
         # a and tau together, atomically; theta-hat survives the retune.
         theta = h.dut.live.drift
-        r = call(h, SetParametersAtomically, "set_parameters_atomically",
-                 SetParametersAtomically.Request(parameters=[pmsg("a", 0.8), pmsg("tau", 0.25)]))
+        r = fed(SetParametersAtomically, "set_parameters_atomically",
+                SetParametersAtomically.Request(parameters=[pmsg("a", 0.8), pmsg("tau", 0.25)]))
         assert r.result.successful, r.result.reason
         obs = h.dut.live.observer
         assert obs.delay_steps == 5 and obs.a == 0.8 and obs.initialized
