@@ -6,16 +6,16 @@ from __future__ import annotations
 import math
 import re
 import time
-from collections.abc import Iterator
+from collections.abc import Callable
 from typing import Any
 
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from node_support import Harness, Lag, ros_context  # noqa: E402
-from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402
-from rcl_interfaces.msg import ParameterType, ParameterValue  # noqa: E402
+from node_support import FAST, Harness, Lag, call, set_params  # noqa: E402
+from node_support import param_msg as pmsg  # noqa: E402
+from rcl_interfaces.msg import ParameterType  # noqa: E402
 from rcl_interfaces.srv import (  # noqa: E402
     GetParameters,
     SetParameters,
@@ -30,26 +30,20 @@ from drift_observer.ros.node import INPUT_DEPTH, SIM_INPUT_DEPTH  # noqa: E402
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 DRIFT = 25.0
-FAST = {"sample_period": 0.05, "a": 0.8, "tau": 0.2, "model_timeout": 0.3,
-        "sensor_timeout": 0.5}
 
 
 def truth(t: float) -> float:
     return 100.0 + 15.0 * math.sin(2 * math.pi * 0.1 * t)
 
 
-@pytest.fixture
-def ctx() -> Iterator[Context]:
-    with ros_context() as c:
-        yield c
-
-
 def feed(h: Harness, seconds: float, lag: Lag, sensor: bool = True, model: bool = True,
-         model_hz: float = 100.0, sensor_hz: float = 20.0) -> None:
-    """Publish model (= truth - drift) and lagged, delayed sensor on wall time."""
+         model_hz: float = 100.0, sensor_hz: float = 20.0,
+         until: Callable[[], bool] | None = None) -> None:
+    """Publish model (= truth - drift) and lagged, delayed sensor on wall time, for
+    ``seconds`` (or until ``until()`` is true, if given, at most ``seconds``)."""
     end = time.monotonic() + seconds
     next_m = next_s = time.monotonic()
-    while (now := time.monotonic()) < end:
+    while (now := time.monotonic()) < end and not (until is not None and until()):
         y = lag(now, truth(now))
         if model and now >= next_m:
             h.probe.publish(model=truth(now) - DRIFT)
@@ -60,34 +54,17 @@ def feed(h: Harness, seconds: float, lag: Lag, sensor: bool = True, model: bool 
         h.executor.spin_once(timeout_sec=0.002)
 
 
-def call(h: Harness, srv: Any, name: str, request: Any) -> Any:
-    client = h.probe_node.create_client(srv, f"/drift_observer/{name}")
-    assert client.wait_for_service(timeout_sec=10.0)
-    future = client.call_async(request)
-    h.spin_until(future.done, 10.0, name)
-    h.probe_node.destroy_client(client)
-    return future.result()
-
-
-def pmsg(name: str, value: Any) -> ParameterMsg:
-    if isinstance(value, bool):
-        v = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
-    elif isinstance(value, int):
-        v = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
-    elif isinstance(value, float):
-        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-    else:
-        v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
-    return ParameterMsg(name=name, value=v)
-
-
 def test_converges_tracks_truth_and_retunes_over_services(ctx: Context) -> None:
     h = Harness(ctx, FAST)
     try:
         lag = Lag(FAST["a"], FAST["sample_period"], FAST["tau"])
         h.spin_until(lambda: h.probe.pub_model.get_subscription_count() > 0, 10, "discovery")
-        feed(h, 4.0, lag)
         p = h.probe
+        # 4 s of inputs, and on a loaded machine on until the node has stepped 40 times
+        # with a full second of estimates (its steps, not the wall time, are what converge)
+        feed(h, 4.0, lag)
+        feed(h, 30.0, lag, until=lambda: len(p.drift) > 40 and sum(
+            t > time.monotonic() - 1.0 for t, _ in p.estimate) > 50)
         assert len(p.drift) > 40 and len(p.aligned) == len(p.drift)
         assert abs(p.drift[0]) < 10  # started from initial_drift 0 ...
         assert abs(p.drift[-1] - DRIFT) < 1.0  # ... and converged to the true drift
@@ -95,36 +72,42 @@ def test_converges_tracks_truth_and_retunes_over_services(ctx: Context) -> None:
         recent = [abs(v - truth(t)) for t, v in p.estimate if t > time.monotonic() - 1.0]
         assert max(first) > 15 and len(recent) > 50 and max(recent) < 2.0
 
+        def fed(srv: Any, name: str, request: Any) -> Any:
+            """A service call with the inputs flowing meanwhile (as a bench's would be): on
+            a loaded machine the calls take long, and a gap of inputs moved the drift."""
+            return call(h, srv, name, request, spin=lambda done, timeout: feed(
+                h, timeout, lag, until=done))
+
         # Rejections change nothing; the reason names the domain / the max_delay limit.
-        r = call(h, SetParameters, "set_parameters",
-                 SetParameters.Request(parameters=[pmsg("a", 1.5)]))
+        r = fed(SetParameters, "set_parameters",
+                SetParameters.Request(parameters=[pmsg("a", 1.5)]))
         assert not r.results[0].successful
         assert r.results[0].reason == "a must be in [0, 0.999999999], got 1.5"
-        r = call(h, SetParameters, "set_parameters",
-                 SetParameters.Request(parameters=[pmsg("tau", 9.0)]))
+        r = fed(SetParameters, "set_parameters",
+                SetParameters.Request(parameters=[pmsg("tau", 9.0)]))
         tau_reason = "tau must be in [0, 5] s (max_delay), got 9.0"
         assert not r.results[0].successful and r.results[0].reason == tau_reason
-        r = call(h, SetParametersAtomically, "set_parameters_atomically",
-                 SetParametersAtomically.Request(parameters=[pmsg("a", 0.5), pmsg("tau", 9.0)]))
+        r = fed(SetParametersAtomically, "set_parameters_atomically",
+                SetParametersAtomically.Request(parameters=[pmsg("a", 0.5), pmsg("tau", 9.0)]))
         assert not r.result.successful and r.result.reason == tau_reason
-        r = call(h, SetParameters, "set_parameters",
-                 SetParameters.Request(parameters=[pmsg("sample_period", 0.2)]))
+        r = fed(SetParameters, "set_parameters",
+                SetParameters.Request(parameters=[pmsg("sample_period", 0.2)]))
         assert not r.results[0].successful
         assert r.results[0].reason == "Trying to set a read-only parameter: sample_period."
         assert h.dut.live.observer.a == 0.8 and h.dut.live.observer.delay_steps == 4
 
         # An integer for a double (what `ros2 param set noise_ratio 2` sends) is accepted.
-        r = call(h, SetParameters, "set_parameters",
-                 SetParameters.Request(parameters=[pmsg("noise_ratio", 2)]))
+        r = fed(SetParameters, "set_parameters",
+                SetParameters.Request(parameters=[pmsg("noise_ratio", 2)]))
         assert r.results[0].successful, r.results[0].reason
-        g = call(h, GetParameters, "get_parameters", GetParameters.Request(names=["noise_ratio"]))
+        g = fed(GetParameters, "get_parameters", GetParameters.Request(names=["noise_ratio"]))
         assert g.values[0].type == ParameterType.PARAMETER_DOUBLE
         assert g.values[0].double_value == 2.0 and h.dut.live.observer.noise_ratio == 2.0
 
         # a and tau together, atomically; theta-hat survives the retune.
         theta = h.dut.live.drift
-        r = call(h, SetParametersAtomically, "set_parameters_atomically",
-                 SetParametersAtomically.Request(parameters=[pmsg("a", 0.8), pmsg("tau", 0.25)]))
+        r = fed(SetParametersAtomically, "set_parameters_atomically",
+                SetParametersAtomically.Request(parameters=[pmsg("a", 0.8), pmsg("tau", 0.25)]))
         assert r.result.successful, r.result.reason
         obs = h.dut.live.observer
         assert obs.delay_steps == 5 and obs.a == 0.8 and obs.initialized
@@ -321,12 +304,6 @@ def clock_msg(sec: int, nanosec: int = 0) -> Clock:
     msg = Clock()
     msg.clock.sec, msg.clock.nanosec = sec, nanosec
     return msg
-
-
-def set_params(h: Harness, **values: Any) -> list[Any]:
-    r = call(h, SetParameters, "set_parameters",
-             SetParameters.Request(parameters=[pmsg(k, v) for k, v in values.items()]))
-    return list(r.results)
 
 
 def test_sim_time_survives_invalid_clock_and_treats_small_steps_back_as_jitter(

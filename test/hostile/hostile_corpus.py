@@ -1,18 +1,24 @@
-"""The hostile-input corpus: one entry per kind of hostile file, one per command that reads it.
+"""The hostile-input corpus: one entry per kind of hostile file, one per command that reads it,
+and the node's hostile parameter values.
 
-Two tables, both meant to be extended (docs/architecture.md, "New input surfaces join the
+Three tables, all meant to be extended (docs/architecture.md, "New input surfaces join the
 corpus"):
 
 * :data:`FILES`: hostile files, each a :class:`Hostile` with the *surface* it attacks
   (``recording`` = a command's IN: bag, .mcap, CSV, MDF; ``params`` = a params file;
-  ``map`` = a drift map file) and a function that makes it in a directory at test time.
+  ``map`` = a drift map file; ``fleet_out`` = an interrupted fleet OUT, read back by
+  ``fleet --resume``) and a function that makes it in a directory at test time.
 * :data:`COMMANDS`: for each surface, the command lines that read it (``{f}`` = the hostile
   file, ``{out}`` = an output path that must not exist afterwards, ``{bag}``/``{params}``
   = good inputs from :class:`Base`).
+* :data:`PARAMS`: parameter values hostile to the node (set at run time, or given at
+  start-up), each with the reason it must be refused with; plus :func:`domain_values`, the
+  points of every parameter's domain (``test/test_node_params_domain.py`` runs both).
 
 A new input surface (a file, an option that names one) adds its command lines to
 :data:`COMMANDS`; a new kind of hostile file adds a :class:`Hostile`. The suite
-(``test_hostile_files.py``) runs every pair.
+(``test_hostile_files.py``) runs every pair. A new parameter with a hostile value adds a
+:class:`HostileParam`.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -52,6 +59,8 @@ class Hostile:
     #: commands for which a clean success is right too (they do not read the hostile
     #: part, e.g. an optional custom_data entry); ``"*"`` = every command
     tolerated: frozenset[str] = frozenset()
+    #: a tighter bound on the peak RSS of every command reading it (MB; None: the suite's)
+    max_rss_mb: float | None = None
 
 
 # --------------------------------------------------------------------------- file kinds
@@ -299,6 +308,23 @@ def _csv_big_cell() -> str:
     return CSV_HEAD + "0.0,300,301\n0.1," + "1" * 200_000 + ",302\n"
 
 
+#: issue 15 item 7: one 200 MB line without a newline, of short fields (``1,1,1,...``).
+#: Read whole it took 430-620 MB of RSS (2.7 GB and 18 s with ``--delimiter ,``); a CSV line
+#: is now read up to 1 MiB (csv_table.MAX_LINE_CHARS), so the bound is the process's own.
+HUGE_LINE_BYTES = 200 * 1024 * 1024
+HUGE_LINE_RSS_MB = 250.0
+
+
+def _csv_huge_line(d: Path, base: Base) -> Path:
+    p = d / "huge_line.csv"
+    piece = b"1," * (1 << 19)  # 1 MiB
+    with p.open("wb") as f:
+        f.write(CSV_HEAD.encode())
+        for _ in range(HUGE_LINE_BYTES // len(piece)):
+            f.write(piece)
+    return p
+
+
 def _csv_long_line() -> str:
     names = ",".join(f"c{i}" for i in range(30_000))
     return (f"# start: 2024-01-01T00:00:00Z\ntime,nox/model,nox/sensor,{names}\n"
@@ -400,6 +426,80 @@ def _mdf_time(name: str, bad: float) -> Maker:
     return make
 
 
+# --------------------------------------------------------------------------- fleet OUT
+
+
+def _fleet_row_options() -> str:
+    """summary.json's ``options`` for ``fleet BAG OUT --resume`` (so a resume gets as far as
+    reading summary.csv)."""
+    from drift_observer.cli import build_parser
+    from drift_observer.tools.fleet import options_from_args
+
+    _, parser = build_parser("fleet")
+    opts = options_from_args(parser.parse_args(["in", "out", "--resume"]))
+    return json.dumps({"options": opts.row_options()})
+
+
+def _fleet_out(json_body: bytes | None = None, csv_body: bytes | None = None,
+               special: tuple[str, str] | None = None) -> Maker:
+    """A fleet OUT (what ``--resume`` reads back): summary.json and summary.csv, good but
+    for ``json_body`` / ``csv_body``, or with ``special = (file, "fifo" | "dev_zero")``."""
+    def make(d: Path, base: Base) -> Path:
+        from drift_observer.tools.fleet import COLUMNS
+
+        p = d / "fleet_out"
+        p.mkdir()
+        bodies = {"summary.json": json_body or _fleet_row_options().encode(),
+                  "summary.csv": csv_body or (",".join(COLUMNS) + "\r\n").encode()}
+        for name, body in bodies.items():
+            if special and special[0] == name:
+                if special[1] == "fifo":
+                    os.mkfifo(p / name)
+                else:
+                    (p / name).symlink_to("/dev/zero")
+            else:
+                (p / name).write_bytes(body)
+        return p
+    return make
+
+
+def _summary_csv(row: Callable[[list[str]], list[str]] | None = None,
+                 tail: bytes = b"") -> bytes:
+    """summary.csv with one row, changed by ``row`` (a list of cells), and ``tail`` after."""
+    from drift_observer.tools.fleet import COLUMNS
+
+    cells = ["zz/good_bag", "zz", "bag", "ok", ""] + ["1"] * (len(COLUMNS) - 5)
+    cells = row(cells) if row else cells
+    return (",".join(COLUMNS) + "\r\n" + ",".join(cells) + "\r\n").encode() + tail
+
+
+def _cell(i: int, value: str) -> Callable[[list[str]], list[str]]:
+    def change(cells: list[str]) -> list[str]:
+        cells[i] = value
+        return cells
+    return change
+
+
+def _fleet_files() -> list[Hostile]:
+    from_json = {"deep_nesting": b"[" * 100_000, "int_400_digits": f"[{BIG_INT}]".encode(),
+                 "non_utf8": b'{"options": "caf\xe9"}', "not_json": b"{options",
+                 "oversize": b'"' + b"x" * (5 * 1024 * 1024) + b'"'}
+    out = [Hostile(f"fleet_json_{k}", "fleet_out", _fleet_out(json_body=v))
+           for k, v in from_json.items()]
+    out += [Hostile(f"fleet_{f.split('.')[1]}_{kind}", "fleet_out", _fleet_out(special=(f, kind)))
+            for f in ("summary.json", "summary.csv") for kind in ("fifo", "dev_zero")]
+    from_csv = {
+        "big_cell": _summary_csv(_cell(4, "x" * 200_000)),
+        "non_utf8": _summary_csv().replace(b"zz/good_bag", b"caf\xe9"),
+        "not_a_number": _summary_csv(_cell(7, "lots")),
+        "int_5000_digits": _summary_csv(_cell(7, "7" * 5000)),
+        "unclosed_quote": _summary_csv(_cell(4, '"never closed')),
+    }
+    out += [Hostile(f"fleet_csv_{k}", "fleet_out", _fleet_out(csv_body=v))
+            for k, v in from_csv.items()]
+    return out
+
+
 # --------------------------------------------------------------------------- the table
 
 
@@ -458,6 +558,7 @@ def _files() -> list[Hostile]:
         Hostile("csv_unclosed_quote", "recording",
                 _csv("quote.csv", CSV_HEAD + '0.0,"300,301\n0.1,300,301\n')),
         Hostile("csv_million_columns", "recording", _csv("cols.csv", "," * 1_000_000 + "\n")),
+        Hostile("csv_huge_line", "recording", _csv_huge_line, max_rss_mb=HUGE_LINE_RSS_MB),
         Hostile("csv_long_header", "recording", _csv("long.csv", _csv_long_line)),
         Hostile("csv_header_only", "recording", _csv("header.csv", CSV_HEAD)),
         Hostile("csv_start_year_1", "recording",
@@ -477,6 +578,8 @@ def _files() -> list[Hostile]:
         Hostile("mdf_time_nan", "recording", _mdf_time("time_nan", float("nan"))),
         Hostile("mdf_time_inf", "recording", _mdf_time("time_inf", float("inf"))),
     ]
+    # a fleet OUT that --resume reads back (summary.json, summary.csv)
+    out += _fleet_files()
     return out
 
 
@@ -491,6 +594,9 @@ COMMANDS: dict[str, list[tuple[str, list[str]]]] = {
         ("plot", ["plot", "{f}", "{out}.png"]),
         ("export", ["export", "{f}", "{out}.csv"]),
         ("convert", ["convert", "{f}", "{out}"]),
+        # play reads the whole bag before rclpy starts (a hostile bag: one line, no DDS);
+        # the rate only keeps a bag the corpus tolerates from taking its 30 s
+        ("play", ["play", "{f}", "--rate", "1e6"]),
     ],
     "params": [
         ("replay --params", ["replay", "{bag}", "{out}", "--params", "{f}"]),
@@ -504,7 +610,76 @@ COMMANDS: dict[str, list[tuple[str, list[str]]]] = {
     "map": [
         ("replay --map-in", ["replay", "{bag}", "{out}", "--drift-map", "--map-in", "{f}"]),
     ],
+    # what `fleet --resume` reads back from an interrupted OUT; refused before any cluster
+    "fleet_out": [
+        ("fleet --resume", ["fleet", "{bag}", "{f}", "--resume"]),
+    ],
 }
+
+# --------------------------------------------------------------------------- parameters
+
+
+@dataclass(frozen=True)
+class HostileParam:
+    """A parameter value hostile to the node (issue 15 item 3): valid-looking, or a
+    reproducer that once killed or hung it. It must be refused with a reason matching
+    ``reason`` (a regular expression, matched at the start), the node alive and unchanged.
+
+    ``when``: ``"runtime"`` (set on a running node over ``set_parameters``) or ``"startup"``
+    (``-p`` / a params file: the node refuses to start, replay's ``--params`` says the
+    same, one rule: ``Params.create``). ``map_only``: hostile with the drift map on only."""
+
+    name: str
+    value: Any
+    reason: str
+    when: str = "runtime"
+    map_only: bool = False
+
+
+#: The node's hostile parameter values, by name. The sweep of every parameter over its
+#: domain (both bounds, a point inside, the first doubles outside, NaN, inf) is
+#: :func:`domain_values`; ``test_node_params_domain.py`` runs both, map on and off.
+PARAMS: list[HostileParam] = [
+    HostileParam("noise_ratio", 1e-300,
+                 r"noise_ratio must be in \[1e-12, 1e\+12\], got 1e-300"),
+    HostileParam("a", 0.99999999999999989, r"a must be in \[0, 0\.99999"),
+    HostileParam("a", 0.9999999999, r"a must be in \[0, 0\.99999"),
+    HostileParam("a", "0.5", r"a must be a number \(double\), got a string: '0\.5'"),
+    HostileParam("a", 0.999995, r"a must be .*\(drift map: sensor time constant",
+                 map_only=True),
+    HostileParam("drift_map.speed_breakpoints", [], r".*read-only"),
+    HostileParam("drift_map.speed_breakpoints", [],
+                 r"drift_map\.speed_breakpoints must have at least 2 values, got 0",
+                 when="startup", map_only=True),
+    HostileParam("drift_map.speed_breakpoints", [1000.0, 1000.0],
+                 r"drift_map\.speed_breakpoints must be strictly increasing",
+                 when="startup", map_only=True),
+    HostileParam("drift_map.max_var", 1e300, r"drift_map\.max_var must be",
+                 when="startup", map_only=True),
+    HostileParam("drift_map.initial_var", 1e300, r"drift_map\.initial_var must be",
+                 when="startup", map_only=True),
+]
+
+
+def domain_values(lo: float, hi: float, lo_open: bool, hi_open: bool) -> list[float]:
+    """A domain's hostile and inside points: both bounds (a huge or tiny finite value for an
+    infinite or open end), a point inside, the first doubles outside, NaN and inf."""
+    import math
+
+    lo_f = lo if math.isfinite(lo) else -1e300
+    hi_f = hi if math.isfinite(hi) else 1e300
+    ins_lo = math.nextafter(lo_f, math.inf) if lo_open else lo_f
+    if lo_open and lo_f == 0.0:
+        ins_lo = 1e-300
+    ins_hi = math.nextafter(hi_f, -math.inf) if hi_open and math.isfinite(hi) else hi_f
+    mid = math.sqrt(ins_lo * ins_hi) if ins_lo > 0 else 0.5 * (ins_lo + ins_hi)
+    out = [ins_lo, mid, ins_hi, math.nan, math.inf]
+    if math.isfinite(lo):
+        out.append(lo if lo_open else math.nextafter(lo, -math.inf))
+    if math.isfinite(hi):
+        out.append(hi if hi_open else math.nextafter(hi, math.inf))
+    return out
+
 
 #: (file, command) pairs where reading the file is not the command's business: convert
 #: reads no bag (it converts recordings), so a bag given to it is refused for that reason.
