@@ -18,9 +18,10 @@ stamps it with exactly its log time.
 
 ``--loop`` starts over at the end (the clock then jumps back, like ``ros2 bag play --loop``).
 ``--wait-subscribers N`` holds the start until every topic that has subscribers (with
-``--clock``, /clock too) has N matched subscribers (topics nobody subscribes to are left out once the counts have been steady for
-:data:`SETTLE_S`; at most ``--wait-timeout`` s, default 60; then it warns on stderr, naming
-the topics still short of subscribers, and plays anyway), ``--delay S`` for S more seconds
+``--clock``, /clock too) has N matched subscribers (topics nobody subscribes to are left out
+once the counts have been steady for :data:`SETTLE_S`; at most ``--wait-timeout`` s, default
+60; then it warns on stderr, naming the topics still short of subscribers, and plays anyway),
+``--delay S`` for S more seconds
 (the clock stays at the bag's start meanwhile). Ctrl-C and SIGTERM stop cleanly. rclpy is
 imported inside :func:`run` only, so the other commands stay ROS-free.
 
