@@ -412,13 +412,26 @@ def test_reset_service_and_hold_drift(ctx: Context, tmp_path: Any) -> None:
         assert level == 1 and msg == "drift held (hold_drift is true): no sensor updates"
         assert values["hold_drift"] == "true"
         # ~/reset: θ̂ back to initial_drift, delay line cleared, checkpoint rewritten.
+        # The state is taken as the reset leaves it: the node's next step (50 ms later; on a
+        # loaded machine before the response reaches us) starts the observer again from the
+        # inputs it holds, as it should.
         before = h.dut.live.drift
+        live, at_reset = h.dut.live, []
+        real_reset = live.reset
+
+        def spied_reset() -> str:
+            text = real_reset()
+            at_reset.append((live.drift, live.observer.initialized))
+            return text
+
+        live.reset = spied_reset  # type: ignore[method-assign]
         resp = call(h, Trigger, "reset", Trigger.Request())
         assert resp.success
         assert resp.message == (
             f"drift {before:g} -> 2 ppm (initial_drift); delay line and start-up state "
             f"cleared; drift_std restarted; checkpoint written to {state}")
-        assert h.dut.live.drift == 2.0 and not h.dut.live.observer.initialized
+        assert at_reset == [(2.0, False)]
+        assert h.dut.live.drift == 2.0  # held (hold_drift): the steps since leave it
         import json
 
         assert json.loads(state.read_text())["drift"] == 2.0
