@@ -18,6 +18,12 @@ machine load:
   process receives while it publishes ``nox/model`` and ``nox/sensor`` at 50 Hz (DDS on
   loopback, ROS_DOMAIN_ID claimed in 80..89).
 
+Bytecode: both trees run with ``PYTHONDONTWRITEBYTECODE`` removed from the environment, so
+the first round writes ``__pycache__`` and later ones load it, as after any ``pip install``
+(which compiles the modules); this project's machine sets the variable, and with it
+(``--no-pyc``) every start compiles every module of the package, which weighs the larger
+current tree by ~0.1 s.
+
 Goals (issue 16): ``--help`` <= 0.3 s, every command's imports <= 0.6 s, the node's first
 estimate no later than 0.1.0's. The ratios printed are current / baseline.
 """
@@ -40,8 +46,10 @@ HELP_GOAL_S = 0.3
 IMPORT_GOAL_S = 0.6
 
 
-def _env(tree: Path) -> dict[str, str]:
+def _env(tree: Path, bytecode: bool = True) -> dict[str, str]:
     env = dict(os.environ)
+    if bytecode:  # as after any pip install: modules compiled once, not on every start
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
     env["PYTHONPATH"] = str(tree)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env.pop("ROS_STATIC_PEERS", None)
@@ -131,6 +139,9 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="processes per figure (default 3)")
     ap.add_argument("--no-node", action="store_true", help="skip the node's first estimate")
     ap.add_argument("--median", action="store_true", help="medians instead of the best runs")
+    ap.add_argument("--no-pyc", action="store_true",
+                    help="keep PYTHONDONTWRITEBYTECODE from the environment (every module is "
+                         "then compiled on every start, the package's own included)")
     args = ap.parse_args()
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     sys.path.insert(0, str(ROOT))
@@ -144,7 +155,7 @@ def main() -> int:
                                  check=True, capture_output=True).stdout
         subprocess.run(["tar", "-x", "-C", str(base)], input=archive, check=True)
         trees = {"0.1.0" if args.baseline == BASELINE else args.baseline: base, "current": ROOT}
-        envs = {k: _env(v) for k, v in trees.items()}
+        envs = {k: _env(v, not args.no_pyc) for k, v in trees.items()}
         names = list(trees)
         bag = Path(tmp) / "bench10"
         subprocess.run([sys.executable, "-c", _MAIN, "synth", str(bag), "--scenario",
