@@ -25,6 +25,7 @@ pytest.importorskip("distributed")
 import distributed
 import psutil
 from _fleet import bad_recordings, children_of, env_for_cli, local_cluster, synth
+from _signals import as_from_a_terminal
 
 from drift_observer.tools.fleet import FleetOptions, read_summary, run_fleet
 
@@ -85,10 +86,12 @@ def test_signal_leaves_finished_rows_nothing_running_and_resume_completes(
         long_benches: Path, tmp_path: Path, client: Any, sig: signal.Signals, code: int) -> None:
     benches = long_benches
     out = tmp_path / "out"
+    # Ctrl-C goes to the process group; started as from a terminal (SIGINT at its default,
+    # also when the suite itself runs under nohup, where fleet keeps an ignored SIGINT).
     proc = subprocess.Popen([*FLEET, str(benches), str(out), "--workers", "1",
                              "--keep-outputs"], env=env_for_cli(), text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True)  # Ctrl-C: to the process group
+                            start_new_session=True, preexec_fn=as_from_a_terminal)
     try:
         _wait_rows(out / "summary.csv", 2, proc, timeout=240)
         kids = children_of(proc.pid)
