@@ -72,3 +72,14 @@ def continuous_bench(
     x = lfilter([1.0 - al], [1.0, -al], u - u[0]) + u[0]
     g = np.arange(0, n, fine)
     return (tr - theta)[g], x[g] + rng.normal(0.0, noise, g.size)
+
+
+def lagged_sensor(truth: np.ndarray, a: float, d: int) -> np.ndarray:
+    """The sensor of the paper's model (eqs. 1-2) on the step grid, written independently:
+    y_k = a y_k-1 + (1 - a) truth_{k-d}, starting in steady state (no noise)."""
+    y = np.empty(truth.size)
+    prev = truth[0]
+    for k in range(truth.size):
+        prev = a * prev + (1.0 - a) * truth[max(k - d, 0)]
+        y[k] = prev
+    return y

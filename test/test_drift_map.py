@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from _arrays import lagged_sensor
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -337,17 +338,6 @@ def test_lag_steps() -> None:
 
 
 # --------------------------------------------------------------------------- the learner
-
-
-def lagged_sensor(truth: np.ndarray, a: float, d: int) -> np.ndarray:
-    """The sensor of the paper's model (eqs. 1-2) on the step grid, written independently:
-    y_k = a y_k-1 + (1 - a) truth_{k-d}, starting in steady state."""
-    y = np.empty(truth.size)
-    prev = truth[0]
-    for k in range(truth.size):
-        prev = a * prev + (1.0 - a) * truth[max(k - d, 0)]
-        y[k] = prev
-    return y
 
 
 def run_learner(lr: MapLearner, theta: np.ndarray, model: np.ndarray, sensor: np.ndarray,

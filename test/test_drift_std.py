@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _arrays import lagged_sensor
 
 from drift_observer.core.drift_std import LAGS, DriftStd, als_weights
 from drift_observer.core.estimator import (
@@ -300,13 +301,7 @@ def test_band_tracks_the_error_after_a_start_transient() -> None:
     truth = 400.0 + 100.0 * np.sin(k / 50.0)
     drift = 15.0 + 2.0 * np.sin(2 * np.pi * k / n)
     model = truth - drift
-    delayed = np.concatenate((np.full(d, truth[0]), truth[:-d]))
-    y = np.empty(n)
-    prev = truth[0]
-    for i in range(n):
-        prev = a * prev + (1 - a) * delayed[i]
-        y[i] = prev
-    sensor = y + rng.normal(0.0, 3.0, n)
+    sensor = lagged_sensor(truth, a, d) + rng.normal(0.0, 3.0, n)
     obs = DriftObserver(a=a, delay_steps=d, noise_ratio=rho)
     ds = DriftStd(a, rho, window=1000)
     assert 0 < ds.warmup_updates <= 1000

@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 import pytest
+from _arrays import lagged_sensor
 
 from drift_observer.core.drift_map import DriftMap
 from drift_observer.core.params import Params
@@ -72,13 +73,7 @@ def bench(kind: str, seed: int) -> dict[str, object]:
     else:
         theta = 15.0 + 8.0 * np.sin(2.0 * np.pi * k / N)
     model = truth - theta + rng.normal(0.0, 1.0, N)
-    delayed = np.concatenate((np.full(D, truth[0]), truth[:-D]))
-    y = np.empty(N)
-    prev = truth[0]
-    for i in range(N):
-        prev = A * prev + (1.0 - A) * delayed[i]
-        y[i] = prev
-    sensor = y + rng.normal(0.0, 3.0, N)
+    sensor = lagged_sensor(truth, A, D) + rng.normal(0.0, 3.0, N)
     return {"speed": speed, "fuel": fuel, "truth": truth, "model": model, "sensor": sensor,
             "node_map": node_map + ageing[-1]}
 
