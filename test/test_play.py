@@ -6,6 +6,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -80,22 +81,31 @@ def test_play_with_clock(tmp_path: Path, ros_env: dict[str, str]) -> None:
         assert (mw[-1] - mw[0]) == pytest.approx((end - start) / 1e9 / 2.0, rel=0.25)
 
 
-def test_ctrl_c_stops_cleanly(tmp_path: Path, ros_env: dict[str, str]) -> None:
+@contextlib.contextmanager
+def _playing(tmp_path: Path, env: dict[str, str],
+             preexec: Callable[[], None]) -> Iterator[subprocess.Popen[str]]:
+    """``play --clock`` of a 60 s bag, started with ``preexec`` and 2.5 s into playing; killed
+    on the way out if the test left it running."""
     bag = tmp_path / "b.mcap"
     write_scenario_bag(bag, Scenario(duration=60.0, seed=1))
-    proc = subprocess.Popen([*CLI, "play", str(bag), "--clock"], env=ros_env,
+    proc = subprocess.Popen([*CLI, "play", str(bag), "--clock"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=as_from_a_terminal)
+                            preexec_fn=preexec)
     try:
         with contextlib.suppress(subprocess.TimeoutExpired):
             proc.wait(timeout=2.5)
-        assert proc.poll() is None  # still playing
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=10)
+        yield proc
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
+
+
+def test_ctrl_c_stops_cleanly(tmp_path: Path, ros_env: dict[str, str]) -> None:
+    with _playing(tmp_path, ros_env, as_from_a_terminal) as proc:
+        assert proc.poll() is None  # still playing
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10)
     assert proc.returncode in (0, 130)
     assert "Traceback" not in err and "published" in err
 
@@ -152,24 +162,13 @@ def test_sigint_stops_play_even_if_inherited_as_ignored(tmp_path: Path,
     installs its handler regardless (SIGHUP stays ignored)."""
     from _signals import as_under_nohup
 
-    bag = tmp_path / "b.mcap"
-    write_scenario_bag(bag, Scenario(duration=60.0, seed=1))
-    proc = subprocess.Popen([*CLI, "play", str(bag), "--clock"], env=ros_env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=as_under_nohup)
-    try:
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(timeout=2.5)
+    with _playing(tmp_path, ros_env, as_under_nohup) as proc:
         proc.send_signal(signal.SIGHUP)
         with contextlib.suppress(subprocess.TimeoutExpired):
             proc.wait(timeout=0.5)
         assert proc.poll() is None  # still playing: SIGHUP ignored
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
     assert proc.returncode == 0, err
     assert "Traceback" not in err and "published" in err
 
