@@ -19,7 +19,8 @@ from std_msgs.msg import Float64, Float64MultiArray
 class Recorder:
     """Records Float64 topics as (topic, value, wall time, latest /clock ns) and /clock."""
 
-    def __init__(self, ctx: Context, topics: list[str], arrays: list[str] | None = None) -> None:
+    def __init__(self, ctx: Context, topics: list[str], arrays: list[str] | None = None,
+                 clock: bool = True) -> None:
         self.node = rclpy.create_node("recorder", context=ctx)
         self.messages: list[tuple[str, float, float, int]] = []
         self.clock: list[tuple[int, float]] = []  # (clock ns, wall time)
@@ -30,7 +31,8 @@ class Recorder:
             self.node.create_subscription(Float64, t, self._cb(t), qos)
         for t in arrays or []:
             self.node.create_subscription(Float64MultiArray, t, self.arrays[t].append, 10)
-        self.node.create_subscription(Clock, "/clock", self._on_clock, qos)
+        if clock:  # without: /clock's subscribers are the device's under test alone
+            self.node.create_subscription(Clock, "/clock", self._on_clock, qos)
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.node)
 
@@ -56,10 +58,11 @@ class Recorder:
 
 
 @contextmanager
-def recorder(topics: list[str], arrays: list[str] | None = None) -> Iterator[Recorder]:
+def recorder(topics: list[str], arrays: list[str] | None = None,
+             clock: bool = True) -> Iterator[Recorder]:
     ctx = Context()
     rclpy.init(args=[], context=ctx, signal_handler_options=SignalHandlerOptions.NO)
-    rec = Recorder(ctx, topics, arrays)
+    rec = Recorder(ctx, topics, arrays, clock)
     try:
         yield rec
     finally:

@@ -58,7 +58,10 @@ def test_live_node_with_play_clock_matches_replay(tmp_path: Path,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     play: subprocess.Popen[str] | None = None
     try:
-        with recorder(["nox/drift", "nox/estimate"]) as rec:
+        # No /clock subscription of the recorder's own: play --wait-subscribers 1 then waits
+        # for the node's (a /clock the recorder alone had matched let play start before the
+        # node had it, and the node missed the first steps)
+        with recorder(["nox/drift", "nox/estimate"], clock=False) as rec:
             up = rec.spin_until(lambda: rec.node.count_publishers("nox/drift") > 0, 30.0)
             assert up, "the node did not come up"
             play = subprocess.Popen(
@@ -113,7 +116,7 @@ def test_live_node_with_the_map_matches_replay(tmp_path: Path, ros_env: dict[str
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     play: subprocess.Popen[str] | None = None
     try:
-        with recorder(list(ref), arrays=["nox/drift_map"]) as rec:
+        with recorder(list(ref), arrays=["nox/drift_map"], clock=False) as rec:  # (as above)
             up = rec.spin_until(lambda: rec.node.count_publishers("nox/estimate_map") > 0, 30.0)
             assert up, "the node did not come up"
             play = subprocess.Popen(
