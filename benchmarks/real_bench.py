@@ -18,6 +18,11 @@ replay and the node run) with the drift map on, and from its outputs:
 
 * RMSE of ``m + θ̂`` and of the map estimate ``m + Θ̂`` against the truth (the whole run, after
   the first 60 s) and their ratio (goal <= 0.6 on the op benches; <= 1 on the global ones);
+* on the op benches, the same ratio for an **oracle** map, the best any causal map can do: the
+  true map (with its ageing) at every node from 1 s after the engine first weighed it with at
+  least ``init_weight`` (the sensor has shown it by then), ``m + θ̂`` where a needed node has
+  not been seen yet. The model's white noise is in every estimate, so it bounds the ratio from
+  below too;
 * the nodes visited for at least 2 % of the run (a node's share of the interpolation weight over
   the run), how many of them learned, and the largest |learned - true| there at the end (goal
   <= 3 ppm);
@@ -166,6 +171,7 @@ def evaluate(sc: dict[str, Any], noise_ratio: float, skip_s: float = 60.0) -> di
     out["visited_2pct"] = int(np.count_nonzero(visited))
     out["learned_of_visited"] = int(np.count_nonzero(visited & dm.learned.ravel()))
     if sc["node_map"] is not None:
+        out["oracle_ratio"] = oracle_ratio(sc, dm, est, k0)
         diff = np.abs(dm.values.ravel() - sc["node_map"].ravel())[visited]
         out["map_max_abs_err"] = float(np.nanmax(diff)) if diff.size else math.nan
         out["map_rmse_visited"] = float(np.sqrt(np.nanmean(diff ** 2))) if diff.size else math.nan
@@ -178,6 +184,22 @@ def evaluate(sc: dict[str, Any], noise_ratio: float, skip_s: float = 60.0) -> di
     out["drift_std_median"] = float(np.median(batch.drift_std[ok]))
     out["drift_err_rms"] = float(np.sqrt(np.mean(err_d[ok] ** 2)))
     return out
+
+
+def oracle_ratio(sc: dict[str, Any], dm: Any, est: np.ndarray, k0: int) -> float:
+    """RMSE ratio of the oracle map (module docstring) to ``m + θ̂`` (``est``) after ``k0``."""
+    n = sc["model"].size
+    idx, w = dm.corners(sc["speed"], sc["fuel"])
+    needed = w >= dm.settings.init_weight
+    first = np.full(dm.values.size, np.iinfo(np.int64).max // 2, dtype=np.int64)
+    steps = np.broadcast_to(np.arange(n)[:, None], idx.shape)
+    np.minimum.at(first, idx[needed], steps[needed])
+    seen = first[idx] + sc["delay_steps"] + round(1.0 / sc["period"]) <= steps
+    known = np.all(seen | ~needed, axis=1)
+    oracle = np.where(known, sc["model"] + sc["theta"], est)
+    truth = sc["truth"]
+    rms_o = float(np.sqrt(np.mean((oracle - truth)[k0:] ** 2)))
+    return rms_o / float(np.sqrt(np.mean((est - truth)[k0:] ** 2)))
 
 
 def tuned_rho(sc: dict[str, Any]) -> float:
@@ -211,13 +233,16 @@ def main() -> int:
         return 0
     print(f"real-trace benches (gengine1, a {A}, tau {TAU} s, sensor noise {SENSOR_NOISE} ppm, "
           f"model noise {MODEL_NOISE} ppm; noise_ratio as tune picks it)")
-    print(f"{'rec':>6} {'drift':>8} {'rho':>9} | {'RMSE m+θ̂':>9} {'map':>6} {'ratio':>6} | "
+    print(f"{'rec':>6} {'drift':>8} {'rho':>9} | {'RMSE m+θ̂':>9} {'map':>6} {'ratio':>6} "
+          f"{'oracle':>6} | "
           f"{'learned/visited>=2%':>19} {'max|map-true|':>13} | {'drift_std cov':>13} "
           f"{'median std':>10} {'rms err':>8}")
     for r in rows:
         mx = r.get("map_max_abs_err")
+        orc = r.get("oracle_ratio")
         print(f"{r['recording']:>6} {r['drift']:>8} {r['noise_ratio']:9.2e} | "
-              f"{r['rmse_obs']:9.2f} {r['rmse_map']:6.2f} {r['ratio']:6.2f} | "
+              f"{r['rmse_obs']:9.2f} {r['rmse_map']:6.2f} {r['ratio']:6.3f} "
+              f"{'-' if orc is None else f'{orc:.3f}':>6} | "
               f"{r['learned_of_visited']:>9}/{r['visited_2pct']:<9} "
               f"{'-' if mx is None else f'{mx:.2f}':>13} | "
               f"{100 * r['drift_std_coverage']:12.1f}% {r['drift_std_median']:10.2f} "

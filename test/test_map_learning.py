@@ -10,7 +10,8 @@ transient cycle (rarely still), a NOx truth with its own dynamics, and
   to settle and the 0.2 learner learned 0 nodes, "gated 12976"), every node the engine visited
   for >= 2 % of the run is learned, within 3 ppm of the truth, and the map estimate's RMSE is
   <= 0.6 of that of m + θ̂;
-* a **global** drift: the map estimate is no worse than m + θ̂ (within 5 %).
+* a **global** drift: the map estimate is no worse than m + θ̂ (within 1 %; 1.02-1.045 before the
+  combination left θ̂'s start transient out of its evidence, eq. C of MapLearner).
 
 The sensor: delay 0.6 s, lag a = 0.85 at 10 Hz, noise 3 ppm; model noise 1 ppm.
 """
@@ -119,12 +120,12 @@ def test_op_drift_learned_at_the_tuned_small_noise_ratio(seed: int) -> None:
     assert lr.learned_steps > 0.9 * N
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_global_drift_the_map_is_no_worse(seed: int) -> None:
     b = bench("global", seed)
     _, rms = run(b, 2e-4)
     print(seed, rms)
-    assert rms["map"] <= 1.05 * rms["obs"]
+    assert rms["map"] <= 1.01 * rms["obs"]
 
 
 def test_estimate_map_stays_in_valid_range() -> None:

@@ -36,7 +36,8 @@ def inputs(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 def test_steps_equal_a_hand_loop_of_the_parts() -> None:
     """drift, aligned (eq. 26), drift_std and map value per step equal the parts looped by
     hand: skip a step without a model value, DriftObserver.step, u + theta, DriftStd.step,
-    MapLearner.run one step at a time with the sensor value only where it updated θ̂."""
+    MapLearner.run one step at a time with the sensor value only where it updated θ̂ (and
+    drift_std's warm-up as the combination's)."""
     x = inputs(1500)
     pipe = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
     got = pipe.run_steps(x["t"], x["model"], x["sensor"], x["speed"], x["fuel"])
@@ -45,6 +46,7 @@ def test_steps_equal_a_hand_loop_of_the_parts() -> None:
     ds = DriftStd(0.9, 1.0)
     dm = DriftMap(SBP, FBP)
     lr = MapLearner(dm, a=0.9, delay_steps=8)
+    lr.combine_warmup = ds.warmup_updates  # θ̂'s start transient, out of λ's evidence (eq. C)
     ref: dict[str, list[float]] = {"t": [], "drift": [], "aligned": [], "std": [], "map": []}
     for t, m, y, s, f in zip(*(x[k].tolist() for k in ("t", "model", "sensor", "speed",
                                                          "fuel"))):
@@ -234,6 +236,30 @@ def test_reset_and_reset_map_and_time_jump() -> None:
     assert pipe.drift == 5.0 and math.isnan(pipe.drift_std.value) and lr.map.coverage > 0
     assert pipe.reset_map() and lr.map.coverage == 0.0 and math.isnan(pipe.map_value)
     assert not StepPipeline.from_params(Params()).reset_map()
+
+
+def test_combination_leaves_out_the_observers_start_transient() -> None:
+    """λ (eq. C of MapLearner) takes no evidence from θ̂'s start transient: the learner's
+    warm-up is drift_std's (after a retune too), λ = 1 through it, and a reset of θ̂ starts it
+    again."""
+    x = inputs(1000)
+    pipe = StepPipeline.from_params(Params.create(noise_ratio=2e-4), drift_map=DriftMap(SBP, FBP))
+    lr = pipe.learner
+    assert lr is not None
+    assert lr.combine_warmup == pipe.drift_std.warmup_updates > 300
+    pipe.retune(noise_ratio=1.0)
+    assert lr.combine_warmup == pipe.drift_std.warmup_updates
+    pipe.retune(noise_ratio=2e-4)
+    warm = lr.combine_warmup
+    n = 32 * (warm // 32)  # whole blocks, all inside the warm-up
+    pipe.run_steps(x["t"][:n], x["model"][:n], x["sensor"][:n], x["speed"][:n], x["fuel"][:n])
+    assert lr.learned_steps > 0 and lr._lam == 1.0 and lr._cb == 0.0
+    pipe.run_steps(x["t"][n:], x["model"][n:], x["sensor"][n:], x["speed"][n:], x["fuel"][n:])
+    assert lr._cb > 0.0
+    pipe.reset(0.0)
+    assert lr._lam == 1.0 and lr._cb == 0.0 and lr._combine_seen == 0
+    with pytest.raises(ValueError, match="combine_warmup"):
+        lr.combine_warmup = -1
 
 
 class _Poisoned(DriftObserver):

@@ -528,6 +528,13 @@ class DriftMap:
         point), both ``(n, 4)``: the support rule of the module docstring, element-wise; and
         the renormalised weights ``h`` (0 off the support)."""
         unlearned = np.isnan(v)
+        if not unlearned.any():  # the usual case: the same numbers with fewer operations
+            total = ((w[:, 0] + w[:, 1]) + w[:, 2]) + w[:, 3]
+            if (total > 0.0).all():
+                hf = np.where((total != 1.0)[:, None], w / total[:, None], w)
+                terms = hf * v
+                fast: FloatArray = ((terms[:, 0] + terms[:, 1]) + terms[:, 2]) + terms[:, 3]
+                return fast, hf
         pos = w > 0.0
         used = pos & ~unlearned
         missing = (pos & unlearned & (w >= self._settings.init_weight)).any(axis=1)
@@ -938,6 +945,21 @@ class MapLearner:
     (blocks completed at earlier steps), the same for any way the steps are cut into calls, so
     the node (one step per call) and replay (thousands) give the same numbers.
 
+    Combination with θ̂ (forecast combination, Bates and Granger 1969; docs/drift-map.md). Where
+    the drift does not depend on the operating point the map only adds its estimation noise to
+    what θ̂ has, so the estimate is ``Θ̃_k = λ Θ̂_k + (1 - λ) θ̂_k`` (E), with ``λ`` the
+    least-squares weight of the two predictions of each sensor sample: the map's (M2) before the
+    block's update, ``ŷ``, and ``z_o``, the same lag fed with ``m_{k-d} + θ̂_{k-d}``::
+
+        λ = clip(Σ e_o (ŷ - z_o) / Σ (ŷ - z_o)², 0, 1),   e_o = y - z_o                 (C)
+
+    exponentially weighted over :data:`_COMBINE_WINDOW` samples and updated per block (the
+    sensor noise cancels in ``ŷ - z_o``). The first :attr:`combine_warmup` samples after the
+    observer starts (its start transient, ``DriftStd.warmup_updates``) are left out of the sums,
+    ``λ = 1`` meanwhile: θ̂ is still converging then, and the transient's large differences would
+    hold λ up for a whole window after θ̂ has converged (on a global drift the map estimate was
+    1-4 % worse than ``m + θ̂`` for that).
+
     Cost: per block a handful of numpy operations on ``B x |A|`` arrays (``|A|`` about 4-12
     nodes), independent of the grid's size but for an O(N M) scaling of the carried weights.
 
@@ -995,6 +1017,8 @@ class MapLearner:
         self._ca = 0.0  # the sums of eq. (C)
         self._cb = 0.0
         self._lam = 1.0  # λ of eq. (E)
+        self._combine_seen = 0  # sensor samples since the observer (re)started
+        self._combine_warmup = 0
         #: Steps seen.
         self.steps = 0
         #: Steps whose sensor sample entered the map.
@@ -1068,6 +1092,24 @@ class MapLearner:
     def pending_steps(self) -> int:
         """Steps waiting for the current block to complete."""
         return self._n_pending
+
+    @property
+    def combine_warmup(self) -> int:
+        """Sensor samples after the observer (re)starts left out of λ's sums (eq. C)."""
+        return self._combine_warmup
+
+    @combine_warmup.setter
+    def combine_warmup(self, n: int) -> None:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"combine_warmup must be an integer >= 0, got {n!r}")
+        self._combine_warmup = int(n)
+
+    def observer_restarted(self) -> None:
+        """The observer's θ̂ started again (reset): λ's evidence is forgotten, λ = 1 through
+        the new start transient (eq. C). The map and the carried prediction are kept."""
+        self._ca = self._cb = 0.0
+        self._lam = 1.0
+        self._combine_seen = 0
 
     @property
     def counters(self) -> dict[str, int]:
@@ -1277,7 +1319,8 @@ class MapLearner:
         self._z = z_end
         self._g = g_end
         self._zo = float(zo[-1])
-        if ny:
+        self._combine_seen += ny
+        if ny and self._combine_seen > self._combine_warmup:
             yv = y[have_y]
             e_obs = yv - zo[have_y]
             diff = pred[have_y] - zo[have_y]  # = e_obs - e_map: the sensor noise cancels

@@ -195,6 +195,8 @@ class StepPipeline:
         self.observer = observer
         self.drift_std = DriftStd(observer.a, observer.noise_ratio, drift_std_window)
         self.learner = learner
+        if learner is not None:  # θ̂'s start transient is kept out of the combination (eq. C)
+            learner.combine_warmup = self.drift_std.warmup_updates
         #: While True the sensor does not update θ̂ (``hold_drift``).
         self.hold = False
         #: Steps whose state was not finite: dropped, θ̂ back to the last good value.
@@ -459,6 +461,7 @@ class StepPipeline:
         self.drift_std.retune(new_a, new_rho, drift_std_window)
         if self.learner is not None:
             self.learner.retune(a=new_a, delay_steps=new_d)
+            self.learner.combine_warmup = self.drift_std.warmup_updates
 
     def check_retune(
         self, a: float, delay_steps: int, noise_ratio: float,
@@ -483,6 +486,7 @@ class StepPipeline:
         self.drift_std.reset()
         if self.learner is not None:
             self.learner.restart()  # the delay line restarts: so does the map's prediction
+            self.learner.observer_restarted()
 
     def reset_map(self) -> bool:
         """``~/reset_drift_map``: the map back to empty; False without a map."""
