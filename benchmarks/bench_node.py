@@ -2,6 +2,7 @@
 and loss and CPU at 1 kHz model input.
 
     .venv/bin/python benchmarks/bench_node.py [--domain N] [--rounds R] [--seconds S]
+    .venv/bin/python benchmarks/bench_node.py --map-side-by-side [--rounds R] [--seconds S]
 
 Both the node under test (``drift-observer node``) and a minimal rclpy relay (subscribe
 ``nox/model``, publish the same value on ``nox/estimate``, same QoS, same executor) run as
@@ -9,6 +10,14 @@ separate processes in their own namespaces; this process publishes to one and th
 in interleaved rounds, so both see the same machine load. Latency is measured on this
 process's monotonic clock from publish to receipt of the answer (the value carries a sequence
 number). DDS stays on loopback (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) in a domain of its own.
+
+``--map-side-by-side`` (issue 16 item 8): two nodes, one with the drift map off and one with it
+on, both fed the same bench: ``nox/model`` at 1 kHz (best effort), ``nox/sensor``,
+``engine/speed`` and ``engine/fuel_mass`` at 10 Hz (the operating point wanders over the
+default grid, so the map learns), in ``R`` interleaved rounds of ``S`` seconds. Per round: the
+share of model messages without an ``nox/estimate`` (loss) and each node's CPU; printed per
+round, with the medians and the CPU ratio on/off (goals: loss <= 0.1 %, CPU <= 1.2x), and the
+map-on node's ``nox/estimate_map`` count (so the map was answering).
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -55,6 +65,122 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
+    """The ``--map-side-by-side`` run (module docstring)."""
+    import math
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64, Float64MultiArray
+
+    names = {"off": "/bench_map_off", "on": "/bench_map_on"}
+    procs = {
+        name: subprocess.Popen(
+            [sys.executable, "-m", "drift_observer.cli", "node", "--ros-args",
+             "-r", f"__ns:={ns}", "--log-level", "warn",
+             "-p", f"drift_map.enabled:={'true' if name == 'on' else 'false'}"],
+            env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
+        for name, ns in names.items()}
+    rclpy.init()
+    node = rclpy.create_node("bench_driver")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    best = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+    pubs: dict[str, dict[str, Any]] = {}
+    count = {name: {"estimate": 0, "estimate_map": 0} for name in names}
+    for name, ns in names.items():
+        pubs[name] = {t: node.create_publisher(Float64, f"{ns}/{t}", best)
+                      for t in ("nox/model", "nox/sensor", "engine/speed", "engine/fuel_mass")}
+        for topic in ("estimate", "estimate_map"):
+            def cb(_msg: Float64, c: dict[str, int] = count[name], k: str = topic) -> None:
+                c[k] += 1
+
+            node.create_subscription(Float64, f"{ns}/nox/{topic}", cb, 1000)
+    last_map: list[list[float]] = [[]]
+
+    def on_map(msg: Float64MultiArray) -> None:
+        last_map[0] = list(msg.data)
+
+    node.create_subscription(Float64MultiArray, f"{names['on']}/nox/drift_map", on_map, 10)
+    rows: list[tuple[str, float, float, int]] = []
+    t_bench = 0.0  # bench time (s), continued over the rounds
+
+    def bench(t: float) -> tuple[float, float, float, float]:
+        """(model, sensor, speed rpm, fuel mg/stroke) at bench time ``t``: the sensor shows
+        the truth with a 0.3 s delay; a drift that depends on the operating point."""
+        speed = 2000.0 + 900.0 * math.sin(t / 7.0)
+        fuel = 25.0 + 18.0 * math.sin(t / 4.3)
+        truth = 400.0 + 80.0 * math.sin(t / 3.0)
+        drift = 10.0 + 0.004 * (speed - 2000.0) + 0.2 * (fuel - 25.0)
+        return truth - drift, 400.0 + 80.0 * math.sin((t - 0.3) / 3.0), speed, fuel
+
+    try:
+        end = time.monotonic() + 30
+        # (the map-off node does not subscribe to the operating point)
+        while any(p.get_subscription_count() == 0 for name, d in pubs.items()
+                  for t, p in d.items() if name == "on" or t.startswith("nox/")):
+            if time.monotonic() > end:
+                raise SystemExit("bench: the nodes did not come up within 30 s")
+            ex.spin_once(timeout_sec=0.05)
+        msg = Float64()
+        for rnd in range(rounds + 1):  # round 0 warms both up (not counted)
+            for name in ("off", "on") if rnd % 2 else ("on", "off"):
+                c0 = dict(count[name])
+                pid = procs[name].pid
+                cpu0, w0 = cpu_seconds(pid), time.perf_counter()
+                n = round(seconds * 1000)
+                t0 = time.perf_counter()
+                for i in range(n):
+                    target = t0 + i / 1000.0
+                    while (now := time.perf_counter()) < target:
+                        ex.spin_once(timeout_sec=max(0.0, min(target - now, 0.001)))
+                    m, y, sp, fu = bench(t_bench + i / 1000.0)
+                    msg.data = m
+                    pubs[name]["nox/model"].publish(msg)
+                    if i % 100 == 0:
+                        for topic, v in (("nox/sensor", y), ("engine/speed", sp),
+                                         ("engine/fuel_mass", fu)):
+                            msg.data = v
+                            pubs[name][topic].publish(msg)
+                drain = time.perf_counter() + 0.5
+                while time.perf_counter() < drain:
+                    ex.spin_once(timeout_sec=0.01)
+                cpu = (cpu_seconds(pid) - cpu0) / (time.perf_counter() - w0) * 100
+                got = count[name]["estimate"] - c0["estimate"]
+                got_map = count[name]["estimate_map"] - c0["estimate_map"]
+                if rnd:
+                    rows.append((name, 100.0 * max(0.0, 1 - got / n), cpu, got_map))
+            t_bench += seconds
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        for p in procs.values():
+            p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    print(f"drift map side by side: {rounds} interleaved rounds of {seconds:g} s, nox/model at "
+          f"1 kHz, sensor and operating point at 10 Hz ({os.cpu_count()} CPUs, loopback)")
+    print(f"{'round':>5} {'map':>4} {'loss %':>7} {'CPU %':>7} {'estimate_map msgs':>18}")
+    for i, (name, loss, cpu, gm) in enumerate(rows):
+        print(f"{i // 2 + 1:5d} {name:>4} {loss:7.2f} {cpu:7.1f} {gm:18d}")
+    med = {name: (statistics.median(r[1] for r in rows if r[0] == name),
+                  statistics.median(r[2] for r in rows if r[0] == name)) for name in names}
+    ratios = [on[2] / off[2] for off, on in zip((r for r in rows if r[0] == "off"),
+                                                  (r for r in rows if r[0] == "on"))]
+    learned = sum(1 for v in last_map[0] if math.isfinite(v))
+    print(f"map-on node: {learned} of {len(last_map[0])} nodes learned at the end (nox/drift_map)")
+    print(f"median loss: map off {med['off'][0]:.2f} %, map on {med['on'][0]:.2f} % "
+          f"(goal <= 0.1 %)")
+    print(f"median CPU: map off {med['off'][1]:.1f} %, map on {med['on'][1]:.1f} % of a core; "
+          f"ratio on/off per round {', '.join(f'{r:.2f}' for r in ratios)}, median "
+          f"{statistics.median(ratios):.2f} (goal <= 1.2x)")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--domain", type=int, default=None,
@@ -65,6 +191,8 @@ def main() -> int:
     ap.add_argument("--node-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="a parameter of the node under test (repeatable), e.g. "
                          "drift_map.enabled:=true")
+    ap.add_argument("--map-side-by-side", action="store_true",
+                    help="the map-off and the map-on node side by side (module docstring)")
     ap.add_argument("--relay", action="store_true", help=argparse.SUPPRESS)
     args, _ros_args = ap.parse_known_args()
     if args.relay:
@@ -78,6 +206,8 @@ def main() -> int:
         args.domain = claim_domain(60, 79)
     os.environ["ROS_DOMAIN_ID"] = str(args.domain)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if args.map_side_by_side:
+        return side_by_side(args.rounds, args.seconds, env)
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
