@@ -600,7 +600,11 @@ class McapWriter:
         self._t_min, self._t_max = 2**64, -1
         self._parts: list[bytes] = []
         self._size = 0
-        self._index: dict[int, list[npt.NDArray[Any]]] = defaultdict(list)
+        # The pending chunk's message index, in write order: channel ids, log times, offsets
+        # (split per channel once, when the chunk is closed).
+        self._ix_c: list[npt.NDArray[np.uint16]] = []
+        self._ix_t: list[Int64Array] = []
+        self._ix_o: list[Int64Array] = []
         self._chunk_t = (2**64, -1)
         self._f.write(MAGIC)
         self._record(Header(profile="ros2", library=library))
@@ -646,14 +650,12 @@ class McapWriter:
             k = min(n - i, max(1, (CHUNK_SIZE - self._size) // size))
             ts, cs = t_ns[i : i + k], cids[i : i + k]
             self._parts.append(rec[i : i + k].tobytes())
-            offs = self._size + np.arange(k, dtype=np.int64) * size
-            for cid, cnt in zip(*np.unique(cs, return_counts=True)):
-                sel = cs == cid
-                entries = np.empty(int(cnt), dtype=_INDEX_DTYPE)
-                entries["t"] = ts[sel]
-                entries["off"] = offs[sel]
-                self._index[int(cid)].append(entries)
-                self._counts[int(cid)] += int(cnt)
+            self._ix_c.append(cs)
+            self._ix_t.append(ts)
+            self._ix_o.append(self._size + np.arange(k, dtype=np.int64) * size)
+            per = np.bincount(cs)
+            for cid in np.flatnonzero(per).tolist():
+                self._counts[cid] += int(per[cid])
             t0, t1 = int(ts[0]), int(ts[-1])
             self._chunk_t = (min(self._chunk_t[0], t0), max(self._chunk_t[1], t1))
             self._t_min, self._t_max = min(self._t_min, t0), max(self._t_max, t1)
@@ -668,11 +670,10 @@ class McapWriter:
         Float64 (e.g. ``nox/drift_map``)."""
         body = struct.pack("<BQHIQQ", Opcode.MESSAGE, 22 + len(payload), cid, 0, t_ns,
                            t_ns) + payload
-        entry = np.empty(1, dtype=_INDEX_DTYPE)
-        entry["t"] = t_ns
-        entry["off"] = self._size
         self._parts.append(body)
-        self._index[cid].append(entry)
+        self._ix_c.append(np.array([cid], dtype=np.uint16))
+        self._ix_t.append(np.array([t_ns], dtype=np.int64))
+        self._ix_o.append(np.array([self._size], dtype=np.int64))
         self._counts[cid] += 1
         self._chunk_t = (min(self._chunk_t[0], t_ns), max(self._chunk_t[1], t_ns))
         self._t_min, self._t_max = min(self._t_min, t_ns), max(self._t_max, t_ns)
@@ -698,8 +699,17 @@ class McapWriter:
         ))
         index_start = self._f.tell()
         offsets: dict[int, int] = {}
-        for cid in sorted(self._index):
-            entries = np.concatenate(self._index[cid])
+        c = np.concatenate(self._ix_c)
+        order = np.argsort(c, kind="stable")  # per channel, in write (= log-time) order
+        c = c[order]
+        t = np.concatenate(self._ix_t)[order]
+        o = np.concatenate(self._ix_o)[order]
+        cut = np.flatnonzero(np.diff(c)) + 1
+        for lo, hi in zip([0, *cut.tolist()], [*cut.tolist(), c.size]):
+            cid = int(c[lo])
+            entries = np.empty(hi - lo, dtype=_INDEX_DTYPE)
+            entries["t"] = t[lo:hi]
+            entries["off"] = o[lo:hi]
             offsets[cid] = self._f.tell()
             self._f.write(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + entries.nbytes,
                                       cid, entries.nbytes))
@@ -713,7 +723,7 @@ class McapWriter:
             uncompressed_size=len(data),
         ))
         self._parts, self._size = [], 0
-        self._index = defaultdict(list)
+        self._ix_c, self._ix_t, self._ix_o = [], [], []
         self._chunk_t = (2**64, -1)
 
     def close_chunk(self) -> None:
