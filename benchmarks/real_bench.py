@@ -27,7 +27,9 @@ replay and the node run) with the drift map on, and from its outputs:
   the run), how many of them learned, and the largest |learned - true| there at the end (goal
   <= 3 ppm);
 * ``nox/drift_std`` coverage: share of steps after the first window with |θ̂ - θ| <= 2 std
-  (goal 90-98 %; θ the drift at the operating point the sensor saw).
+  (goal 90-98 %; θ the drift at the operating point the sensor saw), and whether the band tracks
+  the error: per tenth of those steps, the coverage (lowest and highest tenth) and the ratio of
+  the band's RMS to the error's RMS (about 1 when the band has the error's size).
 
 A third bench per recording, ``global+c``, adds to the global one a model error that is not
 white (AR(1), 3 ppm, time constant 2 s): it reproduces the low drift_std coverage of issue 16
@@ -183,6 +185,14 @@ def evaluate(sc: dict[str, Any], noise_ratio: float, skip_s: float = 60.0) -> di
     out["drift_std_coverage"] = float(np.mean(np.abs(err_d[ok]) <= 2.0 * batch.drift_std[ok]))
     out["drift_std_median"] = float(np.median(batch.drift_std[ok]))
     out["drift_err_rms"] = float(np.sqrt(np.mean(err_d[ok] ** 2)))
+    # Does the band track the error? Per tenth of the steps after the first window: coverage,
+    # and the ratio of the band's RMS to the error's RMS (1: the band is the error's size).
+    tenths = np.array_split(np.flatnonzero(ok), 10)
+    cov = [float(np.mean(np.abs(err_d[i]) <= 2.0 * batch.drift_std[i])) for i in tenths]
+    size = [float(np.sqrt(np.mean(batch.drift_std[i] ** 2) / np.mean(err_d[i] ** 2)))
+            for i in tenths]
+    out["coverage_tenths"] = (min(cov), max(cov))
+    out["band_to_error_tenths"] = (min(size), max(size))
     return out
 
 
@@ -236,7 +246,7 @@ def main() -> int:
     print(f"{'rec':>6} {'drift':>8} {'rho':>9} | {'RMSE m+θ̂':>9} {'map':>6} {'ratio':>6} "
           f"{'oracle':>6} | "
           f"{'learned/visited>=2%':>19} {'max|map-true|':>13} | {'drift_std cov':>13} "
-          f"{'median std':>10} {'rms err':>8}")
+          f"{'median std':>10} {'rms err':>8} {'cov tenths':>11} {'std/err tenths':>14}")
     for r in rows:
         mx = r.get("map_max_abs_err")
         orc = r.get("oracle_ratio")
@@ -246,7 +256,9 @@ def main() -> int:
               f"{r['learned_of_visited']:>9}/{r['visited_2pct']:<9} "
               f"{'-' if mx is None else f'{mx:.2f}':>13} | "
               f"{100 * r['drift_std_coverage']:12.1f}% {r['drift_std_median']:10.2f} "
-              f"{r['drift_err_rms']:8.2f}")
+              f"{r['drift_err_rms']:8.2f} "
+              f"{100 * r['coverage_tenths'][0]:5.0f}-{100 * r['coverage_tenths'][1]:3.0f}% "
+              f"{r['band_to_error_tenths'][0]:8.2f}-{r['band_to_error_tenths'][1]:.2f}")
     return 0
 
 

@@ -979,14 +979,22 @@ class DriftObserverNode(_Adapter):
         try:
             self._configure(log_start=False)
             self._activate()
-            # Logged once the subscriptions exist: rclpy's first log call costs 50-70 ms
-            # (inspect walks every module), and DDS matches the inputs meanwhile.
-            self.get_logger().info(self._start_line)
+            # Logged from the executor's first wait, not here: rclpy's first log call costs
+            # 30-70 ms (inspect walks every module), and made here it would come before the
+            # node spins; from a one-shot timer it runs while DDS still matches the inputs.
+            self._start_timer = self.create_timer(
+                0.0, self._log_start, clock=Clock(clock_type=ClockType.STEADY_TIME))
         except BaseException:
             if self._store is not None:
                 self._store.close()
             self.destroy_node()
             raise
+
+
+    def _log_start(self) -> None:
+        """The settings line, once (the one-shot timer of ``__init__``)."""
+        self.destroy_timer(self._start_timer)
+        self.get_logger().info(self._start_line)
 
 
 # --------------------------------------------------------------------------- entry points
