@@ -138,6 +138,10 @@ def main() -> int:
     ap.add_argument("--baseline", default=BASELINE, help="git revision (default: 0.1.0)")
     ap.add_argument("--repeats", type=int, default=3, help="processes per figure (default 3)")
     ap.add_argument("--no-node", action="store_true", help="skip the node's first estimate")
+    ap.add_argument("--node-repeats", type=int, default=0,
+                    help="more interleaved node starts (default 0: --repeats); the node's time "
+                         "is bimodal (DDS discovery comes in rounds about 0.12 s apart), so it "
+                         "needs more samples than the imports; best and median are printed")
     ap.add_argument("--median", action="store_true", help="medians instead of the best runs")
     ap.add_argument("--no-pyc", action="store_true",
                     help="keep PYTHONDONTWRITEBYTECODE from the environment (every module is "
@@ -179,6 +183,9 @@ def main() -> int:
                 if not args.no_node:
                     res[k].setdefault("node: first estimate", []).append(
                         _node_first_estimate(env, cwd))
+        for _ in range(max(0, args.node_repeats - args.repeats) if not args.no_node else 0):
+            for k in names:
+                res[k]["node: first estimate"].append(_node_first_estimate(envs[k], trees[k]))
         pick = _median if args.median else min
         med = {k: {m: pick(v) for m, v in res[k].items()} for k in names}
     b, c = names
@@ -205,6 +212,12 @@ def main() -> int:
             ok &= med[c][r] <= IMPORT_GOAL_S
         print(f"  {label:<26} {med[b][r]:8.3f}s {med[c][r]:8.3f}s "
               f"{med[c][r] / med[b][r]:6.2f}x  {goal}")
+    if not args.no_node:
+        xs = {k: res[k]["node: first estimate"] for k in names}
+        fast = {k: sum(1 for x in v if x < min(v) + 0.06) for k, v in xs.items()}
+        print(f"  node, {len(xs[c])} starts each: median {_median(xs[b]):.3f} s / "
+              f"{_median(xs[c]):.3f} s ({_median(xs[c]) / _median(xs[b]):.2f}x); within 60 ms "
+              f"of the best: {fast[b]} / {fast[c]}")
     for r in new:
         print(f"  {'import ' + r:<26} {'-':>9} {med[c][r]:8.3f}s {'':>7}  <= {IMPORT_GOAL_S} s"
               f" (new since {b})")

@@ -13,10 +13,11 @@ Two classes, numpy only, free of ROS:
 * :class:`DriftMap`, the table: bilinear interpolation, clamped outside the grid, a recursive
   estimator per node (a Kalman filter with diagonal covariance, the "simplified Kalman filter"
   of Guardiola et al. 2013), with random-walk forgetting and a variance cap.
-* :class:`MapLearner`, which feeds the table causally from the observer's per-step θ̂_k and
-  operating point: attribution to the operating point the sensor was seeing, steadiness gating
-  with windows derived from ``a``, ``d`` and the observer gain ``K``, counters, the estimate with
-  its fallback, checkpoints.
+* :class:`MapLearner`, which feeds the table causally from what the sensor says: its
+  innovation through the sensor's delay and lag, attributed to the operating points the sensor
+  was seeing (a block Kalman update over the nodes), the combination of the map with θ̂,
+  counters, the estimate with its fallback, checkpoints. (The 0.2 learner fed it from a settled
+  θ̂, with steadiness gating; that is gone.)
 
 Interpolation. Breakpoints ``n_0 < ... < n_{N-1}`` and ``f_0 < ... < f_{M-1}``; node values
 ``θ_{i,j}``. For a point ``(n, f)`` with ``n_i <= n <= n_{i+1}`` (the edge cell outside the grid)::

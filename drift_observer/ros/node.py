@@ -990,7 +990,6 @@ class DriftObserverNode(_Adapter):
             self.destroy_node()
             raise
 
-
     def _log_start(self) -> None:
         """The settings line, once (the one-shot timer of ``__init__``)."""
         self.destroy_timer(self._start_timer)
