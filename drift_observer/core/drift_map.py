@@ -1204,9 +1204,7 @@ class MapLearner:
         # Eq. (C)'s input: the causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
         xo = u + np.where(np.isnan(th_del), theta, th_del)
         corner_vals = np.empty((n, 4))
-        corner_vars = np.empty((n, 4))
         lam = np.empty(n)
-        st = m._settings
         b = self._block
         i = 0
         ti = 0
@@ -1216,8 +1214,6 @@ class MapLearner:
                 j = min(j, todo[ti])
             ci = idx_now[i:j]
             corner_vals[i:j] = m._val[ci]  # the map before these steps
-            corner_vars[i:j] = np.minimum(m._var[ci] + (m._now - m._t[ci]) * st.process_var,
-                                          st.max_var)
             lam[i:j] = self._lam
             self._pending.append((theta[i:j], u[i:j], y[i:j], idx_del[i:j], w_del[i:j],
                                   have_y[i:j], op_ok[i:j], xo[i:j]))
@@ -1266,18 +1262,23 @@ class MapLearner:
         val = m._val
         learning = self.learning
         vi = val[idx]
+        unlearned = np.isnan(vi)
+        some_unlearned = bool(unlearned.any())
         if learning:
             m._now += n  # ageing (P) of the block's steps, lazily
-            need = (w >= st.init_weight) & (w > 0.0) & np.isnan(vi)
-            if need.any():
-                new = np.unique(idx[need])
-                val[new] = min(max(float(th[0]), -m.value_limit), m.value_limit)
-                m._var[new] = st.initial_var
-                m._t[new] = m._now
-                vi = val[idx]
-        mapped = (w > 0.0) & ~np.isnan(vi)
+            if some_unlearned:
+                need = (w >= st.init_weight) & (w > 0.0) & unlearned
+                if need.any():
+                    new = np.unique(idx[need])
+                    val[new] = min(max(float(th[0]), -m.value_limit), m.value_limit)
+                    m._var[new] = st.initial_var
+                    m._t[new] = m._now
+                    vi = val[idx]
+                    unlearned = np.isnan(vi)
+        mapped = (w > 0.0) & ~unlearned if some_unlearned else w > 0.0
         wm = np.where(mapped, w, 0.0)
-        x = u + (1.0 - wm.sum(axis=1)) * th  # known input: θ̂ for the share the map lacks
+        # Known input: θ̂ for the share the map lacks.
+        x = u + (1.0 - np.add.reduce(wm, axis=1)) * th
         g = self._g
         mask = g != 0.0
         mi = idx[mapped]
@@ -1298,33 +1299,35 @@ class MapLearner:
         start[na] = self._z
         start[na + 1] = self._zo
         lagged = np.multiply.outer(pw, start) + tri @ h
-        zz = lagged[:, na]
-        zo = lagged[:, na + 1]
+        last = lagged[-1]
+        ly = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
+        yv = y[have_y] if ny < n else y
+        zz_y = ly[:, na]
+        zo_y = ly[:, na + 1]
         g_end = g * pw[-1]
-        pred = zz
+        pred_y = zz_y
         if na:
-            gg = lagged[:, :na]
-            pred = zz + gg @ val[act]  # the map's prediction before the block's update
+            gv = ly[:, :na]
+            pred_y = zz_y + gv @ val[act]  # the map's prediction before the block's update
             if ny and learning:
-                self._update(act, gg[have_y], y[have_y] - zz[have_y], ny, n)
+                self._update(act, gv, yv - zz_y, ny, n)
             elif ny:
                 self.frozen_steps += ny
-            g_end[act] = gg[-1]
+            g_end[act] = last[:na]
         elif not learning:
             self.frozen_steps += ny
-        z_end = float(zz[-1])
+        z_end = float(last[na])
         tiny = (g_end != 0.0) & (g_end < _G_TINY)
         if tiny.any():
             z_end += float(g_end[tiny] @ val[tiny])
             g_end[tiny] = 0.0
         self._z = z_end
         self._g = g_end
-        self._zo = float(zo[-1])
+        self._zo = float(last[na + 1])
         self._combine_seen += ny
         if ny and self._combine_seen > self._combine_warmup:
-            yv = y[have_y]
-            e_obs = yv - zo[have_y]
-            diff = pred[have_y] - zo[have_y]  # = e_obs - e_map: the sensor noise cancels
+            e_obs = yv - zo_y
+            diff = pred_y - zo_y  # = e_obs - e_map: the sensor noise cancels
             beta = (1.0 - 1.0 / _COMBINE_WINDOW) ** ny
             ca = beta * self._ca + float(e_obs @ diff)
             cb = beta * self._cb + float(diff @ diff)
@@ -1343,10 +1346,13 @@ class MapLearner:
         p = np.minimum(m._var[act] + (m._now - m._t[act]) * st.process_var, st.max_var)
         na = act.size
         pc = n * self._common_var
-        sq = np.sqrt(np.append(p, pc))
+        sq = np.empty(na + 1)
+        sq[:na] = p
+        sq[na] = pc
+        np.sqrt(sq, out=sq)
         gs = np.empty((gv.shape[0], na + 1))
         gs[:, :na] = gv
-        gs[:, na] = gv.sum(axis=1)  # the common offset enters with the row's whole weight
+        gs[:, na] = np.add.reduce(gv, axis=1)  # the common offset: the row's whole weight
         gs *= sq
         r = st.measurement_var
         jj = gs.T @ gs
@@ -1359,8 +1365,8 @@ class MapLearner:
                 self.numeric_skips += 1
                 return
             delta = sq * (jinv @ (gs.T @ e)) / r  # (B2)
-            pnew = p * np.diag(jinv)[:na]  # (B3)
-        if not math.isfinite(float(delta.sum()) + float(pnew.sum())):  # (an overflow too)
+            pnew = p * jinv.diagonal()[:na]  # (B3)
+        if not math.isfinite(float(np.add.reduce(delta)) + float(np.add.reduce(pnew))):
             self.numeric_skips += 1
             return
         lim = m.value_limit
@@ -1371,7 +1377,7 @@ class MapLearner:
         np.minimum(np.maximum(val, -lim, out=val), lim, out=val)
         m._var[act] = np.minimum(np.maximum(pnew, VAR_MIN), st.max_var)
         m._t[act] = m._now
-        m._cnt[act] += np.count_nonzero(gv >= _COUNT_WEIGHT, axis=0)
+        m._cnt[act] += (gv >= _COUNT_WEIGHT).sum(axis=0)  # (count_nonzero(axis=) is slow)
         self.learned_steps += ny
 
     def reset(self) -> None:
