@@ -12,7 +12,9 @@ the outputs:
 * the learned map (``--map-out``) against the true one at the visited nodes, at the end (RMSE,
   ppm; the true drift there includes the ageing up to the end);
 * replay throughput (input messages per second) with the map on and off, the fastest of
-  ``--repeats`` alternating runs of each (goal: with the map >= 0.8x of without).
+  ``--repeats`` alternating runs of each (goal: with the map >= 0.8x of without), and, for
+  what the learner costs, with the map on but ``MapLearner.run`` replaced by a no-op (the map
+  answers θ̂ and learns nothing; everything else, the extra outputs included, as with the map).
 
     .venv/bin/python benchmarks/bench_map.py [--seeds 0 1 2] [--duration 1200] [--model-noise 1]
         [--repeats 3]
@@ -21,11 +23,14 @@ the outputs:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import shutil
 import statistics
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -45,7 +50,7 @@ def _run(root: Path, seed: int, duration: float, model_noise: float,
     off = Params()
     on = Params.create(**{"drift_map.enabled": True})
     # Alternating runs, the fastest of each (the machine is shared: the least disturbed run).
-    t_off = t_on = float("inf")
+    t_off = t_on = t_free = float("inf")
     for rep in range(repeats):
         t0 = time.perf_counter()
         r_off = replay_bag(bag, root / f"off-{seed}-{rep}", off)
@@ -54,6 +59,10 @@ def _run(root: Path, seed: int, duration: float, model_noise: float,
         r_on = replay_bag(bag, root / f"on-{seed}-{rep}", on,
                           map_out=root / f"map-{seed}-{rep}.yaml")
         t_on = min(t_on, time.perf_counter() - t0)
+        with _learner_free():
+            t0 = time.perf_counter()
+            replay_bag(bag, root / f"free-{seed}-{rep}", on)
+            t_free = min(t_free, time.perf_counter() - t0)
     out = root / f"on-{seed}-{repeats - 1}"
     truth = read_series(out, "nox/truth")
     est = read_series(out, "nox/estimate")
@@ -94,7 +103,27 @@ def _run(root: Path, seed: int, duration: float, model_noise: float,
         "map_rmse": float("nan") if merr.rmse is None else merr.rmse,
         "nodes": merr.learned, "visited": merr.visited,
         "thr_off": r_off.messages_in / t_off, "thr_on": r_on.messages_in / t_on,
+        "thr_free": r_on.messages_in / t_free,
     }
+
+
+@contextlib.contextmanager
+def _learner_free() -> Iterator[None]:
+    """``MapLearner.run`` as a no-op meanwhile: the map answers θ̂, learns nothing (what replay
+    with the map costs besides the learner)."""
+    from drift_observer.core import drift_map
+
+    real = drift_map.MapLearner.run
+
+    def free(self: Any, theta: np.ndarray, u: Any, y: Any, speed: Any, fuel: Any,
+             marks: Any = ()) -> Any:
+        return theta.copy(), [drift_map.map_array(self.map) for _ in marks]
+
+    drift_map.MapLearner.run = free  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        drift_map.MapLearner.run = real  # type: ignore[method-assign]
 
 
 def main() -> int:
@@ -133,6 +162,8 @@ def main() -> int:
               f"{med('map_rmse'):6.2f} {'':>9} | {med('thr_off'):10,.0f} {med('thr_on'):10,.0f}")
         print(f"replay throughput with the map: {med('thr_on') / med('thr_off'):.2f}x of "
               "without (goal >= 0.8x)")
+        print(f"the same with the learner a no-op (the map's other costs): "
+              f"{med('thr_free') / med('thr_off'):.2f}x")
     finally:
         if args.keep is None:
             shutil.rmtree(root, ignore_errors=True)
