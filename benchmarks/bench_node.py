@@ -65,6 +65,21 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _teardown(node: Any, procs: dict[str, subprocess.Popen[bytes]]) -> None:
+    """The driver node and rclpy down, then the processes this benchmark started."""
+    import rclpy
+
+    node.destroy_node()
+    rclpy.try_shutdown()
+    for p in procs.values():
+        p.terminate()
+    for p in procs.values():
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
     """The ``--map-side-by-side`` run (module docstring)."""
     import math
@@ -153,15 +168,7 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
                     rows.append((name, 100.0 * max(0.0, 1 - got / n), cpu, got_map))
             t_bench += seconds
     finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-        for p in procs.values():
-            p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _teardown(node, procs)
     print(f"drift map side by side: {rounds} interleaved rounds of {seconds:g} s, nox/model at "
           f"1 kHz, sensor and operating point at 10 Hz ({os.cpu_count()} CPUs, loopback)")
     print(f"{'round':>5} {'map':>4} {'loss %':>7} {'CPU %':>7} {'estimate_map msgs':>18}")
@@ -292,15 +299,7 @@ def main() -> int:
             got = sum(1 for k in sent if k in recv[name])
             load[name] = (100.0 * (1 - got / n), cpu)
     finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-        for p in procs.values():
-            p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _teardown(node, procs)
 
     def q(xs: list[float], f: float) -> float:
         return statistics.quantiles(xs, n=100)[round(f * 100) - 1] if len(xs) > 2 else float("nan")
