@@ -529,13 +529,6 @@ class DriftMap:
         point), both ``(n, 4)``: the support rule of the module docstring, element-wise; and
         the renormalised weights ``h`` (0 off the support)."""
         unlearned = np.isnan(v)
-        if not unlearned.any():  # the usual case: the same numbers with fewer operations
-            total = ((w[:, 0] + w[:, 1]) + w[:, 2]) + w[:, 3]
-            if (total > 0.0).all():
-                hf = np.where((total != 1.0)[:, None], w / total[:, None], w)
-                terms = hf * v
-                fast: FloatArray = ((terms[:, 0] + terms[:, 1]) + terms[:, 2]) + terms[:, 3]
-                return fast, hf
         pos = w > 0.0
         used = pos & ~unlearned
         missing = (pos & unlearned & (w >= self._settings.init_weight)).any(axis=1)
