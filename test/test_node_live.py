@@ -3,6 +3,7 @@ sim time with a backwards clock jump."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import time
@@ -177,6 +178,79 @@ def test_qos_reliability_parameter(ctx: Context) -> None:
         h.close()
     with pytest.raises(ValueError, match="qos_reliability"):
         Harness(ctx, {"qos_reliability": "sometimes"})
+
+
+def test_float64_cdr_is_the_serialized_message() -> None:
+    """The node publishes nox/estimate(_map) as pre-serialized bytes: the same bytes as
+    rclpy's serialization, and they read back as the value (bit for bit)."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64
+
+    from drift_observer.ros.node import float64_cdr
+
+    for v in (0.0, -0.0, 1.5, -123.456, 5e-324, 1.7976931348623157e308, math.inf, math.nan):
+        raw = float64_cdr(v)
+        assert raw == serialize_message(Float64(data=v)), v
+        back = deserialize_message(raw, Float64).data
+        assert (back == v and math.copysign(1, back) == math.copysign(1, v)) or (
+            math.isnan(v) and math.isnan(back))
+
+
+def test_mismatched_endpoints_are_named_in_the_log_and_diagnostics(ctx: Context) -> None:
+    """The node has no QoS event callbacks (their cost per wake-up); the graph check finds what
+    they would have: a publisher of an input with another type or incompatible QoS, and a
+    subscriber of an output with incompatible QoS, each named once in the log and in the
+    diagnostics while it lasts."""
+    from node_support import ros_context
+    from rclpy.qos import DurabilityPolicy, QoSProfile
+    from std_msgs.msg import Float32, Float64
+
+    h = Harness(ctx, {"qos_reliability": "reliable", **FAST}, reliable_inputs=True)
+    p = h.probe
+    with ros_context() as other:  # another participant: a second type on one topic
+        bad = rclpy.create_node("bench_bridge", context=other)
+        try:
+            bad.create_publisher(Float32, "nox/model", 10)
+            h.spin_until(lambda: p.last_diag() is not None, 5, "diagnostics")
+            best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+            pub_be = p.node.create_publisher(Float64, "nox/sensor", best_effort)
+            latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            sub_tl = p.node.create_subscription(Float64, "nox/estimate", lambda _m: None,
+                                                latched)
+            probe = f"/{p.node.get_name()}"
+            want = {
+                "/bench_bridge publishes /nox/model as std_msgs/msg/Float32, not "
+                "std_msgs/msg/Float64: none of its messages reach this node",
+                f"{probe} publishes /nox/sensor with incompatible QoS",
+                f"{probe} subscribes to /nox/estimate with incompatible QoS",
+            }
+
+            def named(texts: list[str]) -> set[str]:
+                return {w for w in want if any(t.startswith(w) for t in texts)}
+
+            h.spin_until(lambda: named(h.log.texts("warning")) == want, 10,
+                         f"the three mismatches in the log: {h.log.texts('warning')}")
+            h.spin_until(lambda: named(p.last_diag()[1].split("; ")) == want,  # type: ignore
+                         5, "the three mismatches in the diagnostics")
+            assert p.last_diag()[0] >= 1  # type: ignore[index]
+            qos_texts = [t for t in h.log.texts("warning") if "incompatible QoS" in t]
+            assert len(qos_texts) == 2, qos_texts  # with rcl's reason, the policy that fails
+            assert any("Best effort publisher and reliable subscription" in t for t in qos_texts)
+            assert any("Volatile publisher and transient local subscription" in t
+                       for t in qos_texts)
+            h.spin(2.2)  # logged once, not once a second
+            for w in want:
+                assert sum(t.startswith(w) for t in h.log.texts("warning")) == 1, w
+            # Gone from the diagnostics when the endpoints are gone.
+            p.node.destroy_publisher(pub_be)
+            p.node.destroy_subscription(sub_tl)
+            bad.destroy_node()
+            h.spin_until(lambda: not named(p.last_diag()[1].split("; ")),  # type: ignore
+                         10, "the mismatches gone from the diagnostics")
+        finally:
+            with contextlib.suppress(Exception):
+                bad.destroy_node()
+            h.close()
 
 
 def test_diagnostics_levels(ctx: Context) -> None:

@@ -54,8 +54,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import re
 import signal
+import struct
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -67,6 +69,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ROSClock
 from rclpy.clock_type import ClockType
+from rclpy.duration import Infinite
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -74,8 +78,10 @@ from rclpy.parameter import Parameter
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
+    QoSCompatibility,
     QoSProfile,
     ReliabilityPolicy,
+    qos_check_compatible,
 )
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
@@ -133,6 +139,8 @@ __all__ = [
     "PASS_THROUGH",
     "DriftObserverNode",
     "add_arguments",
+    "endpoint_mismatches",
+    "float64_cdr",
     "input_qos",
     "main",
     "run",
@@ -152,6 +160,17 @@ INPUT_DEPTH = 10
 #: whenever the node fell ten messages behind (a loaded machine, the first steps), and live
 #: then differed from replay. 1000 messages is 10 s of a 100 Hz input (a few tens of kB).
 SIM_INPUT_DEPTH = 1000
+#: No QoS event callbacks on the node's publishers and subscriptions. rclpy's defaults (an
+#: incompatible-QoS and an incompatible-type warning) are two waitables per endpoint that the
+#: executor walks in Python on every wake-up: at 1 kHz model input they took 14 % of a core
+#: (52 -> 38 %) with the map off and 21 % with it on. The node finds the same mismatches in
+#: the graph once a second instead (:func:`endpoint_mismatches`), and names the other node.
+_NO_PUB_EVENTS = PublisherEventCallbacks(use_default_callbacks=False)
+_NO_SUB_EVENTS = SubscriptionEventCallbacks(use_default_callbacks=False)
+#: :func:`float64_cdr`: the CDR little-endian encapsulation header (bytes 00 01 00 00) and a
+#: double right after it (aligned: CDR aligns relative to the end of the header).
+_CDR_LE = 0x0100
+_F64_CDR = struct.Struct("<Id").pack
 #: Longest time (s) the spin loop waits before it looks at the stop flag (signal latency).
 SPIN_TIMEOUT = 0.1
 #: Wall-clock period (s) of /diagnostics, the state_file checkpoint and the graph check.
@@ -256,6 +275,61 @@ def _drop_rclpy_clock_subscription(node: Node) -> None:
             node.destroy_subscription(sub)
 
 
+def float64_cdr(value: float) -> bytes:
+    """A ``std_msgs/Float64`` as its serialized form (CDR, little endian: the encapsulation
+    header ``00 01 00 00`` and the double), what ``serialize_message(Float64(data=value))``
+    gives. Published as is, it skips rclpy's conversion of a message object: 11.5 instead of
+    17 µs of CPU a publish, on the 1 kHz path (``nox/estimate``, ``nox/estimate_map``)."""
+    return _F64_CDR(_CDR_LE, value)
+
+
+def _type_name(msg_type: Any) -> str:
+    """``pkg/msg/Name`` of a generated message class, as the ROS graph names it."""
+    return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+
+
+def _comparable(qos: QoSProfile) -> QoSProfile:
+    """``qos`` with its unset durations (0: the default, no deadline, lifespan or lease) as
+    the graph reports them, infinite: ``qos_check_compatible`` reads an unset deadline against
+    an infinite one as "subscription has a deadline, but publisher does not"."""
+    out = copy.copy(qos)
+    for name in ("deadline", "lifespan", "liveliness_lease_duration"):
+        if getattr(out, name).nanoseconds == 0:
+            setattr(out, name, Infinite)
+    return out
+
+
+def endpoint_mismatches(node: Node, inputs: Sequence[Any], outputs: Sequence[Any]) -> list[str]:
+    """The other nodes' publishers of ``inputs`` (subscriptions) and subscribers of ``outputs``
+    (publishers) that cannot match them: another message type, or QoS that
+    ``qos_check_compatible`` calls an error. One text per endpoint, naming the node, the topic
+    and the reason (what rclpy's default incompatible-QoS/-type callbacks say, without the
+    node's name, and at a cost per executor wake-up)."""
+    found: list[str] = []
+    for ours, is_input in [(s, True) for s in inputs] + [(p, False) for p in outputs]:
+        topic = ours.topic_name
+        want = _type_name(ours.msg_type)
+        infos = (node.get_publishers_info_by_topic(topic) if is_input
+                 else node.get_subscriptions_info_by_topic(topic))
+        for info in infos:
+            ns = info.node_namespace.rstrip("/")
+            who = f"{ns}/{info.node_name}"
+            verb = "publishes" if is_input else "subscribes to"
+            if info.topic_type != want:
+                why = f"as {info.topic_type}, not {want}"
+            else:
+                theirs, mine = _comparable(info.qos_profile), _comparable(ours.qos_profile)
+                compat, reason = qos_check_compatible(*((theirs, mine) if is_input
+                                                        else (mine, theirs)))
+                if compat != QoSCompatibility.ERROR:
+                    continue
+                why = f"with incompatible QoS ({reason.strip().rstrip(';')})"
+            gets = ("none of its messages reach this node" if is_input
+                    else "it gets none of this node's messages")
+            found.append(f"{who} {verb} {topic} {why}: {gets}")
+    return found
+
+
 def _take_pending(sub: Subscription) -> list[tuple[Any, dict[str, int]]]:
     """Every message ``sub`` has received and the executor has not taken yet, with its info.
 
@@ -324,7 +398,7 @@ class _Adapter(Node):  # type: ignore[misc]
 
     def _publisher(self, msg_type: Any, topic: str) -> Any:
         """An output publisher (the managed node's are lifecycle publishers)."""
-        return self.create_publisher(msg_type, topic, 10)
+        return self.create_publisher(msg_type, topic, 10, event_callbacks=_NO_PUB_EVENTS)
 
     def _destroy_publisher(self, pub: Any) -> None:
         self.destroy_publisher(pub)
@@ -372,6 +446,7 @@ class _Adapter(Node):  # type: ignore[misc]
         self._live.on_jump = self._on_jump
         self._live.on_jitter = self._on_jitter
         self._duplicates = 1
+        self._mismatches: set[str] = set()
 
         self._pub_estimate = self._publisher(Float64, ESTIMATE_TOPIC)
         self._pub_drift = self._publisher(Float64, DRIFT_TOPIC)
@@ -385,8 +460,6 @@ class _Adapter(Node):  # type: ignore[misc]
             self._pub_estimate_map = self._publisher(Float64, ESTIMATE_MAP_TOPIC)
             self._pub_map = self._publisher(Float64MultiArray, DRIFT_MAP_TOPIC)
             self._pubs += [self._pub_estimate_map, self._pub_map]
-        self._estimate_msg = Float64()
-        self._estimate_map_msg = Float64()
         self._now = self.get_clock().now
         self._arrivals = ArrivalOrder(self._live)
         # Services, by name; ~/reset_drift_map with the map.
@@ -723,7 +796,8 @@ class _Adapter(Node):  # type: ignore[misc]
                    qos: QoSProfile) -> Subscription:
         """A subscription whose callback also gets the message info (reception time)."""
         # rclpy passes (msg, info) to a two-argument callback; its annotation knows one only.
-        return self.create_subscription(msg_type, topic, callback, qos)  # type: ignore[arg-type]
+        return self.create_subscription(msg_type, topic, callback, qos,  # type: ignore[arg-type]
+                                        event_callbacks=_NO_SUB_EVENTS)
 
     def _on_model(self, msg: Float64, info: dict[str, int]) -> None:
         if self._sim:
@@ -732,14 +806,11 @@ class _Adapter(Node):  # type: ignore[misc]
         estimate = self._live.on_model(self._now().nanoseconds, msg.data)
         if estimate is None:  # no sample: no estimate (counted)
             return
-        m = self._estimate_msg
-        m.data = estimate
-        self._pub_estimate.publish(m)
+        self._pub_estimate.publish(float64_cdr(estimate))
         if self._map_on:
             em = self._live.estimate_map(msg.data)
             if em is not None:
-                self._estimate_map_msg.data = em
-                self._pub_estimate_map.publish(self._estimate_map_msg)
+                self._pub_estimate_map.publish(float64_cdr(em))
 
     def _on_speed(self, msg: Float64, info: dict[str, int]) -> None:
         if self._sim:
@@ -796,15 +867,11 @@ class _Adapter(Node):  # type: ignore[misc]
                         self._add_arrival(k, m, i)
                         took = True
         estimates, out = self._arrivals.process()
-        m = self._estimate_msg
         for e in estimates:
-            m.data = e
-            self._pub_estimate.publish(m)
+            self._pub_estimate.publish(float64_cdr(e))
         if self._map_on:
-            em = self._estimate_map_msg
             for e in self._arrivals.map_estimates:
-                em.data = e
-                self._pub_estimate_map.publish(em)
+                self._pub_estimate_map.publish(float64_cdr(e))
         self._publish_steps(out)
         clock = self._live.clock
         ros_clock = self.get_clock()
@@ -928,6 +995,12 @@ class _Adapter(Node):  # type: ignore[misc]
             if self._duplicates == 1:
                 self.get_logger().error(text)
         self._duplicates = dup
+        mismatches = endpoint_mismatches(self, [sub for _, sub in self._subs], self._pubs)
+        for text in mismatches:
+            problems.append((1, text))
+            if text not in self._mismatches:
+                self.get_logger().warning(text)
+        self._mismatches = set(mismatches)
         for lv, text in problems:
             level = max(level, lv)
             message = text if message == "ok" else f"{message}; {text}"
