@@ -136,6 +136,10 @@ def test_start_comment(tmp_path: Path) -> None:
         ("t,a\nnoon,1\n", r"rec\.csv:2: time 'noon' .* neither seconds nor an ISO 8601"),
         ("# only comments\n", r"no header line"),
         ("just one column\n1\n", r"the header has 1 column"),
+        ("t,a\n0,1\n# c\n1," + "9" * 200_000 + "\n", r"rec\.csv:4: not a readable CSV line: "
+         r"field larger than field limit"),
+        ("t,a\n" + "".join(f"{i},1\n" for i in range(100)) + "9," + "9" * 200_000 + "\n",
+         r"rec\.csv:102: not a readable CSV line: field larger than field limit"),
     ],
 )
 def test_bad_tables_are_one_line_with_the_line(tmp_path: Path, text: str, expect: str) -> None:

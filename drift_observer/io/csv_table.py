@@ -176,6 +176,20 @@ def format_iso_ns(t_ns: int) -> str:
 # ----------------------------------------------------------------------------- reading
 
 
+def _rows_or_where(path: Path, reader: Any, numbers: list[int], skipped: int
+                   ) -> Iterator[list[str]]:
+    """The rows of csv's ``reader``; its errors (a cell past ``csv.field_size_limit()``, a NUL
+    byte) as a :class:`RecordingError` naming the file's line (``numbers``: the file line of
+    each line given to the reader, ``skipped`` of them taken before it started)."""
+    try:
+        yield from reader
+    except csv.Error as exc:
+        k = min(skipped + reader.line_num, len(numbers)) - 1
+        where = f"{path}:{numbers[k]}" if k >= 0 else str(path)
+        raise RecordingError(f"{where}: not a readable CSV line: {one_line(str(exc))}"
+                             ) from None
+
+
 @dataclass(frozen=True)
 class CsvOptions:
     """Overrides of the detected dialect (None: detect).
@@ -346,13 +360,13 @@ class CsvRecording(Recording):
                 break
         if not head:
             raise RecordingError(f"{path}: no header line (the file is empty or all comments)")
-        delim = opts.delimiter or self._sniff_delimiter(head)
+        delim = opts.delimiter or self._sniff_delimiter(path, head, numbers)
         self.delimiter = delim
 
         def rows_of(text: Iterable[str]) -> Any:  # csv's reader (it has line_num)
             return csv.reader(text, delimiter=delim)
 
-        sample = list(rows_of(head))
+        sample = list(_rows_or_where(path, rows_of(head), numbers, 0))
         header = sample[0]
         width = len(header)
         while width and not header[width - 1].strip():  # trailing delimiters (linear)
@@ -388,7 +402,7 @@ class CsvRecording(Recording):
         reader = rows_of(_chain(head[first_data:], lines))
         block: list[list[str]] = []
         skipped = first_data
-        for row in reader:
+        for row in _rows_or_where(path, reader, numbers, skipped):
             line_no = numbers[skipped + reader.line_num - 1]
             n = len(row)
             if n != width:
@@ -424,10 +438,10 @@ class CsvRecording(Recording):
         return start, infos
 
     @staticmethod
-    def _sniff_delimiter(head: list[str]) -> str:
+    def _sniff_delimiter(path: Path, head: list[str], numbers: list[int]) -> str:
         best, best_n = ",", 0
         for d in _DELIMITERS:
-            rows = list(csv.reader(head, delimiter=d))
+            rows = list(_rows_or_where(path, csv.reader(head, delimiter=d), numbers, 0))
             n = len(rows[0])
             while n > 1 and not rows[0][n - 1].strip():
                 n -= 1
