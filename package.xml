@@ -2,7 +2,7 @@
 <?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
 <package format="3">
   <name>drift_observer</name>
-  <version>0.1.0</version>
+  <version>0.3.0</version>
   <description>
     Steady-state Kalman drift observer fusing a fast, drifting NOx model with a slow,
     delayed, accurate NOx sensor (Guardiola et al., RIAI 2015), with exact closed-form gain.

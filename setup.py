@@ -47,7 +47,7 @@ if _bdist_wheel is not None:
 
 setup(
     name=PACKAGE,
-    version="0.1.0",
+    version="0.3.0",
     packages=find_packages(exclude=["test", "test.*", "benchmarks"]),
     data_files=DATA_FILES,
     cmdclass=cmdclass,

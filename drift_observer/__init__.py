@@ -4,4 +4,4 @@ The ROS-free core is :mod:`drift_observer.core.estimator`; :mod:`drift_observer.
 ROS 2 node, a thin adapter over it.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.3.0"

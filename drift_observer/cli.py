@@ -43,7 +43,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def _usage() -> str:
-    lines = [f"usage: {PROG} COMMAND [ARGS ...]", "", "commands:"]
+    lines = [f"usage: {PROG} COMMAND [ARGS ...] | --help | --version", "", "commands:"]
     width = max(len(c) for c in COMMANDS)
     lines += [f"  {c:<{width}}  {h}" for c, (_, h) in COMMANDS.items()]
     lines += ["", f"'{PROG} COMMAND --help' describes each command."]
@@ -84,6 +84,11 @@ def _main(args: list[str]) -> int:
     if not args or args[0] in ("-h", "--help"):
         print(_usage())
         return 0 if args else 2
+    if args[0] == "--version":
+        from . import __version__
+
+        print(f"{PROG} {__version__}")
+        return 0
     command, rest = args[0], args[1:]
     if command not in COMMANDS:
         print(f"{PROG}: error: unknown command '{command}'\n\n{_usage()}", file=sys.stderr)

@@ -86,6 +86,14 @@ def test_unknown_command_and_usage() -> None:
     assert set(COMMANDS) >= {"replay", "identify", "tune", "plot"}
 
 
+def test_version_is_the_package_s(capsys: pytest.CaptureFixture[str]) -> None:
+    import drift_observer
+    from drift_observer.cli import main
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out == f"drift-observer {drift_observer.__version__}\n"
+
+
 def test_a_closed_stdout_pipe_ends_quietly(tmp_path: Path) -> None:
     """`drift-observer ... | head`: the reader goes away; no error line, no "Exception
     ignored" at exit (was: "error: [Errno 32] Broken pipe")."""
