@@ -148,6 +148,18 @@ def test_bad_tables_are_one_line_with_the_line(tmp_path: Path, text: str, expect
     assert "\n" not in str(ei.value)
 
 
+def test_a_wide_line_past_csvs_field_limit_under_another_delimiter(tmp_path: Path) -> None:
+    """40000 columns, a line of 200 KiB: one field past csv's 128 KiB limit while ``;`` is
+    tried as the delimiter, which the sniff must pass over (it refused the file)."""
+    n = 40_000
+    text = ",".join(["t"] + [f"c{i}" for i in range(n)]) + "\n"
+    text += "".join(f"{r}," + ",".join(["1.25"] * n) + "\n" for r in range(2))
+    assert len(text.splitlines()[1]) > 128 * 1024
+    with open_csv(_write(tmp_path, text)) as rec:
+        assert rec.delimiter == "," and rec.rows == 2
+        np.testing.assert_array_equal(_values(rec, f"c{n - 1}")[1], [1.25, 1.25])
+
+
 def test_trailing_empty_fields_are_not_ragged(tmp_path: Path) -> None:
     with open_csv(_write(tmp_path, "t,a\n0,1,\n1,2,,\n")) as rec:
         np.testing.assert_array_equal(_values(rec, "a")[1], [1.0, 2.0])

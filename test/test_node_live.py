@@ -196,13 +196,41 @@ def test_float64_cdr_is_the_serialized_message() -> None:
             math.isnan(v) and math.isnan(back))
 
 
+@pytest.mark.parametrize("managed", [False, True])
+def test_the_nodes_endpoints_have_no_qos_event_handlers(ctx: Context, managed: bool) -> None:
+    """Plain and lifecycle node, map on (every endpoint): none of the node's own publishers
+    and subscriptions carries rclpy's default event handlers (their cost per wake-up); the
+    only event waitables left are rclpy's own (its /parameter_events publisher)."""
+    from rclpy.event_handler import EventHandler
+    from rclpy.parameter import Parameter
+
+    from drift_observer.ros.managed import ManagedDriftObserverNode
+    from drift_observer.ros.node import DriftObserverNode
+
+    cls = ManagedDriftObserverNode if managed else DriftObserverNode
+    node = cls(context=ctx, parameter_overrides=[Parameter("drift_map.enabled", value=True)])
+    try:
+        if managed:
+            node.trigger_configure()
+            node.trigger_activate()
+        ours = [*node._pubs, *(sub for _, sub in node._subs)]
+        assert len(node._pubs) == 7 and len(node._subs) == 4
+        assert all(e.event_handlers == [] for e in ours)
+        handlers = [w for w in node.waitables if isinstance(w, EventHandler)]
+        pe = [p for p in node.publishers if p.topic_name == "/parameter_events"]
+        assert len(pe) == 1 and len(handlers) == len(pe[0].event_handlers)
+    finally:
+        node.close()
+        node.destroy_node()
+
+
 def test_mismatched_endpoints_are_named_in_the_log_and_diagnostics(ctx: Context) -> None:
     """The node has no QoS event callbacks (their cost per wake-up); the graph check finds what
     they would have: a publisher of an input with another type or incompatible QoS, and a
     subscriber of an output with incompatible QoS, each named once in the log and in the
     diagnostics while it lasts."""
     from node_support import ros_context
-    from rclpy.qos import DurabilityPolicy, QoSProfile
+    from rclpy.qos import DurabilityPolicy, LivelinessPolicy, QoSProfile
     from std_msgs.msg import Float32, Float64
 
     h = Harness(ctx, {"qos_reliability": "reliable", **FAST}, reliable_inputs=True)
@@ -217,12 +245,15 @@ def test_mismatched_endpoints_are_named_in_the_log_and_diagnostics(ctx: Context)
             latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
             sub_tl = p.node.create_subscription(Float64, "nox/estimate", lambda _m: None,
                                                 latched)
+            manual = QoSProfile(depth=1, liveliness=LivelinessPolicy.MANUAL_BY_TOPIC)
+            sub_ml = p.node.create_subscription(Float64, "nox/drift", lambda _m: None, manual)
             probe = f"/{p.node.get_name()}"
             want = {
                 "/bench_bridge publishes /nox/model as std_msgs/msg/Float32, not "
                 "std_msgs/msg/Float64: none of its messages reach this node",
                 f"{probe} publishes /nox/sensor with incompatible QoS",
                 f"{probe} subscribes to /nox/estimate with incompatible QoS",
+                f"{probe} subscribes to /nox/drift with incompatible QoS",  # liveliness
             }
 
             def named(texts: list[str]) -> set[str]:
@@ -234,16 +265,18 @@ def test_mismatched_endpoints_are_named_in_the_log_and_diagnostics(ctx: Context)
                          5, "the three mismatches in the diagnostics")
             assert p.last_diag()[0] >= 1  # type: ignore[index]
             qos_texts = [t for t in h.log.texts("warning") if "incompatible QoS" in t]
-            assert len(qos_texts) == 2, qos_texts  # with rcl's reason, the policy that fails
+            assert len(qos_texts) == 3, qos_texts  # with rcl's reason, the policy that fails
             assert any("Best effort publisher and reliable subscription" in t for t in qos_texts)
             assert any("Volatile publisher and transient local subscription" in t
                        for t in qos_texts)
+            assert any("liveliness" in t.lower() for t in qos_texts), qos_texts
             h.spin(2.2)  # logged once, not once a second
             for w in want:
                 assert sum(t.startswith(w) for t in h.log.texts("warning")) == 1, w
             # Gone from the diagnostics when the endpoints are gone.
             p.node.destroy_publisher(pub_be)
             p.node.destroy_subscription(sub_tl)
+            p.node.destroy_subscription(sub_ml)
             bad.destroy_node()
             h.spin_until(lambda: not named(p.last_diag()[1].split("; ")),  # type: ignore
                          10, "the mismatches gone from the diagnostics")

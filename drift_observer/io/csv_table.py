@@ -360,7 +360,7 @@ class CsvRecording(Recording):
                 break
         if not head:
             raise RecordingError(f"{path}: no header line (the file is empty or all comments)")
-        delim = opts.delimiter or self._sniff_delimiter(path, head, numbers)
+        delim = opts.delimiter or self._sniff_delimiter(head)
         self.delimiter = delim
 
         def rows_of(text: Iterable[str]) -> Any:  # csv's reader (it has line_num)
@@ -438,10 +438,13 @@ class CsvRecording(Recording):
         return start, infos
 
     @staticmethod
-    def _sniff_delimiter(path: Path, head: list[str], numbers: list[int]) -> str:
+    def _sniff_delimiter(head: list[str]) -> str:
         best, best_n = ",", 0
         for d in _DELIMITERS:
-            rows = list(_rows_or_where(path, csv.reader(head, delimiter=d), numbers, 0))
+            try:
+                rows = list(csv.reader(head, delimiter=d))
+            except csv.Error:  # e.g. a wide line is one field past the limit under this one
+                continue
             n = len(rows[0])
             while n > 1 and not rows[0][n - 1].strip():
                 n -= 1

@@ -15,7 +15,7 @@ from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from ..core.params import AUTOSTART_PARAM, NODE_NAME
-from .node import _Adapter, _override_type_error
+from .node import _NO_PUB_EVENTS, _Adapter, _override_type_error
 
 __all__ = ["ManagedDriftObserverNode"]
 
@@ -76,8 +76,9 @@ class ManagedDriftObserverNode(_Adapter, LifecycleNode):  # type: ignore[misc]
                 return response
         return handle
 
-    def _publisher(self, msg_type: Any, topic: str) -> Any:
-        return self.create_lifecycle_publisher(msg_type, topic, 10)
+    def _new_publisher(self, msg_type: Any, topic: str) -> Any:
+        return self.create_lifecycle_publisher(msg_type, topic, 10,
+                                               event_callbacks=_NO_PUB_EVENTS)
 
     def _destroy_publisher(self, pub: Any) -> None:
         self.destroy_lifecycle_publisher(pub)

@@ -78,6 +78,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
+    LivelinessPolicy,
     QoSCompatibility,
     QoSProfile,
     ReliabilityPolicy,
@@ -289,31 +290,45 @@ def _type_name(msg_type: Any) -> str:
 
 
 def _comparable(qos: QoSProfile) -> QoSProfile:
-    """``qos`` with its unset durations (0: the default, no deadline, lifespan or lease) as
-    the graph reports them, infinite: ``qos_check_compatible`` reads an unset deadline against
-    an infinite one as "subscription has a deadline, but publisher does not"."""
+    """``qos`` as its endpoint runs with it, for ``qos_check_compatible``: unset durations
+    (0: no deadline, lifespan or lease) as the graph reports them, infinite (an unset deadline
+    against an infinite one reads as "subscription has a deadline, but publisher does not"),
+    and the system-default liveliness as the middleware's, automatic (else a manual-liveliness
+    peer, which cannot match, is only a warning)."""
     out = copy.copy(qos)
     for name in ("deadline", "lifespan", "liveliness_lease_duration"):
         if getattr(out, name).nanoseconds == 0:
             setattr(out, name, Infinite)
+    if out.liveliness == LivelinessPolicy.SYSTEM_DEFAULT:
+        out.liveliness = LivelinessPolicy.AUTOMATIC
     return out
 
 
-def endpoint_mismatches(node: Node, inputs: Sequence[Any], outputs: Sequence[Any]) -> list[str]:
+#: The node name the graph gives an endpoint whose node it does not know (yet, or a plain
+#: DDS participant).
+_UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
+
+
+def endpoint_mismatches(node: Node, inputs: Sequence[tuple[str, Any]],
+                        outputs: Sequence[tuple[str, Any]]) -> list[str]:
     """The other nodes' publishers of ``inputs`` (subscriptions) and subscribers of ``outputs``
     (publishers) that cannot match them: another message type, or QoS that
-    ``qos_check_compatible`` calls an error. One text per endpoint, naming the node, the topic
-    and the reason (what rclpy's default incompatible-QoS/-type callbacks say, without the
-    node's name, and at a cost per executor wake-up)."""
+    ``qos_check_compatible`` calls an error. Each entity comes with the topic it was created
+    with (the graph query remaps it, as it remapped the entity's). One text per endpoint,
+    naming the node, the topic and the reason (what rclpy's default incompatible-QoS/-type
+    callbacks say, without the node's name, and at a cost per executor wake-up)."""
     found: list[str] = []
-    for ours, is_input in [(s, True) for s in inputs] + [(p, False) for p in outputs]:
+    for (name, ours), is_input in ([(e, True) for e in inputs]
+                                   + [(e, False) for e in outputs]):
         topic = ours.topic_name
         want = _type_name(ours.msg_type)
-        infos = (node.get_publishers_info_by_topic(topic) if is_input
-                 else node.get_subscriptions_info_by_topic(topic))
+        infos = (node.get_publishers_info_by_topic(name) if is_input
+                 else node.get_subscriptions_info_by_topic(name))
         for info in infos:
-            ns = info.node_namespace.rstrip("/")
-            who = f"{ns}/{info.node_name}"
+            if info.node_name == _UNKNOWN_NODE:
+                who = "a DDS participant without a ROS node name"
+            else:
+                who = f"{info.node_namespace.rstrip('/')}/{info.node_name}"
             verb = "publishes" if is_input else "subscribes to"
             if info.topic_type != want:
                 why = f"as {info.topic_type}, not {want}"
@@ -389,6 +404,9 @@ class _Adapter(Node):  # type: ignore[misc]
         self._configured = False
         self._pubs: list[Any] = []
         self._subs: list[tuple[int, Subscription]] = []
+        #: The topic each publisher and subscription was created with (before remapping):
+        #: what the graph queries take (they remap it themselves).
+        self._topic_of: dict[Any, str] = {}
         self._timers: list[Any] = []
         self._triggers: dict[str, Any] = {}
         self._fqn = self.get_fully_qualified_name()
@@ -397,7 +415,13 @@ class _Adapter(Node):  # type: ignore[misc]
             _drop_rclpy_clock_subscription(self)
 
     def _publisher(self, msg_type: Any, topic: str) -> Any:
-        """An output publisher (the managed node's are lifecycle publishers)."""
+        """An output publisher, its topic as given kept for the graph check."""
+        pub = self._new_publisher(msg_type, topic)
+        self._topic_of[pub] = topic
+        return pub
+
+    def _new_publisher(self, msg_type: Any, topic: str) -> Any:
+        """(The managed node's are lifecycle publishers.)"""
         return self.create_publisher(msg_type, topic, 10, event_callbacks=_NO_PUB_EVENTS)
 
     def _destroy_publisher(self, pub: Any) -> None:
@@ -446,7 +470,8 @@ class _Adapter(Node):  # type: ignore[misc]
         self._live.on_jump = self._on_jump
         self._live.on_jitter = self._on_jitter
         self._duplicates = 1
-        self._mismatches: set[str] = set()
+        self._mismatches: set[str] = set()  # said (in the log, and while they last)
+        self._mismatch_seen: set[str] = set()  # found by the last check
 
         self._pub_estimate = self._publisher(Float64, ESTIMATE_TOPIC)
         self._pub_drift = self._publisher(Float64, DRIFT_TOPIC)
@@ -520,6 +545,7 @@ class _Adapter(Node):  # type: ignore[misc]
 
     def _stop_io(self) -> None:
         for _, sub in self._subs:
+            self._topic_of.pop(sub, None)
             self.destroy_subscription(sub)
         self._subs = []
         for timer in self._timers:
@@ -540,6 +566,7 @@ class _Adapter(Node):  # type: ignore[misc]
         self.close()
         self._store = None
         for pub in self._pubs:
+            self._topic_of.pop(pub, None)
             self._destroy_publisher(pub)
         self._pubs = []
         for srv in self._triggers.values():
@@ -796,8 +823,10 @@ class _Adapter(Node):  # type: ignore[misc]
                    qos: QoSProfile) -> Subscription:
         """A subscription whose callback also gets the message info (reception time)."""
         # rclpy passes (msg, info) to a two-argument callback; its annotation knows one only.
-        return self.create_subscription(msg_type, topic, callback, qos,  # type: ignore[arg-type]
-                                        event_callbacks=_NO_SUB_EVENTS)
+        sub = self.create_subscription(msg_type, topic, callback, qos,  # type: ignore[arg-type]
+                                       event_callbacks=_NO_SUB_EVENTS)
+        self._topic_of[sub] = topic
+        return sub
 
     def _on_model(self, msg: Float64, info: dict[str, int]) -> None:
         if self._sim:
@@ -995,12 +1024,17 @@ class _Adapter(Node):  # type: ignore[misc]
             if self._duplicates == 1:
                 self.get_logger().error(text)
         self._duplicates = dup
-        mismatches = endpoint_mismatches(self, [sub for _, sub in self._subs], self._pubs)
-        for text in mismatches:
+        # Said when seen by two checks in a row: an endpoint found while its node's discovery
+        # is under way has no node name yet (or a passing state); it is named a second later.
+        topic_of = self._topic_of
+        seen = set(endpoint_mismatches(self, [(topic_of[sub], sub) for _, sub in self._subs],
+                                       [(topic_of[pub], pub) for pub in self._pubs]))
+        confirmed = seen & self._mismatch_seen
+        for text in sorted(confirmed):
             problems.append((1, text))
             if text not in self._mismatches:
                 self.get_logger().warning(text)
-        self._mismatches = set(mismatches)
+        self._mismatch_seen, self._mismatches = seen, confirmed
         for lv, text in problems:
             level = max(level, lv)
             message = text if message == "ok" else f"{message}; {text}"
