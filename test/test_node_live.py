@@ -286,6 +286,29 @@ def test_mismatched_endpoints_are_named_in_the_log_and_diagnostics(ctx: Context)
             h.close()
 
 
+def test_the_graph_check_follows_remapped_topics(ctx: Context) -> None:
+    """Chained remap rules (``nox/sensor:=lab/sensor``, ``lab/sensor:=elsewhere``): the sensor
+    subscription is on /lab/sensor, and the graph check looks there (the graph query remaps
+    what it is given: given /lab/sensor it would look at /elsewhere)."""
+    from node_support import ros_context
+    from std_msgs.msg import Float32
+
+    remap = ["--ros-args", "-r", "nox/sensor:=lab/sensor", "-r", "lab/sensor:=elsewhere"]
+    h = Harness(ctx, FAST, cli_args=remap)
+    with ros_context() as other:
+        bad = rclpy.create_node("bench_bridge", context=other)
+        try:
+            assert {s.topic_name for _, s in h.dut._subs} == {"/nox/model", "/lab/sensor"}
+            bad.create_publisher(Float32, "lab/sensor", 10)
+            want = ("/bench_bridge publishes /lab/sensor as std_msgs/msg/Float32, not "
+                    "std_msgs/msg/Float64")
+            h.spin_until(lambda: any(t.startswith(want) for t in h.log.texts("warning")), 10,
+                         f"the mismatch on /lab/sensor: {h.log.texts('warning')}")
+        finally:
+            bad.destroy_node()
+            h.close()
+
+
 def test_diagnostics_levels(ctx: Context) -> None:
     h = Harness(ctx, FAST)
     p = h.probe
