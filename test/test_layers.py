@@ -127,10 +127,11 @@ def test_layer_rules(path: Path) -> None:
 
 
 def test_cli_imports_commands_lazily() -> None:
-    """``cli`` names its commands as strings; importing it loads no command module."""
+    """``cli`` names its commands as strings; importing it loads no command module (the
+    package root, for ``--version``, imports nothing: ``test_layer_rules``)."""
     src = (PKG / "cli.py").read_text()
     for _, target in _imports(PKG / "cli.py"):
-        assert _layer(target) in (None, "errors"), target
+        assert _layer(target) in (None, "errors", ""), target
     assert "importlib" in src
 
 
