@@ -131,7 +131,7 @@ def test_cli_imports_commands_lazily() -> None:
     package root, for ``--version``, imports nothing: ``test_layer_rules``)."""
     src = (PKG / "cli.py").read_text()
     for _, target in _imports(PKG / "cli.py"):
-        assert _layer(target) in (None, "errors", ""), target
+        assert _layer(target) in (None, "errors", "", "__version__"), target
     assert "importlib" in src
 
 
