@@ -573,6 +573,40 @@ def attacks(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, dict[str, float], 
     return m, y, kw, level, truth
 
 
+def _rounding_envelope(m: np.ndarray, y: np.ndarray, theta: np.ndarray, kw: dict[str, float]
+                       ) -> np.ndarray:
+    """Per step, the largest magnitude the filter has handled, decayed as its closed loop
+    forgets (spectral radius of ``A (I - K C)`` per step): the scale of the rounding error two
+    correct implementations may differ by. After inputs of 1e121 the state's transient is a
+    sum of two modes of 1e115 that decays and cancels; where it has decayed to 3e72 the loop
+    and run() differed by 2e-9 of that value (found by this test on a loaded CI machine), while
+    eps x 1e115 is 1e99. Once the transient is gone the envelope is the values' own scale."""
+    a, rho, d = kw["a"], kw["noise_ratio"], int(kw["delay_steps"])
+    k1, k2 = steady_state_gain(a, rho)
+    big_a = np.array([[1.0, 0.0], [1.0 - a, a]])
+    closed = big_a @ (np.eye(2) - np.array([[k1], [k2]]) @ np.array([[0.0, 1.0]]))
+    lam = float(max(abs(np.linalg.eigvals(closed))))
+    am = np.abs(np.where(np.isfinite(m), m, 0.0))
+    ay = np.abs(np.where(np.isfinite(y), y, 0.0))
+    at = np.abs(theta)
+    out = np.empty(theta.size)
+    p = 0.0
+    for k in range(theta.size):
+        p = max(lam * p, at[k], ay[k], float(am[max(0, k - d) : k + 1].max()))
+        out[k] = p
+    return out
+
+
+def _assert_close_to_rounding(actual: np.ndarray, desired: np.ndarray, env: np.ndarray) -> None:
+    """``actual`` = ``desired`` to 1e-9 (relative and absolute), or to 1e-11 of the rounding
+    envelope (:func:`_rounding_envelope`): a real difference is of the values' own size."""
+    diff = np.abs(actual - desired)
+    tol = 1e-9 * np.abs(desired) + 1e-9 + 1e-11 * env
+    bad = np.flatnonzero(~(diff <= tol))
+    assert bad.size == 0, (f"{bad.size} steps differ, first {bad[0]}: {actual[bad[0]]!r} vs "
+                           f"{desired[bad[0]]!r} (envelope {env[bad[0]]:.3g})")
+
+
 @pytest.mark.filterwarnings("error")
 @settings(max_examples=40, deadline=None)
 @given(attacks())
@@ -589,10 +623,11 @@ def test_any_finite_input_keeps_the_state_finite_and_recovering(
     assert np.all(np.isfinite(theta)) and np.all(np.isfinite(xf))
     obs_b = DriftObserver(**kw)  # type: ignore[arg-type]
     res = obs_b.run(m, y)
-    np.testing.assert_allclose(res.drift, theta, rtol=1e-9, atol=1e-9)
+    env = _rounding_envelope(m, y, theta, kw)
+    _assert_close_to_rounding(res.drift, theta, env)
     np.testing.assert_array_equal(np.isnan(res.delayed_model + res.drift), np.isnan(aligned))
     assert counters(obs_b) == counters(obs)
-    np.testing.assert_allclose(filter_batch(m, y, **kw), theta, rtol=1e-9, atol=1e-9)  # type: ignore[arg-type]
+    _assert_close_to_rounding(filter_batch(m, y, **kw), theta, env)  # type: ignore[arg-type]
 
     # Normal input resumes: the loop and run() (in chunks) go on alike and converge.
     mn, yn = np.full(n_normal, level), np.full(n_normal, level + truth)
@@ -607,8 +642,10 @@ def test_any_finite_input_keeps_the_state_finite_and_recovering(
     assert obs.drift == pytest.approx(truth, abs=1e-6 * (1.0 + abs(level)))
     batch = np.concatenate([obs_b.run(mn[i : i + 9_000], yn[i : i + 9_000]).drift
                             for i in range(0, n_normal, 9_000)])
-    np.testing.assert_allclose(batch, np.concatenate([theta_n, theta_rest]),
-                               rtol=1e-9, atol=1e-9)
+    loop = np.concatenate([theta_n, theta_rest])
+    env_all = _rounding_envelope(np.concatenate([m, mn]), np.concatenate([y, yn]),
+                                 np.concatenate([theta, loop]), kw)
+    _assert_close_to_rounding(batch, loop, env_all[m.size :])
     assert counters(obs_b) == counters(obs)
 
 
