@@ -408,3 +408,44 @@ def test_local_cluster_workers_run_without_the_profiler_and_malloc_trim(
             __import__("os").environ.get("OMP_NUM_THREADS"),
             __import__("dask").config.get("distributed.worker.profile.enabled")))
     assert list(facts.values()) == [(None, "1", False)]
+
+
+class _SlowToClose:
+    """A Dask client or cluster whose close times out, as on a loaded machine
+    (``TimeoutError()``, no text)."""
+
+    closed = 0
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def register_plugin(self, plugin: Any) -> None:
+        pass
+
+    def close(self) -> None:
+        type(self).closed += 1
+        raise TimeoutError()
+
+
+def test_a_close_that_times_out_does_not_replace_the_signal(monkeypatch: pytest.MonkeyPatch,
+                                                             tmp_path: Path) -> None:
+    """A SIGTERM's Terminated (exit 143) or Ctrl-C goes on when closing the client and the
+    cluster then times out (the loaded suite's fleet run exited 1 with "fleet: error:" and no
+    text); both are still closed. Without a signal the timeout is one line naming what."""
+    import types
+
+    from drift_observer.io.atomic import Terminated
+    from drift_observer.tools import fleet
+
+    fake = types.SimpleNamespace(LocalCluster=_SlowToClose, Client=_SlowToClose)
+    monkeypatch.setattr(fleet, "_distributed", lambda: fake)
+    for exc in (Terminated(signal.SIGTERM), KeyboardInterrupt()):
+        _SlowToClose.closed = 0
+        with pytest.raises(type(exc)), fleet._local_client(1, str(tmp_path)):
+            raise exc
+        assert _SlowToClose.closed == 2  # the client and the cluster
+    _SlowToClose.closed = 0
+    with pytest.raises(InputError, match=r"^closing the Dask client: TimeoutError$"), \
+            fleet._local_client(1, str(tmp_path)):
+        pass
+    assert _SlowToClose.closed == 2

@@ -49,7 +49,7 @@ import stat
 import sys
 import tempfile
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as package_version
@@ -828,6 +828,27 @@ def _distributed() -> Any:
 
 
 @contextlib.contextmanager
+def _then(close: Callable[[], object], what: str) -> Iterator[None]:
+    """The block, then ``close()``, whatever happens. A close that fails (a ``TimeoutError()``
+    with no text when a loaded machine shuts Dask down slowly) does not replace an exception
+    already on its way: a SIGTERM's ``Terminated`` (exit 143), Ctrl-C, a task's error go on
+    (it was: ``drift-observer fleet: error:`` and exit 1). Alone it is one line naming
+    ``what``."""
+    try:
+        yield
+    except BaseException:
+        with contextlib.suppress(Exception):
+            close()
+        raise
+    try:
+        close()
+    except Exception as exc:
+        text = one_line(str(exc))
+        raise InputError(f"{what}: {type(exc).__name__}" + (f": {text}" if text else "")
+                         ) from None
+
+
+@contextlib.contextmanager
 def _local_client(workers: int, local_dir: str) -> Iterator[Any]:
     """A LocalCluster of single-threaded worker processes on loopback (no dashboard), and
     its client; both closed on the way out, whatever happens."""
@@ -837,23 +858,21 @@ def _local_client(workers: int, local_dir: str) -> Iterator[Any]:
 
     d = _distributed()
     cluster: Any = None
-    with dask.config.set(LOCAL_CONFIG):
-        try:
-            with creating_temporary():  # a SIGTERM meanwhile is raised once it can be closed
-                cluster = d.LocalCluster(
-                    n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                    dashboard_address=None,
-                    scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                    silence_logs=logging.CRITICAL, local_directory=local_dir)
-            client = d.Client(cluster)
-            try:
-                client.register_plugin(_ignore_sigint_plugin())
-                yield client
-            finally:
-                client.close()
-        finally:
-            if cluster is not None:
-                cluster.close()
+    def close_cluster() -> None:
+        if cluster is not None:
+            cluster.close()
+
+    with dask.config.set(LOCAL_CONFIG), _then(close_cluster, "closing the local Dask cluster"):
+        with creating_temporary():  # a SIGTERM meanwhile is raised once it can be closed
+            cluster = d.LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                dashboard_address=None,
+                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                silence_logs=logging.CRITICAL, local_directory=local_dir)
+        client = d.Client(cluster)
+        with _then(client.close, "closing the Dask client"):
+            client.register_plugin(_ignore_sigint_plugin())
+            yield client
 
 
 @contextlib.contextmanager
@@ -862,10 +881,8 @@ def _remote_client(address: str) -> Iterator[Any]:
         client = _distributed().Client(address, timeout=CONNECT_TIMEOUT_S)
     except (OSError, TimeoutError, ValueError) as exc:
         raise InputError(f"scheduler {address}: cannot connect: {one_line(str(exc))}") from None
-    try:
+    with _then(client.close, f"scheduler {address}: closing the client"):
         yield client
-    finally:
-        client.close()
 
 
 def _check_workers(client: Any) -> None:
@@ -1016,7 +1033,12 @@ def _run_tasks(todo: list[_Task], settings: _Settings, state: _Out, bar: _Progre
                             key=f"drift-observer-fleet-{run_id}-{i}")
         futures[fut.key] = (fut, task)
     bar.running()
-    try:
+
+    def cancel_rest() -> None:
+        if futures:
+            client.cancel([f for f, _ in futures.values()], force=True)
+
+    with _then(cancel_rest, "cancelling the tasks left"):
         for fut in d.as_completed([f for f, _ in futures.values()]):
             _, task = futures.pop(fut.key)
             rows, map_text = _collect(fut, task, d.KilledWorker)
@@ -1024,9 +1046,6 @@ def _run_tasks(todo: list[_Task], settings: _Settings, state: _Out, bar: _Progre
             if map_text is not None:
                 state.write_map(task.recordings[0].group, map_text)
             bar.update(rows)
-    finally:
-        if futures:
-            client.cancel([f for f, _ in futures.values()], force=True)
     return time.perf_counter() - t0
 
 
