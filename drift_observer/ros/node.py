@@ -322,25 +322,27 @@ def endpoint_mismatches(node: Node, inputs: Sequence[tuple[str, Any]],
                                    + [(e, False) for e in outputs]):
         topic = ours.topic_name
         want = _type_name(ours.msg_type)
-        infos = (node.get_publishers_info_by_topic(name) if is_input
-                 else node.get_subscriptions_info_by_topic(name))
+        mine = _comparable(ours.qos_profile)
+        if is_input:
+            infos = node.get_publishers_info_by_topic(name)
+            verb, gets = "publishes", "none of its messages reach this node"
+        else:
+            infos = node.get_subscriptions_info_by_topic(name)
+            verb, gets = "subscribes to", "it gets none of this node's messages"
         for info in infos:
             if info.node_name == _UNKNOWN_NODE:
                 who = "a DDS participant without a ROS node name"
             else:
                 who = f"{info.node_namespace.rstrip('/')}/{info.node_name}"
-            verb = "publishes" if is_input else "subscribes to"
             if info.topic_type != want:
                 why = f"as {info.topic_type}, not {want}"
             else:
-                theirs, mine = _comparable(info.qos_profile), _comparable(ours.qos_profile)
+                theirs = _comparable(info.qos_profile)
                 compat, reason = qos_check_compatible(*((theirs, mine) if is_input
                                                         else (mine, theirs)))
                 if compat != QoSCompatibility.ERROR:
                     continue
                 why = f"with incompatible QoS ({reason.strip().rstrip(';')})"
-            gets = ("none of its messages reach this node" if is_input
-                    else "it gets none of this node's messages")
             found.append(f"{who} {verb} {topic} {why}: {gets}")
     return found
 
