@@ -1,20 +1,27 @@
-# Two commands do everything on a fresh machine (Python >= 3.10, x86_64):
-#   make demo   - set up .venv and run the end-to-end demo on a synthetic bench
-#   make test   - set up .venv and run lint, type checks and the whole test suite
+# Two commands do everything on a fresh machine (Python 3.10-3.12, x86_64):
+#   make demo   - set up .venv from the lock file and run the end-to-end demo on a synthetic bench
+#   make test   - set up .venv from the lock file and run lint, type checks and the whole suite
+# Every package both install, tools included, is pinned with its hashes in requirements/dev.lock
+# (`make lock` regenerates it from setup.py and requirements/tools.in; docs/install.md).
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+LOCK   := requirements/dev.lock
+LATEST := .venv-latest
 
 # DDS discovery stays on this machine; the tests and the demo pick their own ROS_DOMAIN_ID.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 
-.PHONY: setup test lint demo bench colcon clean
+.PHONY: setup test lint demo bench colcon lock test-latest clean
 
-$(STAMP): setup.py setup.cfg package.xml
+# Installs only what the lock names (pip's hash-checking mode refuses anything else), then the
+# package itself, editable, without build isolation (its build backend is the locked setuptools).
+$(STAMP): $(LOCK) setup.py setup.cfg package.xml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[ros,plot,test,dev,fleet]'
+	$(PY) -m pip install --quiet --require-hashes -r $(LOCK)
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(PY) -m pip check
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -37,5 +44,23 @@ bench: $(STAMP)
 colcon: $(STAMP)
 	bash test/colcon_check.sh
 
+# The newest releases the ranges of setup.py allow, pinned again with their hashes.
+lock: $(STAMP)
+	$(VENV)/bin/uv pip compile setup.py requirements/tools.in --all-extras --universal \
+	    --python-version 3.10 --generate-hashes --no-header --upgrade -o $(LOCK)
+
+# Informational, not in CI: the newest releases (not the lock) in a venv of their own, so the
+# next break shows here before a user sees it (docs/install.md says what to do when it fails).
+test-latest:
+	rm -rf $(LATEST)
+	$(PYTHON) -m venv $(LATEST)
+	$(LATEST)/bin/python -m pip install --quiet --upgrade pip setuptools wheel
+	$(LATEST)/bin/python -m pip install --quiet --upgrade -e '.[ros,plot,mdf,fleet,test,dev]'
+	$(LATEST)/bin/python -m pip list --format=freeze > $(LATEST)/versions.txt
+	$(LATEST)/bin/ruff check drift_observer test benchmarks
+	$(LATEST)/bin/mypy
+	$(LATEST)/bin/python -m pytest
+	VENV=$(LATEST) bash test/colcon_check.sh
+
 clean:
-	rm -rf $(VENV) build install log *.egg-info demo_out
+	rm -rf $(VENV) $(LATEST) build install log *.egg-info demo_out

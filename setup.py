@@ -62,6 +62,8 @@ setup(
         "zstandard>=0.19",
         "lz4>=4",
         "rosbags>=0.10,<0.12",
+        # Progress bars of long work (fleet, replay): one well-kept library for both.
+        "tqdm>=4.64",
     ],
     extras_require={
         # The ROS 2 Jazzy client library from PyPI; on a ROS install these come from apt.
@@ -87,6 +89,7 @@ setup(
             "ruff>=0.5",
             "mypy>=1.8",
             "types-PyYAML",
+            "types-tqdm",
             "colcon-common-extensions>=0.3",
             "ros-jazzy-ament-package>=0.16",
             # bdist_wheel for setuptools < 70.1: wheel builds without build isolation

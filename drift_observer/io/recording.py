@@ -189,9 +189,13 @@ def concat_samples(parts: Sequence[Samples]) -> Samples:
         return Samples(np.empty(0, np.float64), np.empty(0, np.float64))
     if len(parts) == 1:
         return parts[0]
-    return Samples(
-        np.concatenate([p.time for p in parts]), np.concatenate([p.values for p in parts])
-    )
+    values: FloatArray = np.concatenate([p.values for p in parts])
+    time: FloatArray | Int64Array
+    if all(p.absolute for p in parts):
+        time = np.concatenate([p.time.astype(np.int64, copy=False) for p in parts])
+    else:  # what concatenating mixed int64 and float64 times gives: float64
+        time = np.concatenate([p.time.astype(np.float64, copy=False) for p in parts])
+    return Samples(time, values)
 
 
 class Recording(abc.ABC):
