@@ -85,6 +85,8 @@ def test_this_venv_runs_the_locked_versions() -> None:
 
     pins = _pins()
     for dist in distributions():
+        if "_vendor" in Path(str(dist.locate_file(""))).parts:
+            continue  # a copy vendored inside another package (setuptools puts its on sys.path)
         name = canonicalize_name(dist.metadata["Name"])
         if name == "drift-observer":
             continue
