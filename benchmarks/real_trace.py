@@ -38,9 +38,9 @@ import numpy.typing as npt
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import reference_kf as ref  # noqa: E402
-import trace_bench as tb  # noqa: E402
-from trace_bench import Bench, FloatArray  # noqa: E402
+import reference_kf as ref
+import trace_bench as tb
+from trace_bench import Bench, FloatArray
 
 SKIP_S = 60.0
 K0 = round(SKIP_S / tb.PERIOD)
@@ -101,7 +101,7 @@ def run_chain(bench: Bench, work: Path, rho_override: float | None = None) -> di
                      "--out", str(work / "tuned.yaml")])
     out = work / ("out" if rho_override is None else "out_rho")
     extra = [] if rho_override is None else ["--noise-ratio", repr(rho_override)]
-    rep = cli_json(["replay", str(bag), str(out), "--params", str(work / "tuned.yaml"),
+    cli_json(["replay", str(bag), str(out), "--params", str(work / "tuned.yaml"),
                     "--drift-map", "--map-out", str(work / "map.yaml"), "--force", *extra])
     n = bench.model.size
     res: dict[str, Any] = {"a": float(ident["a"]), "tau": float(ident["tau"]),
@@ -111,7 +111,6 @@ def run_chain(bench: Bench, work: Path, rho_override: float | None = None) -> di
     res["drift"] = on_grid(out, "nox/drift", n)
     res["drift_std"] = on_grid(out, "nox/drift_std", n)
     res["estimate_map"] = on_grid(out, "nox/estimate_map", n)
-    res["map_info"] = rep.get("drift_map") or {}
     res["learned_mask"] = learned_nodes(work / "map.yaml")
     return res
 
