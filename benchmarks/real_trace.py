@@ -184,10 +184,10 @@ def print_tables(rows: list[dict[str, Any]], maps: list[dict[str, Any]]) -> None
           f"{tb.AR_ERROR} ppm, r(1 s) 0.36; RMSE after {SKIP_S:.0f} s)")
     print("\n§1-§3 identify -> tune -> replay against the exact per-sample KF (true a, delay, "
           "best rho)")
-    print(f"{'bench':<16} {'sensor':<21} {'a':>6} {'tau':>5} {'rho':>8} {'rho ref':>8} "
+    print(f"{'bench':<19} {'sensor':<21} {'a':>6} {'tau':>5} {'rho':>8} {'rho ref':>8} "
           f"{'RMSE ref':>8} {'estimate':>8} {'m+drift':>8}")
     for r in rows:
-        print(f"{r['bench']:<16} {r['sensor']:<21} {r['a']:6.3f} {r['tau']:5.2f} "
+        print(f"{r['bench']:<19} {r['sensor']:<21} {r['a']:6.3f} {r['tau']:5.2f} "
               f"{r['rho']:8.1e} {r['rho_ref']:8.1e} {r['rmse_ref']:8.2f} "
               f"{r['estimate_ratio']:7.3f}x {r['same_step_ratio']:7.3f}x")
     print("\n§1 summary: nox/estimate RMSE / reference, mean and worst over the benches "
@@ -199,16 +199,16 @@ def print_tables(rows: list[dict[str, Any]], maps: list[dict[str, Any]]) -> None
               f"({np.mean(same):6.3f}x, {max(same):6.3f}x)")
     print("\n§4 drift map, 10 Hz grid sensor: RMSE of nox/estimate_map, m + θ̂ (nox/estimate) "
           "and the joint KF over [θ, nodes]; nodes learned of those with >= 2 % of the weight")
-    print(f"{'bench':<16} {'map':>6} {'m+θ̂':>6} {'joint':>6} {'map/m+θ̂':>9} {'map/joint':>9} "
+    print(f"{'bench':<19} {'map':>6} {'m+θ̂':>6} {'joint':>6} {'map/m+θ̂':>9} {'map/joint':>9} "
           f"{'joint/m+θ̂':>10} {'learned/visited':>15}")
     for m in maps:
-        print(f"{m['bench']:<16} {m['rmse_map']:6.2f} {m['rmse_obs']:6.2f} "
+        print(f"{m['bench']:<19} {m['rmse_map']:6.2f} {m['rmse_obs']:6.2f} "
               f"{m['rmse_joint']:6.2f} {m['map_to_obs']:9.3f} {m['map_to_joint']:9.3f} "
               f"{m['joint_to_obs']:10.3f} {m['learned']:>15}")
     print("\n§5 nox/drift_std at ±2σ against θ d steps back")
-    print(f"{'bench':<16} {'sensor':<21} {'coverage':>8} {'band/err':>8} {'worst 10th':>10}")
+    print(f"{'bench':<19} {'sensor':<21} {'coverage':>8} {'band/err':>8} {'worst 10th':>10}")
     for r in rows:
-        print(f"{r['bench']:<16} {r['sensor']:<21} {100 * r['coverage']:7.1f}% "
+        print(f"{r['bench']:<19} {r['sensor']:<21} {100 * r['coverage']:7.1f}% "
               f"{r['band_to_error']:8.2f} {100 * r['worst_tenth']:9.1f}%")
 
 
