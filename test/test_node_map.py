@@ -122,8 +122,12 @@ def test_map_learns_publishes_and_resets(ctx: Context, tmp_path: Path) -> None:
             "drift map 5 x 5 emptied (1 learned node(s) cleared); nox/estimate_map falls "
             f"back to m + drift until nodes learn again; checkpoint written to {state}")
         assert lr.map.coverage == 0.0
-        h.spin_until(lambda: len(p.maps) > n_maps, 5, "map after reset")
-        assert np.isnan(np.array(p.maps[n_maps].data)).all()
+        # A periodic map published before the reset may still arrive during the call (a
+        # loaded machine): the reset's own publication is the first empty one after it.
+        def emptied() -> bool:
+            return any(np.isnan(np.array(m.data)).all() for m in p.maps[n_maps:])
+
+        h.spin_until(emptied, 5, "empty map after reset")
         assert json.loads(state.read_text())["drift_map"]["map"]["values"][2][2] is None
     finally:
         h.close()
