@@ -10,19 +10,26 @@ directory), a bare ``.mcap``, an MDF4/MDF3 file or a CSV file, with the same opt
 * the topic options (``--model-topic``, ``--sensor-topic``, ``--truth-topic``): a topic of a
   bag.
 
-A recording is converted (:func:`~drift_observer.tools.convert.convert_recording`, the code
-``convert`` runs) into a temporary bag that the tool reads exactly as it reads a bag, and
+What a path is comes from the format registry (:mod:`drift_observer.io.formats`). A recording
+is converted (:func:`~drift_observer.tools.conversion.convert_recording`, the code ``convert``
+runs) into a temporary bag that the tool reads exactly as it reads a bag, and
 that is removed when the tool is done; so a tool gives the same result for a recording as
 for the bag ``convert`` makes of it. Options that do not apply to IN are refused with one
 line rather than ignored: a channel or CSV option with a bag, a topic option other than the
 default with a recording (the converted bag has the default topics). Error messages name IN,
 never the temporary bag.
+
+This module is the one owner of "the bag to read for an IN": :func:`bag_input` (a path and
+:class:`~.conversion.RecordingOptions`, for ``fleet``) and :func:`input_bag` (the command
+line's ``args``, for the other tools) both open a recording through
+:func:`open_recording_as_bag`.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -31,15 +38,24 @@ from typing import TextIO
 
 from ..core.topics import FUEL_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, SPEED_TOPIC, TRUTH_TOPIC
 from ..errors import CliError, DriftObserverError
-from .convert import (
+from ..io.formats import is_recording_path
+from .conversion import (
+    CONVERT_PROG,
     ROLES,
+    RecordingOptions,
     add_recording_arguments,
-    is_recording_path,
-    open_recording_as_bag,
+    convert_recording,
     recording_options_from_args,
 )
 
-__all__ = ["CSV_OPTIONS", "add_input_arguments", "input_bag", "is_recording_path"]
+__all__ = [
+    "CSV_OPTIONS",
+    "add_input_arguments",
+    "bag_input",
+    "input_bag",
+    "is_recording_path",
+    "open_recording_as_bag",
+]
 
 #: The CSV/start options: (argparse dest, option).
 CSV_OPTIONS: tuple[tuple[str, str], ...] = (
@@ -81,6 +97,44 @@ def _check_options(args: argparse.Namespace, recording: bool, hint: str) -> None
                        + hint, exit_code=2)
 
 
+def open_recording_as_bag(
+    path: str | os.PathLike[str],
+    options: RecordingOptions,
+    tmpdir: str | os.PathLike[str],
+    warnings: TextIO | None = sys.stderr,
+    prog: str = CONVERT_PROG,
+) -> Path:
+    """Convert a recording into a bag inside ``tmpdir`` (which the caller removes) and return
+    the bag's path: how ``replay`` takes an MDF/CSV file as IN (same channel options)."""
+    out = Path(tmpdir) / f"{Path(path).name}.bag"
+    convert_recording(path, out, options, overwrite=True, warnings=warnings, prog=prog)
+    return out
+
+
+@contextlib.contextmanager
+def bag_input(
+    path: str | os.PathLike[str],
+    options: RecordingOptions | None = None,
+    tmpdir: str | os.PathLike[str] | None = None,
+    warnings: TextIO | None = sys.stderr,
+    prog: str = CONVERT_PROG,
+) -> Iterator[Path]:
+    """The bag to read for an IN that may be a recording: a bag (directory or ``.mcap``) as it
+    is; an MDF/CSV file converted (:func:`open_recording_as_bag`) into a temporary directory
+    (in ``tmpdir``, default the system's) that is removed on exit. For ``fleet``::
+
+        with bag_input(rec.path, RecordingOptions(), tmpdir=work) as bag:
+            replay_bag(bag, out, ...)
+    """
+    p = Path(path)
+    if not is_recording_path(p):
+        yield p
+        return
+    with tempfile.TemporaryDirectory(prefix="drift_observer_", dir=tmpdir) as tmp:
+        yield open_recording_as_bag(p, options or RecordingOptions(), tmp, warnings=warnings,
+                                    prog=prog)
+
+
 @contextlib.contextmanager
 def input_bag(
     args: argparse.Namespace,
@@ -107,10 +161,8 @@ def input_bag(
         yield src
         return
     options = recording_options_from_args(args)
-    with tempfile.TemporaryDirectory(prefix="drift_observer_") as tmp:
-        bag = open_recording_as_bag(src, options, tmp,
-                                    warnings=sys.stderr if warnings is None else warnings,
-                                    prog=f"drift-observer {command}")
+    with bag_input(src, options, warnings=sys.stderr if warnings is None else warnings,
+                   prog=f"drift-observer {command}") as bag:
         try:
             yield bag
         except DriftObserverError as exc:
