@@ -339,10 +339,10 @@ def test_overwrite_replaces_only_a_bag(tmp_path: Path) -> None:
     (results / "thesis.tex").write_text("keep me too")
     plain = tmp_path / "plain"
     plain.mkdir()
-    for out, why in ((notes, "a file that is not MCAP"),
-                     (results, "a directory that also holds 'thesis.tex'"),
-                     (plain, "a directory without metadata.yaml")):
-        with pytest.raises(BagError, match=f"exists and is {why}: only a bag is replaced"):
+    for out, why in ((notes, r"is a file that is not a bag \(\.mcap\)"),
+                     (results, r"is a directory that holds more than a bag \(thesis\.tex\)"),
+                     (plain, r"is a directory but not a rosbag2 bag \(no metadata\.yaml\)")):
+        with pytest.raises(BagError, match=f"{why}: only a bag is replaced"):
             BagWriter(out, overwrite=True)
     assert notes.read_text() == "keep me" and (results / "thesis.tex").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "plain", "results"]

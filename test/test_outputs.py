@@ -96,3 +96,50 @@ def test_file_outputs(tmp_path: Path) -> None:
     assert params(tmp_path / "a.txt") == "is a file that is not .yaml or .yml"
     # A new file in an existing directory is fine; the input's directory is not.
     assert check_output(tmp_path / "new.png", [tmp_path / "a.txt"], False, png)
+
+
+def _replace_cases(tmp_path: Path) -> dict[str, Path]:
+    """Existing OUTs of every kind the replace rule decides on (bags and not bags)."""
+    cases: dict[str, Path] = {"bag": _bag(tmp_path / "bag")}
+    (tmp_path / "x.mcap").write_bytes(MCAP_MAGIC + b"rest")
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    (tmp_path / "fake.mcap").write_bytes(b"not mcap")
+    (tmp_path / "magic_no_suffix").write_bytes(MCAP_MAGIC)
+    (tmp_path / "notes.txt").write_text("keep me")
+    (tmp_path / "plain").mkdir()
+    mixed = _bag(tmp_path / "mixed")
+    (mixed / "thesis.tex").write_text("keep me")
+    sub = _bag(tmp_path / "sub")
+    (sub / "inner").mkdir()
+    sqlite = tmp_path / "sqlite"
+    sqlite.mkdir()
+    (sqlite / "metadata.yaml").write_text("{}\n")
+    (sqlite / "sqlite_0.db3").write_bytes(b"SQLite format 3\x00")
+    (tmp_path / "dangling").symlink_to(tmp_path / "nothing")
+    (tmp_path / "alias").symlink_to(cases["bag"])
+    os.mkfifo(tmp_path / "fifo")
+    for name in ("x.mcap", "empty.mcap", "fake.mcap", "magic_no_suffix", "notes.txt", "plain",
+                 "mixed", "sub", "sqlite", "dangling", "alias", "fifo"):
+        cases[name] = tmp_path / name
+    return cases
+
+
+def test_one_replace_rule_for_every_writer(tmp_path: Path) -> None:
+    """check_output (every command) and BagWriter (every bag written) replace the same
+    things, for the same reason: io/outputs.bag_content is the one owner of the rule."""
+    from drift_observer.io.bags import BagError, BagWriter
+
+    expected = {"bag": None, "x.mcap": None, "empty.mcap": None, "dangling": None,
+                "alias": None}
+    for name, out in _replace_cases(tmp_path).items():
+        reason = bag_content(out)
+        assert (reason is None) == (name in expected), (name, reason)
+        if reason is None:
+            assert check_output(out, [], True) == out
+            BagWriter(out, overwrite=True).abort()
+            assert os.path.lexists(out)  # nothing replaced until a bag is complete
+            continue
+        assert f"{out} {reason}: refusing to replace it" in _refused(out, [])
+        with pytest.raises(BagError) as info:
+            BagWriter(out, overwrite=True)
+        assert str(info.value) == f"{out} {reason}: only a bag is replaced"

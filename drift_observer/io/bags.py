@@ -54,6 +54,7 @@ from ..core.units import FloatArray, Int64Array
 from ..errors import DriftObserverError, FileFormatError
 from . import _mcap_codec as codec
 from .atomic import TerminationGuard, creating_temporary
+from .outputs import bag_content
 from .safe_read import dump_yaml, parse_json, parse_yaml, read_yaml
 
 if TYPE_CHECKING:  # the typestore is built (and rosbags.typesys imported) on first use
@@ -869,10 +870,6 @@ def read_scenario(path: str | os.PathLike[str]) -> dict[str, Any] | None:
 # ----------------------------------------------------------------------------- writing
 
 
-#: Files a rosbag2 directory may hold (storage files, compressed or not, SQLite journals).
-_BAG_FILE_SUFFIXES = (".mcap", ".db3", ".zstd", ".db3-shm", ".db3-wal", ".db3-journal")
-
-
 def _unfinished_files(path: Path) -> list[str]:
     """The ``.mcap`` files of a directory without metadata.yaml, if it holds nothing but
     them (an unfinished recording), else []."""
@@ -886,30 +883,6 @@ def _unfinished_files(path: Path) -> list[str]:
     if not entries or any(not e.is_file() or e.suffix != ".mcap" for e in entries):
         return []
     return sorted(e.name for e in entries)
-
-
-def _not_a_bag(path: Path) -> str | None:
-    """Why ``path`` is not a bag that ``--force`` may replace (None: it is one).
-
-    A bag is an MCAP file (by its magic bytes) or a directory of ``metadata.yaml`` and
-    storage files only: anything else there (a results folder, a source tree) is refused,
-    so that replacing OUT can never delete other work.
-    """
-    target = path.resolve()
-    if target.is_file():
-        with target.open("rb") as f:
-            magic = f.read(len(codec.MAGIC))
-        return None if magic == codec.MAGIC else "a file that is not MCAP"
-    if target.is_dir():
-        if not (target / "metadata.yaml").is_file():
-            return "a directory without metadata.yaml"
-        for entry in target.iterdir():
-            if entry.name == "metadata.yaml":
-                continue
-            if entry.is_dir() or not entry.name.endswith(_BAG_FILE_SUFFIXES):
-                return f"a directory that also holds {entry.name!r}"
-        return None
-    return "neither a file nor a directory"
 
 
 def _library() -> str:
@@ -933,8 +906,8 @@ class BagWriter:
     Args:
         out: the target path; must not exist unless ``overwrite``.
         overwrite: replace an existing ``out`` (only once the new bag is complete), which
-            must be a bag itself (an MCAP file or a rosbag2 directory of nothing but its
-            metadata and storage files): other content is refused, never deleted.
+            must be a bag itself (:func:`~drift_observer.io.outputs.bag_content`, the rule
+            every output follows): other content is refused, never deleted.
     """
 
     def __init__(self, out: str | os.PathLike[str], overwrite: bool = False) -> None:
@@ -942,9 +915,9 @@ class BagWriter:
         if self.out.exists() or self.out.is_symlink():
             if not overwrite:
                 raise BagError(f"{self.out} exists already (use --force to replace it)")
-            why = _not_a_bag(self.out)
+            why = bag_content(self.out)  # the one replace rule (io/outputs.py)
             if why is not None:
-                raise BagError(f"{self.out} exists and is {why}: only a bag is replaced")
+                raise BagError(f"{self.out} {why}: only a bag is replaced")
         parent = self.out.parent if str(self.out.parent) else Path(".")
         if not parent.is_dir():
             raise BagError(f"{self.out}: directory {parent} does not exist")
