@@ -32,14 +32,8 @@ from pathlib import Path
 
 from . import _mcap_codec as codec
 from .atomic import atomic_file, fsync_dir
-from .bags import (
-    MAX_LOG_TIME,
-    BagError,
-    _dump_yaml,
-    _finish_mcap,
-    _library,
-    typestore,
-)
+from .bag_metadata import dump_metadata, finish_mcap, writer_library
+from .bag_types import MAX_LOG_TIME, BagError, typestore
 
 __all__ = ["FLUSH_INTERVAL_S", "LiveBagWriter"]
 
@@ -76,7 +70,7 @@ class LiveBagWriter:
             raise BagError(f"{self.out}: cannot create: {exc.strerror or exc}") from None
         self.file = self.out / f"{self.out.name}_0.mcap"
         try:
-            self._mcap = codec.McapWriter(self.file, library=_library())
+            self._mcap = codec.McapWriter(self.file, library=writer_library())
         except OSError as exc:
             raise BagError(f"{self.file}: cannot create: {exc.strerror or exc}") from None
         self._done = False
@@ -170,9 +164,9 @@ class LiveBagWriter:
         counts = mcap.counts
         topics = [(topic, digest, counts.get(cid, 0), msgtype)
                   for topic, (cid, msgtype, digest) in self._topics.items()]
-        doc = _finish_mcap(mcap, self.file.name, topics, self._custom)
+        doc = finish_mcap(mcap, self.file.name, topics, self._custom)
         with atomic_file(self.out / "metadata.yaml") as tmp:
-            tmp.write_text(_dump_yaml({"rosbag2_bagfile_information": doc}), "utf8")
+            tmp.write_text(dump_metadata({"rosbag2_bagfile_information": doc}), "utf8")
         fsync_dir(self.out)
 
     def _check_open(self) -> None:
