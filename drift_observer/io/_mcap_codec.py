@@ -1,4 +1,4 @@
-"""MCAP reading and writing for :mod:`drift_observer.io.bags` (private).
+"""MCAP reading for :mod:`drift_observer.io.bags` (private), and the format's constants.
 
 Built on the official ``mcap`` library's public API: :func:`mcap.reader.make_reader` and its
 summary (channels, schemas, statistics, chunk indexes), :class:`mcap.stream_reader.StreamReader`
@@ -11,9 +11,9 @@ message:
 * reading: a chunk is decompressed once; its message index (or, without one, a walk over its
   records) gives every message's offset, and the log times and payloads of one channel are
   gathered with numpy;
-* writing: the message records of ``std_msgs/msg/Float64`` messages (a CDR payload of a
-  4-byte encapsulation header and one double) are laid out as one numpy structured array per
-  chunk, their message index with it.
+* writing (:mod:`._mcap_writer`, with the record layout defined here): the message records of
+  ``std_msgs/msg/Float64`` messages (a CDR payload of a 4-byte encapsulation header and one
+  double) are laid out as one numpy structured array per chunk, their message index with it.
 
 Everything malformed in a file raises :class:`CorruptMcap` (one line, no offsets in it).
 """
@@ -31,7 +31,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 import numpy.typing as npt
-from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
@@ -39,15 +39,9 @@ from mcap.records import (
     Channel,
     Chunk,
     ChunkIndex,
-    DataEnd,
-    Footer,
-    Header,
     Message,
     Metadata,
-    MetadataIndex,
     Schema,
-    Statistics,
-    SummaryOffset,
 )
 from mcap.stream_reader import StreamReader
 
@@ -56,12 +50,17 @@ from .safe_read import open_binary
 
 __all__ = [
     "CDR_LE",
+    "CHUNK_SIZE",
+    "ENC_LE",
     "F64_PAYLOAD",
+    "F64_RECORD",
+    "INDEX_DTYPE",
+    "MAGIC",
+    "MSG_LEN_F64",
     "ChannelInfo",
     "ChunkMessages",
     "CorruptMcap",
     "McapFile",
-    "McapWriter",
     "decompress_payload",
     "decompress_stream",
 ]
@@ -71,16 +70,17 @@ CDR_LE = b"\x00\x01"  # CDR encapsulation, little endian
 F64_PAYLOAD = 12  # 4-byte encapsulation header + one double
 # Message record: opcode, record length, channel, sequence, log time, publish time, payload.
 _MSG_HEAD = 1 + 8 + 2 + 4 + 8 + 8
-_MSG_LEN_F64 = _MSG_HEAD - 9 + F64_PAYLOAD  # record length field of a Float64 message
-_INDEX_DTYPE = np.dtype([("t", "<u8"), ("off", "<u8")])
-_F64_RECORD = np.dtype(
+MSG_LEN_F64 = _MSG_HEAD - 9 + F64_PAYLOAD  # record length field of a Float64 message
+INDEX_DTYPE = np.dtype([("t", "<u8"), ("off", "<u8")])
+F64_RECORD = np.dtype(
     [
         ("op", "u1"), ("len", "<u8"), ("cid", "<u2"), ("seq", "<u4"), ("log", "<u8"),
         ("pub", "<u8"), ("enc", "<u4"), ("val", "<f8"),
     ]
 )
-assert _F64_RECORD.itemsize == _MSG_HEAD + F64_PAYLOAD
-_ENC_LE = 0x100  # the bytes 00 01 00 00: CDR little endian, no options
+assert F64_RECORD.itemsize == _MSG_HEAD + F64_PAYLOAD
+#: The first 4 payload bytes as a little-endian uint32: 00 01 00 00.
+ENC_LE = 0x100  # the bytes 00 01 00 00: CDR little endian, no options
 #: Uncompressed size at which the writer closes a chunk (what rosbag2 and rosbags use).
 CHUNK_SIZE = 1 << 20
 _MAX_CHUNK = 1 << 32  # larger chunks in a file we read are refused, not allocated
@@ -118,15 +118,15 @@ class ChunkMessages:
         buf, off = self.buf, self.off.get(cid, np.empty(0, np.int64))
         if off.size == 0:
             return np.empty(0, np.uint64), np.empty(0, np.float64)
-        size = _F64_RECORD.itemsize
+        size = F64_RECORD.itemsize
         if int(off.max()) + size <= buf.size:
             # One gather of whole rows through a sliding window, read as Float64 records.
             rows = np.lib.stride_tricks.sliding_window_view(buf, size)[off]
-            rec = rows.view(_F64_RECORD).ravel()
+            rec = rows.view(F64_RECORD).ravel()
             _check_records(rec["op"], rec["len"], off, buf.size)
             t = rec["log"].astype(np.uint64)
-            if bool(np.all(rec["len"] == _MSG_LEN_F64)) and bool(
-                np.all((rec["enc"] & 0xFFFF) == _ENC_LE)
+            if bool(np.all(rec["len"] == MSG_LEN_F64)) and bool(
+                np.all((rec["enc"] & 0xFFFF) == ENC_LE)
             ):
                 return t, rec["val"].astype(np.float64)
             return t, None
@@ -236,6 +236,48 @@ def _walk_records(data: bytes, wanted: set[int]) -> tuple[
     return offs, times
 
 
+class _Census:
+    """What a walk over a file's records finds: schemas, channels (into ``channels``),
+    message counts per channel and the range of log times."""
+
+    def __init__(self, channels: dict[int, ChannelInfo]) -> None:
+        self.schemas: dict[int, str] = {}
+        self.channels = channels
+        self.counts: dict[int, int] = defaultdict(int)
+        self.t_min, self.t_max = 2**64, -1
+
+    def schema(self, rec: Schema) -> None:
+        self.schemas[rec.id] = rec.name
+
+    def channel(self, rec: Channel) -> None:
+        self.channels[rec.id] = ChannelInfo(
+            rec.id, rec.topic, self.schemas.get(rec.schema_id, ""), rec.message_encoding
+        )
+
+    def message(self, cid: int, log_time: int) -> None:
+        self.counts[cid] += 1
+        self.t_min, self.t_max = min(self.t_min, log_time), max(self.t_max, log_time)
+
+    def chunk(self, data: bytes) -> None:
+        """A chunk's records (decompressed and checked): its definitions, then its messages."""
+        for r in _chunk_definitions(data):
+            if isinstance(r, Schema):
+                self.schema(r)
+            else:
+                self.channel(r)
+        _, times = _walk_records(data, set(range(65536)))
+        for cid, ts in times.items():
+            self.counts[cid] += len(ts)
+            self.t_min, self.t_max = min(self.t_min, min(ts)), max(self.t_max, max(ts))
+
+    def totals(self) -> tuple[dict[int, int], int, int, int]:
+        """Counts per channel, message count, first and last log time (0, 0 if none)."""
+        counts = dict(self.counts)
+        n = sum(counts.values())
+        start, end = (self.t_min, self.t_max) if n else (0, 0)
+        return counts, n, start, end
+
+
 # ----------------------------------------------------------------------------- reading
 
 
@@ -313,7 +355,7 @@ class McapFile:
                 if head[0] != Opcode.MESSAGE_INDEX:
                     raise CorruptMcap("a chunk index points at no message index")
                 (nbytes,) = struct.unpack_from("<I", head, 11)
-                counts[cid] += nbytes // _INDEX_DTYPE.itemsize
+                counts[cid] += nbytes // INDEX_DTYPE.itemsize
         self.counts = dict(counts)
         self.message_count = sum(counts.values())
         if self.message_count:
@@ -331,37 +373,19 @@ class McapFile:
 
     def _scan(self) -> None:
         """A file without a summary: one pass for channels, counts and metadata."""
-        schemas: dict[int, str] = {}
-        counts: dict[int, int] = defaultdict(int)
-        t_min, t_max = 2**64, -1
+        census = _Census(self.channels)
         for rec in self._records():
             if isinstance(rec, Schema):
-                schemas[rec.id] = rec.name
+                census.schema(rec)
             elif isinstance(rec, Channel):
-                self.channels[rec.id] = ChannelInfo(
-                    rec.id, rec.topic, schemas.get(rec.schema_id, ""), rec.message_encoding
-                )
+                census.channel(rec)
             elif isinstance(rec, Metadata):
                 self.metadata[rec.name] = dict(rec.metadata)
             elif isinstance(rec, Message):
-                counts[rec.channel_id] += 1
-                t_min, t_max = min(t_min, rec.log_time), max(t_max, rec.log_time)
+                census.message(rec.channel_id, rec.log_time)
             elif isinstance(rec, Chunk):
-                data = self._chunk_data(rec)
-                for r in _chunk_definitions(data):
-                    if isinstance(r, Schema):
-                        schemas[r.id] = r.name
-                    else:
-                        self.channels[r.id] = ChannelInfo(
-                            r.id, r.topic, schemas.get(r.schema_id, ""), r.message_encoding
-                        )
-                _, times = _walk_records(data, set(range(65536)))
-                for cid, ts in times.items():
-                    counts[cid] += len(ts)
-                    t_min, t_max = min(t_min, min(ts)), max(t_max, max(ts))
-        self.counts = dict(counts)
-        self.message_count = sum(counts.values())
-        self.start_ns, self.end_ns = (t_min, t_max) if self.message_count else (0, 0)
+                census.chunk(self._chunk_data(rec))
+        self.counts, self.message_count, self.start_ns, self.end_ns = census.totals()
 
     def _salvage(self) -> None:
         """A file whose writer was killed (no summary, no footer, maybe a record cut off):
@@ -373,9 +397,7 @@ class McapFile:
         :attr:`salvaged_tail` is how many bytes that left unread.
         """
         self.metadata, self.channels, self.counts, self._chunks = {}, {}, {}, []
-        schemas: dict[int, str] = {}
-        counts: dict[int, int] = defaultdict(int)
-        t_min, t_max = 2**64, -1
+        census = _Census(self.channels)
         f = self._f
         size = f.seek(0, io.SEEK_END)
         f.seek(0)
@@ -391,54 +413,47 @@ class McapFile:
             if op in (Opcode.DATA_END, Opcode.FOOTER):
                 pos = size
                 break
-            body = f.read(length)
-            stream = ReadDataStream(io.BytesIO(body))
-            try:
-                if op == Opcode.SCHEMA:
-                    sch = Schema.read(stream)
-                    schemas[sch.id] = sch.name
-                elif op == Opcode.CHANNEL:
-                    ch = Channel.read(stream)
-                    self.channels[ch.id] = ChannelInfo(
-                        ch.id, ch.topic, schemas.get(ch.schema_id, ""), ch.message_encoding)
-                elif op == Opcode.METADATA:
-                    md = Metadata.read(stream)
-                    self.metadata[md.name] = dict(md.metadata)
-                elif op == Opcode.MESSAGE:
-                    raise CorruptMcap("messages outside chunks cannot be salvaged")
-                elif op == Opcode.CHUNK:
-                    chunk = Chunk.read(stream)
-                    data = self._chunk_data(chunk)
-                    for r in _chunk_definitions(data):
-                        if isinstance(r, Schema):
-                            schemas[r.id] = r.name
-                        else:
-                            self.channels[r.id] = ChannelInfo(
-                                r.id, r.topic, schemas.get(r.schema_id, ""), r.message_encoding)
-                    _, times = _walk_records(data, set(range(65536)))
-                    for cid, ts in times.items():
-                        counts[cid] += len(ts)
-                        t_min, t_max = min(t_min, min(ts)), max(t_max, max(ts))
-                    self._chunks.append(ChunkIndex(
-                        chunk_length=9 + length, chunk_start_offset=pos,
-                        compression=chunk.compression, compressed_size=len(chunk.data),
-                        message_end_time=chunk.message_end_time, message_index_length=0,
-                        message_index_offsets={}, message_start_time=chunk.message_start_time,
-                        uncompressed_size=chunk.uncompressed_size))
-            except CorruptMcap:
-                if op == Opcode.MESSAGE:
-                    raise
-                break  # a chunk cut off or garbled by the kill: the end of what is there
-            except (McapError, struct.error, UnicodeDecodeError, ValueError, EOFError):
+            if not self._salvage_record(op, f.read(length), pos, census):
                 break
             pos = end
         self.salvaged_tail = max(size - pos, 0)
         self.indexed = True
-        self.counts = dict(counts)
+        counts, self.message_count, self.start_ns, self.end_ns = census.totals()
+        self.counts = counts
         for cid in self.channels:
             self.counts.setdefault(cid, 0)
-        self.message_count = sum(counts.values())
-        self.start_ns, self.end_ns = (t_min, t_max) if self.message_count else (0, 0)
+
+    def _salvage_record(self, op: int, body: bytes, pos: int, census: _Census) -> bool:
+        """Take one top-level record (opcode ``op``, at offset ``pos``) of a file being
+        salvaged; False where the walk ends (the record is cut off or garbled by the kill).
+        A message outside a chunk cannot be salvaged (:class:`CorruptMcap`)."""
+        stream = ReadDataStream(io.BytesIO(body))
+        try:
+            if op == Opcode.SCHEMA:
+                census.schema(Schema.read(stream))
+            elif op == Opcode.CHANNEL:
+                census.channel(Channel.read(stream))
+            elif op == Opcode.METADATA:
+                md = Metadata.read(stream)
+                self.metadata[md.name] = dict(md.metadata)
+            elif op == Opcode.MESSAGE:
+                raise CorruptMcap("messages outside chunks cannot be salvaged")
+            elif op == Opcode.CHUNK:
+                chunk = Chunk.read(stream)
+                census.chunk(self._chunk_data(chunk))
+                self._chunks.append(ChunkIndex(
+                    chunk_length=9 + len(body), chunk_start_offset=pos,
+                    compression=chunk.compression, compressed_size=len(chunk.data),
+                    message_end_time=chunk.message_end_time, message_index_length=0,
+                    message_index_offsets={}, message_start_time=chunk.message_start_time,
+                    uncompressed_size=chunk.uncompressed_size))
+        except CorruptMcap:
+            if op == Opcode.MESSAGE:
+                raise
+            return False
+        except (McapError, struct.error, UnicodeDecodeError, ValueError, EOFError):
+            return False
+        return True
 
     def close(self) -> None:
         self._f.close()
@@ -506,9 +521,9 @@ class McapFile:
             if head[0] != Opcode.MESSAGE_INDEX:
                 raise CorruptMcap("a chunk index points at no message index")
             (nbytes,) = struct.unpack_from("<I", head, 11)
-            if nbytes % _INDEX_DTYPE.itemsize or nbytes > _MAX_CHUNK:
+            if nbytes % INDEX_DTYPE.itemsize or nbytes > _MAX_CHUNK:
                 raise CorruptMcap("a message index has a bad length")
-            entries = np.frombuffer(self._read_at(pos + 15, nbytes), dtype=_INDEX_DTYPE)
+            entries = np.frombuffer(self._read_at(pos + 15, nbytes), dtype=INDEX_DTYPE)
             off = entries["off"].astype(np.int64)
             if off.size > 1 and bool(np.any(off[1:] < off[:-1])):
                 off = np.sort(off)  # recording order
@@ -560,249 +575,6 @@ def _chunk_definitions(data: bytes) -> list[Schema | Channel]:
     return out
 
 
-def _encode(*records: Any) -> bytes:
-    """The bytes of MCAP records (mcap's own serialisation)."""
-    builder = RecordBuilder()
-    for rec in records:
-        rec.write(builder)
-    data: bytes = builder.end()  # type: ignore[no-untyped-call]
-    return data
-
-
 def _reason(exc: BaseException, what: str) -> str:
     text = " ".join(str(a) for a in exc.args).strip().rstrip(".")
     return f"{what}: {text}" if text else f"{what} ({type(exc).__name__})"
-
-
-# ----------------------------------------------------------------------------- writing
-
-
-class McapWriter:
-    """Writes a chunked, indexed MCAP file of ``std_msgs/msg/Float64`` CDR messages (and a
-    few of other types, :meth:`write_message`).
-
-    The layout follows what rosbag2's MCAP storage writes (profile ``ros2``, ``ros2msg``
-    schemas, ``cdr`` channels, a ``rosbag2`` metadata record, chunk and message indexes,
-    statistics and summary offsets), so ``ros2 bag``, rosbags and the ``mcap`` tools read it.
-    Messages come in time order through :meth:`write_float64`.
-    """
-
-    def __init__(self, path: Path, library: str, compression: str = "") -> None:
-        if compression not in ("", "zstd"):
-            raise ValueError(f"unsupported chunk compression {compression!r}")
-        self._f: BinaryIO = path.open("xb")
-        self._compression = compression
-        self._schemas: list[Schema] = []
-        self._channels: list[Channel] = []
-        self._chunk_indexes: list[ChunkIndex] = []
-        self._metadata: list[MetadataIndex] = []
-        self._counts: dict[int, int] = defaultdict(int)
-        self._t_min, self._t_max = 2**64, -1
-        self._parts: list[bytes] = []
-        self._size = 0
-        # The pending chunk's message index, in write order: channel ids, log times, offsets
-        # (split per channel once, when the chunk is closed).
-        self._ix_c: list[npt.NDArray[np.uint16]] = []
-        self._ix_t: list[Int64Array] = []
-        self._ix_o: list[Int64Array] = []
-        self._chunk_t = (2**64, -1)
-        self._f.write(MAGIC)
-        self._record(Header(profile="ros2", library=library))
-
-    def _record(self, rec: Any) -> int:
-        """Write one record to the data section; returns its offset."""
-        pos = self._f.tell()
-        self._f.write(_encode(rec))
-        return pos
-
-    def add_schema(self, name: str, encoding: str, data: bytes) -> int:
-        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
-        self._schemas.append(schema)
-        self._record(schema)
-        return schema.id
-
-    def add_channel(self, topic: str, schema_id: int, metadata: dict[str, str]) -> int:
-        """A channel (written at once, so before any chunk that holds its messages)."""
-        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding="cdr",
-                          metadata=dict(metadata), schema_id=schema_id)
-        self._channels.append(channel)
-        self._counts[channel.id] = 0
-        self._record(channel)
-        return channel.id
-
-    def write_float64(
-        self, cids: npt.NDArray[np.uint16], t_ns: Int64Array, values: FloatArray
-    ) -> None:
-        """Append Float64 messages (log-time order, times >= 0) to the pending chunks."""
-        n = t_ns.size
-        rec = np.empty(n, dtype=_F64_RECORD)
-        rec["op"] = Opcode.MESSAGE
-        rec["len"] = _MSG_LEN_F64
-        rec["cid"] = cids
-        rec["seq"] = 0
-        rec["log"] = t_ns
-        rec["pub"] = t_ns
-        rec["enc"] = _ENC_LE
-        rec["val"] = values
-        size = _F64_RECORD.itemsize
-        i = 0
-        while i < n:
-            k = min(n - i, max(1, (CHUNK_SIZE - self._size) // size))
-            ts, cs = t_ns[i : i + k], cids[i : i + k]
-            self._parts.append(rec[i : i + k].tobytes())
-            self._ix_c.append(cs)
-            self._ix_t.append(ts)
-            self._ix_o.append(self._size + np.arange(k, dtype=np.int64) * size)
-            per = np.bincount(cs)
-            for cid in np.flatnonzero(per).tolist():
-                self._counts[cid] += int(per[cid])
-            t0, t1 = int(ts[0]), int(ts[-1])
-            self._chunk_t = (min(self._chunk_t[0], t0), max(self._chunk_t[1], t1))
-            self._t_min, self._t_max = min(self._t_min, t0), max(self._t_max, t1)
-            self._size += k * size
-            i += k
-            if self._size >= CHUNK_SIZE:
-                self._close_chunk()
-
-    def write_message(self, cid: int, t_ns: int, payload: bytes) -> None:
-        """Append one message of any type (its serialised CDR ``payload``, log-time order,
-        ``t_ns >= 0``) to the pending chunk: for the few messages of other types than
-        Float64 (e.g. ``nox/drift_map``)."""
-        body = struct.pack("<BQHIQQ", Opcode.MESSAGE, 22 + len(payload), cid, 0, t_ns,
-                           t_ns) + payload
-        self._parts.append(body)
-        self._ix_c.append(np.array([cid], dtype=np.uint16))
-        self._ix_t.append(np.array([t_ns], dtype=np.int64))
-        self._ix_o.append(np.array([self._size], dtype=np.int64))
-        self._counts[cid] += 1
-        self._chunk_t = (min(self._chunk_t[0], t_ns), max(self._chunk_t[1], t_ns))
-        self._t_min, self._t_max = min(self._t_min, t_ns), max(self._t_max, t_ns)
-        self._size += len(body)
-        if self._size >= CHUNK_SIZE:
-            self._close_chunk()
-
-    def _close_chunk(self) -> None:
-        if not self._size:
-            return
-        data = b"".join(self._parts)
-        if self._compression == "zstd":
-            import zstandard
-
-            payload = zstandard.ZstdCompressor().compress(data)
-        else:
-            payload = data
-        t0, t1 = self._chunk_t
-        start = self._record(Chunk(
-            compression=self._compression, data=payload, message_start_time=t0,
-            message_end_time=t1, uncompressed_crc=zlib.crc32(data),
-            uncompressed_size=len(data),
-        ))
-        index_start = self._f.tell()
-        offsets: dict[int, int] = {}
-        c = np.concatenate(self._ix_c)
-        order = np.argsort(c, kind="stable")  # per channel, in write (= log-time) order
-        c = c[order]
-        t = np.concatenate(self._ix_t)[order]
-        o = np.concatenate(self._ix_o)[order]
-        cut = np.flatnonzero(np.diff(c)) + 1
-        for lo, hi in zip([0, *cut.tolist()], [*cut.tolist(), c.size]):
-            cid = int(c[lo])
-            entries = np.empty(hi - lo, dtype=_INDEX_DTYPE)
-            entries["t"] = t[lo:hi]
-            entries["off"] = o[lo:hi]
-            offsets[cid] = self._f.tell()
-            self._f.write(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + entries.nbytes,
-                                      cid, entries.nbytes))
-            self._f.write(entries.tobytes())
-        end = self._f.tell()
-        self._chunk_indexes.append(ChunkIndex(
-            chunk_length=index_start - start, chunk_start_offset=start,
-            compression=self._compression, compressed_size=len(payload),
-            message_end_time=t1, message_index_length=end - index_start,
-            message_index_offsets=offsets, message_start_time=t0,
-            uncompressed_size=len(data),
-        ))
-        self._parts, self._size = [], 0
-        self._ix_c, self._ix_t, self._ix_o = [], [], []
-        self._chunk_t = (2**64, -1)
-
-    def close_chunk(self) -> None:
-        """Write the pending chunk now and hand the file's buffer to the OS: what is
-        written up to here survives the process being killed (a recorder's periodic flush)."""
-        self._close_chunk()
-        self._f.flush()
-
-    @property
-    def pending_bytes(self) -> int:
-        """Size of the chunk not yet written."""
-        return self._size
-
-    def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        self._close_chunk()
-        raw = _encode(Metadata(name=name, metadata=dict(data)))
-        pos = self._f.tell()
-        self._f.write(raw)
-        self._metadata.append(MetadataIndex(offset=pos, length=len(raw), name=name))
-
-    @property
-    def counts(self) -> dict[int, int]:
-        """Messages written per channel id."""
-        return dict(self._counts)
-
-    @property
-    def start_ns(self) -> int:
-        """Earliest log time written (0 before the first message)."""
-        return self._t_min if self._t_max >= 0 else 0
-
-    @property
-    def end_ns(self) -> int:
-        """Latest log time written (0 before the first message)."""
-        return max(self._t_max, 0)
-
-    def finish(self) -> None:
-        """Close the last chunk, write the summary and the footer, close the file."""
-        self._close_chunk()
-        self._record(DataEnd(data_section_crc=0))
-        summary_start = self._f.tell()
-        builder = RecordBuilder()
-        groups: list[SummaryOffset] = []
-
-        def group(opcode: Opcode, records: list[Any]) -> None:
-            if not records:
-                return
-            first = builder.count
-            for r in records:
-                r.write(builder)
-            groups.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + first,
-                                        group_length=builder.count - first))
-
-        n = sum(self._counts.values())
-        stats = Statistics(
-            attachment_count=0, channel_count=len(self._channels),
-            channel_message_counts=dict(sorted(self._counts.items())),
-            chunk_count=len(self._chunk_indexes), message_count=n,
-            message_end_time=self._t_max if n else 0,
-            message_start_time=self._t_min if n else 0,
-            metadata_count=len(self._metadata), schema_count=len(self._schemas),
-        )
-        group(Opcode.SCHEMA, list(self._schemas))
-        group(Opcode.CHANNEL, list(self._channels))
-        group(Opcode.STATISTICS, [stats])
-        group(Opcode.CHUNK_INDEX, list(self._chunk_indexes))
-        group(Opcode.METADATA_INDEX, list(self._metadata))
-        offsets_start = summary_start + builder.count
-        for g in groups:
-            g.write(builder)
-        summary: bytes = builder.end()  # type: ignore[no-untyped-call]
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offsets_start),
-                         crc)
-        self._f.write(summary)
-        self._record(Footer(summary_start=summary_start, summary_offset_start=offsets_start,
-                            summary_crc=crc))
-        self._f.write(MAGIC)
-        self._f.close()
-
-    def abort(self) -> None:
-        """Close without finishing (the caller removes the file)."""
-        self._f.close()

@@ -23,7 +23,7 @@ import numpy.typing as npt
 
 from ..core.topics import FLOAT64
 from ..core.units import FloatArray, Int64Array
-from . import _mcap_codec as codec
+from ._mcap_writer import McapWriter
 from .atomic import TerminationGuard, creating_temporary
 from .bag_metadata import dump_metadata, finish_mcap, writer_library
 from .bag_types import FLOAT64_SCHEMA, MAX_LOG_TIME, BagError, Series, concat_series, typestore
@@ -63,7 +63,7 @@ class BagWriter:
         self._overwrite = overwrite
         self._guard = TerminationGuard()
         self._tmp: Path | None = None
-        self._mcap: codec.McapWriter | None = None
+        self._mcap: McapWriter | None = None
         self._done = False
         self._custom: dict[str, str] = {}
         self._channels: dict[str, int] = {}
@@ -81,7 +81,7 @@ class BagWriter:
             self._bagdir = self._tmp / name
             self._bagdir.mkdir()
             self._file = self._bagdir / f"{name}.mcap"
-            self._mcap = codec.McapWriter(self._file, library=writer_library())
+            self._mcap = McapWriter(self._file, library=writer_library())
         except BaseException:
             self.abort()
             raise
@@ -144,7 +144,7 @@ class BagWriter:
                                "what a bag can hold")
             self._raw.append((int(t), topic, bytes(ts.serialize_cdr(msg, msgtype))))
 
-    def _writer(self) -> codec.McapWriter:
+    def _writer(self) -> McapWriter:
         if self._mcap is None or self._done:
             raise BagError(f"{self.out}: the bag is already complete or discarded")
         return self._mcap

@@ -4,7 +4,7 @@ Unlike :class:`~drift_observer.io.bags.BagWriter` (atomic: a temporary renamed i
 when complete), a live recording is written where it will stay, as ``ros2 bag record`` does:
 ``OUT/`` holds ``OUT_0.mcap`` from the first moment, and ``metadata.yaml`` is written when the
 recording finishes (Ctrl-C, SIGTERM, ``--duration``). The MCAP file is the package's own
-chunked, indexed writer (:class:`~._mcap_codec.McapWriter`); messages arrive already
+chunked, indexed writer (:class:`~._mcap_McapWriter`); messages arrive already
 serialised (CDR bytes from the middleware) and are written as they are, without decoding.
 
 What survives a crash: a chunk is written when it reaches 1 MiB or ``flush_interval_s``
@@ -30,7 +30,7 @@ import os
 import time
 from pathlib import Path
 
-from . import _mcap_codec as codec
+from ._mcap_writer import McapWriter
 from .atomic import atomic_file, fsync_dir
 from .bag_metadata import dump_metadata, finish_mcap, writer_library
 from .bag_types import MAX_LOG_TIME, BagError, typestore
@@ -70,7 +70,7 @@ class LiveBagWriter:
             raise BagError(f"{self.out}: cannot create: {exc.strerror or exc}") from None
         self.file = self.out / f"{self.out.name}_0.mcap"
         try:
-            self._mcap = codec.McapWriter(self.file, library=writer_library())
+            self._mcap = McapWriter(self.file, library=writer_library())
         except OSError as exc:
             raise BagError(f"{self.file}: cannot create: {exc.strerror or exc}") from None
         self._done = False
