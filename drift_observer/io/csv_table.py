@@ -350,6 +350,8 @@ class CsvRecording(Recording):
     def _parse(
         self, path: Path, f: IO[str], opts: CsvOptions
     ) -> tuple[int | None, list[ChannelInfo]]:
+        """Read the whole table (header, units row, dialect, time column, every column's
+        values); returns the absolute start (ns, or None) and the channels."""
         numbers: list[int] = []
         start_comment: list[int | None] = [None]
         lines = self._lines(path, f, numbers, start_comment)
@@ -362,11 +364,26 @@ class CsvRecording(Recording):
             raise RecordingError(f"{path}: no header line (the file is empty or all comments)")
         delim = opts.delimiter or self._sniff_delimiter(head)
         self.delimiter = delim
+        sample = list(_rows_or_where(path, csv.reader(head, delimiter=delim), numbers, 0))
+        names, units, first_data, tcol = self._layout(path, sample, numbers, opts)
+        infos: list[ChannelInfo] = []
+        for i, name in enumerate(names):
+            if i != tcol:
+                infos.append(ChannelInfo(name or f"column {i + 1}", units[i], "", 0, i, i + 1))
+        cols = {c.index: _Column(c) for c in infos}
+        reader = csv.reader(_chain(head[first_data:], lines), delimiter=delim)
+        times, absolute = self._read_rows(path, reader, numbers, first_data, len(names), tcol,
+                                          cols)
+        self._store(times, absolute, cols)
+        if self.absolute_time:
+            return (int(self._time[0]) if self.rows else None), infos
+        return start_comment[0], infos
 
-        def rows_of(text: Iterable[str]) -> Any:  # csv's reader (it has line_num)
-            return csv.reader(text, delimiter=delim)
-
-        sample = list(_rows_or_where(path, rows_of(head), numbers, 0))
+    def _layout(self, path: Path, sample: list[list[str]], numbers: list[int],
+                opts: CsvOptions) -> tuple[list[str], list[str], int, int]:
+        """The columns' names and units (of the header, or of a units row), the sample's
+        first data row and the time column; sets the dialect attributes (units row,
+        decimal separator, time column and its unit)."""
         header = sample[0]
         width = len(header)
         while width and not header[width - 1].strip():  # trailing delimiters (linear)
@@ -389,19 +406,17 @@ class CsvRecording(Recording):
         self.decimal = opts.decimal or self._sniff_decimal(data_sample)
         self.time_column = header[tcol].strip()
         self.time_unit = units[tcol]
+        return [n for n, _ in names_units], units, first_data, tcol
 
-        infos: list[ChannelInfo] = []
-        for i, (name, _) in enumerate(names_units):
-            if i != tcol:
-                infos.append(ChannelInfo(name or f"column {i + 1}", units[i], "", 0, i, i + 1))
-        cols = {c.index: _Column(c) for c in infos}
+    def _read_rows(self, path: Path, reader: Any, numbers: list[int], skipped: int,
+                   width: int, tcol: int, cols: dict[int, _Column]
+                   ) -> tuple[list[Any], bool | None]:
+        """Every data row of ``reader`` (csv's, ``skipped`` lines after the first) into
+        ``cols``, block by block; returns the time blocks and whether times are absolute."""
         times: list[Any] = []
         absolute: bool | None = None
         row_lines: list[int] = []
-
-        reader = rows_of(_chain(head[first_data:], lines))
         block: list[list[str]] = []
-        skipped = first_data
         for row in _rows_or_where(path, reader, numbers, skipped):
             line_no = numbers[skipped + reader.line_num - 1]
             n = len(row)
@@ -409,7 +424,7 @@ class CsvRecording(Recording):
                 if n < width or any(c.strip() for c in row[width:]):
                     raise RecordingError(
                         f"{path}:{line_no}: {n} fields, the header has {width} (ragged row; "
-                        f"delimiter {delim!r})"
+                        f"delimiter {self.delimiter!r})"
                     )
                 row = row[:width]
             block.append(row)
@@ -419,6 +434,10 @@ class CsvRecording(Recording):
                 block, row_lines = [], []
         if block:
             absolute = self._take(path, block, row_lines, tcol, cols, times, absolute)
+        return times, absolute
+
+    def _store(self, times: list[Any], absolute: bool | None, cols: dict[int, _Column]) -> None:
+        """The time column and every channel's values and presence, as whole arrays."""
         self.absolute_time = bool(absolute)
         self._time: Any = (
             np.concatenate(times) if times
@@ -430,12 +449,6 @@ class CsvRecording(Recording):
                 np.concatenate(c.present) if c.present else np.empty(0, bool))
             for i, c in cols.items()
         }
-        start: int | None
-        if self.absolute_time:
-            start = int(self._time[0]) if self.rows else None
-        else:
-            start = start_comment[0]
-        return start, infos
 
     @staticmethod
     def _sniff_delimiter(head: list[str]) -> str:

@@ -297,6 +297,38 @@ MAX_MATCHED_NAME = 1024
 REGEX_BUDGET_S = 2.0
 
 
+def _after_class(pattern: str, i: int) -> int:
+    """The index after the character class that opens at ``pattern[i]`` (``[``)."""
+    n = len(pattern)
+    j = i + 1
+    if j < n and pattern[j] == "^":
+        j += 1
+    if j < n and pattern[j] == "]":
+        j += 1
+    while j < n and pattern[j] != "]":
+        j += 2 if pattern[j] == "\\" else 1
+    return j + 1
+
+
+def _quantifier(pattern: str, i: int) -> tuple[int, bool] | None:
+    """The index after the quantifier at ``pattern[i]`` (``*``, ``+`` or ``{m,n}``, with a
+    lazy or possessive modifier) and whether it repeats (may match more than once); None if
+    the ``{`` is a literal brace."""
+    repeat = True
+    if pattern[i] == "{":
+        m = re.match(r"\{(\d*)(,?)(\d*)\}", pattern[i:])
+        if m is None:
+            return None
+        lo, comma, _ = m.groups()
+        repeat = bool(comma) or (lo not in ("", "0", "1"))
+        i += m.end()
+    else:
+        i += 1
+    if i < len(pattern) and pattern[i] in "?+":  # lazy or possessive modifier
+        i += 1
+    return i, repeat
+
+
 def risky_pattern(pattern: str) -> str:
     """Why a channel selector's regular expression is refused, or ``""``.
 
@@ -315,14 +347,7 @@ def risky_pattern(pattern: str) -> str:
         if c == "\\":
             i += 2
         elif c == "[":
-            j = i + 1
-            if j < n and pattern[j] == "^":
-                j += 1
-            if j < n and pattern[j] == "]":
-                j += 1
-            while j < n and pattern[j] != "]":
-                j += 2 if pattern[j] == "\\" else 1
-            i = j + 1
+            i = _after_class(pattern, i)
         elif c == "(":
             stack.append([False, False])
             i += 1
@@ -336,19 +361,11 @@ def risky_pattern(pattern: str) -> str:
             stack[-1][1] = True
             i += 1
         elif c in "*+{":
-            repeat = True
-            if c == "{":
-                m = re.match(r"\{(\d*)(,?)(\d*)\}", pattern[i:])
-                if m is None:  # a literal brace
-                    i += 1
-                    continue
-                lo, comma, _ = m.groups()
-                repeat = bool(comma) or (lo not in ("", "0", "1"))
-                i += m.end()
-            else:
+            quantifier = _quantifier(pattern, i)
+            if quantifier is None:  # a literal brace
                 i += 1
-            if i < n and pattern[i] in "?+":  # lazy or possessive modifier
-                i += 1
+                continue
+            i, repeat = quantifier
             if repeat and last_group is not None and (last_group[0] or last_group[1]):
                 return ("a repeated group that holds a repetition or an alternation can take "
                         "exponential time to match; refused (write it without the nesting)")
