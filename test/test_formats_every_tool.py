@@ -417,3 +417,61 @@ def test_bad_channel_options_on_every_reader(recordings: dict[str, tuple[Path, l
             assert "Traceback" not in err
             assert not any(Path(o).exists() for o in outs)
     assert src.read_bytes() == before
+
+
+# ----------------------------------------------------------------------------- the registry
+
+
+def test_the_registry_names_every_format(tmp_path: Path) -> None:
+    """io/formats.py is the one owner of which reader opens which path: its names are fleet's
+    ``format`` column, and fleet finds exactly the files it claims."""
+    from drift_observer.io import formats
+    from drift_observer.tools.fleet import discover
+
+    bag = tmp_path / "bench"
+    bag.mkdir()
+    (bag / "metadata.yaml").write_text("{}\n")
+    names = {"bench": "rosbag2", "x.mcap": "mcap", "a.mf4": "MDF4", "b.MDF": "MDF",
+             "c.dat": "MDF", "d.csv": "CSV", "e.tsv": "CSV", "f.TXT": "CSV"}
+    for name in names:
+        if name != "bench":
+            (tmp_path / name).write_bytes(b"")
+    (tmp_path / "notes.md").write_text("not a recording")
+    assert {n: formats.format_of(tmp_path / n) for n in names} == names
+    assert formats.find_format(tmp_path / "notes.md") is None
+    with pytest.raises(formats.UnknownFormatError, match=r"notes\.md: not a known input format"):
+        formats.format_of(tmp_path / "notes.md")
+    _, items = discover([tmp_path])
+    assert {i.name: i.format for i in items} == names
+    assert [n for n in names if formats.is_recording_path(tmp_path / n)] == [
+        "a.mf4", "b.MDF", "c.dat", "d.csv", "e.tsv", "f.TXT"]
+    # A directory is a bag whatever its name; judged by the name alone it is the name's.
+    (tmp_path / "odd.csv").mkdir()
+    assert formats.format_of(tmp_path / "odd.csv") == "rosbag2"
+    assert formats.format_of(tmp_path / "odd.csv", is_dir=False) == "CSV"
+
+
+def test_a_registered_format_is_read_by_every_tool(
+        recordings: dict[str, tuple[Path, list[str]]], tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """Adding a format is one registry entry: convert and the tools (tools/inputs.py) then
+    read it, so neither dispatches on its own."""
+    from drift_observer.io import formats
+    from drift_observer.io.csv_table import open_csv
+
+    monkeypatch.setattr(formats, "FORMATS", list(formats.FORMATS))
+    src = tmp_path / "bench.bench"
+    src.write_bytes(recordings["csv"][0].read_bytes())
+    assert not formats.is_recording_path(src)
+    formats.register(formats.InputFormat("bench table", "recording", suffixes=(".bench",),
+                                         opener=lambda p, csv: open_csv(p, csv)))
+    with pytest.raises(ValueError, match="registered already"):
+        formats.register(formats.InputFormat("CSV", "recording", opener=open_csv))
+    assert formats.format_of(src) == "bench table"
+    rc, out, _ = _run(capsys, "convert", str(src), str(tmp_path / "b.mcap"), "--json")
+    assert rc == 0 and _json(out)["format"] == "CSV"
+    want = read_series(tmp_path / "b.mcap", "nox/model")
+    rc, _, err = _run(capsys, "replay", str(src), str(tmp_path / "r"))
+    assert rc == 0, err
+    got = read_series(tmp_path / "r", "nox/model")
+    assert np.array_equal(got.t_ns, want.t_ns) and np.array_equal(got.values, want.values)
