@@ -127,8 +127,10 @@ def _replace_cases(tmp_path: Path) -> dict[str, Path]:
 def test_one_replace_rule_for_every_writer(tmp_path: Path) -> None:
     """check_output (every command) and BagWriter (every bag written) replace the same
     things, for the same reason: io/outputs.bag_content is the one owner of the rule."""
+    from drift_observer.io import _mcap_codec
     from drift_observer.io.bags import BagError, BagWriter
 
+    assert MCAP_MAGIC == _mcap_codec.MAGIC  # the rule's magic is the codec's
     expected = {"bag": None, "x.mcap": None, "empty.mcap": None, "dangling": None,
                 "alias": None}
     for name, out in _replace_cases(tmp_path).items():

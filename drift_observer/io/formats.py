@@ -6,15 +6,15 @@ plugins up in one table: a format is one :class:`InputFormat` entry of :data:`FO
 says how the format is recognised from a path (its name: suffixes, or a directory) and, for a
 bench recording, how it is opened as a :class:`~drift_observer.io.recording.Recording`.
 
-=========== ====== ============================= ===============================
-name        kind   recognised by                 opened by
-=========== ====== ============================= ===============================
-``rosbag2`` bag    a directory                   :func:`~.bags.open_bag`
-``mcap``    bag    ``.mcap``                     :func:`~.bags.open_bag`
-``MDF4``    record ``.mf4`` (or the MDF magic)   :func:`~.mdf.open_mdf`
-``MDF``     record ``.mdf``, ``.dat``            :func:`~.mdf.open_mdf`
-``CSV``     record ``.csv``, ``.tsv``, ``.txt``  :func:`~.csv_table.open_csv`
-=========== ====== ============================= ===============================
+=========== ====== ================================= ============================
+name        kind   recognised by                     opened by
+=========== ====== ================================= ============================
+``rosbag2`` bag    a directory                       :func:`~.bags.open_bag`
+``mcap``    bag    ``.mcap``                         :func:`~.bags.open_bag`
+``MDF4``    record ``.mf4``                          :func:`~.mdf.open_mdf`
+``MDF``     record ``.mdf``, ``.dat``; the MDF magic :func:`~.mdf.open_mdf`
+``CSV``     record ``.csv``, ``.tsv``, ``.txt``      :func:`~.csv_table.open_csv`
+=========== ====== ================================= ============================
 
 The names are the ``format`` column of ``drift-observer fleet``'s summary. A bag is read by
 :mod:`.bags` as it is; a recording is converted into a bag first (``tools/inputs.py``), so
@@ -106,9 +106,9 @@ _MDF_MAGIC = (b"MDF     ", b"UnFinMF ")
 FORMATS: list[InputFormat] = [
     InputFormat("rosbag2", "bag", directory=True),
     InputFormat("mcap", "bag", suffixes=(".mcap",)),
-    InputFormat("MDF4", "recording", suffixes=(".mf4",), opener=_open_mdf, magic=_MDF_MAGIC),
+    InputFormat("MDF4", "recording", suffixes=(".mf4",), opener=_open_mdf),
     InputFormat("MDF", "recording", suffixes=tuple(s for s in MDF_SUFFIXES if s != ".mf4"),
-                opener=_open_mdf),
+                opener=_open_mdf, magic=_MDF_MAGIC),
     InputFormat("CSV", "recording", suffixes=CSV_SUFFIXES, opener=_open_csv),
 ]
 
