@@ -38,6 +38,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .core.params import Params
+from .core.topics import recorded_name
 from .errors import CliError
 from .io.bags import BagWriter, Series, open_bag, read_scenario, read_series
 from .io.params_file import load_params_yaml
@@ -135,7 +136,7 @@ def _record_live(bag: Path, node_args: list[str], rate: float, duration_s: float
         node = start(["node", "--ros-args", *ros_args], stdout=subprocess.DEVNULL)
         # The recorder says "recording /TOPIC [...]" once it has subscribed to a topic the
         # node publishes: then nothing the node publishes is missed.
-        waiting = {f"/{t}" for t in outputs}
+        waiting = {recorded_name(t) for t in outputs}
         deadline = time.monotonic() + 30.0
         while waiting:
             if node.poll() is not None or recorder.poll() is not None:

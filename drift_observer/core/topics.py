@@ -1,12 +1,18 @@
-"""The one table of topics: names (relative, so namespaces and remaps apply), types, units.
+"""The one table of topics: names (relative, so namespaces and remaps apply), types, units;
+the name a bag records a topic under, and when two names are the same topic.
 
 Every module that names a topic takes it from here: the node, replay, synth, play, plot,
-identify, tune, the demo and the MDF/CSV converters (DESIGN §5, §8).
+identify, tune, the demo and the MDF/CSV converters (DESIGN §5, §8). The node's own names
+stay relative (``nox/model``), so a namespace or a remap applies; every bag the package writes
+names its topics fully qualified (:func:`recorded_name`: ``/nox/model``, as ``ros2 bag record``
+does), so a viewer's layout, which takes a channel's topic verbatim, finds them. Readers take
+both forms (:func:`same_topic`, :func:`bag_topic`): bags written before are read as they were.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from typing import NamedTuple
 
 __all__ = [
@@ -29,8 +35,11 @@ __all__ = [
     "TRUE_DRIFT_TOPIC",
     "TRUTH_TOPIC",
     "Topic",
+    "bag_topic",
     "find_topic",
     "is_topic_name",
+    "recorded_name",
+    "same_topic",
     "unit_of",
 ]
 
@@ -84,12 +93,40 @@ TOPICS: tuple[Topic, ...] = (
 )
 
 
+def recorded_name(name: str, namespace: str = "") -> str:
+    """The fully qualified name of topic ``name``, as rosbag2 records it: a relative name is
+    resolved in ``namespace`` (``nox/model`` -> ``/nox/model``; in ``bench1`` ->
+    ``/bench1/nox/model``), an absolute one is kept (``/diagnostics``), as ROS resolves
+    names. Every topic of a bag the package writes is named so."""
+    if name.startswith("/"):
+        return name
+    ns = namespace.strip("/")
+    return f"/{ns}/{name}" if ns else f"/{name}"
+
+
+def same_topic(a: str, b: str) -> bool:
+    """True if ``a`` and ``b`` name the same topic: ``x`` and ``/x`` alike (a bag written
+    before names its topics relative, ``ros2 bag record`` fully qualified)."""
+    return recorded_name(a) == recorded_name(b)
+
+
+def bag_topic(topic: str, names: Iterable[str]) -> str | None:
+    """The name in ``names`` (a bag's topics) of ``topic`` (:func:`same_topic`), or None;
+    the exact name is preferred when a bag has both forms."""
+    found = None
+    for name in names:
+        if name == topic:
+            return name
+        if found is None and same_topic(name, topic):
+            found = name
+    return found
+
 
 def find_topic(topic: str) -> Topic | None:
     """The package topic ``topic`` names (``x``, ``/x``, ``/ns/x`` alike), or None."""
-    name = topic.lstrip("/")
+    name = recorded_name(topic)
     for t in TOPICS:
-        if name == t.name or name.endswith("/" + t.name):
+        if name.endswith(recorded_name(t.name)):
             return t
     return None
 

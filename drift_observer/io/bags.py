@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from ..core.topics import FLOAT64, MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC
+from ..core.topics import FLOAT64, MODEL_TOPIC, SENSOR_TOPIC, TRUTH_TOPIC, bag_topic, recorded_name
 from ..core.units import FloatArray, Int64Array
 from ..errors import DriftObserverError, FileFormatError
 from . import _mcap_codec as codec
@@ -582,10 +582,7 @@ class Bag:
         them, matches the fully qualified name ``ros2 bag record`` writes, and vice versa);
         if the bag has both, the exact name is preferred.
         """
-        if topic in self.topics:
-            return topic
-        twin = topic[1:] if topic.startswith("/") else f"/{topic}"
-        return twin if twin in self.topics else None
+        return bag_topic(topic, self.topics)
 
     def require(self, topics: Iterable[str], msgtype: str = FLOAT64) -> None:
         """Raise :class:`BagError` unless each topic exists with ``msgtype`` and messages
@@ -996,7 +993,9 @@ class BagWriter:
 
     def add_topic(self, topic: str, msgtype: str = FLOAT64) -> None:
         """Declare a topic, std_msgs/Float64 unless ``msgtype`` says otherwise (channels
-        appear in declaration order); other types are written with :meth:`write_messages`."""
+        appear in declaration order); other types are written with :meth:`write_messages`.
+        Every topic is written fully qualified (``nox/model`` as ``/nox/model``)."""
+        topic = recorded_name(topic)
         if topic in self._channels:
             return
         mcap = self._writer()
@@ -1021,6 +1020,7 @@ class BagWriter:
         """Queue messages of a topic declared with another type than Float64 (e.g.
         std_msgs/Float64MultiArray), stamped ``t_ns``; they are serialised now and written
         with the Float64 messages in log-time order by the next flush of :meth:`write`."""
+        topic = recorded_name(topic)
         msgtype = self._types.get(topic)
         if msgtype is None or msgtype == FLOAT64:
             raise BagError(f"{self.out}: topic '{topic}' was not declared with a message type "
@@ -1050,7 +1050,7 @@ class BagWriter:
         for topic, s in series.items():
             self.add_topic(topic)
             if s.t_ns.size:
-                self._pending[topic].append(s)
+                self._pending[recorded_name(topic)].append(s)
         self._flush(upto_ns)
 
     def _flush(self, upto_ns: int | None) -> None:

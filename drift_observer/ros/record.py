@@ -53,7 +53,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import ok, try_shutdown
 
-from ..core.topics import DIAGNOSTIC_ARRAY, DIAGNOSTICS_TOPIC, TOPICS, find_topic
+from ..core.topics import DIAGNOSTIC_ARRAY, DIAGNOSTICS_TOPIC, TOPICS, find_topic, same_topic
 from ..errors import CliError
 from ..io.bags import BagError
 from ..io.live_bag import LiveBagWriter
@@ -95,7 +95,7 @@ def message_class(msgtype: str) -> Any:
 
 def _known_type(topic: str) -> str | None:
     """The message type of a package topic (default topics), None for others."""
-    if topic.lstrip("/") == DIAGNOSTICS_TOPIC.lstrip("/"):
+    if same_topic(topic, DIAGNOSTICS_TOPIC):
         return DIAGNOSTIC_ARRAY
     t = find_topic(topic)
     return t.type if t is not None else None

@@ -59,6 +59,8 @@ from ..core.topics import (
     TRUE_DRIFT_TOPIC,
     TRUTH_TOPIC,
     is_topic_name,
+    recorded_name,
+    same_topic,
 )
 from ..core.unit_names import unit_status
 from ..errors import CliError
@@ -213,7 +215,7 @@ def _select(rec: Recording, options: RecordingOptions) -> dict[ChannelInfo, list
     for role in ROLES:
         given = options.channels.get(role.name)
         if given is None and not role.required:
-            ch = next((c for c in rec.channels if c.name == role.topic), None)
+            ch = next((c for c in rec.channels if same_topic(c.name, role.topic)), None)
             if ch is None:
                 continue
         else:
@@ -236,14 +238,14 @@ def _extras(rec: Recording, chosen: dict[ChannelInfo, list[ChannelRole]]
     topic (``a/b``: what ``export`` writes, e.g. ``nox/estimate``, ``/bench/nox/drift``) that
     no channel option took and whose topic no option feeds. Returns them and why others
     named like a topic were left out."""
-    taken = {r.topic.lstrip("/") for roles in chosen.values() for r in roles}
+    taken = {recorded_name(r.topic) for roles in chosen.values() for r in roles}
     extras: dict[ChannelInfo, list[ChannelRole]] = {}
     why: list[str] = []
     seen: set[str] = set()
     for ch in rec.channels:
         if ch in chosen or not is_topic_name(ch.name):
             continue
-        bare = ch.name.lstrip("/")
+        bare = recorded_name(ch.name)
         if bare in taken:
             why.append(f"channel {ch.qualified!r} not converted: its topic {ch.name} is fed by "
                        "a channel option")
@@ -340,17 +342,18 @@ def convert_recording(
                                notices=notices + left_out)
         result.skipped = len(rec.channels) - len(chosen) - len(extras)
         chosen = {**chosen, **extras}
-        summary = {ch: [TopicSummary(r.topic, ch.name, ch.unit) for r in roles]
+        summary = {ch: [TopicSummary(recorded_name(r.topic), ch.name, ch.unit) for r in roles]
                    for ch, roles in chosen.items()}
         for text in notes:
             _warn(warnings, text, prog)
         for text in result.notices:
             _warn(warnings, text, prog, "note")
         with BagWriter(out_p, overwrite=overwrite) as writer:
-            units = {r.topic: ch.unit for ch, roles in chosen.items() for r in roles}
+            units = {recorded_name(r.topic): ch.unit for ch, roles in chosen.items()
+                     for r in roles}
             source = {"file": str(src_p), "format": rec.kind, "start": format_iso_ns(start),
-                      "channels": {r.topic: ch.qualified for ch, roles in chosen.items()
-                                   for r in roles}}
+                      "channels": {recorded_name(r.topic): ch.qualified
+                                   for ch, roles in chosen.items() for r in roles}}
             writer.set_custom_data(UNITS_KEY, json.dumps(units, sort_keys=True))
             writer.set_custom_data(SOURCE_KEY, json.dumps(source, sort_keys=True))
             for topic in units:
@@ -367,7 +370,7 @@ def convert_recording(
                 text = f"channel {ch.name!r} ({items[0].topic}) has no samples"
                 result.warnings.append(text)
                 _warn(warnings, text, prog)
-    order = {r.topic: i for i, r in enumerate(ROLES)}
+    order = {recorded_name(r.topic): i for i, r in enumerate(ROLES)}
     result.topics.sort(key=lambda t: (order.get(t.topic, len(order)), t.topic))
     result.elapsed_s = time.perf_counter() - t0
     return result

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from ..core.topics import FLOAT64, TOPICS, find_topic
+from ..core.topics import FLOAT64, TOPICS, find_topic, recorded_name, same_topic
 from ..errors import CliError
 from ..io.bags import Bag, BagChunk, Series, open_bag
 from ..io.csv_table import CsvTableWriter
@@ -56,13 +56,13 @@ _FORMATS = (".mf4", ".csv")
 def topic_unit(topic: str, recorded: dict[str, str] | None = None) -> str:
     """Unit of ``topic``: the bag's recorded one, else the package's (ppm for ``nox/*``)."""
     if recorded:
-        for name in (topic, topic.lstrip("/"), "/" + topic.lstrip("/")):
+        for name in (topic, *(n for n in recorded if same_topic(n, topic))):
             if recorded.get(name):
                 return recorded[name]
     known = find_topic(topic)
     if known is not None:
         return known.unit
-    return "ppm" if topic.lstrip("/").startswith("nox/") else ""
+    return "ppm" if recorded_name(topic).startswith("/nox/") else ""
 
 
 def topic_comment(topic: str, bag_name: str) -> str:
@@ -95,8 +95,8 @@ class ExportResult:
 
 
 def _order(topics: list[str]) -> list[str]:
-    rank = {t.name: i for i, t in enumerate(TOPICS)}
-    return sorted(topics, key=lambda t: (rank.get(t.lstrip("/"), len(rank)), t))
+    rank = {recorded_name(t.name): i for i, t in enumerate(TOPICS)}
+    return sorted(topics, key=lambda t: (rank.get(recorded_name(t), len(rank)), t))
 
 
 def _recorded_units(bag: Bag) -> dict[str, str]:

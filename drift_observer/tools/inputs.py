@@ -29,7 +29,14 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TextIO
 
-from ..core.topics import FUEL_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, SPEED_TOPIC, TRUTH_TOPIC
+from ..core.topics import (
+    FUEL_TOPIC,
+    MODEL_TOPIC,
+    SENSOR_TOPIC,
+    SPEED_TOPIC,
+    TRUTH_TOPIC,
+    same_topic,
+)
 from ..errors import CliError, DriftObserverError
 from .convert import (
     ROLES,
@@ -69,7 +76,7 @@ def _check_options(args: argparse.Namespace, recording: bool, hint: str) -> None
     if recording:
         for dest, opt, default in _TOPIC_OPTIONS:
             value = getattr(args, dest, default)
-            if value is not None and value.lstrip("/") != default:
+            if value is not None and not same_topic(value, default):
                 role = opt.removesuffix("-topic")
                 raise CliError(f"{opt} names a topic of a bag; {args.input} is an MDF/CSV "
                                f"recording: name its channel with {role}", exit_code=2)

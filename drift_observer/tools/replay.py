@@ -20,8 +20,9 @@ Topics: the inputs are ``--model-topic``/``--sensor-topic``/``--truth-topic`` (d
 ``nox/model``, ``nox/sensor``, ``nox/truth``), matched as
 :meth:`~drift_observer.io.bags.Bag.resolve`
 does (``x`` and ``/x`` alike, so bags from ``ros2 bag record`` work). The outputs are written in
-the model topic's namespace (:func:`output_topics`): ``nox/estimate`` etc. for ``nox/model``,
-``/nox/estimate`` for ``/nox/model``, ``/bench/nox/estimate`` for ``/bench/nox/model``.
+the model topic's namespace (:func:`output_topics`): ``/nox/estimate`` etc. for ``nox/model``
+and ``/nox/model``, ``/bench/nox/estimate`` for ``/bench/nox/model``; every topic of OUT is
+named fully qualified (``/nox/model``, as ``ros2 bag record`` writes it).
 
 No output value is ever NaN or infinite: like the node, replay publishes only finite values
 (one that is not finite is counted in ``non_finite_outputs`` and not written).
@@ -65,6 +66,8 @@ from ..core.topics import (
     SPEED_TOPIC,
     TRUE_DRIFT_TOPIC,
     TRUTH_TOPIC,
+    recorded_name,
+    same_topic,
 )
 from ..core.units import NS_PER_S, FloatArray, Int64Array
 from ..errors import CliError, InputError, OutputError
@@ -296,23 +299,17 @@ def _progress(out: TextIO, done: int, total: int, t0: float) -> None:
     out.flush()
 
 
-def same_topic(a: str, b: str) -> bool:
-    """``x`` and ``/x`` are the same topic (see :meth:`~drift_observer.io.bags.Bag.resolve`)."""
-    return a == b or a.lstrip("/") == b.lstrip("/")
-
-
 def _namespace(model_topic: str) -> str:
-    tail = MODEL_TOPIC
-    if model_topic == tail or model_topic.endswith("/" + tail):
-        return model_topic[: -len(tail)]
-    return "/" if model_topic.startswith("/") else ""
+    full, tail = recorded_name(model_topic), recorded_name(MODEL_TOPIC)
+    return full[: len(full) - len(tail) + 1] if full.endswith(tail) else "/"
 
 
 def output_topics(model_topic: str) -> tuple[str, str, str]:
     """Names of the estimate, drift and aligned-estimate outputs for a bag whose model topic
     is named ``model_topic``: the node's ``nox/estimate``, ``nox/drift``,
-    ``nox/estimate_aligned`` in the model topic's namespace (``/bench/nox/model`` ->
-    ``/bench/nox/estimate``; another model name: absolute iff it is)."""
+    ``nox/estimate_aligned`` in the model topic's namespace, fully qualified
+    (``nox/model`` -> ``/nox/estimate``, ``/bench/nox/model`` -> ``/bench/nox/estimate``;
+    another model name: ``/nox/estimate``)."""
     ns = _namespace(model_topic)
     return (ns + ESTIMATE_TOPIC, ns + DRIFT_TOPIC, ns + ALIGNED_TOPIC)
 
