@@ -66,7 +66,7 @@ def test_round_trip_and_reference_readers(tmp_path: Path, name: str) -> None:
             for c, t, raw in r.messages()
         ]
     assert len(vals) == model.t_ns.size + sensor.t_ns.size
-    got_m = np.array([v for topic, _, v in vals if topic == "nox/model"])
+    got_m = np.array([v for topic, _, v in vals if topic == "/nox/model"])  # qualified
     np.testing.assert_array_equal(got_m, model.values)
     # The mcap reference reader, in file order: log times never go backwards.
     mcap = out if out.is_file() else next(out.glob("*.mcap"))
@@ -168,7 +168,7 @@ def test_writer_orders_across_calls_and_rejects_disorder(tmp_path: Path) -> None
     mcap = next((tmp_path / "b").glob("*.mcap"))
     order = [(m.channel.topic, m.log_time_ns - T0)
              for m in read_ros2_messages(str(mcap), log_time_order=False)]
-    assert order == [("a", 5), ("b", 10), ("b", 20), ("a", 30)]
+    assert order == [("/a", 5), ("/b", 10), ("/b", 20), ("/a", 30)]  # fully qualified
     with pytest.raises(BagError, match="out of time order"), BagWriter(tmp_path / "c") as w:
         w.write({"a": Series(np.array([T0 + 5]), np.array([1.0]))})
         w.write({"a": Series(np.array([T0 + 1]), np.array([1.0]))})
@@ -198,13 +198,18 @@ def test_relative_and_absolute_names_are_the_same_topic(tmp_path: Path) -> None:
         with pytest.raises(BagError, match="no topic 'nox/truth'"):
             bag.require(["nox/truth"])
     # Relative names in the bag answer absolute requests too; with both, the exact one wins.
-    _write(tmp_path / "both", {"nox/model": model, "/nox/model": sensor})
+    _rosbags_bag(tmp_path / "both", [  # an old bag (relative names) cannot be made by BagWriter
+        *(("nox/model", FLOAT64, t, _f64(v)) for t, v in zip(model.t_ns.tolist(),
+                                                              model.values.tolist())),
+        *(("/nox/model", FLOAT64, T0 + 10**9 + i, _f64(float(i))) for i in range(3)),
+    ])
     with open_bag(tmp_path / "both") as bag:
         assert bag.resolve("nox/model") == "nox/model"
         assert bag.resolve("/nox/model") == "/nox/model"
         assert bag.series("/nox/model").t_ns.size == 3
         assert bag.series("nox/model").t_ns.size == 30
-    _write(tmp_path / "rel", {"nox/model": model})
+    _rosbags_bag(tmp_path / "rel", [("nox/model", FLOAT64, t, _f64(v))
+                                    for t, v in zip(model.t_ns.tolist(), model.values.tolist())])
     assert read_series(tmp_path / "rel", "/nox/model").t_ns.size == 30
 
 
@@ -276,13 +281,13 @@ def test_written_metadata_follows_the_rosbag2_version_9_layout(tmp_path: Path) -
         {"topic_metadata": {"name": name, "type": FLOAT64, "serialization_format": "cdr",
                             "offered_qos_profiles": [], "type_description_hash": digest},
          "message_count": n}
-        for name, n in (("nox/model", 3000), ("nox/sensor", 300))
+        for name, n in (("/nox/model", 3000), ("/nox/sensor", 300))
     ]
     # rosbags' reader (which checks the metadata) agrees.
     with Reader(tmp_path / "b") as r:
         assert r.message_count == 3300 and r.duration == t1 - t0 + 1
-        assert {c.topic: c.msgcount for c in r.connections} == {"nox/model": 3000,
-                                                                 "nox/sensor": 300}
+        assert {c.topic: c.msgcount for c in r.connections} == {"/nox/model": 3000,
+                                                                 "/nox/sensor": 300}
 
 
 @pytest.mark.parametrize("name", ["bag", "bag.mcap"])
@@ -315,7 +320,7 @@ def test_written_mcap_is_valid_for_the_official_reader(tmp_path: Path, name: str
             assert ch.metadata["offered_qos_profiles"] == "[]"
         got = [(c.topic, m.log_time) for _, c, m in reader.iter_messages(log_time_order=False)]
     assert len(got) == 77_000
-    assert [t for tp, t in got if tp == "nox/model"] == model.t_ns.tolist()
+    assert [t for tp, t in got if tp == "/nox/model"] == model.t_ns.tolist()
     # Footer summary CRC: crc32 of the summary section and the footer's first fields.
     data = path.read_bytes()
     footer = data[-8 - 29 : -8]

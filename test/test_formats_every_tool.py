@@ -51,9 +51,10 @@ def _german(src: Path, dst: Path) -> None:
         cells = line.split(",")
         if not topics:  # the header
             topics = cells
-            cells = ["Zeit"] + [GERMAN[c] for c in cells[1:]]
+            cells = ["Zeit"] + [GERMAN[c.removeprefix("/")] for c in cells[1:]]
         elif cells[0] == "s":  # the units row
-            cells = ["s"] + [GERMAN_UNITS.get(t, u) for t, u in zip(topics[1:], cells[1:])]
+            cells = ["s"] + [GERMAN_UNITS.get(t.removeprefix("/"), u)
+                           for t, u in zip(topics[1:], cells[1:])]
         else:
             cells = [c.replace(".", ",") for c in cells]
         out.append(";".join(cells))
@@ -184,8 +185,8 @@ def test_export_same_for_every_format(recordings: dict[str, tuple[Path, list[str
         lines = out.read_text().splitlines()
         assert lines[0].startswith("# drift_observer export of bag")  # names its input
         bodies[fmt] = lines[1:]
-    assert bodies["bag"][1].split(",") == ["time", "nox/model", "nox/sensor", "engine/speed",
-                                           "engine/fuel_mass", "nox/truth", "nox/true_drift"]
+    assert bodies["bag"][1].split(",") == ["time", "/nox/model", "/nox/sensor", "/engine/speed",
+                                           "/engine/fuel_mass", "/nox/truth", "/nox/true_drift"]
     for fmt in FORMATS[1:]:
         units = bodies[fmt][2]
         if fmt == "csv_de":  # the recording's own units are kept, as convert keeps them
@@ -208,15 +209,15 @@ def test_export_convert_round_trip_carries_every_float64_topic(
         float64 = sorted(t for t in b.float64_topics() if b.topics[t].count)
         want = {t: b.series(t) for t in float64}
         other = sorted(set(b.topics) - set(b.float64_topics()))
-    assert {"nox/estimate", "nox/drift", "nox/estimate_aligned", "nox/drift_std",
-            "nox/estimate_map"} <= set(float64)
-    assert other == ["nox/drift_map"]
+    assert {"/nox/estimate", "/nox/drift", "/nox/estimate_aligned", "/nox/drift_std",
+            "/nox/estimate_map"} <= set(float64)
+    assert other == ["/nox/drift_map"]
     for fmt in ("mf4", "csv"):
         exported = tmp_path / f"replayed.{fmt}"
         rc, text, _ = _run(capsys, "export", str(replayed), str(exported))
         assert rc == 0
         # What export leaves out is said, with why.
-        assert ("not exported: nox/drift_map (std_msgs/msg/Float64MultiArray, not "
+        assert ("not exported: /nox/drift_map (std_msgs/msg/Float64MultiArray, not "
                 "std_msgs/msg/Float64)") in text
         back = tmp_path / f"back_{fmt}"
         rc, text, err = _run(capsys, "convert", str(exported), str(back), "--json")
@@ -242,8 +243,8 @@ def test_convert_says_which_channels_it_left_out(tmp_path: Path,
     # nox/model is fed by --model: the channel named nox/model is not converted, and said so
     assert "channel 'nox/model@2' not converted: its topic nox/model is fed by a channel " \
            "option" in err
-    assert set(doc["topics"]) == {"nox/model", "nox/sensor", "nox/estimate"}
-    assert doc["topics"]["nox/model"]["channel"] == "NOx_other"
+    assert set(doc["topics"]) == {"/nox/model", "/nox/sensor", "/nox/estimate"}
+    assert doc["topics"]["/nox/model"]["channel"] == "NOx_other"
     assert doc["skipped_channels"] == 2  # nox/model (the channel) and lambda
     np.testing.assert_array_equal(read_series(tmp_path / "b", "nox/estimate").values,
                                   [5.0, 5.5])
