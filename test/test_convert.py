@@ -86,7 +86,7 @@ def test_convert_mdf(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
         "taken as rpm (revolutions per minute)",
         "drift-observer convert: note: --fuel channel 'm_fuel' (engine/fuel_mass): unit "
         "'mg/hub' taken as mg/stroke (mg per Hub (stroke))"]
-    assert "nox/sensor        <- 'NOx_sens' [ppm] 200 samples (22 invalid)" in cap.out
+    assert "/nox/sensor       <- 'NOx_sens' [ppm] 200 samples (22 invalid)" in cap.out
     fast, slow, engine = groups["fast"], groups["slow"], groups["engine"]
     for topic, ch in (("nox/model", fast[0]), ("nox/sensor", slow[0]),
                       ("engine/speed", engine[0]), ("engine/fuel_mass", engine[1])):
@@ -97,16 +97,16 @@ def test_convert_mdf(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     sens = read_series(out, "nox/sensor").values
     assert np.isnan(sens[:20]).all() and not np.any(sens == 0)  # invalid -> NaN, never 0
     custom = read_custom_data(out)
-    assert json.loads(custom[UNITS_KEY]) == {"nox/model": "ppm", "nox/sensor": "ppm",
-                                             "engine/speed": "1/min",
-                                             "engine/fuel_mass": "mg/hub"}
+    assert json.loads(custom[UNITS_KEY]) == {"/nox/model": "ppm", "/nox/sensor": "ppm",
+                                             "/engine/speed": "1/min",
+                                             "/engine/fuel_mass": "mg/hub"}
     source = json.loads(custom[SOURCE_KEY])
-    assert source["channels"]["nox/sensor"] == "NOx_sens@1"
+    assert source["channels"]["/nox/sensor"] == "NOx_sens@1"
     assert source["format"] == "MDF 4.10"
     assert source["start"] == "2023-11-14T22:13:20.123456789Z"
     with open_bag(out) as bag:
-        assert sorted(bag.topics) == sorted(["nox/model", "nox/sensor", "engine/speed",
-                                             "engine/fuel_mass"])
+        assert sorted(bag.topics) == sorted(["/nox/model", "/nox/sensor", "/engine/speed",
+                                             "/engine/fuel_mass"])  # fully qualified
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bag", "run.mf4"]
 
 
@@ -119,8 +119,8 @@ def test_convert_to_bare_mcap_and_json(
     cap = capsys.readouterr()
     assert rc == 0 and out.is_file()
     doc = json.loads(cap.out)
-    assert doc["topics"]["nox/sensor"]["channel"] == "NOx_sens"
-    assert doc["topics"]["nox/sensor"]["samples"] == 400  # the 20 Hz group's NOx_sens
+    assert doc["topics"]["/nox/sensor"]["channel"] == "NOx_sens"
+    assert doc["topics"]["/nox/sensor"]["samples"] == 400  # the 20 Hz group's NOx_sens
     assert doc["start_ns"] == START_NS
     assert read_series(out, "nox/model").t_ns.size == 2000
 
@@ -230,7 +230,7 @@ def test_round_trip_bag_mdf4_bag(tmp_path: Path, synth_bag: Path) -> None:
         assert len({c.group for c in rec.channels}) == len(topics)
         for topic in topics:
             ch = rec.select(topic)
-            assert ch.unit == {"engine/speed": "rpm", "engine/fuel_mass": "mg/stroke"}.get(
+            assert ch.unit == {"/engine/speed": "rpm", "/engine/fuel_mass": "mg/stroke"}.get(
                 topic, "ppm")
             assert f"topic {topic} of bag syn" in ch.comment
             s, ref = rec.read(ch), read_series(synth_bag, topic)
@@ -240,14 +240,14 @@ def test_round_trip_bag_mdf4_bag(tmp_path: Path, synth_bag: Path) -> None:
     assert main(["convert", str(mf4), str(back)]) == 0  # channel names default to the topics
     for topic in INPUTS:
         _same_series(synth_bag, back, topic)
-    assert json.loads(read_custom_data(back)[UNITS_KEY])["engine/speed"] == "rpm"
+    assert json.loads(read_custom_data(back)[UNITS_KEY])["/engine/speed"] == "rpm"
 
 
 def test_round_trip_bag_csv_bag(tmp_path: Path, synth_bag: Path) -> None:
     csv = tmp_path / "syn.csv"
     res = export_bag(synth_bag, csv)
     lines = csv.read_text().splitlines()
-    assert lines[2].startswith("time,nox/model,nox/sensor,engine/speed,engine/fuel_mass,")
+    assert lines[2].startswith("time,/nox/model,/nox/sensor,/engine/speed,/engine/fuel_mass,")
     assert lines[3].startswith("s,ppm,ppm,rpm,mg/stroke,")
     with open_bag(synth_bag) as bag:
         assert res.rows >= max(i.count for i in bag.topics.values())
@@ -269,7 +269,7 @@ def test_csv_export_outer_join_duplicate_times(tmp_path: Path) -> None:
     out = tmp_path / "b.csv"
     export_bag(bag, out, chunk_messages=1)  # chunk by chunk: same-time rows meet anyway
     assert out.read_text().splitlines()[2:] == [
-        "time,nox/a,nox/b", "s,ppm,ppm", "0.0,1.0,", "0.000000005,2.0,nan",
+        "time,/nox/a,/nox/b", "s,ppm,ppm", "0.0,1.0,", "0.000000005,2.0,nan",
         "0.000000005,3.0,", "0.000000009,,4.0"]
 
 

@@ -174,10 +174,10 @@ def test_output_is_readable_by_rosbags_and_mcap(benches: dict[str, Path],
     replay_bag(benches["soi1"], out, Params())
     ours = {t: read_series(out, t) for t in (*OUT_TOPICS, "nox/model", "nox/sensor")}
     with AnyReader([out], default_typestore=TS) as r:
-        conns = [c for c in r.connections if c.topic in ours]
+        conns = [c for c in r.connections if c.topic.removeprefix("/") in ours]
         got: dict[str, list[tuple[int, float]]] = {t: [] for t in ours}
         for c, t, raw in r.messages(connections=conns):
-            got[c.topic].append((t, r.deserialize(raw, c.msgtype).data))  # type: ignore[attr-defined]
+            got[c.topic.removeprefix("/")].append((t, r.deserialize(raw, c.msgtype).data))  # type: ignore[attr-defined]
     for topic, (t, v) in ours.items():
         np.testing.assert_array_equal(np.array([x[0] for x in got[topic]]), t)
         np.testing.assert_array_equal(np.array([x[1] for x in got[topic]]), v)
@@ -188,11 +188,11 @@ def test_output_is_readable_by_rosbags_and_mcap(benches: dict[str, Path],
         assert msg.log_time_ns >= last  # written in log-time order
         last = msg.log_time_ns
         counts[msg.channel.topic] = counts.get(msg.channel.topic, 0) + 1
-        if msg.channel.topic == "nox/drift":
+        if msg.channel.topic == "/nox/drift":
             assert msg.log_time_ns % 100_000_000 == 0  # on the step grid
-    assert {t: counts[t] for t in ours} == {t: s.t_ns.size for t, s in ours.items()}
+    assert {t: counts["/" + t] for t in ours} == {t: s.t_ns.size for t, s in ours.items()}
     with open_bag(out) as bag:  # inputs copied, scenario metadata kept
-        assert {"nox/truth", "engine/speed", "nox/true_drift"} <= set(bag.topics)
+        assert {"/nox/truth", "/engine/speed", "/nox/true_drift"} <= set(bag.topics)
         assert "drift_observer.scenario" in bag.custom_data
 
 
@@ -318,9 +318,9 @@ def test_existing_output_is_not_overwritten(benches: dict[str, Path], tmp_path: 
     proc = subprocess.run([*CLI, "replay", str(benches["soi0"]), str(out)],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and "exists" in proc.stderr
-    assert set(open_bag(out).topics) == {"x"}
+    assert set(open_bag(out).topics) == {"/x"}
     _replay_cli(benches["soi0"], out, "--force")
-    assert "nox/drift" in open_bag(out).topics
+    assert "/nox/drift" in open_bag(out).topics
 
 
 def test_live_core_at_log_times_equals_replay(benches: dict[str, Path], tmp_path: Path) -> None:
@@ -447,15 +447,16 @@ def test_other_topic_names_and_namespaced_outputs(benches: dict[str, Path],
     """--model-topic etc. choose the inputs; outputs go to the model topic's namespace."""
     from drift_observer.tools.replay import output_topics
 
-    assert output_topics("nox/model") == OUT_TOPICS
+    assert output_topics("nox/model") == tuple("/" + t for t in OUT_TOPICS)  # fully qualified
     assert output_topics("/nox/model") == tuple("/" + t for t in OUT_TOPICS)
     assert output_topics("/bench/nox/model") == tuple("/bench/" + t for t in OUT_TOPICS)
-    assert output_topics("engine/m") == OUT_TOPICS
+    assert output_topics("bench/nox/model") == tuple("/bench/" + t for t in OUT_TOPICS)
+    assert output_topics("engine/m") == tuple("/" + t for t in OUT_TOPICS)
     with open_bag(benches["soi1"]) as b:
         src = {t: b.series(t) for t in b.float64_topics()}
     bag = tmp_path / "ns"
     with BagWriter(bag) as w:
-        w.write({f"/bench/{t}": s for t, s in src.items()})
+        w.write({"/bench" + t: s for t, s in src.items()})  # t: /nox/model, ...
     ref = _replay_cli(benches["soi1"], tmp_path / "ref")
     res = _replay_cli(bag, tmp_path / "out", "--model-topic", "/bench/nox/model",
                       "--sensor-topic", "bench/nox/sensor", "--truth-topic", "/bench/nox/truth")
@@ -474,8 +475,8 @@ def test_replaying_a_replayed_bag_recomputes_the_outputs(benches: dict[str, Path
     proc = subprocess.run([*CLI, "replay", str(first), str(second)], capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert ("recomputed (the input's old outputs dropped): nox/drift, nox/drift_std, "
-            "nox/estimate, nox/estimate_aligned") in proc.stdout
+    assert ("recomputed (the input's old outputs dropped): /nox/drift, /nox/drift_std, "
+            "/nox/estimate, /nox/estimate_aligned") in proc.stdout
     assert "not copied" not in proc.stdout
     for t in (*OUT_TOPICS, "nox/drift_std"):  # once each, the same values
         a, b = read_series(first, t), read_series(second, t)
@@ -580,6 +581,7 @@ def _modified_copy(src: Path, dst: Path, topic: str, change: Any) -> None:
     """``src`` with ``change(values)`` applied to one topic's values (others as they are)."""
     with open_bag(src) as b:
         series = {t: b.series(t) for t in b.float64_topics()}
+        topic = b.resolve(topic) or topic
     s = series[topic]
     series[topic] = Series(s.t_ns, change(s.values.copy()))
     with BagWriter(dst) as w:
