@@ -77,7 +77,7 @@ def test_outputs_metrics_and_the_learned_map(benches: dict[str, Path], tmp_path:
     assert c["invalid_op_steps"] == res["drift_map"]["learner"]["delay_steps"]  # the start
     assert dm["status"].startswith(f"{dm['learned_nodes']} of 25 nodes learned")
     with open_bag(benches["a"]) as bag:
-        n_model = bag.topics["nox/model"].count
+        n_model = bag.topics["/nox/model"].count
     assert c["map_estimates"] + c["fallback_estimates"] == n_model  # one per model message
     assert read_series(out, "nox/estimate_map").t_ns.size == n_model
     # The learned map against the true one, recomputed here from the map file.
@@ -261,13 +261,13 @@ def test_bad_operating_point_no_learning_and_fallback(benches: dict[str, Path],
     bad = tmp_path / "bad"
     with open_bag(src) as bag:
         series = {t: bag.series(t) for t in bag.float64_topics()}
-    sp = series["engine/speed"]
+    sp = series["/engine/speed"]
     t_rel = (sp.t_ns - sp.t_ns[0]) / 1e9
     v = sp.values.copy()
     v[(t_rel >= 100) & (t_rel < 130)] = math.nan
     v[(t_rel >= 150) & (t_rel < 180)] = -50.0
     silent = (t_rel >= 200) & (t_rel < 230)
-    series["engine/speed"] = Series(sp.t_ns[~silent], v[~silent])
+    series["/engine/speed"] = Series(sp.t_ns[~silent], v[~silent])
     with BagWriter(bad) as w:
         for t in series:
             w.add_topic(t)
@@ -294,8 +294,8 @@ def test_drift_std_only_without_map_and_its_coverage(benches: dict[str, Path],
     cov = res["drift_std_coverage"]
     assert 0.88 <= cov["within_2_std"] <= 0.99 and cov["n"] > 2000
     with open_bag(tmp_path / "o") as bag:
-        assert "nox/drift_std" in bag.topics and "nox/estimate_map" not in bag.topics
-        assert "nox/drift_map" not in bag.topics
+        assert "/nox/drift_std" in bag.topics and not bag.has("nox/estimate_map")
+        assert bag.resolve("nox/drift_map") is None
     text = cli("replay", str(benches["soi"]), str(tmp_path / "o2"), "--metrics-skip", "60")
     assert f"|drift error| <= 2 std at {100 * cov['within_2_std']:.1f} %" in text.stdout
 
@@ -323,5 +323,5 @@ def test_synth_op_map_cli(tmp_path: Path) -> None:
         expect = tm.values[sbp.index(s), fbp.index(f)] + 36.0 * t_rel[sel] / 3600.0
         np.testing.assert_allclose(td.values[sel], expect, atol=1e-9)
     with open_bag(out) as bag:
-        assert {"engine/speed", "engine/fuel_mass", "nox/true_drift"} <= set(bag.topics)
+        assert {"/engine/speed", "/engine/fuel_mass", "/nox/true_drift"} <= set(bag.topics)
     shutil.rmtree(out)
