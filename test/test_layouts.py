@@ -7,6 +7,25 @@ Foxglove message paths are ``<topic>.<field>``, and a user script's output topic
 (``/studio_script/...``) is made from its ``inputs``. Both are parsed here and every name is
 resolved against the package's own tables (core/topics.py, the record defaults, the node's
 diagnostic name and keys, the typestore's field definitions).
+
+Checked against Lichtblick's own source (github.com/lichtblick-suite/lichtblick, commit
+66adecb99):
+
+* ``packages/suite-base/src/util/layout.ts``: ``PANEL_TITLE_CONFIG_KEY =
+  "lichtblickPanelTitle"``, the config key a panel's title is read from
+  (``components/PanelToolbar/index.tsx`` and ``panels/Plot/utils/config.ts``'s
+  ``PlotConfig`` use it; nothing reads ``title``). Foxglove's key is ``foxglovePanelTitle``
+  (the key Lichtblick renamed); the layout carries both.
+* ``packages/message-path/src/grammar.ne``: a slice is ``[i]``, ``[a:b]`` or ``[:]`` (all
+  items); ``panels/Plot/builders/IndexDatasetsBuilder.ts`` (``xAxisVal: "index"``) plots the
+  items of the path that are chart values (``isChartValue``), so the map's array is plotted
+  as ``/nox/drift_map.data[:]`` (``.data`` alone is one item, an array, not a value), and it
+  takes the series' topic verbatim (``lastMatchingTopic``): the bags name their topics fully
+  qualified, as the layouts do.
+* ``panels/index.ts`` (panel types ``Plot``, ``DiagnosticSummary``,
+  ``DiagnosticStatusPanel``), ``panels/DiagnosticStatus/types.ts`` and
+  ``panels/DiagnosticSummary/types.ts`` (their config keys), ``util/constants.ts``
+  (``DEFAULT_STUDIO_SCRIPT_PREFIX = "/studio_script/"``).
 """
 
 from __future__ import annotations
@@ -18,9 +37,19 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
+import pytest
+from _topics import (
+    MAP_TOPICS,
+    NODE_TOPICS,
+    lichtblick_topics,
+    missing_layout_topics,
+    plotjuggler_topics,
+    relative_copy,
+)
+
 from drift_observer.core.params import NODE_NAME, Params
 from drift_observer.core.topics import DIAGNOSTIC_ARRAY, DIAGNOSTICS_TOPIC, TOPICS
-from drift_observer.io.bags import typestore
+from drift_observer.io.bags import open_bag, typestore
 
 REPO = Path(__file__).resolve().parent.parent
 LAYOUTS = REPO / "layouts"
@@ -35,8 +64,6 @@ GRID = (len(Params().drift_map_speed_breakpoints) * len(Params().drift_map_fuel_
 def _diagnostic_keys() -> set[str]:
     """The keys the node's status carries (ROS-free: the node's own health report, with the
     map, plus the keys node.py adds)."""
-    import pytest
-
     pytest.importorskip("drift_observer.ros.live")
     from drift_observer.ros.live import LiveObserver
 
@@ -50,7 +77,7 @@ def _diagnostic_keys() -> set[str]:
 def _field_ok(msgtype: str, path: str) -> bool:
     """``path`` (``data``, ``data[3]``, ``layout.dim``) names a field of ``msgtype``."""
     fields = typestore().fielddefs[msgtype][1]
-    name = re.sub(r"\[\d+\]$", "", path.split(".")[0])
+    name = re.sub(r"\[(\d+|:)\]$", "", path.split(".")[0])
     return any(f[0] == name for f in fields)
 
 
@@ -175,9 +202,14 @@ def test_lichtblick_layout_names_published_topics_only() -> None:
     (band,) = [c for c in panels.values() if "/nox/drift.data" in _lichtblick_paths(c)]
     assert {"/studio_script/drift_band.upper", "/studio_script/drift_band.lower"} <= set(
         _lichtblick_paths(band))
-    (drift_map,) = [c for c in panels.values() if "/nox/drift_map.data" in
+    (drift_map,) = [c for c in panels.values() if "/nox/drift_map.data[:]" in
                     _lichtblick_paths(c)]
-    assert drift_map["xAxisVal"] == "index"  # the latest map, node by node
+    assert drift_map["xAxisVal"] == "index"  # the latest map, node by node, every item
+    # Titles where the apps read them (util/layout.ts: PANEL_TITLE_CONFIG_KEY), never "title".
+    for pid, cfg in panels.items():
+        assert "title" not in cfg, pid
+        if pid.startswith("Plot"):
+            assert cfg["lichtblickPanelTitle"] == cfg["foxglovePanelTitle"] != "", pid
 
 
 def test_layouts_are_installed_with_the_package() -> None:
@@ -189,3 +221,119 @@ def test_layouts_are_installed_with_the_package() -> None:
     assert 'glob("layouts/*.xml")' in text and 'glob("layouts/*.json")' in text
     assert sorted(p.name for p in LAYOUTS.iterdir()) == [
         "drift_observer.lichtblick.json", "drift_observer.plotjuggler.xml"]
+
+
+# ------------------------------------------------ every bag the package writes, in both viewers
+
+#: What a bag of inputs (a bench, a conversion) carries of the layouts.
+INPUTS = frozenset({"/nox/model", "/nox/sensor"})
+
+
+def _all_series() -> frozenset[str]:
+    return frozenset(plotjuggler_topics() | lichtblick_topics())
+
+
+def test_the_two_layouts_read_the_same_topics_and_the_node_names_them() -> None:
+    assert plotjuggler_topics() == lichtblick_topics()
+    assert plotjuggler_topics() <= set(PUBLISHED)
+
+
+@pytest.fixture(scope="module")
+def output_kinds(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, frozenset[str]]]:
+    """Every kind of bag the package writes offline -> (bag, the layout topics it must hold)."""
+    from drift_observer.cli import main
+    from drift_observer.tools.synth import SCENARIOS
+
+    d = tmp_path_factory.mktemp("kinds")
+    every = _all_series() - NODE_TOPICS
+    kinds: dict[str, tuple[Path, frozenset[str]]] = {}
+    for sc in SCENARIOS:
+        assert main(["synth", str(d / sc), "--scenario", sc, "--duration", "60"]) == 0
+        kinds[f"synth --scenario {sc}"] = (d / sc, INPUTS)
+    bench = d / "op-map"
+    assert main(["replay", str(bench), str(d / "replay")]) == 0
+    kinds["replay"] = (d / "replay", every - MAP_TOPICS)
+    assert main(["replay", str(bench), str(d / "replay_map"), "--drift-map"]) == 0
+    kinds["replay --drift-map"] = (d / "replay_map", every)
+    csv = d / "bench.csv"
+    csv.write_text("time,nox/model,nox/sensor\ns,ppm,ppm\n0.0,1.0,2.0\n0.1,1.5,2.5\n")
+    assert main(["convert", str(csv), str(d / "from_csv")]) == 0
+    kinds["convert CSV"] = (d / "from_csv", INPUTS)
+    for fmt in ("mf4", "csv"):
+        exported = d / f"exported.{fmt}"  # a replay output: every Float64 topic
+        assert main(["export", str(d / "replay_map"), str(exported)]) == 0
+        assert main(["convert", str(exported), str(d / f"back_{fmt}")]) == 0
+        kinds[f"export -> convert ({fmt})"] = (d / f"back_{fmt}", every - {"/nox/drift_map"})
+    return kinds
+
+
+def test_every_output_kind_names_every_layout_series_verbatim(
+        output_kinds: dict[str, tuple[Path, frozenset[str]]]) -> None:
+    """PlotJuggler and Lichtblick take a channel's topic verbatim: a bag naming ``nox/model``
+    leaves ``/nox/model`` empty. Every bag the package writes names its topics fully
+    qualified, so both layouts find every series the bag carries."""
+    bad = {kind: why for kind, (bag, expect) in output_kinds.items()
+           if (why := missing_layout_topics(bag, expect))}
+    assert not bad, bad
+    with open_bag(output_kinds["replay"][0]) as b:  # the map's series only with the map
+        assert not MAP_TOPICS & set(b.topics)
+        assert all(t.startswith("/") for t in b.topics), sorted(b.topics)
+
+
+def test_fleet_outputs_and_synth_fleet_name_every_layout_series_verbatim(
+        tmp_path: Path) -> None:
+    pytest.importorskip("distributed")
+    from _fleet import local_cluster
+
+    from drift_observer.cli import main
+    from drift_observer.tools.fleet import FleetOptions, run_fleet
+
+    benches, out = tmp_path / "benches", tmp_path / "out"
+    assert main(["synth", str(benches), "--scenario", "soi-steps", "--fleet", "2",
+                 "--benches", "1", "--duration", "60"]) == 0
+    made = [p for p in benches.rglob("*") if p.is_dir() and (p / "metadata.yaml").exists()]
+    made += [p for p in benches.rglob("*.mcap") if p.parent.name != p.stem]
+    assert made
+    for bag in made:
+        assert not missing_layout_topics(bag, INPUTS), bag
+    with local_cluster(1) as client:
+        res = run_fleet([benches], out, FleetOptions(keep_outputs=True), client=client)
+    assert res.exit_code == 0
+    runs = sorted((out / "runs").rglob("*.replay"))
+    assert len(runs) == len(made)
+    for bag in runs:
+        assert not missing_layout_topics(bag, _all_series() - NODE_TOPICS - MAP_TOPICS), bag
+
+
+def test_a_bag_with_the_old_relative_names_replays_and_plots_the_same(tmp_path: Path) -> None:
+    """Bags written before every topic was fully qualified (``nox/model``) still work: the
+    same replay, bit for bit, and the same plot."""
+    pytest.importorskip("matplotlib")
+    from drift_observer.cli import main
+
+    new, old = tmp_path / "new", tmp_path / "old"
+    new.mkdir()
+    old.mkdir()
+    assert main(["synth", str(new / "bench"), "--scenario", "op-map", "--duration", "90"]) == 0
+    assert "nox/model" in relative_copy(new / "bench", old / "bench")
+    with open_bag(old / "bench") as b:
+        assert not any(t.startswith("/") for t in b.topics)
+    for d in (new, old):
+        assert main(["replay", str(d / "bench"), str(d / "out"), "--drift-map"]) == 0
+    with open_bag(new / "out") as a, open_bag(old / "out") as b:
+        assert set(a.topics) == set(b.topics)  # the old bag's output is qualified too
+        for t in a.float64_topics():
+            sa, sb = a.series(t), b.series(t)
+            assert sa.t_ns.tobytes() == sb.t_ns.tobytes(), t
+            assert sa.values.tobytes() == sb.values.tobytes(), t
+        ma = a.messages("/nox/drift_map", "std_msgs/msg/Float64MultiArray")
+        mb = b.messages("/nox/drift_map", "std_msgs/msg/Float64MultiArray")
+        assert ma and [(t, bytes(m.data)) for t, m in ma] == [(t, bytes(m.data)) for t, m in mb]
+    # A replay output with the old names (as 0.3 wrote it) plots as the new one does.
+    (old / "rel").mkdir()
+    relative_copy(new / "out", old / "rel" / "out")
+    (new / "p").mkdir()
+    (old / "p").mkdir()
+    assert main(["plot", str(new / "out"), str(new / "p" / "plot.png")]) == 0
+    assert main(["plot", str(old / "rel" / "out"), str(old / "p" / "plot.png")]) == 0
+    assert (new / "p" / "plot.png").read_bytes() == (old / "p" / "plot.png").read_bytes()
