@@ -177,7 +177,7 @@ def test_writer_orders_across_calls_and_rejects_disorder(tmp_path: Path) -> None
 
 def test_relative_and_absolute_names_are_the_same_topic(tmp_path: Path) -> None:
     """``ros2 bag record`` stores /nox/model; our tools ask for nox/model (and vice versa)."""
-    model, sensor = _series(30, 10_000_000), _series(3, 100_000_000, seed=1)
+    model = _series(30, 10_000_000)
     _rosbags_bag(tmp_path / "abs", [
         *(("/nox/model", FLOAT64, t, _f64(v)) for t, v in zip(model.t_ns.tolist(),
                                                                model.values.tolist())),

@@ -239,7 +239,8 @@ def test_the_two_layouts_read_the_same_topics_and_the_node_names_them() -> None:
 
 
 @pytest.fixture(scope="module")
-def output_kinds(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, frozenset[str]]]:
+def output_kinds(
+        tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, frozenset[str]]]:
     """Every kind of bag the package writes offline -> (bag, the layout topics it must hold)."""
     from drift_observer.cli import main
     from drift_observer.tools.synth import SCENARIOS
