@@ -134,13 +134,16 @@ def test_record_play_round_trip_is_bit_exact(tmp_path: Path, ros_env: dict[str, 
     info = check_rosbag2_metadata(out)
     assert info["relative_file_paths"] == ["rec_0.mcap"]
     with open_bag(bench) as b, open_bag(out) as r:
-        live = [t for t in b.float64_topics() if t not in ("nox/truth", "nox/true_drift")]
-        assert sorted(r.topics) == sorted(f"/{t}" for t in live)  # fully qualified names
+        live = [t for t in b.float64_topics() if t not in ("/nox/truth", "/nox/true_drift")]
+        assert sorted(r.topics) == sorted(live)  # fully qualified names, as synth's
         for t in live:
             want, got = b.series(t), r.series(t)
             # Every message (reliable, loopback), in order, bit for bit.
             assert got.values.tobytes() == want.values.tobytes(), t
             assert np.all(np.diff(got.t_ns) >= 0)
+    from _topics import missing_layout_topics  # both viewers' layouts find its series
+
+    assert not missing_layout_topics(out, frozenset({"/nox/model", "/nox/sensor"}))
     # The tools read the recorded bag (as IN) like any other.
     for cmd in (["replay", str(out), str(tmp_path / "replayed"), "--json"],
                 ["export", str(out), str(tmp_path / "rec.csv")],
