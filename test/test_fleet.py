@@ -94,8 +94,8 @@ def test_every_row_equals_replay_of_that_recording(fleet: dict[str, Path], clien
         assert row["drift_min"] == float(drift.min()) and row["drift_max"] == float(drift.max())
         assert row["drift_final"] == float(drift[-1])
         with open_bag(out / "runs" / f"{name}.replay") as b:
-            assert row["model_msgs"] == b.topics["nox/model"].count
-            assert row["sensor_msgs"] == b.topics["nox/sensor"].count
+            assert row["model_msgs"] == b.topics["/nox/model"].count
+            assert row["sensor_msgs"] == b.topics["/nox/sensor"].count
             assert row["duration_s"] == pytest.approx((b.end_ns - b.start_ns) / 1e9, abs=1e-9)
     # With truth: the RMSE columns are filled; without (benchC): empty.
     assert rows["benchA/a1.mcap"]["rmse_estimate"] is not None

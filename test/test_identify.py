@@ -288,7 +288,7 @@ def _scaled_copy(src, dst, factor: float = 1.0, spike: float | None = None) -> N
         series = {t: b.series(t) for t in b.float64_topics()}
     out = {t: Series(s.t_ns, s.values * factor) for t, s in series.items()}
     if spike is not None:
-        v = out["nox/model"].values
+        v = out["/nox/model"].values
         v[300:320] = spike
     with BagWriter(dst) as w:
         w.write(out)
