@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..core.topics import FLOAT64
+from ..core.topics import FLOAT64, bag_topic
 from ..core.units import FloatArray
 from ..errors import DriftObserverError, FileFormatError
 from . import _mcap_codec as codec
@@ -272,8 +272,7 @@ class Bag:
         """
         if topic in self.topics:
             return topic
-        twin = topic[1:] if topic.startswith("/") else f"/{topic}"
-        return twin if twin in self.topics else None
+        return bag_topic(topic, self.topics)
 
     def require(self, topics: Iterable[str], msgtype: str = FLOAT64) -> None:
         """Raise :class:`BagError` unless each topic exists with ``msgtype`` and messages

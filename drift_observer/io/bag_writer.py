@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from ..core.topics import FLOAT64
+from ..core.topics import FLOAT64, recorded_name
 from ..core.units import FloatArray, Int64Array
 from ._mcap_writer import McapWriter
 from .atomic import TerminationGuard, creating_temporary
@@ -108,7 +108,9 @@ class BagWriter:
 
     def add_topic(self, topic: str, msgtype: str = FLOAT64) -> None:
         """Declare a topic, std_msgs/Float64 unless ``msgtype`` says otherwise (channels
-        appear in declaration order); other types are written with :meth:`write_messages`."""
+        appear in declaration order); other types are written with :meth:`write_messages`.
+        Every topic is written fully qualified (``nox/model`` as ``/nox/model``)."""
+        topic = recorded_name(topic)
         if topic in self._channels:
             return
         mcap = self._writer()
@@ -133,6 +135,7 @@ class BagWriter:
         """Queue messages of a topic declared with another type than Float64 (e.g.
         std_msgs/Float64MultiArray), stamped ``t_ns``; they are serialised now and written
         with the Float64 messages in log-time order by the next flush of :meth:`write`."""
+        topic = recorded_name(topic)
         msgtype = self._types.get(topic)
         if msgtype is None or msgtype == FLOAT64:
             raise BagError(f"{self.out}: topic '{topic}' was not declared with a message type "
@@ -162,7 +165,7 @@ class BagWriter:
         for topic, s in series.items():
             self.add_topic(topic)
             if s.t_ns.size:
-                self._pending[topic].append(s)
+                self._pending[recorded_name(topic)].append(s)
         self._flush(upto_ns)
 
     def _flush(self, upto_ns: int | None) -> None:
