@@ -49,7 +49,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 from ..core.drift_map import DriftMap
 from ..core.estimator import DriftObserver
@@ -57,6 +57,7 @@ from ..core.params import Params
 from ..core.pipeline import MapConfig, StepPipeline
 from ..core.sampling import OperatingPointSampler, Sampler
 from ..core.units import NS_PER_S
+from .monitors import ClockMonitor, InputMonitor, Throttle
 
 __all__ = [
     "CLOCK_STOPPED_S",
@@ -77,107 +78,6 @@ CLOCK_STOPPED_S = 3.0
 
 #: Diagnostic value of a time or age before the first message.
 NEVER = "never"
-
-
-class InputMonitor:
-    """Receipt time of the latest sample and message rate of one input, on the node clock."""
-
-    def __init__(self) -> None:
-        self.count = 0
-        self.last_valid_ns: int | None = None  # latest sample (valid message)
-        self.rate_hz = 0.0
-        self._rate_t: int | None = None
-        self._rate_n = 0
-
-    def add(self, now_ns: int, valid: bool) -> None:
-        """One message received at ``now_ns``."""
-        self.count += 1
-        if valid:
-            self.last_valid_ns = now_ns
-
-    def age_s(self, now_ns: int) -> float | None:
-        """Seconds since the latest valid message (None if there was none)."""
-        if self.last_valid_ns is None:
-            return None
-        return max(0.0, (now_ns - self.last_valid_ns) / NS_PER_S)
-
-    def update_rate(self, now_ns: int, min_window_s: float = 0.5) -> float:
-        """Message rate (Hz) since the previous update at least ``min_window_s`` ago.
-
-        While the clock stands still (paused sim time) the previous rate is kept.
-        """
-        if self._rate_t is None or now_ns < self._rate_t:
-            self._rate_t, self._rate_n = now_ns, self.count
-            return self.rate_hz
-        dt = (now_ns - self._rate_t) / NS_PER_S
-        if dt >= min_window_s:
-            self.rate_hz = (self.count - self._rate_n) / dt
-            self._rate_t, self._rate_n = now_ns, self.count
-        return self.rate_hz
-
-    def forget_times(self) -> None:
-        """Drop the receipt times (after a clock jump they belong to another time line)."""
-        self.last_valid_ns = None
-        self._rate_t = None
-
-
-class ClockMonitor:
-    """Sim time: the ``/clock`` messages, validated before anything uses them.
-
-    A message with ``sec < 0`` or ``nanosec >= 1e9`` is not a time (rclpy's own time source
-    raises on it, which would end the node): it is ignored and counted.
-    """
-
-    def __init__(self) -> None:
-        self.msgs = 0
-        self.invalid = 0
-        self.last_invalid = ""
-        #: Latest valid clock value (ns) and the wall time (ns) it last moved forward.
-        self.latest_ns: int | None = None
-        self.advanced_wall_ns: int | None = None
-
-    def accept(self, sec: int, nanosec: int, wall_ns: int) -> int | None:
-        """The clock value of a message in ns, or None (counted) if it is invalid."""
-        self.msgs += 1
-        if sec < 0 or not (0 <= nanosec < NS_PER_S):
-            self.invalid += 1
-            self.last_invalid = f"sec={sec} nanosec={nanosec}"
-            return None
-        t = sec * NS_PER_S + nanosec
-        if self.latest_ns is None or t > self.latest_ns:
-            self.advanced_wall_ns = wall_ns
-        self.latest_ns = t
-        return t
-
-    def stopped_s(self, wall_ns: int) -> float:
-        """Wall seconds since the clock last moved forward (0 before the first value)."""
-        if self.advanced_wall_ns is None:
-            return 0.0
-        return max(0.0, (wall_ns - self.advanced_wall_ns) / NS_PER_S)
-
-
-class Throttle:
-    """At most one log line per key and ``period_s`` of wall time; the rest are counted.
-
-    ``__call__`` returns None to suppress, else how many were suppressed since the last
-    line (so the line can say so).
-    """
-
-    def __init__(self, period_s: float) -> None:
-        self.period_ns = round(period_s * NS_PER_S)
-        self._last: dict[str, int] = {}
-        self._suppressed: dict[str, int] = {}
-        #: Lines let through per key (tests and diagnostics).
-        self.emitted: dict[str, int] = {}
-
-    def __call__(self, key: str, wall_ns: int) -> int | None:
-        last = self._last.get(key)
-        if last is not None and wall_ns - last < self.period_ns:
-            self._suppressed[key] = self._suppressed.get(key, 0) + 1
-            return None
-        self._last[key] = wall_ns
-        self.emitted[key] = self.emitted.get(key, 0) + 1
-        return self._suppressed.pop(key, 0)
 
 
 @dataclass
@@ -223,6 +123,16 @@ UNKNOWN = "unknown"
 
 def _known(x: float) -> str:
     return _fmt(x) if x == x else UNKNOWN
+
+
+class _InputAges(NamedTuple):
+    """The model and sensor inputs' message rates (Hz) and sample ages (s; None: no sample
+    yet, or no time seen) at one :meth:`LiveObserver.health`."""
+
+    model_rate: float
+    sensor_rate: float
+    model_age: float | None = None
+    sensor_age: float | None = None
 
 
 class LiveObserver:
@@ -482,31 +392,44 @@ class LiveObserver:
         ``|θ̂| > drift_limit``; implausible inputs since the last report; ``hold_drift``;
         sim time and the clock stopped, or invalid ``/clock`` messages since the last report.
         """
-        p = self.params
-        obs = self.observer
-        c = self.sampler.counters
-        clock = self.clock
         if now_ns is None:
             now_ns = self._latest_ns
-        problems: list[tuple[int, str]] = []
-        if clock is not None and clock.latest_ns is None:
-            problems.append((ERROR, "waiting for /clock (use_sim_time is true): no filter "
-                                    "steps"))
-        model_age = sensor_age = None
-        model_rate = self.model.rate_hz
-        sensor_rate = self.sensor.rate_hz
+        ages = _InputAges(self.model.rate_hz, self.sensor.rate_hz)
         if now_ns is not None:
-            model_age = self.model.age_s(now_ns)
-            sensor_age = self.sensor.age_s(now_ns)
-            model_rate = self.model.update_rate(now_ns)
-            sensor_rate = self.sensor.update_rate(now_ns)
-        if not problems:  # the clock runs: the inputs
-            if model_age is None or model_age > p.model_timeout:
-                what = "no model input" if model_age is None else "model stale"
-                problems.append((ERROR, f"{what}: no estimate"))
-            if sensor_age is None or sensor_age > p.sensor_timeout:
-                what = "no sensor input" if sensor_age is None else "sensor stale"
-                problems.append((WARN, f"{what}: prediction only"))
+            ages = _InputAges(self.model.update_rate(now_ns), self.sensor.update_rate(now_ns),
+                              self.model.age_s(now_ns), self.sensor.age_s(now_ns))
+        problems = self._input_problems(ages)
+        problems += self._step_problems()
+        problems += self._map_problems(now_ns, ages.model_age)
+        if abs(self.observer.drift) > self.params.drift_limit:
+            problems.append((WARN, f"|drift| {abs(self.observer.drift):.4g} ppm > "
+                                   "drift_limit"))
+        problems += self._clock_problems(wall_ns)
+        level = max((lv for lv, _ in problems), default=OK)
+        message = "; ".join(m for _, m in problems) or "ok"
+        values = self._health_values(ages)
+        if self.pipeline.learner is not None:
+            values.update(self._map_values(now_ns))
+        return Health(level, message, values)
+
+    def _input_problems(self, ages: _InputAges) -> list[tuple[int, str]]:
+        """The clock (sim time: none yet), else the inputs' ages against their timeouts."""
+        clock, p = self.clock, self.params
+        if clock is not None and clock.latest_ns is None:
+            return [(ERROR, "waiting for /clock (use_sim_time is true): no filter steps")]
+        problems: list[tuple[int, str]] = []
+        if ages.model_age is None or ages.model_age > p.model_timeout:
+            what = "no model input" if ages.model_age is None else "model stale"
+            problems.append((ERROR, f"{what}: no estimate"))
+        if ages.sensor_age is None or ages.sensor_age > p.sensor_timeout:
+            what = "no sensor input" if ages.sensor_age is None else "sensor stale"
+            problems.append((WARN, f"{what}: prediction only"))
+        return problems
+
+    def _step_problems(self) -> list[tuple[int, str]]:
+        """Steps not finite and implausible inputs since the last report; ``hold_drift``."""
+        p, c = self.params, self.sampler.counters
+        problems: list[tuple[int, str]] = []
         bad = self._since_report("bad_steps", self.bad_steps)
         if bad:
             problems.append((ERROR, f"{bad} filter step(s) not finite: not published, "
@@ -519,30 +442,43 @@ class LiveObserver:
                                        f"[{lo:g}, {hi:g}] ppm rejected"))
         if p.hold_drift:
             problems.append((WARN, "drift held (hold_drift is true): no sensor updates"))
-        lr = self.pipeline.learner
-        if lr is not None and now_ns is not None and model_age is not None:
-            ages = [m.age_s(now_ns) for m in (self.speed, self.fuel)]
-            if any(a is None or a > p.drift_map_op_timeout for a in ages):
-                what = ("no operating point" if None in ages else "operating point stale")
-                problems.append((WARN, f"{what} (engine/speed, engine/fuel_mass): no map "
-                                       "learning, nox/estimate_map falls back to m + drift"))
-            elif self.pipeline.speed != self.pipeline.speed:
-                problems.append((WARN, "operating point implausible (outside "
-                                       "drift_map.speed_range / fuel_range): no map learning, "
-                                       "nox/estimate_map falls back to m + drift"))
-        if abs(obs.drift) > p.drift_limit:
-            problems.append((WARN, f"|drift| {abs(obs.drift):.4g} ppm > drift_limit"))
-        if clock is not None:
-            stopped = clock.stopped_s(wall_ns)
-            if clock.latest_ns is not None and stopped > CLOCK_STOPPED_S:
-                problems.append((WARN, f"clock stopped: /clock has not advanced for "
-                                       f"{stopped:.0f} s"))
-            n = self._since_report("clock_invalid", clock.invalid)
-            if n:
-                problems.append((WARN, f"{n} invalid /clock message(s) ignored (last: "
-                                       f"{clock.last_invalid})"))
-        level = max((lv for lv, _ in problems), default=OK)
-        message = "; ".join(m for _, m in problems) or "ok"
+        return problems
+
+    def _map_problems(self, now_ns: int | None,
+                      model_age: float | None) -> list[tuple[int, str]]:
+        """With the map: an operating point missing, stale or implausible (no learning)."""
+        if self.pipeline.learner is None or now_ns is None or model_age is None:
+            return []
+        ages = [m.age_s(now_ns) for m in (self.speed, self.fuel)]
+        if any(a is None or a > self.params.drift_map_op_timeout for a in ages):
+            what = ("no operating point" if None in ages else "operating point stale")
+            return [(WARN, f"{what} (engine/speed, engine/fuel_mass): no map "
+                           "learning, nox/estimate_map falls back to m + drift")]
+        if self.pipeline.speed != self.pipeline.speed:
+            return [(WARN, "operating point implausible (outside "
+                           "drift_map.speed_range / fuel_range): no map learning, "
+                           "nox/estimate_map falls back to m + drift")]
+        return []
+
+    def _clock_problems(self, wall_ns: int) -> list[tuple[int, str]]:
+        """Sim time: /clock stopped, or invalid /clock messages since the last report."""
+        clock = self.clock
+        if clock is None:
+            return []
+        problems: list[tuple[int, str]] = []
+        stopped = clock.stopped_s(wall_ns)
+        if clock.latest_ns is not None and stopped > CLOCK_STOPPED_S:
+            problems.append((WARN, f"clock stopped: /clock has not advanced for "
+                                   f"{stopped:.0f} s"))
+        n = self._since_report("clock_invalid", clock.invalid)
+        if n:
+            problems.append((WARN, f"{n} invalid /clock message(s) ignored (last: "
+                                   f"{clock.last_invalid})"))
+        return problems
+
+    def _health_values(self, ages: _InputAges) -> dict[str, str]:
+        """The diagnostic key values but the map's: settings, inputs, counters, clock."""
+        p, obs, c, clock = self.params, self.observer, self.sampler.counters, self.clock
         k1, k2 = obs.gain
         lo, hi = p.valid_range
         values = {
@@ -557,10 +493,10 @@ class LiveObserver:
             "hold_drift": "true" if p.hold_drift else "false",
             "valid_range_ppm": f"[{lo:g}, {hi:g}]",
             "sample_period_s": _fmt(p.sample_period),
-            "model_age_s": _age(model_age),
-            "model_rate_hz": _fmt(model_rate),
-            "sensor_age_s": _age(sensor_age),
-            "sensor_rate_hz": _fmt(sensor_rate),
+            "model_age_s": _age(ages.model_age),
+            "model_rate_hz": _fmt(ages.model_rate),
+            "sensor_age_s": _age(ages.sensor_age),
+            "sensor_rate_hz": _fmt(ages.sensor_rate),
             "model_msgs": str(c.model_msgs),
             "sensor_msgs": str(c.sensor_msgs),
             "rejected_model": str(c.rejected_model),
@@ -584,10 +520,8 @@ class LiveObserver:
         values["drift_std_ppm"] = _known(ds.value)
         values["drift_std_window_s"] = _fmt(p.drift_std_window)
         values["drift_std_samples"] = str(ds.samples)
-        values["drift_map"] = "on" if lr is not None else "off"
-        if lr is not None:
-            values.update(self._map_values(now_ns))
-        return Health(level, message, values)
+        values["drift_map"] = "on" if self.pipeline.learner is not None else "off"
+        return values
 
     def _map_values(self, now_ns: int | None) -> dict[str, str]:
         """The drift map's diagnostic values (with the map on)."""
