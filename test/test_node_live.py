@@ -695,14 +695,14 @@ def test_duplicate_names_are_diagnosed_and_one_state_file_has_one_writer(
 
 
 def test_take_pending_the_one_private_rclpy_call(ctx: Context) -> None:
-    """``_take_pending`` (``sub.handle.take_message``) was checked against rclpy 7.1.x
+    """``take_pending`` (``sub.handle.take_message``) was checked against rclpy 7.1.x
     (ROS 2 Jazzy; the installed version is printed). If this fails after an rclpy upgrade,
     re-check it; the node's fallback (``_drain`` false: each message as the executor hands
     it over) is exercised below."""
     import importlib.metadata
 
     from drift_observer.ros.live import MODEL as KIND_MODEL
-    from drift_observer.ros.node import _take_pending
+    from drift_observer.ros.endpoints import take_pending
 
     print("checked against rclpy 7.1; installed", importlib.metadata.version("ros-jazzy-rclpy"))
     h = Harness(ctx, {"use_sim_time": True})
@@ -719,12 +719,12 @@ def test_take_pending_the_one_private_rclpy_call(ctx: Context) -> None:
         got: list[Any] = []
         end = time.monotonic() + 10
         while len(got) < 3 and time.monotonic() < end:
-            got += _take_pending(sub)
+            got += take_pending(sub)
             time.sleep(0.01)
         assert [m.data for m, _ in got] == [1.0, 2.0, 3.0]
         stamps = [info["received_timestamp"] for _, info in got]
         assert all(isinstance(t, int) and t > 0 for t in stamps) and stamps == sorted(stamps)
-        assert _take_pending(sub) == []
+        assert take_pending(sub) == []
         # The fallback: the executor's one message per callback, still in arrival order.
         h.dut._drain = False
         h.executor.add_node(h.dut)

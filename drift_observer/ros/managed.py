@@ -1,8 +1,8 @@
 # rclpy is only partly annotated; its untyped calls are fine here.
 # mypy: disallow-untyped-calls=False
 """The managed (lifecycle) ``drift_observer`` node, ``drift-observer node --lifecycle``: the
-same adapter as :mod:`.node` on ROS 2 lifecycle transitions. In its own module so that the
-plain node does not import ``rclpy.lifecycle``."""
+same adapter as the plain node of :mod:`.node` (:mod:`.adapter`) on ROS 2 lifecycle
+transitions. In its own module so that the plain node does not import ``rclpy.lifecycle``."""
 
 from __future__ import annotations
 
@@ -15,18 +15,20 @@ from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from ..core.params import AUTOSTART_PARAM, NODE_NAME
-from .node import _NO_PUB_EVENTS, _Adapter, _override_type_error
+from .adapter import Adapter
+from .endpoints import NO_PUB_EVENTS
+from .parameters import override_type_error
 
 __all__ = ["ManagedDriftObserverNode"]
 
 
-class ManagedDriftObserverNode(_Adapter, LifecycleNode):  # type: ignore[misc]
+class ManagedDriftObserverNode(Adapter, LifecycleNode):  # type: ignore[misc]
     """The managed (lifecycle) ``drift_observer`` node: ``drift-observer node --lifecycle``.
 
     It starts unconfigured; the standard services ``~/change_state``, ``~/get_state``,
     ``~/get_available_transitions`` (what ``ros2 lifecycle`` uses) drive it:
 
-    * configure: parameters and state restore (:meth:`_Adapter._configure`); an invalid
+    * configure: parameters and state restore (:meth:`Adapter._configure`); an invalid
       parameter or a ``state_file`` another process holds fails the transition (ERROR log,
       the node stays unconfigured);
     * activate: inputs and outputs live (the publishers are lifecycle publishers);
@@ -56,7 +58,7 @@ class ManagedDriftObserverNode(_Adapter, LifecycleNode):  # type: ignore[misc]
                     read_only=True)).value)
         except InvalidParameterTypeException as exc:
             self.destroy_node()
-            raise ValueError(_override_type_error(exc)) from None
+            raise ValueError(override_type_error(exc)) from None
         for srv in self.services:
             if srv.srv_name.endswith("/change_state"):
                 srv.callback = self._refusing_invalid(srv.callback)
@@ -78,7 +80,7 @@ class ManagedDriftObserverNode(_Adapter, LifecycleNode):  # type: ignore[misc]
 
     def _new_publisher(self, msg_type: Any, topic: str) -> Any:
         return self.create_lifecycle_publisher(msg_type, topic, 10,
-                                               event_callbacks=_NO_PUB_EVENTS)
+                                               event_callbacks=NO_PUB_EVENTS)
 
     def _destroy_publisher(self, pub: Any) -> None:
         self.destroy_lifecycle_publisher(pub)

@@ -57,7 +57,7 @@ from ..core.topics import DIAGNOSTIC_ARRAY, DIAGNOSTICS_TOPIC, TOPICS, find_topi
 from ..errors import CliError
 from ..io.bags import BagError
 from ..io.live_bag import LiveBagWriter
-from .node import _take_pending as take_pending
+from .endpoints import take_pending
 
 __all__ = ["DEFAULT_TOPICS", "PASS_THROUGH", "RECORD_DEPTH", "Recorder", "add_arguments",
            "message_class", "run"]
@@ -199,7 +199,7 @@ class Recorder:
     def _callback(self, cid: int, holder: list[Any]) -> Callable[[bytes, Any], None]:
         """The subscription's callback: this message, then every one already waiting in the
         subscription's queue, taken in one go with the package's one private rclpy call
-        (:func:`drift_observer.ros.node._take_pending`, where this rclpy has it): the
+        (:func:`drift_observer.ros.endpoints.take_pending`, where this rclpy has it): the
         executor's per-message overhead would otherwise cap the rate near 1 kHz on a loaded
         machine."""
         write = self.writer.write
