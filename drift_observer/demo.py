@@ -106,6 +106,62 @@ def _ros_env() -> dict[str, str]:
     return env
 
 
+class _Processes:
+    """The commands a live run starts in the background, each stopped at the end (SIGINT,
+    then a kill after 10 s), the last started first."""
+
+    def __init__(self, env: dict[str, str]) -> None:
+        self.env = env
+        self.procs: list[subprocess.Popen[str]] = []
+
+    def start(self, args: list[str], **kw: Any) -> subprocess.Popen[str]:
+        """``drift-observer ARGS`` in the background (printed as a user would type it)."""
+        print(f"$ drift-observer {shlex.join(args)} &", flush=True)
+        proc = subprocess.Popen([sys.executable, "-m", "drift_observer.cli", *args],
+                                env=self.env, text=True, **kw)
+        self.procs.append(proc)
+        return proc
+
+    def stop_all(self) -> None:
+        for proc in reversed(self.procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+
+
+def _stdout_lines(proc: subprocess.Popen[str]) -> queue.Queue[str]:
+    """``proc``'s output lines as they come (read by a daemon thread)."""
+    lines: queue.Queue[str] = queue.Queue()
+
+    def read_lines() -> None:
+        for x in proc.stdout or ():
+            lines.put(x)
+    threading.Thread(target=read_lines, daemon=True).start()
+    return lines
+
+
+def _wait_recording(lines: queue.Queue[str], node: subprocess.Popen[str],
+                    recorder: subprocess.Popen[str], outputs: tuple[str, ...]) -> None:
+    """Until the recorder has subscribed to every one of ``outputs`` (it says "recording
+    /TOPIC [...]" once it has subscribed to a topic the node publishes: then nothing the
+    node publishes is missed); 30 s at most."""
+    waiting = {f"/{t}" for t in outputs}
+    deadline = time.monotonic() + 30.0
+    while waiting:
+        if node.poll() is not None or recorder.poll() is not None:
+            raise CliError("the node or the recorder did not start")
+        try:
+            line = lines.get(timeout=max(deadline - time.monotonic(), 0.01))
+        except queue.Empty:
+            raise CliError("the node did not start (no outputs to record)") from None
+        if line.startswith("recording /"):
+            waiting.discard(line.split()[1])
+
+
 def _record_live(bag: Path, node_args: list[str], rate: float, duration_s: float,
                  env: dict[str, str], outputs: tuple[str, ...] = OUTPUTS,
                  play_topics: tuple[str, ...] = ("nox/model", "nox/sensor"),
@@ -114,41 +170,16 @@ def _record_live(bag: Path, node_args: list[str], rate: float, duration_s: float
     --clock; returns the node's ``outputs`` as recorded (stamped in sim time)."""
     ros_args = [*node_args, "-p", "use_sim_time:=true", "-p", "qos_reliability:=reliable"]
     rec_bag = Path(tempfile.mkdtemp(prefix="live_", dir=bag.parent)) / "recorded"
-    procs: list[subprocess.Popen[str]] = []
-
-    def start(args: list[str], **kw: Any) -> subprocess.Popen[str]:
-        print(f"$ drift-observer {shlex.join(args)} &", flush=True)
-        proc = subprocess.Popen([sys.executable, "-m", "drift_observer.cli", *args], env=env,
-                                text=True, **kw)
-        procs.append(proc)
-        return proc
-
+    procs = _Processes(env)
     try:
-        recorder = start(["record", str(rec_bag), "--use-sim-time", "--topics", *outputs],
-                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-        lines: queue.Queue[str] = queue.Queue()
-
-        def read_lines() -> None:
-            for x in recorder.stdout or ():
-                lines.put(x)
-        threading.Thread(target=read_lines, daemon=True).start()
-        node = start(["node", "--ros-args", *ros_args], stdout=subprocess.DEVNULL)
-        # The recorder says "recording /TOPIC [...]" once it has subscribed to a topic the
-        # node publishes: then nothing the node publishes is missed.
-        waiting = {f"/{t}" for t in outputs}
-        deadline = time.monotonic() + 30.0
-        while waiting:
-            if node.poll() is not None or recorder.poll() is not None:
-                raise CliError("the node or the recorder did not start")
-            try:
-                line = lines.get(timeout=max(deadline - time.monotonic(), 0.01))
-            except queue.Empty:
-                raise CliError("the node did not start (no outputs to record)") from None
-            if line.startswith("recording /"):
-                waiting.discard(line.split()[1])
-        play = start(["play", str(bag), "--clock", "--rate", f"{rate:g}", "--topics",
-                      *play_topics, "--wait-subscribers", "1", "--delay", "1"],
-                     stdout=subprocess.DEVNULL)
+        recorder = procs.start(["record", str(rec_bag), "--use-sim-time", "--topics",
+                                *outputs], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        lines = _stdout_lines(recorder)
+        node = procs.start(["node", "--ros-args", *ros_args], stdout=subprocess.DEVNULL)
+        _wait_recording(lines, node, recorder, outputs)
+        play = procs.start(["play", str(bag), "--clock", "--rate", f"{rate:g}", "--topics",
+                            *play_topics, "--wait-subscribers", "1", "--delay", "1"],
+                           stdout=subprocess.DEVNULL)
         try:
             play.wait(timeout=60.0 + 3.0 * duration_s / rate)
         except subprocess.TimeoutExpired:
@@ -162,14 +193,7 @@ def _record_live(bag: Path, node_args: list[str], rate: float, duration_s: float
         with open_bag(rec_bag) as b:
             return {t: b.series(t) for t in outputs}
     finally:
-        for proc in reversed(procs):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+        procs.stop_all()
         shutil.rmtree(rec_bag.parent, ignore_errors=True)
 
 
@@ -211,7 +235,33 @@ def run(args: argparse.Namespace) -> int:
     _cli("synth", str(bag), "--scenario", args.scenario, "--duration", f"{args.duration:g}",
          "--seed", str(args.seed), "--force")
     scenario = read_scenario(bag) or {}
+    values = _identify_and_tune(bag, params, scenario)
 
+    print("\n== 3. offline replay ==", flush=True)
+    skip = float(scenario.get("warmup", 10.0)) + 20.0  # sensor warm-up, then convergence
+    res = json.loads(_cli("replay", str(bag), str(replayed), "--params", str(params),
+                          "--metrics-skip", f"{skip:g}", "--force", "--json", capture=True))
+
+    live: dict[str, Series] | None = None
+    if not args.offline_only:
+        live = _live_run(bag, params, live_bag, args.rate, args.duration)
+
+    print("\n== 5. plot ==", flush=True)
+    _cli("plot", str(replayed), str(plot), "--force")
+
+    not_exact = [_report(res, values, bag, replayed, live, skip, out)]
+    print(f"plot: {plot.resolve()}")
+    if not args.no_map:
+        not_exact.append(_map_demo(out, args.seed, args.map_rate, args.offline_only))
+    print(f"demo took {time.monotonic() - started:.0f} s")
+    failed = [x for x in not_exact if x]
+    if failed:
+        raise CliError("live and replay are not equal: " + "; ".join(failed))
+    return 0
+
+
+def _identify_and_tune(bag: Path, params: Path, scenario: dict[str, Any]) -> dict[str, Any]:
+    """2.: ``identify`` and ``tune`` write ``params`` from the bag alone; its values."""
     print("\n== 2. parameters from the data (identify, tune) ==", flush=True)
     ident = json.loads(_cli("identify", str(bag), "--json", "--out", str(params),
                             capture=True))
@@ -228,34 +278,36 @@ def run(args: argparse.Namespace) -> int:
     if tuned.get("truth_optimal") is not None:
         line += f"; truth-optimal {tuned['truth_optimal']:.3g} (not used)"
     print(line)
+    return values
 
-    print("\n== 3. offline replay ==", flush=True)
-    skip = float(scenario.get("warmup", 10.0)) + 20.0  # sensor warm-up, then convergence
-    res = json.loads(_cli("replay", str(bag), str(replayed), "--params", str(params),
-                          "--metrics-skip", f"{skip:g}", "--force", "--json", capture=True))
-    metrics = res["metrics"]
 
-    live: dict[str, Series] | None = None
-    not_exact: list[str] = []
-    if not args.offline_only:
-        print("\n== 4. live: node (sim time) + play --clock ==", flush=True)
-        live = _record_live(bag, ["--params-file", str(params)], args.rate, args.duration,
-                            _ros_env())
-        with BagWriter(live_bag, overwrite=True) as w:
-            for topic in OUTPUTS:
-                w.add_topic(topic)
-            w.write(live)
-        print(f"recorded {sum(s.t_ns.size for s in live.values())} output messages "
-              f"into {live_bag}")
+def _live_run(bag: Path, params: Path, live_bag: Path, rate: float,
+              duration_s: float) -> dict[str, Series]:
+    """4.: the node on ``params`` fed by ``play --clock``; its outputs also kept in
+    ``live_bag``."""
+    print("\n== 4. live: node (sim time) + play --clock ==", flush=True)
+    live = _record_live(bag, ["--params-file", str(params)], rate, duration_s, _ros_env())
+    with BagWriter(live_bag, overwrite=True) as w:
+        for topic in OUTPUTS:
+            w.add_topic(topic)
+        w.write(live)
+    print(f"recorded {sum(s.t_ns.size for s in live.values())} output messages "
+          f"into {live_bag}")
+    return live
 
-    print("\n== 5. plot ==", flush=True)
-    _cli("plot", str(replayed), str(plot), "--force")
 
+def _report(res: dict[str, Any], values: dict[str, Any], bag: Path, replayed: Path,
+            live: dict[str, Series] | None, skip: float, out: Path) -> str:
+    """The result: RMSE against the truth of replay (and of live, run with the parameters
+    ``values``), the final drift. Returns why live's nox/drift is not replay's, step by step
+    ("" if it is, or without live)."""
     print("\n== result ==")
+    metrics = res["metrics"]
     rows = [("model alone", metrics["model"]["rmse"]),
             ("sensor alone", metrics["sensor"]["rmse"]),
             ("estimate m + drift (real time), replay", metrics["estimate"]["rmse"]),
             ("aligned estimate (eq. 26), replay", metrics["aligned"]["rmse"])]
+    not_exact = ""
     if live is not None:
         par = Params.create(**values)
         d_s = par.delay_steps * par.sample_period  # the aligned estimate's look-back
@@ -263,8 +315,8 @@ def run(args: argparse.Namespace) -> int:
         rows += [("estimate m + drift (real time), live", lm["estimate_rmse"]),
                  ("aligned estimate (eq. 26), live", lm["aligned_rmse"])]
         # Step by step; the node may not reach the last step.
-        not_exact.append(_compare_exact("nox/drift step by step", "steps", live["nox/drift"].values,
-                                        read_series(replayed, "nox/drift").values, True))
+        not_exact = _compare_exact("nox/drift step by step", "steps", live["nox/drift"].values,
+                                   read_series(replayed, "nox/drift").values, True)
     print("RMSE against the ground truth (ppm):")
     for name, v in rows:
         print(f"  {name:<42} {v:8.2f}")
@@ -272,14 +324,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"final drift {res['final_drift']:.2f} ppm"
           + (f" (true {true_final:.2f} ppm)" if true_final is not None else "")
           + f"; outputs in {out}/")
-    print(f"plot: {plot.resolve()}")
-    if not args.no_map:
-        not_exact.append(_map_demo(out, args.seed, args.map_rate, args.offline_only))
-    print(f"demo took {time.monotonic() - started:.0f} s")
-    failed = [x for x in not_exact if x]
-    if failed:
-        raise CliError("live and replay are not equal: " + "; ".join(failed))
-    return 0
+    return not_exact
 
 
 #: The drift map part: bench length (s) and model rate (Hz: above the 10 Hz steps, and few
