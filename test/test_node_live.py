@@ -701,8 +701,8 @@ def test_take_pending_the_one_private_rclpy_call(ctx: Context) -> None:
     it over) is exercised below."""
     import importlib.metadata
 
-    from drift_observer.ros.live import MODEL as KIND_MODEL
     from drift_observer.ros.endpoints import take_pending
+    from drift_observer.ros.live import MODEL as KIND_MODEL
 
     print("checked against rclpy 7.1; installed", importlib.metadata.version("ros-jazzy-rclpy"))
     h = Harness(ctx, {"use_sim_time": True})
