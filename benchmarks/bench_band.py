@@ -81,13 +81,16 @@ class Case:
                    z["drift"], z["published_std"], z["truth"], int(z["skip"]))
 
 
-def steps_of(drift: FloatArray) -> tuple[float, FloatArray, npt.NDArray[np.bool_]]:
-    """``(theta_before, theta, updated)`` of :meth:`DriftStd.run` from ``nox/drift``."""
+def steps_of(
+    drift: FloatArray, initial: float = 0.0
+) -> tuple[float, FloatArray, npt.NDArray[np.bool_]]:
+    """``(theta_before, theta, updated)`` of :meth:`DriftStd.run` from ``nox/drift``; θ̂
+    before the first step is ``initial`` (the parameter ``initial_drift``, 0 on the benches)."""
     first = int(np.flatnonzero(np.isfinite(drift))[0])
     th = drift[first:]
-    prev = np.concatenate(([th[0]], th[:-1]))
+    prev = np.concatenate(([initial], th[:-1]))
     upd: npt.NDArray[np.bool_] = th != prev
-    return float(th[0]), th, upd
+    return initial, th, upd
 
 
 def score(drift: FloatArray, std: FloatArray, truth: FloatArray, skip: int) -> dict[str, float]:
@@ -156,6 +159,19 @@ def real_cases(data: Path, cache: Path, quick: bool) -> list[Case]:
     return out
 
 
+def synth_bag(bag: Path, scenario: str) -> None:
+    """``drift-observer synth --scenario SCENARIO --seed 0`` into ``bag`` (in this process)."""
+    import contextlib
+    import io
+
+    from drift_observer.cli import main as cli_main
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = cli_main(["synth", str(bag), "--scenario", scenario, "--seed", "0", "--force"])
+    if code != 0:
+        raise RuntimeError(f"drift-observer synth --scenario {scenario}: exit {code}")
+
+
 def synth_cases(cache: Path, quick: bool) -> list[Case]:
     """The synthetic benches (module docstring), replayed once per cache folder."""
     from drift_observer.core.topics import TRUE_DRIFT_TOPIC
@@ -169,7 +185,7 @@ def synth_cases(cache: Path, quick: bool) -> list[Case]:
             work.mkdir(exist_ok=True)
             bag = work / "in"
             if not bag.exists():
-                rt.cli_json(["synth", str(bag), "--scenario", scen, "--seed", "0", "--force"])
+                synth_bag(bag, scen)
             ident = rt.cli_json(["identify", str(bag), "--out", str(work / "id.yaml")])
             tune = rt.cli_json(["tune", str(bag), "--params", str(work / "id.yaml"),
                                 "--out", str(work / "tuned.yaml")])

@@ -86,8 +86,14 @@ LAGS = 20
 #: AR(1) poles per step of the model-error term (0 = white only). At 10 Hz, φ^10 is the
 #: autocorrelation at 1 s: 0.9 -> 0.35, 0.95 -> 0.60, 0.8 -> 0.11.
 PHIS = (0.0, 0.5, 0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99)
-#: Noise terms of ``q``: drift wander, white model error, sensor noise, AR(1) model error.
-TERMS = ("q_theta", "q_f", "r", "q_phi")
+#: Noise terms of ``q``: drift wander, sensor noise, AR(1) model error (white at φ = 0),
+#: AR(1) sensor noise.
+TERMS = ("q_theta", "r", "q_phi", "q_nu")
+#: AR(1) poles per step of the coloured sensor-noise term ``ν`` (``y = C x + ν + v``): a
+#: sensor sample held over several steps, or taken between grid times, errs coherently.
+PHIS_V = (0.3, 0.6, 0.8, 0.9, 0.95)
+NT = len(TERMS)
+_QT, _R = TERMS.index("q_theta"), TERMS.index("r")
 #: The fit runs at every REFIT-th complete sample from min_samples on (held in between): the
 #: window's statistics move by about REFIT / N between fits.
 REFIT = 10
@@ -95,81 +101,92 @@ _EXCESS_TINY = 1e-12
 
 
 def augmented_columns(
-    a: float, noise_ratio: float, phi: float, lags: int = LAGS
+    a: float, noise_ratio: float, phi: float, phi_v: float = 0.0, lags: int = LAGS
 ) -> tuple[FloatArray, FloatArray, float]:
     """``(H, g, λ)``: ``c = H q`` (A1)-(A3) for ``q`` = :data:`TERMS`, ``P_θ = g · q`` (A4),
-    ``λ`` the spectral radius of ``Ā``; for the gain of ``(a, noise_ratio)`` and pole ``phi``."""
+    ``λ`` the spectral radius of ``Ā``; for the gain of ``(a, noise_ratio)``, the model-error
+    pole ``phi`` and the sensor-noise pole ``phi_v``."""
     k1, k2 = steady_state_gain(validate_a(a), validate_noise_ratio(noise_ratio))
     A = np.array([[1.0, 0.0], [1.0 - a, a]])
     K = np.array([[k1], [k2]])
     ikc = np.eye(2) - K @ np.array([[0.0, 1.0]])
-    M = np.zeros((3, 3))
+    M = np.zeros((4, 4))
     M[:2, :2] = A @ ikc
-    M[1, 2] = phi
-    M[2, 2] = phi
-    D = np.concatenate((-(A @ K), [[0.0]]))
-    cz = np.array([0.0, 1.0, 0.0])
-    lyap = np.eye(9) - np.kron(M, M)
-    noise = (np.diag([1.0, 0.0, 0.0]), np.diag([0.0, 1.0, 0.0]), np.zeros((3, 3)),
-             np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 1.0], [0.0, 1.0, 1.0]]))
+    M[1, 2] = M[2, 2] = phi
+    M[:2, 3] = -(A @ K)[:, 0]
+    M[3, 3] = phi_v
+    D = np.array([-(A @ K)[0, 0], -(A @ K)[1, 0], 0.0, 0.0])
+    cz = np.array([0.0, 1.0, 0.0, 1.0])
+    # θ - θ̂ after the update: t · ζ - k1 v (A4).
+    t = np.array([ikc[0, 0], ikc[0, 1], 0.0, -k1])
+    lyap = np.eye(16) - np.kron(M, M)
+    drive = {"q_theta": np.diag([1.0, 0.0, 0.0, 0.0]), "r": np.zeros((4, 4)),
+             "q_phi": np.outer([0.0, 1.0, 1.0, 0.0], [0.0, 1.0, 1.0, 0.0]),
+             "q_nu": np.diag([0.0, 0.0, 0.0, 1.0])}
     cols, gs = [], []
-    for i, gq in enumerate(noise):
-        r = 1.0 if TERMS[i] == "r" else 0.0
-        sig = np.linalg.solve(lyap, (D @ D.T * r + gq).reshape(-1)).reshape(3, 3)  # (A1)
-        c0 = float(cz @ sig @ cz) + r  # (A2)
-        vec = M @ sig @ cz + D[:, 0] * r
-        col = [c0]
+    for term in TERMS:
+        r = 1.0 if term == "r" else 0.0
+        rhs = np.outer(D, D) * r + drive[term]
+        sig = np.linalg.solve(lyap, rhs.reshape(-1)).reshape(4, 4)  # (A1)
+        col = [float(cz @ sig @ cz) + r]  # (A2)
+        vec = M @ sig @ cz + D * r
         for _ in range(lags):  # (A3)
             col.append(float(cz @ vec))
             vec = M @ vec
         cols.append(col)
-        post = ikc @ sig[:2, :2] @ ikc.T + K @ K.T * r  # (A4)
-        gs.append(float(post[0, 0]))
+        gs.append(float(t @ sig @ t) + k1 * k1 * r)  # (A4)
     lam = float(max(abs(np.linalg.eigvals(M[:2, :2]))))
     return np.array(cols).T, np.array(gs), lam
 
 
 class AlsFit:
-    """The non-negative ALS fit over :data:`PHIS` (module docstring), precomputed for a gain.
+    """The non-negative ALS fit over :data:`PHIS` x :data:`PHIS_V` (module docstring),
+    precomputed for a gain.
 
-    Candidates are (φ, subset of the columns); for each, ``W`` maps ``ĉ`` to the least-squares
-    ``q`` (zero outside the subset), ``H`` gives the residual ``|ĉ|² - ĉᵀ H q`` and ``g`` the
-    posterior weights (A4).
+    Candidates are (φ, φ_v, subset of the columns); for each, ``W`` maps ``ĉ`` to the
+    least-squares ``q`` (zero outside the subset), ``H`` gives the residual
+    ``|ĉ|² - ĉᵀ H q`` and ``g`` the posterior weights (A4).
     """
 
     def __init__(self, a: float, noise_ratio: float, lags: int = LAGS) -> None:
         ws: list[FloatArray] = []
         hs_all: list[FloatArray] = []
         gs: list[FloatArray] = []
-        phis: list[float] = []
+        phis: list[tuple[float, float]] = []
+        nt = len(TERMS)
+        seen: set[tuple[float, float, tuple[int, ...]]] = set()
         for phi in PHIS:
-            h, g, self.lam = augmented_columns(a, noise_ratio, phi, lags)
-            terms = range(3) if phi == 0.0 else range(4)
-            for size in range(1, len(terms) + 1):
-                for sub in combinations(terms, size):
-                    idx = list(sub)
-                    hs = h[:, idx]
-                    w = np.zeros((4, lags + 1))
-                    w[idx] = np.linalg.pinv(hs)
-                    ws.append(w)
-                    hs_all.append(h)
-                    gs.append(g)
-                    phis.append(phi)
-        self.w: FloatArray = np.array(ws)  # (m, 4, L+1)
+            for phi_v in PHIS_V:
+                h, g, self.lam = augmented_columns(a, noise_ratio, phi, phi_v, lags)
+                for size in range(1, nt + 1):
+                    for sub in combinations(range(nt), size):
+                        # A subset without the q_nu term is the same for every phi_v.
+                        key = (phi, phi_v if 3 in sub else -1.0, sub)
+                        if key in seen:
+                            continue
+                        seen.add(key)
+                        idx = list(sub)
+                        w = np.zeros((nt, lags + 1))
+                        w[idx] = np.linalg.pinv(h[:, idx])
+                        ws.append(w)
+                        hs_all.append(h)
+                        gs.append(g)
+                        phis.append((phi, phi_v if 3 in sub else math.nan))
+        self.w: FloatArray = np.array(ws)  # (m, terms, L+1)
         self.wflat: FloatArray = self.w.reshape(-1, lags + 1)
         self.hflat: FloatArray = np.array(hs_all).transpose(0, 2, 1).reshape(-1, lags + 1)
-        self.g: FloatArray = np.array(gs)  # (m, 4)
-        self.phi: FloatArray = np.array(phis)
+        self.g: FloatArray = np.array(gs)  # (m, terms)
+        self.phi: FloatArray = np.array(phis)  # (m, 2)
         self.lags = lags
 
     def fit_many(self, c: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """For rows ``ĉ`` of ``c`` (n, L+1): ``(var θ̂, q̂ (n, 4), φ̂)``; NaN where no
+        """For rows ``ĉ`` of ``c`` (n, L+1): ``(var θ̂, q̂ (n, terms), (φ̂, φ̂_v) (n, 2))``; NaN where no
         candidate is feasible (every ``q`` has a negative term: ``ĉ`` is no autocovariance)."""
         n = c.shape[0]
-        m = self.w.shape[0]
-        q = (c @ self.wflat.T).reshape(n, m, 4)
+        m, nt = self.w.shape[:2]
+        q = (c @ self.wflat.T).reshape(n, m, nt)
         # At a least-squares fit |ĉ - Hq|² = |ĉ|² - ĉᵀ H q: the largest ĉᵀ H q wins.
-        explained = (q * (c @ self.hflat.T).reshape(n, m, 4)).sum(axis=2)
+        explained = (q * (c @ self.hflat.T).reshape(n, m, nt)).sum(axis=2)
         feasible = (q >= 0.0).all(axis=2)
         score = np.where(feasible, -explained, np.inf)
         best = np.argmin(score, axis=1)
@@ -178,12 +195,12 @@ class AlsFit:
         qb = q[rows, best]
         var = np.where(ok, np.einsum("ni,ni->n", qb, self.g[best]), np.nan)
         qb = np.where(ok[:, None], qb, np.nan)
-        return var, qb, np.where(ok, self.phi[best], np.nan)
+        return var, qb, np.where(ok[:, None], self.phi[best], np.nan)
 
-    def fit(self, c: FloatArray) -> tuple[float, FloatArray, float]:
+    def fit(self, c: FloatArray) -> tuple[float, FloatArray, FloatArray]:
         """:meth:`fit_many` of one ``ĉ``."""
         var, q, phi = self.fit_many(c[None, :])
-        return float(var[0]), q[0], float(phi[0])
+        return float(var[0]), q[0], phi[0]
 
 
 class BandStd:
@@ -225,7 +242,7 @@ class BandStd:
         self._den_s = 0.0
         self._updates = 0
         self._excess = 0.0
-        self._fitted = (math.nan, np.full(4, math.nan), math.nan)
+        self._fitted = (math.nan, np.full(NT, math.nan), np.full(2, math.nan))
         self._value = math.nan
 
     def restart(self) -> None:
@@ -284,7 +301,7 @@ class BandStd:
     def noise_terms(self) -> dict[str, float]:
         """The fitted ``q̂`` (:data:`TERMS`) and ``φ̂`` (NaN before the fit)."""
         d = {k: float(v) for k, v in zip(TERMS, self._fitted[1].tolist())}
-        d["phi"] = self._fitted[2]
+        d["phi"], d["phi_v"] = (float(x) for x in self._fitted[2])
         return d
 
     @property
@@ -304,14 +321,14 @@ class BandStd:
         return self._complete >= self._min and self._fitted[0] == self._fitted[0]
 
     def _r_hat(self) -> float:
-        return float(self._fitted[1][2]) if self._use_fit() else self._start_r()
+        return float(self._fitted[1][_R]) if self._use_fit() else self._start_r()
 
     def _var_ss(self) -> float:
         return self._fitted[0] if self._use_fit() else self._p1 * self._start_r()
 
     def _gap_growth(self) -> float:
         if self._use_fit():
-            return float(self._fitted[1][0])
+            return float(self._fitted[1][_QT])
         return self._rho * self._start_r()
 
     def _refit(self) -> None:
@@ -411,7 +428,7 @@ class BandStd:
         fit_at = np.flatnonzero((complete >= self._min) & ((complete - self._min) % REFIT == 0))
         fvar = np.full(ci.size + 1, self._fitted[0])
         fq = np.tile(self._fitted[1], (ci.size + 1, 1))
-        fphi = np.full(ci.size + 1, self._fitted[2])
+        fphi = np.tile(self._fitted[2], (ci.size + 1, 1))
         for lo in range(0, fit_at.size, 2048):
             sel = fit_at[lo:lo + 2048]
             fvar[sel + 1], fq[sel + 1], fphi[sel + 1] = self._fit.fit_many(
@@ -427,8 +444,8 @@ class BandStd:
         pc = np.maximum(pos_c, 0)
         cnt = np.where(have_c, self._complete + pos_c + 1, self._complete)
         f_var = np.where(have_c, fvar[pc + 1], self._fitted[0])
-        f_r = np.where(have_c, fq[pc + 1, 2], self._fitted[1][2])
-        f_qt = np.where(have_c, fq[pc + 1, 0], self._fitted[1][0])
+        f_r = np.where(have_c, fq[pc + 1, _R], self._fitted[1][_R])
+        f_qt = np.where(have_c, fq[pc + 1, _QT], self._fitted[1][_QT])
         pu = np.maximum(pos_u, 0)
         ns = np.where(pos_u >= 0, num_s[pu] if es.size else 0.0, self._num_s)
         ds = np.where(pos_u >= 0, den_s[pu] if es.size else 0.0, self._den_s)
@@ -442,7 +459,7 @@ class BandStd:
         if ci.size:
             self._num_c, self._den = sums[-1].copy(), float(den[-1])
             self._complete += int(ci.size)
-            self._fitted = (float(fvar[-1]), fq[-1].copy(), float(fphi[-1]))
+            self._fitted = (float(fvar[-1]), fq[-1].copy(), fphi[-1].copy())
         if es.size:
             self._num_s, self._den_s = float(num_s[-1]), float(den_s[-1])
             self._updates += int(es.size)
@@ -515,7 +532,7 @@ class BandStd:
         self._num_c, self._den = c, vals["den"]
         self._num_s, self._den_s, self._excess = vals["num_s"], vals["den_s"], vals["excess"]
         self._complete, self._updates = int(counts["complete"]), int(counts["updates"])
-        self._fitted = (math.nan, np.full(4, math.nan), math.nan)
+        self._fitted = (math.nan, np.full(NT, math.nan), np.full(2, math.nan))
         self._refit()
         self.restart()
         var = self._var_ss()
