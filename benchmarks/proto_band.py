@@ -98,6 +98,7 @@ _QT, _R = TERMS.index("q_theta"), TERMS.index("r")
 #: window's statistics move by about REFIT / N between fits.
 REFIT = 10
 _EXCESS_TINY = 1e-12
+_TRANSIENT_TINY = 1e-6
 
 
 def augmented_columns(
@@ -203,6 +204,67 @@ class AlsFit:
         return float(var[0]), q[0], phi[0]
 
 
+class StartTransient:
+    r"""The start error still in θ̂ (module docstring, "Start-up transient"), estimated online.
+
+    The prior error at the ``k``-th step after the first update is ``Φ_k ε₁`` plus noise, with
+    ``Φ₁ = I``, ``Φ_{k+1} = Ā Φ_k`` after an update and ``A Φ_k`` after a prediction, so the
+    innovations are ``e_k = C Φ_k ε₁ + noise``: ``ε̂₁`` is their least-squares fit (2x2 normal
+    equations, O(1) a step) and the transient in θ - θ̂ is ``t_k = [(I - K C) Φ_k]_0 · ε̂₁``
+    (``[Φ_k]_0 · ε̂₁`` after a prediction); ``t_k²`` is added to the variance until ``Φ_k`` has
+    decayed below :data:`_TRANSIENT_TINY`.
+    """
+
+    def __init__(self, a: float, k1: float, k2: float) -> None:
+        self._a, self._k1, self._k2 = a, k1, k2
+        self.active = True
+        self._started = False
+        self._phi = [1.0, 0.0, 0.0, 1.0]  # Φ row-major
+        self._s = [0.0, 0.0, 0.0]  # normal matrix [s00, s01, s11]
+        self._b = [0.0, 0.0]
+
+    def stop(self) -> None:
+        """No transient to follow (a restored or retuned filter)."""
+        self.active = False
+
+    def advance(self, updated: bool, e: float) -> float:
+        """One step (``e`` the innovation if ``updated``); returns ``t_k²``."""
+        if not self.active or not (updated or self._started):
+            return 0.0
+        self._started = True
+        p00, p01, p10, p11 = self._phi
+        a, k1, k2 = self._a, self._k1, self._k2
+        if updated:
+            s, b = self._s, self._b
+            s[0] += p10 * p10
+            s[1] += p10 * p11
+            s[2] += p11 * p11
+            b[0] += p10 * e
+            b[1] += p11 * e
+            # (I - K C) Φ: rows [p0 - k1 p1, (1 - k2) p1].
+            p00, p01 = p00 - k1 * p10, p01 - k1 * p11
+            p10, p11 = (1.0 - k2) * p10, (1.0 - k2) * p11
+        t = p00 * self._eps(0) + p01 * self._eps(1)
+        # A · (posterior or prior): rows [p0, (1 - a) p0 + a p1].
+        self._phi = [p00, p01, (1.0 - a) * p00 + a * p10, (1.0 - a) * p01 + a * p11]
+        if max(abs(x) for x in self._phi) < _TRANSIENT_TINY:
+            self.active = False
+        return t * t
+
+    def _eps(self, i: int) -> float:
+        s00, s01, s11 = self._s
+        det = s00 * s11 - s01 * s01
+        b0, b1 = self._b
+        if det > 1e-12 * (s00 + s11) ** 2:
+            return (s11 * b0 - s01 * b1) / det if i == 0 else (s00 * b1 - s01 * b0) / det
+        # Rank one (the first updates): the minimum-norm solution.
+        tr = s00 + s11
+        if tr <= 0.0:
+            return 0.0
+        proj = (b0 * (s00 if i == 0 else s01) + b1 * (s01 if i == 0 else s11)) / (tr * tr)
+        return proj
+
+
 class BandStd:
     """Online standard deviation of θ̂ with an AR(1) model-error term (module docstring).
 
@@ -243,6 +305,7 @@ class BandStd:
         self._updates = 0
         self._excess = 0.0
         self._fitted = (math.nan, np.full(NT, math.nan), np.full(2, math.nan))
+        self._start = StartTransient(self._a, self._k1, self._k2)
         self._value = math.nan
 
     def restart(self) -> None:
@@ -282,6 +345,7 @@ class BandStd:
         self._setup()
         if gain_changed:
             self.reset()
+            self._start.stop()  # θ̂ is kept: no start error to follow
         else:
             self._refit()
 
@@ -343,8 +407,9 @@ class BandStd:
         Returns the standard deviation of θ̂ after the step (also :attr:`value`).
         """
         beta = 1.0 - self._alpha
+        e = (theta_after - theta_before) / self._k1 if updated else 0.0
+        trans = self._start.advance(updated, e)
         if updated:
-            e = (theta_after - theta_before) / self._k1
             hist = self._hist
             hist.append(e)
             self._run += 1
@@ -368,7 +433,7 @@ class BandStd:
         var = self._var_ss()
         if self._excess > 0.0 and var == var and self._excess < _EXCESS_TINY * var:
             self._excess = 0.0
-        self._value = math.sqrt(var + self._excess) if var == var else math.nan
+        self._value = math.sqrt(var + self._excess + trans) if var == var else math.nan
         return self._value
 
     # ----------------------------------------------------------------- vectorised
@@ -393,7 +458,12 @@ class BandStd:
         e_all = (theta - np.concatenate(([theta_before], theta[:-1]))) / self._k1
         var, r_hat, growth = self._run_fits(e_all, upd)
         excess = self._run_excess(upd, var, growth)
-        res: FloatArray = np.sqrt(var + excess)
+        trans = np.zeros(n)
+        i = 0
+        while self._start.active and i < n:
+            trans[i] = self._start.advance(bool(upd[i]), float(e_all[i]) if upd[i] else 0.0)
+            i += 1
+        res: FloatArray = np.sqrt(var + excess + trans)
         self._value = float(res[-1])
         return res
 
@@ -534,6 +604,7 @@ class BandStd:
         self._complete, self._updates = int(counts["complete"]), int(counts["updates"])
         self._fitted = (math.nan, np.full(NT, math.nan), np.full(2, math.nan))
         self._refit()
+        self._start.stop()
         self.restart()
         var = self._var_ss()
         self._value = math.sqrt(var + self._excess) if var == var else math.nan
