@@ -1,4 +1,4 @@
-r"""Standard deviation of θ̂ under coloured model error (prototype of ``nox/drift_std``, issue 25 §5).
+r"""Standard deviation of θ̂ under coloured noise (prototype of ``nox/drift_std``, issue 25 §5).
 
 A drop-in for :class:`drift_observer.core.drift_std.DriftStd` (same constructor, ``step``, ``run``,
 ``retune``, ``reset``, ``restart``, checkpoints and properties), written as a core module: numpy
@@ -181,8 +181,8 @@ class AlsFit:
         self.lags = lags
 
     def fit_many(self, c: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """For rows ``ĉ`` of ``c`` (n, L+1): ``(var θ̂, q̂ (n, terms), (φ̂, φ̂_v) (n, 2))``; NaN where no
-        candidate is feasible (every ``q`` has a negative term: ``ĉ`` is no autocovariance)."""
+        """For rows ``ĉ`` of ``c`` (n, L+1): ``(var θ̂, q̂ (n, terms), (φ̂, φ̂_v) (n, 2))``;
+        NaN where no candidate is feasible (every ``q`` has a negative term)."""
         n = c.shape[0]
         m, nt = self.w.shape[:2]
         q = (c @ self.wflat.T).reshape(n, m, nt)
@@ -456,7 +456,7 @@ class BandStd:
             return out
         upd = np.asarray(updated, dtype=bool)
         e_all = (theta - np.concatenate(([theta_before], theta[:-1]))) / self._k1
-        var, r_hat, growth = self._run_fits(e_all, upd)
+        var, growth = self._run_fits(e_all, upd)
         excess = self._run_excess(upd, var, growth)
         trans = np.zeros(n)
         i = 0
@@ -469,8 +469,8 @@ class BandStd:
 
     def _run_fits(
         self, e_all: FloatArray, upd: npt.NDArray[np.bool_]
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Steady variance, ``r̂`` and gap growth at every step; advances the statistics."""
+    ) -> tuple[FloatArray, FloatArray]:
+        """Steady variance and gap growth at every step; advances the statistics."""
         n = e_all.size
         alpha, beta = self._alpha, 1.0 - self._alpha
         idx = np.arange(n)
@@ -484,6 +484,7 @@ class BandStd:
         ci = np.flatnonzero(comp)
         fb, fa = [alpha], [1.0, -beta]
         sums = np.empty((ci.size, LAGS + 1))
+        den = np.empty(0)
         if ci.size:
             ec = ext[ci + off]
             for j in range(LAGS + 1):
@@ -493,20 +494,7 @@ class BandStd:
         es = e_all[upd]
         num_s = lfilter(fb, fa, es * es, zi=[beta * self._num_s])[0] if es.size else es
         den_s = lfilter(fb, fa, np.ones(es.size), zi=[beta * self._den_s])[0] if es.size else es
-        # The fit at the complete samples where step() refits, held to the next one.
-        complete = self._complete + np.arange(1, ci.size + 1)
-        fit_at = np.flatnonzero((complete >= self._min) & ((complete - self._min) % REFIT == 0))
-        fvar = np.full(ci.size + 1, self._fitted[0])
-        fq = np.tile(self._fitted[1], (ci.size + 1, 1))
-        fphi = np.tile(self._fitted[2], (ci.size + 1, 1))
-        for lo in range(0, fit_at.size, 2048):
-            sel = fit_at[lo:lo + 2048]
-            fvar[sel + 1], fq[sel + 1], fphi[sel + 1] = self._fit.fit_many(
-                sums[sel] / den[sel, None])
-        last = np.zeros(ci.size + 1, dtype=np.int64)
-        last[fit_at + 1] = fit_at + 1
-        last = np.maximum.accumulate(last)
-        fvar, fq, fphi = fvar[last], fq[last], fphi[last]
+        fvar, fq, fphi = self._fits_at(sums, den)
         # Hold every statistic from its last sample to each step.
         pos_c = np.cumsum(comp) - 1
         pos_u = np.cumsum(upd) - 1
@@ -514,7 +502,6 @@ class BandStd:
         pc = np.maximum(pos_c, 0)
         cnt = np.where(have_c, self._complete + pos_c + 1, self._complete)
         f_var = np.where(have_c, fvar[pc + 1], self._fitted[0])
-        f_r = np.where(have_c, fq[pc + 1, _R], self._fitted[1][_R])
         f_qt = np.where(have_c, fq[pc + 1, _QT], self._fitted[1][_QT])
         pu = np.maximum(pos_u, 0)
         ns = np.where(pos_u >= 0, num_s[pu] if es.size else 0.0, self._num_s)
@@ -523,7 +510,6 @@ class BandStd:
             s2 = np.where(ds > 0.0, ns / ds * (1.0 - self._k2), np.nan)
         use = (cnt >= self._min) & (f_var == f_var)
         var = np.where(use, f_var, self._p1 * s2)
-        r_hat = np.where(use, f_r, s2)
         growth = np.where(use, f_qt, self._rho * s2)
         # Write back the state the loop would leave.
         if ci.size:
@@ -536,7 +522,27 @@ class BandStd:
         self._run = int(run[-1])
         keep = min(self._run, LAGS + 1)
         self._hist = deque(ext[ext.size - keep:].tolist() if keep else [], maxlen=LAGS + 1)
-        return var, r_hat, growth
+        return var, growth
+
+    def _fits_at(
+        self, sums: FloatArray, den: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The fit in force after each complete sample (index 0: before the first): step()
+        refits at every REFIT-th one from min_samples on and holds it to the next."""
+        m = den.size
+        complete = self._complete + np.arange(1, m + 1)
+        fit_at = np.flatnonzero((complete >= self._min) & ((complete - self._min) % REFIT == 0))
+        fvar = np.full(m + 1, self._fitted[0])
+        fq = np.tile(self._fitted[1], (m + 1, 1))
+        fphi = np.tile(self._fitted[2], (m + 1, 1))
+        for lo in range(0, fit_at.size, 2048):
+            sel = fit_at[lo:lo + 2048]
+            fvar[sel + 1], fq[sel + 1], fphi[sel + 1] = self._fit.fit_many(
+                sums[sel] / den[sel, None])
+        last = np.zeros(m + 1, dtype=np.int64)
+        last[fit_at + 1] = fit_at + 1
+        last = np.maximum.accumulate(last)
+        return fvar[last], fq[last], fphi[last]
 
     def _run_excess(
         self, upd: npt.NDArray[np.bool_], var: FloatArray, growth: FloatArray
