@@ -18,10 +18,10 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 
-import proto_band as pb  # noqa: E402
+import proto_band as pb
 
-from drift_observer.core.drift_std import DriftStd  # noqa: E402
-from drift_observer.core.estimator import steady_state_gain  # noqa: E402
+from drift_observer.core.drift_std import DriftStd
+from drift_observer.core.estimator import steady_state_gain
 
 A, RHO = 0.85, 0.01
 
@@ -88,7 +88,7 @@ def test_white_terms_equal_drift_std_weights() -> None:
     from drift_observer.core.drift_std import als_weights
 
     h, g, lam = pb.augmented_columns(A, RHO, 0.0, 0.6)
-    w, m_r, g_r, lam0 = als_weights(A, RHO)
+    w, _, g_r, lam0 = als_weights(A, RHO)
     assert lam == pytest.approx(lam0)
     assert g[1] == pytest.approx(g_r)
     # DriftStd's variance of a noise mix it models exactly (q_theta, white q_f, r).
@@ -123,8 +123,8 @@ def test_band_converges_to_true_std(ar1_run: tuple[np.ndarray, np.ndarray, float
     assert float(np.median(today)) < float(np.median(late))
 
 
-def test_white_noise_no_worse_than_today() -> None:
-    theta, est = simulate(0.0025, 9.0, 0.0, 0.0, 20000, seed=2)
+def test_white_noise_band_is_the_true_std() -> None:
+    _, est = simulate(0.0025, 9.0, 0.0, 0.0, 20000, seed=2)
     _, g, _ = pb.augmented_columns(A, RHO, 0.0)
     true_std = math.sqrt(float(g @ np.array([0.0025, 9.0, 0.0, 0.0])))
     band = pb.BandStd(A, RHO, 1000).run(0.0, est, np.ones(est.size, dtype=bool))
