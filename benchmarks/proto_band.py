@@ -9,47 +9,54 @@ model's error is coloured (autocorrelation 0.27-0.45 at 1 s on the gengine1 trac
 error that the fit has to explain with white terms leaves the band too narrow (85 % coverage at
 ±2σ under AR(1) error on the real-trace benches). Here the fit has an AR(1) model-error term.
 
-The true system (the paper's eqs. 1-4, ``x = [θ, x_f]``) with model error: the model value
-``u_k = m_{k-d}`` carries an error ``ε``, which enters the sensor state through ``B = [0, 1-a]ᵀ``;
-``ξ_k = (1-a) ε_{k-d}`` is AR(1) when ``ε`` is::
+The true system (the paper's eqs. 1-4, ``x = [θ, x_f]``) with coloured noise: the model value
+``u_k = m_{k-d}`` carries an error ``ε``, which enters the sensor state through ``B = [0, 1-a]ᵀ``
+(``ξ_k = (1-a) ε_{k-d}`` is AR(1) when ``ε`` is), and the sensor value a coloured error ``ν``
+(a sample held over several steps, or taken between grid times, errs coherently)::
 
     θ_k   = θ_{k-1} + w_θ,k                                   w_θ ~ (0, q_θ)
-    x_f,k = (1-a) θ_{k-1} + a x_f,k-1 + B u_k + w_f,k + ξ_k    w_f ~ (0, q_f)   (white part)
-    ξ_k   = φ ξ_{k-1} + η_k                                   η ~ (0, q_φ)     (AR(1) part)
-    y_k   = x_f,k + v_k                                       v ~ (0, r)
+    x_f,k = (1-a) θ_{k-1} + a x_f,k-1 + B u_k + ξ_k
+    ξ_k   = φ ξ_{k-1} + η_k                                   η ~ (0, q_φ)  (white at φ = 0)
+    ν_k   = φ_v ν_{k-1} + μ_k                                 μ ~ (0, q_ν)
+    y_k   = x_f,k + ν_k + v_k                                 v ~ (0, r)
 
 The observer is the fixed-gain filter of eq. (5) with the gain ``K`` of ``(a, ρ)``. With
-``Ā = A (I - K C)`` its prior error ``ε⁻_k = x_k - x̂⁻_k`` and ``ξ_k`` form the state
-``ζ_k = [ε⁻_k; ξ_k]`` of a linear system driven by white noise (``e₂ = [0, 1]ᵀ``)::
+``Ā = A (I - K C)`` its prior error ``ε⁻_k = x_k - x̂⁻_k``, ``ξ_k`` and ``ν_k`` form the state
+``ζ_k = [ε⁻_k; ξ_k; ν_k]`` of a linear system driven by white noise (``e₂ = [0, 1]ᵀ``)::
 
-    ζ_{k+1} = M ζ_k + D v_k + G n_{k+1},   M = [[Ā, φ e₂], [0, 0, φ]],  D = [-A K; 0]
-    G n = [w_θ, w_f + η, η]ᵀ,   e_k = C_ζ ζ_k + v_k,   C_ζ = [0, 1, 0]
+    ζ_{k+1} = M ζ_k + D v_k + G n_{k+1},   M = [[Ā, φ e₂, -A K], [0, 0, φ, 0], [0, 0, 0, φ_v]]
+    D = [-A K; 0; 0],   G n = [w_θ, η, η, μ]ᵀ,   e_k = C_ζ ζ_k + v_k,   C_ζ = [0, 1, 0, 1]
 
 so that (Odelson, Rajamani and Rawlings 2006, "A new autocovariance least-squares method for
-estimating noise covariances", Automatica 42(2) 303-308, eqs. 7-10, here with the
+estimating noise covariances", Automatica 42(2) 303-308, with the
 measurement noise's cross term ``D``)::
 
     Σ   = M Σ Mᵀ + D r Dᵀ + G Q_n Gᵀ                       stationary cov of ζ       (A1)
     c_0 = C_ζ Σ C_ζᵀ + r                                                              (A2)
     c_j = C_ζ M^{j-1} (M Σ C_ζᵀ + D r),   j >= 1           innovation autocovariance (A3)
-    P_θ = [(I - K C) Σ_εε (I - K C)ᵀ + K r Kᵀ]_00          posterior var of θ - θ̂    (A4)
+    P_θ = t Σ tᵀ + k1² r,   t = [(I - K C)_0, 0, -k1]         posterior var of θ - θ̂    (A4)
 
-For a fixed ``φ`` every quantity is linear in ``q = (q_θ, q_f, r, q_φ)``: ``c = H(φ) q`` over
-the lags ``0..L`` and ``P_θ = g(φ) · q``. With ``φ = 0`` the AR(1) column equals the white one
-and (A1)-(A4) are DriftStd's (L1)-(L4).
+For fixed poles every quantity is linear in ``q = (q_θ, r, q_φ, q_ν)`` (:data:`TERMS`):
+``c = H(φ, φ_v) q`` over the lags ``0..L`` and ``P_θ = g(φ, φ_v) · q``. With ``φ = 0`` and
+``q_ν = 0``, (A1)-(A4) are DriftStd's (L1)-(L4) (its white ``q_f`` is ``q_φ`` at ``φ = 0``).
 
 The fit (ALS). ``ĉ`` is DriftStd's exponentially weighted mean of the lag products
 ``e_k e_{k-j}`` over complete samples (the window ``N``), kept as the whole vector (``L + 1``
-numbers instead of two). At every complete sample the fit is the non-negative least squares
-``min_{q >= 0, φ ∈ Φ} |ĉ - H(φ) q|²`` over a fixed grid :data:`PHIS` of φ (AR(1) pole per
-step). It is solved exactly: the NNLS optimum is the smallest residual among the unconstrained
-least-squares fits on subsets of the columns whose coefficients are all >= 0, and with four
-columns there are 15 subsets per φ, whose pseudo-inverses are computed once per ``(a, ρ)``
-(:class:`AlsFit`). Then::
+numbers instead of two). At every :data:`REFIT`-th complete sample the fit is the non-negative
+least squares ``min_{q >= 0, φ ∈ PHIS, φ_v ∈ PHIS_V} |ĉ - H(φ, φ_v) q|²`` over fixed grids of
+the poles (per step), held until the next fit. It is solved exactly: the NNLS optimum is the
+smallest residual among the unconstrained least-squares fits on subsets of the columns whose
+coefficients are all >= 0; with four columns there are 15 subsets per pole pair, whose
+pseudo-inverses are computed once per ``(a, ρ)`` (:class:`AlsFit`). Then::
 
     var θ̂ = g(φ̂) · q̂                                                                  (V')
 
 which is >= ``g_r r̂`` (every term is >= 0: the floor DriftStd applies holds by construction).
+
+Start-up transient. The start error of θ̂ (θ̂ = initial_drift, the drift elsewhere) is no
+noise, and with a small ρ it lasts minutes (DriftStd leaves it out of the band). Its size is
+fitted from the innovations by least squares (:class:`StartTransient`, O(1) a step) and its
+square added to the variance while it decays.
 
 Everything else is DriftStd's: NaN before the first innovation; the start-up transient
 (:attr:`BandStd.warmup_updates` innovations) left out of ĉ; the start value ``sqrt(p1 σ̂v²)``
