@@ -114,7 +114,7 @@ def evaluate(case: Case) -> dict[str, Any]:
     full = {k: np.concatenate((np.full(pad, np.nan), v)) for k, v in
             (("today", today), ("proto", proto))}
     pub = case.published_std
-    both = np.isfinite(pub) & np.isfinite(full["today"])
+    both = np.isfinite(pub) & np.isfinite(full["today"]) & (pub > 0.0)
     repro = float(np.max(np.abs(pub[both] - full["today"][both]) / pub[both])) if both.any() \
         else float("nan")
     return {"bench": case.name, "sensor": case.sensor, "a": case.a, "rho": case.rho,
