@@ -24,7 +24,7 @@ Goals (issue 25 §5): coverage 90-98 %, band/err 0.9-1.4, worst tenth >= 80 % on
 The replay outputs are cached (``--cache``, default a temporary folder), so a second run with
 the same folder only evaluates.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/bench_band.py [--quick] [--cache DIR] [--json]
+    PYTHONPATH=. .venv/bin/python benchmarks/study_band.py [--quick] [--cache DIR] [--json]
 
 ``--quick``: recording 61 and soi-steps only.
 """
@@ -244,7 +244,7 @@ def main() -> int:
     ap.add_argument("--no-real", action="store_true", help="synthetic benches only")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory(prefix="bench_band.") as tmp:
+    with tempfile.TemporaryDirectory(prefix="study_band.") as tmp:
         cache = args.cache if args.cache is not None else Path(tmp)
         cache.mkdir(parents=True, exist_ok=True)
         cases: list[Case] = []
@@ -253,7 +253,7 @@ def main() -> int:
         elif all((args.data / f).is_file() for f in tb.FILES):
             cases += real_cases(args.data, cache, args.quick)
         else:
-            print(f"bench_band: real-trace benches skipped, the data are not at {args.data}")
+            print(f"study_band: real-trace benches skipped, the data are not at {args.data}")
         cases += synth_cases(cache, args.quick)
         rows = [evaluate(c) for c in cases]
     if args.json:
