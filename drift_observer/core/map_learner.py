@@ -1,0 +1,647 @@
+r"""The drift map's learner: :class:`MapLearner` feeds a :class:`~.map_table.DriftMap` causally.
+
+It learns from what the sensor says: the innovation of each sensor sample through the sensor's
+delay and lag (paper eqs. 1-2), attributed to the operating points the sensor was seeing (a
+block Kalman update over the nodes, eqs. M1-M2 and B1-B4 of the class docstring), combines the
+map with θ̂ (eqs. C and E), counts what it did and checkpoints itself. The table, its
+interpolation and its node state are :mod:`.map_table`'s; docs/drift-map.md tells the story.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .map_settings import is_finite, real_number, value_pair
+from .map_table import DriftMap, map_array
+from .units import FloatArray, Int64Array
+
+__all__ = ["BLOCK_STEPS", "MapLearner", "lag_steps"]
+
+#: Steps per learning block of :class:`MapLearner` (the map is updated once per block).
+BLOCK_STEPS = 32
+# Lag-filtered weights below this are folded into the known part of the prediction (exact: the
+# node's value at that time), so the active set stays the recently visited nodes.
+_G_TINY = 1e-9
+#: Sensor samples in the exponential window of the combination weight λ (eq. C).
+_COMBINE_WINDOW = 1000
+# A step counts as an update of a node when its lag-filtered weight is at least this.
+_COUNT_WEIGHT = 1e-3
+
+
+class MapLearner:
+    r"""Learns a :class:`DriftMap` causally from what the sensor says (the innovation through
+    the sensor's delay and lag; Guardiola, Pla, Blanco-Rodríguez, Eriksson 2013).
+
+    Call :meth:`run` with consecutive filter steps ``k``: the observer's θ̂_k, its filter input
+    ``u_k = m_{k-d}`` (the delayed model), the sensor value ``y_k`` where it updated the observer
+    (NaN elsewhere) and the operating point ``(n_k, m_f,k)`` sampled at step ``k`` (NaN when
+    unknown, stale or implausible). Nothing looks ahead.
+
+    Measurement model. The sensor shows, through its pure delay ``d`` and its first-order lag
+    ``a`` (paper eqs. 1-2), the true NOx of step ``k - d``, which is the model value plus the
+    drift at the operating point the engine had then::
+
+        x_f,k = a x_f,k-1 + (1 - a) (m_{k-d} + Θ(op_{k-d})),     y_k = x_f,k + v_k       (M1)
+
+    With the map's node values ``θ`` (vector over all nodes) and the bilinear weights
+    ``h_k = h(op_{k-d})`` (zeros off the four corners), ``Θ(op_{k-d}) = h_kᵀ θ``. Where the map
+    cannot say (the operating point invalid, or a corner never learned) the observer's θ̂_k
+    stands in for that share ``s_k = 1 - Σ h_k`` (it is known, not estimated). Taking θ constant
+    over the lag's memory, (M1) is linear in θ::
+
+        ŷ_k = z_k + g_kᵀ θ                                                              (M2)
+        z_k = a z_k-1 + (1 - a) (m_{k-d} + s_k θ̂_k)          known part
+        g_k = a g_k-1 + (1 - a) h_k                           lag-filtered weights (the row)
+
+    so the measurement row of the sensor at step ``k`` is ``g_k``: the weights of the operating
+    points of the last few lag time constants, each with its share of the sensor's response.
+    A point the engine only passed through in a transient still gets its share; nothing needs
+    the engine to dwell or θ̂ to settle, and the noise ratio of the observer does not enter.
+    Start (and after a clock jump): ``z`` = the first sensor value, ``g = 0`` (as the observer
+    starts its ``x_f`` at the sensor, :class:`~.estimator.DriftObserver`).
+
+    Update (a Kalman filter over the node values, random walk ``θ_k = θ_k-1 + η``,
+    ``η ~ N(0, q_w I)``; measurement (M2) with noise ``r`` = ``measurement_var``). For speed the
+    measurements are taken in blocks of ``B`` = :data:`BLOCK_STEPS` steps: per block, with ``G``
+    the rows ``g_k`` of its steps with a sensor sample (restricted to the active nodes ``A``,
+    those with a non-zero weight), ``e = y - z - G θ_A`` the innovations and ``P`` the prior
+    (diagonal, aged: ``p <- min(p + n q_w, p_max)``, eq. P of the module docstring)::
+
+        J   = P⁻¹ + Gᵀ G / r                      information                         (B1)
+        θ_A <- θ_A + J⁻¹ Gᵀ e / r                                                      (B2)
+        p_A <- diag(J⁻¹)                          covariance kept diagonal (SKF)       (B3)
+
+    (B1)-(B3) are the exact Kalman update of the block's measurements taken together from a
+    diagonal prior; keeping only the diagonal afterwards is the simplified Kalman filter of
+    Guardiola et al. 2013 (each node carries its own variance), the variance cap ``p_max`` and the
+    random-walk forgetting are those of Höckerdal, Eriksson and Frisk 2012. Numerically (B1) is
+    solved in the scaled form ``J' = I + D Gᵀ G D / r``, ``D = P^½`` (eigenvalues >= 1); values
+    are kept within ``±value_limit`` and variances within ``[VAR_MIN, p_max]``, and a block whose
+    solution is not finite is dropped (counted in ``numeric_skips``).
+
+    A node never learned starts when a step of the block weighs it with at least
+    ``init_weight`` (w_0): prior mean θ̂ (the observer's drift at the block's first step, the
+    best global guess), prior variance ``initial_var``. The map is updated at the end of each
+    block (every ``B`` steps; at 10 Hz 3.2 s); :meth:`run` returns, for each step, Θ̂ at that
+    step's own (current, not delayed) operating point from the map as it was before the step
+    (blocks completed at earlier steps), the same for any way the steps are cut into calls, so
+    the node (one step per call) and replay (thousands) give the same numbers.
+
+    Combination with θ̂ (forecast combination, Bates and Granger 1969; docs/drift-map.md). Where
+    the drift does not depend on the operating point the map only adds its estimation noise to
+    what θ̂ has, so the estimate is ``Θ̃_k = λ Θ̂_k + (1 - λ) θ̂_k`` (E), with ``λ`` the
+    least-squares weight of the two predictions of each sensor sample: the map's (M2) before the
+    block's update, ``ŷ``, and ``z_o``, the same lag fed with ``m_{k-d} + θ̂_{k-d}``::
+
+        λ = clip(Σ e_o (ŷ - z_o) / Σ (ŷ - z_o)², 0, 1),   e_o = y - z_o                 (C)
+
+    exponentially weighted over :data:`_COMBINE_WINDOW` samples and updated per block (the
+    sensor noise cancels in ``ŷ - z_o``). The first :attr:`combine_warmup` samples after the
+    observer starts (its start transient, ``DriftStd.warmup_updates``) are left out of the sums,
+    ``λ = 1`` meanwhile: θ̂ is still converging then, and the transient's large differences would
+    hold λ up for a whole window after θ̂ has converged (on a global drift the map estimate was
+    1-4 % worse than ``m + θ̂`` for that).
+
+    Cost: per block a handful of numpy operations on ``B x |A|`` arrays (``|A|`` about 4-12
+    nodes), independent of the grid's size but for an O(N M) scaling of the carried weights.
+
+    Args:
+        drift_map: the table to learn into (shared: the learner updates it in place).
+        a: sensor pole, ``0 <= a < 1``.
+        delay_steps: the observer's delay ``d`` (steps), ``>= 0``.
+        learning: learn (True) or keep the map frozen (the prediction is still carried).
+        valid_speed, valid_fuel: inclusive plausible ranges; points outside are invalid.
+        block_steps: ``B``, >= 1.
+
+    Raises:
+        ValueError: any argument out of its domain, naming it.
+    """
+
+    def __init__(
+        self,
+        drift_map: DriftMap,
+        *,
+        a: float,
+        delay_steps: int,
+        learning: bool = True,
+        valid_speed: tuple[float, float] = (0.0, math.inf),
+        valid_fuel: tuple[float, float] = (0.0, math.inf),
+        block_steps: int = BLOCK_STEPS,
+    ) -> None:
+        if not isinstance(drift_map, DriftMap):
+            raise ValueError(f"drift_map must be a DriftMap, got {type(drift_map).__name__}")
+        self._map = drift_map
+        self._speed_lo, self._speed_hi = value_pair("valid_speed", valid_speed)
+        self._fuel_lo, self._fuel_hi = value_pair("valid_fuel", valid_fuel)
+        if isinstance(block_steps, bool) or not isinstance(block_steps, (int, np.integer)) \
+                or not 1 <= block_steps <= 100_000:
+            raise ValueError(f"block_steps must be an integer in [1, 100000], got {block_steps!r}")
+        self._block = int(block_steps)
+        # The common offset's random-walk variance per step (eq. B4): the nodes' own.
+        self._common_var = drift_map.settings.process_var
+        self.learning = bool(learning)
+        self._a = 0.0
+        self._d = 0
+        self._hist_s: FloatArray = np.empty(0)
+        self._hist_th: FloatArray = np.empty(0)
+        self._hist_f: FloatArray = np.empty(0)
+        self._retune(a, delay_steps)
+        self._pending: list[tuple[Any, ...]] = []
+        self._n_pending = 0
+        self._started = False
+        self._z = 0.0
+        self._g: FloatArray = np.zeros(drift_map.size)
+        self._zo = 0.0  # the observer-like predictor of eq. (C)
+        self._ca = 0.0  # the sums of eq. (C)
+        self._cb = 0.0
+        self._lam = 1.0  # λ of eq. (E)
+        self._combine_seen = 0  # sensor samples since the observer (re)started
+        self._combine_warmup = 0
+        #: Steps seen.
+        self.steps = 0
+        #: Steps whose sensor sample entered the map.
+        self.learned_steps = 0
+        #: Steps without a sensor sample (warm-up, outage, hold_drift): nothing to learn from.
+        self.no_sensor_steps = 0
+        #: Steps whose delayed operating point was missing, stale or implausible (θ̂ stands in).
+        self.invalid_op_steps = 0
+        #: Steps with a sensor sample while learning was off.
+        self.frozen_steps = 0
+        #: Blocks dropped because their solution was not finite.
+        self.numeric_skips = 0
+        #: Estimates answered from the map / with the fallback (counted by the pipeline).
+        self.map_estimates = 0
+        self.fallback_estimates = 0
+
+    # ----------------------------------------------------------------- configuration
+
+    def _retune(self, a: object, delay_steps: object) -> None:
+        a_ = real_number("a", a)
+        if not (0.0 <= a_ < 1.0):
+            raise ValueError(f"a must be in [0, 1), got {a!r}")
+        if isinstance(delay_steps, bool) or not isinstance(delay_steps, (int, np.integer)):
+            raise ValueError(f"delay_steps must be an integer, got {delay_steps!r}")
+        d = int(delay_steps)
+        if d < 0:
+            raise ValueError(f"delay_steps must be >= 0, got {d}")
+        self._a, self._d = a_, d
+        # The operating points of the last d steps (NaN: unknown), oldest first.
+        keep_s, keep_f = self._hist_s[self._hist_s.size - d:], self._hist_f[self._hist_f.size - d:]
+        keep_t = self._hist_th[self._hist_th.size - d:]
+        if d == 0:
+            keep_s = keep_f = keep_t = np.empty(0)
+        pad = d - keep_s.size
+        self._hist_s = np.concatenate((np.full(pad, math.nan), keep_s))
+        self._hist_f = np.concatenate((np.full(pad, math.nan), keep_f))
+        self._hist_th = np.concatenate((np.full(d - keep_t.size, math.nan), keep_t))
+        b = self._block
+        k = np.arange(b)
+        lag = np.subtract.outer(k, k)
+        with np.errstate(over="ignore", under="ignore"):
+            self._pow = a_ ** (k + 1.0)  # a^(k+1)
+            self._tri = np.where(lag >= 0, (1.0 - a_) * a_ ** np.maximum(lag, 0), 0.0)
+
+    def retune(self, a: float | None = None, delay_steps: int | None = None) -> None:
+        """Change ``a`` and/or ``delay_steps``; the map and the carried prediction are kept.
+        Validated first: on ``ValueError`` nothing changes."""
+        self._retune(self._a if a is None else a, self._d if delay_steps is None else delay_steps)
+
+    @property
+    def map(self) -> DriftMap:
+        """The table being learned."""
+        return self._map
+
+    @property
+    def a(self) -> float:
+        """Sensor pole of the measurement model (M1)."""
+        return self._a
+
+    @property
+    def delay_steps(self) -> int:
+        """The sensor's delay ``d`` (steps)."""
+        return self._d
+
+    @property
+    def block_steps(self) -> int:
+        """``B``: steps per map update."""
+        return self._block
+
+    @property
+    def pending_steps(self) -> int:
+        """Steps waiting for the current block to complete."""
+        return self._n_pending
+
+    @property
+    def combine_warmup(self) -> int:
+        """Sensor samples after the observer (re)starts left out of λ's sums (eq. C)."""
+        return self._combine_warmup
+
+    @combine_warmup.setter
+    def combine_warmup(self, n: int) -> None:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"combine_warmup must be an integer >= 0, got {n!r}")
+        self._combine_warmup = int(n)
+
+    def observer_restarted(self) -> None:
+        """The observer's θ̂ started again (reset): λ's evidence is forgotten, λ = 1 through
+        the new start transient (eq. C). The map and the carried prediction are kept."""
+        self._ca = self._cb = 0.0
+        self._lam = 1.0
+        self._combine_seen = 0
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """All counters by name."""
+        return {
+            "steps": self.steps,
+            "learned_steps": self.learned_steps,
+            "no_sensor_steps": self.no_sensor_steps,
+            "invalid_op_steps": self.invalid_op_steps,
+            "frozen_steps": self.frozen_steps,
+            "numeric_skips": self.numeric_skips,
+            "map_estimates": self.map_estimates,
+            "fallback_estimates": self.fallback_estimates,
+        }
+
+    def status(self) -> str:
+        """One line: what the map learned, and if nothing, why."""
+        m = self._map
+        n = int(np.count_nonzero(m.learned))
+        if n:
+            return f"{n} of {m.size} nodes learned from {self.learned_steps} sensor samples"
+        if not self.learning and self.frozen_steps:
+            return "nothing learned: learning is off (drift_map.learning false)"
+        seen = self.steps
+        if self.invalid_op_steps >= seen > 0:
+            return ("nothing learned: no valid operating point (engine/speed, engine/fuel_mass "
+                    "missing, stale or outside drift_map.speed_range / fuel_range)")
+        if self.no_sensor_steps >= seen > 0:
+            return "nothing learned: no sensor sample updated the observer (outage or hold)"
+        return "nothing learned yet"
+
+    # ----------------------------------------------------------------- per step
+
+    def operating_point_valid(self, speed: float, fuel: float) -> bool:
+        """True if ``(speed, fuel)`` is finite and within ``valid_speed`` x ``valid_fuel``."""
+        return (
+            is_finite(speed)
+            and is_finite(fuel)
+            and self._speed_lo <= speed <= self._speed_hi
+            and self._fuel_lo <= fuel <= self._fuel_hi
+        )
+
+    def valid_points(self, speed: FloatArray, fuel: FloatArray) -> npt.NDArray[np.bool_]:
+        """Vectorised :meth:`operating_point_valid`."""
+        with np.errstate(invalid="ignore"):
+            out: npt.NDArray[np.bool_] = (
+                np.isfinite(speed) & np.isfinite(fuel)
+                & (speed >= self._speed_lo) & (speed <= self._speed_hi)
+                & (fuel >= self._fuel_lo) & (fuel <= self._fuel_hi)
+            )
+        return out
+
+    def run(
+        self, theta: FloatArray, u: FloatArray, y: FloatArray, speed: FloatArray,
+        fuel: FloatArray, marks: Sequence[int] = (),
+    ) -> tuple[FloatArray, list[tuple[tuple[tuple[str, int, int], ...], list[float]]]]:
+        """Consecutive steps (class docstring); returns Θ̂ at each step's operating point from
+        the map before the step (NaN: invalid point, or a needed node never learned), and the
+        map (:func:`map_array` fields) after the first ``k`` steps for each ``k`` in the
+        sorted ``marks``."""
+        n = theta.size
+        snaps = [map_array(self._map) for k in marks if k <= 0]
+        todo = [min(int(k), n) for k in marks if k > 0]
+        if n == 0:
+            snaps += [map_array(self._map) for _ in todo]
+            return np.empty(0), snaps
+        m = self._map
+        ok = self.valid_points(speed, fuel)
+        sp = np.where(ok, speed, math.nan)
+        fu = np.where(ok, fuel, math.nan)
+        s_del, f_del, th_del = self._delayed(sp, fu, theta)
+        idx_now, w_now = m.corners(sp, fu)
+        idx_del, w_del = m.corners(s_del, f_del)
+        have_y = np.isfinite(y)
+        self.steps += n  # counted as they arrive (the diagnostics are current)
+        self.invalid_op_steps += n - int(np.count_nonzero(np.isfinite(s_del)))
+        self.no_sensor_steps += n - int(np.count_nonzero(have_y))
+        # Eq. (C)'s input: the causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
+        xo = u + np.where(np.isnan(th_del), theta, th_del)
+        corner_vals, lam = self._feed((theta, u, y, idx_del, w_del, have_y, xo), idx_now,
+                                      todo, snaps)
+        value, _ = m.interpolate(corner_vals, w_now)
+        out: FloatArray = np.where(lam == 1.0, value, lam * value + (1.0 - lam) * theta)  # (E)
+        return out, snaps
+
+    def _delayed(self, sp: FloatArray, fu: FloatArray,
+                 theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The operating point and θ̂ of ``d`` steps before each step (NaN: unknown), from the
+        history the learner carries, which moves on by these steps."""
+        d = self._d
+        if not d:
+            return sp, fu, theta
+        n = theta.size
+        hs = np.concatenate((self._hist_s, sp))
+        hf = np.concatenate((self._hist_f, fu))
+        ht = np.concatenate((self._hist_th, theta))
+        self._hist_s, self._hist_f, self._hist_th = hs[n:], hf[n:], ht[n:]
+        return hs[:n], hf[:n], ht[:n]
+
+    def _feed(
+        self, steps: tuple[Any, ...], idx_now: Int64Array, todo: list[int],
+        snaps: list[tuple[tuple[tuple[str, int, int], ...], list[float]]],
+    ) -> tuple[FloatArray, FloatArray]:
+        """Queue the ``steps`` (the columns of :meth:`_learn_block`) into blocks, learning each
+        block as it completes. Returns, per step, the values of its current corners
+        ``idx_now`` and λ from before the step; appends the map to ``snaps`` after the first
+        ``k`` steps for each ``k`` of ``todo``."""
+        n = idx_now.shape[0]
+        m = self._map
+        corner_vals = np.empty((n, 4))
+        lam = np.empty(n)
+        b = self._block
+        i = 0
+        ti = 0
+        while i < n:
+            j = min(n, i + b - self._n_pending)
+            if ti < len(todo):
+                j = min(j, todo[ti])
+            corner_vals[i:j] = m.flat_values[idx_now[i:j]]  # the map before these steps
+            lam[i:j] = self._lam
+            self._queue(tuple(c[i:j] for c in steps))
+            i = j
+            while ti < len(todo) and todo[ti] <= i:
+                snaps.append(map_array(m))
+                ti += 1
+        return corner_vals, lam
+
+    def _queue(self, part: tuple[Any, ...]) -> None:
+        """Add consecutive steps to the pending block; learn it once it has ``B`` steps."""
+        self._pending.append(part)
+        self._n_pending += part[0].size
+        if self._n_pending == self._block:
+            parts = self._pending
+            self._pending = []
+            self._n_pending = 0
+            if len(parts) == 1:
+                self._learn_block(*parts[0])
+            else:
+                self._learn_block(*(np.concatenate([p[c] for p in parts])
+                                    for c in range(len(part))))
+
+    def _learn_block(
+        self, th: FloatArray, u: FloatArray, y: FloatArray, idx: Int64Array, w: FloatArray,
+        have_y: npt.NDArray[np.bool_], xo: FloatArray,
+    ) -> None:
+        """Eqs. (M2), (B1)-(B4) and (C) over one block of ``B`` steps (class docstring)."""
+        n = th.size
+        ny = int(np.count_nonzero(have_y))
+        if not self._started:
+            k0 = self._start_prediction(y, have_y)
+            if k0 is None or k0 == n:
+                return
+            th, u, y, idx, w, have_y = th[k0:], u[k0:], y[k0:], idx[k0:], w[k0:], have_y[k0:]
+            xo = xo[k0:]
+            n -= k0
+            ny -= 1
+        mapped, wm = self._mapped_weights(th, idx, w, n)
+        act, lagged = self._lagged(th, u, idx, mapped, wm, xo, n)
+        ly = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
+        yv = y[have_y] if ny < n else y
+        pred_y = self._learn_rows(act, ly, yv, ny, n)
+        self._carry(act, lagged[-1], n)
+        self._combine(ny, yv, pred_y, ly[:, act.size + 1])
+
+    def _start_prediction(self, y: FloatArray, have_y: npt.NDArray[np.bool_]) -> int | None:
+        """Start the carried prediction at the block's first sensor sample (``z`` = it,
+        ``g = 0``); the index of the step after it, or None if the block has no sample."""
+        first = np.flatnonzero(have_y)
+        if first.size == 0:
+            return None
+        k0 = int(first[0])
+        self._started = True
+        self._z = self._zo = float(y[k0])
+        self._g = np.zeros(self._map.size)
+        return k0 + 1
+
+    def _mapped_weights(
+        self, th: FloatArray, idx: Int64Array, w: FloatArray, n: int,
+    ) -> tuple[npt.NDArray[np.bool_], FloatArray]:
+        """Age the map by the block's ``n`` steps (P), start the never-learned nodes the block
+        needs (prior mean θ̂ of its first step) when learning; the corners the map can say
+        (weight > 0, learned) and their weights (0 elsewhere)."""
+        m = self._map
+        val = m.flat_values
+        unlearned = np.isnan(val[idx])
+        some_unlearned = bool(unlearned.any())
+        if self.learning:
+            m.age(n)  # ageing (P) of the block's steps, lazily
+            if some_unlearned:
+                need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
+                if need.any():
+                    m.start_nodes(np.unique(idx[need]), float(th[0]))
+                    unlearned = np.isnan(val[idx])
+        mapped = (w > 0.0) & ~unlearned if some_unlearned else w > 0.0
+        return mapped, np.where(mapped, w, 0.0)
+
+    def _lagged(
+        self, th: FloatArray, u: FloatArray, idx: Int64Array, mapped: npt.NDArray[np.bool_],
+        wm: FloatArray, xo: FloatArray, n: int,
+    ) -> tuple[Int64Array, FloatArray]:
+        """Eq. (M2) over the block: the active nodes ``A`` and, per step, the lag-filtered
+        rows ``g`` over ``A`` (``|A|`` columns), the known part ``z`` and, eq. (C), the same
+        lag fed with the causal m + θ̂ of the time the sensor shows (the last two columns)."""
+        # Known input: θ̂ for the share the map lacks.
+        x = u + (1.0 - np.add.reduce(wm, axis=1)) * th
+        g = self._g
+        mask = g != 0.0
+        mi = idx[mapped]
+        mask[mi] = True
+        act = np.flatnonzero(mask)
+        na = act.size
+        h = np.zeros((n, na + 2))
+        if na:
+            h[np.nonzero(mapped)[0], np.searchsorted(act, mi)] = wm[mapped]
+        h[:, na] = x
+        h[:, na + 1] = xo
+        start = np.empty(na + 2)
+        start[:na] = g[act]
+        start[na] = self._z
+        start[na + 1] = self._zo
+        lagged: FloatArray = np.multiply.outer(self._pow[:n], start) + self._tri[:n, :n] @ h
+        return act, lagged
+
+    def _learn_rows(self, act: Int64Array, ly: FloatArray, yv: FloatArray, ny: int,
+                    n: int) -> FloatArray:
+        """The map's prediction of the block's ``ny`` sensor samples ``yv`` (before its
+        update; rows ``ly`` of :meth:`_lagged`), then the update (B1)-(B4) if learning."""
+        na = act.size
+        zz_y: FloatArray = ly[:, na]
+        if not na:
+            if not self.learning:
+                self.frozen_steps += ny
+            return zz_y
+        gv = ly[:, :na]
+        pred_y: FloatArray = zz_y + gv @ self._map.flat_values[act]
+        if ny and self.learning:
+            self._update(act, gv, yv - zz_y, ny, n)
+        elif ny:
+            self.frozen_steps += ny
+        return pred_y
+
+    def _carry(self, act: Int64Array, last: FloatArray, n: int) -> None:
+        """Carry the lag-filtered rows and the known parts to the next block (``last``: the
+        block's last row of :meth:`_lagged`); tiny weights fold into the known part."""
+        na = act.size
+        g_end = self._g * self._pow[n - 1]
+        if na:
+            g_end[act] = last[:na]
+        z_end = float(last[na])
+        tiny = (g_end != 0.0) & (g_end < _G_TINY)
+        if tiny.any():
+            z_end += float(g_end[tiny] @ self._map.flat_values[tiny])
+            g_end[tiny] = 0.0
+        self._z = z_end
+        self._g = g_end
+        self._zo = float(last[na + 1])
+
+    def _combine(self, ny: int, yv: FloatArray, pred_y: FloatArray, zo_y: FloatArray) -> None:
+        """Eq. (C): λ from the block's sensor samples ``yv``, the map's prediction ``pred_y``
+        and the observer-like one ``zo_y``, after the warm-up."""
+        self._combine_seen += ny
+        if ny and self._combine_seen > self._combine_warmup:
+            e_obs = yv - zo_y
+            diff = pred_y - zo_y  # = e_obs - e_map: the sensor noise cancels
+            beta = (1.0 - 1.0 / _COMBINE_WINDOW) ** ny
+            ca = beta * self._ca + float(e_obs @ diff)
+            cb = beta * self._cb + float(diff @ diff)
+            if math.isfinite(ca) and math.isfinite(cb):
+                self._ca, self._cb = ca, cb
+                self._lam = min(max(ca / cb, 0.0), 1.0) if cb > 0.0 else 1.0
+
+    def _update(self, act: Int64Array, gv: FloatArray, ey: FloatArray, ny: int, n: int) -> None:
+        """(B1)-(B4) on the active nodes ``act`` and the block's common offset ``c``: rows
+        ``gv``, ``ey = y - z``, ``n`` steps in the block (class docstring)."""
+        m = self._map
+        st = m.settings
+        e = ey - gv @ m.flat_values[act]
+        p = m.prior_variances(act)
+        na = act.size
+        pc = n * self._common_var
+        sq = np.empty(na + 1)
+        sq[:na] = p
+        sq[na] = pc
+        np.sqrt(sq, out=sq)
+        gs = np.empty((gv.shape[0], na + 1))
+        gs[:, :na] = gv
+        gs[:, na] = np.add.reduce(gv, axis=1)  # the common offset: the row's whole weight
+        gs *= sq
+        r = st.measurement_var
+        jj = gs.T @ gs
+        jj /= r
+        jj.flat[:: na + 2] += 1.0  # J' = I + D Gᵀ G D / r
+        with np.errstate(all="ignore"):
+            try:
+                jinv = np.linalg.inv(jj)
+            except np.linalg.LinAlgError:
+                self.numeric_skips += 1
+                return
+            delta = sq * (jinv @ (gs.T @ e)) / r  # (B2)
+            pnew = p * jinv.diagonal()[:na]  # (B3)
+        if not math.isfinite(float(np.add.reduce(delta)) + float(np.add.reduce(pnew))):
+            self.numeric_skips += 1
+            return
+        # (B4): the common offset moves every node that has a value (NaN stays).
+        m.apply_update(act, delta[:na], delta[na] if pc > 0.0 else None, pnew,
+                       (gv >= _COUNT_WEIGHT).sum(axis=0))  # (count_nonzero(axis=) is slow)
+        self.learned_steps += ny
+
+    def reset(self) -> None:
+        """Empty the map (every node never learned); the carried prediction's map part moves
+        to its known part. The counters are kept: they describe the steps, not the map."""
+        g = self._g
+        if self._started and g.any():
+            val = self._map.flat_values
+            fin = g != 0.0
+            self._z += float(g[fin] @ val[fin])
+        self._g = np.zeros(self._map.size)
+        self._ca = self._cb = 0.0
+        self._lam = 1.0
+        self._map.reset()
+
+    def restart(self) -> None:
+        """Forget the delayed operating points and the carried prediction (a clock jump: they
+        belong to another time line); the next sensor sample starts the prediction again. The
+        map and the counters are kept."""
+        self._hist_s = np.full(self._d, math.nan)
+        self._hist_f = np.full(self._d, math.nan)
+        self._hist_th = np.full(self._d, math.nan)
+        self._pending = []
+        self._n_pending = 0
+        self._started = False
+        self._z = 0.0
+        self._g = np.zeros(self._map.size)
+
+    # ----------------------------------------------------------------- checkpoints
+
+    def to_dict(self) -> dict[str, Any]:
+        """State needed to continue: the map (:meth:`DriftMap.to_dict`) and the counters.
+
+        The carried prediction is not included: after a restore, the next sensor sample starts
+        it again (:meth:`restart`)."""
+        return {"map": self._map.to_dict(), "counters": self.counters}
+
+    def load_dict(self, d: object) -> None:
+        """Restore :meth:`to_dict` data into this learner (its grid and map settings stay).
+
+        Raises:
+            ValueError: the map's grid differs from this learner's, or the data are corrupt;
+                nothing changes then.
+        """
+        if not isinstance(d, Mapping):
+            raise ValueError(f"map learner state must be a mapping, got {type(d).__name__}")
+        if "map" not in d:
+            raise ValueError("map learner state lacks the key: map")
+        counters = d.get("counters", {})
+        if not isinstance(counters, Mapping):
+            raise ValueError("map learner counters must be a mapping")
+        known = self.counters
+        new: dict[str, int] = {}
+        for name, v in counters.items():
+            if name in _OLD_COUNTERS:
+                continue  # a checkpoint of the 0.2 learner
+            if name not in known:
+                raise ValueError(f"map learner counters: unknown name {name!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"map learner counter {name} must be an integer >= 0, got {v!r}")
+            new[str(name)] = int(v)
+        self._map.load_state(d["map"])  # validates fully before changing anything
+        for name, v in new.items():
+            setattr(self, name, v)
+        self.restart()
+
+
+#: Counter names of the 0.2 learner (gating on a settled θ̂), accepted and ignored on restore.
+_OLD_COUNTERS = frozenset({"gated_steps", "invalid_theta_steps"})
+
+
+def lag_steps(a: float) -> int:
+    """The sensor lag's time constant in steps, ``round(-1 / ln a)`` (halves up); 0 for a = 0.
+
+    For the paper's ``a = 0.9`` it is 9 (T = 9.49 steps).
+
+    Raises:
+        ValueError: ``a`` outside [0, 1).
+    """
+    a = real_number("a", a)
+    if not (0.0 <= a < 1.0):
+        raise ValueError(f"a must be in [0, 1), got {a!r}")
+    if a == 0.0:
+        return 0
+    return math.floor(-1.0 / math.log(a) + 0.5)
+
