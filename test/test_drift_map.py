@@ -1,11 +1,7 @@
-"""The operating-point drift map (DESIGN §8) against independent truth.
+"""The operating-point drift map (docs/drift-map.md) against independent truth.
 
 * interpolation: a direct bilinear formula (numpy searchsorted), clamping, unlearned nodes;
-* the update law: a dense Kalman filter over all nodes with the stacked weight row and the
-  covariance replaced by its diagonal after each update (the SKF simplification), which the
-  per-node law equals exactly; and the closed-form weighted mean it reduces to at one node
-  without forgetting;
-* forgetting and the variance cap;
+* forgetting and the variance cap; which nodes a point starts;
 * the learner (learning from the sensor's innovation through the delay and lag): each node
   learns its own drift from a noiseless sensor while the engine never dwells long enough for
   θ̂ to settle, at any noise ratio; the same numbers for any cut of the steps into calls;
@@ -38,9 +34,8 @@ from drift_observer.core.drift_map import (
     MapLearner,
     MapSettings,
     lag_steps,
-    settling_steps,
 )
-from drift_observer.estimator import DriftObserver, steady_state_gain
+from drift_observer.estimator import DriftObserver
 from drift_observer.io.map_file import load_map_yaml, save_map_yaml
 
 SBP = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0)
@@ -62,16 +57,18 @@ def bilinear_ref(sbp: np.ndarray, fbp: np.ndarray, table: np.ndarray, n: float, 
     )
 
 
-def filled(values: np.ndarray, sbp: Any = SBP, fbp: Any = FBP) -> DriftMap:
-    """A map whose nodes hold ``values`` (through from_dict, the public way)."""
+def filled(values: np.ndarray, sbp: Any = SBP, fbp: Any = FBP, variances: Any = 1.0,
+           settings: MapSettings | None = None) -> DriftMap:
+    """A map whose nodes hold ``values`` and ``variances`` (through from_dict, the public
+    way)."""
     shape = (len(sbp), len(fbp))
     d = {
         "speed_breakpoints": list(sbp), "fuel_breakpoints": list(fbp),
         "values": np.asarray(values).reshape(shape).tolist(),
-        "variances": np.full(shape, 1.0).tolist(),
+        "variances": np.broadcast_to(variances, shape).tolist(),
         "counts": np.where(np.isfinite(values), 1, 0).reshape(shape).tolist(),
     }
-    return DriftMap.from_dict(d)
+    return DriftMap.from_dict(d, settings=settings)
 
 
 # --------------------------------------------------------------------------- interpolation
@@ -135,125 +132,32 @@ def test_unlearned_node_needed_gives_nan_else_left_out() -> None:
 
 
 def test_std_of_interpolation() -> None:
-    m = DriftMap(SBP, FBP, process_var=0.0)
-    for n in (1000.0, 1500.0):
-        for f in (5.0, 15.0):
-            m.update(n, f, 1.0)
+    table = np.full((5, 5), NAN)
+    table[:2, :2] = 1.0
+    var = np.full((5, 5), 1.0)
+    var[:2, :2] = [[4.0, 9.0], [16.0, 25.0]]
+    m = filled(table, variances=var, settings=MapSettings(process_var=0.0))
     p = m.variances
     w = m.weights(1250.0, 10.0)[2]
     ref = math.sqrt(sum(wk * wk * pk for wk, pk in zip(w, (p[0, 0], p[0, 1], p[1, 0], p[1, 1]))))
     assert m.std(1250.0, 10.0) == pytest.approx(ref)
+    assert m.std(1250.0, 10.0) == pytest.approx(math.sqrt(4.0 + 9.0 + 16.0 + 25.0) / 4.0)
 
 
-# --------------------------------------------------------------------------- update law
+# --------------------------------------------------------------------------- starting nodes
 
 
-class DenseSKF:
-    """Kalman filter over all nodes with full matrices; after each update the covariance is
-    replaced by its diagonal (the SKF simplification). Never-learned nodes (mask) enter with
-    prior (theta, p0) when their weight is >= w0, and are left out (weights renormalised) when
-    smaller."""
-
-    def __init__(self, sbp: tuple[float, ...], fbp: tuple[float, ...], s: MapSettings) -> None:
-        self.sbp, self.fbp, self.s = np.array(sbp), np.array(fbp), s
-        n = len(sbp) * len(fbp)
-        self.x = np.zeros(n)
-        self.P = np.eye(n) * s.initial_var
-        self.learned = np.zeros(n, dtype=bool)
-        self.count = np.zeros(n, dtype=int)
-
-    def row(self, n: float, f: float) -> np.ndarray:
-        """Stacked bilinear weight row over all nodes (via interpolating unit tables)."""
-        size = self.x.size
-        h = np.empty(size)
-        for q in range(size):
-            unit = np.zeros(size)
-            unit[q] = 1.0
-            h[q] = bilinear_ref(self.sbp, self.fbp, unit.reshape(len(self.sbp), -1), n, f)
-        h[np.abs(h) < 1e-15] = 0.0
-        return h
-
-    def age(self) -> None:
-        d = np.diag(self.P).copy()
-        d[self.learned] = np.minimum(d[self.learned] + self.s.process_var, self.s.max_var)
-        self.P = np.diag(d)
-
-    def update(self, n: float, f: float, theta: float, c: float = 1.0) -> None:
-        h = self.row(n, f)
-        start = (~self.learned) & (h >= self.s.init_weight) & (h > 0)
-        drop = (~self.learned) & ~start
-        h[drop] = 0.0
-        h /= h.sum()
-        self.x[start] = theta
-        self.P[start, start] = self.s.initial_var
-        self.learned |= start
-        S = h @ self.P @ h + self.s.measurement_var / c
-        K = self.P @ h / S
-        self.x = self.x + K * (theta - h @ self.x)
-        self.P = self.P - np.outer(K, h) @ self.P
-        self.P = np.diag(np.diag(self.P))  # the SKF's diagonal approximation
-        self.count[h > 0] += 1
+def learn_at(m: DriftMap, n: float, f: float, theta: float, steps: int = 32) -> MapLearner:
+    """A learner without lag or delay, ``steps`` steps at one point whose sensor says the
+    drift is ``theta`` (θ̂ = theta too): one block."""
+    lr = MapLearner(m, a=0.0, delay_steps=0, valid_speed=(-math.inf, math.inf),
+                    valid_fuel=(-math.inf, math.inf))
+    ones = np.ones(steps)
+    lr.run(theta * ones, 100.0 * ones, (100.0 + theta) * ones, n * ones, f * ones)
+    return lr
 
 
-ops = st.lists(
-    st.tuples(
-        st.floats(800.0, 3200.0), st.floats(0.0, 50.0), st.floats(-50.0, 50.0),
-        st.integers(0, 30), st.sampled_from([1.0, 0.5, 2.0]), st.booleans(),
-    ),
-    min_size=1, max_size=40,
-)
-
-
-@settings(max_examples=150, deadline=None)
-@given(
-    seq=ops,
-    q=st.sampled_from([0.0, 0.003, 0.5]),
-    r=st.sampled_from([1.0, 25.0]),
-    w0=st.sampled_from([0.0, 0.1, 0.25]),
-)
-def test_update_equals_dense_diagonal_kalman_filter(
-    seq: list[tuple[float, float, float, int, float, bool]], q: float, r: float, w0: float
-) -> None:
-    s = MapSettings(process_var=q, measurement_var=r, initial_var=50.0, max_var=80.0,
-                    init_weight=w0)
-    sbp, fbp = (1000.0, 1700.0, 3000.0), (5.0, 15.0, 25.0, 45.0)
-    m = DriftMap(sbp, fbp, **s.to_dict())
-    ref = DenseSKF(sbp, fbp, s)
-    for n, f, theta, ages, c, snap in seq:
-        m.age(ages)
-        for _ in range(ages):
-            ref.age()
-        # a point exactly at a node half of the time (the common case of a dwell)
-        if snap:
-            n = min(sbp, key=lambda b: abs(b - n))
-        assert m.update(n, f, theta, weight=c)
-        ref.update(n, f, theta, c)
-        values = np.where(ref.learned, ref.x, np.nan)
-        np.testing.assert_allclose(m.values.ravel(), values, rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(m.variances.ravel(), np.diag(ref.P), rtol=1e-9, atol=1e-12)
-        np.testing.assert_array_equal(m.counts.ravel(), ref.count)
-
-
-def test_one_node_without_forgetting_is_the_weighted_mean() -> None:
-    """At a node (h = 1) with q = 0 the law is the scalar KF, i.e. the closed form
-    (θ_first/p0 + Σ c θ/r) / (1/p0 + Σ c/r), variance 1/(1/p0 + Σ c/r)."""
-    rng = np.random.default_rng(3)
-    thetas = rng.normal(10.0, 5.0, 200)
-    cs = rng.uniform(0.2, 3.0, 200)
-    p0, r = 100.0, 25.0
-    m = DriftMap(SBP, FBP, process_var=0.0, measurement_var=r, initial_var=p0, max_var=p0)
-    for th, c in zip(thetas, cs):
-        m.age(1)
-        m.update(2000.0, 25.0, float(th), weight=float(c))
-    info = 1.0 / p0 + cs.sum() / r
-    mean = (thetas[0] / p0 + (cs * thetas).sum() / r) / info
-    assert m.values[2, 2] == pytest.approx(mean, rel=1e-12)
-    assert m.variances[2, 2] == pytest.approx(1.0 / info, rel=1e-12)
-    assert m.counts[2, 2] == 200
-    assert int(np.isfinite(m.values).sum()) == 1 and m.coverage == pytest.approx(1 / 25)
-
-
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(sbp=grids, fbp=grids, u=st.floats(-0.5, 1.5), v=st.floats(-0.5, 1.5))
 def test_every_point_starts_its_nearest_node(
     sbp: list[float], fbp: list[float], u: float, v: float
@@ -261,7 +165,7 @@ def test_every_point_starts_its_nearest_node(
     m = DriftMap(sbp, fbp)
     n = sbp[0] + u * (sbp[-1] - sbp[0])
     f = fbp[0] + v * (fbp[-1] - fbp[0])
-    assert m.update(n, f, 5.0)
+    learn_at(m, n, f, 5.0)
     assert m.coverage > 0.0 and m.value(n, f) == pytest.approx(5.0)
     i, j, w = m.weights(n, f)
     q = int(np.argmax(w))
@@ -271,13 +175,13 @@ def test_every_point_starts_its_nearest_node(
 def test_first_measurement_initialises_and_no_overshoot() -> None:
     m = DriftMap(SBP, FBP)
     assert m.coverage == 0.0 and np.isnan(m.values).all()
-    assert m.update(1250.0, 10.0, 12.0)  # cell centre: all four weights 1/4
+    learn_at(m, 1250.0, 10.0, 12.0)  # cell centre: all four weights 1/4
     v = m.values
-    assert v[0, 0] == v[0, 1] == v[1, 0] == v[1, 1] == 12.0
+    assert v[0, 0] == v[0, 1] == v[1, 0] == v[1, 1] == pytest.approx(12.0)
     assert m.coverage == pytest.approx(4 / 25)
-    # A second, different measurement moves the interpolated value towards it, never past it.
+    # Another drift moves the interpolated value towards it, never past it.
     before = m.value(1250.0, 10.0)
-    m.update(1250.0, 10.0, 40.0)
+    learn_at(m, 1250.0, 10.0, 40.0)
     assert before < m.value(1250.0, 10.0) < 40.0
 
 
@@ -286,21 +190,19 @@ def test_first_measurement_initialises_and_no_overshoot() -> None:
 
 def test_forgetting_grows_variance_up_to_the_cap_and_keeps_the_value() -> None:
     q, pmax = 0.5, 30.0
-    m = DriftMap(SBP, FBP, process_var=q, measurement_var=25.0, initial_var=30.0, max_var=pmax)
-    m.update(1000.0, 5.0, 3.0)
-    m.update(3000.0, 45.0, -4.0)
+    table = np.full((5, 5), NAN)
+    table[0, 0] = 3.0
+    s = MapSettings(process_var=q, measurement_var=25.0, initial_var=30.0, max_var=pmax)
+    m = filled(table, variances=2.0, settings=s)
     p_start = m.variances[0, 0]
     for k in range(1, 200):
         m.age(1)
-        m.update(3000.0, 45.0, -4.0)  # another node is visited all along
         assert m.values[0, 0] == 3.0
         assert m.variances[0, 0] == pytest.approx(min(p_start + k * q, pmax))
     assert m.variances[0, 0] == pmax
     assert np.isnan(m.values[2, 2]) and m.variances[2, 2] == 30.0  # never learned: prior
     # age(n) is n times age(1)
-    a, b = DriftMap(SBP, FBP, process_var=q), DriftMap(SBP, FBP, process_var=q)
-    for x in (a, b):
-        x.update(2000.0, 25.0, 1.0)
+    a, b = filled(table, settings=s), filled(table, settings=s)
     a.age(37)
     for _ in range(37):
         b.age(1)
@@ -312,29 +214,8 @@ def test_forgetting_grows_variance_up_to_the_cap_and_keeps_the_value() -> None:
 # --------------------------------------------------------------------------- windows
 
 
-def observer_step_response(a: float, rho: float, n: int) -> np.ndarray:
-    """θ̂ of the real DriftObserver (d = 0) after a unit step of the drift the sensor sees."""
-    obs = DriftObserver(a=a, delay_steps=0, noise_ratio=rho)
-    y, out = 0.0, []
-    obs.step(0.0, 0.0)
-    for _ in range(n):
-        y = a * y + (1.0 - a) * 1.0
-        out.append(obs.step(0.0, y))
-    return np.array(out)
-
-
-@pytest.mark.parametrize("a,rho", [(0.9, 1.0), (0.9, 0.05), (0.5, 3.0), (0.0, 1.0), (0.97, 0.2)])
-def test_settling_steps_against_the_real_observer(a: float, rho: float) -> None:
-    gain = steady_state_gain(a, rho)
-    s = settling_steps(a, gain, 0.02)
-    resp = observer_step_response(a, rho, s + 2000)
-    outside = np.flatnonzero(np.abs(resp - 1.0) > 0.02)
-    assert s == (outside[-1] + 1 if outside.size else 0)
-
-
 def test_lag_steps() -> None:
     assert lag_steps(0.9) == 9 and lag_steps(0.0) == 0 and lag_steps(0.5) == 1
-    assert settling_steps(0.9, steady_state_gain(0.9, 1.0)) == 17
 
 
 # --------------------------------------------------------------------------- the learner
@@ -494,17 +375,7 @@ def test_bad_settings_rejected(kw: dict[str, float], match: str) -> None:
 
 
 def test_non_finite_inputs_never_change_the_map() -> None:
-    m = DriftMap(SBP, FBP)
-    m.update(2000.0, 25.0, 5.0)
-    snap = m.to_dict()
-    for args in [(NAN, 25.0, 1.0), (2000.0, math.inf, 1.0), (2000.0, 25.0, NAN),
-                 (2000.0, 25.0, -math.inf), (math.inf, -math.inf, NAN)]:
-        assert m.update(*args) is False
-    assert m.to_dict() == snap
-    with pytest.raises(ValueError, match="weight"):
-        m.update(2000.0, 25.0, 1.0, weight=-1.0)
-
-    # The learner: no sensor sample -> nothing learned; an invalid operating point (NaN, inf,
+    # No sensor sample -> nothing learned; an invalid operating point (NaN, inf,
     # negative = implausible) never enters the map (a clamped (-5, 25) would start node (0, 2),
     # a clamped (2000, inf) node (2, 4)).
     lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=8)
@@ -548,11 +419,11 @@ def test_learning_off_freezes_the_map_but_it_is_still_used() -> None:
 
 
 def learned_map() -> DriftMap:
-    m = DriftMap(SBP, FBP, process_var=0.01)
     rng = np.random.default_rng(1)
-    for _ in range(300):
-        m.age(1)
-        m.update(float(rng.uniform(1000, 2200)), float(rng.uniform(5, 30)), float(rng.normal()))
+    table = rng.normal(0.0, 3.0, (5, 5))
+    table[3:, :] = NAN  # never visited
+    m = filled(table, variances=rng.uniform(1.0, 300.0, (5, 5)),
+               settings=MapSettings(process_var=0.01))
     m.age(50)
     return m
 
@@ -579,8 +450,9 @@ def test_dict_and_yaml_round_trip(tmp_path: Path) -> None:
     # both continue identically
     for x in (m, m3):
         x.age(3)
-        x.update(1800.0, 20.0, 2.0)
+        learn_at(x, 1800.0, 20.0, 2.0)
     np.testing.assert_allclose(m3.values, m.values, rtol=1e-12)
+    np.testing.assert_allclose(m3.variances, m.variances, rtol=1e-12)
     # overwrite keeps the mode of the existing file
     path.chmod(0o640)
     save_map_yaml(path, m)

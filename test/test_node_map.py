@@ -174,8 +174,9 @@ def test_map_checkpoint_restored_and_another_grid_set_aside(ctx: Context,
 
 def test_drift_map_file_and_bad_grids(ctx: Context, tmp_path: Path) -> None:
     good = tmp_path / "map.yaml"
-    dm = DriftMap([1000.0, 1500.0, 2000.0, 2500.0, 3000.0], [5.0, 15.0, 25.0, 35.0, 45.0])
-    dm.update(2000.0, 25.0, 12.0)
+    d = DriftMap([1000.0, 1500.0, 2000.0, 2500.0, 3000.0], [5.0, 15.0, 25.0, 35.0, 45.0]).to_dict()
+    d["values"][2][2], d["counts"][2][2] = 12.0, 1  # node (2000 rpm, 25 mg) learned
+    dm = DriftMap.from_dict(d)
     save_map_yaml(good, dm)
     h = Harness(ctx, {**MAP, "drift_map.file": str(good)})
     try:

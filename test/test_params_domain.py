@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drift_observer.core._safe_region import STATE_LIMIT, safe_region
-from drift_observer.core.drift_map import lag_steps, settling_steps
+from drift_observer.core.drift_map import lag_steps
 from drift_observer.core.drift_std import DriftStd
 from drift_observer.core.estimator import (
     DriftObserver,
@@ -86,7 +86,6 @@ def check_point(a: float, rho: float, with_map: bool) -> None:
     DriftStd(a, rho)  # its weights and covariance exist
     if with_map:
         assert lag_steps(a) <= MAP_MAX_LAG_STEPS
-        assert 0 <= settling_steps(a, (k1, k2)) <= 200_000
 
 
 def test_bounds_are_where_double_precision_says() -> None:
