@@ -12,7 +12,8 @@ value delayed by the sensor's pure delay of ``d`` steps. The filter, eq. (5)::
     x^-_k = A x_{k-1} + B u_k                     (5a)
     x_k   = x^-_k + K (y_k - C x^-_k)             (5b)
 
-uses the fixed point ``K = [k1, k2]`` of the Riccati recursion (6a)-(6c).
+uses the fixed point ``K = [k1, k2]`` of the Riccati recursion (6a)-(6c), in closed form
+(:mod:`.steady_state`).
 
 Invariant: the state stays finite whatever the input. A step whose result would not be finite,
 or would leave the filter's safe region (see :class:`DriftObserver`), is rejected: the state
@@ -33,6 +34,17 @@ import numpy.typing as npt
 
 from . import _recurrence
 from ._safe_region import SafeRegion, safe_region
+from .steady_state import (
+    as_real,
+    gain_parts,
+    innovation_variance,
+    steady_state_covariance,
+    steady_state_gain,
+    tau_to_steps,
+    validate_a,
+    validate_finite,
+    validate_noise_ratio,
+)
 from .units import FloatArray
 
 __all__ = [
@@ -65,31 +77,6 @@ _SCALAR_BLOCK = 64
 # --------------------------------------------------------------------------- validation
 
 
-def _as_real(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a real number, got {value!r}")
-    try:
-        return float(value)
-    except OverflowError:  # an int beyond the double range
-        raise ValueError(f"{name} is out of the range of a double, got {value!r}") from None
-
-
-def validate_a(a: object) -> float:
-    """Return ``a`` as float if it is a valid discrete sensor pole, ``0 <= a < 1``."""
-    x = _as_real("a", a)
-    if not (0.0 <= x < 1.0):
-        raise ValueError(f"a must be in [0, 1), got {a!r}")
-    return x
-
-
-def validate_noise_ratio(noise_ratio: object) -> float:
-    """Return ``noise_ratio`` (rho = sigma_w^2/sigma_v^2) as float if finite and ``> 0``."""
-    x = _as_real("noise_ratio", noise_ratio)
-    if not (0.0 < x < math.inf):
-        raise ValueError(f"noise_ratio must be in (0, inf), got {noise_ratio!r}")
-    return x
-
-
 def _validate_delay_steps(delay_steps: object, max_delay_steps: int) -> int:
     if isinstance(delay_steps, bool) or not isinstance(delay_steps, (int, np.integer)):
         raise ValueError(f"delay_steps must be an integer, got {delay_steps!r}")
@@ -100,123 +87,6 @@ def _validate_delay_steps(delay_steps: object, max_delay_steps: int) -> int:
         )
     return d
 
-
-def _validate_finite(name: str, value: object) -> float:
-    x = _as_real(name, value)
-    if not math.isfinite(x):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return x
-
-
-def tau_to_steps(tau: float, sample_period: float) -> int:
-    """Pure delay ``tau`` (s) as a whole number of steps of ``sample_period`` (s).
-
-    Rounds to nearest with halves up (the paper's tau = 0.75 s at 10 Hz is 8 steps; Python's
-    ``round`` would give banker's rounding) and is robust to floating-point error in the
-    quotient (``0.6 / 0.1`` is 5.999..., which is 6 steps).
-    """
-    tau = _as_real("tau", tau)
-    sample_period = _as_real("sample_period", sample_period)
-    if not (0.0 < sample_period < math.inf):
-        raise ValueError(f"sample_period must be in (0, inf), got {sample_period!r}")
-    if not (0.0 <= tau < math.inf):
-        raise ValueError(f"tau must be in [0, inf), got {tau!r}")
-    ratio = tau / sample_period
-    if not ratio < 2.0**62:  # also catches an overflow to inf
-        raise ValueError(
-            f"tau / sample_period must be below 2^62 steps, got {tau!r} / {sample_period!r}"
-        )
-    # Slack for the quotient's rounding error (1e-9 relative, at most 1e-3 steps: a relative
-    # slack alone would add whole steps to quotients above 1e9).
-    return math.floor(ratio + 0.5 + min(1e-9 * max(1.0, ratio), 1e-3))
-
-
-# --------------------------------------------------------------------------- closed form
-
-
-def _gain_parts(a: float, rho: float) -> tuple[float, float, float]:
-    """Return ``(k1, k2, u)`` with ``u = sqrt(1 - k2)``, computed without cancellation.
-
-    Fixed point of eq. (6) with sigma_v^2 = 1. From (12b)-(12f) (these steps of the paper are
-    right): ``k1 = sqrt(rho) u`` (22a), ``p2 = k1``, ``p4 = k2``,
-    ``(1-a) p1 + a p2 = p2 / u^2`` and ``q = k2 / (1 - k2)``. Substituting them into eq. (9),
-    ``q = (1-a)((1-a) p1 + a p2) + a(1-a) p2 + a^2 p4``, and multiplying by ``u^2`` gives the
-    quartic
-
-        a^2 u^4 - a(1-a) s u^3 - (1 + a^2) u^2 - (1-a) s u + 1 = 0,    s = sqrt(rho),
-
-    which factors as ``(a u^2 + c u + 1)(a u^2 + c' u + 1)`` with ``c + c' = -(1-a) s`` and
-    ``c c' = -(1+a)^2``. With ``beta = -c' > 0`` the larger root of
-    ``t^2 - (1-a) s t - (1+a)^2 = 0``, the admissible root (in (0, 1]) is the small root of
-    ``a u^2 - beta u + 1 = 0``, ``u = 2 / (beta + sqrt(beta^2 - 4a))``. The other factor has no
-    positive root. Every difference below is rewritten as a sum of positive terms:
-    ``beta = 1 + a + delta`` and ``beta^2 - 4a = (1-a)^2 + 2(1+a) delta + delta^2``.
-    """
-    s = math.sqrt(rho)
-    x = (1.0 - a) * s
-    two_b = 2.0 * (1.0 + a)
-    root = math.hypot(x, two_b)
-    delta = 0.5 * (x + x * (x / (root + two_b)))  # beta - (1 + a) >= 0, no overflow
-    disc = math.sqrt((1.0 - a) ** 2 + delta * (two_b + delta))  # sqrt(beta^2 - 4a)
-    denom = 1.0 + a + delta + disc  # beta + sqrt(beta^2 - 4a)
-    u = 2.0 / denom
-    # 1 - u = (beta + disc - 2) / denom, with beta + disc - 2 written without cancellation.
-    one_minus_u = (delta + delta * (two_b + delta) / (disc + (1.0 - a))) / denom
-    k2 = one_minus_u * (1.0 + u)
-    return s * u, k2, u
-
-
-def steady_state_gain(a: float, noise_ratio: float) -> tuple[float, float]:
-    """Steady-state Kalman gain ``(k1, k2)``: the fixed point of the Riccati recursion (6).
-
-    Closed form, no iteration (derivation in :func:`_gain_parts`); ``k1 = sqrt(rho (1 - k2))``
-    (eq. 22a) holds. It depends on ``a`` and ``noise_ratio`` = sigma_w^2/sigma_v^2 only.
-    Example (the paper's Fig. 6 case): ``steady_state_gain(0.9, 1.0)`` is
-    ``(0.832120..., 0.307576...)``.
-
-    Raises:
-        ValueError: ``a`` outside [0, 1) or ``noise_ratio`` outside (0, inf).
-    """
-    k1, k2, _ = _gain_parts(validate_a(a), validate_noise_ratio(noise_ratio))
-    return k1, k2
-
-
-def steady_state_covariance(
-    a: float, noise_ratio: float, sigma_v2: float = 1.0
-) -> FloatArray:
-    """Posterior state covariance ``P`` of eq. (6c) at the fixed point, as a 2x2 array.
-
-    With sigma_v^2 = 1: ``p4 = k2`` (23c, correct), ``p2 = p3 = k1`` (and not (23b)), and
-
-        p1 = k1 (1/(1 - k2) - a) / (1 - a) = k1 (1 + a k2 / (1 - a)) / (1 - k2),
-
-    which replaces the paper's (23a). The whole matrix scales with ``sigma_v2``.
-    """
-    a = validate_a(a)
-    rho = validate_noise_ratio(noise_ratio)
-    sv2 = _as_real("sigma_v2", sigma_v2)
-    if not (0.0 < sv2 < math.inf):
-        raise ValueError(f"sigma_v2 must be in (0, inf), got {sigma_v2!r}")
-    k1, k2, u = _gain_parts(a, rho)
-    p1 = k1 * (1.0 + a * k2 / (1.0 - a)) / (u * u)
-    cov = [[sv2 * p1, sv2 * k1], [sv2 * k1, sv2 * k2]]  # Python floats: no overflow warning
-    if not all(math.isfinite(v) for row in cov for v in row):
-        raise ValueError(f"sigma_v2 {sigma_v2!r} is too large: the covariance overflows")
-    return np.array(cov, dtype=np.float64)
-
-
-def innovation_variance(a: float, noise_ratio: float, sigma_v2: float = 1.0) -> float:
-    """Steady-state innovation variance ``C P^- C^T + r = sigma_v2 / (1 - k2)`` (eq. 12f)."""
-    a = validate_a(a)
-    rho = validate_noise_ratio(noise_ratio)
-    sv2 = _as_real("sigma_v2", sigma_v2)
-    if not (0.0 < sv2 < math.inf):
-        raise ValueError(f"sigma_v2 must be in (0, inf), got {sigma_v2!r}")
-    _, _, u = _gain_parts(a, rho)
-    s = sv2 / (u * u)
-    if not math.isfinite(s):
-        raise ValueError(f"sigma_v2 {sigma_v2!r} is too large: the variance overflows")
-    return s
 
 
 # --------------------------------------------------------------------------- one step
@@ -282,6 +152,19 @@ def _as_series(name: str, values: npt.ArrayLike) -> FloatArray:
     if arr.ndim != 1:
         raise ValueError(f"{name} must be a 1-D array of numbers, got shape {arr.shape}")
     return arr
+
+
+def _model_and_sensor(
+    model: npt.ArrayLike, sensor: npt.ArrayLike | None
+) -> tuple[FloatArray, FloatArray]:
+    """The inputs of :meth:`DriftObserver.run` as float arrays of one length (no sensor: NaN)."""
+    m = _as_series("model", model)
+    if sensor is None:
+        return m, np.full(m.shape, np.nan)
+    y = _as_series("sensor", sensor)
+    if y.shape != m.shape:
+        raise ValueError(f"sensor must have the model's length {m.size}, got {y.size}")
+    return m, y
 
 
 def _isfinite(x: object) -> bool:
@@ -388,12 +271,12 @@ class DriftObserver:
         self._a = validate_a(a)
         self._d = _validate_delay_steps(delay_steps, self._max_delay)
         self._rho = validate_noise_ratio(noise_ratio)
-        self._initial_drift = _validate_finite("initial_drift", initial_drift)
-        bound = _as_real("drift_bound", drift_bound)
+        self._initial_drift = validate_finite("initial_drift", initial_drift)
+        bound = as_real("drift_bound", drift_bound)
         if not bound > 0.0:
             raise ValueError(f"drift_bound must be in (0, inf], got {drift_bound!r}")
         self._bound = bound
-        self._k1, self._k2, _ = _gain_parts(self._a, self._rho)
+        self._k1, self._k2, _ = gain_parts(self._a, self._rho)
         self._region = safe_region(self._a, self._k1, self._k2)
         self._n = self._max_delay + 1  # ring length: current sample plus max history
         self._buf: list[float] = [0.0] * self._n
@@ -481,7 +364,7 @@ class DriftObserver:
         valid, the delay line is not). Counters are kept.
         """
         if initial_drift is not None:
-            self._theta = _validate_finite("initial_drift", initial_drift)
+            self._theta = validate_finite("initial_drift", initial_drift)
         self._xf = math.nan
         self._u = math.nan
         self._started = False
@@ -504,7 +387,7 @@ class DriftObserver:
             delay_steps, self._max_delay
         )
         new_rho = self._rho if noise_ratio is None else validate_noise_ratio(noise_ratio)
-        k1, k2, _ = _gain_parts(new_a, new_rho)
+        k1, k2, _ = gain_parts(new_a, new_rho)
         region = safe_region(new_a, k1, k2)
         self._a, self._d, self._rho = new_a, new_d, new_rho
         self._k1, self._k2, self._region = k1, k2, region
@@ -593,15 +476,7 @@ class DriftObserver:
         (extreme values, a diverging filter) runs the scalar step instead. Results equal the
         loop's to rounding error, rejected steps included.
         """
-        m = _as_series("model", model)
-        if sensor is None:
-            y = np.full(m.shape, np.nan)
-        else:
-            y = _as_series("sensor", sensor)
-            if y.shape != m.shape:
-                raise ValueError(
-                    f"sensor must have the model's length {m.size}, got {y.size}"
-                )
+        m, y = _model_and_sensor(model, sensor)
         n = m.size
         theta0 = self._theta
         drift_out = np.empty(n)
@@ -610,41 +485,45 @@ class DriftObserver:
             return BatchOutput(drift_out, delayed_out)
 
         valid_m = np.isfinite(m)
-        all_valid = bool(valid_m.all())
         fin_y = np.isfinite(y)
         self.rejected_model += int(n - np.count_nonzero(valid_m))
         if sensor is not None:  # NaN/inf values given count as rejected, like in step()
             self.rejected_sensor += int(np.count_nonzero(valid_m & ~fin_y))
-        if all_valid:
-            mc, yc = m, y
-        else:
-            idx = np.flatnonzero(valid_m)
-            mc, yc = m[idx], y[idx]
-        nc = mc.size
-        if nc == 0:
+        if valid_m.all():
+            self._run_valid(m, y, fin_y, drift_out, delayed_out)
+            return BatchOutput(drift_out, delayed_out)
+        idx = np.flatnonzero(valid_m)
+        if idx.size == 0:
             drift_out.fill(self._theta)
             return BatchOutput(drift_out, delayed_out)
-        has_y = fin_y if all_valid else fin_y[idx]
-        theta_c = drift_out if all_valid else np.empty(nc)
+        theta_c = np.empty(idx.size)
+        delayed_c = np.full(idx.size, np.nan)
+        self._run_valid(m[idx], y[idx], fin_y[idx], theta_c, delayed_c)
+        delayed_out[idx] = delayed_c
+        # Skipped steps report theta-hat after the latest processed step.
+        latest = np.cumsum(valid_m) - 1  # index into the compacted arrays
+        theta_before = theta_c[np.maximum(latest, 0)]
+        drift_out[:] = np.where(latest >= 0, theta_before, theta0)
+        return BatchOutput(drift_out, delayed_out)
+
+    def _run_valid(
+        self, mc: FloatArray, yc: FloatArray, has_y: npt.NDArray[np.bool_],
+        theta_c: FloatArray, delayed_c: FloatArray,
+    ) -> None:
+        """:meth:`run` on the steps with a finite model value ``mc`` (at least one): theta-hat
+        into ``theta_c``, ``u_k`` into ``delayed_c`` (NaN-filled; stays NaN where rejected);
+        the counters of these steps."""
+        nc = mc.size
         # Steps before a safe start are rejected (they keep nothing, as in step()).
         first = 0 if self._started else self._start_from(mc, yc)
         rejected: list[int] = list(range(first))
         theta_c[:first] = self._theta
-        delayed_c = delayed_out if all_valid else np.full(nc, np.nan)
         if first < nc:
             self._filter(mc[first:], yc[first:], has_y[first:], theta_c[first:],
                          delayed_c[first:], rejected, first)
         self.steps += nc
         self.rejected_steps += len(rejected)
         self.updates += int(np.count_nonzero(has_y)) - int(np.count_nonzero(has_y[rejected]))
-
-        if not all_valid:
-            delayed_out[idx] = delayed_c
-            # Skipped steps report theta-hat after the latest processed step.
-            latest = np.cumsum(valid_m) - 1  # index into the compacted arrays
-            theta_before = theta_c[np.maximum(latest, 0)]
-            drift_out[:] = np.where(latest >= 0, theta_before, theta0)
-        return BatchOutput(drift_out, delayed_out)
 
     def _start_from(self, mc: FloatArray, yc: FloatArray) -> int:
         """Start at the first of the model/sensor pairs that allows it; its index (or the
