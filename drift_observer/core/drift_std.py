@@ -82,8 +82,13 @@ import numpy as np
 import numpy.typing as npt
 
 from ._iir import lfilter
-from .estimator import steady_state_covariance, steady_state_gain, validate_a, validate_noise_ratio
-from .units import FloatArray
+from .steady_state import (
+    steady_state_covariance,
+    steady_state_gain,
+    validate_a,
+    validate_noise_ratio,
+)
+from .units import FloatArray, Int64Array
 
 __all__ = ["DEFAULT_WINDOW", "LAGS", "DriftStd", "als_weights", "validate_window"]
 
@@ -329,28 +334,53 @@ class DriftStd:
         if n == 0:
             return np.empty(0)
         if n <= 16:
-            few = np.empty(n)
-            th_prev = theta_before
-            for i, (th, up) in enumerate(zip(theta.tolist(), updated.tolist())):
-                few[i] = self.step(th_prev, th, bool(up))
-                th_prev = th
-            return few
-        alpha, beta = self._alpha, 1.0 - self._alpha
+            return self._run_steps(theta_before, theta, updated)
         upd = np.asarray(updated, dtype=bool)
         prev = np.concatenate(([theta_before], theta[:-1]))
         e_all = (theta - prev) / self._k1
-        # Run of consecutive updates ending at each step (continuing the previous call's).
+        run, ext, comp = self._runs_and_history(upd, e_all)
+        ci = np.flatnonzero(comp)
+        zv, zr = self._lag_products(ext, ci, ext.size - n)
+        ui = np.flatnonzero(upd)
+        es = e_all[ui]
+        sums = self._sums(zv, zr, es, int(ci.size), int(ui.size))
+        r_hat, var = self._estimates(sums, comp, upd, int(ci.size), int(ui.size))
+        excess, x = self._gap_excess(upd, r_hat, var)
+        out: FloatArray = np.sqrt(var + excess)
+        self._write_back(sums, int(ci.size), int(ui.size), x, int(run[-1]), ext, float(out[-1]))
+        return out
+
+    def _run_steps(self, theta_before: float, theta: FloatArray,
+                   updated: npt.NDArray[np.bool_]) -> FloatArray:
+        """:meth:`run` as a loop of :meth:`step` (for a few steps, where it is faster)."""
+        few = np.empty(theta.size)
+        th_prev = theta_before
+        for i, (th, up) in enumerate(zip(theta.tolist(), updated.tolist())):
+            few[i] = self.step(th_prev, th, bool(up))
+            th_prev = th
+        return few
+
+    def _runs_and_history(
+        self, upd: npt.NDArray[np.bool_], e_all: FloatArray,
+    ) -> tuple[Int64Array, FloatArray, npt.NDArray[np.bool_]]:
+        """Per step: the run of consecutive updates ending there (continuing the previous
+        call's), the innovations with the previous call's history in front (for the lag
+        products), and whether the step completes a lag product after the warm-up."""
+        n = upd.size
         idx = np.arange(n)
         last_gap = np.maximum.accumulate(np.where(~upd, idx, -1))
         run = np.where(last_gap >= 0, idx - last_gap, idx + 1 + self._run)
         run = np.where(upd, run, 0)
-        # Innovations with the previous call's history in front (for the lag products).
         hist = list(self._hist)
         ext = np.concatenate((np.asarray(hist, dtype=np.float64), np.where(upd, e_all, 0.0)))
-        off = len(hist)
         n_upd = self._updates + np.cumsum(upd)  # innovations so far, at each step
         comp = (run > LAGS) & (n_upd > self._warm)
-        ci = np.flatnonzero(comp)
+        return run, ext, comp
+
+    def _lag_products(self, ext: FloatArray, ci: Int64Array,
+                      off: int) -> tuple[FloatArray, FloatArray]:
+        """The weighted lag products of the variance and noise fits at the complete steps
+        ``ci`` (``off``: the history in front of ``ext``)."""
         zv = np.zeros(ci.size)
         zr = np.zeros(ci.size)
         if ci.size:
@@ -359,33 +389,51 @@ class DriftStd:
                 p = ec * ext[ci + off - j]
                 zv += self._wl[j] * p
                 zr += self._mrl[j] * p
-        ui = np.flatnonzero(upd)
-        es = e_all[ui]
-        # Exponentially weighted sums (lfilter continues from the previous state).
+        return zv, zr
+
+    def _sums(self, zv: FloatArray, zr: FloatArray, es: FloatArray, nc: int,
+              nu: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Exponentially weighted sums (lfilter continues from the previous state): of the
+        ``nc`` lag products and of the ``nu`` squared innovations ``es``."""
+        alpha, beta = self._alpha, 1.0 - self._alpha
         fb, fa = [alpha], [1.0, -beta]
-        num_v = lfilter(fb, fa, zv, zi=[beta * self._num_v])[0] if ci.size else zv
-        num_r = lfilter(fb, fa, zr, zi=[beta * self._num_r])[0] if ci.size else zr
-        den = lfilter(fb, fa, np.ones(ci.size), zi=[beta * self._den])[0] if ci.size else zv
-        num_s = lfilter(fb, fa, es * es, zi=[beta * self._num_s])[0] if ui.size else es
-        den_s = lfilter(fb, fa, np.ones(ui.size), zi=[beta * self._den_s])[0] if ui.size else es
-        # Hold each sum from its last sample to every step.
+        num_v = lfilter(fb, fa, zv, zi=[beta * self._num_v])[0] if nc else zv
+        num_r = lfilter(fb, fa, zr, zi=[beta * self._num_r])[0] if nc else zr
+        den = lfilter(fb, fa, np.ones(nc), zi=[beta * self._den])[0] if nc else zv
+        num_s = lfilter(fb, fa, es * es, zi=[beta * self._num_s])[0] if nu else es
+        den_s = lfilter(fb, fa, np.ones(nu), zi=[beta * self._den_s])[0] if nu else es
+        return num_v, num_r, den, num_s, den_s
+
+    def _estimates(
+        self, sums: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
+        comp: npt.NDArray[np.bool_], upd: npt.NDArray[np.bool_], nc: int, nu: int,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Per step: the sensor noise variance and θ̂'s variance (the fit, or the eq. 6c
+        start value before it), each sum held from its last sample."""
+        num_v, num_r, den, num_s, den_s = sums
         pos_c = np.cumsum(comp) - 1  # index into the complete samples, -1 = none yet
         pos_u = np.cumsum(upd) - 1
         complete = self._complete + pos_c + 1
-        nv = np.where(pos_c >= 0, num_v[np.maximum(pos_c, 0)] if ci.size else 0.0, self._num_v)
-        nr = np.where(pos_c >= 0, num_r[np.maximum(pos_c, 0)] if ci.size else 0.0, self._num_r)
-        dn = np.where(pos_c >= 0, den[np.maximum(pos_c, 0)] if ci.size else 0.0, self._den)
-        ns = np.where(pos_u >= 0, num_s[np.maximum(pos_u, 0)] if ui.size else 0.0, self._num_s)
-        ds = np.where(pos_u >= 0, den_s[np.maximum(pos_u, 0)] if ui.size else 0.0, self._den_s)
+        nv = np.where(pos_c >= 0, num_v[np.maximum(pos_c, 0)] if nc else 0.0, self._num_v)
+        nr = np.where(pos_c >= 0, num_r[np.maximum(pos_c, 0)] if nc else 0.0, self._num_r)
+        dn = np.where(pos_c >= 0, den[np.maximum(pos_c, 0)] if nc else 0.0, self._den)
+        ns = np.where(pos_u >= 0, num_s[np.maximum(pos_u, 0)] if nu else 0.0, self._num_s)
+        ds = np.where(pos_u >= 0, den_s[np.maximum(pos_u, 0)] if nu else 0.0, self._den_s)
         fitted = complete >= self._min
         with np.errstate(divide="ignore", invalid="ignore"):
             r_fit = np.maximum(nr / dn, 0.0)
             v_fit = np.maximum(nv / dn, self._gr * r_fit)
             s2 = ns / ds * (1.0 - self._k2)
         have_s = ds > 0.0
-        r_hat = np.where(fitted, r_fit, np.where(have_s, s2, np.nan))
-        var = np.where(fitted, v_fit, np.where(have_s, self._p1 * s2, np.nan))
-        # Gap excess: a loop only where it is non-zero (gaps and the decay after them).
+        r_hat: FloatArray = np.where(fitted, r_fit, np.where(have_s, s2, np.nan))
+        var: FloatArray = np.where(fitted, v_fit, np.where(have_s, self._p1 * s2, np.nan))
+        return r_hat, var
+
+    def _gap_excess(self, upd: npt.NDArray[np.bool_], r_hat: FloatArray,
+                    var: FloatArray) -> tuple[FloatArray, float]:
+        """The variance θ̂ gains in sensor gaps, per step, and its value after the last: a
+        loop only where it is non-zero (gaps and the decay after them)."""
+        n = upd.size
         excess = np.zeros(n)
         x = self._excess
         gaps = np.flatnonzero(~upd)
@@ -410,20 +458,25 @@ class DriftStd:
                 x = 0.0
             excess[i] = x
             i += 1
-        out: FloatArray = np.sqrt(var + excess)
-        # Write back the state the loop would leave.
-        if ci.size:
+        return excess, x
+
+    def _write_back(
+        self, sums: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
+        nc: int, nu: int, excess: float, run: int, ext: FloatArray, value: float,
+    ) -> None:
+        """Leave the state as the loop of :meth:`step` would."""
+        num_v, num_r, den, num_s, den_s = sums
+        if nc:
             self._num_v, self._num_r, self._den = float(num_v[-1]), float(num_r[-1]), float(den[-1])
-            self._complete += int(ci.size)
-        if ui.size:
+            self._complete += nc
+        if nu:
             self._num_s, self._den_s = float(num_s[-1]), float(den_s[-1])
-            self._updates += int(ui.size)
-        self._excess = x
-        self._run = int(run[-1])
+            self._updates += nu
+        self._excess = excess
+        self._run = run
         keep = min(self._run, LAGS + 1)
         self._hist = deque(ext[ext.size - keep:].tolist() if keep else [], maxlen=LAGS + 1)
-        self._value = float(out[-1])
-        return out
+        self._value = value
 
     # ----------------------------------------------------------------- checkpoints
 

@@ -14,7 +14,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-from .drift_map import (
+from .drift_std import LAGS
+from .map_settings import (
     DEFAULT_FUEL_BREAKPOINTS,
     DEFAULT_SPEED_BREAKPOINTS,
     VAR_MAX,
@@ -22,9 +23,8 @@ from .drift_map import (
     MapSettings,
     validate_breakpoints,
 )
-from .drift_std import LAGS
-from .estimator import tau_to_steps
 from .sampling import VALID_RANGE
+from .steady_state import tau_to_steps
 
 __all__ = [
     "AUTOSTART_PARAM",
