@@ -1,17 +1,24 @@
-"""The package's error types: one small hierarchy, mapped to exit codes by :mod:`cli`.
+"""The package's error types: a small hierarchy whose instances carry their exit code.
 
-Library code raises :class:`DriftObserverError` subclasses with a one-line message that
-names the input (a file, a parameter) and the reason; it never mentions command-line flags.
-:mod:`drift_observer.cli` turns them into one line on stderr and a non-zero exit. Anything
-else that escapes is a bug and keeps its traceback.
+This module only defines the classes (standard library only, so :mod:`drift_observer.cli`
+can import it before anything heavy). Each error's message is the one line a user reads; its
+:attr:`~DriftObserverError.exit_code` (1 unless given) is what the command returns:
+:func:`drift_observer.cli.main` prints ``drift-observer COMMAND: error: MESSAGE`` on stderr
+and returns it (the node's own entry point, ``drift_observer_node``, does the same for a
+:class:`CliError`). ``cli`` reports a plain ``ValueError`` or ``OSError`` the same way with
+exit 1; anything else keeps its traceback.
 
-* :class:`InputError`: bad input data, file or argument value (exit 1). Also a
+* :class:`DriftObserverError`: the base of every error the package raises on purpose.
+* :class:`InputError`: bad input, a value out of its domain, a missing file. Also a
   ``ValueError``, so the estimator's argument checks (documented as ``ValueError``) and these
-  are caught alike.
+  are caught alike. Modules derive their own (``tune.TuningError``, ``identify``'s,
+  ``persistence.StateFileBusy``, ``safe_read.FileMissing``, ...).
 * :class:`FileFormatError` (an :class:`InputError`): a file that cannot be read as what it
-  should be (bag, recording, map, params file). The bag layer's ``BagError`` derives from it.
-* :class:`OutputError`: an output that may not or cannot be written (exit 1).
-* :class:`CliError`: a usage failure of the command line itself, with its own exit code.
+  should be (bag, recording, map, params file); ``bags.BagError``,
+  ``recording.RecordingError`` and ``safe_read``'s file-type errors derive from it.
+* :class:`OutputError`: an output that may not or cannot be written.
+* :class:`CliError`: a failure of a command as invoked (a bad argument, ROS arguments, a
+  parameter the remote node rejects), usually with its own exit code (2 for usage).
 """
 
 from __future__ import annotations

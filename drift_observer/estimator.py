@@ -1,6 +1,7 @@
-"""Public import path of the estimator (DESIGN §4): ``from drift_observer.estimator import ...``.
+"""Public import path of the estimator: ``from drift_observer.estimator import ...``.
 
-The implementation lives in :mod:`drift_observer.core.estimator`.
+The implementation lives in :mod:`drift_observer.core.estimator` (the streaming filter) and
+:mod:`drift_observer.core.steady_state` (the closed-form gain and covariance of eq. 6).
 """
 
 from .core.estimator import (

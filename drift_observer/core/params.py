@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -42,6 +43,7 @@ __all__ = [
     "PARAMS",
     "QOS_PARAM",
     "READ_ONLY",
+    "RETIRED",
     "SPECS",
     "Bounds",
     "ParamSpec",
@@ -64,7 +66,7 @@ DRIFT_STD_MAX_STEPS = 10_000_000
 #: Most breakpoints per axis of the drift map (a 100 x 100 map checkpoints in ~1 MB).
 MAX_BREAKPOINTS = 100
 
-# The numerical domain of a and noise_ratio (docs/node.md#numerical-domain). DESIGN §2's
+# The numerical domain of a and noise_ratio (docs/node.md#numerical-domain). The paper's
 # mathematical domain is 0 <= a < 1, rho > 0; in double precision the observer needs
 # margins, and these bounds are where it keeps every guarantee (test_params_domain.py checks
 # them against DARE in 80-digit arithmetic):
@@ -271,6 +273,17 @@ PARAMS: tuple[ParamSpec, ...] = (
 
 SPECS = {p.name: p for p in PARAMS}
 
+#: Retired parameters and what replaces them: still accepted (older params files load) and
+#: without effect since 0.3; setting one to a value other than its current one warns with a
+#: ``DeprecationWarning`` (the node passes every parameter, so the mere presence of the name
+#: cannot be the sign).
+RETIRED = {
+    "drift_map.steady_tol": "drift_map.measurement_var (the map learns from the sensor's "
+                            "innovation, without steadiness gating)",
+    "drift_map.settle_tol": "drift_map.process_var (the map has no settling window; its "
+                            "memory is sqrt(measurement_var / process_var) steps)",
+}
+
 
 def field_name(name: str) -> str:
     """The :class:`Params` field of a parameter (``drift_map.enabled`` ->
@@ -399,6 +412,10 @@ class Params:
         if unknown:
             raise ValueError(f"unknown parameter(s): {', '.join(unknown)}")
         clean = {field_name(name): _clean(SPECS[name], value) for name, value in changes.items()}
+        for name in sorted(RETIRED.keys() & changes.keys()):
+            if clean[field_name(name)] != self.value(name):
+                warnings.warn(f"{name} is deprecated and has no effect; use {RETIRED[name]}",
+                              DeprecationWarning, stacklevel=3)
         new = dataclasses.replace(self, **clean)
         new.validate()
         return new

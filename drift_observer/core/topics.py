@@ -1,7 +1,7 @@
 """The one table of topics: names (relative, so namespaces and remaps apply), types, units.
 
 Every module that names a topic takes it from here: the node, replay, synth, play, plot,
-identify, tune, the demo and the MDF/CSV converters (DESIGN §5, §8).
+identify, tune, the demo and the MDF/CSV converters (docs/node.md).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Unit names as bench software writes them, and whether a channel's unit is a topic's.
 
 The package's topics carry fixed units (:mod:`.topics`): ppm for NOx, rpm for
-``engine/speed``, mg/stroke for ``engine/fuel_mass`` (DESIGN §8). Test-bench software spells
+``engine/speed``, mg/stroke for ``engine/fuel_mass`` (docs/drift-map.md). Test-bench software spells
 them in many ways: AVL PUMA, ETAS INCA/MDA, Vector CANape and the German-language benches
 write engine speed as ``1/min``, ``U/min`` (Umdrehungen pro Minute), ``min^-1`` or ``rpm``, and
 the injected fuel mass per working cycle and cylinder as ``mg/Hub`` (Hub: stroke),

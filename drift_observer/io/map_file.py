@@ -1,4 +1,4 @@
-"""Drift map files (DESIGN §8): ``replay --map-out`` / ``--map-in`` and the node's
+"""Drift map files (docs/drift-map.md): ``replay --map-out`` / ``--map-in`` and the node's
 ``drift_map.file``, read through :mod:`safe_read` and written atomically.
 
 The map itself (:class:`~drift_observer.core.drift_map.DriftMap`, its ``to_dict`` /
@@ -27,7 +27,7 @@ __all__ = ["WHAT", "load_map", "load_map_yaml", "map_yaml_text", "save_map_yaml"
 #: How messages name a map file.
 WHAT = "map file"
 #: The first line of every map file this package writes.
-HEADER = "# drift_observer operating-point drift map (DESIGN.md §8)\n"
+HEADER = "# drift_observer operating-point drift map (docs/drift-map.md)\n"
 
 
 def map_yaml_text(drift_map: DriftMap) -> str:
