@@ -243,8 +243,6 @@ RULES = {
 #: its rule (so the list only shrinks). Entries are the breach without line numbers.
 KNOWN: dict[str, set[str]] = {
     "module over 700 lines": {
-        "drift_observer.core.drift_map",
-        "drift_observer.core.estimator",
         "drift_observer.io._mcap_codec",
         "drift_observer.io.bags",
         "drift_observer.ros.node",
@@ -252,11 +250,6 @@ KNOWN: dict[str, set[str]] = {
         "drift_observer.tools.replay",
     },
     "function over 60 lines": {
-        "drift_observer.core.drift_map _learn_block",
-        "drift_observer.core.drift_map from_dict",
-        "drift_observer.core.drift_map run",
-        "drift_observer.core.drift_std run",
-        "drift_observer.core.estimator run",
         "drift_observer.demo _record_live",
         "drift_observer.demo run",
         "drift_observer.io._mcap_codec _salvage",
@@ -284,20 +277,7 @@ KNOWN: dict[str, set[str]] = {
         "drift_observer.ros.managed takes drift_observer.ros.node._override_type_error",
         "drift_observer.ros.record takes drift_observer.ros.node._take_pending",
     },
-    "private attribute of another class": {
-        "drift_observer.core.drift_map drift_map._size",
-        "drift_observer.core.drift_map drift_map._val",
-        "drift_observer.core.drift_map m._cnt",
-        "drift_observer.core.drift_map m._interpolate",
-        "drift_observer.core.drift_map m._now",
-        "drift_observer.core.drift_map m._settings",
-        "drift_observer.core.drift_map m._size",
-        "drift_observer.core.drift_map m._t",
-        "drift_observer.core.drift_map m._val",
-        "drift_observer.core.drift_map m._var",
-        "drift_observer.core.drift_map self._map._size",
-        "drift_observer.core.drift_map self._map._val",
-    },
+    "private attribute of another class": set(),
 }
 
 
