@@ -28,7 +28,7 @@ import numpy.typing as npt
 
 from .units import FloatArray
 
-__all__ = ["BLOCK", "first_order", "lfilter"]
+__all__ = ["BLOCK", "lfilter"]
 
 #: Block length of the Toeplitz products.
 BLOCK = 16
@@ -57,12 +57,6 @@ def _scan(h: FloatArray, c: float) -> FloatArray:
     carry = np.concatenate(([0.0], ends[:-1]))  # y just before each block
     r += carry[:, None] * powers[1:][None, :]
     y: FloatArray = r.reshape(-1)[:n]
-    return y
-
-
-def first_order(b0: float, c: float, x: npt.ArrayLike, zi: float = 0.0) -> FloatArray:
-    """``y_k = b0 x_k + c y_{k-1}``, with ``c y_{-1} = zi`` (see the module docstring)."""
-    y, _ = _filter(b0, c, np.asarray(x, dtype=np.float64), zi)
     return y
 
 

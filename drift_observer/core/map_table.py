@@ -48,7 +48,7 @@ a Kalman filter over the whole table whose covariance is kept diagonal, so each 
 its own variance, its gain is its own variance times its own interpolation weight over the
 shared innovation variance, and a step costs a few multiplications on the (at most) four active
 nodes instead of ``O((N M)^2)``. The learner applies it to blocks of sensor samples through the
-sensor's lag (docs/mathematics.md).
+sensor's lag (:class:`~.map_learner.MapLearner`, docs/drift-map.md).
 
 The innovation is that of the interpolated value, not of each node: a neighbour of the point
 with a small weight and a large (aged) variance is only corrected by what the table mispredicts,

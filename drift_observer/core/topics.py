@@ -31,7 +31,6 @@ __all__ = [
     "Topic",
     "find_topic",
     "is_topic_name",
-    "unit_of",
 ]
 
 FLOAT64 = "std_msgs/msg/Float64"
@@ -92,12 +91,6 @@ def find_topic(topic: str) -> Topic | None:
         if name == t.name or name.endswith("/" + t.name):
             return t
     return None
-
-
-def unit_of(topic: str) -> str:
-    """The unit of a package topic (``x``, ``/x``, ``/ns/x`` alike); ``""`` if unknown."""
-    t = find_topic(topic)
-    return t.unit if t is not None else ""
 
 
 _TOPIC_NAME = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)+")
