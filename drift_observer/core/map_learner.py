@@ -76,6 +76,10 @@ class MapLearner:
         θ_A <- θ_A + J⁻¹ Gᵀ e / r                                                      (B2)
         p_A <- diag(J⁻¹)                          covariance kept diagonal (SKF)       (B3)
 
+    The unknowns are the active nodes plus the block's common offset ``c`` (prior variance
+    ``n q_w``, its row the row's whole weight ``Σ g_k``), which is then added to every learned
+    node (B4): a drift common to all points (ageing) moves the nodes not visited too.
+
     (B1)-(B3) are the exact Kalman update of the block's measurements taken together from a
     diagonal prior; keeping only the diagonal afterwards is the simplified Kalman filter of
     Guardiola et al. 2013 (each node carries its own variance), the variance cap ``p_max`` and the
