@@ -51,9 +51,10 @@ def _german(src: Path, dst: Path) -> None:
         cells = line.split(",")
         if not topics:  # the header
             topics = cells
-            cells = ["Zeit"] + [GERMAN[c] for c in cells[1:]]
+            cells = ["Zeit"] + [GERMAN[c.removeprefix("/")] for c in cells[1:]]
         elif cells[0] == "s":  # the units row
-            cells = ["s"] + [GERMAN_UNITS.get(t, u) for t, u in zip(topics[1:], cells[1:])]
+            cells = ["s"] + [GERMAN_UNITS.get(t.removeprefix("/"), u)
+                           for t, u in zip(topics[1:], cells[1:])]
         else:
             cells = [c.replace(".", ",") for c in cells]
         out.append(";".join(cells))
@@ -184,8 +185,8 @@ def test_export_same_for_every_format(recordings: dict[str, tuple[Path, list[str
         lines = out.read_text().splitlines()
         assert lines[0].startswith("# drift_observer export of bag")  # names its input
         bodies[fmt] = lines[1:]
-    assert bodies["bag"][1].split(",") == ["time", "nox/model", "nox/sensor", "engine/speed",
-                                           "engine/fuel_mass", "nox/truth", "nox/true_drift"]
+    assert bodies["bag"][1].split(",") == ["time", "/nox/model", "/nox/sensor", "/engine/speed",
+                                           "/engine/fuel_mass", "/nox/truth", "/nox/true_drift"]
     for fmt in FORMATS[1:]:
         units = bodies[fmt][2]
         if fmt == "csv_de":  # the recording's own units are kept, as convert keeps them
@@ -208,15 +209,15 @@ def test_export_convert_round_trip_carries_every_float64_topic(
         float64 = sorted(t for t in b.float64_topics() if b.topics[t].count)
         want = {t: b.series(t) for t in float64}
         other = sorted(set(b.topics) - set(b.float64_topics()))
-    assert {"nox/estimate", "nox/drift", "nox/estimate_aligned", "nox/drift_std",
-            "nox/estimate_map"} <= set(float64)
-    assert other == ["nox/drift_map"]
+    assert {"/nox/estimate", "/nox/drift", "/nox/estimate_aligned", "/nox/drift_std",
+            "/nox/estimate_map"} <= set(float64)
+    assert other == ["/nox/drift_map"]
     for fmt in ("mf4", "csv"):
         exported = tmp_path / f"replayed.{fmt}"
         rc, text, _ = _run(capsys, "export", str(replayed), str(exported))
         assert rc == 0
         # What export leaves out is said, with why.
-        assert ("not exported: nox/drift_map (std_msgs/msg/Float64MultiArray, not "
+        assert ("not exported: /nox/drift_map (std_msgs/msg/Float64MultiArray, not "
                 "std_msgs/msg/Float64)") in text
         back = tmp_path / f"back_{fmt}"
         rc, text, err = _run(capsys, "convert", str(exported), str(back), "--json")
@@ -242,8 +243,8 @@ def test_convert_says_which_channels_it_left_out(tmp_path: Path,
     # nox/model is fed by --model: the channel named nox/model is not converted, and said so
     assert "channel 'nox/model@2' not converted: its topic nox/model is fed by a channel " \
            "option" in err
-    assert set(doc["topics"]) == {"nox/model", "nox/sensor", "nox/estimate"}
-    assert doc["topics"]["nox/model"]["channel"] == "NOx_other"
+    assert set(doc["topics"]) == {"/nox/model", "/nox/sensor", "/nox/estimate"}
+    assert doc["topics"]["/nox/model"]["channel"] == "NOx_other"
     assert doc["skipped_channels"] == 2  # nox/model (the channel) and lambda
     np.testing.assert_array_equal(read_series(tmp_path / "b", "nox/estimate").values,
                                   [5.0, 5.5])
@@ -417,3 +418,61 @@ def test_bad_channel_options_on_every_reader(recordings: dict[str, tuple[Path, l
             assert "Traceback" not in err
             assert not any(Path(o).exists() for o in outs)
     assert src.read_bytes() == before
+
+
+# ----------------------------------------------------------------------------- the registry
+
+
+def test_the_registry_names_every_format(tmp_path: Path) -> None:
+    """io/formats.py is the one owner of which reader opens which path: its names are fleet's
+    ``format`` column, and fleet finds exactly the files it claims."""
+    from drift_observer.io import formats
+    from drift_observer.tools.fleet import discover
+
+    bag = tmp_path / "bench"
+    bag.mkdir()
+    (bag / "metadata.yaml").write_text("{}\n")
+    names = {"bench": "rosbag2", "x.mcap": "mcap", "a.mf4": "MDF4", "b.MDF": "MDF",
+             "c.dat": "MDF", "d.csv": "CSV", "e.tsv": "CSV", "f.TXT": "CSV"}
+    for name in names:
+        if name != "bench":
+            (tmp_path / name).write_bytes(b"")
+    (tmp_path / "notes.md").write_text("not a recording")
+    assert {n: formats.format_of(tmp_path / n) for n in names} == names
+    assert formats.find_format(tmp_path / "notes.md") is None
+    with pytest.raises(formats.UnknownFormatError, match=r"notes\.md: not a known input format"):
+        formats.format_of(tmp_path / "notes.md")
+    _, items = discover([tmp_path])
+    assert {i.name: i.format for i in items} == names
+    assert [n for n in names if formats.is_recording_path(tmp_path / n)] == [
+        "a.mf4", "b.MDF", "c.dat", "d.csv", "e.tsv", "f.TXT"]
+    # A directory is a bag whatever its name; judged by the name alone it is the name's.
+    (tmp_path / "odd.csv").mkdir()
+    assert formats.format_of(tmp_path / "odd.csv") == "rosbag2"
+    assert formats.format_of(tmp_path / "odd.csv", is_dir=False) == "CSV"
+
+
+def test_a_registered_format_is_read_by_every_tool(
+        recordings: dict[str, tuple[Path, list[str]]], tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """Adding a format is one registry entry: convert and the tools (tools/inputs.py) then
+    read it, so neither dispatches on its own."""
+    from drift_observer.io import formats
+    from drift_observer.io.csv_table import open_csv
+
+    monkeypatch.setattr(formats, "FORMATS", list(formats.FORMATS))
+    src = tmp_path / "bench.bench"
+    src.write_bytes(recordings["csv"][0].read_bytes())
+    assert not formats.is_recording_path(src)
+    formats.register(formats.InputFormat("bench table", "recording", suffixes=(".bench",),
+                                         opener=lambda p, csv: open_csv(p, csv)))
+    with pytest.raises(ValueError, match="registered already"):
+        formats.register(formats.InputFormat("CSV", "recording", opener=open_csv))
+    assert formats.format_of(src) == "bench table"
+    rc, out, _ = _run(capsys, "convert", str(src), str(tmp_path / "b.mcap"), "--json")
+    assert rc == 0 and _json(out)["format"] == "CSV"
+    want = read_series(tmp_path / "b.mcap", "nox/model")
+    rc, _, err = _run(capsys, "replay", str(src), str(tmp_path / "r"))
+    assert rc == 0, err
+    got = read_series(tmp_path / "r", "nox/model")
+    assert np.array_equal(got.t_ns, want.t_ns) and np.array_equal(got.values, want.values)

@@ -243,8 +243,6 @@ RULES = {
 #: its rule (so the list only shrinks). Entries are the breach without line numbers.
 KNOWN: dict[str, set[str]] = {
     "module over 700 lines": {
-        "drift_observer.io._mcap_codec",
-        "drift_observer.io.bags",
         "drift_observer.ros.node",
         "drift_observer.tools.fleet",
         "drift_observer.tools.replay",
@@ -252,13 +250,8 @@ KNOWN: dict[str, set[str]] = {
     "function over 60 lines": {
         "drift_observer.demo _record_live",
         "drift_observer.demo run",
-        "drift_observer.io._mcap_codec _salvage",
-        "drift_observer.io.bags _read_metadata",
-        "drift_observer.io.csv_table _parse",
-        "drift_observer.io.recording risky_pattern",
         "drift_observer.ros.live health",
         "drift_observer.ros.node _configure",
-        "drift_observer.tools.convert convert_recording",
         "drift_observer.tools.fleet run_fleet",
         "drift_observer.tools.plot build_figure",
         "drift_observer.tools.replay replay_bag",
@@ -269,9 +262,6 @@ KNOWN: dict[str, set[str]] = {
         "drift_observer.tools.synth <-> drift_observer.tools.synth_fleet",
     },
     "private name across modules": {
-        "drift_observer.io.live_bag takes drift_observer.io.bags._dump_yaml",
-        "drift_observer.io.live_bag takes drift_observer.io.bags._finish_mcap",
-        "drift_observer.io.live_bag takes drift_observer.io.bags._library",
         "drift_observer.ros.managed takes drift_observer.ros.node._Adapter",
         "drift_observer.ros.managed takes drift_observer.ros.node._NO_PUB_EVENTS",
         "drift_observer.ros.managed takes drift_observer.ros.node._override_type_error",
