@@ -243,30 +243,19 @@ RULES = {
 #: its rule (so the list only shrinks). Entries are the breach without line numbers.
 KNOWN: dict[str, set[str]] = {
     "module over 700 lines": {
-        "drift_observer.ros.node",
         "drift_observer.tools.fleet",
         "drift_observer.tools.replay",
     },
     "function over 60 lines": {
-        "drift_observer.demo _record_live",
-        "drift_observer.demo run",
-        "drift_observer.ros.live health",
-        "drift_observer.ros.node _configure",
         "drift_observer.tools.fleet run_fleet",
         "drift_observer.tools.plot build_figure",
         "drift_observer.tools.replay replay_bag",
         "drift_observer.tools.tune tune_arrays",
     },
     "import circle": {
-        "drift_observer.ros.managed <-> drift_observer.ros.node",
         "drift_observer.tools.synth <-> drift_observer.tools.synth_fleet",
     },
-    "private name across modules": {
-        "drift_observer.ros.managed takes drift_observer.ros.node._Adapter",
-        "drift_observer.ros.managed takes drift_observer.ros.node._NO_PUB_EVENTS",
-        "drift_observer.ros.managed takes drift_observer.ros.node._override_type_error",
-        "drift_observer.ros.record takes drift_observer.ros.node._take_pending",
-    },
+    "private name across modules": set(),
     "private attribute of another class": set(),
 }
 
