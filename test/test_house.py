@@ -243,17 +243,10 @@ RULES = {
 #: its rule (so the list only shrinks). Entries are the breach without line numbers.
 KNOWN: dict[str, set[str]] = {
     "module over 700 lines": {
-        "drift_observer.core.drift_map",
-        "drift_observer.core.estimator",
         "drift_observer.tools.fleet",
         "drift_observer.tools.replay",
     },
     "function over 60 lines": {
-        "drift_observer.core.drift_map _learn_block",
-        "drift_observer.core.drift_map from_dict",
-        "drift_observer.core.drift_map run",
-        "drift_observer.core.drift_std run",
-        "drift_observer.core.estimator run",
         "drift_observer.tools.fleet run_fleet",
         "drift_observer.tools.plot build_figure",
         "drift_observer.tools.replay replay_bag",
@@ -263,20 +256,7 @@ KNOWN: dict[str, set[str]] = {
         "drift_observer.tools.synth <-> drift_observer.tools.synth_fleet",
     },
     "private name across modules": set(),
-    "private attribute of another class": {
-        "drift_observer.core.drift_map drift_map._size",
-        "drift_observer.core.drift_map drift_map._val",
-        "drift_observer.core.drift_map m._cnt",
-        "drift_observer.core.drift_map m._interpolate",
-        "drift_observer.core.drift_map m._now",
-        "drift_observer.core.drift_map m._settings",
-        "drift_observer.core.drift_map m._size",
-        "drift_observer.core.drift_map m._t",
-        "drift_observer.core.drift_map m._val",
-        "drift_observer.core.drift_map m._var",
-        "drift_observer.core.drift_map self._map._size",
-        "drift_observer.core.drift_map self._map._val",
-    },
+    "private attribute of another class": set(),
 }
 
 

@@ -2,7 +2,7 @@
 the name a bag records a topic under, and when two names are the same topic.
 
 Every module that names a topic takes it from here: the node, replay, synth, play, plot,
-identify, tune, the demo and the MDF/CSV converters (DESIGN §5, §8). The node's own names
+identify, tune, the demo and the MDF/CSV converters (docs/node.md). The node's own names
 stay relative (``nox/model``), so a namespace or a remap applies; every bag the package writes
 names its topics fully qualified (:func:`recorded_name`: ``/nox/model``, as ``ros2 bag record``
 does), so a viewer's layout, which takes a channel's topic verbatim, finds them. Readers take
@@ -40,7 +40,6 @@ __all__ = [
     "is_topic_name",
     "recorded_name",
     "same_topic",
-    "unit_of",
 ]
 
 FLOAT64 = "std_msgs/msg/Float64"
@@ -129,12 +128,6 @@ def find_topic(topic: str) -> Topic | None:
         if name.endswith(recorded_name(t.name)):
             return t
     return None
-
-
-def unit_of(topic: str) -> str:
-    """The unit of a package topic (``x``, ``/x``, ``/ns/x`` alike); ``""`` if unknown."""
-    t = find_topic(topic)
-    return t.unit if t is not None else ""
 
 
 _TOPIC_NAME = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)+")
