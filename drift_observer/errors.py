@@ -12,11 +12,29 @@ else that escapes is a bug and keeps its traceback.
   should be (bag, recording, map, params file). The bag layer's ``BagError`` derives from it.
 * :class:`OutputError`: an output that may not or cannot be written (exit 1).
 * :class:`CliError`: a usage failure of the command line itself, with its own exit code.
+* :class:`MissingExtraError`: an optional extra that is not installed (exit 1);
+  :func:`import_extra` is the one way every layer imports an optional library, so the
+  message is always ``WHAT needs LIBRARY: pip install 'drift_observer[EXTRA]'``.
+
+:func:`exception_text` is the one rule for an unexpected exception as one line of text
+(``Type: message``).
 """
 
 from __future__ import annotations
 
-__all__ = ["CliError", "DriftObserverError", "FileFormatError", "InputError", "OutputError"]
+import importlib
+from types import ModuleType
+
+__all__ = [
+    "CliError",
+    "DriftObserverError",
+    "FileFormatError",
+    "InputError",
+    "MissingExtraError",
+    "OutputError",
+    "exception_text",
+    "import_extra",
+]
 
 
 class DriftObserverError(Exception):
@@ -44,3 +62,31 @@ class OutputError(DriftObserverError):
 
 class CliError(DriftObserverError):
     """A user-facing failure of a command: bad argument, rejected parameter, exit code."""
+
+
+class MissingExtraError(DriftObserverError):
+    """An optional extra (``plot``, ``fleet``, ``mdf``) that is not installed."""
+
+
+def import_extra(module: str, extra: str, what: str, library: str | None = None) -> ModuleType:
+    """``module`` imported, or :class:`MissingExtraError` with the one message of a missing
+    extra: ``WHAT needs LIBRARY: pip install 'drift_observer[EXTRA]'``.
+
+    Args:
+        module: the module to import (``matplotlib``, ``distributed``, ``dask``).
+        extra: the name of the extra in setup.py's ``extras_require`` that installs it.
+        what: the feature that needs it, as the message's subject (``plotting``, ``fleet``).
+        library: how the message names the library (default: ``module``).
+    """
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise MissingExtraError(f"{what} needs {library or module}: pip install "
+                                f"'drift_observer[{extra}]'") from None
+
+
+def exception_text(exc: BaseException) -> str:
+    """An unexpected exception as one line: ``Type: message`` (``Type`` alone when it has no
+    message); line breaks of the message become spaces."""
+    text = " ".join(str(exc).splitlines())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__

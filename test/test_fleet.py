@@ -327,8 +327,10 @@ def test_progress_lines_when_piped_and_a_bar_on_a_terminal(fleet: dict[str, Path
     lines = piped.getvalue().splitlines()
     assert len(lines) == 2 and lines[-1].startswith("fleet: 2/2 done, 0 failed, elapsed ")
     assert "ETA" in lines[0] and "\r" not in piped.getvalue()
-    bar = tty.getvalue()
-    assert bar.count("\r") == 2 and "[########################] 2/2 done" in bar
+    assert lines[0].endswith((": benchA/a1.mcap ok", ": benchA/a2.mcap ok")), lines
+    bar = tty.getvalue()  # tqdm's: redrawn in place (\r), once at the start and per task
+    assert bar.count("\r") >= 3 and bar.endswith("\n") and "\n" not in bar[:-1], repr(bar)
+    assert "fleet [" in bar and "] 2/2 done, 0 failed, elapsed " in bar and "ETA" in bar
 
 
 def test_synth_fleet_demo_ages_per_bench_and_fleet_shows_it(client: Any,
@@ -400,9 +402,9 @@ def test_local_cluster_workers_run_without_the_profiler_and_malloc_trim(
         tmp_path: Path) -> None:
     """The command's own cluster: no MALLOC_TRIM_THRESHOLD_ (Dask's default sets 65536) and
     no statistical profiler in the workers (docs/benchmarks.md: both slowed a replay)."""
-    from drift_observer.tools.fleet import _local_client
+    from drift_observer.tools.fleet_cluster import local_client
 
-    with _local_client(1, str(tmp_path)) as c:
+    with local_client(1, str(tmp_path)) as c:
         facts = c.run(lambda: (
             __import__("os").environ.get("MALLOC_TRIM_THRESHOLD_"),
             __import__("os").environ.get("OMP_NUM_THREADS"),
@@ -435,17 +437,17 @@ def test_a_close_that_times_out_does_not_replace_the_signal(monkeypatch: pytest.
     import types
 
     from drift_observer.io.atomic import Terminated
-    from drift_observer.tools import fleet
+    from drift_observer.tools import fleet_cluster
 
     fake = types.SimpleNamespace(LocalCluster=_SlowToClose, Client=_SlowToClose)
-    monkeypatch.setattr(fleet, "_distributed", lambda: fake)
+    monkeypatch.setattr(fleet_cluster, "distributed", lambda: fake)
     for exc in (Terminated(signal.SIGTERM), KeyboardInterrupt()):
         _SlowToClose.closed = 0
-        with pytest.raises(type(exc)), fleet._local_client(1, str(tmp_path)):
+        with pytest.raises(type(exc)), fleet_cluster.local_client(1, str(tmp_path)):
             raise exc
         assert _SlowToClose.closed == 2  # the client and the cluster
     _SlowToClose.closed = 0
     with pytest.raises(InputError, match=r"^closing the Dask client: TimeoutError$"), \
-            fleet._local_client(1, str(tmp_path)):
+            fleet_cluster.local_client(1, str(tmp_path)):
         pass
     assert _SlowToClose.closed == 2

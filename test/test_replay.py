@@ -726,7 +726,7 @@ def test_a_grid_too_fine_for_the_model_timeout_is_refused(benches: dict[str, Pat
 def test_a_fine_grid_is_stepped_in_slices(benches: dict[str, Path], tmp_path: Path) -> None:
     """A chunk that can give more steps than one advance call may hold is stepped in slices
     at model messages: the same output as one call (the slices are made tiny here)."""
-    from drift_observer.tools import replay as replay_mod
+    from drift_observer.tools import replay_loop as replay_mod
 
     p = Params.create(a=0.85, tau=0.6, noise_ratio=0.2)
     replay_bag(benches["soi1"], tmp_path / "whole", p)

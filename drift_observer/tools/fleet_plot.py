@@ -9,7 +9,8 @@ Three panels over the recordings' start times, one colour per group (bench folde
   given ones), so benches whose sensors differ stand apart.
 
 Reads only the summary rows (never a recording). matplotlib (the ``plot`` extra) is imported
-here, with the Agg backend; without it :func:`plot_fleet` raises ``ImportError``.
+here, with the Agg backend; without it :func:`plot_fleet` raises
+:class:`~drift_observer.errors.MissingExtraError`.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from ..io.atomic import atomic_file
+from .pyplot import pyplot
 
 __all__ = ["plot_fleet"]
 
@@ -34,10 +36,7 @@ def plot_fleet(rows: Sequence[dict[str, Any]], out: str | Path, dpi: int = 110) 
     ok = [r for r in rows if r.get("status") == "ok" and r.get("start")]
     if not ok:
         return False
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    plt = pyplot("fleet.png")
 
     groups: dict[str, list[dict[str, Any]]] = {}
     for r in sorted(ok, key=lambda r: (r["group"], r["start"])):

@@ -36,14 +36,17 @@ from ..core.topics import DRIFT_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, TRUE_DRIFT_TOP
 from ..core.units import NS_PER_S, FloatArray
 from ..errors import CliError, InputError
 from ..io.atomic import atomic_file
-from ..io.bags import FLOAT64_MULTI_ARRAY, SCENARIO_KEY, Bag, BagError, Series, open_bag
+from ..io.bags import FLOAT64_MULTI_ARRAY, Bag, BagError, Series, open_bag
 from ..io.csv_table import parse_iso_ns
 from ..io.outputs import check_output, file_with_suffix
 from ..io.safe_read import parse_json
 from .inputs import add_input_arguments, input_bag
 from .map_metrics import TrueMap, true_map
 from .options import add_topic_arguments
+from .param_options import ParamOptions
+from .pyplot import pyplot
 from .replay import REPLAY_KEY, SUMMARY_KEY, extra_output_topics, output_topics
+from .scenario import scenario_in
 
 __all__ = ["add_arguments", "build_figure", "plot_bag", "run"]
 
@@ -59,19 +62,6 @@ MAX_WINDOW_S = 9e9
 
 def _drawable(v: FloatArray) -> npt.NDArray[np.bool_]:
     return np.isfinite(v) & (np.abs(v) <= PLOT_LIMIT)
-
-
-def _pyplot() -> Any:
-    try:
-        import matplotlib
-    except ImportError:
-        raise CliError(
-            "plotting needs matplotlib: pip install 'drift_observer[plot]' (or matplotlib)"
-        ) from None
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _roles(bag: Bag, model: str, sensor: str, truth: str) -> dict[str, str]:
@@ -191,8 +181,10 @@ def _cut(s: Series, lo: int, hi: int) -> Series:
 
 def _true_map(custom: dict[str, str]) -> tuple[TrueMap, float] | None:
     """The true map a synthetic bag records and the run's length (s), or None."""
+    sc = scenario_in(custom)
+    if sc is None:
+        return None
     try:
-        sc = parse_json(custom[SCENARIO_KEY], SCENARIO_KEY)
         tm = true_map(sc)
         return (tm, float(sc["duration"])) if tm is not None else None
     except (KeyError, ValueError, TypeError):
@@ -275,7 +267,7 @@ def build_figure(
     ``time_from``/``time_to`` (``--from``/``--to``) show a window of it: seconds on that
     axis, or ISO 8601 times; the heat map is then the last map in the window.
     """
-    plt = _pyplot()
+    plt = pyplot("plotting")
     series, custom, named, panel, t0, (w_lo, w_hi) = _read(
         path, model_topic, sensor_topic, truth_topic, (time_from, time_to))
     if "drift" not in series:
@@ -411,7 +403,7 @@ def plot_bag(
     """Draw :func:`build_figure` of a replayed bag into ``out`` (PNG, written atomically; an
     existing PNG is replaced, never the input nor anything that is not a ``.png`` file)."""
     target = check_output(out, [path], force=True, replaceable=file_with_suffix(".png"))
-    plt = _pyplot()
+    plt = pyplot("plotting")
     fig = build_figure(path, title=title, name=name, max_points=max_points,
                        model_topic=model_topic, sensor_topic=sensor_topic,
                        truth_topic=truth_topic, time_from=time_from, time_to=time_to)
@@ -448,10 +440,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _replay_in_memory(args: argparse.Namespace, bag: Path, tmpdir: str) -> Path:
-    from .replay import params_from_args, replay_bag
+    from .replay import replay_bag
 
     out = Path(tmpdir) / "replayed"
-    res = replay_bag(bag, out, params_from_args(args), model_topic=args.model_topic,
+    params = ParamOptions.from_args(args).load_params()
+    res = replay_bag(bag, out, params, model_topic=args.model_topic,
                      sensor_topic=args.sensor_topic, truth_topic=args.truth_topic)
     if res.steps == 0:
         raise InputError(f"{args.input}: {_NO_STEPS}")
@@ -460,7 +453,7 @@ def _replay_in_memory(args: argparse.Namespace, bag: Path, tmpdir: str) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """``drift-observer plot``."""
-    _pyplot()  # fail early, before any work, if matplotlib is missing
+    pyplot("plotting")  # fail early, before any work, if matplotlib is missing
     if not str(args.output).lower().endswith(".png"):
         raise CliError(f"{args.output}: the output must be a .png file")
     inputs = [args.input, *([] if args.params is None else [args.params])]
