@@ -27,7 +27,7 @@ PROG = "drift-observer"
 #: command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "node": ("drift_observer.ros.node", "run the live ROS 2 node (accepts --ros-args ...)"),
-    "synth": ("drift_observer.tools.synth", "write a synthetic bench bag with ground truth"),
+    "synth": ("drift_observer.tools.synth_cli", "write a synthetic bench bag with ground truth"),
     "replay": ("drift_observer.tools.replay", "run the observer over a bag, write the outputs"),
     "play": ("drift_observer.ros.play", "publish a bag into the ROS graph (optionally /clock)"),
     "record": ("drift_observer.ros.record", "record live topics into a rosbag2 MCAP bag"),

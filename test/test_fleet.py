@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -327,10 +328,26 @@ def test_progress_lines_when_piped_and_a_bar_on_a_terminal(fleet: dict[str, Path
     lines = piped.getvalue().splitlines()
     assert len(lines) == 2 and lines[-1].startswith("fleet: 2/2 done, 0 failed, elapsed ")
     assert "ETA" in lines[0] and "\r" not in piped.getvalue()
-    assert lines[0].endswith((": benchA/a1.mcap ok", ": benchA/a2.mcap ok")), lines
+    assert {line.rsplit(": ", 1)[1] for line in lines} == {"a1.mcap ok", "a2 ok"}, lines
     bar = tty.getvalue()  # tqdm's: redrawn in place (\r), once at the start and per task
     assert bar.count("\r") >= 3 and bar.endswith("\n") and "\n" not in bar[:-1], repr(bar)
     assert "fleet [" in bar and "] 2/2 done, 0 failed, elapsed " in bar and "ETA" in bar
+
+
+def test_without_the_fleet_extra_one_line_and_nothing_written(
+        fleet: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """No dask/distributed: one line naming the extra, exit 1, no traceback, no OUT."""
+    from drift_observer.cli import main
+
+    for name in ("dask", "distributed", "distributed.diagnostics.plugin"):
+        monkeypatch.setitem(sys.modules, name, None)  # as if it were not installed
+    out = tmp_path / "out"
+    assert main(["fleet", str(fleet["root"] / "benchA"), str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err == ("drift-observer fleet: error: fleet needs Dask: pip install "
+                   "'drift_observer[fleet]'\n")
+    assert not out.exists()
 
 
 def test_synth_fleet_demo_ages_per_bench_and_fleet_shows_it(client: Any,

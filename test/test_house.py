@@ -248,8 +248,6 @@ KNOWN: dict[str, set[str]] = {
         "drift_observer.io._mcap_codec",
         "drift_observer.io.bags",
         "drift_observer.ros.node",
-        "drift_observer.tools.fleet",
-        "drift_observer.tools.replay",
     },
     "function over 60 lines": {
         "drift_observer.core.drift_map _learn_block",
@@ -266,14 +264,9 @@ KNOWN: dict[str, set[str]] = {
         "drift_observer.ros.live health",
         "drift_observer.ros.node _configure",
         "drift_observer.tools.convert convert_recording",
-        "drift_observer.tools.fleet run_fleet",
-        "drift_observer.tools.plot build_figure",
-        "drift_observer.tools.replay replay_bag",
-        "drift_observer.tools.tune tune_arrays",
     },
     "import circle": {
         "drift_observer.ros.managed <-> drift_observer.ros.node",
-        "drift_observer.tools.synth <-> drift_observer.tools.synth_fleet",
     },
     "private name across modules": {
         "drift_observer.io.live_bag takes drift_observer.io.bags._dump_yaml",

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import builtins
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -139,18 +139,14 @@ def test_plot_errors(bags: BagFactory, tmp_path: Path,
     assert "no such file" in capsys.readouterr().err
     assert main(["plot", str(path), str(tmp_path / "no" / "dir" / "x.png")]) == 1
     assert "does not exist" in capsys.readouterr().err
-    real_import = builtins.__import__
-
-    def no_mpl(name: str, *args: object, **kw: object) -> object:
-        if name == "matplotlib" or name.startswith("matplotlib."):
-            raise ImportError(name)
-        return real_import(name, *args, **kw)
-
-    monkeypatch.setattr(builtins, "__import__", no_mpl)
-    assert main(["plot", str(path), str(tmp_path / "x.png")]) == 1
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if it were not installed
+    monkeypatch.setitem(sys.modules, "matplotlib.pyplot", None)
+    out = tmp_path / "x.png"
+    assert main(["plot", str(path), str(out)]) == 1
     err = capsys.readouterr().err
-    assert "needs matplotlib" in err and "drift_observer[plot]" in err
-    assert len(err.strip().splitlines()) == 1
+    assert err == ("drift-observer plot: error: plotting needs matplotlib: pip install "
+                   "'drift_observer[plot]'\n")
+    assert not out.exists()
 
 
 def _figure(bag: Path, **kw: object) -> object:

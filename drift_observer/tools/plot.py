@@ -276,56 +276,9 @@ def build_figure(
         raise InputError(f"{path}: no '{DRIFT_TOPIC}' topic: replay the bag first (or plot "
                          "the raw bag through 'drift-observer plot', which replays it in "
                          "memory)")
-    if panel is None:
-        fig, (ax1, ax2) = plt.subplots(
-            2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]}
-        )
-    else:
-        fig = plt.figure(figsize=(11, 10.5))
-        grid = fig.add_gridspec(3, 2, height_ratios=[3, 1.4, 2.2])
-        ax1 = fig.add_subplot(grid[0, :])
-        ax2 = fig.add_subplot(grid[1, :], sharex=ax1)
-    styles = [
-        ("model", "model m", {"color": "0.55", "lw": 0.8}),
-        ("sensor", "sensor y", {"color": "tab:orange", "lw": 1.0}),
-        ("estimate", "estimate m + θ̂ (real time)", {"color": "tab:blue", "lw": 0.9}),
-        ("estimate_map", "map estimate m + Θ̂(n, m_f)", {"color": "tab:purple", "lw": 0.9}),
-        ("aligned", "aligned estimate, eq. (26)", {"color": "tab:green", "lw": 1.2}),
-        ("truth", "truth", {"color": "black", "lw": 1.0, "ls": "--", "zorder": 5}),
-    ]
-    for topic, label, kw in styles:
-        if topic in series and series[topic].t_ns.size:
-            t, v = _decimate(series[topic], t0, max_points)
-            ax1.plot(t, v, label=label, **kw)
-    ax1.set_ylabel("NOx [ppm]")
-    ax1.grid(True, alpha=0.3)
-    ax1.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), fontsize=8, ncol=6,
-               frameon=False)
-    t, v = _decimate(series["drift"], t0, max_points)
-    ax2.plot(t, v, color="tab:red", lw=1.2, label="drift θ̂")
-    std = series.get("drift_std")
-    if std is not None and std.t_ns.size:
-        # The band at the drift's steps that have a std (from the first sensor update on).
-        d = series["drift"]
-        i = np.searchsorted(d.t_ns, std.t_ns)
-        ok = (i < d.t_ns.size) & (d.t_ns[np.minimum(i, d.t_ns.size - 1)] == std.t_ns)
-        if bool(ok.any()):
-            band = Series(std.t_ns[ok], d.values[i[ok]])
-            tb, lo = _decimate(Series(band.t_ns, band.values - 2.0 * std.values[ok]), t0,
-                               max_points)
-            _, hi = _decimate(Series(band.t_ns, band.values + 2.0 * std.values[ok]), t0,
-                              max_points)
-            if lo.size == hi.size:
-                ax2.fill_between(tb, lo, hi, color="tab:red", alpha=0.15, lw=0,
-                                 label="θ̂ ± 2 std")
-    if "true_drift" in series and series["true_drift"].t_ns.size:
-        t, v = _decimate(series["true_drift"], t0, max_points)
-        ax2.plot(t, v, color="black", lw=1.0, ls="--", label="true drift")
-    ax2.axhline(0.0, color="0.7", lw=0.6)
-    ax2.set_ylabel("drift θ [ppm]")
-    ax2.set_xlabel("time [s]")
-    ax2.grid(True, alpha=0.3)
-    ax2.legend(loc="upper right", fontsize=8)
+    fig, ax1, ax2, grid = _axes(plt, panel is not None)
+    _draw_signals(ax1, series, t0, max_points)
+    _draw_drift(ax2, series, t0, max_points)
     if time_from is not None or time_to is not None:
         ax2.set_xlim((w_lo - t0) / NS_PER_S if time_from is not None else None,
                      (w_hi - t0) / NS_PER_S if time_to is not None else None)
@@ -340,6 +293,72 @@ def build_figure(
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def _axes(plt: Any, with_map: bool) -> tuple[Any, Any, Any, Any]:
+    """The figure, its signal and drift axes, and (with the map row) its grid."""
+    if not with_map:
+        fig, (ax1, ax2) = plt.subplots(
+            2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]}
+        )
+        return fig, ax1, ax2, None
+    fig = plt.figure(figsize=(11, 10.5))
+    grid = fig.add_gridspec(3, 2, height_ratios=[3, 1.4, 2.2])
+    ax1 = fig.add_subplot(grid[0, :])
+    ax2 = fig.add_subplot(grid[1, :], sharex=ax1)
+    return fig, ax1, ax2, grid
+
+
+#: The signals of the upper panel: role, label, line style (drawn in this order).
+_SIGNAL_STYLES: tuple[tuple[str, str, dict[str, Any]], ...] = (
+    ("model", "model m", {"color": "0.55", "lw": 0.8}),
+    ("sensor", "sensor y", {"color": "tab:orange", "lw": 1.0}),
+    ("estimate", "estimate m + θ̂ (real time)", {"color": "tab:blue", "lw": 0.9}),
+    ("estimate_map", "map estimate m + Θ̂(n, m_f)", {"color": "tab:purple", "lw": 0.9}),
+    ("aligned", "aligned estimate, eq. (26)", {"color": "tab:green", "lw": 1.2}),
+    ("truth", "truth", {"color": "black", "lw": 1.0, "ls": "--", "zorder": 5}),
+)
+
+
+def _draw_signals(ax: Any, series: dict[str, Series], t0: int, max_points: int) -> None:
+    """Model, sensor, the estimates (eq. 26's aligned one among them) and the truth."""
+    for topic, label, kw in _SIGNAL_STYLES:
+        if topic in series and series[topic].t_ns.size:
+            t, v = _decimate(series[topic], t0, max_points)
+            ax.plot(t, v, label=label, **kw)
+    ax.set_ylabel("NOx [ppm]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), fontsize=8, ncol=6,
+              frameon=False)
+
+
+def _draw_drift(ax: Any, series: dict[str, Series], t0: int, max_points: int) -> None:
+    """The drift θ̂, its ±2 std band where ``nox/drift_std`` has a value, the true drift."""
+    t, v = _decimate(series["drift"], t0, max_points)
+    ax.plot(t, v, color="tab:red", lw=1.2, label="drift θ̂")
+    std = series.get("drift_std")
+    if std is not None and std.t_ns.size:
+        # The band at the drift's steps that have a std (from the first sensor update on).
+        d = series["drift"]
+        i = np.searchsorted(d.t_ns, std.t_ns)
+        ok = (i < d.t_ns.size) & (d.t_ns[np.minimum(i, d.t_ns.size - 1)] == std.t_ns)
+        if bool(ok.any()):
+            band = Series(std.t_ns[ok], d.values[i[ok]])
+            tb, lo = _decimate(Series(band.t_ns, band.values - 2.0 * std.values[ok]), t0,
+                               max_points)
+            _, hi = _decimate(Series(band.t_ns, band.values + 2.0 * std.values[ok]), t0,
+                              max_points)
+            if lo.size == hi.size:
+                ax.fill_between(tb, lo, hi, color="tab:red", alpha=0.15, lw=0,
+                                label="θ̂ ± 2 std")
+    if "true_drift" in series and series["true_drift"].t_ns.size:
+        t, v = _decimate(series["true_drift"], t0, max_points)
+        ax.plot(t, v, color="black", lw=1.0, ls="--", label="true drift")
+    ax.axhline(0.0, color="0.7", lw=0.6)
+    ax.set_ylabel("drift θ [ppm]")
+    ax.set_xlabel("time [s]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
 
 
 def _map_row(fig: Any, grid: Any, panel: _MapPanel, custom: dict[str, str], t0: int) -> None:

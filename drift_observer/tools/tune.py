@@ -458,6 +458,14 @@ def tune_arrays(
         flat = _flat_range(points, rho_ml, ll, level, ll >= level)
         _require_identifiable(curve, rho_ml, flat, grid, _largest(m, y))
         truth_fit = None if tr is None else _truth_optimum(curve, grid)
+    return _tune_result(curve, rho_ml, best, flat, grid, truth_fit, a, d, sample_period)
+
+
+def _tune_result(curve: _NoiseRatioCurve, rho_ml: float, best: CurvePoint,
+                 flat: tuple[float, float], grid: FloatArray,
+                 truth_fit: tuple[float, float, tuple[float, float]] | None, a: float, d: int,
+                 sample_period: float) -> TuneResult:
+    """The :class:`TuneResult` of the likelihood's choice ``rho_ml`` (and the truth's)."""
     t_min = t_flat = rho_truth = None
     if truth_fit is not None:
         rho_truth, t_min, t_flat = truth_fit
