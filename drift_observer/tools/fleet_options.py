@@ -30,7 +30,8 @@ MAX_WORKERS = 1024
 
 @dataclass(frozen=True)
 class FleetOptions:
-    """What ``fleet`` does (the command-line options; see :func:`add_arguments`).
+    """What ``fleet`` does (the command-line options; see
+    :func:`~drift_observer.tools.fleet.add_arguments`).
 
     The first block decides the rows (``--resume`` requires it to equal the interrupted
     run's); the second only how the run is executed.

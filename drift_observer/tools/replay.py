@@ -79,7 +79,6 @@ __all__ = [
     "extra_output_topics",
     "format_result",
     "output_topics",
-    "params_from_args",
     "replay_bag",
     "run",
     "same_topic",
@@ -286,18 +285,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     m.add_argument("--fuel-topic", default=FUEL_TOPIC, metavar="TOPIC",
                    help="injected fuel mass input, mg/stroke (default %(default)s)")
     add_input_arguments(p)
-
-
-def map_config_from_args(args: argparse.Namespace, params: Params) -> MapConfig | None:
-    """The drift map's configuration of a parsed command line
-    (:meth:`~drift_observer.tools.param_options.ParamOptions.map_config`)."""
-    return ParamOptions.from_args(args).map_config(params)
-
-
-def params_from_args(args: argparse.Namespace) -> Params:
-    """The parameters of a parsed command line
-    (:meth:`~drift_observer.tools.param_options.ParamOptions.load_params`)."""
-    return ParamOptions.from_args(args).load_params()
 
 
 def _num(x: float | int | None, width: int = 0, decimals: int = 3) -> str:
