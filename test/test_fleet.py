@@ -384,9 +384,9 @@ def test_synth_fleet_demo_ages_per_bench_and_fleet_shows_it(client: Any,
 
 def test_an_unreachable_scheduler_is_one_line_and_writes_nothing(
         fleet: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import drift_observer.tools.fleet as fleet_mod
+    import drift_observer.tools.fleet_cluster as cluster_mod
 
-    monkeypatch.setattr(fleet_mod, "CONNECT_TIMEOUT_S", 2.0)
+    monkeypatch.setattr(cluster_mod, "CONNECT_TIMEOUT_S", 2.0)
     with pytest.raises(InputError, match=r"scheduler tcp://127\.0\.0\.1:1: cannot connect"):
         run_fleet([fleet["root"]], tmp_path / "out",
                   FleetOptions(scheduler="tcp://127.0.0.1:1"))  # loopback, nobody listens
