@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -327,8 +328,26 @@ def test_progress_lines_when_piped_and_a_bar_on_a_terminal(fleet: dict[str, Path
     lines = piped.getvalue().splitlines()
     assert len(lines) == 2 and lines[-1].startswith("fleet: 2/2 done, 0 failed, elapsed ")
     assert "ETA" in lines[0] and "\r" not in piped.getvalue()
-    bar = tty.getvalue()
-    assert bar.count("\r") == 2 and "[########################] 2/2 done" in bar
+    assert {line.rsplit(": ", 1)[1] for line in lines} == {"a1.mcap ok", "a2 ok"}, lines
+    bar = tty.getvalue()  # tqdm's: redrawn in place (\r), once at the start and per task
+    assert bar.count("\r") >= 3 and bar.endswith("\n") and "\n" not in bar[:-1], repr(bar)
+    assert "fleet [" in bar and "] 2/2 done, 0 failed, elapsed " in bar and "ETA" in bar
+
+
+def test_without_the_fleet_extra_one_line_and_nothing_written(
+        fleet: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """No dask/distributed: one line naming the extra, exit 1, no traceback, no OUT."""
+    from drift_observer.cli import main
+
+    for name in ("dask", "distributed", "distributed.diagnostics.plugin"):
+        monkeypatch.setitem(sys.modules, name, None)  # as if it were not installed
+    out = tmp_path / "out"
+    assert main(["fleet", str(fleet["root"] / "benchA"), str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err == ("drift-observer fleet: error: fleet needs Dask: pip install "
+                   "'drift_observer[fleet]'\n")
+    assert not out.exists()
 
 
 def test_synth_fleet_demo_ages_per_bench_and_fleet_shows_it(client: Any,
@@ -365,9 +384,9 @@ def test_synth_fleet_demo_ages_per_bench_and_fleet_shows_it(client: Any,
 
 def test_an_unreachable_scheduler_is_one_line_and_writes_nothing(
         fleet: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import drift_observer.tools.fleet as fleet_mod
+    import drift_observer.tools.fleet_cluster as cluster_mod
 
-    monkeypatch.setattr(fleet_mod, "CONNECT_TIMEOUT_S", 2.0)
+    monkeypatch.setattr(cluster_mod, "CONNECT_TIMEOUT_S", 2.0)
     with pytest.raises(InputError, match=r"scheduler tcp://127\.0\.0\.1:1: cannot connect"):
         run_fleet([fleet["root"]], tmp_path / "out",
                   FleetOptions(scheduler="tcp://127.0.0.1:1"))  # loopback, nobody listens
@@ -400,9 +419,9 @@ def test_local_cluster_workers_run_without_the_profiler_and_malloc_trim(
         tmp_path: Path) -> None:
     """The command's own cluster: no MALLOC_TRIM_THRESHOLD_ (Dask's default sets 65536) and
     no statistical profiler in the workers (docs/benchmarks.md: both slowed a replay)."""
-    from drift_observer.tools.fleet import _local_client
+    from drift_observer.tools.fleet_cluster import local_client
 
-    with _local_client(1, str(tmp_path)) as c:
+    with local_client(1, str(tmp_path)) as c:
         facts = c.run(lambda: (
             __import__("os").environ.get("MALLOC_TRIM_THRESHOLD_"),
             __import__("os").environ.get("OMP_NUM_THREADS"),
@@ -435,17 +454,17 @@ def test_a_close_that_times_out_does_not_replace_the_signal(monkeypatch: pytest.
     import types
 
     from drift_observer.io.atomic import Terminated
-    from drift_observer.tools import fleet
+    from drift_observer.tools import fleet_cluster
 
     fake = types.SimpleNamespace(LocalCluster=_SlowToClose, Client=_SlowToClose)
-    monkeypatch.setattr(fleet, "_distributed", lambda: fake)
+    monkeypatch.setattr(fleet_cluster, "distributed", lambda: fake)
     for exc in (Terminated(signal.SIGTERM), KeyboardInterrupt()):
         _SlowToClose.closed = 0
-        with pytest.raises(type(exc)), fleet._local_client(1, str(tmp_path)):
+        with pytest.raises(type(exc)), fleet_cluster.local_client(1, str(tmp_path)):
             raise exc
         assert _SlowToClose.closed == 2  # the client and the cluster
     _SlowToClose.closed = 0
     with pytest.raises(InputError, match=r"^closing the Dask client: TimeoutError$"), \
-            fleet._local_client(1, str(tmp_path)):
+            fleet_cluster.local_client(1, str(tmp_path)):
         pass
     assert _SlowToClose.closed == 2

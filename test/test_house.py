@@ -12,7 +12,6 @@ Run ``python test/test_house.py`` for the whole list of what breaks a rule today
 from __future__ import annotations
 
 import ast
-import re
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -238,40 +237,12 @@ RULES = {
 }
 
 
-#: What still breaks a rule, while the house is being rebuilt (issue "House II"): each entry
-#: is to be removed; the test fails on any new breach and on an entry that no longer breaks
-#: its rule (so the list only shrinks). Entries are the breach without line numbers.
-KNOWN: dict[str, set[str]] = {
-    "module over 700 lines": {
-        "drift_observer.tools.fleet",
-        "drift_observer.tools.replay",
-    },
-    "function over 60 lines": {
-        "drift_observer.tools.fleet run_fleet",
-        "drift_observer.tools.plot build_figure",
-        "drift_observer.tools.replay replay_bag",
-        "drift_observer.tools.tune tune_arrays",
-    },
-    "import circle": {
-        "drift_observer.tools.synth <-> drift_observer.tools.synth_fleet",
-    },
-    "private name across modules": set(),
-    "private attribute of another class": set(),
-}
-
-
-def _key(breach: str) -> str:
-    """A breach without its line numbers and sizes (stable while code moves)."""
-    return re.sub(r":\d+", "", re.sub(r": \d+ lines$", "", breach))
-
-
 @pytest.mark.parametrize("rule", sorted(RULES))
 def test_house_rule(rule: str) -> None:
     broken = RULES[rule]()
-    new = [b for b in broken if _key(b) not in KNOWN[rule]]
-    assert not new, f"{rule}:\n  " + "\n  ".join(new)
-    gone = KNOWN[rule] - {_key(b) for b in broken}
-    assert not gone, f"{rule}: fixed, remove from KNOWN: {sorted(gone)}"
+    assert not broken, f"{rule}:
+  " + "
+  ".join(broken)
 
 
 if __name__ == "__main__":

@@ -36,14 +36,17 @@ from ..core.topics import DRIFT_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, TRUE_DRIFT_TOP
 from ..core.units import NS_PER_S, FloatArray
 from ..errors import CliError, InputError
 from ..io.atomic import atomic_file
-from ..io.bags import FLOAT64_MULTI_ARRAY, SCENARIO_KEY, Bag, BagError, Series, open_bag
+from ..io.bags import FLOAT64_MULTI_ARRAY, Bag, BagError, Series, open_bag
 from ..io.csv_table import parse_iso_ns
 from ..io.outputs import check_output, file_with_suffix
 from ..io.safe_read import parse_json
 from .inputs import add_input_arguments, input_bag
 from .map_metrics import TrueMap, true_map
 from .options import add_topic_arguments
+from .param_options import ParamOptions
+from .pyplot import pyplot
 from .replay import REPLAY_KEY, SUMMARY_KEY, extra_output_topics, output_topics
+from .scenario import scenario_in
 
 __all__ = ["add_arguments", "build_figure", "plot_bag", "run"]
 
@@ -59,19 +62,6 @@ MAX_WINDOW_S = 9e9
 
 def _drawable(v: FloatArray) -> npt.NDArray[np.bool_]:
     return np.isfinite(v) & (np.abs(v) <= PLOT_LIMIT)
-
-
-def _pyplot() -> Any:
-    try:
-        import matplotlib
-    except ImportError:
-        raise CliError(
-            "plotting needs matplotlib: pip install 'drift_observer[plot]' (or matplotlib)"
-        ) from None
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _roles(bag: Bag, model: str, sensor: str, truth: str) -> dict[str, str]:
@@ -191,8 +181,10 @@ def _cut(s: Series, lo: int, hi: int) -> Series:
 
 def _true_map(custom: dict[str, str]) -> tuple[TrueMap, float] | None:
     """The true map a synthetic bag records and the run's length (s), or None."""
+    sc = scenario_in(custom)
+    if sc is None:
+        return None
     try:
-        sc = parse_json(custom[SCENARIO_KEY], SCENARIO_KEY)
         tm = true_map(sc)
         return (tm, float(sc["duration"])) if tm is not None else None
     except (KeyError, ValueError, TypeError):
@@ -275,7 +267,7 @@ def build_figure(
     ``time_from``/``time_to`` (``--from``/``--to``) show a window of it: seconds on that
     axis, or ISO 8601 times; the heat map is then the last map in the window.
     """
-    plt = _pyplot()
+    plt = pyplot("plotting")
     series, custom, named, panel, t0, (w_lo, w_hi) = _read(
         path, model_topic, sensor_topic, truth_topic, (time_from, time_to))
     if "drift" not in series:
@@ -284,56 +276,9 @@ def build_figure(
         raise InputError(f"{path}: no '{DRIFT_TOPIC}' topic: replay the bag first (or plot "
                          "the raw bag through 'drift-observer plot', which replays it in "
                          "memory)")
-    if panel is None:
-        fig, (ax1, ax2) = plt.subplots(
-            2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]}
-        )
-    else:
-        fig = plt.figure(figsize=(11, 10.5))
-        grid = fig.add_gridspec(3, 2, height_ratios=[3, 1.4, 2.2])
-        ax1 = fig.add_subplot(grid[0, :])
-        ax2 = fig.add_subplot(grid[1, :], sharex=ax1)
-    styles = [
-        ("model", "model m", {"color": "0.55", "lw": 0.8}),
-        ("sensor", "sensor y", {"color": "tab:orange", "lw": 1.0}),
-        ("estimate", "estimate m + θ̂ (real time)", {"color": "tab:blue", "lw": 0.9}),
-        ("estimate_map", "map estimate m + Θ̂(n, m_f)", {"color": "tab:purple", "lw": 0.9}),
-        ("aligned", "aligned estimate, eq. (26)", {"color": "tab:green", "lw": 1.2}),
-        ("truth", "truth", {"color": "black", "lw": 1.0, "ls": "--", "zorder": 5}),
-    ]
-    for topic, label, kw in styles:
-        if topic in series and series[topic].t_ns.size:
-            t, v = _decimate(series[topic], t0, max_points)
-            ax1.plot(t, v, label=label, **kw)
-    ax1.set_ylabel("NOx [ppm]")
-    ax1.grid(True, alpha=0.3)
-    ax1.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), fontsize=8, ncol=6,
-               frameon=False)
-    t, v = _decimate(series["drift"], t0, max_points)
-    ax2.plot(t, v, color="tab:red", lw=1.2, label="drift θ̂")
-    std = series.get("drift_std")
-    if std is not None and std.t_ns.size:
-        # The band at the drift's steps that have a std (from the first sensor update on).
-        d = series["drift"]
-        i = np.searchsorted(d.t_ns, std.t_ns)
-        ok = (i < d.t_ns.size) & (d.t_ns[np.minimum(i, d.t_ns.size - 1)] == std.t_ns)
-        if bool(ok.any()):
-            band = Series(std.t_ns[ok], d.values[i[ok]])
-            tb, lo = _decimate(Series(band.t_ns, band.values - 2.0 * std.values[ok]), t0,
-                               max_points)
-            _, hi = _decimate(Series(band.t_ns, band.values + 2.0 * std.values[ok]), t0,
-                              max_points)
-            if lo.size == hi.size:
-                ax2.fill_between(tb, lo, hi, color="tab:red", alpha=0.15, lw=0,
-                                 label="θ̂ ± 2 std")
-    if "true_drift" in series and series["true_drift"].t_ns.size:
-        t, v = _decimate(series["true_drift"], t0, max_points)
-        ax2.plot(t, v, color="black", lw=1.0, ls="--", label="true drift")
-    ax2.axhline(0.0, color="0.7", lw=0.6)
-    ax2.set_ylabel("drift θ [ppm]")
-    ax2.set_xlabel("time [s]")
-    ax2.grid(True, alpha=0.3)
-    ax2.legend(loc="upper right", fontsize=8)
+    fig, ax1, ax2, grid = _axes(plt, panel is not None)
+    _draw_signals(ax1, series, t0, max_points)
+    _draw_drift(ax2, series, t0, max_points)
     if time_from is not None or time_to is not None:
         ax2.set_xlim((w_lo - t0) / NS_PER_S if time_from is not None else None,
                      (w_hi - t0) / NS_PER_S if time_to is not None else None)
@@ -348,6 +293,72 @@ def build_figure(
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def _axes(plt: Any, with_map: bool) -> tuple[Any, Any, Any, Any]:
+    """The figure, its signal and drift axes, and (with the map row) its grid."""
+    if not with_map:
+        fig, (ax1, ax2) = plt.subplots(
+            2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]}
+        )
+        return fig, ax1, ax2, None
+    fig = plt.figure(figsize=(11, 10.5))
+    grid = fig.add_gridspec(3, 2, height_ratios=[3, 1.4, 2.2])
+    ax1 = fig.add_subplot(grid[0, :])
+    ax2 = fig.add_subplot(grid[1, :], sharex=ax1)
+    return fig, ax1, ax2, grid
+
+
+#: The signals of the upper panel: role, label, line style (drawn in this order).
+_SIGNAL_STYLES: tuple[tuple[str, str, dict[str, Any]], ...] = (
+    ("model", "model m", {"color": "0.55", "lw": 0.8}),
+    ("sensor", "sensor y", {"color": "tab:orange", "lw": 1.0}),
+    ("estimate", "estimate m + θ̂ (real time)", {"color": "tab:blue", "lw": 0.9}),
+    ("estimate_map", "map estimate m + Θ̂(n, m_f)", {"color": "tab:purple", "lw": 0.9}),
+    ("aligned", "aligned estimate, eq. (26)", {"color": "tab:green", "lw": 1.2}),
+    ("truth", "truth", {"color": "black", "lw": 1.0, "ls": "--", "zorder": 5}),
+)
+
+
+def _draw_signals(ax: Any, series: dict[str, Series], t0: int, max_points: int) -> None:
+    """Model, sensor, the estimates (eq. 26's aligned one among them) and the truth."""
+    for topic, label, kw in _SIGNAL_STYLES:
+        if topic in series and series[topic].t_ns.size:
+            t, v = _decimate(series[topic], t0, max_points)
+            ax.plot(t, v, label=label, **kw)
+    ax.set_ylabel("NOx [ppm]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), fontsize=8, ncol=6,
+              frameon=False)
+
+
+def _draw_drift(ax: Any, series: dict[str, Series], t0: int, max_points: int) -> None:
+    """The drift θ̂, its ±2 std band where ``nox/drift_std`` has a value, the true drift."""
+    t, v = _decimate(series["drift"], t0, max_points)
+    ax.plot(t, v, color="tab:red", lw=1.2, label="drift θ̂")
+    std = series.get("drift_std")
+    if std is not None and std.t_ns.size:
+        # The band at the drift's steps that have a std (from the first sensor update on).
+        d = series["drift"]
+        i = np.searchsorted(d.t_ns, std.t_ns)
+        ok = (i < d.t_ns.size) & (d.t_ns[np.minimum(i, d.t_ns.size - 1)] == std.t_ns)
+        if bool(ok.any()):
+            band = Series(std.t_ns[ok], d.values[i[ok]])
+            tb, lo = _decimate(Series(band.t_ns, band.values - 2.0 * std.values[ok]), t0,
+                               max_points)
+            _, hi = _decimate(Series(band.t_ns, band.values + 2.0 * std.values[ok]), t0,
+                              max_points)
+            if lo.size == hi.size:
+                ax.fill_between(tb, lo, hi, color="tab:red", alpha=0.15, lw=0,
+                                label="θ̂ ± 2 std")
+    if "true_drift" in series and series["true_drift"].t_ns.size:
+        t, v = _decimate(series["true_drift"], t0, max_points)
+        ax.plot(t, v, color="black", lw=1.0, ls="--", label="true drift")
+    ax.axhline(0.0, color="0.7", lw=0.6)
+    ax.set_ylabel("drift θ [ppm]")
+    ax.set_xlabel("time [s]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
 
 
 def _map_row(fig: Any, grid: Any, panel: _MapPanel, custom: dict[str, str], t0: int) -> None:
@@ -411,7 +422,7 @@ def plot_bag(
     """Draw :func:`build_figure` of a replayed bag into ``out`` (PNG, written atomically; an
     existing PNG is replaced, never the input nor anything that is not a ``.png`` file)."""
     target = check_output(out, [path], force=True, replaceable=file_with_suffix(".png"))
-    plt = _pyplot()
+    plt = pyplot("plotting")
     fig = build_figure(path, title=title, name=name, max_points=max_points,
                        model_topic=model_topic, sensor_topic=sensor_topic,
                        truth_topic=truth_topic, time_from=time_from, time_to=time_to)
@@ -448,10 +459,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _replay_in_memory(args: argparse.Namespace, bag: Path, tmpdir: str) -> Path:
-    from .replay import params_from_args, replay_bag
+    from .replay import replay_bag
 
     out = Path(tmpdir) / "replayed"
-    res = replay_bag(bag, out, params_from_args(args), model_topic=args.model_topic,
+    params = ParamOptions.from_args(args).load_params()
+    res = replay_bag(bag, out, params, model_topic=args.model_topic,
                      sensor_topic=args.sensor_topic, truth_topic=args.truth_topic)
     if res.steps == 0:
         raise InputError(f"{args.input}: {_NO_STEPS}")
@@ -460,7 +472,7 @@ def _replay_in_memory(args: argparse.Namespace, bag: Path, tmpdir: str) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """``drift-observer plot``."""
-    _pyplot()  # fail early, before any work, if matplotlib is missing
+    pyplot("plotting")  # fail early, before any work, if matplotlib is missing
     if not str(args.output).lower().endswith(".png"):
         raise CliError(f"{args.output}: the output must be a .png file")
     inputs = [args.input, *([] if args.params is None else [args.params])]
