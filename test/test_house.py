@@ -240,9 +240,7 @@ RULES = {
 @pytest.mark.parametrize("rule", sorted(RULES))
 def test_house_rule(rule: str) -> None:
     broken = RULES[rule]()
-    assert not broken, f"{rule}:
-  " + "
-  ".join(broken)
+    assert not broken, f"{rule}:\n  " + "\n  ".join(broken)
 
 
 if __name__ == "__main__":
