@@ -41,7 +41,7 @@ from ..io.csv_table import CsvTableWriter
 from ..io.mdf import Mdf4Writer
 from ..io.outputs import Replaceable, check_output, file_with_suffix
 from ..io.safe_read import open_binary, parse_json
-from .convert import UNITS_KEY
+from .conversion import UNITS_KEY
 from .inputs import add_input_arguments, input_bag
 
 __all__ = ["ExportResult", "add_arguments", "export_bag", "run", "topic_comment", "topic_unit"]

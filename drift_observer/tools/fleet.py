@@ -49,7 +49,7 @@ from typing import Any, TextIO
 from ..core.topics import FUEL_TOPIC, SPEED_TOPIC
 from ..errors import MissingExtraError, exception_text
 from ..io.atomic import termination_guard
-from .convert import ROLES, add_recording_arguments
+from .conversion import ROLES, add_recording_arguments
 from .fleet_cluster import (
     ALLOWED_FAILURES,
     LOCAL_CONFIG,

@@ -11,8 +11,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..io.csv_table import is_csv_path
-from ..io.mdf import is_mdf_path
+from ..io.formats import find_format
 from .fleet_options import usage
 
 __all__ = ["FleetItem", "discover"]
@@ -33,19 +32,14 @@ class FleetItem:
 
 
 def _format_of(p: Path, is_dir: bool) -> str:
-    if is_dir:
-        return "rosbag2"
-    if p.suffix.lower() == ".mcap":
-        return "mcap"
-    if p.suffix.lower() == ".mf4":
-        return "MDF4"
-    if is_mdf_path(p):
-        return "MDF"
-    return "CSV"
+    """The registry's name of the format (io/formats.py); a named input no format claims is
+    read as CSV, the one format without a fixed suffix."""
+    fmt = find_format(p, is_dir)
+    return fmt.name if fmt is not None else "CSV"
 
 
 def _is_recording_name(p: Path) -> bool:
-    return p.suffix.lower() == ".mcap" or is_mdf_path(p) or is_csv_path(p)
+    return find_format(p, is_dir=False) is not None
 
 
 def _kind(mode: int) -> str:

@@ -18,7 +18,7 @@ from ..core.topics import FUEL_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, SPEED_TOPIC, TR
 from ..errors import CliError, DriftObserverError
 from ..io.csv_table import CsvOptions, parse_start
 from ..io.recording import one_line
-from .convert import ROLES, RecordingOptions
+from .conversion import ROLES, RecordingOptions
 from .param_options import ParamOptions
 from .replay_metrics import MAX_METRICS_SKIP_S
 

@@ -27,10 +27,10 @@ from ..core.params import Params
 from ..errors import DriftObserverError, InputError, exception_text
 from ..io.bags import open_bag
 from ..io.csv_table import format_iso_ns
-from .convert import bag_input
 from .fleet_find import FleetItem
 from .fleet_options import FleetOptions, TaskSettings
 from .fleet_summary import empty_row, failed_row, own_version
+from .inputs import bag_input
 
 __all__ = ["FAULT_KILL_ENV", "FleetTask", "make_tasks", "run_task", "worker_versions"]
 
@@ -66,7 +66,7 @@ def _fault_injection(rec: FleetItem) -> None:
 
 def _start_of(rec: FleetItem, settings: TaskSettings) -> int | None:
     """The recording's start (ns) for ordering a folder, or None if it cannot be read."""
-    from .convert import is_recording_path, open_recording
+    from ..io.formats import is_recording_path, open_recording
 
     try:
         if not is_recording_path(rec.path):
