@@ -41,6 +41,7 @@ __all__ = [
     "OutputError",
     "exception_text",
     "import_extra",
+    "missing_extra_text",
 ]
 
 
@@ -88,8 +89,12 @@ def import_extra(module: str, extra: str, what: str, library: str | None = None)
     try:
         return importlib.import_module(module)
     except ImportError:
-        raise MissingExtraError(f"{what} needs {library or module}: pip install "
-                                f"'drift_observer[{extra}]'") from None
+        raise MissingExtraError(missing_extra_text(module, extra, what, library)) from None
+
+
+def missing_extra_text(module: str, extra: str, what: str, library: str | None = None) -> str:
+    """The message of a missing extra (:func:`import_extra`)."""
+    return f"{what} needs {library or module}: pip install 'drift_observer[{extra}]'"
 
 
 def exception_text(exc: BaseException) -> str:

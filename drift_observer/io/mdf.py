@@ -39,6 +39,7 @@ from typing import Any, BinaryIO
 import numpy as np
 import numpy.typing as npt
 
+from ..errors import MissingExtraError, import_extra, missing_extra_text
 from .atomic import atomic_file
 from .recording import (
     NS_PER_S,
@@ -66,7 +67,8 @@ __all__ = [
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat")
 #: The largest compressed MDF4 data block inflated (asammdf writes blocks of at most 4 MiB).
 MAX_INFLATED_BLOCK = 64 * 1024 * 1024
-MISSING_ASAMMDF = "MDF support needs asammdf: pip install 'drift_observer[mdf]'"
+#: What a missing asammdf says: the one missing-extra message of :func:`errors.import_extra`.
+MISSING_ASAMMDF = missing_extra_text("asammdf", "mdf", "MDF support")
 #: Records read per channel group at a time (at least one data block).
 CHUNK_RECORDS = 200_000
 
@@ -83,10 +85,9 @@ FloatArray = npt.NDArray[np.float64]
 def require_asammdf() -> ModuleType:
     """The asammdf module, or a one-line :class:`RecordingError` naming the ``mdf`` extra."""
     try:
-        import asammdf
-    except ImportError:
-        raise RecordingError(MISSING_ASAMMDF) from None
-    return asammdf
+        return import_extra("asammdf", "mdf", "MDF support")
+    except MissingExtraError as exc:  # a recording that cannot be read: a RecordingError
+        raise RecordingError(str(exc)) from None
 
 
 def is_mdf_path(path: str | os.PathLike[str]) -> bool:

@@ -179,8 +179,8 @@ def take_pending(sub: Subscription) -> list[tuple[Any, dict[str, int]]]:
     The one private rclpy use of the package (checked against rclpy 7.1, ROS 2 Jazzy; see
     test_node_live.py): ``sub.handle.take_message``, what the executor itself calls. rclpy
     has no public "take everything pending"; the executor hands over one message per
-    subscription and wait, in no particular order. If the call is missing
-    (:data:`CAN_TAKE_PENDING` false), the node processes each message as the executor
+    subscription and wait, in no particular order. If the call is missing (the adapter's
+    check at activation: ``_drain`` false), the node processes each message as the executor
     hands it over (its reception time still orders a batch).
     """
     got: list[tuple[Any, dict[str, int]]] = []

@@ -15,6 +15,7 @@ from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.parameter import Parameter
 
 from ..core.params import NODE_ONLY_PARAMS, PARAMS, QOS_PARAM, SPECS, Params, ParamSpec
+from ..errors import exception_text
 from ..io.params_file import load_params_yaml, params_file_sections, unknown_names_text
 from ..io.persistence import StateFileBusy, StateStore
 from .adapter_state import AdapterState
@@ -196,7 +197,7 @@ class NodeParameters(AdapterState):
         except ValueError as exc:  # includes StateFileBusy (an InputError)
             return str(exc)
         except Exception as exc:  # a bug: still a rejection with a reason, never a crash
-            return f"{', '.join(sorted(changes))}: cannot be applied ({type(exc).__name__}: {exc})"
+            return f"{', '.join(sorted(changes))}: cannot be applied ({exception_text(exc)})"
         return ""
 
     def _pre_set(self, parameters: list[Parameter]) -> list[Parameter]:
@@ -232,7 +233,7 @@ class NodeParameters(AdapterState):
         except Exception as exc:
             names = ", ".join(sorted(p.name for p in parameters))
             self.get_logger().error(f"parameters {names} not applied: "
-                                    f"{type(exc).__name__}: {exc}")
+                                    f"{exception_text(exc)}")
 
     def _apply(self, parameters: list[Parameter]) -> None:
         """Apply an accepted change from the next step on; θ̂ is kept. Only real changes

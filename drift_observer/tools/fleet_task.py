@@ -24,7 +24,13 @@ from pathlib import Path
 from typing import Any
 
 from ..core.params import Params
-from ..errors import DriftObserverError, InputError, exception_text
+from ..errors import (
+    DriftObserverError,
+    InputError,
+    MissingExtraError,
+    exception_text,
+    import_extra,
+)
 from ..io.bags import open_bag
 from ..io.csv_table import format_iso_ns
 from .fleet_find import FleetItem
@@ -170,10 +176,9 @@ def _replay_one(rec: FleetItem, settings: TaskSettings, work: Path, map_in: Path
 def _work_dir() -> str | None:
     """The worker's local directory (removed with a local cluster, even after a kill)."""
     try:
-        from distributed import get_worker
-
-        return str(get_worker().local_directory)
-    except (ImportError, ValueError):
+        distributed = import_extra("distributed", "fleet", "fleet")
+        return str(distributed.get_worker().local_directory)
+    except (MissingExtraError, ValueError):
         return None
 
 
