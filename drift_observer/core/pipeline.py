@@ -15,12 +15,19 @@
   of the prediction the map cannot give) and the operating point sampled at step ``k``; the
   map's value at that point is kept for the estimates until the next step.
 
+Sensor samples (DESIGN §12): each step gets the samples stamped in its interval
+``((k-1) period, k period]``; while ``P`` is at the steady state, a step with exactly one
+sample on its grid time is the steady-state step of §2 (vectorised over a batch, bit for bit
+today's filter), and any other step is an event step of
+:mod:`~drift_observer.core.sensor_events` (exact lag between the samples, gain from the 2x2
+Riccati recursion).
+
 Estimates (per model message, no added latency): ``m + θ̂`` and, with the map,
-``m + Θ̂(n, m_f)``. Both use the state after the last step *strictly before* the message (the
-node runs step ``t_k`` once its clock is past ``t_k``), so for the map the operating point is
-the one sampled at that step (at most one ``sample_period`` old): the map value changes only at
-steps, is interpolated once per step instead of once per model message, and the node and replay
-agree exactly. Fallback (documented in ``docs/drift-map.md``): where the operating point is
+``m + Θ̂(n, m_f)``. Both use the state after the last step *at or before* the message
+(``t_k <= t``: a model message on a grid time gets θ̂ₖ|ₖ, the step of its own time), so for
+the map the operating point is the one sampled at that step (at most one ``sample_period``
+old): the map value changes only at steps, is interpolated once per step instead of once per
+model message, and the node and replay agree exactly. Fallback (documented in ``docs/drift-map.md``): where the operating point is
 missing, stale (older than ``op_timeout`` at the step), non-finite or implausible, or the map has
 no value there (a needed node never learned), the map estimate is ``m + θ̂``; both cases are
 counted (``fallback_estimates``). The map estimate is kept within ``valid_range`` (a value
@@ -56,7 +63,8 @@ from .drift_map import (
 from .drift_std import DEFAULT_WINDOW, DriftStd
 from .estimator import DriftObserver
 from .params import Params
-from .units import FloatArray, Int64Array
+from .sensor_events import EventObserver, SampleCovariance, SensorSamples
+from .units import NS_PER_S, FloatArray, Int64Array
 
 __all__ = [
     "MapConfig",
@@ -148,6 +156,14 @@ class StepBatch(NamedTuple):
         return int(self.t_ns.size)
 
 
+def _keep_steps(samples: SensorSamples, keep: BoolArray) -> SensorSamples:
+    """The samples of the kept steps, re-indexed to the kept steps."""
+    new_index = np.cumsum(keep) - 1
+    mine = keep[samples.step]
+    return SensorSamples(samples.t_ns[mine], samples.values[mine],
+                         new_index[samples.step[mine]].astype(np.int64))
+
+
 def map_to_jsonable(d: Mapping[str, Any]) -> dict[str, Any]:
     """A :meth:`MapLearner.to_dict` dict with NaN as None (strict JSON has no NaN)."""
     def conv(x: Any) -> Any:
@@ -181,9 +197,12 @@ class StepPipeline:
     """Observer + ``drift_std`` + optional map learner, stepped together (module docstring).
 
     Args:
-        observer: the drift observer (its parameters are the pipeline's).
+        observer: the drift observer (its parameters are the pipeline's); an
+            :class:`~drift_observer.core.sensor_events.EventObserver` for steps whose samples
+            are off the grid (a plain one runs only steady-state steps).
         drift_std_window: ``N`` of :class:`DriftStd`.
         learner: the map learner, or None without a map.
+        sample_period: the step period (s): the time scale of the per-sample filter.
     """
 
     def __init__(
@@ -191,8 +210,12 @@ class StepPipeline:
         observer: DriftObserver,
         drift_std_window: int = DEFAULT_WINDOW,
         learner: MapLearner | None = None,
+        sample_period: float = 0.1,
     ) -> None:
         self.observer = observer
+        #: ``P`` of the per-sample filter between steps (DESIGN §12).
+        self.covariance = SampleCovariance(observer.a, observer.noise_ratio,
+                                           round(sample_period * NS_PER_S))
         self.drift_std = DriftStd(observer.a, observer.noise_ratio, drift_std_window)
         self.learner = learner
         if learner is not None:  # θ̂'s start transient is kept out of the combination (eq. C)
@@ -222,11 +245,12 @@ class StepPipeline:
         drift_map: DriftMap | None = None,
         map_options: MapOptions | None = None,
         drift_bound: float = math.inf,
+        sample_period: float = 0.1,
     ) -> StepPipeline:
         """A pipeline from the observer's parameters; with ``drift_map`` the map is enabled
         (learned into in place, with ``map_options``); θ̂ is kept within ``±drift_bound``
         (:class:`~drift_observer.core.estimator.DriftObserver`)."""
-        obs = DriftObserver(
+        obs = EventObserver(
             a=a, delay_steps=delay_steps, noise_ratio=noise_ratio,
             initial_drift=initial_drift, max_delay_steps=max_delay_steps,
             drift_bound=drift_bound,
@@ -238,7 +262,7 @@ class StepPipeline:
                 drift_map, a=a, delay_steps=delay_steps, learning=o.learning,
                 valid_speed=o.valid_speed, valid_fuel=o.valid_fuel,
             )
-        return cls(obs, drift_std_window, learner)
+        return cls(obs, drift_std_window, learner, sample_period)
 
     @classmethod
     def from_params(
@@ -259,6 +283,7 @@ class StepPipeline:
             initial_drift=params.initial_drift if initial_drift is None else initial_drift,
             max_delay_steps=params.max_delay_steps, drift_std_window=params.drift_std_steps,
             drift_map=drift_map, map_options=map_options, drift_bound=params.drift_bound,
+            sample_period=params.sample_period,
         )
         pipe.hold = params.hold_drift
         pipe.value_range = (float(params.valid_range[0]), float(params.valid_range[1]))
@@ -291,15 +316,23 @@ class StepPipeline:
         speed: FloatArray | None = None,
         fuel: FloatArray | None = None,
         snapshot_ns: Sequence[int] = (),
+        samples: SensorSamples | None = None,
     ) -> StepBatch:
         """Run the sampled steps (NaN = no value; see the module docstring).
 
-        ``snapshot_ns``: with the map, times (within this batch's steps) at which to take
-        the map as it is after every step at or before them (``StepBatch.snapshots``)."""
+        ``samples``: the steps' sensor samples at their own times (DESIGN §12, what
+        :meth:`Sampler.advance` gives); None: ``sensor`` holds them, one per step with a finite
+        value, stamped on its grid time. ``snapshot_ns``: with the map, times (within this
+        batch's steps) at which to take the map as it is after every step at or before them
+        (``StepBatch.snapshots``)."""
         theta0, map0 = self.observer.drift, self._map_value
+        if samples is None:
+            fin = np.flatnonzero(np.isfinite(sensor))
+            samples = SensorSamples(t_ns[fin], sensor[fin], fin.astype(np.int64))
         ok = np.isfinite(model)
         if not bool(ok.all()):
-            t_ns, model, sensor = t_ns[ok], model[ok], sensor[ok]
+            samples = _keep_steps(samples, ok)
+            t_ns, model = t_ns[ok], model[ok]
             if speed is not None:
                 speed = speed[ok]
             if fuel is not None:
@@ -307,8 +340,9 @@ class StepPipeline:
         if t_ns.size == 0:
             e = np.empty(0)
             return StepBatch(t_ns, e, e, e, e, theta0, map0)
-        y = np.full(t_ns.size, np.nan) if self.hold else sensor
-        drift, aligned, updated, kept, u = self._filter(model, y)
+        if self.hold:
+            samples = SensorSamples(samples.t_ns[:0], samples.values[:0], samples.step[:0])
+        drift, aligned, updated, kept, u, y = self._filter(t_ns, model, samples)
         if kept is not None:  # steps whose result was not finite: dropped (not published)
             t_ns, drift, aligned, updated = t_ns[kept], drift[kept], aligned[kept], updated[kept]
             u, y = u[kept], y[kept]
@@ -330,6 +364,80 @@ class StepPipeline:
         return StepBatch(t_ns, drift, aligned, std, mv, theta0, map0, tuple(snaps))
 
     def _filter(
+        self, t_ns: Int64Array, model: FloatArray, samples: SensorSamples
+    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray | None, FloatArray, FloatArray]:
+        """The steps, each on the steady-state path (:meth:`_filter_steady`) while ``P`` is at
+        the steady state and the step has exactly one sample, on its grid time, and else as
+        an event step (:meth:`_event_step`, DESIGN §12). Returns what
+        :meth:`_filter_steady` does, and the sensor value of each step (its last sample; NaN:
+        none) for the map learner."""
+        n = model.size
+        count = np.bincount(samples.step, minlength=n)
+        y = np.full(n, np.nan)
+        y[samples.step] = samples.values  # the last sample of each step
+        on_grid = samples.t_ns == t_ns[samples.step]
+        simple = count == 1
+        simple[samples.step[~on_grid]] = False
+        if self.covariance.steady and bool(simple.all()):  # today's path, bit for bit
+            d, al, up, kept, u = self._filter_steady(model, y)
+            return d, al, up, kept, u, y
+        drift, aligned, u = np.empty(n), np.empty(n), np.empty(n)
+        updated, kept_all = np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
+        bounds = np.searchsorted(samples.step, np.arange(n + 1), side="left").tolist()
+        not_simple = np.flatnonzero(~simple)
+        times, values = samples.t_ns.tolist(), samples.values.tolist()
+        i = 0
+        while i < n:
+            if self.covariance.steady and simple[i]:
+                j = int(not_simple[np.searchsorted(not_simple, i)]) if (
+                    not_simple.size and not_simple[-1] > i) else n
+                d, al, up, kept, uu = self._filter_steady(model[i:j], y[i:j])
+                drift[i:j], aligned[i:j], updated[i:j], u[i:j] = d, al, up, uu
+                if kept is not None:
+                    kept_all[i:j] = kept
+                i = j
+                continue
+            b0, b1 = bounds[i], bounds[i + 1]
+            res = self._event_step(int(t_ns[i]), float(model[i]), times[b0:b1], values[b0:b1])
+            if res is None:
+                kept_all[i] = False
+            else:
+                drift[i], aligned[i], updated[i], u[i] = res
+            i += 1
+        return drift, aligned, updated, None if bool(kept_all.all()) else kept_all, u, y
+
+    def _event_step(
+        self, t_k: int, model: float, times: list[int], values: list[float]
+    ) -> tuple[float, float, bool, float] | None:
+        """One step with its samples at their own times (DESIGN §12): the observer's
+        delay line gives ``u_k`` (its step without a sample), then
+        :meth:`SampleCovariance.step` the state. Returns ``(θ̂, aligned, updated, u_k)``, or
+        None for a step whose state was not finite (dropped, as in :meth:`_filter_steady`)."""
+        obs = self.observer
+        if not isinstance(obs, EventObserver):
+            raise TypeError("off-grid sensor samples need an EventObserver")
+        if obs.initialized:
+            theta, xf = obs.state
+        else:  # start-up (DESIGN §3): x_f from the step's first sample, else m + θ̂
+            theta = obs.drift
+            xf = values[0] if values else model + theta
+        rejected = obs.rejected_steps
+        obs.step(model, None)
+        if obs.rejected_steps > rejected:  # the observer refused the step: state kept
+            return obs.drift, math.nan, False, math.nan
+        u = obs.delayed_model
+        with np.errstate(over="ignore", invalid="ignore"):
+            r = self.covariance.step(theta, xf, u, t_k, times, values, obs.drift_bound)
+        if not (math.isfinite(r.theta) and math.isfinite(r.xf)):
+            self.bad_steps += 1
+            obs.reset(self._good_drift)
+            self.covariance.reset()
+            return None
+        obs.set_state(r.theta, r.xf, r.updates > 0, r.clamped)
+        self._good_drift = r.theta
+        return r.theta, u + r.theta, r.updates > 0, u
+
+    def _filter_steady(
         self, model: FloatArray, y: FloatArray
     ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray | None, FloatArray]:
         """The observer over the steps: θ̂, the aligned value (eq. 26; NaN at a step the
@@ -417,11 +525,13 @@ class StepPipeline:
         self, batch: StepBatch, t_ns: Int64Array, model: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
         """Vectorised :meth:`estimate` of model messages stamped ``t_ns`` (valid values) against
-        the steps of ``batch``: each uses the state after the last step strictly before it.
-        Returns ``(m + θ̂, m + Θ̂ or fallback)``, the second NaN without a map."""
+        the steps of ``batch``: each uses the state after the last step at or before it
+        (``t_k <= t``: every sensor sample stamped at or before ``t_k``; a tie counts as
+        before, θ̂ₖ|ₖ). Returns ``(m + θ̂, m + Θ̂ or fallback)``, the second NaN without a
+        map."""
         if t_ns.size == 0:
             return np.empty(0), np.empty(0)
-        idx = np.searchsorted(batch.t_ns, t_ns, side="left") - 1
+        idx = np.searchsorted(batch.t_ns, t_ns, side="right") - 1
         have = idx >= 0
         j = np.maximum(idx, 0)
         theta = np.where(have, batch.drift[j] if batch.size else 0.0, batch.drift_before)
@@ -458,6 +568,7 @@ class StepPipeline:
         self.check_retune(new_a, new_d, new_rho, drift_std_window)
         # Checked: none of these can fail now.
         obs.retune(a=new_a, delay_steps=new_d, noise_ratio=new_rho)
+        self.covariance.retune(new_a, new_rho)
         self.drift_std.retune(new_a, new_rho, drift_std_window)
         if self.learner is not None:
             self.learner.retune(a=new_a, delay_steps=new_d)
@@ -482,6 +593,7 @@ class StepPipeline:
         """``~/reset``: θ̂ back to ``initial_drift``, delay line and start-up state cleared,
         ``drift_std`` from scratch. The map is kept (:meth:`reset_map`)."""
         self.observer.reset(initial_drift)
+        self.covariance.reset()
         self._good_drift = initial_drift
         self.drift_std.reset()
         if self.learner is not None:
@@ -500,6 +612,7 @@ class StepPipeline:
         """A backwards clock jump: delay line and start-up state reset, θ̂ and the map kept;
         no innovation or settled run spans the jump."""
         self.observer.reset(None)
+        self.covariance.reset()
         self.drift_std.restart()
         if self.learner is not None:
             self.learner.restart()

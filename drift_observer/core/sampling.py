@@ -31,9 +31,10 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 
+from .sensor_events import SensorSamples, no_samples
 from .units import NS_PER_S
 
-__all__ = ["VALID_RANGE", "SampledSteps", "Sampler", "SamplerCounters"]
+__all__ = ["VALID_RANGE", "SampledSteps", "Sampler", "SamplerCounters", "SensorSamples"]
 
 #: Default plausible range of model and sensor values (ppm). NOx sensors measure about
 #: 0 .. 3000 ppm (with a small negative offset near zero); a drifting model can go negative
@@ -46,11 +47,18 @@ _DENSE_LIMIT = 100_000
 
 
 class SampledSteps(NamedTuple):
-    """Steps produced by one :meth:`Sampler.advance` call (NaN = no value)."""
+    """Steps produced by one :meth:`Sampler.advance` call (NaN = no value).
+
+    ``sensor`` is the zero-order hold of the sensor at each step (the latest valid sample
+    at most ``sensor_timeout`` old: what says whether the sensor is silent); ``samples`` are
+    the valid sensor samples of the steps, each in the step whose interval
+    ``((k-1) period, k period]`` holds it, which the filter uses once at their own time
+    (DESIGN §12)."""
 
     t_ns: npt.NDArray[np.int64]
     model: npt.NDArray[np.float64]
     sensor: npt.NDArray[np.float64]
+    samples: SensorSamples = no_samples()
 
 
 @dataclass
@@ -65,6 +73,16 @@ class SamplerCounters:
     #: Of those, the finite ones outside ``valid_range``.
     implausible_model: int = 0
     implausible_sensor: int = 0
+    #: Valid sensor samples handed to a step (each once, at its own time).
+    sensor_samples: int = 0
+    #: Valid sensor samples in no step: stamped before the first step's interval, or in
+    #: the interval of a step without a model value (no step runs there).
+    unused_sensor: int = 0
+    #: Sensor samples that arrived stamped at or before a step already computed (or before
+    #: a newer sensor stamp): applied at the start of the next step if at most one
+    #: ``sample_period`` late, else rejected (:attr:`late_rejected_sensor`).
+    late_sensor: int = 0
+    late_rejected_sensor: int = 0
 
 
 #: Longest step period (ns): one hour; grid times must stay far inside int64.
@@ -271,14 +289,40 @@ class Sampler:
         return ok
 
     def add_sensor(self, t_ns: int, value: float) -> bool:
-        """One sensor message stamped ``t_ns``; returns False if it is no sample."""
+        """One sensor message stamped ``t_ns``; returns False if it is no sample (invalid,
+        or late by more than one period).
+
+        A late sample, stamped at or before the last step already produced or before the
+        newest sensor stamp (a ``source`` stamp that came late), is never dropped silently:
+        if it is at most one ``sample_period`` older than the earliest time still open
+        (just after the last step, or the newest stamp), it is applied there, at the start
+        of the next step (counted in ``late_sensor``); an older one is rejected (counted in
+        ``late_rejected_sensor``)."""
         s = self._sensor
+        t_ns = int(t_ns)
+        open_ns = self._open_ns()
+        if t_ns < open_ns:
+            self.counters.late_sensor += 1
+            if t_ns < open_ns - self.period_ns:
+                self.counters.late_rejected_sensor += 1
+                self._check(value, model=False)
+                return False
+            t_ns = open_ns
         s.check(t_ns, "sensor")
         ok = self._check(value, model=False)
         s.last_t = t_ns
         s.scalar_t.append(t_ns)
         s.scalar_v.append(value if ok else math.nan)
         return ok
+
+    def _open_ns(self) -> int:
+        """The earliest sensor stamp a later step can still use in order (see
+        :meth:`add_sensor`)."""
+        lo = -(2**63)
+        if self._next_k is not None:
+            lo = (self._next_k - 1) * self.period_ns + 1
+        last = self._sensor.last_t
+        return lo if last is None else max(lo, last)
 
     def extend(
         self,
@@ -321,9 +365,31 @@ class Sampler:
         else:
             grid = np.arange(self._next_k, k_last + 1, dtype=np.int64) * p
         model = self._model.hold(grid, self.model_timeout_ns)
+        samples = self._samples(grid)
         sensor = self._sensor.hold(grid, self.sensor_timeout_ns)
         self._next_k = k_last + 1
-        return SampledSteps(grid, model, sensor)
+        return SampledSteps(grid, model, sensor, samples)
+
+    def _samples(self, grid: npt.NDArray[np.int64]) -> SensorSamples:
+        """The valid pending sensor samples up to ``grid[-1]``, each with the index of its
+        step (the first grid time at or after it); a sample whose own step is not in
+        ``grid`` (no model value there, or before the first step) is counted unused."""
+        t, v = self._sensor.pending()
+        n = int(np.searchsorted(t, grid[-1], side="right"))
+        t, v = t[:n], v[:n]
+        ok = np.isfinite(v)
+        t, v = t[ok], v[ok]
+        own = -(-t // self.period_ns) * self.period_ns  # grid time of each sample's step
+        idx = np.searchsorted(grid, own, side="left")
+        inside = idx < grid.size
+        inside[inside] = grid[idx[inside]] == own[inside]
+        c = self.counters
+        used = int(np.count_nonzero(inside))
+        c.sensor_samples += used
+        c.unused_sensor += int(t.size) - used
+        if used == t.size:
+            return SensorSamples(t, v, idx.astype(np.int64))
+        return SensorSamples(t[inside], v[inside], idx[inside].astype(np.int64))
 
     def _model_steps(self, k0: int, k1: int) -> npt.NDArray[np.int64]:
         """Grid times in steps ``k0..k1`` at which a model value can exist.
