@@ -22,14 +22,14 @@ today's filter), and any other step is an event step of
 :mod:`~drift_observer.core.sensor_events` (exact lag between the samples, gain from the 2x2
 Riccati recursion).
 
-Estimates (per model message, no added latency): ``m + θ̂`` and, with the map,
-``m + Θ̂(n, m_f)``. Both use the state after the last step *at or before* the message
-(``t_k <= t``: a model message on a grid time gets θ̂ₖ|ₖ, the step of its own time), so for
-the map the operating point is the one sampled at that step (at most one ``sample_period``
-old): the map value changes only at steps, is interpolated once per step instead of once per
-model message, and the node and replay agree exactly. Fallback (documented in ``docs/drift-map.md``): where the operating point is
-missing, stale (older than ``op_timeout`` at the step), non-finite or implausible, or the map has
-no value there (a needed node never learned), the map estimate is ``m + θ̂``; both cases are
+Estimates (per model message, no added latency): ``m + θ̂`` and, with the map, ``m + Θ̂(n,
+m_f)``. Both use the state after the last step *at or before* the message (``t_k <= t``: a model
+message on a grid time gets θ̂ₖ|ₖ, the step of its own time), so for the map the operating point
+is the one sampled at that step (at most one ``sample_period`` old): the map value changes only
+at steps, is interpolated once per step instead of once per model message, and the node and
+replay agree exactly. Fallback (documented in ``docs/drift-map.md``): where the operating point
+is missing, stale (older than ``op_timeout`` at the step), non-finite or implausible, or the map
+has no value there (a needed node never learned), the map estimate is ``m + θ̂``; both cases are
 counted (``fallback_estimates``). The map estimate is kept within ``valid_range`` (a value
 outside it is no plausible NOx; issue 15 item 4).
 
