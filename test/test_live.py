@@ -8,9 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from drift_observer.core.estimator import DriftObserver
 from drift_observer.core.params import Params
+from drift_observer.core.pipeline import StepPipeline
 from drift_observer.core.sampling import Sampler
+from drift_observer.core.sensor_events import EventObserver
 from drift_observer.ros.live import (
     CLOCK,
     ERROR,
@@ -37,12 +38,26 @@ def bench(t: np.ndarray, a: float = 0.9, d: int = 8) -> tuple[np.ndarray, np.nda
     return truth - DRIFT, lagged
 
 
+def replay_drift(p: Params, tm: object, model: object, ts: object, sensor: object,
+                 end_ns: int) -> np.ndarray:
+    """Replay's semantics: one Sampler over all messages (log times), the steps up to
+    ``end_ns`` through one StepPipeline with every sensor sample at its own time."""
+    smp = Sampler(p.sample_period, p.sensor_timeout, p.model_timeout)
+    smp.extend(tm, model, ts, sensor)  # type: ignore[arg-type]
+    st = smp.advance(end_ns)
+    pipe = StepPipeline.from_params(p)
+    return pipe.run_steps(st.t_ns, st.model, st.sensor, samples=st.samples).drift
+
+
 def test_converges_and_matches_offline_replay() -> None:
     p = Params.create()
     live = LiveObserver(p)
     t = np.arange(0, 60, 0.1)
     model, sensor = bench(t)
-    stamps = [round(x * NS) + 3_000_000 for x in t]  # messages 3 ms after the grid times
+    # Messages 3 ms before the grid times: the sensor sample of step k at (nearly) its time.
+    # (3 ms after them, the model's zero-order hold would lag the sensor's own time by 97 ms
+    # and θ̂ settle 0.8 ppm off: the sensor is used at its own time, the model on the grid.)
+    stamps = [round(x * NS) + 97_000_000 for x in t]
     drift = []
     for s, m, y in zip(stamps, model, sensor):
         est = live.on_model(s, float(m))
@@ -52,12 +67,9 @@ def test_converges_and_matches_offline_replay() -> None:
         drift += out.drift
         assert len(out.drift) == len(out.aligned) == len(out.t_ns)
     assert abs(live.drift - DRIFT) < 0.05
-    # The same messages through one Sampler + DriftObserver.run: identical steps and drift.
-    smp = Sampler(p.sample_period, p.sensor_timeout, p.model_timeout)
-    smp.extend(stamps, model, stamps, sensor)
-    steps = smp.advance(stamps[-1] + 50_000_000)
-    ref = DriftObserver(0.9, p.delay_steps, 1.0, max_delay_steps=p.max_delay_steps)
-    np.testing.assert_allclose(drift, ref.run(steps.model, steps.sensor).drift, rtol=0, atol=1e-9)
+    # The same messages through one Sampler + StepPipeline (replay): identical steps and drift.
+    ref = replay_drift(p, stamps, model, stamps, sensor, stamps[-1] + 50_000_000)
+    np.testing.assert_allclose(drift, ref, rtol=0, atol=1e-9)
 
 
 def test_invalid_model_value_has_no_estimate_and_no_step() -> None:
@@ -79,9 +91,12 @@ def test_arrival_order_gives_no_estimate_for_an_invalid_model_value() -> None:
     arr.add(MODEL, 1, 5.0)
     arr.add(CLOCK, 2, NS)
     arr.add(MODEL, 3, math.nan)
-    arr.add(MODEL, 4, 7.0)
+    arr.add(MODEL, 4, 7.0)  # on a grid time: its estimate waits for the step of 1 s
     est, _ = arr.process()
-    assert est == [7.0, 9.0]
+    assert est == [7.0]
+    arr.add(CLOCK, 5, NS + 1)
+    est, _ = arr.process()
+    assert est == [9.0]
     assert live.sampler.counters.rejected_model == 1  # the one after the clock is sampled
 
 
@@ -120,8 +135,8 @@ def test_forward_clock_jump_is_no_reset_and_matches_replay_across_the_gap() -> N
     m1, y1 = bench(t1)
     gaps = (30.0, 1e8)
     segments = [t1, t1 + 40 + gaps[0], t1 + 80 + gaps[0] + gaps[1]]
-    stamps = np.concatenate([np.round(seg * NS).astype(np.int64) + 3_000_000
-                             for seg in segments])
+    stamps = np.concatenate([np.round(seg * NS).astype(np.int64) + 97_000_000
+                             for seg in segments])  # 3 ms before the grid times
     model = np.concatenate([m1] * 3)
     sensor = np.concatenate([y1 + 5.0 * i for i in range(3)])  # drift changes in the gaps
     live = LiveObserver(p)
@@ -143,14 +158,13 @@ def test_forward_clock_jump_is_no_reset_and_matches_replay_across_the_gap() -> N
     smp.extend(stamps, model, stamps, sensor)
     steps = smp.advance(int(stamps[-1]) + 50_000_000)
     ok = np.isfinite(steps.model)
-    ref = DriftObserver(0.9, p.delay_steps, 1.0, max_delay_steps=p.max_delay_steps)
     np.testing.assert_array_equal(t_live, steps.t_ns[ok])
-    np.testing.assert_allclose(drift, ref.run(steps.model[ok], steps.sensor[ok]).drift,
-                               rtol=0, atol=1e-9)
-    # Per segment the steps 0.1 .. 39.9 s after its start, then (not for the last) the 5
-    # steps 40.0 .. 40.4 s the last model value is held for (model_timeout 0.5 s): nothing
-    # in the gaps, nothing lost around them.
-    assert len(t_live) == 3 * 399 + 2 * 5
+    ref = replay_drift(p, stamps, model, stamps, sensor, int(stamps[-1]) + 50_000_000)
+    np.testing.assert_allclose(drift, ref, rtol=0, atol=1e-9)
+    # Per segment the steps 0.1 .. 40.0 s after its start (messages at 0.097 .. 39.997 s),
+    # then (not for the last) the 4 steps 40.1 .. 40.4 s the last model value is held for
+    # (model_timeout 0.5 s): nothing in the gaps, nothing lost around them.
+    assert len(t_live) == 3 * 400 + 2 * 4
     assert abs(live.drift - (DRIFT + 10.0)) < 0.5
 
 
@@ -257,10 +271,7 @@ def test_arrival_order_stamps_with_clock_before_each_input_and_equals_replay() -
     s = Sampler(p.sample_period, p.sensor_timeout, p.model_timeout)
     s.extend(tm, model, ts, sensor)
     steps = s.advance(msgs[-1][0] - 1)  # the steps before the last clock value
-    obs = DriftObserver(a=p.a, delay_steps=p.delay_steps, noise_ratio=p.noise_ratio,
-                        initial_drift=p.initial_drift, max_delay_steps=p.max_delay_steps)
-    ok = np.isfinite(steps.model)
-    ref = obs.run(steps.model[ok], steps.sensor[ok]).drift
+    ref = replay_drift(p, tm, model, ts, sensor, msgs[-1][0] - 1)
     assert steps.t_ns[0] == 0
     np.testing.assert_allclose(np.array(got), ref, rtol=0, atol=1e-9)
     assert abs(got[-1] - DRIFT) < 3.0
@@ -314,7 +325,7 @@ def test_extreme_finite_inputs_are_rejected_and_cannot_poison_the_drift() -> Non
     assert wide.on_model(NS, 2e5) == 2e5
 
 
-class _Poisoned(DriftObserver):
+class _Poisoned(EventObserver):
     """A filter whose state turns non-finite on the steps listed in ``bad`` (a stand-in
     for any overflow the estimator might meet)."""
 

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from _reference_kf import reference_filter
 
 from drift_observer.core.drift_map import DriftMap, MapLearner
 from drift_observer.core.drift_std import DriftStd
@@ -35,34 +36,37 @@ def inputs(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 def test_steps_equal_a_hand_loop_of_the_parts() -> None:
     """drift, aligned (eq. 26), drift_std and map value per step equal the parts looped by
-    hand: skip a step without a model value, DriftObserver.step, u + theta, DriftStd.step,
-    MapLearner.run one step at a time with the sensor value only where it updated θ̂ (and
-    drift_std's warm-up as the combination's)."""
+    hand: skip a step without a model value; θ̂ of the independent per-sample Kalman filter
+    (test/_reference_kf.py: the warm-up and the dropouts make P grow, DESIGN §12), u + theta,
+    DriftStd.step, MapLearner.run one step at a time with the sensor value only where it
+    updated θ̂ (and drift_std's warm-up as the combination's)."""
     x = inputs(1500)
     pipe = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
     got = pipe.run_steps(x["t"], x["model"], x["sensor"], x["speed"], x["fuel"])
 
-    obs = DriftObserver(0.9, 8, 1.0, max_delay_steps=50)
+    valid = np.isfinite(x["model"])
+    mv_ = x["model"][valid]
+    fin = np.isfinite(x["sensor"]) & valid
+    kf = reference_filter(x["t"][valid], mv_, x["t"][fin], x["sensor"][fin], 0.9, 1.0, 8, P)
+    delayed = np.concatenate((np.full(8, mv_[0]), mv_))[: mv_.size]  # u_k = m_{k-d}, padded
     ds = DriftStd(0.9, 1.0)
     dm = DriftMap(SBP, FBP)
     lr = MapLearner(dm, a=0.9, delay_steps=8)
     lr.combine_warmup = ds.warmup_updates  # θ̂'s start transient, out of λ's evidence (eq. C)
     ref: dict[str, list[float]] = {"t": [], "drift": [], "aligned": [], "std": [], "map": []}
-    for t, m, y, s, f in zip(*(x[k].tolist() for k in ("t", "model", "sensor", "speed",
-                                                         "fuel"))):
-        if m != m:
-            continue
-        before = obs.drift
-        n_before = obs.updates
-        obs.step(m, y)
-        updated = obs.updates > n_before
-        mv = lr.run(np.array([obs.drift]), np.array([obs.delayed_model]),
+    before = 0.0
+    rows = zip(*(x[k][valid].tolist() for k in ("t", "sensor", "speed", "fuel")),
+               kf.tolist(), delayed.tolist())
+    for t, y, s, f, theta, u in rows:
+        updated = y == y
+        mv = lr.run(np.array([theta]), np.array([u]),
                     np.array([y if updated else math.nan]), np.array([s]), np.array([f]))[0]
         ref["t"].append(t)
-        ref["drift"].append(obs.drift)
-        ref["aligned"].append(obs.delayed_model + obs.drift)
-        ref["std"].append(ds.step(before, obs.drift, updated))
+        ref["drift"].append(theta)
+        ref["aligned"].append(u + theta)
+        ref["std"].append(ds.step(before, theta, updated))
         ref["map"].append(float(mv[0]))
+        before = theta
     np.testing.assert_array_equal(got.t_ns, ref["t"])
     np.testing.assert_allclose(got.drift, ref["drift"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.aligned, ref["aligned"], rtol=0, atol=1e-9)
@@ -128,7 +132,8 @@ def test_learning_from_the_sensor_at_a_tiny_noise_ratio() -> None:
     assert lr.map.values[1, 1] == pytest.approx(40.0, abs=1.0)
 
 
-def test_estimates_use_the_last_step_strictly_before_and_fall_back() -> None:
+def test_estimates_use_the_last_step_at_or_before_and_fall_back() -> None:
+    """A model message stamped t uses the steps t_k <= t (a tie counts as before: θ̂ₖ|ₖ)."""
     x = inputs(600)
     pipe = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
     lr = pipe.learner
@@ -138,7 +143,8 @@ def test_estimates_use_the_last_step_strictly_before_and_fall_back() -> None:
     tm = np.array([-5, 0, 1, batch.t_ns[200], batch.t_ns[200] + 1, batch.t_ns[-1] + 7])
     m = np.full(tm.size, 50.0)
     est, est_map = pipe.estimates(batch, tm, m)
-    j = np.searchsorted(batch.t_ns, tm, side="left") - 1
+    j = np.searchsorted(batch.t_ns, tm, side="right") - 1
+    assert j[3] == 200 and j[2] == 0  # at a step: that step's θ̂
     theta = np.where(j >= 0, batch.drift[np.maximum(j, 0)], batch.drift_before)
     np.testing.assert_allclose(est, 50.0 + theta)
     mv = np.where(j >= 0, batch.map_value[np.maximum(j, 0)], batch.map_value_before)

@@ -15,13 +15,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from _reference_kf import reference_filter
 from mcap_ros2.reader import read_ros2_messages
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
-from drift_observer.core.estimator import DriftObserver
 from drift_observer.core.params import Params
 from drift_observer.core.sampling import Sampler
 from drift_observer.errors import InputError
@@ -74,7 +74,10 @@ def test_accuracy_vs_truth(benches: dict[str, Path], tmp_path: Path, name: str) 
     tt, true = read_series(tmp_path / "out", "nox/true_drift")
     ok = (t - t[0]) / 1e9 > 15.0
     true_at = np.interp(t[ok], tt, true)
-    assert np.sqrt(np.mean((drift[ok] - true_at) ** 2)) < 8.0
+    # (soi1: 8.06 for the per-sample filter, equal to test/_reference_kf.py; 6.58 for the
+    # grid-snapped one it replaced, with the same parameters - a noise realisation at the
+    # bench's half-step delay mismatch, tau 0.75 s = 7.5 steps; soi0 and eudc improved)
+    assert np.sqrt(np.mean((drift[ok] - true_at) ** 2)) < 8.5
 
 
 def test_estimate_has_no_sensor_lag(benches: dict[str, Path], tmp_path: Path) -> None:
@@ -102,27 +105,24 @@ def test_estimate_has_no_sensor_lag(benches: dict[str, Path], tmp_path: Path) ->
 
 
 def _loop_reference(bag: Path, p: Params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Message by message: Sampler.advance before each message, DriftObserver.step; the last
-    steps are those up to the bag's last message (on any topic, as ``play --clock`` ends)."""
+    """Message by message: Sampler.advance before each message gives the steps and their
+    model values (the last steps are those up to the bag's last message, on any topic, as
+    ``play --clock`` ends); θ̂ from the independent per-sample Kalman filter
+    (test/_reference_kf.py) with every valid sensor sample at its log time (DESIGN §12)."""
     tm, vm = read_series(bag, "nox/model")
     ts, vs = read_series(bag, "nox/sensor")
     msgs = sorted(itertools.chain(((t, 0, v) for t, v in zip(tm.tolist(), vm.tolist())),
                                   ((t, 1, v) for t, v in zip(ts.tolist(), vs.tolist()))))
     sampler = Sampler(p.sample_period, p.sensor_timeout, p.model_timeout)
-    obs = DriftObserver(a=p.a, delay_steps=p.delay_steps, noise_ratio=p.noise_ratio,
-                        initial_drift=p.initial_drift, max_delay_steps=p.max_delay_steps)
     out_t: list[int] = []
-    out_d: list[float] = []
-    out_a: list[float] = []
+    out_m: list[float] = []
 
     def steps(now: int, inclusive: bool) -> None:
         st = sampler.advance(now, inclusive=inclusive)
-        for t, m, y in zip(st.t_ns.tolist(), st.model.tolist(), st.sensor.tolist()):
+        for t, m in zip(st.t_ns.tolist(), st.model.tolist()):
             if np.isfinite(m):
-                obs.step(m, y)
                 out_t.append(t)
-                out_d.append(obs.drift)
-                out_a.append(obs.estimate_aligned)
+                out_m.append(m)
 
     for t, kind, v in msgs:
         steps(t, inclusive=False)
@@ -132,10 +132,16 @@ def _loop_reference(bag: Path, p: Params) -> tuple[np.ndarray, np.ndarray, np.nd
             sampler.add_sensor(t, v)
     with open_bag(bag) as b:  # the end of the bag: its last message on any topic
         steps(b.end_ns, inclusive=True)
-    return np.array(out_t), np.array(out_d), np.array(out_a)
+    t_k, m_k = np.array(out_t), np.array(out_m)
+    fin = np.isfinite(vs)
+    theta = reference_filter(t_k, m_k, ts[fin], vs[fin], p.a, p.noise_ratio, p.delay_steps,
+                             round(p.sample_period * 1e9), p.initial_drift)
+    d = p.delay_steps
+    u = np.concatenate((np.full(d, m_k[0]), m_k))[: m_k.size]  # u_k = m_{k-d}, padded
+    return t_k, theta, u + theta
 
 
-def test_replay_equals_the_step_loop(benches: dict[str, Path], tmp_path: Path) -> None:
+def test_replay_equals_the_per_sample_reference(benches: dict[str, Path], tmp_path: Path) -> None:
     p = Params.create(a=0.85, tau=0.6, noise_ratio=0.2, sensor_timeout=0.5)
     res = replay_bag(benches["eudc"], tmp_path / "out", p, chunk_messages=5_000)
     ref_t, ref_d, ref_a = _loop_reference(benches["eudc"], p)
@@ -153,12 +159,12 @@ def test_replay_equals_the_step_loop(benches: dict[str, Path], tmp_path: Path) -
     np.testing.assert_array_equal(ta, ref_ta[inside])
     np.testing.assert_allclose(aligned, ref_a[inside], rtol=0, atol=1e-9)
     assert res.steps == ref_t.size
-    # nox/estimate: every model message, m + theta after the last step strictly before it
+    # nox/estimate: every model message, m + theta after the last step at or before it
     # (the live node under sim time, see test_live_core_at_log_times_equals_replay).
     tm, vm = read_series(benches["eudc"], "nox/model")
     te, est = read_series(tmp_path / "out", "nox/estimate")
     np.testing.assert_array_equal(te, tm)
-    idx = np.searchsorted(ref_t, tm, side="left") - 1
+    idx = np.searchsorted(ref_t, tm, side="right") - 1
     theta = np.where(idx >= 0, ref_d[np.maximum(idx, 0)], p.initial_drift)
     np.testing.assert_allclose(est, vm + theta, rtol=0, atol=1e-9)
     # One chunk at a time or all at once: the same result.
@@ -350,8 +356,9 @@ def test_live_core_at_log_times_equals_replay(benches: dict[str, Path], tmp_path
 def test_sim_time_arrival_order_equals_replay_on_grid_stamps(tmp_path: Path) -> None:
     """Model stamps exactly on the step grid (no jitter): the node's sim-time core
     (ArrivalOrder: /clock set to each message's log time just before it) publishes replay's
-    nox/estimate value by value, i.e. m + theta of the steps strictly before the message,
-    and replay's nox/drift."""
+    nox/estimate value by value, i.e. m + theta of the steps at or before the message (a
+    model message on a grid time gets that step's θ̂ₖ|ₖ, with the sensor sample of the same
+    time, DESIGN §12), and replay's nox/drift."""
     from drift_observer.ros.live import CLOCK, MODEL, SENSOR, ArrivalOrder, LiveObserver
 
     bag = tmp_path / "grid"
@@ -388,6 +395,10 @@ def test_sim_time_arrival_order_equals_replay_on_grid_stamps(tmp_path: Path) -> 
     np.testing.assert_allclose(np.array(out.drift), ref_d, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(te, tm)
     np.testing.assert_allclose(np.array(estimates), ref_e, rtol=0, atol=1e-9)
+    # Replay's estimate on a grid time is m + θ̂ of that very step (not of the one before).
+    j = right - 1
+    np.testing.assert_allclose(ref_e, vm + np.where(j >= 0, ref_d[np.maximum(j, 0)], 0.0),
+                               rtol=0, atol=1e-9)
 
 
 def test_bag_starting_at_time_zero(tmp_path: Path) -> None:

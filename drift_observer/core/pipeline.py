@@ -422,13 +422,14 @@ class StepPipeline:
             theta = obs.drift
             xf = values[0] if values else model + theta
         rejected = obs.rejected_steps
-        obs.step(model, None)
+        predicted = obs.step(model, None)
         if obs.rejected_steps > rejected:  # the observer refused the step: state kept
             return obs.drift, math.nan, False, math.nan
         u = obs.delayed_model
         with np.errstate(over="ignore", invalid="ignore"):
             r = self.covariance.step(theta, xf, u, t_k, times, values, obs.drift_bound)
-        if not (math.isfinite(r.theta) and math.isfinite(r.xf)):
+        if not (math.isfinite(r.theta) and math.isfinite(r.xf) and math.isfinite(predicted)
+                and all(math.isfinite(v) for v in obs.state)):
             self.bad_steps += 1
             obs.reset(self._good_drift)
             self.covariance.reset()

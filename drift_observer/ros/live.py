@@ -57,6 +57,7 @@ from ..core.params import Params
 from ..core.pipeline import MapConfig, StepPipeline
 from ..core.sampling import OperatingPointSampler, Sampler
 from ..core.units import NS_PER_S
+from .sim_clock import CLOCK_STOPPED_S, ClockMonitor
 
 __all__ = [
     "CLOCK_STOPPED_S",
@@ -71,9 +72,6 @@ __all__ = [
 
 # Diagnostic levels (the values of diagnostic_msgs/DiagnosticStatus).
 OK, WARN, ERROR = 0, 1, 2
-
-#: Sim time: a /clock that has not advanced for this long (wall time, s) is "stopped".
-CLOCK_STOPPED_S = 3.0
 
 #: Diagnostic value of a time or age before the first message.
 NEVER = "never"
@@ -119,41 +117,6 @@ class InputMonitor:
         """Drop the receipt times (after a clock jump they belong to another time line)."""
         self.last_valid_ns = None
         self._rate_t = None
-
-
-class ClockMonitor:
-    """Sim time: the ``/clock`` messages, validated before anything uses them.
-
-    A message with ``sec < 0`` or ``nanosec >= 1e9`` is not a time (rclpy's own time source
-    raises on it, which would end the node): it is ignored and counted.
-    """
-
-    def __init__(self) -> None:
-        self.msgs = 0
-        self.invalid = 0
-        self.last_invalid = ""
-        #: Latest valid clock value (ns) and the wall time (ns) it last moved forward.
-        self.latest_ns: int | None = None
-        self.advanced_wall_ns: int | None = None
-
-    def accept(self, sec: int, nanosec: int, wall_ns: int) -> int | None:
-        """The clock value of a message in ns, or None (counted) if it is invalid."""
-        self.msgs += 1
-        if sec < 0 or not (0 <= nanosec < NS_PER_S):
-            self.invalid += 1
-            self.last_invalid = f"sec={sec} nanosec={nanosec}"
-            return None
-        t = sec * NS_PER_S + nanosec
-        if self.latest_ns is None or t > self.latest_ns:
-            self.advanced_wall_ns = wall_ns
-        self.latest_ns = t
-        return t
-
-    def stopped_s(self, wall_ns: int) -> float:
-        """Wall seconds since the clock last moved forward (0 before the first value)."""
-        if self.advanced_wall_ns is None:
-            return 0.0
-        return max(0.0, (wall_ns - self.advanced_wall_ns) / NS_PER_S)
 
 
 class Throttle:
@@ -393,7 +356,8 @@ class LiveObserver:
         speed = fuel = None
         if self.ops is not None:
             speed, fuel = self.ops.hold(steps.t_ns)
-        b = self.pipeline.run_steps(steps.t_ns, steps.model, steps.sensor, speed, fuel)
+        b = self.pipeline.run_steps(steps.t_ns, steps.model, steps.sensor, speed, fuel,
+                                    samples=steps.samples)
         out = StepOutputs(b.t_ns.tolist(), b.drift.tolist(), b.aligned.tolist(),
                           b.drift_std.tolist())
         self._steps_run += len(out.t_ns)
@@ -639,6 +603,10 @@ class ArrivalOrder:
     the delay with which the executor hands the messages over (see the module docstring for
     what that makes exact).
 
+    A model message stamped exactly on a grid time ``t_k`` gets its estimate once step ``k``
+    has run (a clock value past ``t_k`` arrived), with every input of ``t_k`` whatever their
+    order of arrival: replay's θ̂ₖ|ₖ (DESIGN §12, a tie counts as before).
+
     Inputs that arrive before the first clock value are not sampled (the estimate of a valid
     model value is still returned). Clock values must be valid (:class:`ClockMonitor`).
     """
@@ -652,6 +620,9 @@ class ArrivalOrder:
         self.map_estimates: list[float] = []
         self._events: list[tuple[int, int, int, int | float]] = []
         self._seq = 0
+        #: Valid model values on the grid time ``_deferred_ns``, waiting for its step.
+        self._deferred: list[float] = []
+        self._deferred_ns = 0
 
     def add(self, kind: int, received_ns: int, value: int | float) -> None:
         """One message: ``kind`` CLOCK (``value`` = clock ns, an int: a float would round
@@ -668,7 +639,8 @@ class ArrivalOrder:
         """
         events, self._events = sorted(self._events), []
         estimates: list[float] = []
-        self.map_estimates = maps = []
+        maps: list[float] = []
+        self.map_estimates = maps
         out = StepOutputs()
         live = self.live
         for _, kind, _, value in events:
@@ -676,15 +648,20 @@ class ArrivalOrder:
                 if not isinstance(value, int):
                     raise TypeError("a clock value must be int nanoseconds")
                 self.clock_ns = c = value
+                if self._deferred and c != self._deferred_ns:
+                    if c > self._deferred_ns:  # first the step of their own time
+                        out.extend(live.tick(self._deferred_ns + 1, inclusive=False))
+                    self._emit(estimates, maps)
                 out.extend(live.tick(c, inclusive=False))
             elif kind == MODEL:
-                est = (live.estimate(value) if self.clock_ns is None
-                       else live.on_model(self.clock_ns, value))
-                if est is not None:
-                    estimates.append(est)
-                    em = live.estimate_map(value)
-                    if em is not None:
-                        maps.append(em)
+                clock = self.clock_ns
+                if (live.estimate(value) if clock is None
+                        else live.on_model(clock, value)) is not None:
+                    self._deferred.append(float(value))
+                    if clock is not None and clock % live.sampler.period_ns == 0:
+                        self._deferred_ns = clock  # on a grid time: after its step
+                    else:
+                        self._emit(estimates, maps)
             elif self.clock_ns is None:
                 continue
             elif kind == SENSOR:
@@ -694,3 +671,12 @@ class ArrivalOrder:
             else:
                 live.on_fuel(self.clock_ns, value)
         return estimates, out
+
+    def _emit(self, estimates: list[float], maps: list[float]) -> None:
+        """The estimates of the waiting (valid) model values, from the state now."""
+        for value in self._deferred:
+            estimates.append(value + self.live.drift)
+            em = self.live.estimate_map(value)
+            if em is not None:
+                maps.append(em)
+        self._deferred = []

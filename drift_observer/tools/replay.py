@@ -2,15 +2,15 @@
 
 Same estimator and the same sampling semantics as the live node: messages are stamped with
 their log time and go through the one :class:`~drift_observer.core.sampling.Sampler` (step grid at
-integer multiples of ``sample_period``, zero-order hold, timeouts), steps with no model value
-are skipped, and the node's parameters come from its own params YAML. Outputs, as the node
-publishes them, each at its time:
+integer multiples of ``sample_period``, zero-order hold of the model, every sensor sample once
+at its own log time, DESIGN §12), steps with no model value are skipped, and the node's
+parameters come from its own params YAML. Outputs, as the node publishes them, each at its
+time:
 
-* ``nox/estimate`` at every valid model message: ``m + θ̂``, θ̂ after the last step strictly
-  before the message; an invalid model value has no estimate. That is what the node
-  publishes under sim time: a step ``t_k`` runs once a clock value past ``t_k`` has
-  arrived, so a model message stamped exactly ``t_k`` gets the θ̂ of the steps before it
-  (:class:`~drift_observer.ros.live.ArrivalOrder`);
+* ``nox/estimate`` at every valid model message: ``m + θ̂``, θ̂ after the last step at or
+  before the message (``t_k <= t``: a model message stamped exactly ``t_k`` gets θ̂ₖ|ₖ, with
+  every sensor sample stamped at or before it, DESIGN §12); an invalid model value has no
+  estimate;
 * ``nox/drift`` at every step ``t_k``: θ̂_k;
 * ``nox/estimate_aligned`` (eq. 26) at ``t_k - d·sample_period``, the time it describes. The
   first ``d`` steps describe times before the recording started; those aligned values are
@@ -722,7 +722,7 @@ class _Replay:
                 self.next_map_ns = max(self.next_map_ns + self.map_period_ns,
                                        int(t[k]) + self.period_ns)
         batch = self.pipe.run_steps(steps.t_ns, steps.model, steps.sensor, speed, fuel,
-                                    snapshot_ns=snaps)
+                                    snapshot_ns=snaps, samples=steps.samples)
         for snap in batch.snapshots:
             self._queue_map(snap.t_ns, snap.dims, snap.data)
         return batch
@@ -760,10 +760,9 @@ class _Replay:
 
     def _estimates(self, before: int | None, batch: StepBatch) -> tuple[Series, Series | None]:
         """``m + θ̂`` (and, with the map, ``m + Θ̂`` or its fallback) of each valid model
-        message stamped ``< before`` (all if None), from the state after the last step
-        strictly before it (the live node under sim time runs step t_k once a clock value >
-        t_k has arrived, after a model message stamped t_k). An invalid model value has no
-        estimate: the node publishes none for it."""
+        message stamped ``< before`` (all if None), from the state after the last step at or
+        before it (:meth:`StepPipeline.estimates`). An invalid model value has no estimate:
+        the node publishes none for it."""
         et, ev = self.model_wait.take(before)
         valid = self.sampler.plausible_mask(ev)  # the node's rule: no estimate for no sample
         et, ev = et[valid], ev[valid]
