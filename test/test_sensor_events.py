@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +16,9 @@ from drift_observer.core.params import Params
 from drift_observer.core.pipeline import StepPipeline
 from drift_observer.core.sampling import Sampler
 from drift_observer.core.sensor_events import SampleCovariance, lag_factor
+from drift_observer.io.bags import read_series
+from drift_observer.tools.replay import replay_bag
+from drift_observer.tools.synth import Scenario, write_scenario_bag
 
 P = 100_000_000  # 0.1 s
 K0 = 17_000_000_000  # first step: an epoch-like grid time index
@@ -136,3 +140,82 @@ def test_late_samples_are_applied_or_counted_never_dropped() -> None:
     assert st.samples.t_ns.tolist() == [2 * P + 1]  # just after the last computed step
     c = s.counters
     assert (c.late_sensor, c.late_rejected_sensor, c.sensor_samples) == (2, 1, 2)
+
+
+# --------------------------------------------------------------------------- synth + replay
+
+
+def _bag(tmp_path: Path, name: str, **kw: object) -> Path:
+    bag = tmp_path / name
+    write_scenario_bag(bag, Scenario(**{"scenario": "soi-steps", "duration": 90.0, "seed": 11,
+                                        "sensor_timing": "events", **kw}))  # type: ignore[arg-type]
+    return bag
+
+
+def _steps(bag: Path, params: Params) -> tuple[np.ndarray, ...]:
+    tm, vm = read_series(bag, "nox/model")
+    ts, vs = read_series(bag, "nox/sensor")
+    s = Sampler(params.sample_period, params.sensor_timeout, params.model_timeout)
+    s.extend(tm, vm, ts, vs)
+    st = s.advance(int(max(tm[-1], ts[-1])))
+    ok = np.isfinite(st.model)
+    fin = np.isfinite(vs)
+    return st.t_ns[ok], st.model[ok], st.sensor[ok], ts[fin], vs[fin]
+
+
+def test_synth_sensor_timing_rate_phase_jitter(tmp_path: Path) -> None:
+    """synth --sensor-rate/--sensor-phase/--sensor-jitter: the stamps; on the grid the values
+    are the paper's discrete lag of the truth at t_{k-d} exactly (plus noise)."""
+    bag = _bag(tmp_path, "b", sensor_rate=2.0, sensor_phase=0.13, sensor_jitter=0.02,
+               duration=30.0, warmup=0.0)
+    ts, _ = read_series(bag, "nox/sensor")
+    start = read_series(bag, "nox/model")[0][0]
+    rel = (ts - start) / 1e9 - 0.13 - np.arange(ts.size) / 2.0
+    assert ts.size == 60 and 0.005 < np.std(rel) < 0.04 and np.abs(rel).max() <= 0.2 + 1e-9
+    grid = _bag(tmp_path, "g", sensor_noise=0.0, duration=20.0, warmup=0.0, jitter=0.0)
+    tg, yg = read_series(grid, "nox/sensor")
+    tt, truth = read_series(grid, "nox/truth")
+    assert np.all(tg % P == 0)
+    u = np.interp(tg - 8 * P, tt, truth, left=truth[0])  # jitter 0: truth on the grid times
+    x = [u[0]]
+    for uk in u[1:]:
+        x.append(0.9 * x[-1] + 0.1 * uk)
+    np.testing.assert_allclose(yg[1:], x[1:], rtol=0, atol=1e-9)
+
+
+def test_replay_on_the_grid_is_the_steady_state_filter_bit_for_bit(tmp_path: Path) -> None:
+    """A bag whose sensor is on the grid with a valid sample at every step: replay's
+    nox/drift is filter_batch of the grid values, bit for bit (today's filter)."""
+    bag = _bag(tmp_path, "grid", sensor_rate=10.0, warmup=0.0)
+    params = Params()
+    replay_bag(bag, tmp_path / "out", params, chunk_messages=10**8)
+    t, drift = read_series(tmp_path / "out", "nox/drift")
+    t_k, m_k, y_k, _, _ = _steps(bag, params)
+    assert np.isfinite(y_k).all()
+    np.testing.assert_array_equal(t, t_k)
+    np.testing.assert_array_equal(drift, filter_batch(m_k, y_k, 0.9, 8, 1.0))
+
+
+@pytest.mark.parametrize(("rate", "phase", "jitter"), [(1.0, 0.37, 0.1), (10.0, 0.05, 0.03)])
+def test_replay_is_within_1_1_of_the_reference_filter(tmp_path: Path, rate: float,
+                                                      phase: float, jitter: float) -> None:
+    """A jittered, off-grid sensor (synth --sensor-rate/-phase/-jitter): replay's drift RMSE
+    against the truth is within 1.1x of the exact per-sample Kalman filter's that knows the
+    true a and delay and has its best noise ratio (it is that filter: ratio 1 to 1e-9)."""
+    bag = _bag(tmp_path, "b", sensor_rate=rate, sensor_phase=phase, sensor_jitter=jitter)
+    t_k, m_k, _, ts, ys = _steps(bag, Params())
+    tt, true = read_series(bag, "nox/true_drift")
+    ok = (t_k - t_k[0]) / 1e9 > 20.0
+    truth_k = np.interp(t_k, tt, true)
+
+    def rmse(d: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((d[ok] - truth_k[ok]) ** 2)))
+
+    rhos = (0.003, 0.01, 0.03, 0.1, 0.3, 1.0)
+    refs = [rmse(reference_filter(t_k, m_k, ts, ys, 0.9, r, 8, P)) for r in rhos]
+    best = rhos[int(np.argmin(refs))]
+    replay_bag(bag, tmp_path / "out", Params.create(noise_ratio=best), chunk_messages=3000)
+    t, drift = read_series(tmp_path / "out", "nox/drift")
+    np.testing.assert_array_equal(t[: t_k.size], t_k)
+    ratio = rmse(drift[: t_k.size]) / min(refs)
+    assert ratio <= 1.1 and abs(ratio - 1.0) < 1e-9, (ratio, best, refs)

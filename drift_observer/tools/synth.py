@@ -59,6 +59,7 @@ from ..core.units import NS_PER_S, FloatArray, Int64Array
 from ..errors import CliError
 from ..io.bags import SCENARIO_KEY, BagWriter, Series, read_scenario
 from .synth_opmap import OpMapOptions, OpMapSignals
+from .synth_sensor import EventSensor, check_sensor_timing, sensor_options
 
 __all__ = [
     "EUDC_PROFILE",
@@ -117,6 +118,11 @@ class Scenario:
     drift_offset: float = 0.0  # ppm added to the drift (an aged sensor: synth --fleet)
     warmup: float = 10.0  # s of NaN sensor output at the start
     jitter: float = 0.002  # s, std of timestamp jitter (clipped to 0.4 periods)
+    #: "fine": the lag simulated on a fine grid of the truth, stamps jittered by ``jitter``;
+    #: "events": the paper's model exactly, at the sensor's own times (synth_sensor.py).
+    sensor_timing: str = "fine"
+    sensor_phase: float = 0.0  # s, in [0, 1 / sensor_rate); "events" only
+    sensor_jitter: float = 0.0  # s, std of the sensor stamps' jitter; "events" only
     step_period: float = 8.0  # s between SOI steps (soi-steps)
     soi_schedule: list[list[float]] = field(default_factory=list)  # [t_rel, soi, nox]
     #: op-map: :class:`~drift_observer.tools.synth_opmap.OpMapOptions` fields to override.
@@ -148,6 +154,8 @@ class Scenario:
                 raise ValueError(f"{name} must be in [1, 100000] Hz, got {v!r}")
         if not (0.0 < self.a < 1.0):
             raise ValueError(f"a must be in (0, 1) for a simulated sensor, got {self.a!r}")
+        check_sensor_timing(self.sensor_timing, self.sensor_rate, self.sensor_phase,
+                            self.sensor_jitter)
         if not (0.0 <= self.start < 9e9):
             raise ValueError(f"start must be in [0, 9e9) s, got {self.start!r}")
         if not (0 <= self.seed < 2**63):
@@ -448,6 +456,11 @@ class _Generator:
         fastest = max(sc.model_rate, sc.sensor_rate, sc.engine_rate, 1.0 / sc.sample_period)
         self.segment = min(_SEGMENT_S, _SEGMENT_POINTS * self.fine_dt, _SEGMENT_POINTS / fastest)
         self.lag_state: float | None = None  # sensor's first-order state at the segment start
+        self.events = EventSensor(
+            a=sc.a, tau=sc.tau, sample_period=sc.sample_period, rate=sc.sensor_rate,
+            phase=sc.sensor_phase, jitter=sc.sensor_jitter, noise=sc.sensor_noise,
+            warmup=sc.warmup, duration=sc.duration, start_ns=self.start_ns,
+        ) if sc.sensor_timing == "events" else None
         self.prev_z: tuple[float, float] | None = None  # last fine point (t_rel, z)
 
     def segments(self) -> Iterator[tuple[int, float, float]]:
@@ -527,10 +540,13 @@ class _Generator:
                      FUEL_TOPIC):
             writer.add_topic(name)
         for j, s0, s1 in self.segments():
-            zt, zv = self.sensor_internals(s0, s1)
             series: dict[str, Series] = {}
             self.model_and_truth(s0, s1, series)
-            self.sensor(j, s0, s1, zt, zv, series)
+            if self.events is not None:
+                self.events.write(s0, s1, self.sig.truth, self.rng, series)
+            else:
+                zt, zv = self.sensor_internals(s0, s1)
+                self.sensor(j, s0, s1, zt, zv, series)
             self.engine(s0, s1, series)
             self.true_drift(s0, s1, series)
             writer.write(series, upto_ns=self.start_ns + round((s1 - self.guard) * NS_PER_S))
@@ -540,6 +556,9 @@ class _Generator:
         """The scenario as recorded in the bag (JSON)."""
         sc = self.sc
         info = asdict(sc)
+        if sc.sensor_timing == "fine":  # the bags of before these fields: unchanged
+            for name in ("sensor_timing", "sensor_phase", "sensor_jitter"):
+                info.pop(name)
         info.update(
             version=1,
             start_ns=self.start_ns,
@@ -592,7 +611,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    + ")")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
     p.add_argument("--model-rate", type=float, default=d.model_rate, help="Hz (default 100)")
-    p.add_argument("--sensor-rate", type=float, default=d.sensor_rate, help="Hz (default 10)")
+    p.add_argument("--sensor-rate", type=float, default=None,
+                   help="Hz (default 10). Any of --sensor-rate/-phase/-jitter writes the sensor "
+                        "at its own log times with the paper's lag exact between them and the "
+                        "truth at t_{k-d} held over each step (DESIGN §12)")
+    p.add_argument("--sensor-phase", type=float, default=None,
+                   help="s, the sensor's first sample after the start, in [0, 1/rate) (0)")
+    p.add_argument("--sensor-jitter", type=float, default=None,
+                   help="s, std of the sensor stamps' jitter, clipped to 0.4 periods (0)")
     p.add_argument("--engine-rate", type=float, default=d.engine_rate,
                    help="Hz of engine/speed and engine/fuel_mass (default 10)")
     p.add_argument("--a", type=float, default=d.a,
@@ -644,7 +670,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     sc = Scenario(
         scenario=args.scenario, duration=duration, seed=args.seed, start=args.start,
-        model_rate=args.model_rate, sensor_rate=args.sensor_rate, engine_rate=args.engine_rate,
+        model_rate=args.model_rate, engine_rate=args.engine_rate, **sensor_options(
+            args.sensor_rate, args.sensor_phase, args.sensor_jitter, Scenario.sensor_rate),
         sample_period=args.sample_period, a=args.a, tau=args.tau,
         model_noise=math.nan if args.model_noise is None else args.model_noise,
         sensor_noise=args.sensor_noise,
