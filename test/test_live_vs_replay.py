@@ -3,8 +3,9 @@ give the same drift at the same steps, and the same estimate at every model mess
 rounding.
 
 The bag has no timestamp jitter, so every 10th model message (and every sensor message) lies
-exactly on a step time: the case where "the steps before the message" (the node: step t_k
-runs once a clock value past t_k has arrived) and "the steps at or before it" differ.
+exactly on a step time: the case where "the steps before the message" and "the steps at or
+before it" differ. The estimate of such a message uses its own step (DESIGN §12); the node
+publishes it once a clock value past that time has arrived and the step has run.
 
 How that holds by construction: play sets /clock to a message's log time before publishing
 it (never past the next message's log time, with a gap on both sides so the two arrive in
@@ -89,9 +90,11 @@ def test_live_node_with_play_clock_matches_replay(tmp_path: Path,
     assert np.mean(diff < 1e-6) == 1.0, diff
     assert diff.max() < 1e-9
     assert np.sqrt(np.mean(diff**2)) < 1e-9
-    # nox/estimate at every model message (reliable, loopback: none lost), value by value.
-    assert got_est.size == ref_est.size
-    diff = np.abs(got_est - ref_est)
+    # nox/estimate at every model message (reliable, loopback: none lost), value by value;
+    # one on a grid time is published once the clock has passed it (its step, with every
+    # input of that time, DESIGN §12), so the bag's last one, on a grid time, is not.
+    assert got_est.size == ref_est.size - 1 and tm[-1] % 100_000_000 == 0
+    diff = np.abs(got_est - ref_est[:-1])
     assert diff.max() < 1e-9, (np.flatnonzero(diff >= 1e-9), diff.max())
 
 
@@ -140,10 +143,10 @@ def test_live_node_with_the_map_matches_replay(tmp_path: Path, ros_env: dict[str
         r, g = ref[topic], got[topic]
         assert r.size - 1 <= g.size <= r.size, topic
         assert np.abs(g - r[: g.size]).max() < 1e-9, topic
-    for topic in ("nox/estimate", "nox/estimate_map"):
+    for topic in ("nox/estimate", "nox/estimate_map"):  # (the last on a grid time: pending)
         r, g = ref[topic], got[topic]
-        assert g.size == r.size, topic
-        assert np.abs(g - r).max() < 1e-9, topic
+        assert g.size == r.size - 1, topic
+        assert np.abs(g - r[:-1]).max() < 1e-9, topic
     # The map estimate differs from m + theta-hat where the map is used.
     assert np.mean(np.abs(ref["nox/estimate_map"] - ref["nox/estimate"]) > 1e-6) > 0.3
     live_map = np.array(last_map.data).reshape(ref_map.shape)

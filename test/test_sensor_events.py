@@ -219,3 +219,37 @@ def test_replay_is_within_1_1_of_the_reference_filter(tmp_path: Path, rate: floa
     np.testing.assert_array_equal(t[: t_k.size], t_k)
     ratio = rmse(drift[: t_k.size]) / min(refs)
     assert ratio <= 1.1 and abs(ratio - 1.0) < 1e-9, (ratio, best, refs)
+
+
+@pytest.mark.parametrize("jitter", [0.0, 0.1])
+def test_live_core_equals_replay_on_a_1_hz_sensor(tmp_path: Path, jitter: float) -> None:
+    """The node's sim-time core (ArrivalOrder, /clock at each message's log time before it,
+    inputs stamped with it) and replay of the same 1 Hz bag (on the grid, or jittered and
+    off it): the same drift at the same steps and the same estimate at every model message
+    (model stamps on the grid included: each gets the θ̂ of its own step)."""
+    from drift_observer.ros.live import CLOCK, MODEL, SENSOR, ArrivalOrder, LiveObserver
+
+    bag = _bag(tmp_path, "b", sensor_rate=1.0, sensor_phase=0.3 if jitter else 0.0,
+               sensor_jitter=jitter, duration=40.0, warmup=3.0, jitter=0.0)
+    params = Params.create(noise_ratio=0.05)
+    replay_bag(bag, tmp_path / "out", params)
+    ref_t, ref_d = read_series(tmp_path / "out", "nox/drift")
+    _, ref_e = read_series(tmp_path / "out", "nox/estimate")
+    tm, vm = read_series(bag, "nox/model")
+    ts, vs = read_series(bag, "nox/sensor")
+    assert np.count_nonzero(tm % P == 0) > 300
+    msgs = sorted(itertools.chain(((t, SENSOR, v) for t, v in zip(ts.tolist(), vs.tolist())),
+                                  ((t, MODEL, v) for t, v in zip(tm.tolist(), vm.tolist()))))
+    arrivals = ArrivalOrder(LiveObserver(params))
+    received = itertools.count()
+    clock = -1
+    for t, kind, v in msgs:
+        if t != clock:
+            arrivals.add(CLOCK, next(received), int(t))
+            clock = t
+        arrivals.add(kind, next(received), v)
+    arrivals.add(CLOCK, next(received), int(max(tm[-1], ts[-1])) + 1_000_000)
+    estimates, out = arrivals.process()
+    np.testing.assert_array_equal(np.array(out.t_ns), ref_t)
+    np.testing.assert_allclose(np.array(out.drift), ref_d, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.array(estimates), ref_e, rtol=0, atol=1e-9)

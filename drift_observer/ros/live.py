@@ -531,6 +531,10 @@ class LiveObserver:
             "rejected_sensor": str(c.rejected_sensor),
             "implausible_model": str(c.implausible_model),
             "implausible_sensor": str(c.implausible_sensor),
+            "sensor_samples": str(c.sensor_samples),  # used once each, at their own time
+            "late_sensor": str(c.late_sensor),  # applied at the next step ...
+            "late_rejected_sensor": str(c.late_rejected_sensor),  # ... or, > 1 period, not
+            "unused_sensor": str(c.unused_sensor),  # in no step (no model value there)
             "steps": str(self._steps_run),
             "sensor_updates": str(obs.updates),
             "bad_steps": str(self.bad_steps),
