@@ -253,3 +253,24 @@ def test_live_core_equals_replay_on_a_1_hz_sensor(tmp_path: Path, jitter: float)
     np.testing.assert_array_equal(np.array(out.t_ns), ref_t)
     np.testing.assert_allclose(np.array(out.drift), ref_d, rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.array(estimates), ref_e, rtol=0, atol=1e-9)
+
+
+def test_wall_clock_estimate_uses_the_step_just_past() -> None:
+    """Wall clock: a model message received just after t_k, before the step timer ran step
+    k, gets θ̂ₖ|ₖ (the step runs first); the step's outputs come with the next tick, once."""
+    from drift_observer.ros.live import LiveObserver
+
+    live, ref = LiveObserver(Params()), LiveObserver(Params())
+    drift: list[float] = []
+    ref_drift: list[float] = []
+    for k in range(1, 60):
+        t = k * P - 30_000_000
+        for obs in (live, ref):
+            obs.on_model(t, 80.0)
+            obs.on_sensor(t, 100.0 + k % 3)
+        ref_drift += ref.tick(k * P).drift  # the timer runs step k before the message below
+        est = live.on_model(k * P + 1_000_000, 80.0)  # 1 ms after t_k, the timer late
+        ref.on_model(k * P + 1_000_000, 80.0)
+        assert est == 80.0 + ref.drift and live.drift == ref.drift
+        drift += live.tick(k * P + 2_000_000).drift
+    assert drift == ref_drift and len(drift) == 59

@@ -230,6 +230,7 @@ class LiveObserver:
         self.last_jump: str = ""
         self._latest_ns: int | None = None  # the time line: latest time seen
         self._steps_run = 0
+        self._early = StepOutputs()  # steps run by on_model, for the next tick to return
         self._reported: dict[str, int] = {}
         #: Called with a reason on every clock jump (the node logs it).
         self.on_jump: Callable[[str], None] | None = None
@@ -269,7 +270,10 @@ class LiveObserver:
         return value + self.observer.drift if self.sampler.plausible(value) else None
 
     def on_model(self, now_ns: int, value: float) -> float | None:
-        """A model message received at ``now_ns``; returns the causal estimate ``m + θ̂``.
+        """A model message received at ``now_ns``; returns the causal estimate ``m + θ̂``
+        after every step ``t_k < now_ns``: those not run yet (the step timer fires a little
+        after ``t_k``) run first, their outputs come with the next :meth:`tick` (DESIGN §12;
+        a stamp exactly on a grid time: :class:`ArrivalOrder`).
 
         A value that is no sample (non-finite, or outside ``valid_range``) is counted as
         rejected and has no estimate: ``None``, and the node publishes nothing for it.
@@ -277,6 +281,9 @@ class LiveObserver:
         now_ns = self._time(now_ns)
         ok = self.sampler.add_model(now_ns, value)
         self.model.add(now_ns, ok)
+        if ok:
+            due = self.tick(now_ns, inclusive=False)  # (tick replaces self._early)
+            self._early.extend(due)
         return value + self.observer.drift if ok else None
 
     def estimate_map(self, value: float) -> float | None:
@@ -351,8 +358,9 @@ class LiveObserver:
         """
         now_ns = self._time(now_ns)
         steps = self.sampler.advance(now_ns, inclusive)
+        early, self._early = self._early, StepOutputs()
         if steps.t_ns.size == 0:
-            return StepOutputs()
+            return early
         speed = fuel = None
         if self.ops is not None:
             speed, fuel = self.ops.hold(steps.t_ns)
@@ -361,7 +369,8 @@ class LiveObserver:
         out = StepOutputs(b.t_ns.tolist(), b.drift.tolist(), b.aligned.tolist(),
                           b.drift_std.tolist())
         self._steps_run += len(out.t_ns)
-        return out
+        early.extend(out)
+        return early
 
     def time_jump(self, why: str) -> None:
         """Handle a backwards clock jump: reset sampler, delay line and start-up state; keep
