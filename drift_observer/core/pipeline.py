@@ -372,6 +372,11 @@ class StepPipeline:
         :meth:`_filter_steady` does, and the sensor value of each step (its last sample; NaN:
         none) for the map learner."""
         n = model.size
+        if n == 1 and self.covariance.steady:  # the node's tick: one step
+            st = samples.t_ns.tolist()
+            if len(st) == 1 and st[0] == int(t_ns[0]):
+                d, al, up, kept, u = self._filter_steady(model, samples.values)
+                return d, al, up, kept, u, samples.values
         count = np.bincount(samples.step, minlength=n)
         y = np.full(n, np.nan)
         y[samples.step] = samples.values  # the last sample of each step

@@ -375,6 +375,8 @@ class Sampler:
         step (the first grid time at or after it); a sample whose own step is not in
         ``grid`` (no model value there, or before the first step) is counted unused."""
         t, v = self._sensor.pending()
+        if grid.size == 1 and t.size <= 8:  # the node's tick: a few samples, plain Python
+            return self._samples_of_one(int(grid[0]), t.tolist(), v.tolist())
         n = int(np.searchsorted(t, grid[-1], side="right"))
         t, v = t[:n], v[:n]
         ok = np.isfinite(v)
@@ -390,6 +392,25 @@ class Sampler:
         if used == t.size:
             return SensorSamples(t, v, idx.astype(np.int64))
         return SensorSamples(t[inside], v[inside], idx[inside].astype(np.int64))
+
+    def _samples_of_one(self, g: int, t: list[int], v: list[float]) -> SensorSamples:
+        """:meth:`_samples` for the one step ``g`` (what the node's ticks ask for)."""
+        ts: list[int] = []
+        vs: list[float] = []
+        unused = 0
+        for ti, vi in zip(t, v):
+            if ti > g:
+                break
+            if vi == vi:  # a valid sample (an invalid one is NaN here)
+                if ti > g - self.period_ns:
+                    ts.append(ti)
+                    vs.append(vi)
+                else:
+                    unused += 1
+        self.counters.sensor_samples += len(ts)
+        self.counters.unused_sensor += unused
+        return SensorSamples(np.array(ts, dtype=np.int64), np.array(vs, dtype=np.float64),
+                             np.zeros(len(ts), dtype=np.int64))
 
     def _model_steps(self, k0: int, k1: int) -> npt.NDArray[np.int64]:
         """Grid times in steps ``k0..k1`` at which a model value can exist.
