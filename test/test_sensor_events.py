@@ -274,3 +274,24 @@ def test_wall_clock_estimate_uses_the_step_just_past() -> None:
         assert est == 80.0 + ref.drift and live.drift == ref.drift
         drift += live.tick(k * P + 2_000_000).drift
     assert drift == ref_drift and len(drift) == 59
+
+
+@pytest.mark.parametrize("one_by_one", [False, True])
+def test_samples_in_no_step_are_counted_unused(one_by_one: bool) -> None:
+    """A sample before the first step's interval, or in a step without a model value (the
+    model timed out), is in no step: counted ``unused_sensor``, never given to the filter."""
+    s = Sampler(0.1, 1.0, model_timeout=0.25)
+    s.add_sensor(-P, 1.0)  # before the first model message's step
+    s.add_model(P // 2, 1.0)
+    got: list[float] = []
+    for k in range(1, 9):
+        if k <= 2 or k >= 7:
+            s.add_model(k * P - 1, 1.0)
+        s.add_sensor(k * P - 2, float(k))
+        if one_by_one:
+            got += s.advance(k * P).samples.values.tolist()
+    if not one_by_one:
+        got = s.advance(8 * P).samples.values.tolist()
+    # Steps 5 and 6 have no model value (timed out 0.25 s after 0.4 s - 1 ns): no step.
+    assert got == [1.0, 2.0, 3.0, 4.0, 7.0, 8.0]
+    assert (s.counters.sensor_samples, s.counters.unused_sensor) == (6, 3)

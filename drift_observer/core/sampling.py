@@ -365,18 +365,22 @@ class Sampler:
         else:
             grid = np.arange(self._next_k, k_last + 1, dtype=np.int64) * p
         model = self._model.hold(grid, self.model_timeout_ns)
-        samples = self._samples(grid)
+        samples = self._samples(grid, model)
         sensor = self._sensor.hold(grid, self.sensor_timeout_ns)
         self._next_k = k_last + 1
         return SampledSteps(grid, model, sensor, samples)
 
-    def _samples(self, grid: npt.NDArray[np.int64]) -> SensorSamples:
+    def _samples(
+        self, grid: npt.NDArray[np.int64], model: npt.NDArray[np.float64]
+    ) -> SensorSamples:
         """The valid pending sensor samples up to ``grid[-1]``, each with the index of its
         step (the first grid time at or after it); a sample whose own step is not in
-        ``grid`` (no model value there, or before the first step) is counted unused."""
+        ``grid`` or has no model value (no step runs there), or lies before the first step,
+        is counted unused."""
         t, v = self._sensor.pending()
         if grid.size == 1 and t.size <= 8:  # the node's tick: a few samples, plain Python
-            return self._samples_of_one(int(grid[0]), t.tolist(), v.tolist())
+            return self._samples_of_one(int(grid[0]), math.isfinite(float(model[0])),
+                                        t.tolist(), v.tolist())
         n = int(np.searchsorted(t, grid[-1], side="right"))
         t, v = t[:n], v[:n]
         ok = np.isfinite(v)
@@ -384,7 +388,7 @@ class Sampler:
         own = -(-t // self.period_ns) * self.period_ns  # grid time of each sample's step
         idx = np.searchsorted(grid, own, side="left")
         inside = idx < grid.size
-        inside[inside] = grid[idx[inside]] == own[inside]
+        inside[inside] = (grid[idx[inside]] == own[inside]) & np.isfinite(model[idx[inside]])
         c = self.counters
         used = int(np.count_nonzero(inside))
         c.sensor_samples += used
@@ -393,8 +397,10 @@ class Sampler:
             return SensorSamples(t, v, idx.astype(np.int64))
         return SensorSamples(t[inside], v[inside], idx[inside].astype(np.int64))
 
-    def _samples_of_one(self, g: int, t: list[int], v: list[float]) -> SensorSamples:
-        """:meth:`_samples` for the one step ``g`` (what the node's ticks ask for)."""
+    def _samples_of_one(self, g: int, step: bool, t: list[int],
+                        v: list[float]) -> SensorSamples:
+        """:meth:`_samples` for the one grid time ``g`` (what the node's ticks ask for);
+        ``step``: it has a model value."""
         ts: list[int] = []
         vs: list[float] = []
         unused = 0
@@ -402,7 +408,7 @@ class Sampler:
             if ti > g:
                 break
             if vi == vi:  # a valid sample (an invalid one is NaN here)
-                if ti > g - self.period_ns:
+                if step and ti > g - self.period_ns:
                     ts.append(ti)
                     vs.append(vi)
                 else:
