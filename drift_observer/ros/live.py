@@ -57,7 +57,8 @@ from ..core.params import Params
 from ..core.pipeline import MapConfig, StepPipeline
 from ..core.sampling import OperatingPointSampler, Sampler
 from ..core.units import NS_PER_S
-from .monitors import ClockMonitor, InputMonitor, Throttle
+from .monitors import InputMonitor, Throttle
+from .sim_clock import CLOCK_STOPPED_S, ClockMonitor
 
 __all__ = [
     "CLOCK_STOPPED_S",
@@ -72,9 +73,6 @@ __all__ = [
 
 # Diagnostic levels (the values of diagnostic_msgs/DiagnosticStatus).
 OK, WARN, ERROR = 0, 1, 2
-
-#: Sim time: a /clock that has not advanced for this long (wall time, s) is "stopped".
-CLOCK_STOPPED_S = 3.0
 
 #: Diagnostic value of a time or age before the first message.
 NEVER = "never"
@@ -177,6 +175,7 @@ class LiveObserver:
         self.last_jump: str = ""
         self._latest_ns: int | None = None  # the time line: latest time seen
         self._steps_run = 0
+        self._early = StepOutputs()  # steps run by on_model, for the next tick to return
         self._reported: dict[str, int] = {}
         #: Called with a reason on every clock jump (the node logs it).
         self.on_jump: Callable[[str], None] | None = None
@@ -216,7 +215,10 @@ class LiveObserver:
         return value + self.observer.drift if self.sampler.plausible(value) else None
 
     def on_model(self, now_ns: int, value: float) -> float | None:
-        """A model message received at ``now_ns``; returns the causal estimate ``m + θ̂``.
+        """A model message received at ``now_ns``; returns the causal estimate ``m + θ̂``
+        after every step ``t_k < now_ns``: those not run yet (the step timer fires a little
+        after ``t_k``) run first, their outputs come with the next :meth:`tick` (DESIGN §12;
+        a stamp exactly on a grid time: :class:`ArrivalOrder`).
 
         A value that is no sample (non-finite, or outside ``valid_range``) is counted as
         rejected and has no estimate: ``None``, and the node publishes nothing for it.
@@ -224,6 +226,9 @@ class LiveObserver:
         now_ns = self._time(now_ns)
         ok = self.sampler.add_model(now_ns, value)
         self.model.add(now_ns, ok)
+        if ok:
+            due = self.tick(now_ns, inclusive=False)  # (tick replaces self._early)
+            self._early.extend(due)
         return value + self.observer.drift if ok else None
 
     def estimate_map(self, value: float) -> float | None:
@@ -298,16 +303,19 @@ class LiveObserver:
         """
         now_ns = self._time(now_ns)
         steps = self.sampler.advance(now_ns, inclusive)
+        early, self._early = self._early, StepOutputs()
         if steps.t_ns.size == 0:
-            return StepOutputs()
+            return early
         speed = fuel = None
         if self.ops is not None:
             speed, fuel = self.ops.hold(steps.t_ns)
-        b = self.pipeline.run_steps(steps.t_ns, steps.model, steps.sensor, speed, fuel)
+        b = self.pipeline.run_steps(steps.t_ns, steps.model, steps.sensor, speed, fuel,
+                                    samples=steps.samples)
         out = StepOutputs(b.t_ns.tolist(), b.drift.tolist(), b.aligned.tolist(),
                           b.drift_std.tolist())
         self._steps_run += len(out.t_ns)
-        return out
+        early.extend(out)
+        return early
 
     def time_jump(self, why: str) -> None:
         """Handle a backwards clock jump: reset sampler, delay line and start-up state; keep
@@ -503,6 +511,10 @@ class LiveObserver:
             "rejected_sensor": str(c.rejected_sensor),
             "implausible_model": str(c.implausible_model),
             "implausible_sensor": str(c.implausible_sensor),
+            "sensor_samples": str(c.sensor_samples),  # used once each, at their own time
+            "late_sensor": str(c.late_sensor),  # applied at the next step ...
+            "late_rejected_sensor": str(c.late_rejected_sensor),  # ... or, > 1 period, not
+            "unused_sensor": str(c.unused_sensor),  # in no step (no model value there)
             "steps": str(self._steps_run),
             "sensor_updates": str(obs.updates),
             "bad_steps": str(self.bad_steps),
@@ -573,6 +585,10 @@ class ArrivalOrder:
     the delay with which the executor hands the messages over (see the module docstring for
     what that makes exact).
 
+    A model message stamped exactly on a grid time ``t_k`` gets its estimate once step ``k``
+    has run (a clock value past ``t_k`` arrived), with every input of ``t_k`` whatever their
+    order of arrival: replay's θ̂ₖ|ₖ (DESIGN §12, a tie counts as before).
+
     Inputs that arrive before the first clock value are not sampled (the estimate of a valid
     model value is still returned). Clock values must be valid (:class:`ClockMonitor`).
     """
@@ -586,6 +602,9 @@ class ArrivalOrder:
         self.map_estimates: list[float] = []
         self._events: list[tuple[int, int, int, int | float]] = []
         self._seq = 0
+        #: Valid model values on the grid time ``_deferred_ns``, waiting for its step.
+        self._deferred: list[float] = []
+        self._deferred_ns = 0
 
     def add(self, kind: int, received_ns: int, value: int | float) -> None:
         """One message: ``kind`` CLOCK (``value`` = clock ns, an int: a float would round
@@ -602,7 +621,8 @@ class ArrivalOrder:
         """
         events, self._events = sorted(self._events), []
         estimates: list[float] = []
-        self.map_estimates = maps = []
+        maps: list[float] = []
+        self.map_estimates = maps
         out = StepOutputs()
         live = self.live
         for _, kind, _, value in events:
@@ -610,15 +630,20 @@ class ArrivalOrder:
                 if not isinstance(value, int):
                     raise TypeError("a clock value must be int nanoseconds")
                 self.clock_ns = c = value
+                if self._deferred and c != self._deferred_ns:
+                    if c > self._deferred_ns:  # first the step of their own time
+                        out.extend(live.tick(self._deferred_ns + 1, inclusive=False))
+                    self._emit(estimates, maps)
                 out.extend(live.tick(c, inclusive=False))
             elif kind == MODEL:
-                est = (live.estimate(value) if self.clock_ns is None
-                       else live.on_model(self.clock_ns, value))
-                if est is not None:
-                    estimates.append(est)
-                    em = live.estimate_map(value)
-                    if em is not None:
-                        maps.append(em)
+                clock = self.clock_ns
+                if (live.estimate(value) if clock is None
+                        else live.on_model(clock, value)) is not None:
+                    self._deferred.append(float(value))
+                    if clock is not None and clock % live.sampler.period_ns == 0:
+                        self._deferred_ns = clock  # on a grid time: after its step
+                    else:
+                        self._emit(estimates, maps)
             elif self.clock_ns is None:
                 continue
             elif kind == SENSOR:
@@ -628,3 +653,12 @@ class ArrivalOrder:
             else:
                 live.on_fuel(self.clock_ns, value)
         return estimates, out
+
+    def _emit(self, estimates: list[float], maps: list[float]) -> None:
+        """The estimates of the waiting (valid) model values, from the state now."""
+        for value in self._deferred:
+            estimates.append(value + self.live.drift)
+            em = self.live.estimate_map(value)
+            if em is not None:
+                maps.append(em)
+        self._deferred = []

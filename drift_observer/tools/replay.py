@@ -2,15 +2,14 @@
 
 Same estimator and the same sampling semantics as the live node: messages are stamped with
 their log time and go through the one :class:`~drift_observer.core.sampling.Sampler` (step grid at
-integer multiples of ``sample_period``, zero-order hold, timeouts), steps with no model value
-are skipped, and the node's parameters come from its own params YAML. Outputs, as the node
-publishes them, each at its time:
+integer multiples of ``sample_period``, zero-order hold of the model, every sensor sample once
+at its own log time, docs/mathematics.md), steps with no model value are skipped, and the
+node's parameters come from its own params YAML. Outputs, as the node publishes them, each at
+its time:
 
-* ``nox/estimate`` at every valid model message: ``m + θ̂``, θ̂ after the last step strictly
-  before the message; an invalid model value has no estimate. That is what the node
-  publishes under sim time: a step ``t_k`` runs once a clock value past ``t_k`` has
-  arrived, so a model message stamped exactly ``t_k`` gets the θ̂ of the steps before it
-  (:class:`~drift_observer.ros.live.ArrivalOrder`);
+* ``nox/estimate`` at every valid model message: ``m + θ̂``, θ̂ after the last step at or
+  before the message (``t_k <= t``: a model message stamped exactly ``t_k`` gets θ̂ₖ|ₖ, with
+  every sensor sample stamped at or before it); an invalid model value has no estimate;
 * ``nox/drift`` at every step ``t_k``: θ̂_k;
 * ``nox/estimate_aligned`` (eq. 26) at ``t_k - d·sample_period``, the time it describes. The
   first ``d`` steps describe times before the recording started; those aligned values are

@@ -253,7 +253,7 @@ class ReplayRun:
                 self.next_map_ns = max(self.next_map_ns + self.map_period_ns,
                                        int(t[k]) + self.period_ns)
         batch = self.pipe.run_steps(steps.t_ns, steps.model, steps.sensor, speed, fuel,
-                                    snapshot_ns=snaps)
+                                    snapshot_ns=snaps, samples=steps.samples)
         for snap in batch.snapshots:
             self._queue_map(snap.t_ns, snap.dims, snap.data)
         return batch
@@ -291,10 +291,9 @@ class ReplayRun:
 
     def _estimates(self, before: int | None, batch: StepBatch) -> tuple[Series, Series | None]:
         """``m + θ̂`` (and, with the map, ``m + Θ̂`` or its fallback) of each valid model
-        message stamped ``< before`` (all if None), from the state after the last step
-        strictly before it (the live node under sim time runs step t_k once a clock value >
-        t_k has arrived, after a model message stamped t_k). An invalid model value has no
-        estimate: the node publishes none for it."""
+        message stamped ``< before`` (all if None), from the state after the last step at or
+        before it (:meth:`StepPipeline.estimates`). An invalid model value has no estimate:
+        the node publishes none for it."""
         et, ev = self.model_wait.take(before)
         valid = self.sampler.plausible_mask(ev)  # the node's rule: no estimate for no sample
         et, ev = et[valid], ev[valid]

@@ -14,6 +14,7 @@ from pathlib import Path
 from ..errors import CliError
 from .synth import SCENARIO_KINDS, SCENARIOS, Scenario, write_scenario_bag
 from .synth_fleet import format_fleet, write_fleet
+from .synth_sensor import sensor_options
 
 __all__ = ["add_arguments", "run"]
 
@@ -31,7 +32,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    + ")")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
     p.add_argument("--model-rate", type=float, default=d.model_rate, help="Hz (default 100)")
-    p.add_argument("--sensor-rate", type=float, default=d.sensor_rate, help="Hz (default 10)")
+    p.add_argument("--sensor-rate", type=float, default=None,
+                   help="Hz (default 10). Any of --sensor-rate/-phase/-jitter writes the sensor "
+                        "at its own log times with the paper's lag exact between them and the "
+                        "truth at t_{k-d} held over each step (docs/mathematics.md)")
+    p.add_argument("--sensor-phase", type=float, default=None,
+                   help="s, the sensor's first sample after the start, in [0, 1/rate) (0)")
+    p.add_argument("--sensor-jitter", type=float, default=None,
+                   help="s, std of the sensor stamps' jitter, clipped to 0.4 periods (0)")
     p.add_argument("--engine-rate", type=float, default=d.engine_rate,
                    help="Hz of engine/speed and engine/fuel_mass (default 10)")
     p.add_argument("--a", type=float, default=d.a,
@@ -81,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     sc = Scenario(
         scenario=args.scenario, duration=duration, seed=args.seed, start=args.start,
-        model_rate=args.model_rate, sensor_rate=args.sensor_rate, engine_rate=args.engine_rate,
+        model_rate=args.model_rate, engine_rate=args.engine_rate, **sensor_options(
+            args.sensor_rate, args.sensor_phase, args.sensor_jitter, Scenario.sensor_rate),
         sample_period=args.sample_period, a=args.a, tau=args.tau,
         model_noise=math.nan if args.model_noise is None else args.model_noise,
         sensor_noise=args.sensor_noise,
