@@ -496,7 +496,11 @@ def _op_inputs(speed: npt.ArrayLike | None, fuel_mass: npt.ArrayLike | None, n: 
                          f"(got {sp.size}, {fu.size})")
     if not (np.isfinite(sp).any() and np.isfinite(fu).any()):
         return None
-    return op_weights(_held(sp), _held(fu), speed_breakpoints, fuel_breakpoints)
+    w = op_weights(_held(sp), _held(fu), speed_breakpoints, fuel_breakpoints)
+    # Nodes the engine never comes near carry no information (the ridge holds them at 0):
+    # dropping their columns is the same fit, cheaper.
+    out: FloatArray = w[:, np.max(w, axis=0) > 0.0]
+    return out
 
 
 def _delay_contrast(scan: list[DelayFit], best: DelayFit) -> float:

@@ -1,0 +1,140 @@
+"""identify on the real-trace benches (issue 25 §2-§3): today's fit against the per-sample one.
+
+Owns the comparison of ``drift-observer identify`` (the grid fit of
+:mod:`drift_observer.tools.identify`, run through the CLI on the bench's bag) with the
+prototype per-sample core :mod:`proto_identify` (each sensor sample at its own log time, a
+continuous delay, a global drift and, on ``--op`` fits, an operating-point drift on the map's
+nodes), both read from the same bag, on the benches of :mod:`trace_bench` (recordings of
+``../shared/data/bosch-gengine1``, drift global or op, model error white or AR(1), the four
+sensor timings). Truth: a 0.85, τ 0.6 s. Goals (issue 25): a ±0.01 and τ ±0.1 s for every
+timing; on op-drift benches a ±0.005 and τ ±0.05 s; global benches no worse than today.
+
+    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python benchmarks/bench_identify.py [--quick]
+
+``--quick``: recording 61, white model error only. Skips with one line when the data are absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+# Small matrices: BLAS threads only contend (set before numpy loads).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import proto_identify as proto
+import trace_bench as tb
+from real_trace import cli_json
+
+
+def load_samples(bag: Path) -> dict[str, Any]:
+    """The bag as the per-sample fit reads it: model, speed and fuel mass on the node's step
+    grid (:func:`drift_observer.tools.grid.load_grid`, as today), the sensor at its own log
+    times on the grid's time axis (``model[k]`` at ``k·P``)."""
+    from drift_observer.core.params import Params
+    from drift_observer.core.topics import FUEL_TOPIC, SENSOR_TOPIC, SPEED_TOPIC
+    from drift_observer.io.bags import read_series
+    from drift_observer.tools.grid import load_grid
+
+    p = Params()
+    grid = load_grid(bag, p, truth_topic=None)
+    speed = load_grid(bag, p, sensor_topic=SPEED_TOPIC, truth_topic=None).sensor
+    fuel = load_grid(bag, p, sensor_topic=FUEL_TOPIC, truth_topic=None).sensor
+    s = read_series(bag, SENSOR_TOPIC)
+    times = (s.t_ns - int(grid.t_ns[0])).astype(np.float64) / 1e9
+    return {"model": grid.model, "sensor": s.values, "times": times, "speed": speed,
+            "fuel": fuel, "period": grid.sample_period}
+
+
+def fit_proto(data: dict[str, Any], op: bool) -> dict[str, float]:
+    """The prototype on the bag's samples (with or without the operating-point term)."""
+    t0 = time.perf_counter()
+    r = proto.identify_arrays(data["model"], data["sensor"], data["period"],
+                              sensor_times=data["times"],
+                              speed=data["speed"] if op else None,
+                              fuel_mass=data["fuel"] if op else None)
+    return {"a": r.a, "tau": r.tau, "a_se": r.a_stderr, "tau_se": r.tau_stderr,
+            "rms": r.residual_rms, "s": time.perf_counter() - t0}
+
+
+def run_bench(bench: tb.Bench, work: Path) -> dict[str, Any]:
+    """Today's identify (CLI) and the prototype (global and op drift) on one bench's bag."""
+    bag = work / "in"
+    tb.write_bag(bench, bag)
+    t0 = time.perf_counter()
+    today = cli_json(["identify", str(bag)])
+    t_today = time.perf_counter() - t0
+    data = load_samples(bag)
+    return {"bench": bench.name, "sensor": bench.timing.name,
+            "today": {"a": float(today["a"]), "tau": float(today["tau"]), "s": t_today},
+            "global": fit_proto(data, op=False), "op": fit_proto(data, op=True)}
+
+
+def verdict(row: dict[str, Any], key: str) -> str:
+    """``ok`` if the fit ``key`` meets the goal of its bench (module docstring)."""
+    f = row[key]
+    tol_a, tol_t = (0.005, 0.05) if " op " in f" {row['bench']} " else (0.01, 0.1)
+    ok = abs(f["a"] - tb.A_TRUE) <= tol_a and abs(f["tau"] - tb.TAU_TRUE) <= tol_t
+    return "ok" if ok else "MISS"
+
+
+def print_table(rows: list[dict[str, Any]]) -> None:
+    """One line per bench: a and τ of today's identify and of the prototype."""
+    print(f"identify on the real-trace benches (truth a {tb.A_TRUE}, tau {tb.TAU_TRUE} s); "
+          "goal a +-0.01, tau +-0.1 s (op benches: +-0.005, +-0.05 s)")
+    print(f"{'bench':<17} {'sensor':<18} {'today a':>7} {'tau':>5}      "
+          f"{'proto-global a':>14} {'tau':>5}      {'proto-op a':>10} {'+-':>6} {'tau':>5} "
+          f"{'+-':>5}      {'s today':>7} {'s op':>5}")
+    for r in rows:
+        t, g, o = r["today"], r["global"], r["op"]
+        print(f"{r['bench']:<17} {r['sensor']:<18} {t['a']:7.4f} {t['tau']:5.3f} "
+              f"{verdict(r, 'today'):>4} {g['a']:14.4f} {g['tau']:5.3f} {verdict(r, 'global'):>4} "
+              f"{o['a']:10.4f} {o['a_se']:6.4f} {o['tau']:5.3f} {o['tau_se']:5.3f} "
+              f"{verdict(r, 'op'):>4} {t['s']:7.1f} {o['s']:5.1f}")
+    for key in ("today", "global", "op"):
+        err_a = np.array([abs(r[key]["a"] - tb.A_TRUE) for r in rows])
+        err_t = np.array([abs(r[key]["tau"] - tb.TAU_TRUE) for r in rows])
+        hits = sum(verdict(r, key) == "ok" for r in rows)
+        print(f"  {key:<7} worst |a err| {err_a.max():.4f}  worst |tau err| {err_t.max():.3f} s"
+              f"  goals met {hits}/{len(rows)}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    ap.add_argument("--data", type=Path, default=tb.find_data())
+    ap.add_argument("--quick", action="store_true", help="recording 61, white error only")
+    args = ap.parse_args()
+    if not all((args.data / f).is_file() for f in tb.FILES):
+        print(f"bench_identify: skipped, the data are not at {args.data}")
+        return 0
+    files = tb.FILES[1:] if args.quick else tb.FILES
+    errors = ("white",) if args.quick else ("white", "ar1")
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="bench_identify.") as tmp:
+        for f in files:
+            trace = tb.load_trace(args.data / f)
+            for drift in ("global", "op"):
+                for error in errors:
+                    for i, timing in enumerate(tb.TIMINGS):
+                        bench = tb.make_bench(trace, drift, error, timing)
+                        work = Path(tmp) / f"{trace.name}-{drift}-{error}-{i}"
+                        work.mkdir()
+                        rows.append(run_bench(bench, work))
+                        print(f"# done {bench.name} {timing.name}", file=sys.stderr, flush=True)
+    print_table(rows)
+    return 0
+
+
+
+if __name__ == "__main__":
+    sys.exit(main())
