@@ -508,6 +508,24 @@ def _delay_contrast(scan: list[DelayFit], best: DelayFit) -> float:
     return min(nb) / best.rss - 1.0 if nb and best.rss > 0 else math.inf
 
 
+def _fit(prob: _Problem, subsample: bool) -> tuple[list[DelayFit], DelayFit, float, float]:
+    """Coarse integer scan, then the local refine of ``(a, tau)`` (continuous delay) or of
+    ``a`` at the best whole delay and its neighbours; the scan, its best, ``a``, delay in
+    steps."""
+    scan = _integer_scan(prob)
+    int_best = min(scan, key=lambda s: s.rss)
+    d0 = float(int_best.delay_steps)
+    if subsample:
+        starts = [(int_best.a, d0), (int_best.a, d0 + 0.5), (int_best.a, max(0.0, d0 - 0.5))]
+        a, tau_steps, _ = _refine(prob, starts, None)
+    else:
+        cands = [s for s in scan if abs(s.delay_steps - int_best.delay_steps) <= 1]
+        fits = [_refine(prob, [(s.a, float(s.delay_steps))], float(s.delay_steps))
+                for s in cands]
+        a, tau_steps, _ = min(fits, key=lambda f: f[2])
+    return scan, int_best, a, tau_steps
+
+
 def identify_arrays(
     model: npt.ArrayLike,
     sensor: npt.ArrayLike,
@@ -554,17 +572,7 @@ def identify_arrays(
             np.isfinite(m)]))):
         raise NoExcitationError("the model signal has no excursions faster than the drift "
                                 f"window ({drift_window:g} s): no steps to identify a and tau")
-    scan = _integer_scan(prob)
-    int_best = min(scan, key=lambda s: s.rss)
-    d0 = float(int_best.delay_steps)
-    if subsample:
-        starts = [(int_best.a, d0), (int_best.a, d0 + 0.5), (int_best.a, max(0.0, d0 - 0.5))]
-        a, tau_steps, _ = _refine(prob, starts, None)
-    else:
-        cands = [s for s in scan if abs(s.delay_steps - int_best.delay_steps) <= 1]
-        fits = [_refine(prob, [(s.a, float(s.delay_steps))], float(s.delay_steps))
-                for s in cands]
-        a, tau_steps, _ = min(fits, key=lambda f: f[2])
+    scan, int_best, a, tau_steps = _fit(prob, subsample)
     q = _quality(prob, a, tau_steps)
     tau = tau_steps * sample_period
     steps = _count_steps(_held(m))

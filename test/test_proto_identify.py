@@ -152,3 +152,12 @@ def test_flat_model_is_refused() -> None:
     t = np.arange(1, N) * P
     with pytest.raises(NoExcitationError):
         proto.identify_arrays(np.full(N, 100.0), np.full(t.size, 120.0), P, sensor_times=t)
+
+
+def test_whole_step_delays_without_subsample() -> None:
+    """``subsample=False`` (today's ``--no-subsample``) fits whole-step delays only."""
+    b = _bench(4, 0.85, 0.6, 1.0, 0.05, 0.03, op=False)
+    r = proto.identify_arrays(b["model"], b["sensor"], P, sensor_times=b["times"],
+                              subsample=False)
+    assert r.tau == pytest.approx(0.6, abs=1e-12)
+    assert abs(r.a - 0.85) <= 0.01
