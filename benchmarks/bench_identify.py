@@ -9,9 +9,12 @@ nodes), both read from the same bag, on the benches of :mod:`trace_bench` (recor
 sensor timings). Truth: a 0.85, τ 0.6 s. Goals (issue 25): a ±0.01 and τ ±0.1 s for every
 timing; on op-drift benches a ±0.005 and τ ±0.05 s; global benches no worse than today.
 
-    OMP_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python benchmarks/bench_identify.py [--quick]
+    PYTHONPATH=. .venv/bin/python benchmarks/bench_identify.py [--full] [--chain]
 
-``--quick``: recording 61, white model error only. Skips with one line when the data are absent.
+Default: recording 61, white model error (8 benches); ``--full``: both recordings, white and
+AR(1) error (32). ``--chain``: also run ``tune`` → ``replay`` on today's fit and on the
+prototype's (op) fit and print the RMSE of ``nox/estimate`` over the exact per-sample
+reference (:func:`real_trace.score`). Skips with one line when the data are absent.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import proto_identify as proto
 import trace_bench as tb
-from real_trace import cli_json
+from real_trace import cli_json, on_grid, run_chain, score
 
 
 def load_samples(bag: Path) -> dict[str, Any]:
@@ -80,6 +83,32 @@ def run_bench(bench: tb.Bench, work: Path) -> dict[str, Any]:
             "global": fit_proto(data, op=False), "op": fit_proto(data, op=True)}
 
 
+def proto_chain(bench: tb.Bench, work: Path, a: float, tau: float) -> dict[str, Any]:
+    """``tune`` → ``replay`` of the bench's bag from the prototype's ``a`` and ``tau``: what
+    :func:`real_trace.score` reads (today's ``identify`` replaced by the prototype)."""
+    from drift_observer.core.params import Params
+    from drift_observer.io.params_file import with_fit, write_params_file
+
+    bag = work / "in"
+    write_params_file(work / "proto.yaml", with_fit(Params(), a, tau, 5.0))
+    tune = cli_json(["tune", str(bag), "--params", str(work / "proto.yaml"),
+                     "--out", str(work / "proto_tuned.yaml")])
+    out = work / "proto_out"
+    cli_json(["replay", str(bag), str(out), "--params", str(work / "proto_tuned.yaml"),
+              "--drift-map", "--map-out", str(work / "proto_map.yaml"), "--force"])
+    n = bench.model.size
+    return {"a": a, "tau": tau, "rho": float(tune["noise_ratio"]),
+            **{k: on_grid(out, f"nox/{k}", n) for k in ("estimate", "drift", "drift_std")}}
+
+
+def chain_ratios(bench: tb.Bench, work: Path, row: dict[str, Any]) -> None:
+    """Add the chain's ``nox/estimate`` RMSE / reference of today's and the prototype's fit."""
+    today = score(bench, run_chain(bench, work))
+    mine = score(bench, proto_chain(bench, work, row["op"]["a"], row["op"]["tau"]))
+    row["chain"] = {"today": today["estimate_ratio"], "proto": mine["estimate_ratio"],
+                    "rho_today": today["rho"], "rho_proto": mine["rho"]}
+
+
 def verdict(row: dict[str, Any], key: str) -> str:
     """``ok`` if the fit ``key`` meets the goal of its bench (module docstring)."""
     f = row[key]
@@ -101,6 +130,15 @@ def print_table(rows: list[dict[str, Any]]) -> None:
               f"{verdict(r, 'today'):>4} {g['a']:14.4f} {g['tau']:5.3f} {verdict(r, 'global'):>4} "
               f"{o['a']:10.4f} {o['a_se']:6.4f} {o['tau']:5.3f} {o['tau_se']:5.3f} "
               f"{verdict(r, 'op'):>4} {t['s']:7.1f} {o['s']:5.1f}")
+    if all("chain" in r for r in rows):
+        print("\nidentify -> tune -> replay: RMSE of nox/estimate / exact per-sample KF "
+              "(true a, delay, best rho)")
+        print(f"{'bench':<17} {'sensor':<18} {'today':>7} {'proto':>7} {'rho today':>9} "
+              f"{'rho proto':>9}")
+        for r in rows:
+            c = r["chain"]
+            print(f"{r['bench']:<17} {r['sensor']:<18} {c['today']:6.3f}x {c['proto']:6.3f}x "
+                  f"{c['rho_today']:9.2e} {c['rho_proto']:9.2e}")
     for key in ("today", "global", "op"):
         err_a = np.array([abs(r[key]["a"] - tb.A_TRUE) for r in rows])
         err_t = np.array([abs(r[key]["tau"] - tb.TAU_TRUE) for r in rows])
@@ -112,13 +150,14 @@ def print_table(rows: list[dict[str, Any]]) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--data", type=Path, default=tb.find_data())
-    ap.add_argument("--quick", action="store_true", help="recording 61, white error only")
+    ap.add_argument("--full", action="store_true", help="both recordings, white and AR(1)")
+    ap.add_argument("--chain", action="store_true", help="also tune -> replay (see above)")
     args = ap.parse_args()
     if not all((args.data / f).is_file() for f in tb.FILES):
         print(f"bench_identify: skipped, the data are not at {args.data}")
         return 0
-    files = tb.FILES[1:] if args.quick else tb.FILES
-    errors = ("white",) if args.quick else ("white", "ar1")
+    files = tb.FILES if args.full else tb.FILES[1:]
+    errors = ("white", "ar1") if args.full else ("white",)
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="bench_identify.") as tmp:
         for f in files:
@@ -130,6 +169,8 @@ def main() -> int:
                         work = Path(tmp) / f"{trace.name}-{drift}-{error}-{i}"
                         work.mkdir()
                         rows.append(run_bench(bench, work))
+                        if args.chain:
+                            chain_ratios(bench, work, rows[-1])
                         print(f"# done {bench.name} {timing.name}", file=sys.stderr, flush=True)
     print_table(rows)
     return 0

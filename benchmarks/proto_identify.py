@@ -35,6 +35,7 @@ sample) is the special case ``h = P`` of every sample.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -55,6 +56,7 @@ from drift_observer.tools.identify import (
     IdentificationError,
     NoExcitationError,
 )
+from drift_observer.tools.numerics import overflow_refused
 
 if TYPE_CHECKING:
     from scipy import sparse
@@ -508,6 +510,25 @@ def _delay_contrast(scan: list[DelayFit], best: DelayFit) -> float:
     return min(nb) / best.rss - 1.0 if nb and best.rss > 0 else math.inf
 
 
+def _require_excitation(prob: _Problem, m: FloatArray, drift_window: float) -> None:
+    """Refuse a model without excursions faster than the drift window (nothing to fit)."""
+    exc = prob.proj(prob.inputs[prob.k, 0])
+    if float(np.ptp(exc)) <= 1e-9 * (1.0 + float(np.ptp(m[np.isfinite(m)]))):
+        raise NoExcitationError("the model signal has no excursions faster than the drift "
+                                f"window ({drift_window:g} s): no steps to identify a and tau")
+
+
+def _out_of_range(m: FloatArray, y: FloatArray) -> Callable[[str], IdentificationError]:
+    """The refusal of data beyond the fit's floating-point range (as today's identify)."""
+    def refusal(what: str) -> IdentificationError:
+        big = max(float(np.max(np.abs(v[np.isfinite(v)]), initial=0.0)) for v in (m, y))
+        return IdentificationError(
+            f"the data exceed the floating-point range of the least-squares fit ({what}; "
+            f"values up to {big:.3g} ppm): no NOx recording holds such values, check the bag")
+
+    return refusal
+
+
 def _fit(prob: _Problem, subsample: bool) -> tuple[list[DelayFit], DelayFit, float, float]:
     """Coarse integer scan, then the local refine of ``(a, tau)`` (continuous delay) or of
     ``a`` at the best whole delay and its neighbours; the scan, its best, ``a``, delay in
@@ -567,13 +588,11 @@ def identify_arrays(
     """
     m, y, t = _check(model, sensor, sensor_times, sample_period, max_delay, drift_window)
     op = _op_inputs(speed, fuel_mass, m.size, speed_breakpoints, fuel_breakpoints)
-    prob = _prepare(m, y, t, op, sample_period, max_delay, drift_window, op_ridge)
-    if float(np.ptp(prob.proj(prob.inputs[prob.k, 0]))) <= 1e-9 * (1.0 + float(np.ptp(m[
-            np.isfinite(m)]))):
-        raise NoExcitationError("the model signal has no excursions faster than the drift "
-                                f"window ({drift_window:g} s): no steps to identify a and tau")
-    scan, int_best, a, tau_steps = _fit(prob, subsample)
-    q = _quality(prob, a, tau_steps)
+    with overflow_refused(_out_of_range(m, y)):
+        prob = _prepare(m, y, t, op, sample_period, max_delay, drift_window, op_ridge)
+        _require_excitation(prob, m, drift_window)
+        scan, int_best, a, tau_steps = _fit(prob, subsample)
+        q = _quality(prob, a, tau_steps)
     tau = tau_steps * sample_period
     steps = _count_steps(_held(m))
     _require_identified(a, q, tau, steps)
