@@ -36,8 +36,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import proto_identify as proto
+import reference_kf as ref
 import trace_bench as tb
-from real_trace import cli_json, on_grid, run_chain, score
+from real_trace import K0, cli_json, on_grid, run_chain, score
+
+
+def tau_to_steps(tau: float, period: float) -> int:
+    """The node's whole-step delay (DESIGN §2: halves up, robust to rounding)."""
+    from drift_observer.core.estimator import tau_to_steps as steps
+
+    return steps(tau, period)
 
 
 def load_samples(bag: Path) -> dict[str, Any]:
@@ -107,6 +115,12 @@ def chain_ratios(bench: tb.Bench, work: Path, row: dict[str, Any]) -> None:
     mine = score(bench, proto_chain(bench, work, row["op"]["a"], row["op"]["tau"]))
     row["chain"] = {"today": today["estimate_ratio"], "proto": mine["estimate_ratio"],
                     "rho_today": today["rho"], "rho_proto": mine["rho"]}
+    for key in ("today", "op"):  # the exact per-sample KF run with the fitted a and delay
+        fit = row[key]
+        _, r = ref.best_per_sample(bench.model, bench.truth, bench.sensor_ns, bench.sensor,
+                                   a=fit["a"], d=tau_to_steps(fit["tau"], tb.PERIOD),
+                                   period_ns=tb.PERIOD_NS, k0=K0)
+        row["chain"][f"kf_{key}"] = r / today["rmse_ref"]
 
 
 def verdict(row: dict[str, Any], key: str) -> str:
@@ -131,14 +145,16 @@ def print_table(rows: list[dict[str, Any]]) -> None:
               f"{o['a']:10.4f} {o['a_se']:6.4f} {o['tau']:5.3f} {o['tau_se']:5.3f} "
               f"{verdict(r, 'op'):>4} {t['s']:7.1f} {o['s']:5.1f}")
     if all("chain" in r for r in rows):
-        print("\nidentify -> tune -> replay: RMSE of nox/estimate / exact per-sample KF "
-              "(true a, delay, best rho)")
+        print("\nRMSE / exact per-sample KF (true a, delay, best rho): identify -> tune -> "
+              "replay (today's package) from today's fit and from the prototype's; and the "
+              "exact per-sample KF (best rho) run with each fit's a and delay")
         print(f"{'bench':<17} {'sensor':<18} {'today':>7} {'proto':>7} {'rho today':>9} "
-              f"{'rho proto':>9}")
+              f"{'rho proto':>9} {'KF today':>8} {'KF proto':>8}")
         for r in rows:
             c = r["chain"]
             print(f"{r['bench']:<17} {r['sensor']:<18} {c['today']:6.3f}x {c['proto']:6.3f}x "
-                  f"{c['rho_today']:9.2e} {c['rho_proto']:9.2e}")
+                  f"{c['rho_today']:9.2e} {c['rho_proto']:9.2e} {c['kf_today']:7.3f}x "
+                  f"{c['kf_op']:7.3f}x")
     for key in ("today", "global", "op"):
         err_a = np.array([abs(r[key]["a"] - tb.A_TRUE) for r in rows])
         err_t = np.array([abs(r[key]["tau"] - tb.TAU_TRUE) for r in rows])
