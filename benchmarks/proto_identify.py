@@ -64,7 +64,7 @@ if TYPE_CHECKING:
 __all__ = ["SampleIdentification", "identify_arrays", "op_weights"]
 
 #: Default ridge on the operating-point nodes, per sample (ppm^2 of residual per ppm^2 of node).
-OP_RIDGE = 1e-3
+OP_RIDGE = 1e-5
 
 
 @dataclass(frozen=True)
