@@ -111,6 +111,12 @@ def bag_metadata(bag: Path, qualified: bool) -> Any:
             "duration": meta["duration"], "start": meta["starting_time"]}
 
 
+def _text(path: Path, qualified: bool) -> str:
+    """A text output, its topic names without the leading ``/`` when ``qualified``."""
+    text = path.read_text()
+    return re.sub(r"(?<![\w/])/(nox|engine)/", r"\1/", text) if qualified else text
+
+
 def _strip(doc: Any) -> Any:
     if isinstance(doc, dict):
         return {k: _strip(v) for k, v in doc.items() if k not in RUN_KEYS}
@@ -141,7 +147,8 @@ def compare(before: Path, after: Path, qualified: bool) -> list[str]:
             diffs.append(f"{rel}: on one side only")
         elif rel.suffix == ".json":
             try:
-                same = _strip(json.loads(b.read_text())) == _strip(json.loads(a.read_text()))
+                same = (_strip(json.loads(_text(b, qualified)))
+                        == _strip(json.loads(_text(a, qualified))))
             except ValueError:
                 same = b.read_bytes() == a.read_bytes()
             if not same:
@@ -151,6 +158,9 @@ def compare(before: Path, after: Path, qualified: bool) -> list[str]:
                 diffs.append(f"{rel}: exit status differs")
         elif rel.suffix == ".mf4":
             continue  # MDF4 files carry their creation time; their channels come back by convert
+        elif rel.suffix == ".csv" and qualified:
+            if _text(b, True) != _text(a, True):
+                diffs.append(f"{rel}: text differs (beyond topic names)")
         elif b.read_bytes() != a.read_bytes():
             diffs.append(f"{rel}: bytes differ")
     return diffs
