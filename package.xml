@@ -37,6 +37,8 @@
   <!-- MCAP chunk compression (zstd, lz4) -->
   <exec_depend>python3-zstandard</exec_depend>
   <exec_depend>python3-lz4</exec_depend>
+  <!-- progress bars of long work (fleet, replay) -->
+  <exec_depend>python3-tqdm</exec_depend>
   <!-- `drift-observer convert/export` of MDF4/MDF3 recordings: `asammdf` has no rosdep key
        (not in rosdistro's python.yaml, no Debian/Ubuntu package): it is the optional pip
        extra `pip install 'drift_observer[mdf]'`, i.e. `pip install 'asammdf>=8,<9'`. -->

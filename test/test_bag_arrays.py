@@ -29,7 +29,8 @@ def test_arrays_interleaved_with_float64_in_time_order(tmp_path: Path) -> None:
                 upto_ns=500)
         w.write_messages("m", [990], [msg])
     with open_bag(out) as b:
-        assert b.topics["m"].msgtype == FLOAT64_MULTI_ARRAY and b.topics["m"].count == 3
+        # written fully qualified, as rosbag2 records topics
+        assert b.topics["/m"].msgtype == FLOAT64_MULTI_ARRAY and b.topics["/m"].count == 3
         got = b.messages("m", FLOAT64_MULTI_ARRAY)
         assert [t for t, _ in got] == [250, 600, 990]
         m = got[0][1]

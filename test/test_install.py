@@ -37,6 +37,7 @@ MODULE_KEYS: dict[str, str] = {
     "zstandard": "python3-zstandard",
     "lz4": "python3-lz4",
     "rosbags": "python3-rosbags-pip",
+    "tqdm": "python3-tqdm",
     **{
         ros: ros
         for ros in (
@@ -69,7 +70,8 @@ NOT_IMPORTED: dict[str, str] = {
 
 
 def _imports(path: Path) -> set[str]:
-    """Top-level names of the absolute imports in one file (also inside functions)."""
+    """Top-level names of the absolute imports in one file (also inside functions), and of
+    the optional ones made through ``errors.import_extra("module", ...)``."""
     tree = ast.parse(path.read_text(), filename=str(path))
     names: set[str] = set()
     for node in ast.walk(tree):
@@ -77,6 +79,10 @@ def _imports(path: Path) -> set[str]:
             names.update(a.name.split(".")[0] for a in node.names)
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             names.add(node.module.split(".")[0])
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+              and node.func.id == "import_extra" and node.args
+              and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+            names.add(node.args[0].value.split(".")[0])
     return names
 
 

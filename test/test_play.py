@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drift_observer.core.topics import same_topic
 from drift_observer.io.bags import open_bag
 from drift_observer.tools.synth import Scenario, write_scenario_bag
 
@@ -77,7 +78,7 @@ def test_play_with_clock(tmp_path: Path, ros_env: dict[str, str]) -> None:
                  if j > i and w[j] > w[i]]
         assert len(rates) >= 5
         assert np.median(rates) == pytest.approx(2.0, rel=0.25)
-        mw = [m[2] for m in rec.messages if m[0] == "nox/model"]
+        mw = [m[2] for m in rec.messages if same_topic(m[0], "nox/model")]
         assert (mw[-1] - mw[0]) == pytest.approx((end - start) / 1e9 / 2.0, rel=0.25)
 
 

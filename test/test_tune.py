@@ -330,7 +330,7 @@ def test_cli_uses_the_shared_topic_options(bags: BagFactory, tmp_path,
         series = {t: b.series(t) for t in b.float64_topics()}
     bag = tmp_path / "renamed"
     with BagWriter(bag) as w:
-        w.write({f"/rig/{t}": s for t, s in series.items()})
+        w.write({f"/rig/{t.lstrip('/')}": s for t, s in series.items()})
     args = ["--a", "0.9", "--tau", "0.8", "--json"]
     assert main(["tune", str(path), *args]) == 0
     ref = json.loads(capsys.readouterr().out)
