@@ -87,6 +87,9 @@ class Adapter(NodeDiagnostics, NodeParameters):
         self._params_files = tuple(params_files)
         self._given = tuple(given)
         self._declared = False
+        self._managed = False
+        self._start_error = ""
+        self._undeclarable = {}
         self._configured = False
         self._pubs = []
         self._subs = []
@@ -127,15 +130,20 @@ class Adapter(NodeDiagnostics, NodeParameters):
         self._arrivals = ArrivalOrder(self._live)
         self._create_services()
         if not self._declared:
-            self.add_pre_set_parameters_callback(self._pre_set)
-            self.add_on_set_parameters_callback(self._validate_set)
-            self.add_post_set_parameters_callback(self._apply_set)
-            self._declared = True
+            self._watch_parameters()
         self._configured = True
         self._diag_name = f"{self._fqn}: {DIAGNOSTIC_NAME}"
         self._start_line = self._settings_line(params)
         if log_start:
             self.get_logger().info(self._start_line)
+
+    def _watch_parameters(self) -> None:
+        """Every later set validated before it applies (:mod:`.parameters`); from here on
+        the parameters are declared."""
+        self.add_pre_set_parameters_callback(self._pre_set)
+        self.add_on_set_parameters_callback(self._validate_set)
+        self.add_post_set_parameters_callback(self._apply_set)
+        self._declared = True
 
     def _create_outputs(self, params: Params) -> None:
         """The output publishers (with the map: its two as well)."""

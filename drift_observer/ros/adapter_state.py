@@ -25,6 +25,12 @@ class AdapterState(Node):  # type: ignore[misc]
     _params_files: tuple[str, ...]
     _given: tuple[str, ...]
     _declared: bool
+    #: The managed node (parameters declared at construction, validated at configure).
+    _managed: bool
+    #: Why every configure fails (a params file that cannot be used), "" if none.
+    _start_error: str
+    #: Start-up values rclpy could not declare (an empty list): validated at configure.
+    _undeclarable: dict[str, Any]
     _configured: bool
     _pubs: list[Any]
     _subs: list[tuple[int, Subscription]]

@@ -59,6 +59,9 @@ class ManagedDriftObserverNode(Adapter, LifecycleNode):  # type: ignore[misc]
         except InvalidParameterTypeException as exc:
             self.destroy_node()
             raise ValueError(override_type_error(exc)) from None
+        self._managed = True
+        self._declare_early()  # declared now (ros2 param list), validated at configure
+        self._watch_parameters()
         for srv in self.services:
             if srv.srv_name.endswith("/change_state"):
                 srv.callback = self._refusing_invalid(srv.callback)

@@ -57,6 +57,7 @@ import contextlib
 import re
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from types import FrameType
 from typing import Any
@@ -96,6 +97,11 @@ PASS_THROUGH = True
 
 #: Longest time (s) the spin loop waits before it looks at the stop flag (signal latency).
 SPIN_TIMEOUT = 0.1
+
+#: After the managed node's shutdown transition, how long (s) the process still answers
+#: ``~/get_state``: nav2's lifecycle manager checks the state after every transition
+#: (``finalized`` after shutdown) and logs an error when nobody answers.
+FINALIZED_LINGER = 1.0
 
 
 class DriftObserverNode(Adapter):
@@ -221,6 +227,19 @@ def _split_lifecycle(argv: list[str]) -> tuple[bool, list[str]]:
     return len(head) != end, head + argv[end:]
 
 
+def _spin(node: Adapter, stop: _StopFlag) -> None:
+    """Spin until a signal, the context's end or the managed node's finalized state (then
+    ``~/get_state`` is still answered for :data:`FINALIZED_LINGER`)."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    with contextlib.suppress(ExternalShutdownException):
+        while stop.signal is None and ok() and not getattr(node, "finalized", False):
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+        linger = time.monotonic() + FINALIZED_LINGER
+        while stop.signal is None and ok() and time.monotonic() < linger:
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+
+
 def _run_node(argv: list[str]) -> int:
     # Bad --ros-args (a malformed -p, an unreadable or invalid params file) make rcl raise
     # from remove_ros_args and init: one line and exit 2, no traceback.
@@ -260,11 +279,7 @@ def _run_node(argv: list[str]) -> int:
                 raise CliError(str(exc)) from None
             except ValueError as exc:
                 raise CliError(f"invalid parameter: {exc}") from None
-            executor = SingleThreadedExecutor()
-            executor.add_node(node)
-            with contextlib.suppress(ExternalShutdownException):
-                while stop.signal is None and ok() and not getattr(node, "finalized", False):
-                    executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+            _spin(node, stop)
             if stop.signal is not None:
                 node.get_logger().info(
                     f"{signal.Signals(stop.signal).name} received, shutting down"

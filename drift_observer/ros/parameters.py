@@ -14,10 +14,19 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParam
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.parameter import Parameter
 
-from ..core.params import NODE_ONLY_PARAMS, PARAMS, QOS_PARAM, SPECS, Params, ParamSpec
+from ..core.params import (
+    AUTOSTART_PARAM,
+    NODE_ONLY_PARAMS,
+    PARAMS,
+    QOS_PARAM,
+    SPECS,
+    Params,
+    ParamSpec,
+)
 from ..errors import exception_text
 from ..io.params_file import load_params_yaml, params_file_sections, unknown_names_text
 from ..io.persistence import StateFileBusy, StateStore
+from ..io.safe_read import read_yaml
 from .adapter_state import AdapterState
 from .endpoints import input_qos
 
@@ -29,17 +38,20 @@ _DOUBLE_PARAMS = frozenset(p.name for p in PARAMS if p.type is float)
 _ARRAY_PARAMS = frozenset(p.name for p in PARAMS if p.type in (tuple, list))
 
 
-def _descriptor(spec: ParamSpec, params: Params) -> ParameterDescriptor:
+def _descriptor(spec: ParamSpec, params: Params | None) -> ParameterDescriptor:
     """The descriptor of a parameter: ``[unit]`` first in the description (numbers), the
     closed hull of the domain as a FloatingPointRange, the exact domain (open ends) once in
-    ``additional_constraints``."""
+    ``additional_constraints``; ``read_only`` as :mod:`drift_observer.core.params` marks it
+    (so ``ros2 param set`` gets rcl's own refusal). Without ``params`` (start-up values that
+    do not validate: the managed node declares them anyway, configure refuses them) no
+    range."""
     unit = spec.unit or "-"
     d = ParameterDescriptor(read_only=spec.read_only)
     if spec.type in (float, tuple, list):
         d.description = f"[{unit}] {spec.description}"
     else:
         d.description = spec.description
-    b = params.bounds(spec.name)
+    b = None if params is None else params.bounds(spec.name)
     if b is not None:
         d.floating_point_range = [FloatingPointRange(from_value=b.lo, to_value=b.hi, step=0.0)]
         text = b.text() + (f" {spec.unit}" if spec.unit else "")
@@ -84,21 +96,95 @@ def override_type_error(exc: InvalidParameterTypeException) -> str:
 
 
 
+def _shared_sections(doc: Any, prefix: str = "") -> list[tuple[str, dict[str, Any]]]:
+    """``(pattern, dotted values)`` of every wildcard section of a params file (``/**``,
+    ``/bench1/*``): nested namespace keys and nested parameter mappings as rcl reads them."""
+    out: list[tuple[str, dict[str, Any]]] = []
+    if not isinstance(doc, dict):
+        return out
+    for key, value in doc.items():
+        name = f"{prefix}/{str(key).strip('/')}"
+        if isinstance(value, dict) and isinstance(value.get("ros__parameters"), dict):
+            if "*" in name.rsplit("/", 1)[-1]:
+                out.append((name, _dotted(value["ros__parameters"])))
+        elif isinstance(value, dict):
+            out += _shared_sections(value, name)
+    return out
+
+
+def _dotted(values: dict[Any, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out.update(_dotted(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
 class NodeParameters(AdapterState):
     """The parameter part of the node adapter (:class:`~.adapter.Adapter`)."""
 
-    def _start_parameters(self) -> Params:
-        """The parameters to configure with: the params files' values for this node (an
-        unknown name in its section is an error), then validated and declared
-        (:meth:`_declare_parameters`); the input QoS reliability kept."""
+    def _file_values(self) -> dict[str, Any]:
+        """The params files' values for this node (an unknown name in its section is an
+        error; one rule with replay), each file's sections reported the first time."""
         file_values: dict[str, Any] = {}
-        for path in self._params_files:  # one rule with replay: typos in this node's section
+        for path in self._params_files:
             file_values.update(load_params_yaml(path, self._fqn, require_section=False))
             if not self._declared:
                 self._report_sections(path)
-        params, reliability = self._declare_parameters(self._given, file_values)
+        return file_values
+
+    def _start_parameters(self) -> Params:
+        """The parameters to configure with: declared, the first time, from the start-up
+        values (:meth:`_declare_parameters`), else their current values (the managed node
+        declares them at construction, :meth:`_declare_early`), validated; the input QoS
+        reliability kept. Settings that would be silently ignored are a WARN each."""
+        if self._declared:
+            if self._start_error:
+                raise ValueError(self._start_error)
+            values = {name: self.get_parameter(name).value for name in SPECS}
+            params = Params.create(**{**values, **self._undeclarable})
+            reliability = str(self.get_parameter(QOS_PARAM).value)
+            input_qos(reliability)  # validates
+        else:
+            params, reliability = self._declare_parameters(self._given, self._file_values())
         self._reliability = reliability
+        if params.drift_map_file and not params.drift_map_enabled:
+            self.get_logger().warning(
+                f"drift_map.file {params.drift_map_file} is not used: drift_map.enabled is "
+                "false (set drift_map.enabled:=true to start the map from it, or leave "
+                "drift_map.file out)")
         return params
+
+    def _declare_early(self) -> None:
+        """The managed node's parameters, declared at construction as other managed nodes
+        do (``ros2 param list`` on an unconfigured node shows them) and validated at
+        configure: start-up values that do not validate are declared as given (no range),
+        and configure refuses them; a value rclpy cannot declare (an empty list) is kept
+        aside for that check; a params file that cannot be used fails every configure."""
+        self._start_error = ""
+        self._undeclarable = {}
+        try:
+            file_values = self._file_values()
+        except ValueError as exc:
+            self._start_error = f"{exc} (fix it and restart the node)"
+            file_values = {}
+        values, reliability = self._start_values(self._given, file_values)
+        try:
+            params: Params | None = Params.create(**values)
+        except ValueError:
+            params = None
+        for spec in PARAMS:
+            value = values.get(spec.name, spec.default)
+            if params is not None:
+                value = params.value(spec.name)
+            try:
+                self._declare_one(spec, value, params)
+            except Exception:  # rclpy's type/range exceptions: configure says why
+                self._undeclarable[spec.name] = value
+                self._declare_one(spec, spec.default, None)
+        self._declare_qos(reliability)
 
     def _report_sections(self, path: str) -> None:
         """Say which sections of a params file apply to this node (INFO), or WARN that none
@@ -109,10 +195,29 @@ class NodeParameters(AdapterState):
         if applied:
             log.info(f"params file {path}: section(s) {', '.join(applied)} apply to "
                      f"{self._fqn}")
+            self._report_shared_unknowns(path, applied)
         else:
             log.warning(f"params file {path} has no section that applies to {self._fqn} "
                         f"(its sections: {', '.join(sections) or 'none'}); key it '/**:' or "
                         f"'{self._fqn}:'")
+
+    def _report_shared_unknowns(self, path: str, applied: list[str]) -> None:
+        """WARN for each name of a wildcard section (``/**``) that applies to this node but
+        that it does not declare, with the closest known name: rcl silently drops them (an
+        unknown name in the node's own section is an error, see ``load_params_yaml``)."""
+        try:
+            doc = read_yaml(path, "params file")
+        except (ValueError, OSError):
+            return  # load_params_yaml says why
+        known = SPECS.keys() | NODE_ONLY_PARAMS
+        for pattern, values in _shared_sections(doc):
+            unknown = sorted(n for n in values if n not in known)
+            if pattern in applied and unknown:
+                self.get_logger().warning(
+                    f"params file {path}: section '{pattern}' sets "
+                    f"{unknown_names_text(unknown)}, which {self._fqn} does not declare: "
+                    "ignored (fix the name, or move it to the section of the node it is "
+                    "for)")
 
     def _start_value(self, name: str) -> Any:
         """The value given for ``name`` at start-up (override, params file), None if none:
@@ -130,37 +235,19 @@ class NodeParameters(AdapterState):
         file) reaches rclpy as "not set"; it is validated as given (the params file's value,
         else ``[]``), so the node refuses it with replay's words instead of starting with the
         default."""
-        if self._declared:  # configured again (managed node): the current values
-            values = {name: self.get_parameter(name).value for name in SPECS}
-            return Params.create(**values), str(self.get_parameter(QOS_PARAM).value)
-        unknown = sorted({n for n in given if n not in SPECS and n not in NODE_ONLY_PARAMS})
-        if unknown:
-            # -p applies to every node of the process: a warning, not an error (a params
-            # file's section for this node is checked strictly, see _setup).
-            self.get_logger().warning(
-                f"ignoring unknown parameter(s) {unknown_names_text(unknown)} (not declared by "
-                "this node)"
-            )
-        values = {name: self._start_value(name) for name in SPECS}
-        file_values = file_values or {}
-        for name in SPECS:
-            if values[name] is None and name in given:  # -p NAME:=[]
-                values[name] = []
-            elif values[name] is None and name in file_values:
-                values[name] = file_values[name]
-        params = Params.create(**{k: v for k, v in values.items() if v is not None})
-        reliability = self._start_value(QOS_PARAM)
-        if reliability is None:
-            reliability = "best_effort"
+        values, reliability = self._start_values(given, file_values)
+        params = Params.create(**values)
         input_qos(reliability)  # validates
         for spec in PARAMS:
-            value = params.value(spec.name)
-            self.declare_parameter(
-                spec.name,
-                list(value) if spec.type in (tuple, list) else value,
-                _descriptor(spec, params),
-                ignore_override=True,
-            )
+            self._declare_one(spec, params.value(spec.name), params)
+        self._declare_qos(reliability)
+        return params, reliability
+
+    def _declare_one(self, spec: ParamSpec, value: Any, params: Params | None) -> None:
+        self.declare_parameter(spec.name, list(value) if spec.type in (tuple, list) else value,
+                               _descriptor(spec, params), ignore_override=True)
+
+    def _declare_qos(self, reliability: str) -> None:
         self.declare_parameter(
             QOS_PARAM,
             reliability,
@@ -174,7 +261,35 @@ class NodeParameters(AdapterState):
             ),
             ignore_override=True,
         )
-        return params, reliability
+
+    def _start_values(self, given: Sequence[str], file_values: dict[str, Any] | None
+                      ) -> tuple[dict[str, Any], str]:
+        """The start-up values (overrides, params files; unknown ``-p`` names a WARN) and
+        the input QoS reliability, not yet validated."""
+        unknown = sorted({n for n in given if n not in SPECS and n not in NODE_ONLY_PARAMS})
+        if unknown:
+            # -p applies to every node of the process: a warning, not an error (a params
+            # file's section for this node is checked strictly, see _setup).
+            self.get_logger().warning(
+                f"ignoring unknown parameter(s) {unknown_names_text(unknown)} (not declared by "
+                "this node)"
+            )
+        values = {name: self._start_value(name) for name in SPECS}
+        if not self._managed and self._start_value(AUTOSTART_PARAM) is not None:
+            self.get_logger().warning(
+                f"{AUTOSTART_PARAM} is ignored: it applies to the managed node only "
+                "(drift-observer node --lifecycle); this node is configured and active from "
+                f"its start (leave {AUTOSTART_PARAM} out, or add --lifecycle)")
+        file_values = file_values or {}
+        for name in SPECS:
+            if values[name] is None and name in given:  # -p NAME:=[]
+                values[name] = []
+            elif values[name] is None and name in file_values:
+                values[name] = file_values[name]
+        reliability = self._start_value(QOS_PARAM)
+        if reliability is None:
+            reliability = "best_effort"
+        return {k: v for k, v in values.items() if v is not None}, reliability
 
     def _check_set(self, parameters: list[Parameter]) -> str:
         """Why a set of parameters must be rejected ("" if it may go on)."""
@@ -189,6 +304,14 @@ class NodeParameters(AdapterState):
                 return f"{USE_SIM_TIME} {_READ_ONLY_AFTER_START} (restart the node with -p " \
                        f"{USE_SIM_TIME}:={'true' if p.value else 'false'})"
         if not changes:
+            return ""
+        if not self._configured:  # unconfigured managed node: validated as configure will
+            current = {name: self.get_parameter(name).value for name in SPECS}
+            aside = {k: v for k, v in self._undeclarable.items() if k not in changes}
+            try:
+                Params.create(**{**current, **aside, **changes})
+            except ValueError as exc:
+                return str(exc)
             return ""
         try:
             new = self._live.check_update(**changes)
@@ -239,7 +362,9 @@ class NodeParameters(AdapterState):
         """Apply an accepted change from the next step on; θ̂ is kept. Only real changes
         are logged (``param load`` of a dump sets every parameter to its value)."""
         changes = {p.name: p.value for p in parameters if p.name in SPECS}
-        if not changes:
+        for name in changes:
+            self._undeclarable.pop(name, None)
+        if not changes or not self._configured:  # configure takes the current values
             return
         old = self._live.params
         params = self._live.update(**changes)  # checked by _check_set: cannot fail
