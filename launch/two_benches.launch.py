@@ -5,8 +5,9 @@ params file.
     ros2 launch drift_observer two_benches.launch.py \
         bench1_params:=/path/bench1.yaml bench2_params:=/path/bench2.yaml
 
-Each bench is an include of ``drift_observer.launch.py`` in a scoped group; ``use_sim_time`` and
-``log_level`` apply to both.
+Each bench is an include of ``drift_observer.launch.py`` in a scoped group that forwards
+nothing but its own values; ``use_sim_time`` and ``log_level`` apply to both. Arguments this
+file does not declare do not reach the nodes.
 """
 
 from launch import LaunchDescription
@@ -39,17 +40,30 @@ def generate_launch_description() -> LaunchDescription:
                 description=f"params file of the {bench} node",
             )
         )
-        # A scoped group: the arguments of one include do not leak into the next.
+        # A scoped group that forwards nothing: the include sees exactly these values, so
+        # neither another bench's arguments nor an argument this file does not declare
+        # (node_name:=..., lifecycle:=... on the command line) reaches the nodes.
         include = IncludeLaunchDescription(
             PythonLaunchDescriptionSource(
                 PathJoinSubstitution([share, "launch", "drift_observer.launch.py"])
             ),
             launch_arguments={
                 "namespace": bench,
-                "params_file": LaunchConfiguration(f"{bench}_params"),
+                "params_file": LaunchConfiguration("params_file"),
                 "use_sim_time": LaunchConfiguration("use_sim_time"),
                 "log_level": LaunchConfiguration("log_level"),
             }.items(),
         )
-        actions.append(GroupAction([include], scoped=True))
+        actions.append(
+            GroupAction(
+                [include],
+                scoped=True,
+                forwarding=False,
+                launch_configurations={
+                    "params_file": LaunchConfiguration(f"{bench}_params"),
+                    "use_sim_time": LaunchConfiguration("use_sim_time"),
+                    "log_level": LaunchConfiguration("log_level"),
+                },
+            )
+        )
     return LaunchDescription(actions)

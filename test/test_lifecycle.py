@@ -108,7 +108,7 @@ def test_transitions_by_service_calls(tmp_path: Path, ros_env: dict[str, str]) -
                 rec.node.create_publisher(Float64, "nox/sensor", 10))
         mgr = Manager(rec)
         assert mgr.state() == "unconfigured"
-        # Unconfigured: no parameters, no publishers, nothing taken.
+        # Unconfigured: parameters declared, no publishers, nothing taken.
         assert rec.node.count_publishers("nox/drift") == 0
         assert mgr.set(Transition.TRANSITION_CONFIGURE)
         assert mgr.state() == "inactive"
@@ -243,3 +243,47 @@ def test_autostart_of_another_type_is_one_line(ros_env: dict[str, str], value: s
     assert res.stderr.strip().splitlines() == [
         "drift-observer node: error: invalid parameter: autostart must be true or false "
         f"(bool), got {kind}: '{value}'"]
+
+
+def test_the_nav2_lifecycle_manager_sequence(tmp_path: Path, ros_env: dict[str, str]) -> None:
+    """What ``nav2_lifecycle_manager`` does with ``node_names: [drift_observer]``,
+    ``autostart: true``, ``bond_timeout: 0.0`` (launch/nav2_lifecycle.launch.py), call by
+    call, as in navigation2's nav2_lifecycle_manager/src/lifecycle_manager.cpp
+    (``startup``: ``changeStateForAllNodes`` CONFIGURE then ACTIVATE; ``shutdownAllNodes``:
+    DEACTIVATE, CLEANUP, UNCONFIGURED_SHUTDOWN; ``changeStateForNode``: ``change_state``,
+    then ``get_state`` must be the transition's goal state, else "Failed to change state";
+    with ``bond_timeout`` 0 no bond is made). Before configure the parameters are declared
+    (issue 26 §5), the overrides are their values and a read-only one gets rcl's refusal
+    (§7)."""
+    from rcl_interfaces.srv import GetParameters, ListParameters, SetParameters
+
+    from drift_observer.core.params import SPECS
+
+    state_file = tmp_path / "state.yaml"
+    with managed_node(ros_env, "-p", f"state_file:={state_file}", "-p",
+                      "sample_period:=0.2") as proc, recorder([]) as rec:
+        mgr = Manager(rec)
+        assert mgr.state() == "unconfigured"  # LifecycleServiceClient: the node is there
+        names = mgr._call(rec.node.create_client(ListParameters,
+                                                 "/drift_observer/list_parameters"),
+                          ListParameters.Request()).result.names
+        assert set(SPECS) <= set(names)
+        got = mgr._call(rec.node.create_client(GetParameters, "/drift_observer/get_parameters"),
+                        GetParameters.Request(names=["sample_period"])).values
+        assert got[0].double_value == 0.2
+        from node_support import param_msg
+
+        r = mgr._call(rec.node.create_client(SetParameters, "/drift_observer/set_parameters"),
+                      SetParameters.Request(parameters=[param_msg("sample_period", 0.5)]))
+        assert r.results[0].reason == "Trying to set a read-only parameter: sample_period."
+        goals = [(Transition.TRANSITION_CONFIGURE, "inactive"),
+                 (Transition.TRANSITION_ACTIVATE, "active"),
+                 (Transition.TRANSITION_DEACTIVATE, "inactive"),
+                 (Transition.TRANSITION_CLEANUP, "unconfigured"),
+                 (Transition.TRANSITION_UNCONFIGURED_SHUTDOWN, "finalized")]
+        for transition, goal in goals:
+            assert mgr.set(transition), transition
+            assert mgr.state() == goal, transition
+        proc.wait(timeout=20)
+    assert proc.returncode == 0
+    assert yaml.safe_load(state_file.read_text())["drift"] == 0.0
