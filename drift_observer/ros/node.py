@@ -89,6 +89,7 @@ __all__ = [
     "float64_cdr",
     "input_qos",
     "main",
+    "ros_error_text",
     "run",
 ]
 
@@ -173,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     return _run_node(["drift-observer", *lifecycle, *getattr(args, "ros_args", [])])
 
 
-def _ros_error_text(exc: BaseException) -> str:
+def ros_error_text(exc: BaseException) -> str:
     """One line from an rcl error: without the C source locations rcl appends
     (``..., at /project/src/rcl/arguments.c:415``) and the generic prefix."""
     text = " ".join(str(exc).split())
@@ -249,7 +250,7 @@ def _run_node(argv: list[str]) -> int:
     try:
         stray = remove_ros_args(argv)[1:]
     except RuntimeError as exc:  # rcl's RCLInvalidROSArgsError / RCLError (RuntimeErrors)
-        raise CliError(f"invalid ROS arguments: {_ros_error_text(exc)}", 2) from None
+        raise CliError(f"invalid ROS arguments: {ros_error_text(exc)}", 2) from None
     if stray:
         raise CliError(
             f"unrecognized arguments: {' '.join(stray)} (ROS arguments go after --ros-args)", 2
@@ -262,7 +263,7 @@ def _run_node(argv: list[str]) -> int:
         try:
             rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
         except RuntimeError as exc:  # rcl's RCLError for bad --ros-args
-            raise CliError(f"invalid ROS arguments: {_ros_error_text(exc)}", 2) from None
+            raise CliError(f"invalid ROS arguments: {ros_error_text(exc)}", 2) from None
         node: Adapter | None = None
         try:
             try:

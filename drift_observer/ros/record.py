@@ -37,6 +37,7 @@ import argparse
 import contextlib
 import importlib
 import math
+import shutil
 import signal
 import sys
 import time
@@ -46,18 +47,21 @@ from types import FrameType
 from typing import Any
 
 import rclpy
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from rclpy.utilities import ok, try_shutdown
+from rclpy.utilities import ok, remove_ros_args, try_shutdown
 
 from ..core.topics import DIAGNOSTIC_ARRAY, DIAGNOSTICS_TOPIC, TOPICS, find_topic, same_topic
 from ..errors import CliError
 from ..io.bags import BagError
 from ..io.live_bag import LiveBagWriter
 from .endpoints import take_pending
+from .node import ros_error_text
+from .parameters import override_type_error
 
 __all__ = ["DEFAULT_TOPICS", "PASS_THROUGH", "RECORD_DEPTH", "Recorder", "add_arguments",
            "message_class", "run"]
@@ -101,6 +105,21 @@ def _known_type(topic: str) -> str | None:
     return t.type if t is not None else None
 
 
+def resolve_topics(node: Node, topics: Sequence[str]) -> dict[str, str | None]:
+    """The fully qualified name of each topic (under the node's namespace) and its expected
+    message type (the package's topics; None for others). Raises :class:`CliError` (exit 2)
+    naming an invalid topic name."""
+    wanted: dict[str, str | None] = {}
+    for t in topics:
+        try:
+            fqn = node.resolve_topic_name(t)
+        except Exception as exc:  # rclpy raises its own types for invalid names
+            raise CliError(f"invalid topic name {t!r}: "
+                           f"{' '.join(str(exc).split()) or type(exc).__name__}", 2) from None
+        wanted.setdefault(fqn, _known_type(t))
+    return wanted
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``drift-observer record``."""
     p = parser
@@ -142,14 +161,8 @@ class Recorder:
         self.sim_time = sim_time
         self._say = say
         self._clock = node.get_clock()
-        self.wanted: dict[str, str | None] = {}  # fully qualified name -> expected type
-        for t in topics:
-            try:
-                fqn = node.resolve_topic_name(t)
-            except Exception as exc:  # rclpy raises its own types for invalid names
-                raise CliError(f"invalid topic name {t!r}: "
-                               f"{' '.join(str(exc).split()) or type(exc).__name__}") from None
-            self.wanted.setdefault(fqn, _known_type(t))
+        #: fully qualified name -> expected type
+        self.wanted: dict[str, str | None] = resolve_topics(node, topics)
         self.subscribed: dict[str, Any] = {}
         self._refused: set[str] = set()
 
@@ -242,62 +255,87 @@ def run(args: argparse.Namespace) -> int:
     guarded = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
     old = {s: signal.signal(s, stop) for s in guarded}
     try:
-        writer = LiveBagWriter(args.output)  # refuses an existing OUT before any ROS work
+        node = _start_ros(args, ros_args)
         try:
-            return _record(args, ros_args, topics, writer, stop)
+            resolve_topics(node, topics)  # every option checked before OUT is made
+            writer = LiveBagWriter(args.output)
+            try:
+                return _record(args, node, topics, writer, stop)
+            except BaseException:
+                _abandon(writer)
+                raise
+            finally:
+                writer.finish()
         finally:
-            writer.finish()
+            node.destroy_node()
+            try_shutdown()
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+def _start_ros(args: argparse.Namespace, ros_args: list[str]) -> Node:
+    """rclpy and the recorder's node; bad ROS arguments and a mistyped ``use_sim_time``
+    (``-p use_sim_time:=maybe``) are one line (exit 2), nothing written."""
+    argv = ["drift-observer-record", *ros_args]
+    try:
+        remove_ros_args(argv)  # parses them without rcl's own ERROR line
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    except RuntimeError as exc:
+        raise CliError(f"invalid ROS arguments: {ros_error_text(exc)}", 2) from None
+    overrides = [Parameter("use_sim_time", value=True)] if args.use_sim_time else []
+    try:
+        return rclpy.create_node(NODE_NAME, parameter_overrides=overrides)
+    except InvalidParameterTypeException as exc:
+        try_shutdown()
+        raise CliError(f"invalid parameter: {override_type_error(exc)}", 2) from None
+    except BaseException:
+        try_shutdown()
+        raise
+
+
+def _abandon(writer: LiveBagWriter) -> None:
+    """A recording that failed before its first message: its folder is removed (record made
+    it, so nothing of the user's goes); one with messages is kept (finished as usual)."""
+    if sum(writer.counts.values()) == 0:
+        with contextlib.suppress(Exception):
+            writer.finish()
+        shutil.rmtree(writer.out, ignore_errors=True)
 
 
 def _say(text: str) -> None:
     print(text, flush=True)
 
 
-def _record(args: argparse.Namespace, ros_args: list[str], topics: list[str],
+def _record(args: argparse.Namespace, node: Node, topics: list[str],
             writer: LiveBagWriter, stop: _StopFlag) -> int:
-    try:
-        rclpy.init(args=["drift-observer-record", *ros_args],
-                   signal_handler_options=SignalHandlerOptions.NO)
-    except RuntimeError as exc:
-        raise CliError(f"invalid ROS arguments: {' '.join(str(exc).split())}", 2) from None
-    node: Node | None = None
-    try:
-        overrides = [Parameter("use_sim_time", value=True)] if args.use_sim_time else []
-        node = rclpy.create_node(NODE_NAME, parameter_overrides=overrides)
-        rec = Recorder(node, writer, topics, args.use_sim_time, _say)
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        start = time.monotonic()
-        end = None if args.duration is None else start + args.duration
-        next_discovery = start
-        _say(f"recording into {writer.out} ({len(rec.wanted)} topic(s); Ctrl-C to stop)")
-        with contextlib.suppress(ExternalShutdownException):
-            while stop.signal is None and ok():
-                now = time.monotonic()
-                if end is not None and now >= end:
-                    break
-                if now >= next_discovery:
-                    rec.discover()
-                    next_discovery = now + DISCOVERY_PERIOD_S
-                executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
-                writer.flush_due()
-        counts = writer.counts
-        why = (signal.Signals(stop.signal).name if stop.signal is not None
-               else "--duration reached" if end is not None else "shutdown")
-        missing = sorted(set(rec.wanted) - set(rec.subscribed))
-        print(f"{why}: recorded {sum(counts.values())} message(s) on {len(counts)} topic(s) "
-              f"into {writer.out}" + (f"; no publisher seen for {', '.join(missing)}"
-                                      if missing else ""), file=sys.stderr, flush=True)
-        if writer.clamped:
-            print(f"warning: {writer.clamped} receive time(s) went backwards and were held "
-                  "at the topic's last time", file=sys.stderr)
-        return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        try_shutdown()
+    rec = Recorder(node, writer, topics, args.use_sim_time, _say)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    start = time.monotonic()
+    end = None if args.duration is None else start + args.duration
+    next_discovery = start
+    _say(f"recording into {writer.out} ({len(rec.wanted)} topic(s); Ctrl-C to stop)")
+    with contextlib.suppress(ExternalShutdownException):
+        while stop.signal is None and ok():
+            now = time.monotonic()
+            if end is not None and now >= end:
+                break
+            if now >= next_discovery:
+                rec.discover()
+                next_discovery = now + DISCOVERY_PERIOD_S
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+            writer.flush_due()
+    counts = writer.counts
+    why = (signal.Signals(stop.signal).name if stop.signal is not None
+           else "--duration reached" if end is not None else "shutdown")
+    missing = sorted(set(rec.wanted) - set(rec.subscribed))
+    print(f"{why}: recorded {sum(counts.values())} message(s) on {len(counts)} topic(s) "
+          f"into {writer.out}" + (f"; no publisher seen for {', '.join(missing)}"
+                                  if missing else ""), file=sys.stderr, flush=True)
+    if writer.clamped:
+        print(f"warning: {writer.clamped} receive time(s) went backwards and were held "
+              "at the topic's last time", file=sys.stderr)
+    return 0
 
 
