@@ -243,7 +243,8 @@ def test_use_sim_time_that_is_not_a_bool_is_one_line(ros_env: dict[str, str], va
 def test_params_file_typo_in_the_node_section_stops_the_node(ros_env: dict[str, str],
                                                              tmp_path: Path) -> None:
     """Issue 11.6: the node used to warn and run on the default tau while replay exits 1.
-    Now both refuse, naming the closest name; '/**' names are other nodes' business."""
+    Now both refuse, naming the closest name; '/**' names may be other nodes' business, so
+    they are a WARN naming the closest name (issue 26 §6), not an error."""
     f = tmp_path / "p.yaml"
     f.write_text("/**:\n  ros__parameters: {other_gain: 3}\n"
                  "drift_observer:\n  ros__parameters: {typo_tau: 0.5}\n")
@@ -264,7 +265,11 @@ def test_params_file_typo_in_the_node_section_stops_the_node(ros_env: dict[str, 
         assert "tau=0.5 s" in line
         proc.send_signal(signal.SIGINT)
         out = lines.rest(15)
-    assert proc.returncode == 0 and "other_gain" not in out
+    assert proc.returncode == 0
+    (warn,) = [ln for ln in out.splitlines() if "other_gain" in ln]
+    assert "WARN" in warn and warn.endswith(
+        f"params file {f}: section '/**' sets other_gain, which /drift_observer does not "
+        "declare: ignored (fix the name, or move it to the section of the node it is for)")
 
 
 @pytest.mark.parametrize("kind", ["fifo", "dev_zero"])
