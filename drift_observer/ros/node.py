@@ -57,6 +57,7 @@ import contextlib
 import re
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from types import FrameType
 from typing import Any
@@ -88,6 +89,7 @@ __all__ = [
     "float64_cdr",
     "input_qos",
     "main",
+    "ros_error_text",
     "run",
 ]
 
@@ -96,6 +98,11 @@ PASS_THROUGH = True
 
 #: Longest time (s) the spin loop waits before it looks at the stop flag (signal latency).
 SPIN_TIMEOUT = 0.1
+
+#: After the managed node's shutdown transition, how long (s) the process still answers
+#: ``~/get_state``: nav2's lifecycle manager checks the state after every transition
+#: (``finalized`` after shutdown) and logs an error when nobody answers.
+FINALIZED_LINGER = 1.0
 
 
 class DriftObserverNode(Adapter):
@@ -167,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     return _run_node(["drift-observer", *lifecycle, *getattr(args, "ros_args", [])])
 
 
-def _ros_error_text(exc: BaseException) -> str:
+def ros_error_text(exc: BaseException) -> str:
     """One line from an rcl error: without the C source locations rcl appends
     (``..., at /project/src/rcl/arguments.c:415``) and the generic prefix."""
     text = " ".join(str(exc).split())
@@ -221,6 +228,19 @@ def _split_lifecycle(argv: list[str]) -> tuple[bool, list[str]]:
     return len(head) != end, head + argv[end:]
 
 
+def _spin(node: Adapter, stop: _StopFlag) -> None:
+    """Spin until a signal, the context's end or the managed node's finalized state (then
+    ``~/get_state`` is still answered for :data:`FINALIZED_LINGER`)."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    with contextlib.suppress(ExternalShutdownException):
+        while stop.signal is None and ok() and not getattr(node, "finalized", False):
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+        linger = time.monotonic() + FINALIZED_LINGER
+        while stop.signal is None and ok() and time.monotonic() < linger:
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+
+
 def _run_node(argv: list[str]) -> int:
     # Bad --ros-args (a malformed -p, an unreadable or invalid params file) make rcl raise
     # from remove_ros_args and init: one line and exit 2, no traceback.
@@ -230,7 +250,7 @@ def _run_node(argv: list[str]) -> int:
     try:
         stray = remove_ros_args(argv)[1:]
     except RuntimeError as exc:  # rcl's RCLInvalidROSArgsError / RCLError (RuntimeErrors)
-        raise CliError(f"invalid ROS arguments: {_ros_error_text(exc)}", 2) from None
+        raise CliError(f"invalid ROS arguments: {ros_error_text(exc)}", 2) from None
     if stray:
         raise CliError(
             f"unrecognized arguments: {' '.join(stray)} (ROS arguments go after --ros-args)", 2
@@ -243,7 +263,7 @@ def _run_node(argv: list[str]) -> int:
         try:
             rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
         except RuntimeError as exc:  # rcl's RCLError for bad --ros-args
-            raise CliError(f"invalid ROS arguments: {_ros_error_text(exc)}", 2) from None
+            raise CliError(f"invalid ROS arguments: {ros_error_text(exc)}", 2) from None
         node: Adapter | None = None
         try:
             try:
@@ -260,11 +280,7 @@ def _run_node(argv: list[str]) -> int:
                 raise CliError(str(exc)) from None
             except ValueError as exc:
                 raise CliError(f"invalid parameter: {exc}") from None
-            executor = SingleThreadedExecutor()
-            executor.add_node(node)
-            with contextlib.suppress(ExternalShutdownException):
-                while stop.signal is None and ok() and not getattr(node, "finalized", False):
-                    executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+            _spin(node, stop)
             if stop.signal is not None:
                 node.get_logger().info(
                     f"{signal.Signals(stop.signal).name} received, shutting down"
