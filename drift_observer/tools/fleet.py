@@ -41,14 +41,14 @@ import contextlib
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
 from ..core.topics import FUEL_TOPIC, SPEED_TOPIC
 from ..errors import MissingExtraError, exception_text
-from ..io.atomic import termination_guard
+from ..io.atomic import Terminated, termination_guard
 from .conversion import ROLES, add_recording_arguments
 from .fleet_cluster import (
     ALLOWED_FAILURES,
@@ -59,8 +59,16 @@ from .fleet_cluster import (
     then,
 )
 from .fleet_find import FleetItem, discover
-from .fleet_options import FleetOptions, TaskSettings, task_settings, usage
-from .fleet_summary import COLUMNS, FleetOut, check_out, clear_out, failed_row, read_summary
+from .fleet_manifest import MANIFEST, clear_out, planned_entries
+from .fleet_options import (
+    DEFAULT_CONNECT_TIMEOUT_S,
+    FleetOptions,
+    TaskSettings,
+    task_settings,
+    usage,
+)
+from .fleet_resume import ResumeCheck, check_rows, resume_note, stop_note
+from .fleet_summary import COLUMNS, FleetOut, check_out, failed_row, read_summary
 from .fleet_task import FAULT_KILL_ENV, FleetTask, make_tasks, run_task, worker_versions
 from .options import add_topic_arguments
 from .progress import TaskProgress
@@ -96,6 +104,7 @@ class FleetSummary:
     plot: str | None
     document: dict[str, Any]
     tasks_s: float = 0.0  # from the first task submitted to the last result
+    rerun: int = 0  # rows of the resumed summary that did not stand and were redone
 
     @property
     def exit_code(self) -> int:
@@ -134,19 +143,23 @@ def run_fleet(
     t0 = time.perf_counter()
     out_p = Path(out)
     settings = task_settings(opts, (out_p / "runs").resolve() if opts.keep_outputs else None)
-    root, recs, todo, resuming = _plan(inputs, out_p, opts)
-    with contextlib.ExitStack() as stack:
-        if todo and client is None:
+    plan = _plan(inputs, out_p, opts)
+    note = resume_note(plan.check)
+    if note is not None and progress is not None:
+        progress.write(note + "\n")
+    with _stop_noted(plan, inputs, out_p, opts, progress), contextlib.ExitStack() as stack:
+        if plan.todo and client is None:
             client = stack.enter_context(client_for(opts))
-        if todo:
+        if plan.todo:
             check_workers(client)
-        if not resuming:
+        if not plan.resuming:
             clear_out(out_p)
-        state = FleetOut(out_p, root, opts, [str(p) for p in inputs])
+        state = FleetOut(out_p, plan.root, opts, [str(p) for p in inputs], plan.entries)
+        plan.state = state
         state.open()
         complete = False
         try:
-            tasks_s = _run_all(todo, recs, settings, state, client, progress)
+            tasks_s = _run_all(plan, settings, state, client, progress)
             complete = True
         finally:
             state.finish(complete)
@@ -154,32 +167,66 @@ def run_fleet(
     doc = state.document(complete)
     counts = doc["counts"]
     return FleetSummary(str(out_p), counts["rows"], counts["ok"], counts["failed"],
-                        state.resumed, time.perf_counter() - t0, complete, plot, doc, tasks_s)
+                        state.resumed, time.perf_counter() - t0, complete, plot, doc, tasks_s,
+                        len(plan.check.rerun))
 
 
-def _plan(inputs: Sequence[str | os.PathLike[str]], out: Path, opts: FleetOptions) -> tuple[
-        Path, list[FleetItem], list[FleetTask], bool]:
-    """The inputs' root and recordings, the tasks still to run (a resumed OUT's finished
-    recordings left out) and whether OUT is resumed. Writes nothing."""
+@dataclass
+class _Plan:
+    """What a run does: the inputs' root and recordings, the tasks still to run (a resumed
+    OUT's standing rows left out), whether OUT is resumed, what the resume keeps, what OUT
+    will hold (the manifest's entries), and OUT while it runs."""
+
+    root: Path
+    recs: list[FleetItem]
+    todo: list[FleetTask]
+    resuming: bool
+    check: ResumeCheck
+    entries: list[str]
+    state: FleetOut | None = None
+
+
+def _plan(inputs: Sequence[str | os.PathLike[str]], out: Path, opts: FleetOptions) -> _Plan:
+    """What the run does (:class:`_Plan`). Writes nothing."""
     if not inputs:
         raise usage("no inputs given")
     root, recs = discover(inputs)
     if not recs:
         raise usage("no recordings (bags, .mcap, MDF, CSV) found in "
                     f"{', '.join(map(str, inputs))}")
-    resuming = check_out(out, inputs, opts)
-    before = read_summary(out / "summary.csv") if (
-        resuming and (out / "summary.csv").exists()) else []
-    done = {r["recording"] for r in before}
+    doc = check_out(out, inputs, opts)
+    check = ResumeCheck()
+    if doc is not None and (out / "summary.csv").exists():
+        check = check_rows(read_summary(out / "summary.csv"), doc.get("root"), root, recs)
     carry = opts.drift_map and opts.group_by == "folder"
-    todo = [t for t in make_tasks(recs, carry) if not {r.name for r in t.recordings} <= done]
-    return root, recs, todo, resuming
+    todo = [t for t in make_tasks(recs, carry)
+            if not {r.name for r in t.recordings} <= check.done]
+    entries = planned_entries((r.group for r in recs), (r.name for r in recs), carry,
+                              opts.keep_outputs)
+    return _Plan(root, recs, todo, doc is not None, check, entries)
 
 
-def _run_all(todo: list[FleetTask], recs: list[FleetItem], settings: TaskSettings,
-             state: FleetOut, client: Any, progress: TextIO | None) -> float:
-    """Forget the rows of the tasks to redo, run them with progress; the seconds the tasks
-    took."""
+@contextlib.contextmanager
+def _stop_noted(plan: _Plan, inputs: Sequence[str | os.PathLike[str]], out: Path,
+                opts: FleetOptions, progress: TextIO | None) -> Iterator[None]:
+    """After Ctrl-C or SIGTERM once OUT is open: the recordings done and left, and the
+    exact command line that goes on (docs/fleet.md)."""
+    try:
+        yield
+    except (KeyboardInterrupt, Terminated):
+        if progress is not None and plan.state is not None:
+            known = {r.name for r in plan.recs}
+            done = len({r["recording"] for r in plan.state.rows} & known)
+            progress.write(stop_note(len(known), done, inputs, out, opts) + "\n")
+        raise
+
+
+def _run_all(plan: _Plan, settings: TaskSettings, state: FleetOut, client: Any,
+             progress: TextIO | None) -> float:
+    """Forget the rows of the tasks to redo (and those of recordings not in the inputs), run
+    them with progress; the seconds the tasks took."""
+    todo, recs = plan.todo, plan.recs
+    state.drop(set(plan.check.dropped))
     names = {r["recording"] for r in state.rows}
     for t in todo:  # a folder is redone as a whole (its map is carried)
         state.drop({r.name for r in t.recordings} & names)
@@ -283,15 +330,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     x.add_argument("--workers", type=int, metavar="N",
                    help="worker processes of the local cluster (default: one per core)")
     x.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786")
+                   help="run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 "
+                        "(tcp:// or tls://)")
+    x.add_argument("--connect-timeout", type=float, default=DEFAULT_CONNECT_TIMEOUT_S,
+                   metavar="S", help="seconds the scheduler has to accept the connection "
+                                     "and to say its first words (default %(default)g)")
     x.add_argument("--resume", action="store_true",
-                   help="continue an interrupted OUT: skip the recordings that have a row")
+                   help="continue an interrupted OUT: skip the recordings whose rows stand "
+                        "(rows of other inputs, or not whole, are redone)")
     x.add_argument("--keep-outputs", action="store_true",
                    help="keep each replay's output bag in OUT/runs/<recording>.replay")
     x.add_argument("--json", action="store_true",
                    help="print summary.json's content (one JSON object) on stdout")
     x.add_argument("--force", action="store_true",
-                   help="replace OUT if it is a fleet output (never an input)")
+                   help="replace OUT if it exists and holds only what fleet wrote (its "
+                        f"manifest {MANIFEST}); never an input")
 
 
 def options_from_args(args: argparse.Namespace) -> FleetOptions:
@@ -307,13 +360,15 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         truth_topic=args.truth_topic, speed_topic=args.speed_topic, fuel_topic=args.fuel_topic,
         metrics_skip=args.metrics_skip, channels=channels, csv=csv_opts, start=args.start,
         group_by=args.group_by, workers=args.workers, scheduler=args.scheduler,
-        resume=args.resume, keep_outputs=args.keep_outputs, force=args.force)
+        connect_timeout=args.connect_timeout, resume=args.resume,
+        keep_outputs=args.keep_outputs, force=args.force)
 
 
 def format_summary(s: FleetSummary) -> str:
     """Human-readable end of a run."""
     lines = [f"fleet: {s.total} recordings, {s.ok} ok, {s.failed} failed"
              + (f" ({s.resumed} from the interrupted run)" if s.resumed else "")
+             + (f" ({s.rerun} of its rows redone)" if s.rerun else "")
              + f", {s.elapsed_s:.1f} s -> {s.out}/summary.csv, summary.json"
              + (", fleet.png" if s.plot else "")]
     for r in s.document["rows"]:

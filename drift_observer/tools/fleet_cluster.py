@@ -17,7 +17,8 @@ from typing import Any
 from ..errors import InputError, exception_text, import_extra
 from ..io.atomic import creating_temporary
 from ..io.recording import one_line
-from .fleet_options import FleetOptions
+from .fleet_options import DEFAULT_CONNECT_TIMEOUT_S, FleetOptions
+from .fleet_probe import probe_scheduler
 from .fleet_summary import own_version
 from .fleet_task import worker_versions
 
@@ -60,8 +61,8 @@ LOCAL_CONFIG: dict[str, Any] = {"distributed.scheduler.allowed-failures": ALLOWE
                                     "MALLOC_TRIM_THRESHOLD_": None,
                                     "OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1,
                                     "OPENBLAS_NUM_THREADS": 1}}
-#: Seconds to wait for an existing scheduler to answer.
-CONNECT_TIMEOUT_S = 20.0
+#: Seconds to wait for an existing scheduler to answer (``--connect-timeout``'s default).
+CONNECT_TIMEOUT_S = DEFAULT_CONNECT_TIMEOUT_S
 
 
 def distributed() -> Any:
@@ -117,9 +118,14 @@ def local_client(workers: int, local_dir: str) -> Iterator[Any]:
 
 
 @contextlib.contextmanager
-def remote_client(address: str) -> Iterator[Any]:
+def remote_client(address: str, timeout: float = CONNECT_TIMEOUT_S) -> Iterator[Any]:
+    """The client of the scheduler at ``address``, after the handshake of
+    :func:`~drift_observer.tools.fleet_probe.probe_scheduler` found one there (each within
+    ``timeout`` seconds)."""
+    d = distributed()
+    probe_scheduler(address, timeout)
     try:
-        client = distributed().Client(address, timeout=CONNECT_TIMEOUT_S)
+        client = d.Client(address, timeout=timeout)
     except (OSError, TimeoutError, ValueError) as exc:
         raise InputError(f"scheduler {address}: cannot connect: {one_line(str(exc))}") from None
     with then(client.close, f"scheduler {address}: closing the client"):
@@ -151,7 +157,7 @@ def check_workers(client: Any) -> None:
 def client_for(opts: FleetOptions) -> Iterator[Any]:
     """The client of ``--scheduler``, or of a local cluster started (and stopped) here."""
     if opts.scheduler is not None:
-        with remote_client(opts.scheduler) as client:
+        with remote_client(opts.scheduler, opts.connect_timeout) as client:
             yield client
         return
     with tempfile.TemporaryDirectory(prefix="drift_observer_fleet_") as local:

@@ -22,7 +22,8 @@ class FleetItem:
     """A recording found in the inputs: its path, name (relative to the common root of the
     inputs), group (its folder, relative; ``.`` for the root), format, and why it cannot be
     read at all (a FIFO, a device: never opened), if so. A recording directly in the root is
-    in the group named as the root folder."""
+    in the group named as the root folder (``.`` if a subfolder has that name: distinct
+    folders are distinct groups)."""
 
     path: str
     name: str
@@ -116,7 +117,7 @@ def discover(inputs: Sequence[str | os.PathLike[str]]) -> tuple[Path, list[Fleet
             found.append((p, False, None if stat.S_ISREG(st.st_mode)
                           else f"is {_kind(st.st_mode)}, not a recording file"))
     root = Path(os.path.commonpath([str(t) for t in tops])) if tops else Path.cwd()
-    recs: dict[str, FleetItem] = {}
+    recs: dict[str, tuple[Path, bool, str | None]] = {}
     real: set[str] = set()
     for p, is_dir, problem in found:
         a = Path(os.path.abspath(p))
@@ -124,8 +125,15 @@ def discover(inputs: Sequence[str | os.PathLike[str]]) -> tuple[Path, list[Fleet
         if problem is None and key in real:  # the same recording reached twice (symlinks,
             continue  # overlapping inputs); a FIFO or device gets its row under each name
         real.add(key)
-        name = a.relative_to(root).as_posix()
-        folder = a.parent.relative_to(root).as_posix()
-        group = folder if folder != "." else (root.name or ".")
-        recs.setdefault(name, FleetItem(str(a), name, group, _format_of(p, is_dir), problem))
-    return root, sorted(recs.values(), key=lambda r: r.name)
+        recs.setdefault(a.relative_to(root).as_posix(), (p, is_dir, problem))
+    folders = {Path(n).parent.as_posix() for n in recs}
+    # the root's own recordings are in the group named as the root, unless a subfolder has
+    # that name too (benches/benches/): then "." (two folders are never one group)
+    root_group = root.name if root.name and root.name not in folders else "."
+    items = []
+    for name, (p, is_dir, problem) in recs.items():
+        folder = Path(name).parent.as_posix()
+        group = folder if folder != "." else root_group
+        items.append(FleetItem(str(Path(os.path.abspath(p))), name, group,
+                               _format_of(p, is_dir), problem))
+    return root, sorted(items, key=lambda r: r.name)

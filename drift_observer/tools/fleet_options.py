@@ -22,10 +22,14 @@ from .conversion import ROLES, RecordingOptions
 from .param_options import ParamOptions
 from .replay_metrics import MAX_METRICS_SKIP_S
 
-__all__ = ["MAX_WORKERS", "FleetOptions", "TaskSettings", "task_settings", "usage"]
+__all__ = ["DEFAULT_CONNECT_TIMEOUT_S", "MAX_CONNECT_TIMEOUT_S", "MAX_WORKERS", "FleetOptions",
+           "TaskSettings", "task_settings", "usage"]
 
 #: Most worker processes ``--workers`` may ask for.
 MAX_WORKERS = 1024
+#: Seconds an existing scheduler has to answer (``--connect-timeout``), by default and at most.
+DEFAULT_CONNECT_TIMEOUT_S = 10.0
+MAX_CONNECT_TIMEOUT_S = 3600.0
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,7 @@ class FleetOptions:
     # execution
     workers: int | None = None
     scheduler: str | None = None
+    connect_timeout: float = DEFAULT_CONNECT_TIMEOUT_S  # --scheduler: seconds to answer
     resume: bool = False
     keep_outputs: bool = False
     force: bool = False
@@ -64,7 +69,8 @@ class FleetOptions:
     def row_options(self) -> dict[str, Any]:
         """The options that decide the rows (recorded in summary.json, checked on resume)."""
         d = asdict(self)
-        for k in ("workers", "scheduler", "resume", "keep_outputs", "force"):
+        for k in ("workers", "scheduler", "connect_timeout", "resume", "keep_outputs",
+                  "force"):
             d.pop(k)
         return d
 
@@ -102,6 +108,9 @@ def task_settings(opts: FleetOptions, runs_dir: Path | None) -> TaskSettings:
         raise usage("give either a number of workers or a scheduler address, not both")
     if opts.workers is not None and not (1 <= opts.workers <= MAX_WORKERS):
         raise usage(f"workers must be in [1, {MAX_WORKERS}], got {opts.workers!r}")
+    if not (0.0 < opts.connect_timeout <= MAX_CONNECT_TIMEOUT_S):
+        raise usage(f"connect_timeout must be in (0, {MAX_CONNECT_TIMEOUT_S:g}] s, got "
+                    f"{opts.connect_timeout!r}")
     if not (0.0 <= opts.metrics_skip <= MAX_METRICS_SKIP_S):
         raise usage(f"metrics_skip must be in [0, {MAX_METRICS_SKIP_S:.3g}] s, got "
                      f"{opts.metrics_skip!r}")

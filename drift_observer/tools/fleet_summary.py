@@ -1,7 +1,7 @@
 """``fleet``'s OUT: the rows of ``summary.csv`` (:data:`COLUMNS`, an empty and a failed row),
 ``summary.csv`` appended and flushed as rows come and read back on ``--resume``,
 ``summary.json`` (rows, options, versions), the carried maps, and the guard of OUT (never an
-input; replaced only with ``force``, and only a fleet's OUT).
+input; replaced only with ``force``, and only what its manifest lists: .fleet_manifest).
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ import json
 import math
 import os
 import platform
-import shutil
 import time
 from collections.abc import Iterable, Sequence
 from importlib.metadata import PackageNotFoundError
@@ -27,16 +26,16 @@ from ..io.outputs import check_output
 from ..io.recording import one_line
 from ..io.safe_read import describe, read_bytes, read_json
 from .fleet_find import FleetItem
+from .fleet_manifest import fleet_out, write_manifest
+from .fleet_names import map_name
 from .fleet_options import FleetOptions, usage
 from .report import to_json
 
 __all__ = [
     "COLUMNS",
     "MAX_SUMMARY_BYTES",
-    "OUT_ENTRIES",
     "FleetOut",
     "check_out",
-    "clear_out",
     "empty_row",
     "failed_row",
     "own_version",
@@ -56,8 +55,6 @@ _INT_COLUMNS = frozenset({"model_msgs", "sensor_msgs", "rejected_model", "reject
 _FLOAT_COLUMNS = frozenset({"duration_s", "drift_final", "drift_mean", "drift_min", "drift_max",
                             "drift_std_final", "rmse_model", "rmse_estimate",
                             "rmse_estimate_map", "a", "tau", "noise_ratio"})
-#: What OUT may hold (``--force`` replaces only such a directory; ``--resume`` continues it).
-OUT_ENTRIES = frozenset({"summary.csv", "summary.json", "fleet.png", "maps", "runs"})
 
 
 def own_version() -> str:
@@ -100,18 +97,6 @@ def _parse(column: str, text: str) -> Any:
     if column in _FLOAT_COLUMNS:
         return float(text)
     return text
-
-
-def fleet_out(path: Path) -> str | None:
-    """Whether an existing OUT may be replaced (``--force``): a fleet's OUT, nothing else."""
-    if not path.is_dir():
-        return "is not a fleet output directory"
-    names = {p.name for p in path.iterdir() if not p.name.startswith(".summary")}
-    other = sorted(names - OUT_ENTRIES)
-    if other or "summary.csv" not in names:
-        shown = ", ".join(other[:3]) or "no summary.csv"
-        return f"is not a fleet output ({shown})"
-    return None
 
 
 #: Largest ``summary.csv`` read back (``--resume``): a row is about 300 bytes, so this holds
@@ -162,8 +147,10 @@ def read_summary(path: Path) -> list[dict[str, Any]]:
 class FleetOut:
     """OUT while the run goes on: rows appended and flushed, summary.json kept current."""
 
-    def __init__(self, out: Path, root: Path, opts: FleetOptions, inputs: list[str]) -> None:
+    def __init__(self, out: Path, root: Path, opts: FleetOptions, inputs: list[str],
+                 entries: Sequence[str] = ()) -> None:
         self.dir = out
+        self.entries = list(entries)  # what the run may write (the manifest, written first)
         self.csv_path = out / "summary.csv"
         self.json_path = out / "summary.json"
         self.root = root
@@ -176,12 +163,13 @@ class FleetOut:
         self._writer: Any = None
 
     def open(self) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        write_manifest(self.dir, self.entries)  # before anything else is written
         existing = self.csv_path.exists()
         if existing:
             self.rows = read_summary(self.csv_path)
             self.resumed = len(self.rows)
             self._rewrite_csv(self.rows)  # drops a torn last line
-        self.dir.mkdir(parents=True, exist_ok=True)
         self._append()
         if not existing:
             assert self._f is not None
@@ -219,7 +207,7 @@ class FleetOut:
         self._f.flush()
 
     def write_map(self, group: str, text: str) -> None:
-        path = self.dir / "maps" / f"{group}.yaml"
+        path = self.dir / "maps" / map_name(group)
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_file(path) as tmp:
             tmp.write_text(text)
@@ -262,31 +250,45 @@ class FleetOut:
         self.write_json(complete)
 
 
-def check_out(out: Path, inputs: Sequence[str | os.PathLike[str]], opts: FleetOptions) -> bool:
+def check_out(out: Path, inputs: Sequence[str | os.PathLike[str]],
+              opts: FleetOptions) -> dict[str, Any] | None:
     """Guard OUT (never an input, inside one or holding one; replaced only with ``force``,
-    and only a fleet's OUT); a resumed OUT must have been made with the same row options.
-    True if OUT is to be continued (``resume`` of an existing OUT). Writes nothing."""
-    if opts.resume and out.exists():
-        check_output(out, inputs, force=True, replaceable=fleet_out)
+    and only what fleet wrote: :func:`~drift_observer.tools.fleet_manifest.fleet_out`); a
+    resumed OUT must have been made with the same row options. The interrupted run's
+    ``summary.json`` (a mapping) if OUT is to be continued (``resume`` of an existing OUT),
+    else None. Writes nothing."""
+    if opts.resume and out.exists():  # nothing is removed: only never an input
+        check_output(out, inputs, force=True, replaceable=_resumable)
+        where = describe(out / "summary.json", "fleet summary")
         try:
             doc = read_json(out / "summary.json", "fleet summary")
         except DriftObserverError as exc:  # one line naming the file (safe_read)
             raise usage(f"cannot resume: {exc}") from None
-        was = doc.get("options") if isinstance(doc, dict) else None
+        if not isinstance(doc, dict):
+            raise usage(f"cannot resume: {where}: {_kind_of(doc)}, not a mapping (not a "
+                        "fleet summary)")
+        was = doc.get("options")
+        if not isinstance(was, dict):
+            raise usage(f"cannot resume: {where}: options is {_kind_of(was)}, not a mapping "
+                        "(not a fleet summary)")
         now = json.loads(json.dumps(opts.row_options()))
         if was != now:
-            diff = sorted(k for k in set(now) | set(was or {})
-                          if (was or {}).get(k) != now.get(k))
+            diff = sorted(k for k in set(now) | set(was) if was.get(k) != now.get(k))
             raise usage(f"{out} was made with other options ({', '.join(diff)}): resume "
-                         "with the same options, or start anew with force")
-        return True
+                         "with the same options, or start anew with --force")
+        return doc
     check_output(out, inputs, force=opts.force, replaceable=fleet_out)
-    return False
+    return None
 
 
-def clear_out(out: Path) -> None:
-    """Remove a fleet's OUT that ``force`` replaces (checked by :func:`check_out`)."""
-    if out.is_dir() and not out.is_symlink():
-        shutil.rmtree(out)
-    elif out.exists() or out.is_symlink():
-        out.unlink()
+def _resumable(path: Path) -> str | None:
+    return None if path.is_dir() else "is not a fleet output directory"
+
+
+def _kind_of(value: Any) -> str:
+    """What a JSON value is, for a message."""
+    if value is None:
+        return "missing"
+    names = {list: "a list", str: "a string", bool: "a boolean", int: "a number",
+             float: "a number"}
+    return names.get(type(value), type(value).__name__)

@@ -14,11 +14,13 @@ SIGKILL, every time.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import shutil
 import signal
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,6 +36,7 @@ from ..errors import (
 from ..io.bags import open_bag
 from ..io.csv_table import format_iso_ns
 from .fleet_find import FleetItem
+from .fleet_names import derived_name, run_name
 from .fleet_options import FleetOptions, TaskSettings
 from .fleet_summary import empty_row, failed_row, own_version
 from .inputs import bag_input
@@ -122,6 +125,23 @@ def _rmse(metrics: dict[str, Any] | None, name: str) -> float | None:
     return None if value is None else float(value)
 
 
+@contextlib.contextmanager
+def _naming(real: str, shown: list[str]) -> Iterator[None]:
+    """An error of the block names the recording ``real``, not what stood in for it
+    (``shown``: its scratch link, its converted bag)."""
+    try:
+        yield
+    except (DriftObserverError, ValueError, OSError) as exc:
+        text = str(exc)
+        for stand_in in sorted((x for x in shown if x != real), key=len, reverse=True):
+            text = text.replace(stand_in, real)
+        if text == str(exc):
+            raise
+        if isinstance(exc, DriftObserverError):
+            raise type(exc)(text) from None
+        raise InputError(text) from None
+
+
 def _replay_one(rec: FleetItem, settings: TaskSettings, work: Path, map_in: Path | None,
                 map_out: Path | None) -> dict[str, Any]:
     """Replay one recording (``replay IN OUT`` with the fleet's options) into a row."""
@@ -130,11 +150,15 @@ def _replay_one(rec: FleetItem, settings: TaskSettings, work: Path, map_in: Path
     opts = settings.options
     row = empty_row(rec)
     if settings.runs_dir is not None:
-        out = Path(settings.runs_dir) / f"{rec.name}.replay"
+        out = Path(settings.runs_dir) / run_name(rec.name)
         out.parent.mkdir(parents=True, exist_ok=True)
     else:
         out = work / "out.replay"
-    with bag_input(rec.path, settings.recording, tmpdir=work, warnings=None) as bag_path:
+    source = _short_source(rec, work)
+    shown = [source]
+    with _naming(rec.path, shown), \
+            bag_input(source, settings.recording, tmpdir=work, warnings=None) as bag_path:
+        shown.append(str(bag_path))
         with open_bag(bag_path) as bag:
             start, end = int(bag.start_ns), int(bag.end_ns)
             counts = []
@@ -142,18 +166,13 @@ def _replay_one(rec: FleetItem, settings: TaskSettings, work: Path, map_in: Path
                 name = bag.resolve(topic)
                 counts.append(None if name is None else bag.topics[name].count)
         params = settings.params
-        try:
-            if opts.identify or opts.tune:
-                params = _fit(bag_path, params, opts)
-            res = replay_bag(
-                bag_path, out, params, overwrite=True, metrics_skip_s=opts.metrics_skip,
-                model_topic=opts.model_topic, sensor_topic=opts.sensor_topic,
-                truth_topic=opts.truth_topic, drift_map=settings.map_cfg, map_in=map_in,
-                map_out=map_out, speed_topic=opts.speed_topic, fuel_topic=opts.fuel_topic)
-        except DriftObserverError as exc:  # name the recording, not its converted bag
-            if str(bag_path) == rec.path or str(bag_path) not in str(exc):
-                raise
-            raise type(exc)(str(exc).replace(str(bag_path), rec.path)) from None
+        if opts.identify or opts.tune:
+            params = _fit(bag_path, params, opts)
+        res = replay_bag(
+            bag_path, out, params, overwrite=True, metrics_skip_s=opts.metrics_skip,
+            model_topic=opts.model_topic, sensor_topic=opts.sensor_topic,
+            truth_topic=opts.truth_topic, drift_map=settings.map_cfg, map_in=map_in,
+            map_out=map_out, speed_topic=opts.speed_topic, fuel_topic=opts.fuel_topic)
     if settings.runs_dir is None:
         shutil.rmtree(out, ignore_errors=True)
     stats = res.drift_stats
@@ -171,6 +190,23 @@ def _replay_one(rec: FleetItem, settings: TaskSettings, work: Path, map_in: Path
         map_learned_nodes=None if res.drift_map is None else int(res.drift_map["learned_nodes"]),
     )
     return row
+
+
+#: A recording's file name longer than this (bytes) is read through a short scratch link:
+#: the conversion names its bag and MCAP files after the recording (``<name>.bag/...``),
+#: which would pass the file system's 255.
+LONG_NAME_BYTES = 128
+
+
+def _short_source(rec: FleetItem, work: Path) -> str:
+    """The path to read ``rec`` by: its own, or a symlink with a derived name in ``work``
+    (same suffix, so the format is the same) when its file name is long."""
+    p = Path(rec.path)
+    if len(os.fsencode(p.name)) <= LONG_NAME_BYTES:
+        return rec.path
+    link = work / f"{derived_name(rec.name)}{''.join(p.suffixes[-1:])[:16]}"
+    link.symlink_to(p)
+    return str(link)
 
 
 def _work_dir() -> str | None:
