@@ -88,22 +88,24 @@ def _shown(data: bytes) -> str:
 def _judge(data: bytes) -> str | None:
     """Why ``data`` (what the peer sent first, complete or cut at the cap) is not a Dask
     handshake frame; None if it is."""
+    if _shown(data).startswith("text"):
+        return f"it sent {_shown(data)}"
     (length,) = struct.unpack_from("<Q", data)
     if not 16 <= length <= MAX_HANDSHAKE_BYTES - 8:
-        return f"{_shown(data)}: a frame of {length} bytes"
+        return f"it sent {_shown(data)}: a frame of {length} bytes"
     body = data[8:8 + length]
     (n,) = struct.unpack_from("<Q", body)
     if not 1 <= n <= MAX_FRAMES or 8 * (n + 1) > length:
-        return f"{_shown(data)}: a frame table of {n} frames"
+        return f"it sent {_shown(data)}: a frame table of {n} frames"
     sizes = struct.unpack_from(f"<{n}Q", body, 8)
     if sum(sizes) < length - 8 * (n + 1):
-        return f"{_shown(data)}: frames that do not fill it"
+        return f"it sent {_shown(data)}: frames that do not fill it"
     return None
 
 
-def _read_first(sock: socket.socket, deadline: float) -> bytes:
+def _read_first(sock: socket.socket, deadline: float) -> tuple[bytes, bool]:
     """What the peer sends first: until a whole frame (its length says), EOF, the cap or
-    the deadline."""
+    the deadline; and whether the peer closed the connection."""
     data = b""
     want = 8
     while len(data) < want:
@@ -116,14 +118,14 @@ def _read_first(sock: socket.socket, deadline: float) -> bytes:
         except TimeoutError:
             break
         if not chunk:
-            break
+            return data, True
         data += chunk
         if len(data) >= 8 and want == 8:
             (length,) = struct.unpack_from("<Q", data)
             want = min(8 + length, MAX_HANDSHAKE_BYTES) if length >= 16 else 8
             if want == 8:
                 break
-    return data
+    return data, False
 
 
 def probe_scheduler(address: str, timeout: float) -> None:
@@ -142,16 +144,18 @@ def probe_scheduler(address: str, timeout: float) -> None:
     with raw:
         try:
             sock = ctx.wrap_socket(raw, server_hostname=addr.host) if ctx else raw
-            data = _read_first(sock, time.monotonic() + timeout)
+            data, closed = _read_first(sock, time.monotonic() + timeout)
         except (ssl.SSLError, OSError) as exc:
             what = "the TLS handshake failed" if ctx else "the connection failed"
             raise _fail(address, f"{what}: {exc}") from None
+    if not data and closed:
+        raise _fail(address, "the peer closed the connection without a word (not a Dask "
+                             "scheduler)")
     if not data:
-        raise _fail(address, f"connected, but nothing came within {timeout:g} s or the "
-                             "peer closed the connection (a Dask scheduler speaks first; "
-                             "--connect-timeout)")
+        raise _fail(address, f"connected, but nothing came within {timeout:g} s (a Dask "
+                             "scheduler speaks first; --connect-timeout)")
     if len(data) < 16:
-        raise _fail(address, f"{_shown(data)}: only {len(data)} bytes came")
+        raise _fail(address, f"it sent {_shown(data)}: only {len(data)} bytes came")
     why = _judge(data)
     if why is not None:
         raise _fail(address, why)

@@ -269,8 +269,8 @@ def check_out(out: Path, inputs: Sequence[str | os.PathLike[str]],
                         "fleet summary)")
         was = doc.get("options")
         if not isinstance(was, dict):
-            raise usage(f"cannot resume: {where}: options is {_kind_of(was)}, not a mapping "
-                        "(not a fleet summary)")
+            what = "no options" if was is None else f"options {_kind_of(was)}, not a mapping"
+            raise usage(f"cannot resume: {where}: {what} (not a fleet summary)")
         now = json.loads(json.dumps(opts.row_options()))
         if was != now:
             diff = sorted(k for k in set(now) | set(was) if was.get(k) != now.get(k))
@@ -287,8 +287,6 @@ def _resumable(path: Path) -> str | None:
 
 def _kind_of(value: Any) -> str:
     """What a JSON value is, for a message."""
-    if value is None:
-        return "missing"
     names = {list: "a list", str: "a string", bool: "a boolean", int: "a number",
              float: "a number"}
     return names.get(type(value), type(value).__name__)

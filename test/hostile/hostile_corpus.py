@@ -497,7 +497,61 @@ def _fleet_files() -> list[Hostile]:
     }
     out += [Hostile(f"fleet_csv_{k}", "fleet_out", _fleet_out(csv_body=v))
             for k, v in from_csv.items()]
+    # summary.json that is JSON but not a fleet's: options a list, a string, missing; the
+    # document a list (issue 27 class 5: it was a traceback)
+    not_a_mapping = {"options_list": b'{"options": [1, 2]}',
+                     "options_string": b'{"options": "a=0.9"}',
+                     "options_missing": b'{"rows": []}', "document_list": b"[1, 2, 3]"}
+    out += [Hostile(f"fleet_json_{k}", "fleet_out", _fleet_out(json_body=v))
+            for k, v in not_a_mapping.items()]
+    out += [Hostile(f"fleet_force_{k}", "fleet_force", make)
+            for k, make in FLEET_FORCE_OUTS.items()]
     return out
+
+
+def _user_out(entries: dict[str, bytes | None], manifest: list[str] | bytes | None = None,
+              link: dict[str, str] | None = None) -> Maker:
+    """An OUT for ``fleet --force`` that holds what fleet did not write: ``entries``
+    (relative path -> content, None for a folder), a manifest listing ``manifest`` (None:
+    none; bytes: that text), symlinks ``link`` (name -> target relative to the home)."""
+    def make(d: Path, base: Base) -> Path:
+        from drift_observer.tools.fleet_manifest import MANIFEST, write_manifest
+
+        p = d / "fleet_out"
+        p.mkdir()
+        for rel, body in entries.items():
+            (p / rel).parent.mkdir(parents=True, exist_ok=True)
+            (p / rel).mkdir() if body is None else (p / rel).write_bytes(body)
+        if isinstance(manifest, bytes):
+            (p / MANIFEST).write_bytes(manifest)
+        elif manifest is not None:
+            write_manifest(p, manifest)
+        for name, target in (link or {}).items():
+            (d / target).mkdir()
+            (d / target / "mine.yaml").write_text("mine\n")
+            (p / name).symlink_to(d / target)
+        return p
+    return make
+
+
+_FLEET_WROTE = {"summary.csv": b"recording\r\n", "summary.json": b"{}"}
+_LISTED = ["summary.csv", "summary.json", "fleet.png"]
+#: OUTs ``fleet --force`` must refuse, naming the first foreign entry, each byte-identical
+#: afterwards (issue 27 class 1: they were deleted). name -> maker.
+FLEET_FORCE_OUTS: dict[str, Maker] = {
+    "users_maps_runs_summary": _user_out({"maps/mine.yaml": b"m", "runs/r.replay": None,
+                                          "summary.csv": b"my own table\n"}),
+    "users_summary_only": _user_out({"summary.csv": b"my,own\n"}),
+    "hidden_file": _user_out({**_FLEET_WROTE, ".notes": b"keep"}, _LISTED),
+    "hidden_beside_manifest": _user_out({**_FLEET_WROTE, ".git/HEAD": b"ref"}, _LISTED),
+    "foreign_in_maps": _user_out({**_FLEET_WROTE, "maps/bench-0123456789ab.yaml": b"m",
+                                  "maps/mine.yaml": b"m"},
+                                 [*_LISTED, "maps/bench-0123456789ab.yaml"]),
+    "foreign_in_runs": _user_out({**_FLEET_WROTE, "runs/mine.replay/x": b"x"}, _LISTED),
+    "maps_a_symlink": _user_out(_FLEET_WROTE, _LISTED, link={"maps": "my_maps"}),
+    "manifest_a_list": _user_out(_FLEET_WROTE, b'["summary.csv"]'),
+    "manifest_not_json": _user_out(_FLEET_WROTE, b"{entries"),
+}
 
 
 # --------------------------------------------------------------------------- the table
@@ -613,6 +667,10 @@ COMMANDS: dict[str, list[tuple[str, list[str]]]] = {
     # what `fleet --resume` reads back from an interrupted OUT; refused before any cluster
     "fleet_out": [
         ("fleet --resume", ["fleet", "{bag}", "{f}", "--resume"]),
+    ],
+    # an OUT holding what fleet did not write: --force refuses it before any cluster
+    "fleet_force": [
+        ("fleet --force", ["fleet", "{bag}", "{f}", "--force"]),
     ],
 }
 
