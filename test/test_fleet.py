@@ -53,6 +53,7 @@ from drift_observer.tools.fleet import (
     read_summary,
     run_fleet,
 )
+from drift_observer.tools.fleet_names import map_name, run_name
 
 
 @pytest.fixture(scope="module")
@@ -90,11 +91,11 @@ def test_every_row_equals_replay_of_that_recording(fleet: dict[str, Path], clien
         doc = replay_json(fleet[name], tmp_path / f"{name.replace('/', '_')}.mcap")
         assert_close(row, replay_numbers(doc))
         # Independent of replay's own summary: the drift it wrote.
-        drift = drift_of(out / "runs" / f"{name}.replay")
+        drift = drift_of(out / "runs" / run_name(name))
         assert row["drift_mean"] == pytest.approx(float(drift.mean()), rel=1e-9, abs=1e-9)
         assert row["drift_min"] == float(drift.min()) and row["drift_max"] == float(drift.max())
         assert row["drift_final"] == float(drift[-1])
-        with open_bag(out / "runs" / f"{name}.replay") as b:
+        with open_bag(out / "runs" / run_name(name)) as b:
             assert row["model_msgs"] == b.topics["/nox/model"].count
             assert row["sensor_msgs"] == b.topics["/nox/sensor"].count
             assert row["duration_s"] == pytest.approx((b.end_ns - b.start_ns) / 1e9, abs=1e-9)
@@ -208,7 +209,7 @@ def test_drift_map_carried_through_a_folder_in_start_order(client: Any, tmp_path
             ["--map-in", str(chain), "--force"] if i else [])  # in place: --force
         doc = replay_json(root / "bench1" / name, tmp_path / f"r{i}.mcap", *extra)
         assert_close(rows[f"bench1/{name}"], replay_numbers(doc))
-    assert (out / "maps" / "bench1.yaml").read_text() == chain.read_text()
+    assert (out / "maps" / map_name("bench1")).read_text() == chain.read_text()
     first = replay_json(root / "bench2" / "only.mcap", tmp_path / "o.mcap", "--drift-map")
     assert_close(rows["bench2/only.mcap"], replay_numbers(first))
     assert rows["bench1/m_third"]["map_learned_nodes"] >= rows["bench1/z_first.mcap"][

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -27,7 +28,9 @@ import psutil
 from _fleet import bad_recordings, children_of, env_for_cli, local_cluster, synth
 from _signals import as_from_a_terminal
 
-from drift_observer.tools.fleet import FleetOptions, read_summary, run_fleet
+from drift_observer.cli import build_parser
+from drift_observer.tools.fleet import FleetOptions, options_from_args, read_summary, run_fleet
+from drift_observer.tools.fleet_names import run_name
 
 BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parent.parent
@@ -112,7 +115,16 @@ def test_signal_leaves_finished_rows_nothing_running_and_resume_completes(
     doc = json.loads((out / "summary.json").read_text())
     assert doc["complete"] is False and len(doc["rows"]) == len(before)
     assert all(r["status"] == "ok" for r in before)
-    stamps = {r["recording"]: (out / "runs" / f"{r['recording']}.replay" / "metadata.yaml")
+    # The last words: done and left, and the exact line that goes on (issue 26 item 9).
+    stop = [ln for ln in err.splitlines() if ln.startswith("fleet: stopped: ")]
+    assert len(stop) == 1, err
+    assert f"{len(before)} of 10 recordings done, {10 - len(before)} left; to go on: " in stop[0]
+    line = shlex.split(stop[0].split("; to go on: ", 1)[1])
+    assert line[:4] == ["drift-observer", "fleet", str(benches), str(out)], line
+    _, parser = build_parser("fleet")
+    again = options_from_args(parser.parse_args(line[2:]))
+    assert again == FleetOptions(workers=1, keep_outputs=True, resume=True), line
+    stamps = {r["recording"]: (out / "runs" / run_name(r["recording"]) / "metadata.yaml")
               .stat().st_mtime_ns for r in before}
     # Resume (here on a cluster of this process's own): only the missing rows are made.
     s = run_fleet([benches], out, FleetOptions(keep_outputs=True, resume=True), client=client)
@@ -121,7 +133,7 @@ def test_signal_leaves_finished_rows_nothing_running_and_resume_completes(
     assert len(after) == 10
     for r in before:
         assert after[r["recording"]] == r
-        meta = out / "runs" / f"{r['recording']}.replay" / "metadata.yaml"
+        meta = out / "runs" / run_name(r["recording"]) / "metadata.yaml"
         assert meta.stat().st_mtime_ns == stamps[r["recording"]], "redone"
     # Resuming with other row options is refused (exit 2), OUT untouched.
     r = subprocess.run([*FLEET, str(benches), str(out), "--resume", "--a", "0.8"],
