@@ -261,3 +261,28 @@ def test_resume_command_reads_back_to_the_same_options(tmp_path: Path) -> None:
     assert args.paths == ["in one", "./-dash", "out dir"]
     again = options_from_args(args)
     assert again == FleetOptions(**{**vars(opts), "resume": True, "force": False})
+
+
+# ------------------------------------------------------------------ issue 26 item 9: wording
+
+#: --force help of every tool: "replace OUT if it exists and <is what it writes>; never an
+#: input" (the rule of io/outputs.py, said once, the same way).
+FORCE_HELP = (r"^replace OUT(\.png| \(and --map-out\))? if it exists and (is|holds) .+; "
+              r"never an input$")
+
+
+@pytest.mark.parametrize("command", [
+    "replay", "plot", "convert", "export", "fleet",
+    pytest.param("synth", marks=pytest.mark.xfail(
+        strict=True, reason="synth_cli.py is another branch's: its help says only 'replace "
+                            "OUT if it exists' (the lead aligns it when merging)")),
+])
+def test_every_force_help_reads_the_same(command: str) -> None:
+    import re
+
+    from drift_observer.cli import build_parser
+
+    _, parser = build_parser(command)
+    force = next(a for a in parser._actions if "--force" in a.option_strings)
+    text = " ".join(str(force.help).split())
+    assert re.match(FORCE_HELP, text), text

@@ -92,7 +92,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--list", action="store_true",
                    help="list the recording's channels (name, unit, group/column) and exit")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--force", action="store_true",
+                   help="replace OUT if it exists and is a bag; never an input")
 
 
 def format_channels(rec: Recording) -> str:

@@ -259,7 +259,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--compression", type=int, choices=(0, 1, 2), default=0,
                    help="MDF4 data blocks: 0 none (default), 1 deflate, 2 transposed deflate")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--force", action="store_true",
+                   help="replace OUT if it exists and is a file export wrote; never an input")
     add_input_arguments(p)
 
 

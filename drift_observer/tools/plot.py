@@ -448,7 +448,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-ratio", type=float, help="noise ratio (raw bag)")
     parser.add_argument("--title", help="figure title (default: bag name and parameters)")
     parser.add_argument("--force", action="store_true",
-                        help="replace OUT.png if it exists (a .png file only, never an input)")
+                        help="replace OUT.png if it exists and is a .png file; never an input")
     parser.add_argument("--from", dest="time_from", metavar="T",
                         help="show from T: seconds on the plot's time axis (from the first "
                         "input message), or an ISO 8601 time (no zone = UTC)")
