@@ -61,8 +61,9 @@ LOCAL_CONFIG: dict[str, Any] = {"distributed.scheduler.allowed-failures": ALLOWE
                                     "MALLOC_TRIM_THRESHOLD_": None,
                                     "OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1,
                                     "OPENBLAS_NUM_THREADS": 1}}
-#: Seconds to wait for an existing scheduler to answer (``--connect-timeout``'s default).
-CONNECT_TIMEOUT_S = DEFAULT_CONNECT_TIMEOUT_S
+#: Seconds to wait for the first worker (a loaded machine starts a local one slowly); an
+#: existing scheduler has ``--connect-timeout`` to answer.
+CONNECT_TIMEOUT_S = 20.0
 
 
 def distributed() -> Any:
@@ -118,7 +119,7 @@ def local_client(workers: int, local_dir: str) -> Iterator[Any]:
 
 
 @contextlib.contextmanager
-def remote_client(address: str, timeout: float = CONNECT_TIMEOUT_S) -> Iterator[Any]:
+def remote_client(address: str, timeout: float = DEFAULT_CONNECT_TIMEOUT_S) -> Iterator[Any]:
     """The client of the scheduler at ``address``, after the handshake of
     :func:`~drift_observer.tools.fleet_probe.probe_scheduler` found one there (each within
     ``timeout`` seconds)."""
