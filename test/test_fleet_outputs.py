@@ -272,10 +272,7 @@ FORCE_HELP = (r"^replace OUT(\.png| \(and --map-out\))? if it exists and (is|hol
 
 
 @pytest.mark.parametrize("command", [
-    "replay", "plot", "convert", "export", "fleet",
-    pytest.param("synth", marks=pytest.mark.xfail(
-        strict=True, reason="synth_cli.py is another branch's: its help says only 'replace "
-                            "OUT if it exists' (the lead aligns it when merging)")),
+    "replay", "plot", "convert", "export", "fleet", "synth",
 ])
 def test_every_force_help_reads_the_same(command: str) -> None:
     import re

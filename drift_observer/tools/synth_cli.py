@@ -70,7 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "with different a and tau, drifts that age; docs/fleet.md)")
     p.add_argument("--benches", type=int, metavar="B", default=3,
                    help="with --fleet: number of benches (default %(default)s)")
-    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--force", action="store_true",
+                   help="replace OUT if it exists and is a bag (with --fleet: a folder of the "
+                        "recordings synth --fleet writes); never an input")
 
 
 def run(args: argparse.Namespace) -> int:
