@@ -125,3 +125,11 @@ def test_progress_bars_belong_to_tools_progress(bar: str) -> None:
     pattern = r'"\\r(?!\\n)' if bar == r"\\r" else r"\btqdm\b"
     owners = {"tools/progress.py", "io/recording.py"}  # recording: a line break in a message
     assert _offenders(pattern, owners) == []
+
+
+def test_a_refused_replacement_reads_the_same_everywhere() -> None:
+    """Every "exists already" refusal says "(not replaced without --force)", whichever layer
+    refuses (io/outputs.py, the bag, CSV and MDF writers)."""
+    said = _offenders(r"exists already", set())
+    assert len(said) >= 4
+    assert [s for s in said if "exists already (not replaced without --force)" not in s] == []

@@ -53,7 +53,7 @@ class BagWriter:
         self.out = Path(out)
         if self.out.exists() or self.out.is_symlink():
             if not overwrite:
-                raise BagError(f"{self.out} exists already (use --force to replace it)")
+                raise BagError(f"{self.out} exists already (not replaced without --force)")
             why = bag_content(self.out)  # the one replace rule (io/outputs.py)
             if why is not None:
                 raise BagError(f"{self.out} {why}: only a bag is replaced")

@@ -633,7 +633,7 @@ class CsvTableWriter:
     ) -> None:
         self.out = Path(out)
         if (self.out.exists() or self.out.is_symlink()) and not overwrite:
-            raise RecordingError(f"{self.out} exists already (use --force to replace it)")
+            raise RecordingError(f"{self.out} exists already (not replaced without --force)")
         self.start_ns = int(start_ns)
         self._stack = contextlib.ExitStack()
         try:

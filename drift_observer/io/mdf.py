@@ -402,7 +402,7 @@ class Mdf4Writer:
         self._asammdf = require_asammdf()
         self.out = Path(out)
         if (self.out.exists() or self.out.is_symlink()) and not overwrite:
-            raise RecordingError(f"{self.out} exists already (use --force to replace it)")
+            raise RecordingError(f"{self.out} exists already (not replaced without --force)")
         parent = self.out.parent if str(self.out.parent) else Path(".")
         if not parent.is_dir():
             raise RecordingError(f"{self.out}: directory {parent} does not exist")
