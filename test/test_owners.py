@@ -129,7 +129,8 @@ def test_progress_bars_belong_to_tools_progress(bar: str) -> None:
 
 def test_a_refused_replacement_reads_the_same_everywhere() -> None:
     """Every "exists already" refusal says "(not replaced without --force)", whichever layer
-    refuses (io/outputs.py, the bag, CSV and MDF writers)."""
-    said = _offenders(r"exists already", set())
+    refuses (io/outputs.py, the bag, CSV and MDF writers). ``record`` has no --force: it
+    always writes a new bag (io/live_bag.py says so)."""
+    said = _offenders(r"exists already", {"io/live_bag.py"})
     assert len(said) >= 4
     assert [s for s in said if "exists already (not replaced without --force)" not in s] == []
