@@ -7,6 +7,7 @@ Read from the sources (text and AST), so a lazy import or a copied helper counts
 from __future__ import annotations
 
 import ast
+import functools
 import re
 from pathlib import Path
 
@@ -15,14 +16,21 @@ import pytest
 PKG = Path(__file__).resolve().parent.parent / "drift_observer"
 
 
+@functools.cache
 def _sources() -> dict[str, str]:
     return {str(p.relative_to(PKG)): p.read_text(encoding="utf-8")
             for p in sorted(PKG.rglob("*.py"))}
 
 
+@functools.cache
+def _tree(text: str) -> ast.Module:
+    return ast.parse(text)
+
+
+@functools.cache
 def _code_lines(text: str) -> list[tuple[int, str]]:
     """Lines of code without comments and docstrings (a docstring may describe the rule)."""
-    tree = ast.parse(text)
+    tree = _tree(text)
     doc_lines: set[int] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and isinstance(
@@ -43,7 +51,7 @@ def _imports_of(names: set[str]) -> list[str]:
     """Modules that import one of ``names`` from the package (``from x import name``)."""
     found = []
     for name, text in _sources().items():
-        for node in ast.walk(ast.parse(text)):
+        for node in ast.walk(_tree(text)):
             if isinstance(node, ast.ImportFrom):
                 found += [f"{name}: {a.name}" for a in node.names if a.name in names]
     return found
@@ -53,7 +61,7 @@ def _defined(names: set[str]) -> list[str]:
     """Where the package defines a function or class named one of ``names``."""
     found = []
     for name, text in _sources().items():
-        for node in ast.walk(ast.parse(text)):
+        for node in ast.walk(_tree(text)):
             if isinstance(node, ast.FunctionDef | ast.ClassDef) and node.name in names:
                 found.append(f"{name}: {node.name}")
     return found
