@@ -20,6 +20,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from .links import OutputSymlinkLoop, check_links
+
 __all__ = [
     "Terminated",
     "TerminationGuard",
@@ -190,9 +192,12 @@ def atomic_file(
     Raises:
         FileNotFoundError: the target's directory does not exist (the CLI reports it as one
             line; the node's checkpointing counts it as a failed write).
+        OutputSymlinkLoop: the target or a folder above it is a symlink loop (an
+            ``OSError`` too, counted the same way; :mod:`.links`).
     """
     path = Path(target)
     directory = path.parent if str(path.parent) else Path(".")
+    check_links(path, error=OutputSymlinkLoop)  # the target or its folder loops: one line
     if not directory.is_dir():
         raise FileNotFoundError(f"{path}: directory {directory} does not exist")
     with termination_guard():

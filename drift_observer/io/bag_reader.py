@@ -42,6 +42,7 @@ from .bag_types import (
     topic_infos,
     typestore,
 )
+from .links import check_links
 from .safe_read import parse_json
 
 if TYPE_CHECKING:
@@ -99,12 +100,14 @@ class Bag:
         self._sqlite: Reader | None = None
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         self._message_compression = False
+        check_links(self.path, error=BagError)  # a loop is not "no such file" (io/links.py)
         if not self.path.exists():
             raise BagError(f"{self.path}: no such file or directory")
         #: A bag directory without metadata.yaml read from its storage files (see
         #: :meth:`_open_unfinished`): a recorder that was killed.
         self.unfinished = False
         if self.path.is_dir():
+            check_links(self.path / "metadata.yaml", error=BagError)
             if not (self.path / "metadata.yaml").is_file():
                 if not unfinished_files(self.path):
                     raise BagError(f"{self.path}: not a rosbag2 directory (no metadata.yaml)")

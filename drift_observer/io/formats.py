@@ -41,6 +41,7 @@ from typing import Literal
 
 from ..errors import FileFormatError
 from .csv_table import CSV_SUFFIXES, CsvOptions, open_csv
+from .links import check_links
 from .mdf import MDF_SUFFIXES, open_mdf
 from .recording import Recording, RecordingError, open_recording_file
 
@@ -166,6 +167,7 @@ def open_recording(path: str | os.PathLike[str], csv: CsvOptions | None = None) 
         RecordingError: a directory, or a file no recording format claims (one line).
     """
     p = Path(path)
+    check_links(p, error=RecordingError)  # a loop is one line, not "not a recording"
     if p.is_dir():
         raise RecordingError(f"{p}: a directory, not a recording (MDF or CSV file)")
     fmt = find_format(p)

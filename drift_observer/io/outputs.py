@@ -13,6 +13,8 @@ writes anything. The rules:
   (``metadata.yaml`` and ``.mcap`` files, nothing else) or an ``.mcap`` file. Anything else
   (a directory with other files, a regular file of another kind, a device) is refused, so a
   mistyped OUT cannot delete data.
+* A symlink loop (OUT itself, a folder above it, or an input) is one line naming it, never
+  replaced (:mod:`.links`).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from ..errors import OutputError
+from .links import OutputSymlinkLoop, check_links, resolve
 from .safe_read import open_binary
 
 __all__ = ["Replaceable", "bag_content", "check_output", "file_with_suffix"]
@@ -103,8 +106,8 @@ def _identity(path: Path) -> tuple[int, int] | None:
 
 def _relation(out: Path, inp: Path) -> str | None:
     """How the output ``out`` would hit the input ``inp`` (None: it does not)."""
-    target = out.resolve()
-    source = inp.resolve()
+    target = resolve(out, error=OutputSymlinkLoop)
+    source = resolve(inp)  # a looping input: one line naming it (io/links.py)
     if target == source:
         return "is the input"
     if source in target.parents:
@@ -114,7 +117,7 @@ def _relation(out: Path, inp: Path) -> str | None:
     data: list[Path] = [source]
     if source.is_dir():
         with contextlib.suppress(OSError):  # unreadable: the checks above still hold
-            data += [p.resolve() for p in source.iterdir()]
+            data += [resolve(p) for p in source.iterdir()]
     if any(target == p for p in data[1:]):  # a symlinked member of a bag directory
         return "is a data file of the input"
     out_id = _identity(out)
@@ -143,9 +146,10 @@ def check_output(
 
     Raises:
         OutputError: one line naming ``out``, the input it hits and how, or why the existing
-            content is not replaced.
+            content is not replaced; or ``out`` (or a folder above it) is a symlink loop.
     """
     path = Path(out)
+    check_links(path, error=OutputSymlinkLoop)  # OUT or a folder above it loops: one line
     for inp in inputs:
         how = _relation(path, Path(inp))
         if how is not None:

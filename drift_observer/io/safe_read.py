@@ -9,7 +9,8 @@ the ones the state file has had since 0.1 (:mod:`persistence`), made general:
   never opened; then it is opened with ``O_NONBLOCK`` (a FIFO without a writer would block
   ``open`` forever) and checked again with ``fstat`` on the open descriptor (no race with a
   rename between the check and the open). A FIFO, a character or block device (a symlink to
-  ``/dev/zero``), a directory or a socket is one line: :class:`NotRegularFile`.
+  ``/dev/zero``), a directory or a socket is one line: :class:`NotRegularFile`. A symlink
+  loop (or a chain too long) is one line too (:mod:`.links`).
 * **A stated cap.** A small document (params, map, state, metadata) is read up to
   :data:`MAX_DOCUMENT_BYTES`; one byte more and it is refused (:class:`FileTooLarge`),
   never read whole. Recordings and bags are only checked (:func:`check_regular`,
@@ -49,6 +50,7 @@ import yaml
 from yaml.nodes import MappingNode, Node, SequenceNode
 
 from ..errors import FileFormatError, InputError
+from .links import check_links, is_loop_error, resolve
 
 __all__ = [
     "MAX_DEPTH",
@@ -127,6 +129,8 @@ def _stat_regular(path: str | os.PathLike[str], what: str) -> os.stat_result:
     except FileNotFoundError:
         raise FileMissing(f"{where}: no such file") from None
     except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
+        if is_loop_error(exc):
+            check_links(path, what)  # one line: "symlink loop (...)" (io/links.py)
         reason = _os_reason(exc) if isinstance(exc, OSError) else "not a valid path"
         raise UnreadableFile(f"{where}: cannot read: {reason}") from None
     if not stat.S_ISREG(st.st_mode):
@@ -145,6 +149,8 @@ def _open_fd(path: str | os.PathLike[str], what: str) -> int:
     except OSError as exc:
         if exc.errno in (errno.ENXIO, errno.EWOULDBLOCK):
             raise NotRegularFile(f"{where}: not a regular file") from None
+        if is_loop_error(exc):  # made a loop since the stat
+            check_links(path, what)
         raise UnreadableFile(f"{where}: cannot read: {_os_reason(exc)}") from None
     try:
         st = os.fstat(fd)
@@ -448,4 +454,4 @@ def is_same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
     try:
         return os.path.samefile(a, b)
     except (OSError, ValueError):
-        return Path(a).resolve() == Path(b).resolve()
+        return resolve(a) == resolve(b)

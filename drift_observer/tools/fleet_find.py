@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..io.formats import find_format
+from ..io.links import link_problem
 from .fleet_options import usage
 
 __all__ = ["FleetItem", "discover"]
@@ -83,9 +84,9 @@ def _walk(top: Path, seen: set[tuple[int, int]]) -> Iterator[tuple[Path, bool, s
             if not _is_recording_name(p):
                 continue
             mode = e.stat().st_mode
-        except OSError as exc:  # a dangling symlink, a vanished entry
+        except OSError as exc:  # a dangling symlink, a vanished entry, a symlink loop
             if _is_recording_name(p):
-                yield p, False, f"cannot be read: {exc.strerror or exc}"
+                yield p, False, link_problem(p) or f"cannot be read: {exc.strerror or exc}"
             continue
         yield p, False, None if stat.S_ISREG(mode) else f"is {_kind(mode)}, not a recording file"
 
@@ -105,7 +106,7 @@ def discover(inputs: Sequence[str | os.PathLike[str]]) -> tuple[Path, list[Fleet
         try:
             st = p.stat()
         except OSError as exc:
-            raise usage(f"{p}: {exc.strerror or 'cannot be read'}") from None
+            raise usage(f"{p}: {link_problem(p) or exc.strerror or 'cannot be read'}") from None
         a = Path(os.path.abspath(p))
         if stat.S_ISDIR(st.st_mode):
             is_bag = os.path.lexists(p / "metadata.yaml")

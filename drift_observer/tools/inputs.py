@@ -46,6 +46,7 @@ from ..core.topics import (
 )
 from ..errors import CliError, DriftObserverError
 from ..io.formats import is_recording_path
+from ..io.links import check_links
 from .conversion import (
     CONVERT_PROG,
     ROLES,
@@ -134,6 +135,7 @@ def bag_input(
             replay_bag(bag, out, ...)
     """
     p = Path(path)
+    check_links(p)  # a symlink loop: one line naming IN (io/links.py)
     if not is_recording_path(p):
         yield p
         return
@@ -158,10 +160,12 @@ def input_bag(
     bag (``plot``: where its time window options are).
 
     Raises:
+        SymlinkLoop: IN is a symlink loop (one line naming it).
         CliError: an option that does not apply to IN (a usage error: exit code 2).
         DriftObserverError: what reading or converting IN raises, naming IN.
     """
     src = Path(args.input)
+    check_links(src)  # a symlink loop: one line naming IN, before its format is asked
     recording = is_recording_path(src)
     _check_options(args, recording, hint)
     if not recording:
