@@ -138,8 +138,14 @@ def test_params_file_through_the_reader(tmp_path: Path) -> None:
     assert str(info.value) == f"params file {p}: a FIFO, not a regular file"
     q = tmp_path / "q.yaml"
     q.write_text("drift_observer:\n  ros__parameters:\n    a: " + "9" * 400 + "\n")
-    with pytest.raises(ValueError, match=f"params file {q}: an integer of 400 digits"):
-        load_params_yaml(q)
+    # rcl's typing (io/params_file.py): beyond int64 and beyond a double (strtod: ERANGE),
+    # so a string, which the parameter's own check refuses, as the node does
+    assert load_params_yaml(q) == {"a": "9" * 400}
+    from drift_observer.io.params_file import base_params
+
+    with pytest.raises(ValueError, match=f"params file {q}: a must be a number \\(double\\), "
+                       "got a string: '999"):
+        base_params(q)
 
 
 def test_map_file_through_the_reader(tmp_path: Path) -> None:

@@ -2,15 +2,41 @@
 
 The table of parameters and their validation is :mod:`drift_observer.core.params`; this
 module is only the file format, shared by the node and the offline tools.
+
+**One typing of scalars, rcl's** (issue 27, class 9). The node gets its values from rcl's
+params-file parser, which types a scalar by its own rules, not YAML 1.1's: ``1:30``,
+``1_000`` and ``0b11`` are strings to it (YAML 1.1: numbers), ``1e-3`` is a double and ``y``
+a bool (YAML 1.1: strings), ``2024-01-01`` and ``~`` are strings (YAML 1.1: a date, null).
+Every params file the package reads (:func:`read_params_document`: the node's start-up
+check, ``replay``, ``identify``, ``tune``, ``plot``, ``fleet``, ``demo``) is typed by
+:func:`rcl_scalar`, so a file means the same to the node and to the offline tools. The rules
+are those of ``get_value()`` in rcl_yaml_param_parser/src/parse.c (rcl 9.2.x, ROS 2 Jazzy):
+
+* a quoted scalar, or one tagged ``!!str``, is a string; other tags are ignored;
+* bool: exactly ``true True TRUE yes Yes YES on On ON y Y`` and ``false False FALSE no No NO
+  off Off OFF n N``;
+* int64: C ``strtoll(value, &end, 0)`` consuming the whole text without ``ERANGE``: decimal,
+  ``0x`` hex, a leading ``0`` octal (``010`` is 8), a sign, leading white space;
+* double: ``.nan .NaN .NAN`` and ``[+-].inf .Inf .INF``, else C ``strtod`` consuming the
+  whole text without ``ERANGE``: ``1e-3``, ``1.``, ``.5``, ``inf``, ``Infinity``, ``nan``,
+  hex floats (``0x1p-3``); an overflow (``1e999``) or an inexact underflow (``1e-320``)
+  sets ``ERANGE``, so it is a string;
+* anything else is a string; an empty plain value is refused (rcl: "No value at line N"),
+  and so is a sequence of mixed types (rcl: "Sequence should be of same type").
 """
 
 from __future__ import annotations
 
 import difflib
+import math
 import os
 import re
+import sys
 from collections.abc import Mapping
+from fractions import Fraction
 from typing import Any
+
+from yaml.nodes import ScalarNode
 
 from ..core.params import NODE_NAME, NODE_ONLY_PARAMS, SPECS, Params
 from ..errors import InputError
@@ -22,12 +48,147 @@ __all__ = [
     "load_params_yaml",
     "param_values",
     "params_file_sections",
+    "rcl_scalar",
+    "read_params_document",
     "unknown_names_text",
     "with_fit",
     "write_params_file",
     "write_params_yaml",
     "yaml_error",
 ]
+
+
+_TRUE = frozenset(("Y", "y", "yes", "Yes", "YES", "true", "True", "TRUE", "on", "On", "ON"))
+_FALSE = frozenset(("N", "n", "no", "No", "NO", "false", "False", "FALSE", "off", "Off",
+                    "OFF"))
+_YAML_SPECIAL = {f"{sign}.{word}": float(f"{sign or '+'}inf") if word.lower() == "inf"
+                 else math.nan for sign in ("", "+", "-") for word in ("inf", "Inf", "INF")}
+_YAML_SPECIAL.update({f".{w}": math.nan for w in ("nan", "NaN", "NAN")})
+#: C's isspace() in the C locale: what strtoll/strtod skip first.
+_C_SPACE = "[ \t\n\v\f\r]*"
+#: C strtoll(s, &end, 0) taking all of s: decimal, 0x hex, 0 octal.
+_C_INT = re.compile(_C_SPACE + r"([+-]?)(0[xX][0-9a-fA-F]+|0[0-7]*|[1-9][0-9]*)", re.ASCII)
+#: C strtod taking all of s (glibc, C locale).
+_C_DEC = re.compile(_C_SPACE + r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?",
+                    re.ASCII)
+_C_HEX = re.compile(_C_SPACE + r"[+-]?0[xX](?:[0-9a-fA-F]+\.?[0-9a-fA-F]*|\.[0-9a-fA-F]+)"
+                    r"(?:[pP][+-]?[0-9]+)?", re.ASCII)
+_C_INF_NAN = re.compile(_C_SPACE + r"([+-]?)(?:(inf(?:inity)?)|nan(?:\([0-9A-Za-z_]*\))?)",
+                        re.ASCII | re.IGNORECASE)
+_INT64 = 2**63
+_DBL_MIN = sys.float_info.min
+
+
+def _strtoll(text: str) -> int | None:
+    """C ``strtoll(text, &end, 0)`` if it takes the whole text without ERANGE, else None."""
+    m = _C_INT.fullmatch(text)
+    if m is None:
+        return None
+    sign, digits = m.groups()
+    base = 16 if digits[:2] in ("0x", "0X") else 8 if len(digits) > 1 and digits[0] == "0" \
+        else 10
+    value = int(digits[2:] if base == 16 else digits, base) * (-1 if sign == "-" else 1)
+    return value if -_INT64 <= value < _INT64 else None  # ERANGE: not an integer
+
+
+def _erange(text: str, value: float) -> bool:
+    """Whether glibc's strtod sets ERANGE: an overflow, or an underflow that is inexact."""
+    if math.isinf(value):
+        return True
+    if value != 0.0 and abs(value) >= _DBL_MIN:
+        return False
+    body = text.strip(" \t\n\v\f\r").lstrip("+-")
+    if body[:2] in ("0x", "0X"):
+        mant, _, exp = body[2:].lower().partition("p")
+        whole, _, frac = mant.partition(".")
+        exact = Fraction(int(whole + frac or "0", 16)) * Fraction(2) ** (
+            int(exp or "0") - 4 * len(frac))
+    else:
+        mant, _, exp = body.lower().partition("e")
+        if len(mant) + abs(int(exp or "0")) > 100_000:  # far past any double: inexact
+            return any(c in "123456789" for c in mant)
+        exact = Fraction(mant if mant.strip(".") else "0") * Fraction(10) ** int(exp or "0")
+    return Fraction(abs(value)) != exact
+
+
+def _strtod(text: str) -> float | None:
+    """C ``strtod`` (glibc) if it takes the whole text without ERANGE, else None."""
+    m = _C_INF_NAN.fullmatch(text)
+    if m is not None:
+        sign, inf = m.groups()
+        return math.copysign(math.inf if inf else math.nan, -1.0 if sign == "-" else 1.0)
+    try:
+        if _C_DEC.fullmatch(text):
+            value = float(text.strip(" \t\n\v\f\r"))
+        elif _C_HEX.fullmatch(text):
+            value = float.fromhex(text.strip(" \t\n\v\f\r"))
+        else:
+            return None
+    except OverflowError:  # fromhex beyond the range of a double: ERANGE
+        return None
+    return None if _erange(text, value) else value
+
+
+def rcl_scalar(text: str, quoted: bool = False, str_tag: bool = False) -> bool | int | float | str:
+    """The value rcl gives the scalar ``text`` of a params file (the module doc's rules).
+
+    ``quoted``: written in quotes; ``str_tag``: tagged ``!!str``. Either makes it a string.
+
+    Raises:
+        ValueError: an empty unquoted value (rcl refuses it: "No value").
+    """
+    if quoted or str_tag:
+        return text
+    if text == "":
+        raise ValueError("no value (an empty value; rcl refuses it: quote it, '', for an "
+                         "empty string)")
+    if text in _TRUE or text in _FALSE:
+        return text in _TRUE
+    as_int = _strtoll(text)
+    if as_int is not None:
+        return as_int
+    if text in _YAML_SPECIAL:
+        return _YAML_SPECIAL[text]
+    as_double = _strtod(text)
+    return text if as_double is None else as_double
+
+
+def _scalar_node(node: ScalarNode) -> bool | int | float | str:
+    """:func:`rcl_scalar` of a composed scalar (its style and tag)."""
+    return rcl_scalar(str(node.value), quoted=node.style in ("'", '"'),
+                      str_tag=node.tag == "tag:yaml.org,2002:str")
+
+
+def _rcl_type(value: Any) -> str:
+    return {bool: "bool", int: "integer", float: "double", str: "string"}.get(
+        type(value), type(value).__name__)
+
+
+def _check_sequences(doc: Any, path: str | os.PathLike[str]) -> None:
+    """rcl's rule for sequences: one type of scalar per sequence."""
+    if isinstance(doc, dict):
+        for key, value in doc.items():
+            if isinstance(value, list):
+                kinds = list(dict.fromkeys(_rcl_type(v) for v in value))
+                if len(kinds) > 1:
+                    raise ValueError(
+                        f"params file {os.fspath(path)}: {key}: a sequence of mixed types "
+                        f"({' and '.join(kinds)}; rcl refuses it: write e.g. 1000.0, not 1000, "
+                        "in a list of doubles)")
+            _check_sequences(value, path)
+
+
+def read_params_document(path: str | os.PathLike[str]) -> Any:
+    """A params file as rcl reads it: the one reader's rules (a regular file, capped, safe
+    YAML: :mod:`.safe_read`) with every scalar typed by :func:`rcl_scalar`.
+
+    Raises:
+        ValueError: one line naming the file (unreadable, not YAML, an empty value, a
+            sequence of mixed types).
+    """
+    doc = read_yaml(path, "params file", scalar=_scalar_node)
+    _check_sequences(doc, path)
+    return doc
 
 
 def _sections(doc: dict[Any, Any], prefix: str = "") -> list[tuple[str, str, Any]]:
@@ -104,7 +265,7 @@ def load_params_yaml(
     with a one-line reason on unreadable or malformed files, unknown names, and, if
     ``require_section``, a file with no section for the node.
     """
-    doc = read_yaml(path, "params file")  # regular file, capped, safe YAML; one line
+    doc = read_params_document(path)  # regular file, capped, safe YAML, rcl's typing
     if not isinstance(doc, dict):
         raise ValueError(f"params file {path}: expected a mapping at the top level")
     fqn = "/" + node_name.strip("/")
@@ -146,7 +307,7 @@ def params_file_sections(path: str | os.PathLike[str], node_name: str
     order. A file that cannot be read or parsed gives ``([], [])`` (reading it is
     :func:`load_params_yaml`'s job, which says why)."""
     try:
-        doc = read_yaml(path, "params file")  # the same capped, safe reader
+        doc = read_params_document(path)  # the same capped, safe reader
     except (ValueError, OSError):
         return [], []
     if not isinstance(doc, dict):

@@ -42,12 +42,11 @@ import re
 import stat
 import sys
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO, cast
 
 import numpy as np
 import yaml
-from yaml.nodes import MappingNode, Node, SequenceNode
+from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from ..errors import FileFormatError, InputError
 from .links import check_links, is_loop_error, resolve
@@ -56,9 +55,11 @@ __all__ = [
     "MAX_DEPTH",
     "MAX_DOCUMENT_BYTES",
     "MAX_NODES",
+    "UNTAGGED",
     "FileMissing",
     "FileTooLarge",
     "NotRegularFile",
+    "ScalarRule",
     "UnreadableFile",
     "check_regular",
     "decoding_errors",
@@ -321,16 +322,57 @@ def yaml_error(exc: yaml.YAMLError) -> str:
     return f"{' '.join(str(problem).split())}{where}"
 
 
-def parse_yaml(text: str, where: str) -> Any:
+#: ``scalar(node)``: the value of a YAML scalar node, for documents typed by another rule
+#: than YAML 1.1's (params files: rcl's, :mod:`.params_file`). ``node.tag`` is
+#: :data:`UNTAGGED` unless the document gave one (``!!str``); ``node.style`` says if it was
+#: quoted. A ``ValueError`` it raises is the document's error (one line, with the line).
+ScalarRule = Callable[[ScalarNode], Any]
+#: The tag of a scalar the document gave no tag (resolved by no YAML 1.1 rule).
+UNTAGGED = "tag:drift_observer,2024:untagged"
+
+
+class _UntaggedLoader(_SafeLoader):
+    """:class:`_SafeLoader` that leaves untagged scalars unresolved (:data:`UNTAGGED`)."""
+
+    def resolve(self, kind: type[Node], value: Any, implicit: tuple[bool, bool]) -> str:  # type: ignore[override]
+        if kind is ScalarNode and (implicit[0] or implicit[1]):
+            return UNTAGGED
+        return str(super().resolve(kind, value, implicit))  # type: ignore[no-untyped-call]
+
+
+def _construct(node: Node, scalar: ScalarRule) -> Any:
+    """The value of a composed (capped) node: mappings and sequences as dicts and lists, a
+    key as the text it was written as, a scalar by ``scalar``."""
+    if isinstance(node, MappingNode):
+        out: dict[str, Any] = {}
+        for k, v in node.value:
+            if not isinstance(k, ScalarNode):
+                raise ValueError(f"a mapping key that is not a scalar (line "
+                                 f"{k.start_mark.line + 1})")
+            out[str(k.value)] = _construct(v, scalar)
+        return out
+    if isinstance(node, SequenceNode):
+        return [_construct(v, scalar) for v in node.value]
+    try:
+        return scalar(cast(ScalarNode, node))
+    except ValueError as exc:
+        raise ValueError(f"{exc} (line {node.start_mark.line + 1})") from None
+
+
+def parse_yaml(text: str, where: str, scalar: ScalarRule | None = None) -> Any:
     """A YAML document from ``text`` under the caps of the module doc; ``where`` (the file,
-    a field) starts every error message.
+    a field) starts every error message. ``scalar``: the value of every scalar (see
+    :data:`ScalarRule`; keys stay the text they are written as), instead of YAML 1.1's.
 
     Raises:
         FileFormatError: not YAML, or past a cap; one line.
     """
-    loader = _SafeLoader(text)
+    loader = _SafeLoader(text) if scalar is None else _UntaggedLoader(text)
     try:
-        return loader.get_single_data()
+        if scalar is None:
+            return loader.get_single_data()
+        node = loader.get_single_node()  # type: ignore[no-untyped-call]
+        return None if node is None else _construct(node, scalar)
     except _Limit as exc:
         raise FileFormatError(f"{where}: {exc}") from None
     except yaml.YAMLError as exc:
@@ -341,6 +383,8 @@ def parse_yaml(text: str, where: str) -> Any:
     except (ValueError, OverflowError, TypeError, RecursionError, MemoryError) as exc:
         # a scalar the constructor cannot build (a date of year 0, 5000 digits)
         reason = " ".join(str(exc).split())[:200] or type(exc).__name__
+        if scalar is not None and isinstance(exc, ValueError):
+            raise FileFormatError(f"{where}: {reason}") from None
         raise FileFormatError(f"{where}: not valid YAML: {reason}") from None
     finally:
         loader.dispose()
@@ -357,9 +401,9 @@ def dump_yaml(doc: Any, **options: Any) -> str:
 
 
 def read_yaml(path: str | os.PathLike[str], what: str = "",
-              cap: int = MAX_DOCUMENT_BYTES) -> Any:
-    """A YAML file: :func:`read_text` then :func:`parse_yaml`."""
-    return parse_yaml(read_text(path, what, cap), describe(path, what))
+              cap: int = MAX_DOCUMENT_BYTES, scalar: ScalarRule | None = None) -> Any:
+    """A YAML file: :func:`read_text` then :func:`parse_yaml` (``scalar`` as there)."""
+    return parse_yaml(read_text(path, what, cap), describe(path, what), scalar)
 
 
 # ----------------------------------------------------------------------------- JSON

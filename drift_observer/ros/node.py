@@ -70,8 +70,8 @@ from rclpy.utilities import ok, remove_ros_args, try_shutdown
 
 from ..core.params import AUTOSTART_PARAM, NODE_NAME, PARAMS, QOS_PARAM
 from ..errors import CliError, DriftObserverError
+from ..io.params_file import read_params_document
 from ..io.persistence import StateFileBusy
-from ..io.safe_read import read_yaml
 from .adapter import Adapter
 from .diagnostics import DIAGNOSTIC_NAME
 from .endpoints import INPUT_DEPTH as INPUT_DEPTH
@@ -209,7 +209,7 @@ def _check_params_files(files: list[str]) -> None:
     reader's rules (io/safe_read.py: a regular file, capped, safe YAML)."""
     for path in files:
         try:
-            read_yaml(path, "params file")
+            read_params_document(path)  # as rcl types it (io/params_file.py)
         except DriftObserverError as exc:
             raise CliError(str(exc), 2) from None
 
