@@ -500,6 +500,91 @@ def _fleet_files() -> list[Hostile]:
     return out
 
 
+# --------------------------------------------------------------------------- symlink loops
+
+
+def _loop(name: str, pair: bool = False) -> Maker:
+    """``name`` a symlink to itself, or (``pair``) to a second link that points back."""
+    def make(d: Path, base: Base) -> Path:
+        p = d / name
+        if pair:
+            (d / f"other_{name}").symlink_to(name)
+            p.symlink_to(f"other_{name}")
+        else:
+            p.symlink_to(name)
+        return p
+    return make
+
+
+def _chain(name: str, target: Callable[[Base], Path], links: int = 45) -> Maker:
+    """``name`` the head of a chain of ``links`` symlinks ending at a good file: more than
+    the kernel follows (ELOOP), though no link repeats (pathlib resolves it)."""
+    def make(d: Path, base: Base) -> Path:
+        prev = str(target(base))
+        for i in range(links - 1):
+            (d / f"c{i}_{name}").symlink_to(prev)
+            prev = f"c{i}_{name}"
+        (d / name).symlink_to(prev)
+        return d / name
+    return make
+
+
+def _under_loop(name: str) -> Maker:
+    """``loop/name`` where the folder ``loop`` is a symlink to itself."""
+    def make(d: Path, base: Base) -> Path:
+        (d / "loop").symlink_to("loop")
+        return d / "loop" / name
+    return make
+
+
+def _bag_member_loop(name: str, member: str) -> Maker:
+    """A copy of the good bag with ``member`` (``metadata.yaml`` or its .mcap) a self-loop."""
+    def make(d: Path, base: Base) -> Path:
+        p = d / name
+        shutil.copytree(base.bag, p)
+        m = p / member if member == "metadata.yaml" else next(p.glob("*.mcap"))
+        m.unlink()
+        m.symlink_to(m.name)
+        return p
+    return make
+
+
+def _link_files() -> list[Hostile]:
+    """Issue 27 class 4: symlink loops and over-long chains, as every surface (io/links.py)."""
+    return [
+        Hostile("loop_self_mcap", "recording", _loop("self.mcap")),
+        Hostile("loop_pair_csv", "recording", _loop("pair.csv", pair=True)),
+        Hostile("loop_chain_mcap", "recording",
+                _chain("chain.mcap", lambda b: b.chunked["none"])),
+        Hostile("loop_bag_metadata", "recording", _bag_member_loop("bag_mloop", "metadata.yaml")),
+        Hostile("loop_bag_mcap", "recording", _bag_member_loop("bag_cloop", "mcap")),
+        Hostile("params_loop_self", "params", _loop("p.yaml")),
+        Hostile("params_loop_pair", "params", _loop("p.yaml", pair=True)),
+        Hostile("params_loop_chain", "params", _chain("p.yaml", lambda b: b.params)),
+        Hostile("params_loop_parent", "params", _under_loop("p.yaml")),
+        Hostile("map_loop_self", "map", _loop("m.yaml")),
+        Hostile("map_loop_chain", "map", _chain("m.yaml", lambda b: b.params)),
+        Hostile("map_loop_parent", "map", _under_loop("m.yaml")),
+        Hostile("fleet_out_loop_self", "fleet_out", _loop("out")),
+        Hostile("fleet_out_loop_pair", "fleet_out", _loop("out", pair=True)),
+        Hostile("fleet_out_loop_parent", "fleet_out", _under_loop("out")),
+    ]
+
+
+#: Issue 27 class 9: scalars rcl types otherwise than YAML 1.1 (io/params_file.py), each
+#: refused by the node; the offline tools must refuse them too, naming the file.
+SCALAR_BODIES: dict[str, bytes] = {
+    "params_scalar_sexagesimal": params_doc("    noise_ratio: 1:30\n").encode(),
+    "params_scalar_underscore": params_doc("    noise_ratio: 1_000\n").encode(),
+    "params_scalar_binary": params_doc("    tau: 0b11\n").encode(),
+    "params_scalar_bool_y": params_doc("    a: y\n").encode(),
+    "params_scalar_empty": params_doc("    noise_ratio:\n").encode(),
+    "params_scalar_mixed_sequence": params_doc(
+        "    drift_map:\n      speed_breakpoints: [1000, 1500.5, 2000]\n").encode(),
+    "params_scalar_overflow": params_doc("    a: 1e999\n").encode(),
+}
+
+
 # --------------------------------------------------------------------------- the table
 
 
@@ -580,6 +665,10 @@ def _files() -> list[Hostile]:
     ]
     # a fleet OUT that --resume reads back (summary.json, summary.csv)
     out += _fleet_files()
+    # issue 27: symlink loops (class 4) and params scalars rcl types otherwise (class 9)
+    out += _link_files()
+    out += [Hostile(name, "params", _bytes(f"{name}.yaml", body))
+            for name, body in SCALAR_BODIES.items()]
     return out
 
 
