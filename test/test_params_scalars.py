@@ -290,11 +290,9 @@ def test_the_node_reads_every_spelling_as_the_offline_tools(ros_env: dict[str, s
                     proc.wait(timeout=10)
                 offline = _offline(f, param)
                 kinds.add((param, node[0]))
-                if node[0] != offline[0]:
-                    wrong.append((param, text, node, offline))
-                elif node[0] == "ok" and not _same(node[1], offline[1]):
-                    wrong.append((param, text, node, offline))
-                elif node[0] == "refused" and offline[1] not in node[1]:
+                agree = node[0] == offline[0] and (
+                    _same(node[1], offline[1]) if node[0] == "ok" else offline[1] in node[1])
+                if not agree:
                     wrong.append((param, text, node, offline))
     assert not wrong, "\n".join(map(str, wrong))
     assert kinds == {(p, k) for p in ("state_file", "noise_ratio") for k in ("ok", "refused")}
