@@ -522,8 +522,8 @@ def _chain(name: str, target: Callable[[Base], Path], links: int = 45) -> Maker:
     def make(d: Path, base: Base) -> Path:
         prev = str(target(base))
         for i in range(links - 1):
-            (d / f"c{i}_{name}").symlink_to(prev)
-            prev = f"c{i}_{name}"
+            (d / f".c{i}_{name}").symlink_to(prev)
+            prev = f".c{i}_{name}"
         (d / name).symlink_to(prev)
         return d / name
     return make
