@@ -12,6 +12,7 @@ Run ``python test/test_house.py`` for the whole list of what breaks a rule today
 from __future__ import annotations
 
 import ast
+import re
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -249,3 +250,27 @@ if __name__ == "__main__":
         print(f"== {rule}: {len(broken)}")
         for item in broken:
             print("  " + item)
+
+
+def test_architecture_names_every_module() -> None:
+    """docs/architecture.md's tree names every module of the package, in its folder, and no
+    module that is not there."""
+    doc = (PKG.parent / "docs" / "architecture.md").read_text(encoding="utf-8")
+    tree = doc.split("```", 2)[1]
+    named: set[str] = set()
+    folder = ""
+    package = tree.split("drift_observer/\n", 1)[1]
+    package = package[: re.search(r"^\S", package, re.M).start()]  # type: ignore[union-attr]
+    for line in package.splitlines():
+        depth = len(line) - len(line.lstrip(" "))
+        head = line.strip().split("  ")[0]
+        if depth == 2:  # a top-level module or a folder of the package
+            folder = head if head.endswith("/") else ""
+        elif depth < 2:
+            folder = ""
+        for name in head.replace(",", " ").split():
+            if name.endswith(".py") and depth >= 2:
+                named.add((folder if depth > 2 else "") + name)
+    actual = {str(p.relative_to(PKG)) for p in _sources() if p.name != "__init__.py"}
+    assert sorted(actual - named) == [], "modules missing from docs/architecture.md"
+    assert sorted(named - actual) == [], "docs/architecture.md names modules that are gone"
