@@ -11,13 +11,14 @@ is the MCAP header's library of both.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePath
 from typing import Any
 
 from ..errors import DriftObserverError, FileFormatError
 from . import _mcap_codec as codec
+from .bag_qos import OfferedQos, qos_entries
 from .bag_types import MAX_LOG_TIME, ROS_DISTRO, BagError
 from .safe_read import dump_yaml, parse_yaml, read_yaml
 
@@ -152,14 +153,16 @@ def _times(info: Mapping[str, Any], topics: list[tuple[str, str, int, str]], whe
 
 
 def finish_mcap(mcap: Any, file_name: str, topics: list[tuple[str, str, int, str]],
-                 custom: dict[str, str]) -> dict[str, Any]:
+                custom: dict[str, str],
+                qos: Mapping[str, Sequence[OfferedQos]] | None = None) -> dict[str, Any]:
     """Embed the rosbag2 metadata document in ``mcap`` (as ``ros2 bag record`` does), write
     its summary, and return the document for ``metadata.yaml``. ``topics`` are
-    ``(name, type digest, message count, type)``."""
+    ``(name, type digest, message count, type)``; ``qos`` the publishers' offered QoS by
+    topic name (none for a topic not in it)."""
     n = sum(t[2] for t in topics)
     t0 = mcap.start_ns if n else 0
     dur = mcap.end_ns - t0 if n else 0
-    doc = metadata_document([(file_name, t0, dur, n)], topics, custom)
+    doc = metadata_document([(file_name, t0, dur, n)], topics, custom, qos)
     mcap.add_metadata("rosbag2", {"serialized_metadata": dump_metadata(doc)})
     mcap.finish()
     return doc
@@ -169,12 +172,15 @@ def metadata_document(
     files: list[tuple[str, int, int, int]],
     topics: list[tuple[str, str, int, str]],
     custom_data: Mapping[str, str],
+    qos: Mapping[str, Sequence[OfferedQos]] | None = None,
 ) -> dict[str, Any]:
     """``rosbag2_bagfile_information`` of a version 9 MCAP bag, keys in rosbag2's order.
 
     ``files``: (name, start ns, duration ns, messages); ``topics``: (name, type hash, count,
-    message type).
+    message type); ``qos``: the publishers' offered QoS by topic name
+    (:func:`~.bag_qos.qos_entries`; ``[]`` for a topic not in it).
     """
+    offered = qos or {}
     count = sum(f[3] for f in files)
     start = min((f[1] for f in files if f[3]), default=0)
     end = max((f[1] + f[2] for f in files if f[3]), default=0)
@@ -190,7 +196,7 @@ def metadata_document(
                     "name": name,
                     "type": msgtype,
                     "serialization_format": "cdr",
-                    "offered_qos_profiles": [],
+                    "offered_qos_profiles": qos_entries(offered.get(name, ())),
                     "type_description_hash": digest,
                 },
                 "message_count": n,

@@ -26,6 +26,7 @@ from ..core.units import FloatArray, Int64Array
 from ._mcap_writer import McapWriter
 from .atomic import TerminationGuard, creating_temporary
 from .bag_metadata import dump_metadata, finish_mcap, writer_library
+from .bag_qos import channel_qos_text
 from .bag_types import FLOAT64_SCHEMA, MAX_LOG_TIME, BagError, Series, concat_series, typestore
 from .outputs import bag_content
 
@@ -125,7 +126,8 @@ class BagWriter:
             schema = self._schemas[msgtype] = mcap.add_schema(msgtype, "ros2msg",
                                                               msgdef.encode())
         self._channels[topic] = mcap.add_channel(topic, schema, {
-            "offered_qos_profiles": "[]", "topic_type_hash": self._digests[msgtype],
+            "offered_qos_profiles": channel_qos_text(()),
+            "topic_type_hash": self._digests[msgtype],
         })
         self._types[topic] = msgtype
         if msgtype == FLOAT64:

@@ -16,7 +16,9 @@ last complete chunk (with a warning), so at most the last ``flush_interval_s`` i
 ``metadata.yaml`` is rosbag2 version 9 (ROS 2 Jazzy), the document
 :class:`~drift_observer.io.bags.BagWriter` writes, checked field by field against the decoder
 of rosbag2_storage (``yaml.hpp``: ``convert<BagMetadata>::decode``) in
-``test/test_record.py``.
+``test/test_record.py``. Each topic carries its publishers' offered QoS (in ``metadata.yaml``
+and in the MCAP channel), serialised as rosbag2 does (:mod:`~.bag_qos`), so ``ros2 bag play``
+offers the recorded reliability and durability again.
 
 Log times are what the caller gives (the recorder: the middleware's receive time, or the sim
 clock). Per topic they never go backwards in the file: a time earlier than the topic's last
@@ -28,11 +30,13 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from ._mcap_writer import McapWriter
 from .atomic import atomic_file, fsync_dir
 from .bag_metadata import dump_metadata, finish_mcap, writer_library
+from .bag_qos import OfferedQos, channel_qos_text
 from .bag_types import MAX_LOG_TIME, BagError, typestore
 
 __all__ = ["FLUSH_INTERVAL_S", "LiveBagWriter"]
@@ -80,6 +84,7 @@ class LiveBagWriter:
         self._chunk_started: float | None = None
         self.clamped = 0
         self._custom: dict[str, str] = {}
+        self._qos: dict[str, tuple[OfferedQos, ...]] = {}
 
     # ------------------------------------------------------------------ topics
 
@@ -89,9 +94,11 @@ class LiveBagWriter:
         written."""
         return msgtype in typestore().fielddefs
 
-    def add_topic(self, topic: str, msgtype: str) -> int:
-        """Declare ``topic`` of ``msgtype`` (a type the typestore knows); returns the channel
-        id to :meth:`write` with. Declaring a topic again returns its channel."""
+    def add_topic(self, topic: str, msgtype: str, qos: Sequence[OfferedQos] = ()) -> int:
+        """Declare ``topic`` of ``msgtype`` (a type the typestore knows), offered by
+        publishers with ``qos`` (one profile each, stored as ``ros2 bag record`` stores them:
+        :mod:`~.bag_qos`); returns the channel id to :meth:`write` with. Declaring a topic
+        again returns its channel."""
         have = self._topics.get(topic)
         if have is not None:
             if have[1] != msgtype:
@@ -109,9 +116,10 @@ class LiveBagWriter:
             msgdef, _ = ts.generate_msgdef(msgtype, ros_version=2)
             sid = self._schemas[msgtype] = self._mcap.add_schema(msgtype, "ros2msg",
                                                                  msgdef.encode())
-        cid = self._mcap.add_channel(topic, sid, {"offered_qos_profiles": "[]",
+        cid = self._mcap.add_channel(topic, sid, {"offered_qos_profiles": channel_qos_text(qos),
                                                   "topic_type_hash": digest})
         self._topics[topic] = (cid, msgtype, digest)
+        self._qos[topic] = tuple(qos)
         return cid
 
     def set_custom_data(self, key: str, value: str) -> None:
@@ -164,7 +172,7 @@ class LiveBagWriter:
         counts = mcap.counts
         topics = [(topic, digest, counts.get(cid, 0), msgtype)
                   for topic, (cid, msgtype, digest) in self._topics.items()]
-        doc = finish_mcap(mcap, self.file.name, topics, self._custom)
+        doc = finish_mcap(mcap, self.file.name, topics, self._custom, self._qos)
         with atomic_file(self.out / "metadata.yaml") as tmp:
             tmp.write_text(dump_metadata({"rosbag2_bagfile_information": doc}), "utf8")
         fsync_dir(self.out)

@@ -19,7 +19,10 @@ standard message packages); the type is the one the topic's publishers offer.
 A topic is subscribed once it has a publisher (the graph is looked at every 0.1 s, so a node
 started after the recorder is recorded from its first messages on), with the publishers'
 QoS: reliable if every publisher is reliable (then no message is lost while the recorder
-keeps up; the queue holds :data:`RECORD_DEPTH` messages), best effort otherwise. The
+keeps up; the queue holds :data:`RECORD_DEPTH` messages), best effort otherwise. Each
+publisher's offered QoS goes into the bag (``offered_qos_profiles`` of ``metadata.yaml`` and
+of the MCAP channel, as rosbag2 writes them), so ``ros2 bag play`` offers the recorded
+reliability and durability again. The
 subscriptions are raw: the middleware's serialised CDR bytes go into the bag as they are,
 nothing is deserialised. Log times are the middleware's receive times (wall clock); with
 ``--use-sim-time`` the node clock under ``use_sim_time`` (the ``/clock`` time at receipt),
@@ -57,6 +60,7 @@ from rclpy.utilities import ok, remove_ros_args, try_shutdown
 
 from ..core.topics import DIAGNOSTIC_ARRAY, DIAGNOSTICS_TOPIC, TOPICS, find_topic, same_topic
 from ..errors import CliError
+from ..io.bag_qos import OfferedQos
 from ..io.bags import BagError
 from ..io.live_bag import LiveBagWriter
 from .endpoints import take_pending
@@ -64,7 +68,7 @@ from .node import ros_error_text
 from .parameters import override_type_error
 
 __all__ = ["DEFAULT_TOPICS", "PASS_THROUGH", "RECORD_DEPTH", "Recorder", "add_arguments",
-           "message_class", "run"]
+           "message_class", "offered_qos", "run"]
 
 #: The CLI passes ``--ros-args ...`` through to rclpy.
 PASS_THROUGH = True
@@ -135,6 +139,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                 f"Default topics: {', '.join(DEFAULT_TOPICS)}.")
 
 
+def offered_qos(q: QoSProfile) -> OfferedQos:
+    """A publisher's offered QoS (from the graph) as the bag stores it (:mod:`~..io.bag_qos`):
+    the policies' rmw values and the durations in ns, as rclpy gives them."""
+    return OfferedQos(
+        history=int(q.history), depth=int(q.depth), reliability=int(q.reliability),
+        durability=int(q.durability), deadline_ns=int(q.deadline.nanoseconds),
+        lifespan_ns=int(q.lifespan.nanoseconds), liveliness=int(q.liveliness),
+        liveliness_lease_duration_ns=int(q.liveliness_lease_duration.nanoseconds),
+        avoid_ros_namespace_conventions=bool(q.avoid_ros_namespace_conventions))
+
+
 class _StopFlag:
     def __init__(self) -> None:
         self.signal: int | None = None
@@ -181,14 +196,14 @@ class Recorder:
                           f"({', '.join(types)}): recording {msgtype} only")
             if expected is not None and expected not in types:
                 self._say(f"warning: {fqn} is published as {msgtype}, not {expected}")
+            pubs = [i.qos_profile for i in infos if i.topic_type == msgtype]
             try:
                 cls = message_class(msgtype)
-                cid = self.writer.add_topic(fqn, msgtype)
+                cid = self.writer.add_topic(fqn, msgtype, [offered_qos(q) for q in pubs])
             except (ValueError, BagError) as exc:
                 self._refused.add(fqn)
                 self._say(f"warning: {fqn} not recorded: {exc}")
                 continue
-            pubs = [i.qos_profile for i in infos if i.topic_type == msgtype]
             reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in pubs)
             latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in pubs)
             # Reliable: keep all, so a burst the recorder is slow to take waits in the
