@@ -49,7 +49,7 @@ def test_play_with_clock(tmp_path: Path, ros_env: dict[str, str]) -> None:
                 proc.kill()
             _, err = proc.communicate(timeout=10)
         assert proc.returncode == 0, err
-        assert "Traceback" not in err and "warning" not in err  # the recorder subscribed
+        assert "Traceback" not in err and "gave up waiting" not in err  # it subscribed
         # Every message arrives (reliable, loopback), in order, with its value.
         for t in topics:
             np.testing.assert_array_equal(rec.values(t), series[t].values)
@@ -208,3 +208,30 @@ def test_a_bag_corrupt_half_way_fails_before_rclpy(tmp_path: Path,
     assert len(lines) == 1 and str(bag) in lines[0] and "corrupt" in lines[0], proc.stderr
     assert proc.stdout.strip() == "False", "rclpy was imported before the bag was refused"
     assert bag.read_bytes() == before
+
+
+def test_a_rate_the_machine_cannot_reach_is_one_warning(tmp_path: Path,
+                                                        ros_env: dict[str, str]) -> None:
+    """``--rate 1e6`` of a 10 min bag (40 000 messages) cannot be published in 0.6 ms: one
+    warning naming --rate, the rate achieved and what to do. ``--rate 1`` of a 4 s bag is
+    kept up with, even on a loaded machine: no warning. No timing is asserted."""
+    long_bag, short_bag = tmp_path / "long.mcap", tmp_path / "short.mcap"
+    write_scenario_bag(long_bag, Scenario(duration=600.0, model_rate=50.0, engine_rate=1.0,
+                                          warmup=0.0, seed=3))
+    write_scenario_bag(short_bag, Scenario(duration=4.0, model_rate=20.0, engine_rate=1.0,
+                                           warmup=0.0, seed=3))
+    fast = subprocess.run([*CLI, "play", str(long_bag), "--rate", "1e6",
+                           "--topics", "nox/model", "nox/sensor"],
+                          env=ros_env, capture_output=True, text=True, timeout=300)
+    assert fast.returncode == 0, fast.stderr
+    warns = [line for line in fast.stderr.splitlines() if "warning" in line]
+    assert len(warns) == 1, fast.stderr
+    assert warns[0].startswith("drift-observer play: warning: --rate 1e+06 asked, ")
+    assert "achieved" in warns[0] and "--rate" in warns[0] and "replay" in warns[0]
+    achieved = float(warns[0].split("asked, ")[1].split()[0])
+    assert 0 < achieved < 0.8e6
+    slow = subprocess.run([*CLI, "play", str(short_bag), "--rate", "1",
+                           "--topics", "nox/model", "nox/sensor"],
+                          env=ros_env, capture_output=True, text=True, timeout=120)
+    assert slow.returncode == 0, slow.stderr
+    assert "warning" not in slow.stderr and "published" in slow.stderr, slow.stderr

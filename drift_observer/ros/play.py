@@ -16,6 +16,11 @@ gaps keep /clock and the data in publishing order at the receiver. A receiver th
 each input with the clock value that arrived before it (the drift observer node) then
 stamps it with exactly its log time.
 
+``--rate`` is capped at what the machine can publish: when a pass (or the part of it played
+before Ctrl-C) ran below :data:`RATE_SHORTFALL` of the rate asked over at least
+:data:`RATE_CHECK_MIN_S` of bag time, one warning on stderr says so, with the rate achieved
+and what to do (once per run).
+
 ``--loop`` starts over at the end (the clock then jumps back, like ``ros2 bag play --loop``).
 ``--wait-subscribers N`` holds the start until every topic that has subscribers (with
 ``--clock``, /clock too) has N matched subscribers (topics nobody subscribes to are left out
@@ -73,6 +78,10 @@ SETTLE_S = 1.0
 #: Range of ``--rate`` and ``--clock-rate``.
 MIN_RATE = 1e-6
 MAX_RATE = 1e9
+#: The achieved rate of a pass is judged once it has played this much bag time (s) ...
+RATE_CHECK_MIN_S = 3.0
+#: ... and warned about below this fraction of ``--rate``.
+RATE_SHORTFALL = 0.8
 #: Largest log time a /clock message can carry (Time.sec is int32).
 _MAX_CLOCK_NS = (2**31 - 1) * NS_PER_S + NS_PER_S - 1
 #: Longest single sleep (s): long waits are sliced, so Ctrl-C is prompt and nothing overflows.
@@ -203,6 +212,9 @@ class _Player:
         self.clock_period = 1.0 / args.clock_rate
         self.lead = args.clock_lead
         self.published = 0
+        #: (wall start, state) of the pass being played, for :meth:`check_rate`.
+        self.pass_state: tuple[float, _ClockState] | None = None
+        self.rate_warned = False
 
     def send_clock(self, t_ns: int) -> None:
         if self.clock_pub is not None:
@@ -270,10 +282,12 @@ class _Player:
             self.send_clock(self.plan.start_ns)
 
     def play_once(self) -> None:
-        """One pass through the bag, with the recorded spacing divided by ``--rate``."""
+        """One pass through the bag, with the recorded spacing divided by ``--rate``; then
+        :meth:`check_rate`."""
         rate, start_ns = self.args.rate, self.plan.start_ns
         wall0 = time.perf_counter()
         state = _ClockState()
+        self.pass_state = (wall0, state)
         with open_bag(self.args.input) as bag:
             for t, name, v in iter_messages(bag, self.plan.topics):
                 due = wall0 + (t - start_ns) / NS_PER_S / rate
@@ -283,7 +297,29 @@ class _Player:
                 self.msg.data = float(v)
                 self.pubs[name].publish(self.msg)
                 state.sent = time.perf_counter()
+                state.played_ns = t
                 self.published += 1
+        self.check_rate()
+
+    def check_rate(self) -> None:
+        """Warn once (stderr) when the pass so far ran clearly slower than ``--rate``: the
+        machine publishes no faster. Judged over at least :data:`RATE_CHECK_MIN_S` of bag
+        time, below :data:`RATE_SHORTFALL` of the rate asked."""
+        if self.rate_warned or self.pass_state is None:
+            return
+        wall0, state = self.pass_state
+        bag_s = (state.played_ns - self.plan.start_ns) / NS_PER_S
+        wall_s = state.sent - wall0
+        if state.played_ns < 0 or bag_s < RATE_CHECK_MIN_S or wall_s <= 0.0:
+            return
+        achieved, asked = bag_s / wall_s, self.args.rate
+        if achieved < RATE_SHORTFALL * asked:
+            self.rate_warned = True
+            print(f"drift-observer play: warning: --rate {asked:g} asked, {achieved:.3g} "
+                  f"achieved over {bag_s:.3g} s of the bag ({self.published} messages in "
+                  f"{wall_s:.3g} s): this machine publishes no faster; ask for --rate "
+                  f"{achieved:.3g} or less, play fewer --topics, or process the bag offline "
+                  "with 'drift-observer replay' (no pacing)", file=sys.stderr)
 
     def _clock_up_to(self, t: int, due: float, wall0: float, state: _ClockState) -> float:
         """Advance /clock towards message time ``t`` and set it to ``t``; returns when the
@@ -312,10 +348,13 @@ class _Player:
 
 @dataclass
 class _ClockState:
-    """Within one pass: the last /clock value sent and when the latest message went out."""
+    """Within one pass: the last /clock value sent, when the latest message went out and its
+    log time."""
 
     last: int = -1
     sent: float = -1.0
+    #: log time of the latest message published (-1: none yet)
+    played_ns: int = -1
 
 
 def run(args: argparse.Namespace) -> int:
@@ -347,7 +386,8 @@ def run(args: argparse.Namespace) -> int:
         # Let reliable publishers deliver the tail before the process goes away.
         time.sleep(0.2)
     except KeyboardInterrupt:
-        pass
+        if player is not None:
+            player.check_rate()
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
