@@ -44,11 +44,14 @@ __all__ = [
     "QOS_PARAM",
     "READ_ONLY",
     "RETIRED",
+    "SENSOR_STAMPS",
+    "SENSOR_STAMP_PARAM",
     "SPECS",
     "Bounds",
     "ParamSpec",
     "Params",
     "field_name",
+    "sensor_stamp_mode",
     "type_name",
 ]
 
@@ -109,8 +112,20 @@ QOS_PARAM = "qos_reliability"
 #: accept and ignore them.
 #: The managed node's (``--lifecycle``) read-only switch: configure and activate at start-up.
 AUTOSTART_PARAM = "autostart"
-NODE_ONLY_PARAMS = frozenset({QOS_PARAM, AUTOSTART_PARAM, "use_sim_time",
+#: The node's read-only choice of a sensor sample's time: ``receive`` (default: when the node
+#: receives it, on the node clock) or ``source`` (the DDS source timestamp of the message,
+#: the publisher's wall clock).
+SENSOR_STAMP_PARAM = "sensor_stamp"
+SENSOR_STAMPS = ("receive", "source")
+NODE_ONLY_PARAMS = frozenset({QOS_PARAM, AUTOSTART_PARAM, SENSOR_STAMP_PARAM, "use_sim_time",
                               "start_type_description_service"})
+
+
+def sensor_stamp_mode(value: object) -> str:
+    """``sensor_stamp`` checked: one of :data:`SENSOR_STAMPS`; ``ValueError`` otherwise."""
+    if not isinstance(value, str) or value not in SENSOR_STAMPS:
+        raise ValueError(f"{SENSOR_STAMP_PARAM} must be 'receive' or 'source', got {value!r}")
+    return value
 
 
 @dataclass(frozen=True)

@@ -42,6 +42,8 @@ class AdapterState(Node):  # type: ignore[misc]
     _fqn: str
     _sim: bool
     _reliability: str
+    #: ``sensor_stamp: source`` on the wall clock: sensor samples at their DDS source stamp.
+    _source_stamp: bool
     _throttle: Throttle
     _logged_error: str
     _live: LiveObserver

@@ -240,10 +240,14 @@ class LiveObserver:
             return None
         return self.pipeline.estimate(value)[1]
 
-    def on_sensor(self, now_ns: int, value: float) -> None:
-        """A sensor message received at ``now_ns`` (NaN = invalid sample)."""
+    def on_sensor(self, now_ns: int, value: float, stamp_ns: int | None = None) -> None:
+        """A sensor message received at ``now_ns`` (NaN = invalid sample); the sample's time
+        is ``stamp_ns`` if given (``sensor_stamp: source``, its DDS source timestamp), else
+        the receive time. The time line and the sensor's silence (diagnostics) follow the
+        receive time; a stamp at or before a step already computed is a late sample
+        (:meth:`~drift_observer.core.sampling.Sampler.add_sensor`)."""
         now_ns = self._time(now_ns)
-        ok = self.sampler.add_sensor(now_ns, value)
+        ok = self.sampler.add_sensor(now_ns if stamp_ns is None else int(stamp_ns), value)
         self.sensor.add(now_ns, ok)
 
     def on_speed(self, now_ns: int, value: float) -> None:

@@ -44,7 +44,9 @@ diagnostics ERROR (and is logged once).
 
 Inputs are subscribed best effort by default (sensor-data QoS,
 which also matches reliable publishers such as ``ros2 topic pub``); the read-only parameter
-``qos_reliability:=reliable`` makes the subscriptions reliable.
+``qos_reliability:=reliable`` makes the subscriptions reliable. A sensor sample's time is
+its receive time on the node clock, or with the read-only ``sensor_stamp:=source`` (wall
+clock only) the DDS source timestamp of the message.
 
 Run it with ``drift-observer node [--ros-args ...]`` or ``ros2 run drift_observer
 drift_observer_node [--ros-args ...]``.
@@ -69,7 +71,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import ok, remove_ros_args, try_shutdown
 
-from ..core.params import AUTOSTART_PARAM, NODE_NAME, PARAMS, QOS_PARAM
+from ..core.params import AUTOSTART_PARAM, NODE_NAME, PARAMS, QOS_PARAM, SENSOR_STAMP_PARAM
 from ..errors import CliError, DriftObserverError
 from ..io.persistence import StateFileBusy
 from ..io.safe_read import read_yaml
@@ -163,7 +165,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = (
         "Parameters: "
         + ", ".join(p.name for p in PARAMS)
-        + f", {QOS_PARAM}, use_sim_time, {AUTOSTART_PARAM} (--lifecycle). Same as 'ros2 run "
+        + f", {QOS_PARAM}, {SENSOR_STAMP_PARAM}, use_sim_time, {AUTOSTART_PARAM} (--lifecycle)."
+        " Same as 'ros2 run "
         "drift_observer drift_observer_node'."
     )
 

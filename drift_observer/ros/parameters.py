@@ -19,9 +19,12 @@ from ..core.params import (
     NODE_ONLY_PARAMS,
     PARAMS,
     QOS_PARAM,
+    SENSOR_STAMP_PARAM,
+    SENSOR_STAMPS,
     SPECS,
     Params,
     ParamSpec,
+    sensor_stamp_mode,
 )
 from ..errors import exception_text
 from ..io.params_file import load_params_yaml, params_file_sections, unknown_names_text
@@ -150,6 +153,7 @@ class NodeParameters(AdapterState):
         else:
             params, reliability = self._declare_parameters(self._given, self._file_values())
         self._reliability = reliability
+        self._source_stamp = self._sensor_stamp_is_source()
         if params.drift_map_file and not params.drift_map_enabled:
             self.get_logger().warning(
                 f"drift_map.file {params.drift_map_file} is not used: drift_map.enabled is "
@@ -185,6 +189,7 @@ class NodeParameters(AdapterState):
                 self._undeclarable[spec.name] = value
                 self._declare_one(spec, spec.default, None)
         self._declare_qos(reliability)
+        self._declare_sensor_stamp()
 
     def _report_sections(self, path: str) -> None:
         """Say which sections of a params file apply to this node (INFO), or WARN that none
@@ -238,9 +243,11 @@ class NodeParameters(AdapterState):
         values, reliability = self._start_values(given, file_values)
         params = Params.create(**values)
         input_qos(reliability)  # validates
+        sensor_stamp_mode(self._start_sensor_stamp())  # validates
         for spec in PARAMS:
             self._declare_one(spec, params.value(spec.name), params)
         self._declare_qos(reliability)
+        self._declare_sensor_stamp()
         return params, reliability
 
     def _declare_one(self, spec: ParamSpec, value: Any, params: Params | None) -> None:
@@ -261,6 +268,40 @@ class NodeParameters(AdapterState):
             ),
             ignore_override=True,
         )
+
+    def _start_sensor_stamp(self) -> Any:
+        value = self._start_value(SENSOR_STAMP_PARAM)
+        return SENSOR_STAMPS[0] if value is None else value
+
+    def _declare_sensor_stamp(self) -> None:
+        """``sensor_stamp``, read-only, as given (validated at configure)."""
+        self.declare_parameter(
+            SENSOR_STAMP_PARAM,
+            self._start_sensor_stamp(),
+            ParameterDescriptor(
+                description=(
+                    "The time of a sensor sample: 'receive' (default; when the node receives "
+                    "it, on the node clock) or 'source' (the message's DDS source timestamp, "
+                    "the publisher's wall clock; wall-clock nodes only)."
+                ),
+                read_only=True,
+                additional_constraints=f"one of: {', '.join(SENSOR_STAMPS)}",
+            ),
+            ignore_override=True,
+        )
+
+    def _sensor_stamp_is_source(self) -> bool:
+        """Whether sensor samples take their DDS source timestamp (``sensor_stamp``,
+        validated); under sim time a WARN that the receive time is used instead."""
+        mode = sensor_stamp_mode(self.get_parameter(SENSOR_STAMP_PARAM).value)
+        if mode == "source" and self._sim:
+            self.get_logger().warning(
+                f"{SENSOR_STAMP_PARAM} 'source' is not used: a source timestamp is the "
+                "publisher's wall clock and this node runs on /clock (use_sim_time); sensor "
+                f"samples take their /clock receive time (set {SENSOR_STAMP_PARAM}:=receive, "
+                "or run on the wall clock)")
+            return False
+        return mode == "source"
 
     def _start_values(self, given: Sequence[str], file_values: dict[str, Any] | None
                       ) -> tuple[dict[str, Any], str]:

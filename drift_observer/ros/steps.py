@@ -72,7 +72,8 @@ class NodeSteps(AdapterState):
         if self._sim:
             self._take_arrivals(SENSOR, msg, info)
             return
-        self._live.on_sensor(self._now().nanoseconds, msg.data)
+        source = info.get("source_timestamp", 0) if self._source_stamp else 0
+        self._live.on_sensor(self._now().nanoseconds, msg.data, int(source) or None)
 
     def _on_clock(self, msg: ClockMsg, info: dict[str, int]) -> None:
         self._take_arrivals(CLOCK, msg, info)
