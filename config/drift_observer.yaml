@@ -11,6 +11,7 @@
     noise_ratio: 1.0      # sigma_w^2 / sigma_v^2, [1e-12, 1e12]
     sample_period: 0.1    # filter step (s), read-only at runtime
     sensor_timeout: 1.0   # older sensor samples are not used (s)
+    sensor_stamp: receive # node only, read-only: sample time = receive, or source (DDS stamp)
     model_timeout: 0.5    # older model samples stop the filter (s)
     initial_drift: 0.0    # ppm, when no checkpoint is restored (and after ~/reset)
     state_file: ""        # checkpoint file for the drift; "" = no persistence
