@@ -7,11 +7,12 @@ values, with the same words. Every rejection reads ``NAME must be ..., got VALUE
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -50,7 +51,9 @@ __all__ = [
     "Bounds",
     "ParamSpec",
     "Params",
+    "RetiredParameterWarning",
     "field_name",
+    "retired_warnings",
     "sensor_stamp_mode",
     "type_name",
 ]
@@ -300,6 +303,32 @@ RETIRED = {
 }
 
 
+class RetiredParameterWarning(DeprecationWarning):
+    """A retired parameter (:data:`RETIRED`) set to a new value: accepted, without effect."""
+
+
+@contextlib.contextmanager
+def retired_warnings(report: Callable[[str], None], said: set[str]) -> Iterator[None]:
+    """Within: each :class:`RetiredParameterWarning` goes to ``report`` (its text, once per
+    text: ``said`` holds the texts already reported, e.g. per node start) instead of Python's
+    warnings, which a node's user never sees (a DeprecationWarning is hidden by default).
+    Other warnings raised within are passed on as they came."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RetiredParameterWarning)
+        try:
+            yield
+        finally:
+            others = [w for w in caught if not issubclass(w.category, RetiredParameterWarning)]
+            texts = [str(w.message) for w in caught
+                     if issubclass(w.category, RetiredParameterWarning)]
+    for w in others:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    for text in texts:
+        if text not in said:
+            said.add(text)
+            report(text)
+
+
 def field_name(name: str) -> str:
     """The :class:`Params` field of a parameter (``drift_map.enabled`` ->
     ``drift_map_enabled``)."""
@@ -430,7 +459,7 @@ class Params:
         for name in sorted(RETIRED.keys() & changes.keys()):
             if clean[field_name(name)] != self.value(name):
                 warnings.warn(f"{name} is deprecated and has no effect; use {RETIRED[name]}",
-                              DeprecationWarning, stacklevel=3)
+                              RetiredParameterWarning, stacklevel=3)
         new = dataclasses.replace(self, **clean)
         new.validate()
         return new

@@ -90,6 +90,7 @@ class Adapter(NodeDiagnostics, NodeParameters):
         self._managed = False
         self._start_error = ""
         self._undeclarable = {}
+        self._retired_said = set()
         self._configured = False
         self._pubs = []
         self._subs = []

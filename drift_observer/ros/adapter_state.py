@@ -31,6 +31,8 @@ class AdapterState(Node):  # type: ignore[misc]
     _start_error: str
     #: Start-up values rclpy could not declare (an empty list): validated at configure.
     _undeclarable: dict[str, Any]
+    #: The retired-parameter warnings already logged (once per start).
+    _retired_said: set[str]
     _configured: bool
     _pubs: list[Any]
     _subs: list[tuple[int, Subscription]]

@@ -24,6 +24,7 @@ from ..core.params import (
     SPECS,
     Params,
     ParamSpec,
+    retired_warnings,
     sensor_stamp_mode,
 )
 from ..errors import exception_text
@@ -147,7 +148,7 @@ class NodeParameters(AdapterState):
             if self._start_error:
                 raise ValueError(self._start_error)
             values = {name: self.get_parameter(name).value for name in SPECS}
-            params = Params.create(**{**values, **self._undeclarable})
+            params = self._create_params({**values, **self._undeclarable})
             reliability = str(self.get_parameter(QOS_PARAM).value)
             input_qos(reliability)  # validates
         else:
@@ -160,6 +161,13 @@ class NodeParameters(AdapterState):
                 "false (set drift_map.enabled:=true to start the map from it, or leave "
                 "drift_map.file out)")
         return params
+
+    def _create_params(self, values: dict[str, Any]) -> Params:
+        """``Params.create(**values)``; a retired parameter set (a Python
+        DeprecationWarning, which a node's user never sees) is one WARN line, once per
+        start."""
+        with retired_warnings(self.get_logger().warning, self._retired_said):
+            return Params.create(**values)
 
     def _declare_early(self) -> None:
         """The managed node's parameters, declared at construction as other managed nodes
@@ -176,7 +184,7 @@ class NodeParameters(AdapterState):
             file_values = {}
         values, reliability = self._start_values(self._given, file_values)
         try:
-            params: Params | None = Params.create(**values)
+            params: Params | None = self._create_params(values)
         except ValueError:
             params = None
         for spec in PARAMS:
@@ -241,7 +249,7 @@ class NodeParameters(AdapterState):
         else ``[]``), so the node refuses it with replay's words instead of starting with the
         default."""
         values, reliability = self._start_values(given, file_values)
-        params = Params.create(**values)
+        params = self._create_params(values)
         input_qos(reliability)  # validates
         sensor_stamp_mode(self._start_sensor_stamp())  # validates
         for spec in PARAMS:

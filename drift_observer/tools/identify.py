@@ -55,6 +55,7 @@ from .grid import load_grid
 from .inputs import add_input_arguments, input_bag
 from .numerics import overflow_refused
 from .options import add_topic_arguments
+from .param_options import reporting_retired
 from .report import add_report_arguments, check_report_output, emit_report
 
 __all__ = [
@@ -640,9 +641,10 @@ NULL_REASONS = {
 def run(args: argparse.Namespace) -> int:
     """``drift-observer identify``."""
     check_report_output(args, [args.input])
-    base, node_only = base_params(
-        args.params, sample_period=args.sample_period, sensor_timeout=args.sensor_timeout
-    )
+    with reporting_retired():
+        base, node_only = base_params(
+            args.params, sample_period=args.sample_period, sensor_timeout=args.sensor_timeout
+        )
     scan = base.max_delay if args.max_delay is None else args.max_delay
     with input_bag(args, "identify") as bag:
         grid = load_grid(bag, base, model_topic=args.model_topic,

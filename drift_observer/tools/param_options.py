@@ -9,16 +9,32 @@ their parsed command line (:meth:`ParamOptions.from_args`, the only place that r
 from __future__ import annotations
 
 import argparse
+import contextlib
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..core.params import Params
+from ..core.params import Params, retired_warnings
 from ..core.pipeline import MapConfig
 from ..errors import CliError
 from ..io.params_file import load_params_yaml, value_error
 
-__all__ = ["ParamOptions"]
+__all__ = ["ParamOptions", "reporting_retired"]
+
+#: The retired-parameter warnings this process has printed (once per run).
+_RETIRED_SAID: set[str] = set()
+
+
+def _warning_line(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr, flush=True)
+
+
+def reporting_retired() -> contextlib.AbstractContextManager[None]:
+    """Around the reading of ``--params``: a retired parameter set in it (a Python
+    DeprecationWarning, hidden by default) is one ``warning:`` line on stderr, once per
+    run."""
+    return retired_warnings(_warning_line, _RETIRED_SAID)
 
 
 @dataclass(frozen=True)
@@ -58,7 +74,8 @@ class ParamOptions:
                 values[name] = arg
                 from_file.pop(name, None)
         try:
-            return Params.create(**values)
+            with reporting_retired():
+                return Params.create(**values)
         except ValueError as exc:
             raise value_error(exc, self.params, from_file) from None
 

@@ -65,6 +65,7 @@ from .identify import identify_arrays
 from .inputs import add_input_arguments, input_bag
 from .numerics import overflow_refused
 from .options import add_topic_arguments
+from .param_options import reporting_retired
 from .report import add_report_arguments, check_report_output, emit_report
 
 __all__ = [
@@ -555,7 +556,8 @@ def _sensor_model(args: argparse.Namespace,
                                      a=args.a, tau=args.tau)
     source = "params" if args.params else "arguments"
     try:
-        params = Params.create(**values)
+        with reporting_retired():
+            params = Params.create(**values)
     except ValueError as exc:
         given = {k for k, v in (("sample_period", args.sample_period), ("a", args.a),
                                 ("tau", args.tau)) if v is not None}
