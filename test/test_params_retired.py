@@ -49,3 +49,38 @@ def test_no_warning_when_a_retired_parameter_keeps_its_value() -> None:
     with pytest.raises(ValueError, match=r"^drift_map\.settle_tol must be in"), \
             pytest.warns(DeprecationWarning):
         Params.create(**{"drift_map.settle_tol": 2.0})  # the domain is still checked
+
+
+def test_the_tools_say_it_on_stderr_once(tmp_path: Path) -> None:
+    """A DeprecationWarning is hidden outside __main__: replay prints it as one line."""
+    import subprocess
+    import sys
+
+    from drift_observer.tools.synth import Scenario, write_scenario_bag
+
+    bag = tmp_path / "bench"
+    write_scenario_bag(bag, Scenario(duration=5.0, seed=1))
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"drift_map": {
+        "settle_tol": 0.05}}}}))
+    res = subprocess.run([sys.executable, "-m", "drift_observer.cli", "replay", str(bag),
+                          str(tmp_path / "out"), "--params", str(path)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    lines = [line for line in res.stderr.splitlines() if "settle_tol" in line]
+    assert lines == ["warning: drift_map.settle_tol is deprecated and has no effect; use "
+                     + RETIRED["drift_map.settle_tol"]], res.stderr
+
+
+def test_the_node_logs_it_as_one_warn_line(ctx: object) -> None:
+    pytest.importorskip("rclpy")
+    from node_support import FAST, Harness
+
+    h = Harness(ctx, {**FAST, "drift_map.steady_tol": 0.3})  # type: ignore[arg-type]
+    try:
+        said = [t for t in h.log.texts("warning") if "steady_tol" in t]
+        assert said == ["drift_map.steady_tol is deprecated and has no effect; use "
+                        + RETIRED["drift_map.steady_tol"]]
+    finally:
+        h.close()
+
