@@ -17,9 +17,8 @@ from typing import Any
 import pytest
 
 pytest.importorskip("rclpy")
-from rclpy.context import Context  # noqa: E402
-
-from node_support import FAST, Harness  # noqa: E402
+from node_support import FAST, Harness
+from rclpy.context import Context
 
 pytestmark = pytest.mark.ros
 
