@@ -7,11 +7,12 @@ values, with the same words. Every rejection reads ``NAME must be ..., got VALUE
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -44,11 +45,16 @@ __all__ = [
     "QOS_PARAM",
     "READ_ONLY",
     "RETIRED",
+    "SENSOR_STAMPS",
+    "SENSOR_STAMP_PARAM",
     "SPECS",
     "Bounds",
     "ParamSpec",
     "Params",
+    "RetiredParameterWarning",
     "field_name",
+    "retired_warnings",
+    "sensor_stamp_mode",
     "type_name",
 ]
 
@@ -109,8 +115,20 @@ QOS_PARAM = "qos_reliability"
 #: accept and ignore them.
 #: The managed node's (``--lifecycle``) read-only switch: configure and activate at start-up.
 AUTOSTART_PARAM = "autostart"
-NODE_ONLY_PARAMS = frozenset({QOS_PARAM, AUTOSTART_PARAM, "use_sim_time",
+#: The node's read-only choice of a sensor sample's time: ``receive`` (default: when the node
+#: receives it, on the node clock) or ``source`` (the DDS source timestamp of the message,
+#: the publisher's wall clock).
+SENSOR_STAMP_PARAM = "sensor_stamp"
+SENSOR_STAMPS = ("receive", "source")
+NODE_ONLY_PARAMS = frozenset({QOS_PARAM, AUTOSTART_PARAM, SENSOR_STAMP_PARAM, "use_sim_time",
                               "start_type_description_service"})
+
+
+def sensor_stamp_mode(value: object) -> str:
+    """``sensor_stamp`` checked: one of :data:`SENSOR_STAMPS`; ``ValueError`` otherwise."""
+    if not isinstance(value, str) or value not in SENSOR_STAMPS:
+        raise ValueError(f"{SENSOR_STAMP_PARAM} must be 'receive' or 'source', got {value!r}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -285,6 +303,32 @@ RETIRED = {
 }
 
 
+class RetiredParameterWarning(DeprecationWarning):
+    """A retired parameter (:data:`RETIRED`) set to a new value: accepted, without effect."""
+
+
+@contextlib.contextmanager
+def retired_warnings(report: Callable[[str], None], said: set[str]) -> Iterator[None]:
+    """Within: each :class:`RetiredParameterWarning` goes to ``report`` (its text, once per
+    text: ``said`` holds the texts already reported, e.g. per node start) instead of Python's
+    warnings, which a node's user never sees (a DeprecationWarning is hidden by default).
+    Other warnings raised within are passed on as they came."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RetiredParameterWarning)
+        try:
+            yield
+        finally:
+            others = [w for w in caught if not issubclass(w.category, RetiredParameterWarning)]
+            texts = [str(w.message) for w in caught
+                     if issubclass(w.category, RetiredParameterWarning)]
+    for w in others:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    for text in texts:
+        if text not in said:
+            said.add(text)
+            report(text)
+
+
 def field_name(name: str) -> str:
     """The :class:`Params` field of a parameter (``drift_map.enabled`` ->
     ``drift_map_enabled``)."""
@@ -415,7 +459,7 @@ class Params:
         for name in sorted(RETIRED.keys() & changes.keys()):
             if clean[field_name(name)] != self.value(name):
                 warnings.warn(f"{name} is deprecated and has no effect; use {RETIRED[name]}",
-                              DeprecationWarning, stacklevel=3)
+                              RetiredParameterWarning, stacklevel=3)
         new = dataclasses.replace(self, **clean)
         new.validate()
         return new

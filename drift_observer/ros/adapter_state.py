@@ -31,6 +31,8 @@ class AdapterState(Node):  # type: ignore[misc]
     _start_error: str
     #: Start-up values rclpy could not declare (an empty list): validated at configure.
     _undeclarable: dict[str, Any]
+    #: The retired-parameter warnings already logged (once per start).
+    _retired_said: set[str]
     _configured: bool
     _pubs: list[Any]
     _subs: list[tuple[int, Subscription]]
@@ -42,6 +44,8 @@ class AdapterState(Node):  # type: ignore[misc]
     _fqn: str
     _sim: bool
     _reliability: str
+    #: ``sensor_stamp: source`` on the wall clock: sensor samples at their DDS source stamp.
+    _source_stamp: bool
     _throttle: Throttle
     _logged_error: str
     _live: LiveObserver

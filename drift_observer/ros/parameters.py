@@ -19,9 +19,13 @@ from ..core.params import (
     NODE_ONLY_PARAMS,
     PARAMS,
     QOS_PARAM,
+    SENSOR_STAMP_PARAM,
+    SENSOR_STAMPS,
     SPECS,
     Params,
     ParamSpec,
+    retired_warnings,
+    sensor_stamp_mode,
 )
 from ..errors import exception_text
 from ..io.params_file import load_params_yaml, params_file_sections, unknown_names_text
@@ -144,18 +148,26 @@ class NodeParameters(AdapterState):
             if self._start_error:
                 raise ValueError(self._start_error)
             values = {name: self.get_parameter(name).value for name in SPECS}
-            params = Params.create(**{**values, **self._undeclarable})
+            params = self._create_params({**values, **self._undeclarable})
             reliability = str(self.get_parameter(QOS_PARAM).value)
             input_qos(reliability)  # validates
         else:
             params, reliability = self._declare_parameters(self._given, self._file_values())
         self._reliability = reliability
+        self._source_stamp = self._sensor_stamp_is_source()
         if params.drift_map_file and not params.drift_map_enabled:
             self.get_logger().warning(
                 f"drift_map.file {params.drift_map_file} is not used: drift_map.enabled is "
                 "false (set drift_map.enabled:=true to start the map from it, or leave "
                 "drift_map.file out)")
         return params
+
+    def _create_params(self, values: dict[str, Any]) -> Params:
+        """``Params.create(**values)``; a retired parameter set (a Python
+        DeprecationWarning, which a node's user never sees) is one WARN line, once per
+        start."""
+        with retired_warnings(self.get_logger().warning, self._retired_said):
+            return Params.create(**values)
 
     def _declare_early(self) -> None:
         """The managed node's parameters, declared at construction as other managed nodes
@@ -172,7 +184,7 @@ class NodeParameters(AdapterState):
             file_values = {}
         values, reliability = self._start_values(self._given, file_values)
         try:
-            params: Params | None = Params.create(**values)
+            params: Params | None = self._create_params(values)
         except ValueError:
             params = None
         for spec in PARAMS:
@@ -185,6 +197,7 @@ class NodeParameters(AdapterState):
                 self._undeclarable[spec.name] = value
                 self._declare_one(spec, spec.default, None)
         self._declare_qos(reliability)
+        self._declare_sensor_stamp()
 
     def _report_sections(self, path: str) -> None:
         """Say which sections of a params file apply to this node (INFO), or WARN that none
@@ -236,11 +249,13 @@ class NodeParameters(AdapterState):
         else ``[]``), so the node refuses it with replay's words instead of starting with the
         default."""
         values, reliability = self._start_values(given, file_values)
-        params = Params.create(**values)
+        params = self._create_params(values)
         input_qos(reliability)  # validates
+        sensor_stamp_mode(self._start_sensor_stamp())  # validates
         for spec in PARAMS:
             self._declare_one(spec, params.value(spec.name), params)
         self._declare_qos(reliability)
+        self._declare_sensor_stamp()
         return params, reliability
 
     def _declare_one(self, spec: ParamSpec, value: Any, params: Params | None) -> None:
@@ -261,6 +276,40 @@ class NodeParameters(AdapterState):
             ),
             ignore_override=True,
         )
+
+    def _start_sensor_stamp(self) -> Any:
+        value = self._start_value(SENSOR_STAMP_PARAM)
+        return SENSOR_STAMPS[0] if value is None else value
+
+    def _declare_sensor_stamp(self) -> None:
+        """``sensor_stamp``, read-only, as given (validated at configure)."""
+        self.declare_parameter(
+            SENSOR_STAMP_PARAM,
+            self._start_sensor_stamp(),
+            ParameterDescriptor(
+                description=(
+                    "The time of a sensor sample: 'receive' (default; when the node receives "
+                    "it, on the node clock) or 'source' (the message's DDS source timestamp, "
+                    "the publisher's wall clock; wall-clock nodes only)."
+                ),
+                read_only=True,
+                additional_constraints=f"one of: {', '.join(SENSOR_STAMPS)}",
+            ),
+            ignore_override=True,
+        )
+
+    def _sensor_stamp_is_source(self) -> bool:
+        """Whether sensor samples take their DDS source timestamp (``sensor_stamp``,
+        validated); under sim time a WARN that the receive time is used instead."""
+        mode = sensor_stamp_mode(self.get_parameter(SENSOR_STAMP_PARAM).value)
+        if mode == "source" and self._sim:
+            self.get_logger().warning(
+                f"{SENSOR_STAMP_PARAM} 'source' is not used: a source timestamp is the "
+                "publisher's wall clock and this node runs on /clock (use_sim_time); sensor "
+                f"samples take their /clock receive time (set {SENSOR_STAMP_PARAM}:=receive, "
+                "or run on the wall clock)")
+            return False
+        return mode == "source"
 
     def _start_values(self, given: Sequence[str], file_values: dict[str, Any] | None
                       ) -> tuple[dict[str, Any], str]:
