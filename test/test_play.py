@@ -60,25 +60,28 @@ def test_play_with_clock(tmp_path: Path, ros_env: dict[str, str]) -> None:
         all_t = np.unique(np.concatenate([s.t_ns for s in series.values()]))
         assert np.isin(all_t, clock).all()  # the clock is set to each message's time
         # Timing, judged by robust statistics (a loaded 2-core machine may stall the player or
-        # the recorder now and then, which a max or a least-squares fit would pick up): the
-        # clock is updated about every 10 ms wall while playing (model messages every 20 ms
-        # of bag at rate 2, and --clock-rate 100 between them) ...
+        # the recorder now and then, which a max or a least-squares fit would pick up). The
+        # player never runs faster than --rate 2, whatever the machine: the median of the
+        # rates over 0.25 s windows, and the whole span (4 s of bag in no less than ~2 s).
         playing = (clock > start) & (clock < end)
-        gaps = np.diff(wall[playing])
-        assert gaps.size > 100
-        assert np.median(gaps) < 0.02
-        assert np.quantile(gaps, 0.9) < 0.05
-        # ... and the bag's time runs at --rate 2 against the wall clock: the median of the
-        # rates over 0.25 s windows, and the whole span (4 s of bag in about 2 s). The bounds
-        # allow for a player slowed by a saturated CPU (measured 1.77 with both cores busy);
-        # rate 1 or 4 would be far outside them.
         w, c = wall[playing], clock[playing] / 1e9
         edges = np.searchsorted(w, np.arange(w[0], w[-1], 0.25))
         rates = [(c[j] - c[i]) / (w[j] - w[i]) for i, j in itertools.pairwise(edges)
                  if j > i and w[j] > w[i]]
         assert len(rates) >= 5
-        assert np.median(rates) == pytest.approx(2.0, rel=0.25)
+        assert np.median(rates) < 2.0 * 1.25
         mw = [m[2] for m in rec.messages if same_topic(m[0], "nox/model")]
+        assert (mw[-1] - mw[0]) > (end - start) / 1e9 / 2.0 / 1.25
+        if "warning: --rate" in err:
+            return  # a saturated machine held it below --rate, and play said so (its test)
+        # Not held back: the clock is updated about every 10 ms wall while playing (model
+        # messages every 20 ms of bag at rate 2, and --clock-rate 100 between them), and the
+        # bag's time runs at --rate 2 (rate 1 or 4 would be far outside these bounds).
+        gaps = np.diff(wall[playing])
+        assert gaps.size > 100
+        assert np.median(gaps) < 0.02
+        assert np.quantile(gaps, 0.9) < 0.05
+        assert np.median(rates) == pytest.approx(2.0, rel=0.25)
         assert (mw[-1] - mw[0]) == pytest.approx((end - start) / 1e9 / 2.0, rel=0.25)
 
 
