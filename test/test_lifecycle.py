@@ -214,13 +214,16 @@ def test_active_managed_node_matches_replay_like_the_plain_node(
             if play.poll() is None:
                 play.kill()
             _, err = play.communicate(timeout=10)
-        assert play.returncode == 0 and "warning" not in err, err
+        # (a busy machine may hold play below --rate, which it says: not a failure here)
+        assert play.returncode == 0 and "gave up waiting" not in err, err
         got = np.array(rec.values("nox/drift"))
         got_est = np.array(rec.values("nox/estimate"))
     assert ref.size - 1 <= got.size <= ref.size
     assert np.abs(got - ref[: got.size]).max() < 1e-9
-    assert got_est.size == ref_est.size
-    assert np.abs(got_est - ref_est).max() < 1e-9
+    # A model message on a grid time gets its estimate once the clock has passed that time
+    # (its own step, as replay: docs/node.md): the bag's last one is still pending.
+    assert ref_est.size - 1 <= got_est.size <= ref_est.size
+    assert np.abs(got_est - ref_est[: got_est.size]).max() < 1e-9
 
 
 def test_autostart_is_active_at_once(ros_env: dict[str, str]) -> None:

@@ -169,9 +169,11 @@ def test_theta_stays_within_the_span_checkpoints_accept(a: float, log_rho: float
     t = np.arange(m.size, dtype=np.int64) * 100_000_000
     batch = pipe.run_steps(t, m, y)  # vectorised
     assert np.isfinite(batch.drift).all() and np.abs(batch.drift).max() <= span
-    # The scalar loop (the node's ticks) gives the same, clamps included.
-    obs = DriftObserver(a, params.delay_steps, params.noise_ratio, drift_bound=span)
-    loop = np.array([obs.step(mk, yk) for mk, yk in zip(m.tolist(), y.tolist())])
+    # One step at a time (the node's ticks) gives the same, clamps included (dropouts make
+    # the per-sample filter's gain grow: the same on both paths).
+    one = StepPipeline.from_params(params)
+    loop = np.concatenate([one.run_steps(t[k:k + 1], m[k:k + 1], y[k:k + 1]).drift
+                           for k in range(m.size)])
     assert np.abs(loop).max() <= span
     np.testing.assert_allclose(batch.drift, loop, rtol=0, atol=1e-6 * span)
 
