@@ -35,10 +35,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import proto_identify as proto
 import reference_kf as ref
 import trace_bench as tb
 from real_trace import K0, cli_json, on_grid, run_chain, score
+
+from drift_observer.tools import identify_fit as proto
 
 
 def tau_to_steps(tau: float, period: float) -> int:

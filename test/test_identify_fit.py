@@ -1,4 +1,4 @@
-"""The per-sample identify core (benchmarks/proto_identify.py, issue 25 §2-§3) recovers known
+"""The per-sample identify core (drift_observer.tools.identify_fit, issue 25 §2-§3) recovers known
 a and tau from sensors on and off the grid, with a global or an operating-point drift.
 
 The data are generated here, independently of the fit: the truth held backward on the 0.1 s
@@ -9,18 +9,13 @@ its own (1 ms-rounded) times.
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 import pytest
 from scipy.signal import lfilter
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-
-import proto_identify as proto
-
+from drift_observer.tools import identify_fit as proto
 from drift_observer.tools.identify import NoExcitationError
 
 FloatArray = npt.NDArray[np.float64]
@@ -88,7 +83,7 @@ def _bench(seed: int, a: float, tau: float, rate: float, phase: float, jitter: f
     return {"model": m, "sensor": y, "times": t, "speed": speed, "fuel": fuel}
 
 
-def _fit(b: dict[str, FloatArray], op: bool) -> proto.SampleIdentification:
+def _fit(b: dict[str, FloatArray], op: bool) -> proto.Identification:
     return proto.identify_arrays(b["model"], b["sensor"], P, sensor_times=b["times"],
                                  speed=b["speed"] if op else None,
                                  fuel_mass=b["fuel"] if op else None)

@@ -1,9 +1,10 @@
-"""Prototype core of ``drift-observer identify``: fit ``a`` and ``tau`` on the per-sample model.
+"""The fit core of ``drift-observer identify``: ``a`` and ``tau`` on the per-sample model.
 
-Owns the per-sample output-error fit of issue 25 §2-§3, written as the replacement core of
-:mod:`drift_observer.tools.identify` (same arguments as its ``identify_arrays``, plus the
-sensor's own sample times and, optionally, the operating point). The sensor model is the
-paper's, eq. (1)-(2), evaluated exactly at each sample's own time as DESIGN §12 prescribes:
+Owns the per-sample output-error fit (issue 25 §2-§3, DESIGN §12: ``identify`` and ``tune`` fit
+on the same per-sample filter), its refusal thresholds and exceptions, and its result
+(:class:`Identification`); :mod:`drift_observer.tools.identify` is the command line around it
+and re-exports these names. The sensor model is the paper's, eq. (1)-(2), evaluated exactly at
+each sample's own time as DESIGN §12 prescribes:
 
 * **Input** (DESIGN §2, §12): the model ``m`` held backward, ``m(t) = m_k`` on
   ``((k-1)·P, k·P]``, delayed by a *continuous* ``tau = (d + phi)·P`` (``0 <= phi < 1``). Over
@@ -42,34 +43,71 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from drift_observer.core.drift_map import DEFAULT_FUEL_BREAKPOINTS, DEFAULT_SPEED_BREAKPOINTS
-from drift_observer.core.estimator import tau_to_steps
-from drift_observer.core.units import FloatArray, Int64Array
-from drift_observer.errors import InputError
-from drift_observer.tools.identify import (
-    A_MAX,
-    MAX_A_FIT,
-    MAX_A_STDERR,
-    MIN_EXCITATION_SNR,
-    MIN_R2,
-    DelayFit,
-    IdentificationError,
-    NoExcitationError,
-)
-from drift_observer.tools.numerics import overflow_refused
+from ..core.drift_map import DEFAULT_FUEL_BREAKPOINTS, DEFAULT_SPEED_BREAKPOINTS
+from ..core.estimator import tau_to_steps
+from ..core.params import Params
+from ..core.units import FloatArray, Int64Array
+from ..errors import InputError
+from .grid import SampleData
+from .numerics import overflow_refused
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # scipy is imported where the fit needs it (start-up, see cli.py)
     from scipy import sparse
 
-__all__ = ["SampleIdentification", "identify_arrays", "op_weights"]
+__all__ = [
+    "A_MAX",
+    "MAX_A_FIT",
+    "MAX_A_STDERR",
+    "MAX_FIT_ELEMENTS",
+    "MIN_EXCITATION_SNR",
+    "MIN_R2",
+    "OP_RIDGE",
+    "DelayFit",
+    "Identification",
+    "IdentificationError",
+    "NoExcitationError",
+    "identify_arrays",
+    "identify_samples",
+    "op_weights",
+]
 
+#: Largest pole searched (time constant ~2000 steps).
+A_MAX = 0.9995
+#: Refusal thresholds: the fitted response must stand out of the residual by this factor
+#: (RMS over RMS), pin ``a`` down to this standard error, explain this fraction of the
+#: sensor's non-drift variation, and be faster than this pole (else it is indistinguishable
+#: from the drift offset).
+MIN_EXCITATION_SNR = 0.5
+MAX_A_STDERR = 0.02
+MIN_R2 = 0.3
+MAX_A_FIT = 0.999
+#: Most values in one work matrix of the fit (samples x delays scanned, float64): checked
+#: before the fit allocates them.
+MAX_FIT_ELEMENTS = 20_000_000
 #: Default ridge on the operating-point nodes, per sample (ppm^2 of residual per ppm^2 of node).
 OP_RIDGE = 1e-5
 
 
+class IdentificationError(InputError):
+    """``a`` and ``tau`` cannot be identified from these data."""
+
+
+class NoExcitationError(IdentificationError):
+    """The data do not excite the sensor dynamics enough to identify ``a`` and ``tau``."""
+
+
 @dataclass(frozen=True)
-class SampleIdentification:
-    """Result of :func:`identify_arrays`: today's ``Identification`` fields plus ``tau_stderr``.
+class DelayFit:
+    """Best fit at one integer delay: pole ``a`` and residual sum of squares (ppm^2)."""
+
+    delay_steps: int
+    a: float
+    rss: float
+
+
+@dataclass(frozen=True)
+class Identification:
+    """Result of :func:`identify_arrays` (all residuals after removing the drift).
 
     Attributes:
         a: discrete sensor pole at ``sample_period``.
@@ -118,6 +156,8 @@ class SampleIdentification:
         out["time_constant"] = self.time_constant
         if not with_scan:
             out.pop("scan")
+        else:
+            out["scan"] = [asdict(s) for s in self.scan]
         return out
 
 
@@ -343,6 +383,11 @@ def _prepare(m: FloatArray, y: FloatArray, t: FloatArray, op: FloatArray | None,
     if proj is None or ok.sum() < max(30, 3 * n_lin):
         raise InputError(f"too few usable sensor samples ({int(ok.sum())}) for the fit: "
                          "record a longer test")
+    if int(ok.sum()) * (d_max + 2) > MAX_FIT_ELEMENTS:
+        raise InputError(
+            f"the fit of {int(ok.sum())} samples over {d_max + 1} delays needs "
+            f"{int(ok.sum()) * (d_max + 2):.3g} work values, more than {MAX_FIT_ELEMENTS:.0e}: "
+            "fit a shorter recording or a smaller max_delay")
     yp = proj(y[ok])
     return _Problem(inputs, k[ok], frac[ok], y[ok], proj, yp, op_ridge * float(ok.sum()), d_max)
 
@@ -512,8 +557,11 @@ def _delay_contrast(scan: list[DelayFit], best: DelayFit) -> float:
 
 def _require_excitation(prob: _Problem, m: FloatArray, drift_window: float) -> None:
     """Refuse a model without excursions faster than the drift window (nothing to fit)."""
-    exc = prob.proj(prob.inputs[prob.k, 0])
-    if float(np.ptp(exc)) <= 1e-9 * (1.0 + float(np.ptp(m[np.isfinite(m)]))):
+    rows = prob.inputs[prob.k, 0]
+    exc = prob.proj(rows)
+    rms = math.sqrt(float(exc @ exc) / exc.size)  # overflows (refused) for absurd values
+    # Excursions at the rounding level of the values fitted are none.
+    if rms <= 1e-9 * (1.0 + float(np.max(np.abs(rows + _held(m)[0])))):
         raise NoExcitationError("the model signal has no excursions faster than the drift "
                                 f"window ({drift_window:g} s): no steps to identify a and tau")
 
@@ -561,7 +609,7 @@ def identify_arrays(
     speed_breakpoints: tuple[float, ...] = DEFAULT_SPEED_BREAKPOINTS,
     fuel_breakpoints: tuple[float, ...] = DEFAULT_FUEL_BREAKPOINTS,
     op_ridge: float = OP_RIDGE,
-) -> SampleIdentification:
+) -> Identification:
     """Fit ``a`` and ``tau`` of the sensor model (eq. 1-2) at every sample's own time
     (DESIGN §12), with a drift that may depend on the operating point (DESIGN §8).
 
@@ -596,10 +644,24 @@ def identify_arrays(
     tau = tau_steps * sample_period
     steps = _count_steps(_held(m))
     _require_identified(a, q, tau, steps)
-    return SampleIdentification(
+    return Identification(
         a=a, tau=tau, delay_steps=tau_to_steps(tau, sample_period),
         sample_period=float(sample_period), r2=q.r2, residual_rms=q.residual_rms,
         a_stderr=q.a_stderr, tau_stderr=q.tau_steps_stderr * sample_period,
         delay_contrast=_delay_contrast(scan, int_best), excitation_snr=q.excitation_snr,
         steps_detected=steps, n_samples=int(prob.y.size), drift_window=float(drift_window),
         op_nodes=0 if op is None else int(op.shape[1]), integer_fit=int_best, scan=tuple(scan))
+
+
+def identify_samples(data: SampleData, params: Params, *, max_delay: float,
+                     drift_window: float = 20.0, subsample: bool = True) -> Identification:
+    """:func:`identify_arrays` on a recording read by :func:`~drift_observer.tools.grid.
+    load_samples`: every sensor sample at its own time, with the operating-point drift term
+    on the ``drift_map.*`` breakpoints of ``params`` whenever the recording holds both engine
+    topics (``data.speed`` and ``data.fuel``)."""
+    grid = data.grid
+    return identify_arrays(
+        grid.model, data.samples.values, grid.sample_period, sensor_times=data.sample_times,
+        speed=data.speed, fuel_mass=data.fuel, max_delay=max_delay, drift_window=drift_window,
+        subsample=subsample, speed_breakpoints=params.drift_map_speed_breakpoints,
+        fuel_breakpoints=params.drift_map_fuel_breakpoints)
