@@ -243,14 +243,15 @@ def test_cli_tune_bad_inputs(bags: BagFactory, tmp_path,
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_bias_comes_from_sensor_stamps_straddling_the_grid(
+def test_sensor_stamps_straddling_the_grid_do_not_bias_the_choice(
     bags: BagFactory, seed: int, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """The synth's 10 Hz sensor is stamped at the grid instants +- 2 ms jitter, so the step
-    grid sees each sample randomly 0 or 1 step old: a random delay the filter (eq. 1) does not
-    model, which the likelihood partly absorbs with a larger rho (up to ~4x for a fast sensor,
-    a = 0.85). With the sensor's phase half a period off the grid the choice is unbiased."""
-    path, _ = bags.get("soi-steps", seed, a=0.85, tau=0.5, start=1_700_000_000.05)
+    """The synth's 10 Hz sensor is stamped at the grid instants +- 2 ms jitter. On the grid
+    (today's grid-held sensor) each sample was randomly 0 or 1 step old, a random delay the
+    likelihood absorbed with a larger rho (up to ~4x for a fast sensor, a = 0.85). The
+    per-sample filter (DESIGN §12) takes each sample at its own time: the choice is within 2x
+    of the truth-optimal ratio."""
+    path, _ = bags.get("soi-steps", seed, a=0.85, tau=0.5)
     assert main(["tune", str(path), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert 1 / 2 <= res["noise_ratio"] / res["truth_optimal"] <= 2

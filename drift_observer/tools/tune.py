@@ -1,19 +1,21 @@
 """``drift-observer tune``: choose the noise ratio ``rho = sigma_w^2 / sigma_v^2`` from data.
 
-Innovation likelihood (no truth needed). The steady-state filter of eq. (5), with the gain
-``K = [k1, k2]`` of the fixed point of eq. (6), turns the sensor into innovations
-``e_k = y_k - C x^-_k``, which under the model (eq. 1-4) are white with the steady-state
-variance ``S = sigma_v^2 / (1 - k2)`` (:func:`~drift_observer.core.estimator.innovation_variance`).
-The Gaussian log-likelihood of ``n`` innovations is
+Innovation likelihood (no truth needed), on the per-sample filter replay and the node run
+(DESIGN §12, :mod:`~drift_observer.tools.tune_filter`): every sensor sample updates the state
+once, at its own time, with the exact time-varying gain of the 2x2 Riccati recursion. Under
+the model (eq. 1-4) its innovations ``e_j = y_j - x_f^-(t_j)`` are independent with variance
+``S_j sigma_v^2`` (``S_j = P22^- + 1``, ``P`` in units of ``sigma_v^2``; on a sensor sampled on
+the grid ``S = 1/(1 - k2)``, the steady-state variance of
+:func:`~drift_observer.core.estimator.innovation_variance`). The Gaussian log-likelihood of
+``n`` innovations is
 
-    l(rho, sigma_v^2) = -n/2 ln(2 pi S) - sum(e_k^2) / (2 S).
+    l(rho, sigma_v^2) = -1/2 sum(ln(2 pi S_j sigma_v^2) + e_j^2 / (S_j sigma_v^2)).
 
-``sigma_v^2`` is profiled out in closed form, ``sigma_v^2 = (1 - k2) mean(e^2)``, leaving
-``l(rho) = -n/2 (ln(2 pi mean(e^2)) + 1)``: the maximum-likelihood ``rho`` is the one whose
-filter predicts the sensor best (the prediction-error method). The innovations come from the
-vectorised filter (:meth:`~drift_observer.core.estimator.DriftObserver.run`): at each step with a
-sensor sample ``theta_k = theta_{k-1} + k1 e_k`` (eq. 5b), so ``e_k = (theta_k -
-theta_{k-1}) / k1``.
+``sigma_v^2`` is profiled out in closed form, ``sigma_v^2 = mean(e_j^2 / S_j)``, leaving
+``l(rho) = -n/2 (ln(2 pi sigma_v^2) + 1) - 1/2 sum(ln S_j)``: the maximum-likelihood ``rho`` is
+the one whose filter predicts the sensor best (the prediction-error method). A 1 Hz or
+jittered sensor is scored as the filter uses it: each sample once (not held over ten steps),
+the lag and the drift's random walk exact over the time since the previous event.
 
 ``l`` is evaluated on a log grid of ``rho`` and refined by Brent's method around the best
 grid point. The flatness of the optimum is the ``rho`` interval where ``l`` stays within one
@@ -22,18 +24,12 @@ unit of its maximum (a likelihood-ratio interval: ``2 * 1 = 2`` on ``chi2_1``, a
 Sub-sample delay: the node must round ``tau`` to whole steps, and a half-step mismatch makes
 innovations correlated with the model's slope, which a larger ``rho`` partly absorbs (on the
 synthetic EUDC bags this alone inflates the choice 2-5x). So the likelihood's filter uses the
-sub-sample delay ``tau / sample_period`` as the two-tap blend of the model that identify fits
-(eq. 5 unchanged, only its input ``u_k``); ``--integer-delay`` turns that off.
-
-Known bias: a sensor stamped at the step-grid instants with a little jitter (a 10 Hz sensor
-on a 10 Hz grid, in phase) is seen randomly 0 or 1 step old. That random delay is not in the
-model (eq. 1) and the likelihood absorbs part of it with a larger ``rho``: on the synthetic
-bags the choice is 1.2-2.7x the truth-optimal ratio (up to ~4x for a fast sensor, a = 0.85),
-against ~1x with the sensor's phase half a period off the grid. The RMSE cost is small (the
-truth optimum is flat): 0.1-6% on those bags.
+continuous delay ``tau / sample_period`` that identify fits (the held model delayed by it,
+exactly; eq. 5 unchanged, only its input); ``--integer-delay`` turns that off.
 
 Truth (when the bag has ``nox/truth``): the truth-optimal ``rho`` minimises the RMS error of
-the aligned estimate of eq. (26), ``m_{k-d} + theta_k`` against the truth at step ``k - d``;
+the aligned estimate of eq. (26), ``m_{k-d} + theta_k`` against the truth at step ``k - d``
+(the node's per-sample filter, whole-step delay ``d``, θ̂ after every sample stamped ``<= t_k``);
 its flatness is the interval within 5% of the minimum RMSE.
 
 Start-up: both criteria start the filter from an initial drift estimated from the first
@@ -55,24 +51,24 @@ import numpy as np
 import numpy.typing as npt
 
 from ..core._iir import lfilter
-from ..core.estimator import DriftObserver, steady_state_gain, validate_a
+from ..core.estimator import validate_a
 from ..core.params import NOISE_RATIO_MAX, NOISE_RATIO_MIN, Params
-from ..core.units import FloatArray
+from ..core.units import NS_PER_S, FloatArray
 from ..errors import CliError, InputError
 from ..io.params_file import param_values, value_error, with_fit
-from .grid import GridData, load_grid
-from .identify import identify_arrays
+from .grid import SampleData, load_samples
+from .identify_fit import identify_samples
 from .inputs import add_input_arguments, input_bag
 from .numerics import overflow_refused
 from .options import add_topic_arguments
 from .report import add_report_arguments, check_report_output, emit_report
+from .tune_filter import SampleInputs, run_filter
 
 __all__ = [
     "CurvePoint",
     "TuneResult",
     "TuningError",
     "add_arguments",
-    "blend_model",
     "format_report",
     "run",
     "tune_arrays",
@@ -167,63 +163,63 @@ class TuneResult:
 
 
 class _NoiseRatioCurve:
-    """The curve over ``rho``: calling it runs the filter for one ``rho`` and scores it
-    (each point computed once; ``points`` holds every one evaluated).
+    """The curve over ``rho``: calling it runs the per-sample filter for one ``rho`` and
+    scores it (each point computed once; ``points`` holds every one evaluated).
 
-    The likelihood uses the filter on ``lik_model`` with ``lik_d`` (the sub-sample blend of
-    the model, see :func:`blend_model`); the truth RMSE uses the node's filter: the raw model
-    with the integer delay ``d``. Both are eq. (5) with the gain of eq. (6).
+    The likelihood uses the filter with the delay ``lik_delay`` (steps, possibly fractional:
+    :mod:`~drift_observer.tools.tune_filter`); the truth RMSE uses the node's filter, the
+    integer delay ``d``. Both are the per-sample filter of DESIGN §12.
     """
 
-    def __init__(self, model: FloatArray, lik_model: FloatArray, lik_d: int, lik_delay: float,
-                 sensor: FloatArray, truth: FloatArray | None, a: float, d: int,
-                 theta0: float, burn_in: int) -> None:
-        self.model, self.lik_model, self.sensor, self.truth = model, lik_model, sensor, truth
-        self.a, self.d, self.lik_d, self.theta0 = a, d, lik_d, theta0
-        self.lik_delay, self.burn_in = lik_delay, burn_in
-        self.same = lik_d == d and lik_model is model
-        n = model.size
-        valid = np.isfinite(lik_model) & np.isfinite(sensor)
-        valid[:burn_in] = False
+    def __init__(self, inp: SampleInputs, raw_model: FloatArray, truth: FloatArray | None,
+                 a: float, d: int, lik_delay: float, theta0: float, burn_in: int) -> None:
+        self.inp, self.model, self.truth = inp, raw_model, truth
+        self.a, self.d, self.lik_delay, self.theta0 = a, d, lik_delay, theta0
+        self.burn_in = burn_in
+        self.same = lik_delay == float(d)
+        n = raw_model.size
+        fin = np.isfinite(raw_model)
+        # A sample counts when its step has a model value (the node runs it) and its
+        # inputs are real model values, not held over a gap.
+        lo = math.floor(lik_delay + 1e-9)
+        k = inp.step
+        valid = (k >= burn_in) & fin[k] & fin[np.maximum(k - lo, 0)]
+        if lik_delay - lo > 1e-6:
+            valid &= fin[np.maximum(k - lo - 1, 0)]
         self.valid = valid
-        self.n_innov = int(np.count_nonzero(valid))
+        self.n_innov = int(np.count_nonzero(self.valid))
         self.points: dict[float, CurvePoint] = {}
         #: mean square innovation at each rho evaluated (not floored, unlike the likelihood's)
         self.innovation_ms: dict[float, float] = {}
         self.truth_rows: npt.NDArray[np.intp] | None = None
         if truth is not None:
             k = np.arange(n)
-            ok = (k >= burn_in + d) & np.isfinite(model)
-            ok[d:] &= np.isfinite(truth[: n - d])
+            ok = (k >= burn_in + d) & fin
+            ok[d:] &= np.isfinite(truth[: n - d]) & fin[: n - d]
             ok[:d] = False
             self.truth_rows = np.flatnonzero(ok)
-
-    def _run(self, model: FloatArray, d: int, rho: float) -> tuple[FloatArray, FloatArray]:
-        obs = DriftObserver(a=self.a, delay_steps=d, noise_ratio=rho,
-                            initial_drift=self.theta0, max_delay_steps=d)
-        out = obs.run(model, self.sensor)
-        return out.drift, out.delayed_model
 
     def __call__(self, rho: float) -> CurvePoint:
         hit = self.points.get(rho)
         if hit is not None:
             return hit
-        theta, delayed = self._run(self.lik_model, self.lik_d, rho)
-        k1, k2 = steady_state_gain(self.a, rho)
-        prev = np.concatenate(([self.theta0], theta[:-1]))
-        e = (theta - prev)[self.valid] / k1  # eq. (5b): theta_k - theta_{k-1} = k1 e_k
+        run = run_filter(self.inp, self.a, rho, self.lik_delay, self.theta0)
+        e = run.innovation[self.valid]
+        s = run.variance[self.valid]
         ms = float(e @ e) / max(1, e.size)
         self.innovation_ms[rho] = ms
-        mse = max(ms, 1e-300)  # innovations exactly 0: a finite likelihood (refused later)
-        loglik = -0.5 * e.size * (math.log(2.0 * math.pi * mse) + 1.0)
+        # sigma_v^2 profiled out: its ML value is mean(e^2 / S) (S in units of sigma_v^2).
+        sigma_v2 = max(float(np.sum(e * e / s)) / max(1, e.size), 1e-300)
+        loglik = -0.5 * (e.size * (math.log(2.0 * math.pi * sigma_v2) + 1.0)
+                         + float(np.sum(np.log(s))))
         rmse = None
         if self.truth is not None and self.truth_rows is not None and self.truth_rows.size:
-            if not self.same:
-                theta, delayed = self._run(self.model, self.d, rho)
+            theta = run.theta if self.same else run_filter(
+                self.inp, self.a, rho, float(self.d), self.theta0).theta
             r = self.truth_rows
-            err = delayed[r] + theta[r] - self.truth[r - self.d]  # eq. (26) vs truth at k-d
+            err = self.model[r - self.d] + theta[r] - self.truth[r - self.d]  # eq. (26)
             rmse = float(np.sqrt(np.mean(err * err)))
-        pt = CurvePoint(rho, loglik, (1.0 - k2) * mse, rmse)
+        pt = CurvePoint(rho, loglik, sigma_v2, rmse)
         self.points[rho] = pt
         return pt
 
@@ -232,42 +228,27 @@ class _NoiseRatioCurve:
         return tuple(sorted(self.points.values(), key=lambda p: p.noise_ratio))
 
 
-def blend_model(model: FloatArray, a: float, delay: float) -> tuple[FloatArray, int]:
-    """Model pre-blended for a sub-sample delay of ``delay`` steps (paper-model units).
-
-    Returns ``(m', d)`` with ``d = floor(delay)`` and ``m'_k = (1-f) m_k + f m_{k-1}``, so the
-    filter input ``u_k = m'_{k-d}`` is the two-tap blend identify fits, with
-    ``f = 1 - (1 - a^phi)/(1 - a)``, ``phi = 1 - (delay - d)`` (the inverse of
-    :func:`drift_observer.tools.identify._frac_to_delay`). ``f = 0`` returns ``model`` itself.
-    """
-    d = math.floor(delay + 1e-9)
-    frac = delay - d
-    if frac <= 1e-6:
-        return model, d
-    f = frac if a < 1e-6 else 1.0 - (1.0 - a ** (1.0 - frac)) / (1.0 - a)
-    out = model.copy()
-    out[1:] = (1.0 - f) * model[1:] + f * model[:-1]
-    return out, d
-
-
-def _initial_drift(model: FloatArray, sensor: FloatArray, a: float, d: int,
-                   window: int) -> float:
-    """Median of ``y - lag(m_{k-d})`` (eq. 1-2 without drift) over the first ``window`` steps
-    from the first sensor sample on: the drift when the filter first sees the sensor."""
-    fin = np.isfinite(model)
+def _held(v: FloatArray) -> FloatArray:
+    """``v`` held forward over its NaNs (a leading gap takes the first value)."""
+    fin = np.isfinite(v)
     if not fin.any():
         raise InputError("no valid model samples")
-    idx = np.where(fin, np.arange(model.size), -1)
+    idx = np.where(fin, np.arange(v.size), -1)
     np.maximum.accumulate(idx, out=idx)
-    mf = model[np.where(idx >= 0, idx, int(np.argmax(fin)))]
+    out: FloatArray = v[np.where(idx >= 0, idx, int(np.argmax(fin)))]
+    return out
+
+
+def _initial_drift(mf: FloatArray, inp: SampleInputs, a: float, d: int, window: int) -> float:
+    """Median of ``y - lag(m_{k-d})`` (eq. 1-2 without drift, at each sample's step) over the
+    first ``window`` steps from the first sensor sample on: the drift when the filter first
+    sees the sensor."""
     u = np.concatenate((np.full(d, mf[0]), mf))[: mf.size]
     x = lfilter([1.0 - a], [1.0, -a], u - u[0]) + u[0]
-    fin_y = np.isfinite(sensor)
-    if not fin_y.any():
+    if inp.values.size == 0:
         raise InputError("no valid sensor samples")
-    k0 = int(np.argmax(fin_y))
-    diff = (sensor - x)[k0 : k0 + window]
-    return float(np.median(diff[np.isfinite(diff)]))
+    first = inp.step < inp.step[0] + window
+    return float(np.median(inp.values[first] - x[inp.step[first]]))
 
 
 def _interval(xs: FloatArray, ok: npt.NDArray[np.bool_], i_best: int,
@@ -315,8 +296,6 @@ def _check_inputs(model: npt.ArrayLike, sensor: npt.ArrayLike, truth: npt.ArrayL
         raise InputError(f"delay_steps must be >= 0, got {delay_steps!r}")
     m = np.asarray(model, dtype=np.float64).ravel()
     y = np.asarray(sensor, dtype=np.float64).ravel()
-    if m.shape != y.shape:
-        raise InputError(f"model and sensor differ in length ({m.size} vs {y.size})")
     tr = None
     if truth is not None:
         tr = np.asarray(truth, dtype=np.float64).ravel()
@@ -325,6 +304,35 @@ def _check_inputs(model: npt.ArrayLike, sensor: npt.ArrayLike, truth: npt.ArrayL
         if not np.isfinite(tr).any():
             tr = None
     return d, m, y, tr
+
+
+def _samples(m: FloatArray, y: FloatArray, times: npt.ArrayLike | None,
+             sample_period: float) -> SampleInputs:
+    """The sensor samples of the filter: one per finite ``y`` at its grid time (``times``
+    None: ``y`` on the grid) or at its own time (s; ``m[k]`` at ``k·sample_period``), each
+    in the step whose interval ``((k-1)·P, k·P]`` holds it (those outside the model's steps
+    are left out)."""
+    if not (0.0 < sample_period < math.inf):
+        raise InputError(f"sample_period must be in (0, inf) s, got {sample_period!r}")
+    p = max(1, round(sample_period * NS_PER_S))
+    if times is None:
+        if m.shape != y.shape:
+            raise InputError(f"model and sensor differ in length ({m.size} vs {y.size})")
+        step = np.flatnonzero(np.isfinite(y)).astype(np.int64)
+        t_ns, values = step * p, y[step]
+    else:
+        t = np.asarray(times, dtype=np.float64).ravel()
+        if t.shape != y.shape:
+            raise InputError(f"sensor values and times differ in length ({y.size} vs {t.size})")
+        keep = np.isfinite(y) & np.isfinite(t)
+        if np.any(np.diff(t[keep]) < 0.0):
+            raise InputError("sensor sample times go backwards")
+        t_ns = np.round(t[keep] * NS_PER_S).astype(np.int64)
+        values = y[keep]
+        step = -(-t_ns // p)  # t in ((k-1) P, k P]
+        inside = (step >= 0) & (step < m.size)
+        step, t_ns, values = step[inside], t_ns[inside], values[inside]
+    return SampleInputs(_held(m), step, t_ns, values, p)
 
 
 def _rho_grid(log10_range: tuple[float, float], points_per_decade: int) -> FloatArray:
@@ -342,20 +350,18 @@ def _rho_grid(log10_range: tuple[float, float], points_per_decade: int) -> Float
     return grid
 
 
-def _curve(m: FloatArray, y: FloatArray, tr: FloatArray | None, a: float, d: int,
+def _curve(m: FloatArray, inp: SampleInputs, tr: FloatArray | None, a: float, d: int,
            sample_period: float, delay: float | None) -> _NoiseRatioCurve:
-    """The likelihood's filter set up: burn-in, initial drift, sub-sample blend."""
+    """The likelihood's filter set up: burn-in, initial drift, delay."""
     settle = 0 if a <= 0.0 else math.ceil(-5.0 / math.log(a))
-    fin_y = np.isfinite(y)
-    first_y = int(np.argmax(fin_y)) if fin_y.any() else 0
+    first_y = int(inp.step[0]) if inp.step.size else 0
     burn_in = first_y + d + 1 + settle  # from the first sensor sample the filter sees
     window = max(d + 1 + settle + 10, round(10.0 / sample_period))
-    theta0 = _initial_drift(m, y, a, d, window)
+    theta0 = _initial_drift(inp.model, inp, a, d, window)
     lik_delay = float(d) if delay is None else float(delay)
     if not (0.0 <= lik_delay < math.inf):
         raise InputError(f"delay must be in [0, inf) steps, got {delay!r}")
-    lik_m, lik_d = blend_model(m, a, lik_delay)
-    curve = _NoiseRatioCurve(m, lik_m, lik_d, lik_delay, y, tr, a, d, theta0, burn_in)
+    curve = _NoiseRatioCurve(inp, m, tr, a, d, lik_delay, theta0, burn_in)
     if curve.n_innov < 50:
         raise InputError(
             f"too few sensor samples ({curve.n_innov}) after the start-up to tune noise_ratio"
@@ -425,20 +431,27 @@ def tune_arrays(
     log10_range: tuple[float, float] = LOG10_RHO_RANGE,
     points_per_decade: int = POINTS_PER_DECADE,
     delay: float | None = None,
+    sample_times: npt.ArrayLike | None = None,
 ) -> TuneResult:
-    """Choose ``rho`` by the innovation likelihood (and against ``truth`` if given).
+    """Choose ``rho`` by the innovation likelihood of the per-sample filter (DESIGN §12; and
+    against ``truth`` if given).
 
     Args:
-        model, sensor: step-grid inputs (NaN = no value), as the filter sees them.
+        model: the model at each step ``k`` (time ``k·sample_period``; NaN = no value).
+        sensor: the sensor: at each step (NaN = no sample) when ``sample_times`` is None,
+            else one value per entry of ``sample_times``.
         a, delay_steps: the sensor model (eq. 2).
         sample_period: step period (s), for the start-up window.
         truth: true NOx at each step (optional): adds the truth-optimal ``rho``.
         log10_range: searched range of ``log10(rho)``.
         points_per_decade: density of the log grid.
         delay: sub-sample delay (steps, e.g. identify's ``tau / sample_period``) for the
-            likelihood: the model is blended between whole steps (:func:`blend_model`), so
-            the rounding to ``delay_steps`` the node must do is not mistaken for drift. Default
-            ``delay_steps`` (no blend). The truth RMSE always uses the node's filter.
+            likelihood (the held model delayed by it, :mod:`~drift_observer.tools.
+            tune_filter`), so the rounding to ``delay_steps`` the node must do is not
+            mistaken for drift. Default ``delay_steps``. The truth RMSE always uses the
+            node's filter.
+        sample_times: each sample's own time (s, on the model's time axis), non-decreasing;
+            None: the sensor is on the grid.
 
     Raises:
         TuningError: the data do not determine ``rho`` (see :func:`_require_identifiable`),
@@ -448,8 +461,9 @@ def tune_arrays(
     a = validate_a(a)
     d, m, y, tr = _check_inputs(model, sensor, truth, delay_steps)
     grid = _rho_grid(log10_range, points_per_decade)
+    inp = _samples(m, y, sample_times, sample_period)
     with overflow_refused(_out_of_range(m, y)):
-        curve = _curve(m, y, tr, a, d, sample_period, delay)
+        curve = _curve(m, inp, tr, a, d, sample_period, delay)
         rho_ml = _optimise(curve, grid, lambda p: -p.loglik)
         best = curve(rho_ml)
         points = curve.sorted_points()
@@ -529,26 +543,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          "(--params merged with a, tau and the chosen noise_ratio)")
 
 
-class _GridCache:
-    """The bag on the step grid of a parameter set, loaded once per grid (sample period and
-    timeouts): identifying a and tau and tuning on the same grid read the bag once."""
+class _SampleCache:
+    """The bag read for a parameter set, once per grid (sample period and timeouts):
+    identifying a and tau and tuning on the same grid read the bag once."""
 
     def __init__(self, args: argparse.Namespace, bag: Path) -> None:
         self.args = args
         self.bag = bag
-        self.grids: dict[tuple[float, float, float], GridData] = {}
+        self.data: dict[tuple[float, float, float], SampleData] = {}
 
-    def __call__(self, p: Params) -> GridData:
+    def __call__(self, p: Params) -> SampleData:
         key = (p.sample_period, p.sensor_timeout, p.model_timeout)
-        if key not in self.grids:
+        if key not in self.data:
             a = self.args
-            self.grids[key] = load_grid(self.bag, p, model_topic=a.model_topic,
-                                        sensor_topic=a.sensor_topic, truth_topic=a.truth_topic)
-        return self.grids[key]
+            self.data[key] = load_samples(self.bag, p, model_topic=a.model_topic,
+                                          sensor_topic=a.sensor_topic,
+                                          truth_topic=a.truth_topic)
+        return self.data[key]
 
 
 def _sensor_model(args: argparse.Namespace,
-                  grids: _GridCache) -> tuple[Params, dict[str, Any], str]:
+                  reads: _SampleCache) -> tuple[Params, dict[str, Any], str]:
     """Resolve (Params, node-only values of the params file, source) from
     --params/--a/--tau, identifying a and/or tau from the bag if absent."""
     values, node_only = param_values(args.params, sample_period=args.sample_period,
@@ -563,10 +578,8 @@ def _sensor_model(args: argparse.Namespace,
                           {k: v for k, v in values.items() if k not in given}) from None
     if "a" in values and "tau" in values:
         return params, node_only, source
-    grid = grids(params)
     try:
-        ident = identify_arrays(grid.model, grid.sensor, params.sample_period,
-                                max_delay=params.max_delay)
+        ident = identify_samples(reads(params), params, max_delay=params.max_delay)
     except InputError as exc:  # IdentificationError, too little data
         raise InputError(
             f"{args.input}: give --a and --tau (or --params): identifying them from the "
@@ -594,13 +607,14 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--range: LO must be below HI, both within [{lim_lo:g}, {lim_hi:g}], "
                        f"got {lo:g} {hi:g}")
     with input_bag(args, "tune") as bag:
-        grids = _GridCache(args, bag)
-        params, node_only, source = _sensor_model(args, grids)
-        grid = grids(params)
+        reads = _SampleCache(args, bag)
+        params, node_only, source = _sensor_model(args, reads)
+        data = reads(params)
     delay = None if args.integer_delay else params.tau / params.sample_period
     try:
-        res = tune_arrays(grid.model, grid.sensor, params.a, params.delay_steps,
-                          params.sample_period, grid.truth, log10_range=(lo, hi), delay=delay)
+        res = tune_arrays(data.grid.model, data.samples.values, params.a, params.delay_steps,
+                          params.sample_period, data.grid.truth, log10_range=(lo, hi),
+                          delay=delay, sample_times=data.sample_times)
     except InputError as exc:  # TuningError, no valid samples, too few: name the bag
         raise InputError(f"{args.input}: {exc}") from None
     tuned = params.replace(noise_ratio=res.noise_ratio)
