@@ -8,17 +8,36 @@ its own (1 ms-rounded) times.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
 import math
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import pytest
+from _reference_kf import reference_filter
 from scipy.signal import lfilter
 
+from drift_observer.cli import main
+from drift_observer.core.params import Params
+from drift_observer.io.bags import read_series
 from drift_observer.tools import identify_fit as proto
+from drift_observer.tools.grid import load_grid
 from drift_observer.tools.identify import NoExcitationError
 
 FloatArray = npt.NDArray[np.float64]
+
+
+def _cli(argv: list[str]) -> dict[str, Any]:
+    """``drift-observer ARGV --json`` in this process; its JSON output."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main([*argv, "--json"]) == 0, argv
+    out: dict[str, Any] = json.loads(buf.getvalue())
+    return out
 P = 0.1
 N = 3000  # 300 s
 
@@ -156,3 +175,37 @@ def test_whole_step_delays_without_subsample() -> None:
                               subsample=False)
     assert r.tau == pytest.approx(0.6, abs=1e-12)
     assert abs(r.a - 0.85) <= 0.01
+
+
+def test_chain_on_a_jittered_1hz_synth_bench_lands_on_the_reference(tmp_path: Path) -> None:
+    """End to end on ``drift-observer synth --sensor-rate 1 --sensor-jitter ...`` (EUDC, a
+    0.85, tau 0.6 s, the sensor at its own jittered log times): identify recovers a and tau,
+    and identify -> tune -> replay puts ``nox/estimate`` within 1.1x of the RMSE of the
+    independent per-sample Kalman filter (test/_reference_kf.py) with the true a and delay and
+    its best noise ratio (both scored on every model message after 60 s)."""
+    bag, w = tmp_path / "in", tmp_path
+    assert main(["synth", str(bag), "--scenario", "eudc", "--duration", "400",
+                 "--sensor-rate", "1", "--sensor-phase", "0.35", "--sensor-jitter", "0.05",
+                 "--a", "0.85", "--tau", "0.6"]) == 0
+    ident = _cli(["identify", str(bag), "--out", str(w / "id.yaml")])
+    assert abs(ident["a"] - 0.85) <= 0.01 and abs(ident["tau"] - 0.6) <= 0.1
+    assert ident["op_nodes"] > 0 and ident["tau_stderr"] > 0.0
+    tune = _cli(["tune", str(bag), "--params", str(w / "id.yaml"), "--out", str(w / "t.yaml")])
+    _cli(["replay", str(bag), str(w / "out"), "--params", str(w / "t.yaml")])
+    grid = load_grid(bag, Params(), truth_topic=None)
+    tm, vm = read_series(bag, "nox/model")
+    tt, tv = read_series(bag, "nox/truth")
+    te, est = read_series(w / "out", "nox/estimate")
+    assert np.array_equal(tt, tm) and np.array_equal(te, tm)
+    after = tm >= grid.t_ns[0] + 60 * 10**9
+    chain = float(np.sqrt(np.mean((est - tv)[after] ** 2)))
+    ts, vs = read_series(bag, "nox/sensor")
+    ok = np.isfinite(vs)
+    fin = np.isfinite(grid.model)
+    step = np.searchsorted(grid.t_ns[fin], tm[after], side="right") - 1
+    ref = math.inf
+    for rho in np.logspace(-4.0, 0.0, 13):
+        theta = reference_filter(grid.t_ns[fin], grid.model[fin], ts[ok], vs[ok], 0.85, rho, 6,
+                                 100_000_000, float(tune["initial_drift"]))
+        ref = min(ref, float(np.sqrt(np.mean((vm[after] + theta[step] - tv[after]) ** 2))))
+    assert chain <= 1.1 * ref, (chain, ref)
