@@ -1,13 +1,15 @@
-"""identify on the real-trace benches (issue 25 §2-§3): today's fit against the per-sample one.
+"""identify on the real-trace benches (issue 25 §2-§3): the CLI against the fit core's variants.
 
-Owns the comparison of ``drift-observer identify`` (the grid fit of
-:mod:`drift_observer.tools.identify`, run through the CLI on the bench's bag) with the
-prototype per-sample core :mod:`proto_identify` (each sensor sample at its own log time, a
-continuous delay, a global drift and, on ``--op`` fits, an operating-point drift on the map's
-nodes), both read from the same bag, on the benches of :mod:`trace_bench` (recordings of
+Owns the comparison, on the benches of :mod:`trace_bench` (recordings of
 ``../shared/data/bosch-gengine1``, drift global or op, model error white or AR(1), the four
-sensor timings). Truth: a 0.85, τ 0.6 s. Goals (issue 25): a ±0.01 and τ ±0.1 s for every
-timing; on op-drift benches a ±0.005 and τ ±0.05 s; global benches no worse than today.
+sensor timings), of ``drift-observer identify`` run through the CLI on the bench's bag (column
+"today": the package's identify, now the per-sample fit of
+:mod:`drift_observer.tools.identify_fit`, with the operating-point term since the bags hold
+``engine/speed`` and ``engine/fuel_mass``) with that fit core called directly on the same
+samples (:func:`drift_observer.tools.grid.load_samples`) with a global drift only
+("proto-global") and with the operating-point drift ("proto-op"). Truth: a 0.85, τ 0.6 s.
+Goals (issue 25): a ±0.01 and τ ±0.1 s for every timing; on op-drift benches a ±0.005 and
+τ ±0.05 s.
 
     PYTHONPATH=. .venv/bin/python benchmarks/bench_identify.py [--full] [--chain]
 
@@ -50,26 +52,19 @@ def tau_to_steps(tau: float, period: float) -> int:
 
 
 def load_samples(bag: Path) -> dict[str, Any]:
-    """The bag as the per-sample fit reads it: model, speed and fuel mass on the node's step
-    grid (:func:`drift_observer.tools.grid.load_grid`, as today), the sensor at its own log
+    """The bag as the per-sample fit reads it (:func:`drift_observer.tools.grid.load_samples`,
+    default params): model, speed and fuel mass on the step grid, the sensor at its own log
     times on the grid's time axis (``model[k]`` at ``k·P``)."""
-    from drift_observer.core.params import Params
-    from drift_observer.core.topics import FUEL_TOPIC, SENSOR_TOPIC, SPEED_TOPIC
-    from drift_observer.io.bags import read_series
-    from drift_observer.tools.grid import load_grid
+    from drift_observer.tools.grid import load_samples as load
 
-    p = Params()
-    grid = load_grid(bag, p, truth_topic=None)
-    speed = load_grid(bag, p, sensor_topic=SPEED_TOPIC, truth_topic=None).sensor
-    fuel = load_grid(bag, p, sensor_topic=FUEL_TOPIC, truth_topic=None).sensor
-    s = read_series(bag, SENSOR_TOPIC)
-    times = (s.t_ns - int(grid.t_ns[0])).astype(np.float64) / 1e9
-    return {"model": grid.model, "sensor": s.values, "times": times, "speed": speed,
-            "fuel": fuel, "period": grid.sample_period}
+    data = load(bag, truth_topic=None)
+    return {"model": data.grid.model, "sensor": data.samples.values,
+            "times": data.sample_times, "speed": data.speed, "fuel": data.fuel,
+            "period": data.grid.sample_period}
 
 
 def fit_proto(data: dict[str, Any], op: bool) -> dict[str, float]:
-    """The prototype on the bag's samples (with or without the operating-point term)."""
+    """The fit core on the bag's samples (with or without the operating-point term)."""
     t0 = time.perf_counter()
     r = proto.identify_arrays(data["model"], data["sensor"], data["period"],
                               sensor_times=data["times"],
