@@ -90,25 +90,25 @@ def _fit(bag: Path, params: Params, opts: FleetOptions) -> Params:
     """``a`` and ``tau`` identified (``identify --out``), then ``noise_ratio`` tuned (``tune
     --params``), as the two commands compute them."""
     from ..io.params_file import with_fit
-    from .grid import load_grid
-    from .identify import identify_arrays
+    from .grid import load_samples
+    from .identify_fit import identify_samples
     from .tune import tune_arrays
 
-    grid = load_grid(bag, params, model_topic=opts.model_topic,
-                     sensor_topic=opts.sensor_topic,
-                     truth_topic=opts.truth_topic if opts.tune else None)
+    data = load_samples(bag, params, model_topic=opts.model_topic,
+                        sensor_topic=opts.sensor_topic,
+                        truth_topic=opts.truth_topic if opts.tune else None)
     if opts.identify:
         try:
-            ident = identify_arrays(grid.model, grid.sensor, params.sample_period,
-                                    max_delay=params.max_delay)
+            ident = identify_samples(data, params, max_delay=params.max_delay)
         except InputError as exc:
             raise InputError(f"identify: {exc}") from None
         params = with_fit(params, ident.a, ident.tau, params.max_delay)
     if opts.tune:
         try:
-            res = tune_arrays(grid.model, grid.sensor, params.a, params.delay_steps,
-                              params.sample_period, grid.truth,
-                              delay=params.tau / params.sample_period)
+            res = tune_arrays(data.grid.model, data.samples.values, params.a,
+                              params.delay_steps, params.sample_period, data.grid.truth,
+                              delay=params.tau / params.sample_period,
+                              sample_times=data.sample_times)
         except InputError as exc:
             raise InputError(f"tune: {exc}") from None
         params = params.replace(noise_ratio=res.noise_ratio)
