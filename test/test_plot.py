@@ -48,7 +48,8 @@ def test_plot_replayed_bag(bags: BagFactory, tmp_path: Path,
     top, bottom = fig.axes
     t0 = min(read_series(replayed, t).t_ns[0] for t in ("nox/model", "nox/sensor",
                                                          "nox/truth"))
-    drawn = {line.get_label(): line.get_data() for ax in fig.axes for line in ax.get_lines()}
+    drawn = {line.get_label().split(": ")[0]: line.get_data()
+             for ax in fig.axes for line in ax.get_lines()}
     for label, topic in (("model m", "nox/model"), ("sensor y", "nox/sensor"),
                          ("estimate m + θ̂ (real time)", "nox/estimate"),
                          ("aligned estimate, eq. (26)", "nox/estimate_aligned"),
@@ -111,12 +112,13 @@ def test_plot_figure_content(bags: BagFactory, tmp_path: Path) -> None:
     assert main(["replay", str(path), str(replayed), "--noise-ratio", "0.05"]) == 0
     fig = plot_mod.build_figure(replayed)
     top, bottom = fig.axes
-    labels = [line.get_label() for line in top.get_lines()]
+    labels = [line.get_label().split(": ")[0] for line in top.get_lines()]
     assert labels == ["model m", "sensor y", "estimate m + θ̂ (real time)",
                       "aligned estimate, eq. (26)", "truth"]
-    assert [line.get_label() for line in bottom.get_lines()][:2] == ["drift θ̂", "true drift"]
+    assert [line.get_label().split(": ")[0]
+            for line in bottom.get_lines()][:2] == ["drift θ̂", "true drift"]
     assert "ppm" in top.get_ylabel() and "ppm" in bottom.get_ylabel()
-    assert bottom.get_xlabel() == "time [s]"
+    assert bottom.get_xlabel() == "time since the recording's start [s]"
     title = fig._suptitle.get_text()
     assert "a = 0.900" in title and "0.05" in title
     # Times in seconds from the start, and the drift follows the true drift after start-up.
@@ -172,7 +174,7 @@ def test_time_axis_starts_at_the_inputs(tmp_path: Path) -> None:
                  "nox/estimate_aligned": Series(aligned_t, np.ones(steps.size))})
     fig = _figure(bag)
     top, bottom = fig.axes  # type: ignore[attr-defined]
-    lines = {line.get_label(): line.get_xdata() for line in top.get_lines()}
+    lines = {line.get_label().split(": ")[0]: line.get_xdata() for line in top.get_lines()}
     assert lines["model m"][0] == 0.0 and lines["sensor y"][0] == 0.0
     assert lines["aligned estimate, eq. (26)"][0] == pytest.approx(-0.8)
     assert bottom.get_lines()[0].get_xdata()[0] == 0.0

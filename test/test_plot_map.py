@@ -30,13 +30,13 @@ def test_plot_with_the_map(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     top, bottom = fig.axes[0], fig.axes[1]
     # The map estimate on the time panel, every message (below max_points).
     t0 = min(read_series(out, t).t_ns[0] for t in ("nox/model", "nox/sensor", "nox/truth"))
-    lines = {line.get_label(): line.get_data() for line in top.get_lines()}
+    lines = {line.get_label().split(": ")[0]: line.get_data() for line in top.get_lines()}
     t, v = read_series(out, "nox/estimate_map")
     x, y = lines["map estimate m + Θ̂(n, m_f)"]
     np.testing.assert_allclose(x, (t - t0) * 1e-9, atol=1e-9)
     np.testing.assert_array_equal(y, v)
     # θ̂ ± 2 std as a band on the drift panel.
-    bands = [c for c in bottom.collections if c.get_label() == "θ̂ ± 2 std"]
+    bands = [c for c in bottom.collections if c.get_label().startswith("θ̂ ± 2 std: ")]
     assert len(bands) == 1
     std = read_series(out, "nox/drift_std")
     verts = bands[0].get_paths()[0].vertices

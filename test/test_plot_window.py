@@ -65,7 +65,8 @@ def test_window_draws_exactly_the_messages_inside(benches: dict[str, Path], iso:
     lo, hi = ("30", "60.5") if not iso else (format_iso_ns(t0 + 30 * 10**9),
                                                format_iso_ns(t0 + 60_500_000_000))
     fig = _fig(bag, time_from=lo, time_to=hi)
-    drawn = {line.get_label(): line.get_data() for ax in fig.axes for line in ax.get_lines()}
+    drawn = {line.get_label().split(": ")[0]: line.get_data()
+             for ax in fig.axes for line in ax.get_lines()}
     for label, topic in (("model m", "nox/model"), ("sensor y", "nox/sensor"),
                          ("drift θ̂", "nox/drift"), ("true drift", "nox/true_drift")):
         s = read_series(bag, topic)

@@ -20,10 +20,13 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from ..io.atomic import atomic_file
-from .pyplot import pyplot
+from .pyplot import drawable, pyplot, quiet_glyphs, save_png
 
-__all__ = ["plot_fleet"]
+__all__ = ["MAX_LEGEND", "plot_fleet"]
+
+#: Most groups the legend names (the others are counted in its last entry); it stands to the
+#: right of the panels, so no group count covers the data or the axes' labels.
+MAX_LEGEND = 12
 
 
 def _when(text: str) -> datetime:
@@ -53,7 +56,7 @@ def plot_fleet(rows: Sequence[dict[str, Any]], out: str | Path, dpi: int = 110) 
             lo = [r["drift_mean"] - r["drift_min"] for r in rs]
             hi = [r["drift_max"] - r["drift_mean"] for r in rs]
             ax.errorbar(t, mean, yerr=[lo, hi], fmt="o-", color=c, ms=4, lw=1, capsize=2,
-                        label=f"{group} ({len(rs)})")
+                        label=f"{drawable(group, 40)} ({len(rs)})")
         final = [r["drift_final"] for r in rs]
         ax.plot(t, [float("nan") if v is None else v for v in final], "x", color=c, ms=5)
         axes[1].plot(t, [r["a"] for r in rs], "o-", color=c, ms=4, lw=1)
@@ -61,17 +64,31 @@ def plot_fleet(rows: Sequence[dict[str, Any]], out: str | Path, dpi: int = 110) 
     axes[0].set_ylabel("drift (ppm)")
     axes[0].set_title(f"drift per recording: mean (o) with min..max, final (x); "
                       f"{len(ok)} recordings, {len(groups)} groups")
-    axes[0].legend(fontsize=8, ncol=min(4, len(groups)), loc="best")
+    _legend(axes[0])
     axes[1].set_ylabel("a (sensor pole)")
     axes[2].set_ylabel("tau (s)")
     axes[2].set_xlabel("recording start (UTC)")
     for ax in axes:
         ax.grid(True, alpha=0.3)
     fig.autofmt_xdate()
-    fig.tight_layout()
-    try:
-        with atomic_file(out, suffix=".png") as tmp:
-            fig.savefig(tmp, dpi=dpi, format="png")
-    finally:
-        plt.close(fig)
+    with quiet_glyphs():
+        fig.tight_layout()
+    save_png(plt, fig, out, dpi)
     return True
+
+
+def _legend(ax: Any) -> None:
+    """The groups' legend right of the panel: the first :data:`MAX_LEGEND` groups, then a
+    count of the others."""
+    from matplotlib.lines import Line2D
+
+    handles, labels = ax.get_legend_handles_labels()
+    if not handles:
+        return
+    if len(handles) > MAX_LEGEND:
+        more = len(handles) - (MAX_LEGEND - 1)
+        handles, labels = handles[: MAX_LEGEND - 1], labels[: MAX_LEGEND - 1]
+        handles.append(Line2D([], [], ls="none"))
+        labels.append(f"… and {more} more groups")
+    ax.legend(handles, labels, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+              borderaxespad=0.0, frameon=False)

@@ -14,8 +14,12 @@ backend.
 Topics: ``--model-topic``/``--sensor-topic``/``--truth-topic`` (default ``nox/model`` etc.;
 ``x`` and ``/x`` are the same topic, so bags from ``ros2 bag record`` work); the outputs are
 looked up in the model topic's namespace, as ``replay`` writes them
-(:func:`~drift_observer.tools.replay.output_topics`). Time is in seconds from the first input
-message (model, sensor or truth).
+(:func:`~drift_observer.tools.replay.output_topics`). Time is in seconds from the recording's
+start, its first input message (model, sensor or truth), which the title gives as a UTC
+time. The legend names each line's channel (a converted recording's own channel name, else
+the topic) and unit. A window (or a bag) without a sensor sample is refused: there is nothing
+to compare the model with. A name's characters no font has are replaced
+(:func:`~drift_observer.tools.pyplot.drawable`).
 """
 
 from __future__ import annotations
@@ -32,19 +36,26 @@ import numpy as np
 import numpy.typing as npt
 
 from ..core.drift_map import values_from_array
-from ..core.topics import DRIFT_TOPIC, MODEL_TOPIC, SENSOR_TOPIC, TRUE_DRIFT_TOPIC, TRUTH_TOPIC
+from ..core.topics import (
+    DRIFT_TOPIC,
+    MODEL_TOPIC,
+    SENSOR_TOPIC,
+    TRUE_DRIFT_TOPIC,
+    TRUTH_TOPIC,
+    same_topic,
+)
 from ..core.units import NS_PER_S, FloatArray
 from ..errors import CliError, InputError
-from ..io.atomic import atomic_file
 from ..io.bags import FLOAT64_MULTI_ARRAY, Bag, BagError, Series, open_bag
-from ..io.csv_table import parse_iso_ns
+from ..io.csv_table import format_iso_ns, parse_iso_ns
 from ..io.outputs import check_output, file_with_suffix
 from ..io.safe_read import parse_json
+from .conversion import SOURCE_KEY, UNITS_KEY
 from .inputs import add_input_arguments, input_bag
 from .map_metrics import TrueMap, true_map
 from .options import add_topic_arguments
 from .param_options import ParamOptions
-from .pyplot import pyplot
+from .pyplot import drawable, pyplot, quiet_glyphs, save_png
 from .replay import REPLAY_KEY, SUMMARY_KEY, extra_output_topics, output_topics
 from .scenario import scenario_in
 
@@ -116,11 +127,12 @@ def _last_map(bag: Bag, model: str, custom: dict[str, str],
 
 def _read(
     path: str | os.PathLike[str], model: str, sensor: str, truth: str,
-    window: tuple[str | None, str | None] = (None, None),
-) -> tuple[dict[str, Series], dict[str, str], set[str], _MapPanel | None, int, tuple[int, int]]:
+    window: tuple[str | None, str | None] = (None, None), label: str | None = None,
+) -> tuple[dict[str, Series], dict[str, str], dict[str, str], _MapPanel | None, int,
+           tuple[int, int]]:
     """Series by role (those with messages, cut to the time window), custom_data, the roles
-    the bag names, the last learned map in the window (if the bag has one), the time axis'
-    origin (ns) and the window (ns)."""
+    the bag names (role -> topic), the last learned map in the window (if the bag has one),
+    the time axis' origin (ns) and the window (ns). ``label`` names the input in errors."""
     with open_bag(path) as bag:
         roles = _roles(bag, model, sensor, truth)
         series = {r: bag.series(t) for r, t in roles.items() if bag.has(t)}
@@ -133,11 +145,31 @@ def _read(
             if not any(x.t_ns.size for r, x in series.items() if r in _INPUTS):
                 raise InputError(f"{path}: no input message in the time window "
                                  f"{_describe_window(window)}")
+        _require_sensor(series, roles, label or str(path), window, t0)
         try:
             panel = _last_map(bag, model, custom, None if window[1] is None else hi)
         except BagError as exc:
             raise InputError(str(exc)) from None
-        return series, custom, set(roles), panel, t0, (lo, hi)
+        return series, custom, roles, panel, t0, (lo, hi)
+
+
+def _require_sensor(series: dict[str, Series], roles: dict[str, str], label: str,
+                    window: tuple[str | None, str | None], t0: int) -> None:
+    """Refuse a window (or a bag) without a valid sensor sample (none, or only invalid ones):
+    a figure of the model alone would look like a plot and show nothing of the observer."""
+    if "sensor" in series and bool(np.isfinite(series["sensor"].values).any()):
+        return
+    where = ("" if window == (None, None)
+             else f" in the time window {_describe_window(window)} (seconds from the "
+                  f"recording's start, {_iso_ms(t0)})")
+    raise InputError(f"{label}: no valid sensor sample on "
+                     f"{roles.get('sensor', 'the sensor topic')}"
+                     f"{where}: nothing to compare the model with")
+
+
+def _iso_ms(t_ns: int) -> str:
+    """A log time as ISO 8601 UTC, to the millisecond."""
+    return format_iso_ns(t_ns)[:23] + "Z"
 
 
 def _window_bound(text: str, t0: int, option: str) -> int:
@@ -263,13 +295,15 @@ def build_figure(
     """The Figs. 7/8 panels of a replayed bag as a matplotlib Figure (close it after use).
 
     The time axis starts at the first input message (model, sensor or truth; the aligned
-    estimate describes earlier times than it is computed at, so it does not set it).
-    ``time_from``/``time_to`` (``--from``/``--to``) show a window of it: seconds on that
-    axis, or ISO 8601 times; the heat map is then the last map in the window.
+    estimate describes earlier times than it is computed at, so it does not set it), the
+    recording's start, which the title gives as a UTC time. ``time_from``/``time_to``
+    (``--from``/``--to``) show a window of it: seconds on that axis, or ISO 8601 times; the
+    heat map is then the last map in the window. Raises :class:`InputError` for a window (or
+    a bag) without a sensor sample.
     """
     plt = pyplot("plotting")
     series, custom, named, panel, t0, (w_lo, w_hi) = _read(
-        path, model_topic, sensor_topic, truth_topic, (time_from, time_to))
+        path, model_topic, sensor_topic, truth_topic, (time_from, time_to), name)
     if "drift" not in series:
         if "drift" in named:  # replayed, but no step had a model value
             raise InputError(f"{name or path}: {_NO_STEPS}")
@@ -277,22 +311,58 @@ def build_figure(
                          "the raw bag through 'drift-observer plot', which replays it in "
                          "memory)")
     fig, ax1, ax2, grid = _axes(plt, panel is not None)
-    _draw_signals(ax1, series, t0, max_points)
-    _draw_drift(ax2, series, t0, max_points)
+    channels = _channels(named, custom)
+    _draw_signals(ax1, series, t0, max_points, channels)
+    _draw_drift(ax2, series, t0, max_points, channels)
     if time_from is not None or time_to is not None:
         ax2.set_xlim((w_lo - t0) / NS_PER_S if time_from is not None else None,
                      (w_hi - t0) / NS_PER_S if time_to is not None else None)
     if panel is not None:
         _map_row(fig, grid, panel, custom, t0)
-    if title is None:
-        title = _title(name or Path(path).name, custom)
+    title = drawable(_title(name or Path(path).name, custom) if title is None else title, 200)
+    title += f"\nrecording start (t = 0 s): {_iso_ms(t0)}"
     beyond = sum(int(np.count_nonzero(np.isfinite(x.values) & ~_drawable(x.values)))
                  for x in series.values())
     if beyond:
         title += f"\n({beyond} value(s) beyond ±{PLOT_LIMIT:.0e} ppm not drawn)"
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    with quiet_glyphs():
+        fig.tight_layout()
     return fig
+
+
+def _channels(roles: dict[str, str], custom: dict[str, str]) -> dict[str, tuple[str, str]]:
+    """Role -> (channel, unit) for the legend: a converted recording's own channel name
+    (:data:`~drift_observer.tools.conversion.SOURCE_KEY`) and unit
+    (:data:`~drift_observer.tools.conversion.UNITS_KEY`), else the bag's topic and ppm; the
+    outputs (estimate, drift, ...) are in the model's unit."""
+    source = _json_object(custom, SOURCE_KEY).get("channels")
+    channels = source if isinstance(source, dict) else {}
+    units = _json_object(custom, UNITS_KEY)
+
+    def lookup(table: dict[str, Any], topic: str) -> str | None:
+        found = next((v for k, v in table.items() if same_topic(str(k), topic)), None)
+        return found if isinstance(found, str) and found else None
+
+    model_unit = lookup(units, roles.get("model", MODEL_TOPIC)) or "ppm"
+    return {role: (drawable(lookup(channels, topic) or topic, 48),
+                   drawable(lookup(units, topic) or model_unit, 16))
+            for role, topic in roles.items()}
+
+
+def _named(what: str, channels: dict[str, tuple[str, str]], role: str) -> str:
+    """A legend entry: what the line is, its channel and unit."""
+    channel, unit = channels[role]
+    return f"{what}: {channel} [{unit}]"
+
+
+def _json_object(custom: dict[str, str], key: str) -> dict[str, Any]:
+    """custom_data ``key`` as a JSON object ({} when absent or not an object)."""
+    with contextlib.suppress(KeyError, ValueError, TypeError, InputError):
+        doc = parse_json(custom[key], key)
+        if isinstance(doc, dict):
+            return doc
+    return {}
 
 
 def _axes(plt: Any, with_map: bool) -> tuple[Any, Any, Any, Any]:
@@ -320,22 +390,25 @@ _SIGNAL_STYLES: tuple[tuple[str, str, dict[str, Any]], ...] = (
 )
 
 
-def _draw_signals(ax: Any, series: dict[str, Series], t0: int, max_points: int) -> None:
-    """Model, sensor, the estimates (eq. 26's aligned one among them) and the truth."""
-    for topic, label, kw in _SIGNAL_STYLES:
-        if topic in series and series[topic].t_ns.size:
-            t, v = _decimate(series[topic], t0, max_points)
-            ax.plot(t, v, label=label, **kw)
-    ax.set_ylabel("NOx [ppm]")
+def _draw_signals(ax: Any, series: dict[str, Series], t0: int, max_points: int,
+                  channels: dict[str, tuple[str, str]]) -> None:
+    """Model, sensor, the estimates (eq. 26's aligned one among them) and the truth, each
+    labelled with its channel and unit."""
+    for role, label, kw in _SIGNAL_STYLES:
+        if role in series and series[role].t_ns.size:
+            t, v = _decimate(series[role], t0, max_points)
+            ax.plot(t, v, label=_named(label, channels, role), gid=role, **kw)
+    ax.set_ylabel(f"NOx [{channels['model'][1]}]")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), fontsize=8, ncol=6,
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), fontsize=7.5, ncol=3,
               frameon=False)
 
 
-def _draw_drift(ax: Any, series: dict[str, Series], t0: int, max_points: int) -> None:
+def _draw_drift(ax: Any, series: dict[str, Series], t0: int, max_points: int,
+                channels: dict[str, tuple[str, str]]) -> None:
     """The drift θ̂, its ±2 std band where ``nox/drift_std`` has a value, the true drift."""
     t, v = _decimate(series["drift"], t0, max_points)
-    ax.plot(t, v, color="tab:red", lw=1.2, label="drift θ̂")
+    ax.plot(t, v, color="tab:red", lw=1.2, label=_named("drift θ̂", channels, "drift"), gid="drift")
     std = series.get("drift_std")
     if std is not None and std.t_ns.size:
         # The band at the drift's steps that have a std (from the first sensor update on).
@@ -350,13 +423,14 @@ def _draw_drift(ax: Any, series: dict[str, Series], t0: int, max_points: int) ->
                               max_points)
             if lo.size == hi.size:
                 ax.fill_between(tb, lo, hi, color="tab:red", alpha=0.15, lw=0,
-                                label="θ̂ ± 2 std")
+                                label=_named("θ̂ ± 2 std", channels, "drift_std"))
     if "true_drift" in series and series["true_drift"].t_ns.size:
         t, v = _decimate(series["true_drift"], t0, max_points)
-        ax.plot(t, v, color="black", lw=1.0, ls="--", label="true drift")
+        ax.plot(t, v, color="black", lw=1.0, ls="--",
+                label=_named("true drift", channels, "true_drift"), gid="true_drift")
     ax.axhline(0.0, color="0.7", lw=0.6)
-    ax.set_ylabel("drift θ [ppm]")
-    ax.set_xlabel("time [s]")
+    ax.set_ylabel(f"drift θ [{channels['drift'][1]}]")
+    ax.set_xlabel("time since the recording's start [s]")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
 
@@ -426,11 +500,7 @@ def plot_bag(
     fig = build_figure(path, title=title, name=name, max_points=max_points,
                        model_topic=model_topic, sensor_topic=sensor_topic,
                        truth_topic=truth_topic, time_from=time_from, time_to=time_to)
-    try:
-        with atomic_file(target, suffix=".png") as tmp:
-            fig.savefig(tmp, dpi=dpi, format="png")
-    finally:
-        plt.close(fig)
+    save_png(plt, fig, target, dpi)
     return target
 
 
