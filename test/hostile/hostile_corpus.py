@@ -284,6 +284,15 @@ def write_chunked_mcap(path: Path, compression: str, n: int = 40_000) -> None:
 # --------------------------------------------------------------------------- CSV
 
 
+def _bag_copy(name: str) -> Maker:
+    """The good bag, copied under ``name``."""
+    def make(d: Path, base: Base) -> Path:
+        p = d / name
+        shutil.copytree(base.bag, p)
+        return p
+    return make
+
+
 def _csv(name: str, text: str | Callable[[], str]) -> Maker:
     def make(d: Path, base: Base) -> Path:
         p = d / name
@@ -569,6 +578,19 @@ def _files() -> list[Hostile]:
         Hostile("csv_non_utf8", "recording",
                 _bytes("latin.csv", CSV_HEAD.encode().replace(b"nox/model", b"nox/model\x81\x8d")
                        + b"0.0,1,2\n")),
+    ]
+    # names no font draws (issue 27 item 7): plot replaces what it cannot draw
+    # (CJK, emoji outside DejaVu Sans, invisible format characters) and escapes mathtext,
+    # with no "Glyph ... missing from font" warning; the other commands read them as any CSV
+    glyphs = frozenset({"*"})
+    out += [
+        Hostile("glyph_cjk_name", "recording", _csv("測定_ベンチ一.csv", _csv_rows()), glyphs),
+        Hostile("glyph_emoji_name", "recording", _csv("bench_🧪🔥🛠.csv", _csv_rows()), glyphs),
+        Hostile("glyph_mathtext_name", "recording",
+                _csv("bench_$\\frac{x}$.csv", _csv_rows()), glyphs),
+        Hostile("glyph_format_chars_name", "recording",
+                _csv("bench_\u202egnp\u200b\ufeff.csv", _csv_rows()), glyphs),
+        Hostile("glyph_cjk_bag_name", "recording", _bag_copy("台架_🧪_bag"), glyphs),
     ]
     # MDF
     out += [
