@@ -102,8 +102,7 @@ def quiet_glyphs() -> Iterator[None]:
 def save_png(plt: Any, fig: Any, out: str | os.PathLike[str], dpi: int) -> None:
     """Write ``fig`` into ``out`` (PNG, atomically) and close it."""
     try:
-        with quiet_glyphs():
-            with atomic_file(out, suffix=".png") as tmp:
-                fig.savefig(tmp, dpi=dpi, format="png")
+        with quiet_glyphs(), atomic_file(out, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png")
     finally:
         plt.close(fig)
