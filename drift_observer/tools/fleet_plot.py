@@ -20,7 +20,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from .pyplot import drawable, pyplot, quiet_glyphs, save_png
+from .pyplot import drawable, matplotlib_module, pyplot, quiet_glyphs, save_png
 
 __all__ = ["MAX_LEGEND", "plot_fleet"]
 
@@ -80,15 +80,14 @@ def plot_fleet(rows: Sequence[dict[str, Any]], out: str | Path, dpi: int = 110) 
 def _legend(ax: Any) -> None:
     """The groups' legend right of the panel: the first :data:`MAX_LEGEND` groups, then a
     count of the others."""
-    from matplotlib.lines import Line2D
-
+    line_2d = matplotlib_module("matplotlib.lines").Line2D
     handles, labels = ax.get_legend_handles_labels()
     if not handles:
         return
     if len(handles) > MAX_LEGEND:
         more = len(handles) - (MAX_LEGEND - 1)
         handles, labels = handles[: MAX_LEGEND - 1], labels[: MAX_LEGEND - 1]
-        handles.append(Line2D([], [], ls="none"))
+        handles.append(line_2d([], [], ls="none"))
         labels.append(f"… and {more} more groups")
     ax.legend(handles, labels, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0),
               borderaxespad=0.0, frameon=False)

@@ -21,7 +21,8 @@ from typing import Any
 from ..errors import import_extra
 from ..io.atomic import atomic_file
 
-__all__ = ["FONTS", "REPLACEMENT", "drawable", "pyplot", "quiet_glyphs", "save_png"]
+__all__ = ["FONTS", "REPLACEMENT", "drawable", "matplotlib_module", "pyplot", "quiet_glyphs",
+           "save_png"]
 
 #: The figures' fonts, in matplotlib's fallback order: DejaVu Sans (ships with matplotlib;
 #: Latin, Greek, Cyrillic, symbols, some emoji) and, if installed, fonts with CJK.
@@ -45,12 +46,16 @@ def pyplot(what: str) -> Any:
     return plt
 
 
+def matplotlib_module(name: str) -> Any:
+    """A module of matplotlib (``matplotlib.lines``), through the ``plot`` extra."""
+    return import_extra(name, "plot", "plotting", "matplotlib")
+
+
 @functools.lru_cache(maxsize=1)
 def _fonts() -> tuple[tuple[str, str], ...]:
     """(family, file) of the installed :data:`FONTS` (DejaVu Sans always: it ships with
     matplotlib)."""
-    from matplotlib import font_manager
-
+    font_manager = matplotlib_module("matplotlib.font_manager")
     installed = {f.name for f in font_manager.fontManager.ttflist}
     found = []
     for name in FONTS:
@@ -63,12 +68,11 @@ def _fonts() -> tuple[tuple[str, str], ...]:
 @functools.lru_cache(maxsize=1)
 def _charset() -> frozenset[int]:
     """Code points some figure font has a glyph for."""
-    from matplotlib.ft2font import FT2Font
-
+    ft2font = matplotlib_module("matplotlib.ft2font")
     points: set[int] = set()
     for _, path in _fonts():
         if os.path.isfile(path):
-            points |= set(FT2Font(path).get_charmap())
+            points |= set(ft2font.FT2Font(path).get_charmap())
     return frozenset(points)
 
 
