@@ -25,10 +25,13 @@ projection), leaving a one-dimensional search over ``a`` for each delay:
 The node rounds ``tau`` to whole steps (halves up), so the fitted ``a`` with ``tau`` is what
 it runs; the integer scan is reported alongside for transparency.
 
-Confidence: the standard error of ``a`` from the Gauss-Newton curvature of the residual, the
+Confidence: the standard errors of ``a`` and ``tau`` from the Gauss-Newton curvature of the
+residual (``tau``'s through the blend ``f``: the delta method on ``delta(a, f)``), the
 relative residual increase at the neighbouring integer delays, and an excitation measure
 (RMS of the simulated sensor response not explained by the offset, over the residual RMS). A
-bag without excitation (no steps) is refused with :class:`NoExcitationError`.
+bag without excitation (no steps) is refused with :class:`NoExcitationError`. The command
+ends with the verdict of :mod:`~drift_observer.tools.fit_verdict` (residual, uncertainty,
+edges of the search ranges, excitation, what to do).
 """
 
 from __future__ import annotations
@@ -51,6 +54,8 @@ from ..core.estimator import tau_to_steps
 from ..core.units import FloatArray, Int64Array
 from ..errors import InputError
 from ..io.params_file import base_params, with_fit
+from .fit_verdict import NULL_REASONS as VERDICT_NULLS
+from .fit_verdict import SearchRange, count_steps, judge
 from .grid import load_grid
 from .inputs import add_input_arguments, input_bag
 from .numerics import overflow_refused
@@ -81,6 +86,9 @@ MAX_A_FIT = 0.999
 #: Most values in one work matrix of the fit (rows x delays scanned, float64): checked
 #: before the fit allocates them.
 MAX_FIT_ELEMENTS = 20_000_000
+#: What to do about a recording that does not excite the sensor (the refusals say it).
+STEP_TEST = ("record a step test (model steps well above the sensor noise, each held longer "
+             "than the sensor settles) or fit a longer recording")
 
 
 class IdentificationError(InputError):
@@ -112,6 +120,7 @@ class Identification:
         r2: fraction of the sensor's non-drift variation explained by the model.
         residual_rms: RMS of the fit residual (ppm), about the sensor noise level.
         a_stderr: standard error of ``a`` (white-residual Gauss-Newton estimate).
+        tau_stderr: standard error of ``tau`` (s), the same way (NaN for a whole-step fit).
         delay_contrast: relative residual increase at the better neighbouring integer
             delay (``rss(d*+-1)/rss(d*) - 1``); large means the delay is well determined.
         excitation_snr: RMS of the simulated sensor response to the model's excursions
@@ -130,6 +139,7 @@ class Identification:
     r2: float
     residual_rms: float
     a_stderr: float
+    tau_stderr: float
     delay_contrast: float
     excitation_snr: float
     steps_detected: int
@@ -183,22 +193,6 @@ def _hat_basis(k: Int64Array, spacing: int) -> sparse.csr_matrix:
     # Knots without data (long gaps) would make the normal equations singular.
     out: sparse.csr_matrix = basis[:, used].tocsr()
     return out
-
-
-def _count_steps(m: FloatArray) -> int:
-    """Step-like jumps: one-sample changes far above the signal's typical change."""
-    dm = np.abs(np.diff(m))
-    dm = dm[np.isfinite(dm)]
-    if dm.size == 0:
-        return 0
-    scale = float(np.median(dm)) * 1.4826
-    span = float(np.ptp(m[np.isfinite(m)]))
-    thresh = max(8.0 * scale, 0.05 * span, 1e-9 * (1.0 + span))
-    big = dm > thresh
-    if not big.any():
-        return 0
-    # Count runs (a step spread over two samples counts once).
-    return int(np.count_nonzero(big[1:] & ~big[:-1]) + int(big[0]))
 
 
 class _ProjectedFit:
@@ -301,9 +295,11 @@ def _refine(fun: Callable[[float], float], grid: FloatArray, i: int) -> tuple[fl
     return best_a, best_v
 
 
-def _stderr(jac: FloatArray, resid: FloatArray, sigma: float, a: float) -> float:
+def _stderr(jac: FloatArray, resid: FloatArray, sigma: float, a: float,
+            grad: FloatArray | None = None) -> float:
     """Standard error of ``a`` (first column of the Jacobian ``jac``; the others are nuisance
-    parameters fitted with it, e.g. the sub-sample delay blend).
+    parameters fitted with it, e.g. the sub-sample delay blend), or of ``grad . theta`` (a
+    function of the parameters, linearised: the delta method).
 
     The larger of the white-noise Gauss-Newton value ``sigma sqrt((J^T J)^-1)_00`` and a
     Newey-West (Bartlett) sandwich estimate that allows for residuals correlated over a few lag
@@ -315,7 +311,8 @@ def _stderr(jac: FloatArray, resid: FloatArray, sigma: float, a: float) -> float
         inv = np.linalg.inv(jtj)
     except np.linalg.LinAlgError:
         return math.inf
-    white = sigma * math.sqrt(max(float(inv[0, 0]), 0.0))
+    g0 = np.eye(jac.shape[1])[0] if grad is None else grad
+    white = sigma * math.sqrt(max(float(g0 @ inv @ g0), 0.0))
     g = jac * resid[:, None]
     lags = 5 if a <= 0.0 else max(5, min(200, math.ceil(-3.0 / math.log(a))))
     lags = min(lags, g.shape[0] - 1)
@@ -324,7 +321,7 @@ def _stderr(jac: FloatArray, resid: FloatArray, sigma: float, a: float) -> float
         c = g[lag:].T @ g[:-lag]
         meat += (1.0 - lag / (lags + 1)) * (c + c.T)
     cov = inv @ meat @ inv
-    robust = math.sqrt(max(float(cov[0, 0]), 0.0))
+    robust = math.sqrt(max(float(g0 @ cov @ g0), 0.0))
     return max(white, robust)
 
 
@@ -415,7 +412,7 @@ def _require_excitation(data: _FitData, drift_window: float) -> None:
     if m_rms <= 1e-9 * (1.0 + float(np.max(np.abs(m_rows)))):
         raise NoExcitationError(
             "the model signal has no excursions faster than the drift window "
-            f"({drift_window:g} s): no steps to identify a and tau from"
+            f"({drift_window:g} s): no steps to identify a and tau from; {STEP_TEST}"
         )
 
 
@@ -474,9 +471,21 @@ def _subsample_fit(fit: _ProjectedFit, int_best: DelayFit, d_max: int) -> _Blend
     return best
 
 
+def _delay_gradient(best: _Blend) -> FloatArray:
+    """``(d delta/d a, d delta/d f)`` of :func:`_frac_to_delay` at ``best`` (central
+    differences, one-sided at the ends of the ranges)."""
+    ha = 1e-6 * max(1e-3, 1.0 - best.a)
+    a0, a1 = max(0.0, best.a - ha), min(A_MAX, best.a + ha)
+    f0, f1 = max(0.0, best.f - 1e-6), min(1.0, best.f + 1e-6)
+    return np.array([
+        (_frac_to_delay(best.d, best.f, a1) - _frac_to_delay(best.d, best.f, a0)) / (a1 - a0),
+        (_frac_to_delay(best.d, f1, best.a) - _frac_to_delay(best.d, f0, best.a)) / (f1 - f0)])
+
+
 @dataclass(frozen=True)
 class _Confidence:
     a_stderr: float
+    delay_stderr: float  # of tau in steps (NaN: a whole-step fit)
     excitation_rms: float  # sensor response to the model's excursions (ppm RMS)
     residual_rms: float
     excitation_snr: float
@@ -495,13 +504,15 @@ def _confidence(fit: _ProjectedFit, best: _Blend, subsample: bool) -> _Confidenc
     cols = [(fit.residual(hi, best.d, best.f) - fit.residual(lo, best.d, best.f)) / (hi - lo)]
     if subsample:  # the blend f is fitted too: its Jacobian column is exact (r is linear in f)
         cols.append(fit.residual(best.a, best.d, 1.0) - fit.residual(best.a, best.d, 0.0))
-    a_se = _stderr(np.stack(cols, axis=1), resid, sigma, best.a)
+    jac = np.stack(cols, axis=1)
+    a_se = _stderr(jac, resid, sigma, best.a)
+    d_se = _stderr(jac, resid, sigma, best.a, _delay_gradient(best)) if subsample else math.nan
     resp = fit.yp - resid
     exc_rms = float(np.sqrt(resp @ resp / n))
     res_rms = math.sqrt(best.rss / n)
     snr = exc_rms / res_rms if res_rms > 0 else math.inf
     r2 = 1.0 - best.rss / fit.tss if fit.tss > 0 else 0.0
-    return _Confidence(a_se, exc_rms, res_rms, snr, r2)
+    return _Confidence(a_se, d_se, exc_rms, res_rms, snr, r2)
 
 
 def _require_identified(best: _Blend, conf: _Confidence, tau: float, steps: int,
@@ -516,7 +527,8 @@ def _require_identified(best: _Blend, conf: _Confidence, tau: float, steps: int,
             f"not enough excitation to identify a and tau ({what}): the sensor's response to the "
             f"model's steps is {conf.excitation_rms:.3g} ppm RMS against "
             f"{conf.residual_rms:.3g} ppm residual (needs {MIN_EXCITATION_SNR:g}x), a = "
-            f"{best.a:.3f} +- {conf.a_stderr:.3g}; sensor variation {y_scale:.3g} ppm RMS"
+            f"{best.a:.3f} +- {conf.a_stderr:.3g}; sensor variation {y_scale:.3g} ppm RMS; "
+            f"{STEP_TEST}"
         )
     if not (conf.r2 >= MIN_R2 and best.a <= MAX_A_FIT and math.isfinite(tau)):
         raise IdentificationError(
@@ -576,7 +588,7 @@ def identify_arrays(
         if subsample:
             best = _subsample_fit(fit, int_best, data.d_max)
         conf = _confidence(fit, best, subsample)
-        steps = _count_steps(data.held_model)
+        steps = count_steps(data.held_model)
         y_scale = float(np.sqrt(fit.tss / fit.rows.size))
     tau = _frac_to_delay(best.d, best.f, best.a) * sample_period
     _require_identified(best, conf, tau, steps, y_scale)
@@ -588,6 +600,7 @@ def identify_arrays(
         r2=conf.r2,
         residual_rms=conf.residual_rms,
         a_stderr=conf.a_stderr,
+        tau_stderr=conf.delay_stderr * sample_period,
         delay_contrast=_delay_contrast(scan, int_best),
         excitation_snr=conf.excitation_snr,
         steps_detected=steps,
@@ -634,6 +647,8 @@ NULL_REASONS = {
     "delay_contrast": "unbounded: the fit's residual is zero (noise-free data) or no "
                       "neighbouring delay was scanned",
     "excitation_snr": "unbounded: the fit's residual is zero (noise-free data)",
+    "tau_stderr": VERDICT_NULLS["tau_stderr"],
+    **{f"verdict.{k}": v for k, v in VERDICT_NULLS.items()},
 }
 
 
@@ -656,8 +671,12 @@ def run(args: argparse.Namespace) -> int:
         params = with_fit(base, res.a, res.tau, scan)
     except InputError as exc:
         raise InputError(f"{args.input}: the fit is not a valid parameter set: {exc}") from None
-    payload = {**res.as_dict(), "input": str(args.input)}
-    emit_report(args, payload, format_report(res), params, node_only, NULL_REASONS)
+    # the sub-sample blend reaches one step beyond the last whole delay scanned
+    top = (tau_to_steps(scan, res.sample_period) + (not args.no_subsample)) * res.sample_period
+    verdict = judge(res, grid.model, SearchRange(0.0, A_MAX, top), args.drift_window)
+    payload = {**res.as_dict(), "input": str(args.input), "verdict": verdict.as_dict()}
+    text = "\n".join([format_report(res), *verdict.lines()])
+    emit_report(args, payload, text, params, node_only, NULL_REASONS)
     return 0
 
 
@@ -667,7 +686,9 @@ def format_report(res: Identification) -> str:
     lines = [
         f"a               {res.a:.4f}  (+- {res.a_stderr:.2g}; time constant "
         f"{res.time_constant:.3f} s at {p:g} s steps)",
-        f"tau             {res.tau:.3f} s  ({res.tau / p:.2f} steps; node uses "
+        f"tau             {res.tau:.3f} s  ("
+        + ("whole steps" if math.isnan(res.tau_stderr) else f"+- {res.tau_stderr:.2g} s")
+        + f"; {res.tau / p:.2f} steps; node uses "
         f"{res.delay_steps} steps = {res.delay_steps * p:.3f} s)",
         f"integer fit     d = {res.integer_fit.delay_steps}, a = {res.integer_fit.a:.4f}",
         f"fit             R2 = {res.r2:.4f} (of the non-drift variation), residual "
