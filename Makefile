@@ -62,5 +62,20 @@ test-latest:
 	$(LATEST)/bin/python -m pytest
 	VENV=$(LATEST) bash test/colcon_check.sh
 
+# Every figure the docs show, made again by the package's own commands on its built-in
+# synthetic benches (no recording of a real bench): docs/demo.png is the demo's plot (its
+# offline part, no DDS), docs/fleet.png the fleet of docs/fleet.md. Commit what it writes.
+FIGURES := build/docs-figures
+
+.PHONY: docs-figures
+docs-figures: $(STAMP)
+	rm -rf $(FIGURES) && mkdir -p $(FIGURES)
+	$(VENV)/bin/drift-observer demo --offline-only --no-map --out $(FIGURES)/demo
+	cp $(FIGURES)/demo/demo.png docs/demo.png
+	$(VENV)/bin/drift-observer synth $(FIGURES)/dept --scenario soi-steps --fleet 24 \
+	    --benches 3 --duration 300
+	$(VENV)/bin/drift-observer fleet $(FIGURES)/dept $(FIGURES)/dept_out --identify
+	cp $(FIGURES)/dept_out/fleet.png docs/fleet.png
+
 clean:
 	rm -rf $(VENV) $(LATEST) build install log *.egg-info demo_out

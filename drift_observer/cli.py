@@ -5,6 +5,10 @@ module of the command asked for is imported, so ROS-free commands never load rcl
 :class:`~drift_observer.errors.DriftObserverError` (or ``ValueError``/``OSError`` from input
 checks) is reported as one line on stderr with a non-zero exit.
 
+Every command accepts ``--log-level LEVEL`` (:data:`LOG_LEVELS`, rcl's severities, any
+case): the ROS commands (``node``, ``play``, ``record``) pass it to rcl as
+``--ros-args --log-level LEVEL``; every command sets Python's logging to it.
+
 Ctrl-C (SIGINT) at any moment ends a command with exit 130 and no traceback: importing the
 command module (numpy, scipy, rclpy take a while) and parsing the arguments happen inside
 the same handler as the command itself, and this module imports only the standard library
@@ -23,6 +27,8 @@ if TYPE_CHECKING:
     import argparse
 
 PROG = "drift-observer"
+#: The levels of ``--log-level``, as rcl names them (``--ros-args --log-level``).
+LOG_LEVELS = ("debug", "info", "warn", "error", "fatal")
 
 #: command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -77,7 +83,32 @@ def build_parser(command: str) -> tuple[Any, argparse.ArgumentParser]:
         prog=f"{PROG} {command}", description=COMMANDS[command][1], allow_abbrev=False
     )
     module.add_arguments(parser)
+    parser.add_argument("--log-level", type=str.lower, choices=LOG_LEVELS, metavar="LEVEL",
+                        help=f"log level: {', '.join(LOG_LEVELS)} (any case; the ROS "
+                        "commands pass it to rcl)")
     return module, parser
+
+
+def parse_arguments(command: str, rest: list[str]) -> tuple[Any, argparse.Namespace]:
+    """The module of ``command`` and its parsed arguments (``--log-level`` applied to
+    Python's logging); a ROS command (``PASS_THROUGH``) keeps what it does not know and
+    everything from ``--ros-args`` on (rcl's own ``--log-level``, too) in ``ros_args``."""
+    module, parser = build_parser(command)
+    if not getattr(module, "PASS_THROUGH", False):
+        ns = parser.parse_args(rest)
+    else:
+        end = rest.index("--ros-args") if "--ros-args" in rest else len(rest)
+        ns, extra = parser.parse_known_args(rest[:end])
+        ns.ros_args = [*extra, *rest[end:]]
+        if ns.log_level is not None:
+            ns.ros_args += ["--ros-args", "--log-level", ns.log_level]
+    if ns.log_level is not None:
+        import logging
+
+        level = {"warn": "WARNING", "fatal": "CRITICAL"}.get(ns.log_level, ns.log_level.upper())
+        logging.basicConfig()
+        logging.getLogger().setLevel(level)
+    return module, ns
 
 
 def _main(args: list[str]) -> int:
@@ -93,12 +124,7 @@ def _main(args: list[str]) -> int:
     if command not in COMMANDS:
         print(f"{PROG}: error: unknown command '{command}'\n\n{_usage()}", file=sys.stderr)
         return 2
-    module, parser = build_parser(command)
-    if getattr(module, "PASS_THROUGH", False):
-        ns, extra = parser.parse_known_args(rest)
-        ns.ros_args = extra
-    else:
-        ns = parser.parse_args(rest)
+    module, ns = parse_arguments(command, rest)
     try:
         return int(module.run(ns) or 0)
     except DriftObserverError as exc:

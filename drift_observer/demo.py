@@ -68,16 +68,21 @@ def _compare_exact(what: str, unit: str, got: npt.NDArray[np.float64],
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``drift-observer demo``."""
     parser.add_argument("--out", type=Path, default=Path("demo_out"),
-                        help="folder for the bags, params and plot (default %(default)s)")
+                        help="folder it writes into, replacing what an earlier demo wrote "
+                        "there (default %(default)s): bench/ (the synthetic bench bag), "
+                        "params.yaml (a, tau, noise_ratio identified and tuned from it), "
+                        "replayed/ (the offline replay), live/ (the live node's outputs, as "
+                        "recorded from the ROS graph), demo.png (the paper's Figs. 7/8); for the "
+                        "drift map: op_map/, op_map_replayed/, drift_map.yaml, drift_map.png")
     parser.add_argument("--scenario", choices=("eudc", "soi-steps"), default="eudc")
     parser.add_argument("--duration", type=float, default=240.0, help="bench seconds")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--rate", type=float, default=4.0,
                         help="playback speed-up of the live run (default %(default)s)")
     parser.add_argument("--offline-only", action="store_true",
-                        help="skip the live ROS part (no DDS)")
+                        help="skip the live ROS part (no DDS, no live/)")
     parser.add_argument("--no-map", action="store_true",
-                        help="skip the drift map part (op-map bench)")
+                        help="skip the drift map part (op-map bench; none of its files)")
     parser.add_argument("--map-rate", type=float, default=6.0,
                         help="playback speed-up of the drift map's live run (default "
                              "%(default)s)")
