@@ -59,13 +59,24 @@ def test_demo_help_says_what_it_writes(capsys: pytest.CaptureFixture[str]) -> No
     assert "default demo_out" in text
 
 
-def test_demo_help_names_what_the_demo_writes(tmp_path: Path) -> None:
+def test_the_demo_writes_what_its_help_says_and_prints_what_the_docs_show(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The names the help gives are what an offline demo leaves in --out (the live part
-    adds live/)."""
-    assert main(["demo", "--offline-only", "--out", str(tmp_path), "--duration", "60"]) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
+    adds live/), and every line of docs/tools.md's demo output that does not need the live
+    part is a line the demo prints today."""
+    out = tmp_path / "demo_out"
+    assert main(["demo", "--offline-only", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert sorted(p.name for p in out.iterdir()) == [
         "bench", "demo.png", "drift_map.png", "drift_map.yaml", "op_map", "op_map_replayed",
         "params.yaml", "replayed"]
+    text = (ROOT / "docs" / "tools.md").read_text(encoding="utf-8")
+    shown = [*_block_after(text, "A run here:"), *_block_after(text, "A run\nhere")]
+    offline = [line.replace("demo_out/", f"{out}/") for line in shown
+               if "live" not in line and line != "..." and not line.startswith("plot:")]
+    assert len(offline) >= 10
+    missing = [line for line in offline if line not in printed]
+    assert missing == [], "\n".join(printed)
 
 
 @pytest.mark.parametrize("command", sorted(COMMANDS))
