@@ -158,19 +158,40 @@ def test_tune_same_for_every_format(recordings: dict[str, tuple[Path, list[str]]
 
 
 def test_plot_same_for_every_format(recordings: dict[str, tuple[Path, list[str]]],
-                                    tmp_path: Path,
-                                    capsys: pytest.CaptureFixture[str]) -> None:
+                                    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every line drawn is the same for every format (the legend names each recording's own
+    channels, so the pixels of the legend differ: issue 26 item 13)."""
     mpimg = pytest.importorskip("matplotlib.image")
-    images = {}
+    import matplotlib.pyplot as plt
+
+    from drift_observer.tools import plot as plot_mod
+
+    images, drawn, figs = {}, {}, []
+    real = plot_mod.build_figure
+
+    def keep(*a: Any, **kw: Any) -> Any:
+        figs.append(real(*a, **kw))
+        return figs[-1]
+
+    monkeypatch.setattr(plot_mod, "build_figure", keep)
+    monkeypatch.setattr(plt, "close", lambda fig: None)
     for fmt in FORMATS:
         src, opts = recordings[fmt]
         png = tmp_path / f"{fmt}.png"
         rc, _, err = _run(capsys, "plot", str(src), str(png), "--title", "bench", *opts)
         assert rc == 0, err
         images[fmt] = mpimg.imread(png)
+        drawn[fmt] = [(str(line.get_label()).split(": ")[0], line.get_xydata())
+                      for ax in figs[-1].axes for line in ax.get_lines()]
+    monkeypatch.undo()
+    plt.close("all")
     assert images["bag"].std() > 0.01  # a figure, not a blank
     for fmt in FORMATS[1:]:
-        np.testing.assert_array_equal(images[fmt], images["bag"], err_msg=fmt)
+        assert images[fmt].shape == images["bag"].shape, fmt
+        assert [x[0] for x in drawn[fmt]] == [x[0] for x in drawn["bag"]], fmt
+        for (label, got), (_, ref) in zip(drawn[fmt], drawn["bag"], strict=True):
+            np.testing.assert_array_equal(got, ref, err_msg=f"{fmt}: {label}")
 
 
 def test_export_same_for_every_format(recordings: dict[str, tuple[Path, list[str]]],
