@@ -63,14 +63,19 @@ def test_a_window_without_a_sensor_sample_is_one_line_and_no_png(
         bench: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str],
         window: tuple[str, str]) -> None:
     """The sensor is invalid (NaN) for its first 10 s: a window there drew the model alone
-    and looked like a plot; now it is refused, for a replayed and a raw bag alike."""
-    for bag in (bench["replayed"], bench["raw"]):
+    and looked like a plot; now it is refused, naming the input, for a replayed bag, a raw
+    one and a CSV recording alike (both replayed in memory)."""
+    for bag, opts in ((bench["replayed"], []), (bench["raw"], []),
+                      (bench["csv"], ["--model", "NOx_mod", "--sensor", "NOx_sens"])):
         out = tmp_path / "w.png"
-        code = main(["plot", str(bag), str(out), "--from", window[0], "--to", window[1]])
-        err = capsys.readouterr().err
+        code = main(["plot", str(bag), str(out), "--from", window[0], "--to", window[1],
+                     *opts])
+        notes = 1 if opts else 0  # the CSV's model unit ppmv is a note
+        err = capsys.readouterr().err.split("\n", notes)[-1]
         assert code == 1 and err.count("\n") == 1 and "Traceback" not in err, err
-        assert f": no valid sensor sample on /nox/sensor in the time window [{window[0]}, " \
-               f"{window[1]}]" in err and bag.name in err, err
+        assert err.startswith(f"drift-observer plot: error: {bag}: no valid sensor sample "
+                              f"on /nox/sensor in the time window [{window[0]}, "
+                              f"{window[1]}]"), err
         assert not out.exists() and list(tmp_path.iterdir()) == []
     # A window with the sensor in it is drawn.
     assert main(["plot", str(bench["replayed"]), str(tmp_path / "ok.png"), "--from", "5",

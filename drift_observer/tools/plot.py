@@ -291,6 +291,7 @@ def build_figure(
     truth_topic: str = TRUTH_TOPIC,
     time_from: str | None = None,
     time_to: str | None = None,
+    source: str | None = None,
 ) -> Any:
     """The Figs. 7/8 panels of a replayed bag as a matplotlib Figure (close it after use).
 
@@ -299,11 +300,11 @@ def build_figure(
     recording's start, which the title gives as a UTC time. ``time_from``/``time_to``
     (``--from``/``--to``) show a window of it: seconds on that axis, or ISO 8601 times; the
     heat map is then the last map in the window. Raises :class:`InputError` for a window (or
-    a bag) without a sensor sample.
+    a bag) without a sensor sample, naming ``source`` (default ``path``).
     """
     plt = pyplot("plotting")
     series, custom, named, panel, t0, (w_lo, w_hi) = _read(
-        path, model_topic, sensor_topic, truth_topic, (time_from, time_to), name)
+        path, model_topic, sensor_topic, truth_topic, (time_from, time_to), source)
     if "drift" not in series:
         if "drift" in named:  # replayed, but no step had a model value
             raise InputError(f"{name or path}: {_NO_STEPS}")
@@ -492,6 +493,7 @@ def plot_bag(
     truth_topic: str = TRUTH_TOPIC,
     time_from: str | None = None,
     time_to: str | None = None,
+    source: str | None = None,
 ) -> Path:
     """Draw :func:`build_figure` of a replayed bag into ``out`` (PNG, written atomically; an
     existing PNG is replaced, never the input nor anything that is not a ``.png`` file)."""
@@ -499,7 +501,8 @@ def plot_bag(
     plt = pyplot("plotting")
     fig = build_figure(path, title=title, name=name, max_points=max_points,
                        model_topic=model_topic, sensor_topic=sensor_topic,
-                       truth_topic=truth_topic, time_from=time_from, time_to=time_to)
+                       truth_topic=truth_topic, time_from=time_from, time_to=time_to,
+                       source=source)
     save_png(plt, fig, target, dpi)
     return target
 
@@ -549,7 +552,8 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.output, inputs, force=args.force, replaceable=file_with_suffix(".png"))
     topics: dict[str, Any] = {
         "model_topic": args.model_topic, "sensor_topic": args.sensor_topic,
-        "truth_topic": args.truth_topic, "time_from": args.time_from, "time_to": args.time_to}
+        "truth_topic": args.truth_topic, "time_from": args.time_from, "time_to": args.time_to,
+        "source": str(args.input)}
     with input_bag(args, "plot", hint="; the time window is --from/--to") as src:
         with open_bag(src) as bag:
             replayed = "drift" in {r for r, t in _roles(bag, args.model_topic,
