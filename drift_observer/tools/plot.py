@@ -476,7 +476,7 @@ def nothing_learned(custom: dict[str, str]) -> str:
         if counters:
             return "no node learned (every counter of the replay is zero)"
         return "no node learned (the bag records no replay counters)"
-    lines = [f"{k.replace('_', ' ')}: {v:g}" for k, v in shown[:6]]
+    lines = [f"{drawable(k.replace('_', ' '), 40)}: {v:g}" for k, v in shown[:6]]
     return "no node learned; the replay counted\n" + "\n".join(lines)
 
 
