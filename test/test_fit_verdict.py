@@ -44,6 +44,10 @@ def test_the_text_report_ends_with_the_verdict(bench: Path,
     assert len(verdict) == 5  # nothing to do
     tau_line = next(x for x in lines if x.startswith("tau "))
     assert "+- 0.0" in tau_line
+    # docs/tools.md shows this bench's verdict (the tour's synth bench) as it is printed
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "tools.md").read_text("utf-8")
+    shown = docs[docs.index("On the tour's bench:"):].split("```")[1].strip("\n").splitlines()
+    assert shown == verdict
 
 
 def test_the_json_has_the_verdict(bench: Path, capsys: pytest.CaptureFixture[str]) -> None:
