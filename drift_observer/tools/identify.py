@@ -15,7 +15,9 @@ The node rounds ``tau`` to whole steps (halves up), so the fitted ``a`` with ``t
 it runs; the integer scan is reported alongside for transparency. Confidence: standard errors
 of ``a`` and ``tau``, the relative residual increase at the neighbouring integer delays, and
 an excitation measure. A bag without excitation (no steps) is refused with
-:class:`NoExcitationError`.
+:class:`NoExcitationError`. The command ends with the verdict of
+:mod:`~drift_observer.tools.fit_verdict` (residual, uncertainty, edges of the search ranges,
+excitation, what to do).
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ import argparse
 
 from ..errors import InputError
 from ..io.params_file import base_params, with_fit
+from .fit_verdict import NULL_REASONS as VERDICT_NULLS
+from .fit_verdict import SearchRange, judge
 from .grid import load_samples
 from .identify_fit import (
     A_MAX,
@@ -98,6 +102,8 @@ NULL_REASONS = {
     "delay_contrast": "unbounded: the fit's residual is zero (noise-free data) or no "
                       "neighbouring delay was scanned",
     "excitation_snr": "unbounded: the fit's residual is zero (noise-free data)",
+    "tau_stderr": VERDICT_NULLS["tau_stderr"],
+    **{f"verdict.{k}": v for k, v in VERDICT_NULLS.items()},
 }
 
 
@@ -121,8 +127,10 @@ def run(args: argparse.Namespace) -> int:
         params = with_fit(base, res.a, res.tau, scan)
     except InputError as exc:
         raise InputError(f"{args.input}: the fit is not a valid parameter set: {exc}") from None
-    payload = {**res.as_dict(), "input": str(args.input)}
-    emit_report(args, payload, format_report(res), params, node_only, NULL_REASONS)
+    verdict = judge(res, data.grid.model, SearchRange(0.0, A_MAX, scan), args.drift_window)
+    payload = {**res.as_dict(), "input": str(args.input), "verdict": verdict.as_dict()}
+    text = "\n".join([format_report(res), *verdict.lines()])
+    emit_report(args, payload, text, params, node_only, NULL_REASONS)
     return 0
 
 
