@@ -77,7 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", choices=("eudc", "soi-steps"), default="eudc")
     parser.add_argument("--duration", type=float, default=240.0, help="bench seconds")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--rate", type=float, default=4.0,
+    # play keeps a clock lead between a clock update and each message: at most ~330 distinct
+    # stamps a second (docs/tools.md); the bench's 110 a second of bag allow about 3x.
+    parser.add_argument("--rate", type=float, default=2.5,
                         help="playback speed-up of the live run (default %(default)s)")
     parser.add_argument("--offline-only", action="store_true",
                         help="skip the live ROS part (no DDS, no live/)")

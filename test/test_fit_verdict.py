@@ -63,17 +63,17 @@ def test_the_json_has_the_verdict(bench: Path, capsys: pytest.CaptureFixture[str
 
 def test_a_delay_at_the_edge_of_the_scan_says_raise_max_delay(
         bench: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """The bench's delay is 0.75 s: a scan up to 0.5 s (and the sub-sample blend one step
-    beyond) ends at its edge."""
+    """The bench's delay is 0.75 s: a continuous-delay fit searched up to 0.5 s ends at its
+    edge."""
     assert main(["identify", str(bench), "--max-delay", "0.5"]) == 0
     out = capsys.readouterr().out
     assert "verdict         check the findings below" in out
-    assert "  search range  tau = 0.6 s at the upper edge (0.6 s)" in out
+    assert "  search range  tau = 0.5 s at the upper edge (0.5 s)" in out
     assert "what to do    tau at its upper edge: the delay may be longer; raise --max-delay " \
-           "(e.g. to 1.2 s)" in out
+           "(e.g. to 1 s)" in out
     assert main(["identify", str(bench), "--max-delay", "0.5", "--json"]) == 0
     v = json.loads(capsys.readouterr().out)["verdict"]
-    assert v["status"] == "check" and v["at_edge"] == ["tau = 0.6 s at the upper edge (0.6 s)"]
+    assert v["status"] == "check" and v["at_edge"] == ["tau = 0.5 s at the upper edge (0.5 s)"]
 
 
 def test_a_whole_step_fit_has_no_tau_uncertainty(bench: Path,

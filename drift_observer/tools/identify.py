@@ -23,6 +23,7 @@ excitation, what to do).
 from __future__ import annotations
 
 import argparse
+import math
 
 from ..errors import InputError
 from ..io.params_file import base_params, with_fit
@@ -140,8 +141,10 @@ def format_report(res: Identification) -> str:
     lines = [
         f"a               {res.a:.4f}  (+- {res.a_stderr:.2g}; time constant "
         f"{res.time_constant:.3f} s at {p:g} s steps)",
-        f"tau             {res.tau:.3f} s  (+- {res.tau_stderr:.2g}; {res.tau / p:.2f} steps; "
-        f"node uses {res.delay_steps} steps = {res.delay_steps * p:.3f} s)",
+        f"tau             {res.tau:.3f} s  ("
+        + ("whole steps" if math.isnan(res.tau_stderr) else f"+- {res.tau_stderr:.2g} s")
+        + f"; {res.tau / p:.2f} steps; node uses {res.delay_steps} steps = "
+        f"{res.delay_steps * p:.3f} s)",
         f"integer fit     d = {res.integer_fit.delay_steps}, a = {res.integer_fit.a:.4f}",
         f"fit             R2 = {res.r2:.4f} (of the non-drift variation), residual "
         f"{res.residual_rms:.3g} ppm RMS over {res.n_samples} samples",

@@ -48,6 +48,7 @@ from ..core.estimator import tau_to_steps
 from ..core.params import Params
 from ..core.units import FloatArray, Int64Array
 from ..errors import InputError
+from .fit_verdict import count_steps
 from .grid import SampleData
 from .numerics import overflow_refused
 
@@ -212,18 +213,6 @@ def _hat_basis(t: FloatArray, spacing: float) -> sparse.csr_matrix:
     used = np.flatnonzero(np.asarray(abs(basis).sum(axis=0)).ravel() > 0)
     out: sparse.csr_matrix = basis[:, used].tocsr()
     return out
-
-
-def _count_steps(m: FloatArray) -> int:
-    """Step-like jumps: one-sample changes far above the signal's typical change."""
-    dm = np.abs(np.diff(m))
-    dm = dm[np.isfinite(dm)]
-    if dm.size == 0:
-        return 0
-    span = float(np.ptp(m[np.isfinite(m)]))
-    thresh = max(8.0 * 1.4826 * float(np.median(dm)), 0.05 * span, 1e-9 * (1.0 + span))
-    big = dm > thresh
-    return int(np.count_nonzero(big[1:] & ~big[:-1]) + int(big[0])) if big.any() else 0
 
 
 class _Projector:
@@ -642,12 +631,13 @@ def identify_arrays(
         scan, int_best, a, tau_steps = _fit(prob, subsample)
         q = _quality(prob, a, tau_steps)
     tau = tau_steps * sample_period
-    steps = _count_steps(_held(m))
+    steps = count_steps(_held(m))
     _require_identified(a, q, tau, steps)
     return Identification(
         a=a, tau=tau, delay_steps=tau_to_steps(tau, sample_period),
         sample_period=float(sample_period), r2=q.r2, residual_rms=q.residual_rms,
-        a_stderr=q.a_stderr, tau_stderr=q.tau_steps_stderr * sample_period,
+        a_stderr=q.a_stderr,
+        tau_stderr=q.tau_steps_stderr * sample_period if subsample else math.nan,
         delay_contrast=_delay_contrast(scan, int_best), excitation_snr=q.excitation_snr,
         steps_detected=steps, n_samples=int(prob.y.size), drift_window=float(drift_window),
         op_nodes=0 if op is None else int(op.shape[1]), integer_fit=int_best, scan=tuple(scan))
