@@ -142,3 +142,13 @@ def test_a_refused_replacement_reads_the_same_everywhere() -> None:
     said = _offenders(r"exists already", {"io/live_bag.py"})
     assert len(said) >= 4
     assert [s for s in said if "exists already (not replaced without --force)" not in s] == []
+
+
+def test_the_product_cites_no_design_file() -> None:
+    """Users do not have the developers' DESIGN.md: the package and its docs cite the paper,
+    the docs pages, or nothing."""
+    docs = PKG.parent / "docs"
+    texts = {**_sources(), **{f"docs/{p.name}": p.read_text(encoding="utf-8")
+                              for p in sorted(docs.glob("*.md"))},
+             "README.md": (PKG.parent / "README.md").read_text(encoding="utf-8")}
+    assert [name for name, text in texts.items() if "DESIGN" in text] == []

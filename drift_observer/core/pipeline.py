@@ -15,7 +15,7 @@
   of the prediction the map cannot give) and the operating point sampled at step ``k``; the
   map's value at that point is kept for the estimates until the next step.
 
-Sensor samples (DESIGN §12): each step gets the samples stamped in its interval
+Sensor samples (docs/mathematics.md): each step gets the samples stamped in its interval
 ``((k-1) period, k period]``; while ``P`` is at the steady state, a step with exactly one
 sample on its grid time is the steady-state step of §2 (vectorised over a batch, bit for bit
 today's filter), and any other step is an event step of
@@ -213,7 +213,7 @@ class StepPipeline:
         sample_period: float = 0.1,
     ) -> None:
         self.observer = observer
-        #: ``P`` of the per-sample filter between steps (DESIGN §12).
+        #: ``P`` of the per-sample filter between steps (docs/mathematics.md).
         self.covariance = SampleCovariance(observer.a, observer.noise_ratio,
                                            round(sample_period * NS_PER_S))
         self.drift_std = DriftStd(observer.a, observer.noise_ratio, drift_std_window)
@@ -320,7 +320,7 @@ class StepPipeline:
     ) -> StepBatch:
         """Run the sampled steps (NaN = no value; see the module docstring).
 
-        ``samples``: the steps' sensor samples at their own times (DESIGN §12, what
+        ``samples``: the steps' sensor samples at their own times (docs/mathematics.md, what
         :meth:`Sampler.advance` gives); None: ``sensor`` holds them, one per step with a finite
         value, stamped on its grid time. ``snapshot_ns``: with the map, times (within this
         batch's steps) at which to take the map as it is after every step at or before them
@@ -368,7 +368,7 @@ class StepPipeline:
     ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray | None, FloatArray, FloatArray]:
         """The steps, each on the steady-state path (:meth:`_filter_steady`) while ``P`` is at
         the steady state and the step has exactly one sample, on its grid time, and else as
-        an event step (:meth:`_event_step`, DESIGN §12). Returns what
+        an event step (:meth:`_event_step`, docs/mathematics.md). Returns what
         :meth:`_filter_steady` does, and the sensor value of each step (its last sample; NaN:
         none) for the map learner."""
         n = model.size
@@ -414,7 +414,7 @@ class StepPipeline:
     def _event_step(
         self, t_k: int, model: float, times: list[int], values: list[float]
     ) -> tuple[float, float, bool, float] | None:
-        """One step with its samples at their own times (DESIGN §12): the observer's
+        """One step with its samples at their own times (docs/mathematics.md): the observer's
         delay line gives ``u_k`` (its step without a sample), then
         :meth:`SampleCovariance.step` the state. Returns ``(θ̂, aligned, updated, u_k)``, or
         None for a step whose state was not finite (dropped, as in :meth:`_filter_steady`)."""
@@ -423,7 +423,7 @@ class StepPipeline:
             raise TypeError("off-grid sensor samples need an EventObserver")
         if obs.initialized:
             theta, xf = obs.state
-        else:  # start-up (DESIGN §3): x_f from the step's first sample, else m + θ̂
+        else:  # start-up (docs/mathematics.md): x_f from the step's first sample, else m + θ̂
             theta = obs.drift
             xf = values[0] if values else model + theta
         rejected = obs.rejected_steps

@@ -53,7 +53,7 @@ class SampledSteps(NamedTuple):
     at most ``sensor_timeout`` old: what says whether the sensor is silent); ``samples`` are
     the valid sensor samples of the steps, each in the step whose interval
     ``((k-1) period, k period]`` holds it, which the filter uses once at their own time
-    (DESIGN §12)."""
+    (docs/mathematics.md)."""
 
     t_ns: npt.NDArray[np.int64]
     model: npt.NDArray[np.float64]

@@ -1,4 +1,5 @@
-"""Sensor samples at their own time (DESIGN §12): the per-sample Kalman update between grid steps.
+"""Sensor samples at their own time: the per-sample Kalman update between grid steps
+(docs/mathematics.md).
 
 The paper's model (eq. 1-4) is the sampled form of a first-order sensor lag with time constant
 ``T = -sample_period / ln a`` (``a = 0``: no lag) driven by the delayed model plus the drift.

@@ -217,7 +217,7 @@ class LiveObserver:
     def on_model(self, now_ns: int, value: float) -> float | None:
         """A model message received at ``now_ns``; returns the causal estimate ``m + θ̂``
         after every step ``t_k < now_ns``: those not run yet (the step timer fires a little
-        after ``t_k``) run first, their outputs come with the next :meth:`tick` (DESIGN §12;
+        after ``t_k``) run first, their outputs come with the next :meth:`tick` (mathematics.md;
         a stamp exactly on a grid time: :class:`ArrivalOrder`).
 
         A value that is no sample (non-finite, or outside ``valid_range``) is counted as
@@ -591,7 +591,7 @@ class ArrivalOrder:
 
     A model message stamped exactly on a grid time ``t_k`` gets its estimate once step ``k``
     has run (a clock value past ``t_k`` arrived), with every input of ``t_k`` whatever their
-    order of arrival: replay's θ̂ₖ|ₖ (DESIGN §12, a tie counts as before).
+    order of arrival: replay's θ̂ₖ|ₖ (docs/mathematics.md, a tie counts as before).
 
     Inputs that arrive before the first clock value are not sampled (the estimate of a valid
     model value is still returned). Clock values must be valid (:class:`ClockMonitor`).

@@ -1,6 +1,6 @@
 """``drift-observer fleet IN... OUT``: every recording of a department through replay, on Dask.
 
-DESIGN §10. The client walks the inputs (recordings of every format, folders searched
+docs/fleet.md. The client walks the inputs (recordings of every format, folders searched
 recursively), makes one task per recording (with ``--drift-map --group-by folder``: one task
 per folder, its recordings replayed in start-time order with the map carried from one to the
 next, as ``replay --map-out`` then ``--map-in``) and hands them to a Dask cluster: a
@@ -120,7 +120,7 @@ def run_fleet(
     *,
     progress: TextIO | None = None,
 ) -> FleetSummary:
-    """Replay every recording of ``inputs`` on Dask into ``out`` (DESIGN §10).
+    """Replay every recording of ``inputs`` on Dask into ``out`` (docs/fleet.md).
 
     Args:
         inputs: recordings (bags, ``.mcap``, MDF, CSV) and folders (searched recursively).

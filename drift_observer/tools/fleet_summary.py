@@ -42,7 +42,7 @@ __all__ = [
     "read_summary",
 ]
 
-#: The columns of ``summary.csv`` (and the keys of each row of ``summary.json``), DESIGN §10.
+#: The columns of ``summary.csv`` (and the keys of each row of ``summary.json``), docs/fleet.md.
 COLUMNS: tuple[str, ...] = (
     "recording", "group", "format", "status", "reason", "start", "duration_s",
     "model_msgs", "sensor_msgs", "rejected_model", "rejected_sensor",

@@ -4,7 +4,7 @@ Bag messages are put on the grid by :class:`~drift_observer.core.sampling.Sample
 as the live node and ``replay`` do (grid times are integer multiples of the sample period,
 zero-order hold, input timeouts, invalid samples dropped), so the parameters fitted on it are
 the ones the filter sees: :func:`load_grid` holds the sensor on the grid,
-:func:`load_samples` keeps every valid sensor sample at its own log time (DESIGN §12, the
+:func:`load_samples` keeps every valid sensor sample at its own log time (docs/mathematics.md, the
 samples the per-sample filter of replay uses) with the operating point held on the grid.
 ROS-free.
 """
@@ -141,7 +141,7 @@ def load_grid(
 
 @dataclass(frozen=True)
 class SampleData:
-    """A recording as the per-sample fits read it (DESIGN §12).
+    """A recording as the per-sample fits read it (docs/mathematics.md).
 
     ``grid``: the model (and the held sensor, the truth) on the step grid, as
     :func:`load_grid`; ``samples``: every valid sensor sample at its own log time (ns), with

@@ -1,7 +1,7 @@
 """``drift-observer identify``: fit the sensor's pole ``a`` and pure delay ``tau`` from a bag.
 
 The command line around the per-sample fit of :mod:`drift_observer.tools.identify_fit`
-(issue 25 §2-§3, DESIGN §12), which owns the fit, its thresholds and exceptions and the
+(issue 25 §2-§3, docs/mathematics.md), which owns the fit, its thresholds and exceptions and the
 :class:`Identification` it returns (re-exported here). The sensor model is the paper's, eq.
 (1)-(2), evaluated at every sensor sample's own log time (:func:`~drift_observer.tools.grid.
 load_samples`: the model on the step grid, the samples at their own times, so a 1 Hz or

@@ -1,12 +1,12 @@
 """The fit core of ``drift-observer identify``: ``a`` and ``tau`` on the per-sample model.
 
-Owns the per-sample output-error fit (issue 25 §2-§3, DESIGN §12: ``identify`` and ``tune`` fit
+Owns the per-sample output-error fit (issue 25, docs/mathematics.md: ``identify`` and ``tune`` fit
 on the same per-sample filter), its refusal thresholds and exceptions, and its result
 (:class:`Identification`); :mod:`drift_observer.tools.identify` is the command line around it
 and re-exports these names. The sensor model is the paper's, eq. (1)-(2), evaluated exactly at
-each sample's own time as DESIGN §12 prescribes:
+each sample's own time as docs/mathematics.md prescribes:
 
-* **Input** (DESIGN §2, §12): the model ``m`` held backward, ``m(t) = m_k`` on
+* **Input** (docs/mathematics.md): the model ``m`` held backward, ``m(t) = m_k`` on
   ``((k-1)·P, k·P]``, delayed by a *continuous* ``tau = (d + phi)·P`` (``0 <= phi < 1``). Over
   ``((k-1)·P, k·P]`` the sensor then sees ``m_{k-d-1}`` for the first ``phi·P`` and
   ``m_{k-d}`` after it: an exact sub-step split, not a blend.
@@ -18,7 +18,7 @@ each sample's own time as DESIGN §12 prescribes:
 * **Drift** seen by the sensor: a slowly varying global term, piecewise linear in time with
   knots every ``drift_window`` seconds (not lagged: it varies much slower than ``T + tau``),
   plus, when the operating point is given, an operating-point term ``w(n, m_f)·g`` with the
-  bilinear weights ``w`` of the drift map's grid (DESIGN §8, ``drift_map.speed_breakpoints`` x
+  bilinear weights ``w`` of the drift map's grid (drift-map.md, ``drift_map.speed_breakpoints`` x
   ``fuel_breakpoints``), passed through the same delay and lag as the model (it is part of
   the NOx the sensor sees), with a small ridge penalty ``op_ridge·n_samples·|g|^2`` so that
   nodes the engine does not visit stay 0.
@@ -168,7 +168,7 @@ class Identification:
 def op_weights(speed: npt.ArrayLike, fuel_mass: npt.ArrayLike,
                speed_breakpoints: tuple[float, ...] = DEFAULT_SPEED_BREAKPOINTS,
                fuel_breakpoints: tuple[float, ...] = DEFAULT_FUEL_BREAKPOINTS) -> FloatArray:
-    """``(n, ns*nf)`` bilinear weights of the drift map's nodes (speed-major; DESIGN §8),
+    """``(n, ns*nf)`` bilinear weights of the drift map's nodes (speed-major; docs/drift-map.md),
     clamped at the grid's edges."""
     def axis(x: FloatArray, bp: tuple[float, ...]) -> tuple[Int64Array, FloatArray]:
         b = np.asarray(bp, dtype=np.float64)
@@ -600,7 +600,7 @@ def identify_arrays(
     op_ridge: float = OP_RIDGE,
 ) -> Identification:
     """Fit ``a`` and ``tau`` of the sensor model (eq. 1-2) at every sample's own time
-    (DESIGN §12), with a drift that may depend on the operating point (DESIGN §8).
+    (docs/mathematics.md), with a drift that may depend on the operating point (docs/drift-map.md).
 
     Args:
         model: model value at each step ``k`` (time ``k·sample_period``; NaN = no value, held

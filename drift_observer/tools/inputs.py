@@ -1,4 +1,4 @@
-"""The one input path of every tool that reads a recording (DESIGN §9, last paragraph).
+"""The one input path of every tool that reads a recording (docs/recordings.md, last paragraph).
 
 ``replay``, ``identify``, ``tune``, ``plot`` and ``export`` take as IN a rosbag2 bag (a
 directory), a bare ``.mcap``, an MDF4/MDF3 file or a CSV file, with the same options:

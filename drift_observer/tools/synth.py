@@ -15,7 +15,7 @@ Signals (all std_msgs/Float64, topics relative like the node's):
 
 Scenarios: ``soi-steps`` (the paper's Fig. 7: start-of-injection steps at constant speed and
 load, NOx jumping instantly), ``eudc`` (Fig. 8: the NEDC extra-urban driving cycle's speed
-profile through a simple vehicle/engine model to a plausible NOx) and ``op-map`` (DESIGN §8:
+profile through a simple vehicle/engine model to a plausible NOx) and ``op-map`` (docs/drift-map.md:
 dwells at the drift map's grid points with ramps between them, a drift that depends on the
 operating point plus slow ageing; the true map in custom_data, see
 :mod:`drift_observer.tools.synth_opmap`). Timestamps carry jitter. The

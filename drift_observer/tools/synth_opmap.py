@@ -1,4 +1,4 @@
-r"""The ``op-map`` synthetic bench (DESIGN §8): an operating-point-dependent drift.
+r"""The ``op-map`` synthetic bench (docs/drift-map.md): an operating-point-dependent drift.
 
 The engine dwells at operating points of the map grid (speed ``n`` × fuel mass ``m_f``) with
 linear ramps between them; the drift the model carries depends on the operating point, plus a

@@ -1,4 +1,4 @@
-"""``synth``'s sensor at its own log times (``sensor_timing = "events"``, DESIGN §12).
+"""``synth``'s sensor at its own log times (``sensor_timing = "events"``, docs/mathematics.md).
 
 The paper's sensor model exactly, as the per-sample filter
 (:mod:`drift_observer.core.sensor_events`) sees it: over the grid interval

@@ -1,7 +1,7 @@
 """``drift-observer tune``: choose the noise ratio ``rho = sigma_w^2 / sigma_v^2`` from data.
 
 Innovation likelihood (no truth needed), on the per-sample filter replay and the node run
-(DESIGN §12, :mod:`~drift_observer.tools.tune_filter`): every sensor sample updates the state
+(mathematics.md, :mod:`~drift_observer.tools.tune_filter`): every sensor sample updates the state
 once, at its own time, with the exact time-varying gain of the 2x2 Riccati recursion. Under
 the model (eq. 1-4) its innovations ``e_j = y_j - x_f^-(t_j)`` are independent with variance
 ``S_j sigma_v^2`` (``S_j = P22^- + 1``, ``P`` in units of ``sigma_v^2``; on a sensor sampled on
@@ -169,7 +169,7 @@ class _NoiseRatioCurve:
 
     The likelihood uses the filter with the delay ``lik_delay`` (steps, possibly fractional:
     :mod:`~drift_observer.tools.tune_filter`); the truth RMSE uses the node's filter, the
-    integer delay ``d``. Both are the per-sample filter of DESIGN §12.
+    integer delay ``d``. Both are the per-sample filter of docs/mathematics.md.
     """
 
     def __init__(self, inp: SampleInputs, raw_model: FloatArray, truth: FloatArray | None,
@@ -434,7 +434,7 @@ def tune_arrays(
     delay: float | None = None,
     sample_times: npt.ArrayLike | None = None,
 ) -> TuneResult:
-    """Choose ``rho`` by the innovation likelihood of the per-sample filter (DESIGN §12; and
+    """Choose ``rho`` by the innovation likelihood of the per-sample filter (mathematics.md; and
     against ``truth`` if given).
 
     Args:

@@ -1,4 +1,5 @@
-"""The per-sample filter ``tune`` scores (DESIGN §12): θ̂ at every step, every sample's innovation.
+"""The per-sample filter ``tune`` scores (docs/mathematics.md): θ̂ at every step, every
+sample's innovation.
 
 Owns one run of the per-sample Kalman filter over a recording for one noise ratio, keeping what
 the innovation likelihood of :mod:`drift_observer.tools.tune` needs. The filter is the one
@@ -15,7 +16,7 @@ events and the time-varying gain of the 2x2 Riccati recursion (eq. 6 over the in
   variance of eq. (5)-(6).
 
 Delay: ``tau = (d + phi)·P`` steps. With ``phi = 0`` the input over step ``k`` is
-``u_k = m_{k-d}`` (DESIGN §2, §12), the node's filter exactly. A fractional delay (what
+``u_k = m_{k-d}`` (docs/mathematics.md), the node's filter exactly. A fractional delay (what
 ``identify`` fits, so that the node's rounding of ``tau`` to whole steps is not mistaken for
 drift) feeds ``m_{k-d-1}`` for the first ``phi·P`` of the interval and ``m_{k-d}`` after it:
 the held model delayed by a continuous ``tau``, the model of
@@ -79,7 +80,7 @@ def run_filter(inp: SampleInputs, a: float, noise_ratio: float, delay: float,
     e_out = np.empty(len(values))
     s_out = np.empty(len(values))
     theta = float(theta0)
-    # Start-up as the node's (DESIGN §3): x_f from the first step's first sample, else m + θ̂.
+    # Start-up as the node's (mathematics.md): x_f from the first step's first sample, else m + θ̂.
     xf = values[0] if values and bounds[1] > 0 else m[0] + theta
     for k in range(n):
         u_new = m[k - d] if k >= d else m[0]
