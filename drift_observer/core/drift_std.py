@@ -75,8 +75,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Mapping
-from typing import Any
+from collections.abc import Mapping, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -90,7 +90,7 @@ from .steady_state import (
 )
 from .units import FloatArray, Int64Array
 
-__all__ = ["DEFAULT_WINDOW", "LAGS", "DriftStd", "als_weights", "validate_window"]
+__all__ = ["DEFAULT_WINDOW", "LAGS", "DriftStd", "StepEvent", "als_weights", "validate_window"]
 
 #: Number of innovation lags ``L`` fitted (lags 0..L).
 LAGS = 20
@@ -98,6 +98,15 @@ LAGS = 20
 DEFAULT_WINDOW = 1000
 # The excess variance of a gap is dropped once below this share of the steady variance.
 _EXCESS_TINY = 1e-12
+
+
+class StepEvent(NamedTuple):
+    """What the per-sample filter did in an event step (module docstring, "Event steps")."""
+
+    #: ``e² / S`` of each of the step's updates (``S = P22⁻ + 1``, σv² = 1), in time order.
+    z2: tuple[float, ...]
+    #: The filter's own ``P[0, 0]`` at the end of the step (σv² = 1).
+    p00: float
 
 
 def validate_window(window: object) -> int:
@@ -183,6 +192,7 @@ class DriftStd:
         self._warm = (min(self._window, math.ceil(math.log(0.01) / math.log(lam)))
                       if 0.0 < lam < 1.0 else 0)
         self._p1 = float(steady_state_covariance(self._a, self._rho)[0, 0])
+        self._s_ss = 1.0 / (1.0 - self._k2)  # S of a steady-state update: e² (1 - k2) = e² / S
         self._alpha = 1.0 / self._window
         self._min = max(LAGS + 1, self._window // 5)
 
@@ -282,11 +292,16 @@ class DriftStd:
 
     # ----------------------------------------------------------------- per step
 
-    def step(self, theta_before: float, theta_after: float, updated: bool) -> float:
-        """One filter step: θ̂ before and after it, and whether the sensor updated it.
+    def step(self, theta_before: float, theta_after: float, updated: bool,
+             event: StepEvent | None = None) -> float:
+        """One filter step: θ̂ before and after it, and whether the sensor updated it;
+        ``event``: what the per-sample filter did, for a step off the steady-state path
+        (module docstring, "Event steps"; θ̂ before and after are then not used).
 
         Returns the standard deviation of θ̂ after the step (also :attr:`value`).
         """
+        if event is not None:
+            return self._event_step(event)
         beta = 1.0 - self._alpha
         if updated:
             e = (theta_after - theta_before) / self._k1
@@ -320,16 +335,56 @@ class DriftStd:
         self._value = math.sqrt(var + self._excess) if var == var else math.nan
         return self._value
 
+    def _event_step(self, event: StepEvent) -> float:
+        """An event step: each update's ``e² / S`` joins the σ̂v² mean (as the steady-state
+        ``e² (1 - k2)``), the innovation sequence breaks, and the variance is the filter's own
+        ``P00`` scaled by the estimate's steady variance per ``p1`` (module docstring)."""
+        alpha, beta = self._alpha, 1.0 - self._alpha
+        self._run = 0
+        self._hist.clear()
+        s_ss = self._s_ss
+        for z in event.z2:
+            self._num_s = beta * self._num_s + alpha * (z * s_ss)
+            self._den_s = beta * self._den_s + alpha
+            self._updates += 1
+        self._excess = 0.0
+        var = self._var_ss()
+        self._value = math.sqrt(event.p00 / self._p1 * var) if var == var else math.nan
+        return self._value
+
     # ----------------------------------------------------------------- vectorised
 
     def run(
-        self, theta_before: float, theta: FloatArray, updated: npt.NDArray[np.bool_]
+        self, theta_before: float, theta: FloatArray, updated: npt.NDArray[np.bool_],
+        events: Sequence[StepEvent | None] | None = None,
     ) -> FloatArray:
         """Vectorised :meth:`step` over consecutive steps: ``theta`` is θ̂ after each step,
-        ``theta_before`` θ̂ before the first one, ``updated`` whether the sensor updated it.
+        ``theta_before`` θ̂ before the first one, ``updated`` whether the sensor updated it,
+        ``events`` (None: none) each step's ``event`` of :meth:`step`.
 
         Returns the standard deviation after each step; the state ends as the loop leaves it.
         """
+        ev = [] if events is None else [i for i, e in enumerate(events) if e is not None]
+        if not ev:
+            return self._run_plain(theta_before, theta, updated)
+        assert events is not None
+        out = np.empty(theta.size)
+        i = 0
+        for j in [*ev, theta.size]:
+            if j > i:
+                th0 = theta_before if i == 0 else float(theta[i - 1])
+                out[i:j] = self._run_plain(th0, theta[i:j], updated[i:j])
+            if j < theta.size:
+                event = events[j]
+                assert event is not None
+                out[j] = self._event_step(event)
+            i = j + 1
+        return out
+
+    def _run_plain(
+        self, theta_before: float, theta: FloatArray, updated: npt.NDArray[np.bool_]
+    ) -> FloatArray:
+        """:meth:`run` without event steps."""
         n = theta.size
         if n == 0:
             return np.empty(0)

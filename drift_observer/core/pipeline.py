@@ -60,7 +60,7 @@ from .drift_map import (
     MapLearner,
     MapSettings,
 )
-from .drift_std import DEFAULT_WINDOW, DriftStd
+from .drift_std import DEFAULT_WINDOW, DriftStd, StepEvent
 from .estimator import DriftObserver
 from .params import Params
 from .sensor_events import EventObserver, SampleCovariance, SensorSamples
@@ -342,16 +342,18 @@ class StepPipeline:
             return StepBatch(t_ns, e, e, e, e, theta0, map0)
         if self.hold:
             samples = SensorSamples(samples.t_ns[:0], samples.values[:0], samples.step[:0])
-        drift, aligned, updated, kept, u, y = self._filter(t_ns, model, samples)
+        drift, aligned, updated, kept, u, y, events = self._filter(t_ns, model, samples)
         if kept is not None:  # steps whose result was not finite: dropped (not published)
             t_ns, drift, aligned, updated = t_ns[kept], drift[kept], aligned[kept], updated[kept]
             u, y = u[kept], y[kept]
+            if events is not None:
+                events = [e for e, k in zip(events, kept.tolist()) if k]
             speed = None if speed is None else speed[kept]
             fuel = None if fuel is None else fuel[kept]
             if t_ns.size == 0:
                 e = np.empty(0)
                 return StepBatch(t_ns, e, e, e, e, theta0, map0)
-        std = self.drift_std.run(theta0, drift, updated)
+        std = self.drift_std.run(theta0, drift, updated, events)
         n = t_ns.size
         snaps: list[MapSnapshot] = []
         if self.learner is None:
@@ -365,18 +367,20 @@ class StepPipeline:
 
     def _filter(
         self, t_ns: Int64Array, model: FloatArray, samples: SensorSamples
-    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray | None, FloatArray, FloatArray]:
+    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray | None, FloatArray, FloatArray,
+               list[StepEvent | None] | None]:
         """The steps, each on the steady-state path (:meth:`_filter_steady`) while ``P`` is at
         the steady state and the step has exactly one sample, on its grid time, and else as
         an event step (:meth:`_event_step`, docs/mathematics.md). Returns what
         :meth:`_filter_steady` does, and the sensor value of each step (its last sample; NaN:
-        none) for the map learner."""
+        none) for the map learner, and each step's :class:`StepEvent` for ``drift_std`` (None:
+        a steady-state step; None for all: only such steps)."""
         n = model.size
         if n == 1 and self.covariance.steady:  # the node's tick: one step
             st = samples.t_ns.tolist()
             if len(st) == 1 and st[0] == int(t_ns[0]):
                 d, al, up, kept, u = self._filter_steady(model, samples.values)
-                return d, al, up, kept, u, samples.values
+                return d, al, up, kept, u, samples.values, None
         count = np.bincount(samples.step, minlength=n)
         y = np.full(n, np.nan)
         y[samples.step] = samples.values  # the last sample of each step
@@ -385,9 +389,10 @@ class StepPipeline:
         simple[samples.step[~on_grid]] = False
         if self.covariance.steady and bool(simple.all()):  # today's path, bit for bit
             d, al, up, kept, u = self._filter_steady(model, y)
-            return d, al, up, kept, u, y
+            return d, al, up, kept, u, y, None
         drift, aligned, u = np.empty(n), np.empty(n), np.empty(n)
         updated, kept_all = np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
+        events: list[StepEvent | None] = [None] * n
         bounds = np.searchsorted(samples.step, np.arange(n + 1), side="left").tolist()
         not_simple = np.flatnonzero(~simple)
         times, values = samples.t_ns.tolist(), samples.values.tolist()
@@ -407,17 +412,18 @@ class StepPipeline:
             if res is None:
                 kept_all[i] = False
             else:
-                drift[i], aligned[i], updated[i], u[i] = res
+                drift[i], aligned[i], updated[i], u[i], events[i] = res
             i += 1
-        return drift, aligned, updated, None if bool(kept_all.all()) else kept_all, u, y
+        kept_or_none = None if bool(kept_all.all()) else kept_all
+        return drift, aligned, updated, kept_or_none, u, y, events
 
     def _event_step(
         self, t_k: int, model: float, times: list[int], values: list[float]
-    ) -> tuple[float, float, bool, float] | None:
+    ) -> tuple[float, float, bool, float, StepEvent] | None:
         """One step with its samples at their own times (docs/mathematics.md): the observer's
         delay line gives ``u_k`` (its step without a sample), then
-        :meth:`SampleCovariance.step` the state. Returns ``(θ̂, aligned, updated, u_k)``, or
-        None for a step whose state was not finite (dropped, as in :meth:`_filter_steady`)."""
+        :meth:`SampleCovariance.step` the state. Returns ``(θ̂, aligned, updated, u_k, what
+        the filter did for drift_std)``, or None for a step whose state was not finite (dropped, as in :meth:`_filter_steady`)."""
         obs = self.observer
         if not isinstance(obs, EventObserver):
             raise TypeError("off-grid sensor samples need an EventObserver")
@@ -429,7 +435,7 @@ class StepPipeline:
         rejected = obs.rejected_steps
         predicted = obs.step(model, None)
         if obs.rejected_steps > rejected:  # the observer refused the step: state kept
-            return obs.drift, math.nan, False, math.nan
+            return obs.drift, math.nan, False, math.nan, StepEvent((), self.covariance.p11)
         u = obs.delayed_model
         with np.errstate(over="ignore", invalid="ignore"):
             r = self.covariance.step(theta, xf, u, t_k, times, values, obs.drift_bound)
@@ -441,7 +447,7 @@ class StepPipeline:
             return None
         obs.set_state(r.theta, r.xf, r.updates > 0, r.clamped)
         self._good_drift = r.theta
-        return r.theta, u + r.theta, r.updates > 0, u
+        return r.theta, u + r.theta, r.updates > 0, u, StepEvent(r.z2, r.p11)
 
     def _filter_steady(
         self, model: FloatArray, y: FloatArray
