@@ -103,8 +103,8 @@ _EXCESS_TINY = 1e-12
 class StepEvent(NamedTuple):
     """What the per-sample filter did in an event step (module docstring, "Event steps")."""
 
-    #: ``e² / S`` of each of the step's updates (``S = P22⁻ + 1``, σv² = 1), in time order.
-    z2: tuple[float, ...]
+    #: ``e / sqrt(S)`` of each of the step's updates (``S = P22⁻ + 1``, σv² = 1), in time order.
+    z: tuple[float, ...]
     #: The filter's own ``P[0, 0]`` at the end of the step (σv² = 1).
     p00: float
 
@@ -192,7 +192,8 @@ class DriftStd:
         self._warm = (min(self._window, math.ceil(math.log(0.01) / math.log(lam)))
                       if 0.0 < lam < 1.0 else 0)
         self._p1 = float(steady_state_covariance(self._a, self._rho)[0, 0])
-        self._s_ss = 1.0 / (1.0 - self._k2)  # S of a steady-state update: e² (1 - k2) = e² / S
+        # sqrt(S) of a steady-state update (S = 1 / (1 - k2), σv² = 1): e² (1 - k2) = e² / S
+        self._sqrt_s = math.sqrt(1.0 / (1.0 - self._k2))
         self._alpha = 1.0 / self._window
         self._min = max(LAGS + 1, self._window // 5)
 
@@ -302,27 +303,8 @@ class DriftStd:
         """
         if event is not None:
             return self._event_step(event)
-        beta = 1.0 - self._alpha
         if updated:
-            e = (theta_after - theta_before) / self._k1
-            hist = self._hist
-            hist.append(e)
-            self._run += 1
-            self._updates += 1
-            self._num_s = beta * self._num_s + self._alpha * e * e
-            self._den_s = beta * self._den_s + self._alpha
-            if self._run > LAGS and self._updates > self._warm:
-                zv = zr = 0.0
-                wl, mrl = self._wl, self._mrl
-                for j in range(LAGS + 1):
-                    p = e * hist[LAGS - j]
-                    zv += wl[j] * p
-                    zr += mrl[j] * p
-                self._num_v = beta * self._num_v + self._alpha * zv
-                self._num_r = beta * self._num_r + self._alpha * zr
-                self._den = beta * self._den + self._alpha
-                self._complete += 1
-            self._excess *= self._lam2
+            self._update((theta_after - theta_before) / self._k1)
         else:
             self._run = 0
             self._hist.clear()
@@ -335,18 +317,44 @@ class DriftStd:
         self._value = math.sqrt(var + self._excess) if var == var else math.nan
         return self._value
 
-    def _event_step(self, event: StepEvent) -> float:
-        """An event step: each update's ``e² / S`` joins the σ̂v² mean (as the steady-state
-        ``e² (1 - k2)``), the innovation sequence breaks, and the variance is the filter's own
-        ``P00`` scaled by the estimate's steady variance per ``p1`` (module docstring)."""
+    def _update(self, e: float) -> None:
+        """One innovation ``e`` (steady-state scale) into the sums."""
         alpha, beta = self._alpha, 1.0 - self._alpha
-        self._run = 0
-        self._hist.clear()
-        s_ss = self._s_ss
-        for z in event.z2:
-            self._num_s = beta * self._num_s + alpha * (z * s_ss)
-            self._den_s = beta * self._den_s + alpha
-            self._updates += 1
+        hist = self._hist
+        hist.append(e)
+        self._run += 1
+        self._updates += 1
+        self._num_s = beta * self._num_s + alpha * e * e
+        self._den_s = beta * self._den_s + alpha
+        if self._run > LAGS and self._updates > self._warm:
+            zv = zr = 0.0
+            wl, mrl = self._wl, self._mrl
+            for j in range(LAGS + 1):
+                p = e * hist[LAGS - j]
+                zv += wl[j] * p
+                zr += mrl[j] * p
+            self._num_v = beta * self._num_v + alpha * zv
+            self._num_r = beta * self._num_r + alpha * zr
+            self._den = beta * self._den + alpha
+            self._complete += 1
+        self._excess *= self._lam2
+
+    def _event_step(self, event: StepEvent) -> float:
+        """An event step (module docstring, "Event steps"): a single update continues the
+        innovation sequence with ``e / sqrt(S)`` on the steady-state scale, ``sqrt(S_ss)``;
+        none or several break it (each one's ``e² / S`` joins the σ̂v² mean). The variance is
+        the filter's own ``P00`` times the estimate's steady variance per ``p1``."""
+        if len(event.z) == 1:
+            self._update(event.z[0] * self._sqrt_s)
+        else:
+            alpha, beta = self._alpha, 1.0 - self._alpha
+            self._run = 0
+            self._hist.clear()
+            s_ss = self._sqrt_s * self._sqrt_s
+            for z in event.z:
+                self._num_s = beta * self._num_s + alpha * (z * z * s_ss)
+                self._den_s = beta * self._den_s + alpha
+                self._updates += 1
         self._excess = 0.0
         var = self._var_ss()
         self._value = math.sqrt(event.p00 / self._p1 * var) if var == var else math.nan

@@ -423,7 +423,8 @@ class StepPipeline:
         """One step with its samples at their own times (docs/mathematics.md): the observer's
         delay line gives ``u_k`` (its step without a sample), then
         :meth:`SampleCovariance.step` the state. Returns ``(θ̂, aligned, updated, u_k, what
-        the filter did for drift_std)``, or None for a step whose state was not finite (dropped, as in :meth:`_filter_steady`)."""
+        the filter did for drift_std)``, or None for a step whose state was not finite
+        (dropped, as in :meth:`_filter_steady`)."""
         obs = self.observer
         if not isinstance(obs, EventObserver):
             raise TypeError("off-grid sensor samples need an EventObserver")
@@ -447,7 +448,7 @@ class StepPipeline:
             return None
         obs.set_state(r.theta, r.xf, r.updates > 0, r.clamped)
         self._good_drift = r.theta
-        return r.theta, u + r.theta, r.updates > 0, u, StepEvent(r.z2, r.p11)
+        return r.theta, u + r.theta, r.updates > 0, u, StepEvent(r.z, r.p11)
 
     def _filter_steady(
         self, model: FloatArray, y: FloatArray

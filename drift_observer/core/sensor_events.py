@@ -102,9 +102,9 @@ class EventStep(NamedTuple):
     clamped: int
     #: The value of the step's last sample (NaN: none), what the map learner sees.
     last_value: float
-    #: The normalised squared innovation ``e² / S`` of each update (σv² = 1), what
-    #: :class:`~drift_observer.core.drift_std.DriftStd` estimates σv² from.
-    z2: tuple[float, ...] = ()
+    #: The normalised innovation ``e / sqrt(S)`` of each update (σv² = 1), what
+    #: :class:`~drift_observer.core.drift_std.DriftStd` estimates the noise from.
+    z: tuple[float, ...] = ()
     #: ``P[0, 0]`` at ``t_k`` after the step (σv² = 1): the filter's own variance of θ̂.
     p11: float = math.nan
 
@@ -181,11 +181,11 @@ class SampleCovariance:
         ``t_k``. An update that takes θ̂ beyond ``±bound`` sets it to the bound."""
         t_prev = t_k - self.period_ns
         clamped = 0
-        z2: list[float] = []
+        z: list[float] = []
         for t, y in zip(times, values):
             xf = self.predict(theta, xf, u, t - t_prev)
             e = y - xf
-            z2.append(e * e / (self.p22 + 1.0))
+            z.append(e / math.sqrt(self.p22 + 1.0))
             theta, xf = self.update(theta, xf, y)
             if not abs(theta) <= bound and abs(theta) < math.inf:
                 theta = math.copysign(bound, theta)
@@ -194,7 +194,7 @@ class SampleCovariance:
         xf = self.predict(theta, xf, u, t_k - t_prev)
         self.settle()
         return EventStep(theta, xf, len(times), clamped, values[-1] if values else math.nan,
-                         tuple(z2), self.p11)
+                         tuple(z), self.p11)
 
 
 class EventObserver(DriftObserver):
