@@ -1,0 +1,91 @@
+"""``nox/drift_std`` on event steps (the per-sample filter's own P00 and normalised innovations):
+the grid case unchanged bit for bit, run equal to looping step, and the band's coverage on
+synthetic benches with a jittered 1 Hz sensor and at the default sensor."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drift_observer.cli import main
+from drift_observer.core.drift_std import DriftStd, StepEvent
+from drift_observer.core.pipeline import StepPipeline
+from drift_observer.core.sensor_events import SensorSamples
+from drift_observer.io.bags import read_series
+
+
+def test_grid_recording_keeps_the_steady_state_band_bit_for_bit() -> None:
+    """One sample on every grid time: every step is on the steady-state path, and
+    ``drift_std`` is the innovation estimator of theta-hat's steps alone (today's)."""
+    rng = np.random.default_rng(3)
+    n = 3000
+    t = (np.arange(1, n + 1) * 100_000_000).astype(np.int64)
+    model = 200.0 + 20.0 * np.sin(np.arange(n) / 50.0)
+    sensor = model + 30.0 + rng.normal(0.0, 5.0, n)
+    pipe = StepPipeline.create(a=0.9, delay_steps=3, noise_ratio=0.1)
+    batch = pipe.run_steps(t, model, sensor)
+    ref = DriftStd(0.9, 0.1).run(0.0, batch.drift, np.isfinite(batch.aligned))
+    assert np.isfinite(batch.drift_std[100:]).all()
+    assert np.array_equal(batch.drift_std, ref, equal_nan=True)
+
+
+def test_run_with_events_equals_the_loop() -> None:
+    rng = np.random.default_rng(5)
+    n = 600
+    theta = np.cumsum(rng.normal(0.0, 0.3, n))
+    upd = rng.random(n) > 0.1
+    events: list[StepEvent | None] = [None] * n
+    for i in rng.choice(n, 120, replace=False).tolist():
+        k = int(rng.integers(0, 3))
+        events[i] = StepEvent(tuple(rng.normal(0.0, 1.0, k).tolist()), 0.3 + rng.random())
+    ref = DriftStd(0.9, 0.1, window=200)
+    loop = np.array([ref.step(float(theta[i - 1]) if i else 0.0, float(theta[i]),
+                              bool(upd[i]), events[i]) for i in range(n)])
+    ds = DriftStd(0.9, 0.1, window=200)
+    parts = [ds.run(0.0, theta[:250], upd[:250], events[:250]),
+             ds.run(float(theta[249]), theta[250:], upd[250:], events[250:])]
+    np.testing.assert_allclose(np.concatenate(parts), loop, rtol=1e-9)
+    assert ds.to_dict() == pytest.approx(ref.to_dict(), rel=1e-9)
+
+
+def test_event_steps_use_the_filters_own_p00() -> None:
+    """Before the fit the band of an event step is sqrt(P00 sigma_v^2), sigma_v^2 the mean of
+    e^2 / S; samples off the grid reach the pipeline's event path."""
+    ds = DriftStd(0.9, 1.0)
+    ds.step(0.0, 0.0, False, StepEvent((2.0,), 0.5))
+    assert ds.value == pytest.approx(np.sqrt(0.5 * 4.0))
+    pipe = StepPipeline.create(a=0.9, delay_steps=0, noise_ratio=1.0)
+    t = (np.arange(1, 41) * 100_000_000).astype(np.int64)
+    model = np.full(40, 100.0)
+    ts = t[::10] - 30_000_000  # a 1 Hz sensor, off the grid
+    samples = SensorSamples(ts, np.full(ts.size, 110.0), np.arange(0, 40, 10, dtype=np.int64))
+    batch = pipe.run_steps(t, model, np.full(40, np.nan), samples=samples)
+    std = batch.drift_std
+    assert np.isfinite(std).all()
+    # between samples sigma_v^2 is kept and the filter's P00 grows by rho each step
+    assert (np.diff(std[10:20]) > 0.0).all() and (np.diff(std[20:30]) > 0.0).all()
+
+
+def coverage(tmp_path: Path, extra: list[str]) -> float:
+    bag, out = tmp_path / "in", tmp_path / "out"
+    assert main(["synth", str(bag), "--scenario", "soi-steps", "--seed", "0", *extra]) == 0
+    assert main(["replay", str(bag), str(out), "--metrics-skip", "15"]) == 0
+    td, dr, sd = (read_series(out if n != "true_drift" else bag, f"nox/{n}")
+                  for n in ("true_drift", "drift", "drift_std"))
+    t, i1, i2 = np.intersect1d(dr.t_ns, sd.t_ns, return_indices=True)
+    keep = t >= td.t_ns[0] + 15 * 10**9
+    err = dr.values[i1][keep] - np.interp(t[keep], td.t_ns, td.values)
+    std = sd.values[i2][keep]
+    assert keep.sum() > 500 and np.isfinite(std).all()
+    return float(np.mean(np.abs(err) <= 2.0 * std))
+
+
+@pytest.mark.parametrize("extra", [[], ["--sensor-rate", "1", "--sensor-jitter", "0.03"]])
+def test_coverage_on_synth_benches(tmp_path: Path, extra: list[str]) -> None:
+    """On soi-steps at the default sensor (dropouts) and a jittered 1 Hz one (every step an
+    event step; the band was 6.5x the error with theta-hat's steps / k1), ±2 std covers
+    90-99 % of the steps after 15 s."""
+    cov = coverage(tmp_path, extra)
+    assert 0.9 <= cov <= 0.99, cov
