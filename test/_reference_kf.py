@@ -31,9 +31,13 @@ def steady_posterior(a: float, rho: float) -> np.ndarray:
 
 def reference_filter(step_t: np.ndarray, model: np.ndarray, sample_t: np.ndarray,
                      sample_v: np.ndarray, a: float, rho: float, delay: int, period: int,
-                     theta0: float = 0.0) -> np.ndarray:
+                     theta0: float = 0.0, trace: list | None = None) -> np.ndarray:
     """theta-hat at every step ``step_t`` (ns, consecutive grid times) of model ``model``,
-    from the samples ``(sample_t, sample_v)`` (ns, sorted) at their own times."""
+    from the samples ``(sample_t, sample_v)`` (ns, sorted) at their own times. ``trace``:
+    appended per step with None (P at the steady state and one sample on the grid time) or
+    ``(e / sqrt(S) of each update, P[0, 0] after the step)``; P within 1e-12 (relative) of
+    the steady state is set to it."""
+    P_ss = steady_posterior(a, rho)
     T = -period / np.log(a)
     H = np.array([0.0, 1.0])
     P = steady_posterior(a, rho)
@@ -53,13 +57,20 @@ def reference_filter(step_t: np.ndarray, model: np.ndarray, sample_t: np.ndarray
         u = hist[0]
         t = tk - period
         mine = (sample_t > tk - period) & (sample_t <= tk)
+        steady = bool((P == P_ss).all()) and list(sample_t[mine]) == [tk]
+        zs = []
         for ts, y in zip(sample_t[mine].tolist(), sample_v[mine].tolist()):
             x, P = predict(x, P, ts - t, u)
             S = H @ P @ H + 1.0
+            zs.append(float((y - H @ x) / np.sqrt(S)))
             K = P @ H / S
             x = x + K * (y - H @ x)
             P = P - np.outer(K, K) * S
             t = ts
         x, P = predict(x, P, tk - t, u)
+        if np.all(np.abs(P - P_ss) <= 1e-12 * np.abs(P_ss)):
+            P = P_ss.copy()
+        if trace is not None:
+            trace.append(None if steady else (tuple(zs), float(P[0, 0])))
         out[k] = x[0]
     return out

@@ -11,7 +11,7 @@ import pytest
 from _reference_kf import reference_filter
 
 from drift_observer.core.drift_map import DriftMap, MapLearner
-from drift_observer.core.drift_std import DriftStd
+from drift_observer.core.drift_std import DriftStd, StepEvent
 from drift_observer.core.estimator import DriftObserver
 from drift_observer.core.params import Params
 from drift_observer.core.pipeline import MapOptions, StepPipeline
@@ -47,7 +47,9 @@ def test_steps_equal_a_hand_loop_of_the_parts() -> None:
     valid = np.isfinite(x["model"])
     mv_ = x["model"][valid]
     fin = np.isfinite(x["sensor"]) & valid
-    kf = reference_filter(x["t"][valid], mv_, x["t"][fin], x["sensor"][fin], 0.9, 1.0, 8, P)
+    trace: list = []
+    kf = reference_filter(x["t"][valid], mv_, x["t"][fin], x["sensor"][fin], 0.9, 1.0, 8, P,
+                          trace=trace)
     delayed = np.concatenate((np.full(8, mv_[0]), mv_))[: mv_.size]  # u_k = m_{k-d}, padded
     ds = DriftStd(0.9, 1.0)
     dm = DriftMap(SBP, FBP)
@@ -56,15 +58,16 @@ def test_steps_equal_a_hand_loop_of_the_parts() -> None:
     ref: dict[str, list[float]] = {"t": [], "drift": [], "aligned": [], "std": [], "map": []}
     before = 0.0
     rows = zip(*(x[k][valid].tolist() for k in ("t", "sensor", "speed", "fuel")),
-               kf.tolist(), delayed.tolist())
-    for t, y, s, f, theta, u in rows:
+               kf.tolist(), delayed.tolist(), trace)
+    for t, y, s, f, theta, u, tr in rows:
         updated = y == y
         mv = lr.run(np.array([theta]), np.array([u]),
                     np.array([y if updated else math.nan]), np.array([s]), np.array([f]))[0]
         ref["t"].append(t)
         ref["drift"].append(theta)
         ref["aligned"].append(u + theta)
-        ref["std"].append(ds.step(before, theta, updated))
+        ev = None if tr is None else StepEvent(*tr)  # the filter's own P00 off the steady path
+        ref["std"].append(ds.step(before, theta, updated, ev))
         ref["map"].append(float(mv[0]))
         before = theta
     np.testing.assert_array_equal(got.t_ns, ref["t"])
