@@ -226,7 +226,9 @@ def test_checkpoint_is_json_and_restores_the_map() -> None:
     np.testing.assert_allclose(fresh.learner.map.values, pipe.learner.map.values,
                                equal_nan=True)
     assert fresh.learner.counters == pipe.learner.counters
-    assert fresh.drift_std.value == pytest.approx(pipe.drift_std.value)
+    # the last step may be an event step (P00 a hair above p1); the restored filter's P
+    # starts at the steady state, so its band is the steady one
+    assert fresh.drift_std.value == pytest.approx(pipe.drift_std.value, rel=1e-4)
     other = StepPipeline.from_params(Params(), drift_map=DriftMap((1000.0, 3000.0), FBP))
     with pytest.raises(ValueError, match="grid differs"):
         other.restore_map(doc["drift_map"])
