@@ -57,7 +57,7 @@ def reference_filter(step_t: np.ndarray, model: np.ndarray, sample_t: np.ndarray
         u = hist[0]
         t = tk - period
         mine = (sample_t > tk - period) & (sample_t <= tk)
-        steady = bool((P == P_ss).all()) and list(sample_t[mine]) == [tk]
+        steady = bool((P_ss == P).all()) and list(sample_t[mine]) == [tk]
         zs = []
         for ts, y in zip(sample_t[mine].tolist(), sample_v[mine].tolist()):
             x, P = predict(x, P, ts - t, u)
