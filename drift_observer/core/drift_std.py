@@ -67,6 +67,20 @@ by ``λ²`` per update (``λ`` the spectral radius of ``Ā``)::
 
     var_k = var_ss,k + x_k,    x_k = x_{k-1} + ρ r̂   (no update),   x_k = λ² x_{k-1}  (update)
 
+Event steps. Where the per-sample filter (:mod:`~drift_observer.core.sensor_events`,
+docs/mathematics.md) leaves the steady-state path (a sample off its grid time, several or none
+in a step, P grown by a gap), θ̂ does not move by ``k1 e_k`` and the innovations above are not
+``Δθ̂ / k1``. The pipeline then hands over what the filter did (:class:`StepEvent`): each
+update's normalised innovation ``z = e / sqrt(S)`` (``S = P22⁻ + 1``, σv² units) and the
+filter's own ``P00`` after the step. One update continues the innovation sequence with
+``z · sqrt(S_ss)`` (the innovation it would have had on the steady scale); none or several
+break the sequence (each ``z² S_ss`` joins the ``ê²`` mean, so ``σ̂v²`` keeps learning). The
+variance of an event step is the filter's own ``P00`` scaled as the steady band is:
+``var = P00 · var_ss / p1`` (before the fit that is ``P00 σ̂v²``; after it the fit's mismatch
+factor carries over), and the gap excess is cleared (``P00`` grows over gaps itself). A
+recording with one sample on every grid time never leaves the steady path, so its band is the
+ALS band above bit for bit.
+
 :meth:`DriftStd.step` is the per-step form (the node at 10 Hz); :meth:`DriftStd.run` the
 vectorised one (replay of long bags), equal to looping :meth:`step` to rounding.
 """
