@@ -37,6 +37,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from _topics import (
     MAP_TOPICS,
@@ -330,11 +331,30 @@ def test_a_bag_with_the_old_relative_names_replays_and_plots_the_same(tmp_path: 
         ma = a.messages("/nox/drift_map", "std_msgs/msg/Float64MultiArray")
         mb = b.messages("/nox/drift_map", "std_msgs/msg/Float64MultiArray")
         assert ma and [(t, bytes(m.data)) for t, m in ma] == [(t, bytes(m.data)) for t, m in mb]
-    # A replay output with the old names (as 0.3 wrote it) plots as the new one does.
+    # A replay output with the old names (as 0.3 wrote it) plots as the new one does: every
+    # line drawn the same (the legend names each bag's own channels, so its text differs).
+    import matplotlib.pyplot as plt
+
+    from drift_observer.tools import plot as plot_mod
+
     (old / "rel").mkdir()
     relative_copy(new / "out", old / "rel" / "out")
-    (new / "p").mkdir()
-    (old / "p").mkdir()
-    assert main(["plot", str(new / "out"), str(new / "p" / "plot.png")]) == 0
-    assert main(["plot", str(old / "rel" / "out"), str(old / "p" / "plot.png")]) == 0
-    assert (new / "p" / "plot.png").read_bytes() == (old / "p" / "plot.png").read_bytes()
+    drawn: list[list[tuple[str, np.ndarray]]] = []
+    real = plot_mod.build_figure
+
+    def keep(*a: Any, **kw: Any) -> Any:
+        fig = real(*a, **kw)
+        drawn.append([(str(line.get_label()).split(": ")[0], line.get_xydata())
+                      for ax in fig.axes for line in ax.get_lines()])
+        return fig
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(plot_mod, "build_figure", keep)
+        for d, src in ((new, new / "out"), (old, old / "rel" / "out")):
+            (d / "p").mkdir()
+            assert main(["plot", str(src), str(d / "p" / "plot.png")]) == 0
+    plt.close("all")
+    assert len(drawn) == 2 and len(drawn[0]) >= 5
+    assert [x[0] for x in drawn[0]] == [x[0] for x in drawn[1]]
+    for (label, got), (_, ref) in zip(drawn[0], drawn[1], strict=True):
+        assert np.array_equal(got, ref, equal_nan=True), label
