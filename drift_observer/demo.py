@@ -78,8 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=240.0, help="bench seconds")
     parser.add_argument("--seed", type=int, default=1)
     # play keeps a clock lead between a clock update and each message: at most ~330 distinct
-    # stamps a second (docs/tools.md); the bench's 110 a second of bag allow about 3x.
-    parser.add_argument("--rate", type=float, default=2.5,
+    # stamps a second (docs/tools.md), about 215 measured on a 2-core machine; the bench has
+    # 110 a second of bag, so 2x leaves play's own shortfall warning (below 0.8x) silent.
+    parser.add_argument("--rate", type=float, default=2.0,
                         help="playback speed-up of the live run (default %(default)s)")
     parser.add_argument("--offline-only", action="store_true",
                         help="skip the live ROS part (no DDS, no live/)")
