@@ -86,7 +86,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip the live ROS part (no DDS, no live/)")
     parser.add_argument("--no-map", action="store_true",
                         help="skip the drift map part (op-map bench; none of its files)")
-    parser.add_argument("--map-rate", type=float, default=6.0,
+    # The op-map bench has ~50 stamps a second of bag: 3.5x stays below play's ~215 a second.
+    parser.add_argument("--map-rate", type=float, default=3.5,
                         help="playback speed-up of the drift map's live run (default "
                              "%(default)s)")
 
