@@ -138,6 +138,14 @@ def steady_state_gain(a: float, noise_ratio: float) -> tuple[float, float]:
     return k1, k2
 
 
+def _validate_sigma_v2(sigma_v2: float) -> float:
+    """``sigma_v2`` as a float in ``(0, inf)``, else the one :class:`ValueError` naming it."""
+    sv2 = as_real("sigma_v2", sigma_v2)
+    if not (0.0 < sv2 < math.inf):
+        raise ValueError(f"sigma_v2 must be in (0, inf), got {sigma_v2!r}")
+    return sv2
+
+
 def steady_state_covariance(
     a: float, noise_ratio: float, sigma_v2: float = 1.0
 ) -> FloatArray:
@@ -151,9 +159,7 @@ def steady_state_covariance(
     """
     a = validate_a(a)
     rho = validate_noise_ratio(noise_ratio)
-    sv2 = as_real("sigma_v2", sigma_v2)
-    if not (0.0 < sv2 < math.inf):
-        raise ValueError(f"sigma_v2 must be in (0, inf), got {sigma_v2!r}")
+    sv2 = _validate_sigma_v2(sigma_v2)
     k1, k2, u = gain_parts(a, rho)
     p1 = k1 * (1.0 + a * k2 / (1.0 - a)) / (u * u)
     cov = [[sv2 * p1, sv2 * k1], [sv2 * k1, sv2 * k2]]  # Python floats: no overflow warning
@@ -166,9 +172,7 @@ def innovation_variance(a: float, noise_ratio: float, sigma_v2: float = 1.0) -> 
     """Steady-state innovation variance ``C P^- C^T + r = sigma_v2 / (1 - k2)`` (eq. 12f)."""
     a = validate_a(a)
     rho = validate_noise_ratio(noise_ratio)
-    sv2 = as_real("sigma_v2", sigma_v2)
-    if not (0.0 < sv2 < math.inf):
-        raise ValueError(f"sigma_v2 must be in (0, inf), got {sigma_v2!r}")
+    sv2 = _validate_sigma_v2(sigma_v2)
     _, _, u = gain_parts(a, rho)
     s = sv2 / (u * u)
     if not math.isfinite(s):
