@@ -51,6 +51,7 @@ __all__ = [
     "rcl_scalar",
     "read_params_document",
     "unknown_names_text",
+    "wildcard_sections",
     "with_fit",
     "write_params_file",
     "write_params_yaml",
@@ -315,6 +316,20 @@ def params_file_sections(path: str | os.PathLike[str], node_name: str
     fqn = "/" + node_name.strip("/")
     names = [name for name, _, _ in _sections(doc)]
     return [n for n in names if _pattern(n).fullmatch(fqn)], names
+
+
+def wildcard_sections(path: str | os.PathLike[str]) -> list[tuple[str, dict[str, Any]]]:
+    """``(pattern, dotted values)`` of every wildcard section of a params file (``/**``,
+    ``/bench1/*``), read and typed as :func:`load_params_yaml` reads them. A file that cannot
+    be read or parsed gives ``[]`` (:func:`load_params_yaml` says why)."""
+    try:
+        doc = read_params_document(path)
+    except (ValueError, OSError):
+        return []
+    if not isinstance(doc, dict):
+        return []
+    return [(name, _flatten(values)) for name, _, values in _sections(doc)
+            if isinstance(values, dict) and "*" in name.rsplit("/", 1)[-1]]
 
 
 def write_params_yaml(

@@ -28,9 +28,13 @@ from ..core.params import (
     sensor_stamp_mode,
 )
 from ..errors import exception_text
-from ..io.params_file import load_params_yaml, params_file_sections, unknown_names_text
+from ..io.params_file import (
+    load_params_yaml,
+    params_file_sections,
+    unknown_names_text,
+    wildcard_sections,
+)
 from ..io.persistence import StateFileBusy, StateStore
-from ..io.safe_read import read_yaml
 from .adapter_state import AdapterState
 from .endpoints import input_qos
 
@@ -98,32 +102,6 @@ def override_type_error(exc: InvalidParameterTypeException) -> str:
     name, value, kind = m.groups()
     return f"{name} must be true or false (bool), got {kind.lower()}: {value!r}"
 
-
-
-def _shared_sections(doc: Any, prefix: str = "") -> list[tuple[str, dict[str, Any]]]:
-    """``(pattern, dotted values)`` of every wildcard section of a params file (``/**``,
-    ``/bench1/*``): nested namespace keys and nested parameter mappings as rcl reads them."""
-    out: list[tuple[str, dict[str, Any]]] = []
-    if not isinstance(doc, dict):
-        return out
-    for key, value in doc.items():
-        name = f"{prefix}/{str(key).strip('/')}"
-        if isinstance(value, dict) and isinstance(value.get("ros__parameters"), dict):
-            if "*" in name.rsplit("/", 1)[-1]:
-                out.append((name, _dotted(value["ros__parameters"])))
-        elif isinstance(value, dict):
-            out += _shared_sections(value, name)
-    return out
-
-
-def _dotted(values: dict[Any, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in values.items():
-        if isinstance(value, dict):
-            out.update(_dotted(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 class NodeParameters(AdapterState):
@@ -218,12 +196,8 @@ class NodeParameters(AdapterState):
         """WARN for each name of a wildcard section (``/**``) that applies to this node but
         that it does not declare, with the closest known name: rcl silently drops them (an
         unknown name in the node's own section is an error, see ``load_params_yaml``)."""
-        try:
-            doc = read_yaml(path, "params file")
-        except (ValueError, OSError):
-            return  # load_params_yaml says why
         known = SPECS.keys() | NODE_ONLY_PARAMS
-        for pattern, values in _shared_sections(doc):
+        for pattern, values in wildcard_sections(path):  # unreadable: load_params_yaml says why
             unknown = sorted(n for n in values if n not in known)
             if pattern in applied and unknown:
                 self.get_logger().warning(
