@@ -50,20 +50,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from trace_bench import FILES, find_data
 
-
-def _find_data() -> Path:
-    """``shared/data/bosch-gengine1`` beside the checkout or any folder above it."""
-    here = Path(__file__).resolve().parent
-    for up in here.parents:
-        cand = up / "shared" / "data" / "bosch-gengine1"
-        if cand.is_dir():
-            return cand
-    return here.parent.parent / "shared" / "data" / "bosch-gengine1"
-
-
-DATA = _find_data()
-FILES = ("raw_000053_measurement_000000.csv", "raw_000061_measurement_000000.csv")
+DATA = find_data()
 SPEED_BP = (1000.0, 1800.0, 2600.0, 3400.0, 4200.0)
 FUEL_BP = (10.0, 20.0, 30.0, 40.0, 50.0)
 A, TAU, PERIOD = 0.85, 0.6, 0.1
