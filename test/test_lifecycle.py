@@ -209,6 +209,9 @@ def test_active_managed_node_matches_replay_like_the_plain_node(
             env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             rec.spin_until(lambda: play.poll() is not None, 90.0)  # taking every output
+            # taking every output: until the last estimates arrive (a loaded machine delivers
+            # them late), at most 10 s, then 1 s more for anything after them
+            rec.spin_until(lambda: len(rec.values("nox/estimate")) >= ref_est.size - 1, 10.0)
             rec.spin_until(lambda: False, 1.0)
         finally:
             if play.poll() is None:
