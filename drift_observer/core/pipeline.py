@@ -376,11 +376,8 @@ class StepPipeline:
         none) for the map learner, and each step's :class:`StepEvent` for ``drift_std`` (None:
         a steady-state step; None for all: only such steps)."""
         n = model.size
-        if n == 1 and self.covariance.steady:  # the node's tick: one step
-            st = samples.t_ns.tolist()
-            if len(st) == 1 and st[0] == int(t_ns[0]):
-                d, al, up, kept, u = self._filter_steady(model, samples.values)
-                return d, al, up, kept, u, samples.values, None
+        if n == 1:  # the node's tick: one step
+            return self._filter_one(int(t_ns[0]), model, samples)
         count = np.bincount(samples.step, minlength=n)
         y = np.full(n, np.nan)
         y[samples.step] = samples.values  # the last sample of each step
@@ -416,6 +413,27 @@ class StepPipeline:
             i += 1
         kept_or_none = None if bool(kept_all.all()) else kept_all
         return drift, aligned, updated, kept_or_none, u, y, events
+
+    def _filter_one(
+        self, t_k: int, model: FloatArray, samples: SensorSamples
+    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray | None, FloatArray, FloatArray,
+               list[StepEvent | None] | None]:
+        """:meth:`_filter` of one step (grid time ``t_k``): the steady-state step while ``P``
+        is at the steady state and the step has one sample, on ``t_k``; else the event
+        step."""
+        times = samples.t_ns.tolist()
+        if self.covariance.steady and len(times) == 1 and times[0] == t_k:
+            d, al, up, kept, u = self._filter_steady(model, samples.values)
+            return d, al, up, kept, u, samples.values, None
+        values = samples.values.tolist()
+        y = np.array([values[-1] if values else math.nan])
+        res = self._event_step(t_k, float(model[0]), times, values)
+        if res is None:
+            e = np.full(1, math.nan)
+            return e, e, np.zeros(1, dtype=bool), np.zeros(1, dtype=bool), e, y, [None]
+        drift, aligned, updated, u, event = res
+        return (np.array([drift]), np.array([aligned]), np.array([updated]), None,
+                np.array([u]), y, [event])
 
     def _event_step(
         self, t_k: int, model: float, times: list[int], values: list[float]

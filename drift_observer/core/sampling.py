@@ -23,6 +23,7 @@ it per chunk. Both go through this one class, so both see the same steps.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -159,6 +160,31 @@ class _Stream:
             self.t = [np.concatenate(self.t)]
             self.v = [np.concatenate(self.v)]
         return self.t[0], self.v[0]
+
+    def pending_lists(self) -> tuple[list[int], list[float]]:
+        """:meth:`pending` as lists (without a copy while only single messages are pending:
+        read them, do not change them)."""
+        if not self.t:
+            return self.scalar_t, self.scalar_v
+        t, v = self.pending()
+        return t.tolist(), v.tolist()
+
+    def hold_one(self, g: int, timeout_ns: int) -> float:
+        """:meth:`hold` at the one grid time ``g`` (the node's tick), in plain Python while
+        only single messages are pending: the same value (a message's own float or NaN)."""
+        if self.t:
+            return float(self.hold(np.array([g], dtype=np.int64), timeout_ns)[0])
+        ts, vs = self.scalar_t, self.scalar_v
+        used = bisect.bisect_right(ts, g)
+        if used:
+            src_t, src_v = int(ts[used - 1]), float(vs[used - 1])
+            self.held_t, self.held_v = src_t, src_v
+            self.scalar_t, self.scalar_v = ts[used:], vs[used:]
+        elif self.held_t is None:
+            return math.nan
+        else:
+            src_t, src_v = self.held_t, self.held_v
+        return src_v if g - src_t <= timeout_ns and math.isfinite(src_v) else math.nan
 
     def hold(
         self, grid: npt.NDArray[np.int64], timeout_ns: int
@@ -346,6 +372,14 @@ class Sampler:
         c.rejected_sensor += bad
         c.implausible_sensor += implausible
 
+    def due(self, now_ns: int, inclusive: bool = True) -> bool:
+        """True if :meth:`advance` with these arguments would produce or skip a step (else it
+        returns no step and changes nothing): what the node asks at every model message."""
+        k = self._next_k
+        if k is None:
+            return False
+        return (now_ns if inclusive else now_ns - 1) // self.period_ns >= k
+
     def advance(self, now_ns: int, inclusive: bool = True) -> SampledSteps:
         """All steps with ``t_k <= now_ns`` (``< now_ns`` if not inclusive) not yet produced.
 
@@ -357,6 +391,8 @@ class Sampler:
         k_last = now_ns // p if inclusive else (now_ns - 1) // p
         if k_last < self._next_k:
             return SampledSteps(np.empty(0, np.int64), np.empty(0), np.empty(0))
+        if k_last == self._next_k:  # one step (the node's tick): plain Python
+            return self._advance_one(k_last * p)
         if k_last - self._next_k >= _DENSE_LIMIT:
             grid = self._model_steps(self._next_k, k_last)
             self._next_k = k_last + 1
@@ -369,6 +405,16 @@ class Sampler:
         sensor = self._sensor.hold(grid, self.sensor_timeout_ns)
         self._next_k = k_last + 1
         return SampledSteps(grid, model, sensor, samples)
+
+    def _advance_one(self, g: int) -> SampledSteps:
+        """:meth:`advance` producing the one step at grid time ``g``."""
+        model = self._model.hold_one(g, self.model_timeout_ns)
+        t, v = self._sensor.pending_lists()
+        samples = self._samples_of_one(g, math.isfinite(model), t, v)
+        sensor = self._sensor.hold_one(g, self.sensor_timeout_ns)
+        self._next_k = g // self.period_ns + 1
+        return SampledSteps(np.array([g], dtype=np.int64), np.array([model]),
+                            np.array([sensor]), samples)
 
     def _samples(
         self, grid: npt.NDArray[np.int64], model: npt.NDArray[np.float64]
@@ -521,5 +567,9 @@ class OperatingPointSampler:
         consumes messages up to ``grid[-1]``."""
         if grid.size == 0:
             return np.empty(0), np.empty(0)
+        if grid.size == 1:  # the node's tick
+            g = int(grid[0])
+            return (np.array([self._speed.hold_one(g, self.timeout_ns)]),
+                    np.array([self._fuel.hold_one(g, self.timeout_ns)]))
         return (self._speed.hold(grid, self.timeout_ns),
                 self._fuel.hold(grid, self.timeout_ns))

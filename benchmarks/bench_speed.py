@@ -1,0 +1,311 @@
+"""Issue 25 §6 ("and it stays fast"): the four speed ratios in one run.
+
+    .venv/bin/python benchmarks/bench_speed.py [--before SRC] [--repeats 5] [--duration 600]
+        [--node-rounds 3] [--node-seconds 5] [--no-node]
+
+1. The grid case against the path before the per-sample filter (``--before SRC``: a source
+   tree of that commit, e.g. ``git worktree add --detach /tmp/before 3d2ad42``; without it
+   this part is skipped with one line). Each side runs in its own process with its tree on
+   ``PYTHONPATH``, alternating, ``--repeats`` times, the fastest of each:
+
+   * the node's step: :class:`~drift_observer.ros.live.LiveObserver` fed as the node feeds it
+     (``nox/model`` at 1 kHz, the sensor at 10 Hz, the step timer 0.3 ms after each grid time),
+     no ROS: µs per step (the model message that runs it and the timer's tick) and µs per
+     model message between steps; the sensor stamped on the grid and 0.3 ms off it;
+   * ``replay`` of a soi-steps bag sampled on the grid (``--duration`` s): input messages/s.
+
+   Goal: after/before ≤ 1.0 (no cost for the grid case).
+2. ``MapLearner.run`` per step, µs (goal ≤ 2): fed the steps a map-on replay of an op-map bag
+   gives it, in the calls replay makes (thousands of steps each) and one step per call (the
+   node).
+3. ``replay --drift-map`` against map off on that op-map bag (input messages/s), and with the
+   learner a no-op (what the map's other outputs cost): goal on/off ≥ 0.65.
+4. The map-on node's CPU at 1 kHz against map off: ``bench_node.py --map-side-by-side``
+   (real nodes over loopback DDS, interleaved rounds): goal ≤ 1.15.
+
+The machine is shared: every ratio compares runs made alternately in this one run, the fastest
+of each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HERE = Path(__file__).resolve()
+ROOT = HERE.parent.parent
+
+
+# ------------------------------------------------------------------ workers (either tree)
+
+def node_steps(grid_sensor: bool, seconds: float = 20.0) -> tuple[float, float]:
+    """µs per step (the model message that runs it plus the timer's tick) and µs per model
+    message between steps, of a :class:`LiveObserver` fed as the node feeds it."""
+    from drift_observer.core.params import Params
+    from drift_observer.ros.live import LiveObserver
+
+    live = LiveObserver(Params())
+    t0 = 1_000_000_000_000
+    n = round(seconds * 1000)
+    t_step = t_other = 0.0
+    steps = 0
+    clock = time.perf_counter
+    for i in range(n):
+        t = t0 + i * 1_000_000 + 200_000  # received 0.2 ms after each ms
+        m = 400.0 + 80.0 * math.sin(t / 3e9)
+        if i % 100 == 0:  # 10 Hz, just before the model message that runs the step
+            live.on_sensor(t0 + i * 1_000_000 if grid_sensor else t + 100_000,
+                           m + 10.0 + math.sin(t / 1e9))
+        c0 = clock()
+        live.on_model(t, m)
+        c1 = clock()
+        if i % 100 == 0:
+            t_step += c1 - c0
+            steps += 1
+        else:
+            t_other += c1 - c0
+        if i % 100 == 1:  # the step timer, 0.3 ms after the grid time
+            c0 = clock()
+            live.tick(t0 + (i - 1) * 1_000_000 + 300_000)
+            t_step += clock() - c0
+    return t_step / steps * 1e6, t_other / (n - steps) * 1e6
+
+
+def replay_time(bag: str, out: str, map_on: bool = False) -> tuple[float, int]:
+    """Seconds of one ``replay_bag`` (default parameters) and its input messages."""
+    from drift_observer.core.params import Params
+    from drift_observer.tools.replay import replay_bag
+
+    params = Params.create(**{"drift_map.enabled": True}) if map_on else Params()
+    c0 = time.perf_counter()
+    r = replay_bag(bag, out, params, overwrite=True)
+    return time.perf_counter() - c0, int(r.messages_in)
+
+
+def worker(kind: str, args: list[str]) -> int:
+    """``--worker KIND ARGS``: one measurement, printed as a JSON line."""
+    if kind == "node":
+        out: Any = {"grid": node_steps(True), "off_grid": node_steps(False)}
+    else:
+        out = replay_time(args[0], args[1])
+    print(json.dumps(out))
+    return 0
+
+
+def run_worker(src: Path, kind: str, *args: str) -> Any:
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    done = subprocess.run([sys.executable, str(HERE), "--worker", kind, *args], env=env,
+                          capture_output=True, text=True, check=True, cwd=src)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+# ------------------------------------------------------------------ 1. the grid case
+
+def grid_case(before: Path, root: Path, repeats: int, duration: float) -> None:
+    from drift_observer.tools.synth import Scenario, write_scenario_bag
+
+    bag = root / "grid"  # no stamp jitter: model and sensor on the grid
+    write_scenario_bag(bag, Scenario(scenario="soi-steps", duration=duration, seed=1,
+                                     jitter=0.0))
+    sides = {"before": before, "after": ROOT}
+    best: dict[str, dict[str, float]] = {s: {} for s in sides}
+
+    def keep(side: str, key: str, value: float) -> None:
+        best[side][key] = min(best[side].get(key, math.inf), value)
+
+    msgs = 0
+    for rep in range(repeats):
+        order = ("before", "after") if rep % 2 == 0 else ("after", "before")
+        for side in order:
+            r = run_worker(sides[side], "node")
+            for where in ("grid", "off_grid"):
+                keep(side, f"step_{where}", r[where][0])
+                keep(side, f"msg_{where}", r[where][1])
+            sec, msgs = run_worker(sides[side], "replay", str(bag), str(root / f"out-{side}"))
+            keep(side, "replay_s", sec)
+    b, a = best["before"], best["after"]
+    print(f"1. grid case, this tree against {before} (fastest of {repeats} alternating runs; "
+          "goal after/before <= 1.00)")
+    print(f"   {'':44}{'before':>10}{'after':>10}{'ratio':>8}")
+    rows = [("node step, sensor on the grid (us)", "step_grid"),
+            ("node step, sensor 0.3 ms off the grid (us)", "step_off_grid"),
+            ("node model message between steps (us)", "msg_grid"),
+            ("  the same, sensor off the grid (us)", "msg_off_grid")]
+    for label, key in rows:
+        print(f"   {label:44}{b[key]:10.1f}{a[key]:10.1f}{a[key] / b[key]:8.2f}")
+    tb, ta = msgs / b["replay_s"], msgs / a["replay_s"]
+    print(f"   {'replay of a grid bag (msg/s, higher is better)':44}{tb:10,.0f}{ta:10,.0f}"
+          f"{ta / tb:8.2f}")
+    print(f"   replay of the grid bag: after/before time {a['replay_s'] / b['replay_s']:.2f}")
+
+
+# ------------------------------------------------------------------ 2. and 3. the map
+
+@contextlib.contextmanager
+def captured_learner(calls: list[tuple[Any, ...]], first: list[Any]) -> Iterator[None]:
+    """Record every ``MapLearner.run`` call (its arrays), and a copy of the learner before
+    the first one."""
+    from drift_observer.core import drift_map
+
+    real = drift_map.MapLearner.run
+
+    def spy(self: Any, theta: Any, u: Any, y: Any, speed: Any, fuel: Any,
+            marks: Any = ()) -> Any:
+        if not first:
+            first.append(copy.deepcopy(self))
+        calls.append(tuple(np.array(x) for x in (theta, u, y, speed, fuel)))
+        return real(self, theta, u, y, speed, fuel, marks)
+
+    drift_map.MapLearner.run = spy  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        drift_map.MapLearner.run = real  # type: ignore[method-assign]
+
+
+@contextlib.contextmanager
+def learner_free() -> Iterator[None]:
+    """``MapLearner.run`` as a no-op meanwhile (the map answers θ̂, learns nothing)."""
+    from drift_observer.core import drift_map
+
+    real = drift_map.MapLearner.run
+
+    def free(self: Any, theta: np.ndarray, u: Any, y: Any, speed: Any, fuel: Any,
+             marks: Any = ()) -> Any:
+        return theta.copy(), [drift_map.map_array(self.map) for _ in marks]
+
+    drift_map.MapLearner.run = free  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        drift_map.MapLearner.run = real  # type: ignore[method-assign]
+
+
+def learner_cost(learner: Any, calls: list[tuple[Any, ...]], repeats: int,
+                 node_steps_n: int = 20_000) -> tuple[float, float, int]:
+    """µs per step of ``run`` in replay's calls and one step per call (the first
+    ``node_steps_n`` steps), the fastest of ``repeats``; and the steps of replay's calls."""
+    steps = sum(c[0].size for c in calls)
+    cat = [np.concatenate([c[i] for c in calls])[:node_steps_n] for i in range(5)]
+    single = [tuple(col[k:k + 1] for col in cat) for k in range(cat[0].size)]
+    t_replay = t_node = math.inf
+    for _ in range(repeats):
+        lr = copy.deepcopy(learner)
+        c0 = time.perf_counter()
+        for c in calls:
+            lr.run(*c)
+        t_replay = min(t_replay, time.perf_counter() - c0)
+        lr = copy.deepcopy(learner)
+        c0 = time.perf_counter()
+        for c in single:
+            lr.run(*c)
+        t_node = min(t_node, time.perf_counter() - c0)
+    return t_replay / steps * 1e6, t_node / len(single) * 1e6, steps
+
+
+def map_cases(root: Path, repeats: int, duration: float) -> None:
+    from drift_observer.core.params import Params
+    from drift_observer.tools.replay import replay_bag
+    from drift_observer.tools.synth import Scenario, write_scenario_bag
+
+    bag = root / "op-map"
+    write_scenario_bag(bag, Scenario(scenario="op-map", duration=duration, seed=0))
+    off = Params()
+    on = Params.create(**{"drift_map.enabled": True})
+    calls: list[tuple[Any, ...]] = []
+    first: list[Any] = []
+    with captured_learner(calls, first):
+        r = replay_bag(bag, root / "capture", on, overwrite=True)
+    msgs = r.messages_in
+    t = {"off": math.inf, "on": math.inf, "free": math.inf}
+    for rep in range(repeats):
+        order = ("off", "on", "free") if rep % 2 == 0 else ("free", "on", "off")
+        for mode in order:
+            with learner_free() if mode == "free" else contextlib.nullcontext():
+                c0 = time.perf_counter()
+                replay_bag(bag, root / f"{mode}", off if mode == "off" else on, overwrite=True)
+                t[mode] = min(t[mode], time.perf_counter() - c0)
+    us_replay, us_node, steps = learner_cost(first[0], calls, repeats)
+    print(f"2. MapLearner.run per step (op-map bag, {steps} steps in {len(calls)} calls; "
+          "goal <= 2 us)")
+    print(f"   replay's calls: {us_replay:.2f} us a step ({us_replay / 2.0:.2f}x of the goal)")
+    print(f"   one step a call (the node): {us_node:.2f} us a step "
+          f"({us_node / 2.0:.2f}x of the goal)")
+    print(f"3. replay of the op-map bag ({duration:g} s, {msgs:,} messages in; fastest of "
+          f"{repeats} alternating runs)")
+    thr = {k: msgs / v for k, v in t.items()}
+    print(f"   map off {thr['off']:,.0f} msg/s, map on {thr['on']:,.0f} msg/s, learner a no-op "
+          f"{thr['free']:,.0f} msg/s")
+    print(f"   map on / off: {thr['on'] / thr['off']:.2f}x (goal >= 0.65); learner a no-op / "
+          f"off: {thr['free'] / thr['off']:.2f}x")
+
+
+# ------------------------------------------------------------------ 4. the node's CPU
+
+def node_cpu(rounds: int, seconds: float) -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    done = subprocess.run(
+        [sys.executable, str(HERE.parent / "bench_node.py"), "--map-side-by-side",
+         "--rounds", str(rounds), "--seconds", str(seconds)],
+        env=env, capture_output=True, text=True, check=False, cwd=ROOT)
+    lines = done.stdout.splitlines()
+    cpu = [ln for ln in lines if ln.startswith("median CPU")]
+    print(f"4. the node's CPU at 1 kHz, map on / off (bench_node.py --map-side-by-side, "
+          f"{rounds} rounds of {seconds:g} s; goal <= 1.15)")
+    if done.returncode or not cpu:
+        print(f"   (bench_node failed: exit {done.returncode} "
+              f"{done.stderr.strip().splitlines()[-1:]})")
+        return
+    loss = [ln for ln in lines if ln.startswith("median loss")]
+    m = re.search(r"median (\d+\.\d+) \(goal", cpu[0])
+    print(f"   {cpu[0]}")
+    print(f"   {loss[0] if loss else ''}")
+    if m:
+        print(f"   map on / off CPU: {float(m.group(1)):.2f}x (goal <= 1.15)")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--before", type=Path, help="source tree before the per-sample filter")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--duration", type=float, default=600.0, help="bag length (s)")
+    ap.add_argument("--node-rounds", type=int, default=3)
+    ap.add_argument("--node-seconds", type=float, default=5.0)
+    ap.add_argument("--no-node", action="store_true", help="skip part 4 (ROS nodes)")
+    ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        return worker(args.worker[0], args.worker[1:])
+    root = Path(tempfile.mkdtemp(prefix="bench_speed."))
+    try:
+        if args.before is None:
+            print("1. grid case: skipped (no --before SRC to compare with)")
+        else:
+            grid_case(args.before.resolve(), root, max(1, args.repeats), args.duration)
+        map_cases(root, max(1, args.repeats), args.duration)
+        if args.no_node:
+            print("4. the node's CPU: skipped (--no-node)")
+        else:
+            node_cpu(args.node_rounds, args.node_seconds)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
