@@ -196,26 +196,52 @@ def learner_free() -> Iterator[None]:
         drift_map.MapLearner.run = real  # type: ignore[method-assign]
 
 
+@contextlib.contextmanager
+def block_timer(spent: list[float]) -> Iterator[None]:
+    """Add the time spent in the learner's block math (``_learn_block``: eqs. M2, B1-B4, C)
+    to ``spent[0]`` meanwhile."""
+    from drift_observer.core.map_learner import MapLearner
+
+    name = "_learn_block"
+    real = getattr(MapLearner, name)
+
+    def timed(self: Any, *args: Any) -> None:
+        c0 = time.perf_counter()
+        real(self, *args)
+        spent[0] += time.perf_counter() - c0
+
+    setattr(MapLearner, name, timed)
+    try:
+        yield
+    finally:
+        setattr(MapLearner, name, real)
+
+
 def learner_cost(learner: Any, calls: list[tuple[Any, ...]], repeats: int,
-                 node_steps_n: int = 20_000) -> tuple[float, float, int]:
+                 node_steps_n: int = 12_000) -> dict[str, float]:
     """µs per step of ``run`` in replay's calls and one step per call (the first
-    ``node_steps_n`` steps), the fastest of ``repeats``; and the steps of replay's calls."""
+    ``node_steps_n`` steps), each the fastest of ``repeats`` alternating runs, and of that the
+    block math's µs per step."""
     steps = sum(c[0].size for c in calls)
     cat = [np.concatenate([c[i] for c in calls])[:node_steps_n] for i in range(5)]
-    single = [tuple(col[k:k + 1] for col in cat) for k in range(cat[0].size)]
-    t_replay = t_node = math.inf
+    modes = {"replay": calls,
+             "node": [tuple(col[k:k + 1] for col in cat) for k in range(cat[0].size)]}
+    n = {"replay": steps, "node": cat[0].size}
+    best = {k: math.inf for k in ("replay", "node", "replay_block", "node_block")}
     for _ in range(repeats):
-        lr = copy.deepcopy(learner)
-        c0 = time.perf_counter()
-        for c in calls:
-            lr.run(*c)
-        t_replay = min(t_replay, time.perf_counter() - c0)
-        lr = copy.deepcopy(learner)
-        c0 = time.perf_counter()
-        for c in single:
-            lr.run(*c)
-        t_node = min(t_node, time.perf_counter() - c0)
-    return t_replay / steps * 1e6, t_node / len(single) * 1e6, steps
+        for mode, cuts in modes.items():
+            lr = copy.deepcopy(learner)
+            spent = [0.0]
+            with block_timer(spent):
+                c0 = time.perf_counter()
+                for c in cuts:
+                    lr.run(*c)
+                total = time.perf_counter() - c0
+            if total < best[mode]:
+                best[mode], best[f"{mode}_block"] = total, spent[0]
+    out = {k: v / n[k.split("_")[0]] * 1e6 for k, v in best.items()}
+    out["steps"] = steps
+    return out
 
 
 def map_cases(root: Path, repeats: int, duration: float) -> None:
@@ -240,12 +266,13 @@ def map_cases(root: Path, repeats: int, duration: float) -> None:
                 c0 = time.perf_counter()
                 replay_bag(bag, root / f"{mode}", off if mode == "off" else on, overwrite=True)
                 t[mode] = min(t[mode], time.perf_counter() - c0)
-    us_replay, us_node, steps = learner_cost(first[0], calls, repeats)
-    print(f"2. MapLearner.run per step (op-map bag, {steps} steps in {len(calls)} calls; "
+    c = learner_cost(first[0], calls, repeats)
+    print(f"2. MapLearner.run per step (op-map bag, {c['steps']:.0f} steps in {len(calls)} calls; "
           "goal <= 2 us)")
-    print(f"   replay's calls: {us_replay:.2f} us a step ({us_replay / 2.0:.2f}x of the goal)")
-    print(f"   one step a call (the node): {us_node:.2f} us a step "
-          f"({us_node / 2.0:.2f}x of the goal)")
+    for label, mode in (("replay's calls", "replay"), ("one step a call (the node)", "node")):
+        us, block = c[mode], c[f"{mode}_block"]
+        print(f"   {label}: {us:.2f} us a step ({us / 2.0:.2f}x of the goal); of it the "
+              f"block math (_learn_block) {block:.2f} us, the rest {us - block:.2f} us")
     print(f"3. replay of the op-map bag ({duration:g} s, {msgs:,} messages in; fastest of "
           f"{repeats} alternating runs)")
     thr = {k: msgs / v for k, v in t.items()}
@@ -283,7 +310,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", type=Path, help="source tree before the per-sample filter")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--duration", type=float, default=600.0, help="bag length (s)")
+    ap.add_argument("--duration", type=float, default=1200.0, help="bag length (s)")
     ap.add_argument("--node-rounds", type=int, default=3)
     ap.add_argument("--node-seconds", type=float, default=5.0)
     ap.add_argument("--no-node", action="store_true", help="skip part 4 (ROS nodes)")

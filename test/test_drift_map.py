@@ -700,4 +700,4 @@ def test_the_learner_stays_bounded_up_to_a_max(a: float) -> None:
     v, var = m.values[learned], m.variances[learned]
     assert np.all(np.isfinite(v)) and np.all(np.abs(v) <= 5000.0)
     assert np.all(var >= VAR_MIN) and np.all(var <= m.settings.max_var)
-    assert learner._hist_s.size == 5  # the d delayed operating points, not d + lag
+    assert learner._ring.size == 5  # the d delayed operating points, not d + lag

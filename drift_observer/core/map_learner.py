@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from .map_blocks import BlockQueue, DelayRing
 from .map_settings import is_finite, real_number, value_pair
 from .map_table import DriftMap, map_array
 from .units import FloatArray, Int64Array
@@ -151,12 +152,9 @@ class MapLearner:
         self.learning = bool(learning)
         self._a = 0.0
         self._d = 0
-        self._hist_s: FloatArray = np.empty(0)
-        self._hist_th: FloatArray = np.empty(0)
-        self._hist_f: FloatArray = np.empty(0)
+        self._ring = DelayRing()  # the operating points and θ̂ of the last d steps
         self._retune(a, delay_steps)
-        self._pending: list[tuple[Any, ...]] = []
-        self._n_pending = 0
+        self._blocks = BlockQueue(self._block)
         self._started = False
         self._z = 0.0
         self._g: FloatArray = np.zeros(drift_map.size)
@@ -194,15 +192,7 @@ class MapLearner:
         if d < 0:
             raise ValueError(f"delay_steps must be >= 0, got {d}")
         self._a, self._d = a_, d
-        # The operating points of the last d steps (NaN: unknown), oldest first.
-        keep_s, keep_f = self._hist_s[self._hist_s.size - d:], self._hist_f[self._hist_f.size - d:]
-        keep_t = self._hist_th[self._hist_th.size - d:]
-        if d == 0:
-            keep_s = keep_f = keep_t = np.empty(0)
-        pad = d - keep_s.size
-        self._hist_s = np.concatenate((np.full(pad, math.nan), keep_s))
-        self._hist_f = np.concatenate((np.full(pad, math.nan), keep_f))
-        self._hist_th = np.concatenate((np.full(d - keep_t.size, math.nan), keep_t))
+        self._ring.resize(d)
         b = self._block
         k = np.arange(b)
         lag = np.subtract.outer(k, k)
@@ -238,7 +228,7 @@ class MapLearner:
     @property
     def pending_steps(self) -> int:
         """Steps waiting for the current block to complete."""
-        return self._n_pending
+        return self._blocks.size
 
     @property
     def combine_warmup(self) -> int:
@@ -318,6 +308,9 @@ class MapLearner:
         map (:func:`map_array` fields) after the first ``k`` steps for each ``k`` in the
         sorted ``marks``."""
         n = theta.size
+        if n == 1:
+            return self._run_one(float(theta[0]), float(u[0]), float(y[0]), float(speed[0]),
+                                 float(fuel[0]), marks)
         snaps = [map_array(self._map) for k in marks if k <= 0]
         todo = [min(int(k), n) for k in marks if k > 0]
         if n == 0:
@@ -327,7 +320,7 @@ class MapLearner:
         ok = self.valid_points(speed, fuel)
         sp = np.where(ok, speed, math.nan)
         fu = np.where(ok, fuel, math.nan)
-        s_del, f_del, th_del = self._delayed(sp, fu, theta)
+        s_del, f_del, th_del = self._ring.shift(sp, fu, theta)
         idx_now, w_now = m.corners(sp, fu)
         idx_del, w_del = m.corners(s_del, f_del)
         have_y = np.isfinite(y)
@@ -342,19 +335,38 @@ class MapLearner:
         out: FloatArray = np.where(lam == 1.0, value, lam * value + (1.0 - lam) * theta)  # (E)
         return out, snaps
 
-    def _delayed(self, sp: FloatArray, fu: FloatArray,
-                 theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """The operating point and θ̂ of ``d`` steps before each step (NaN: unknown), from the
-        history the learner carries, which moves on by these steps."""
-        d = self._d
-        if not d:
-            return sp, fu, theta
-        n = theta.size
-        hs = np.concatenate((self._hist_s, sp))
-        hf = np.concatenate((self._hist_f, fu))
-        ht = np.concatenate((self._hist_th, theta))
-        self._hist_s, self._hist_f, self._hist_th = hs[n:], hf[n:], ht[n:]
-        return hs[:n], hf[:n], ht[:n]
+    def _run_one(
+        self, theta: float, u: float, y: float, speed: float, fuel: float,
+        marks: Sequence[int],
+    ) -> tuple[FloatArray, list[tuple[tuple[tuple[str, int, int], ...], list[float]]]]:
+        """:meth:`run` of one step (the node's) in plain Python: the same numbers, the step
+        queued as a row (its block's arrays are built when the block is complete)."""
+        m = self._map
+        snaps = [map_array(m) for k in marks if k <= 0]
+        if not (speed - speed == 0.0 and fuel - fuel == 0.0  # operating_point_valid
+                and self._speed_lo <= speed <= self._speed_hi
+                and self._fuel_lo <= fuel <= self._fuel_hi):
+            speed = fuel = math.nan
+        idx_now, w_now = m.corners_one(speed, fuel)
+        s_del, f_del, th_del, corners_del = self._ring.shift_one(speed, fuel, theta,
+                                                                 (idx_now, w_now))
+        if corners_del is None:
+            corners_del = m.corners_one(s_del, f_del)
+        have_y = y - y == 0.0
+        self.steps += 1
+        self.invalid_op_steps += s_del - s_del != 0.0  # not finite
+        self.no_sensor_steps += not have_y
+        xo = u + (theta if th_del != th_del else th_del)  # eq. (C)'s input
+        val = m.flat_values
+        corner_vals = [val.item(k) for k in idx_now]  # the map before this step
+        lam = self._lam
+        block = self._blocks.add_row((theta, u, y, *corners_del, have_y, xo))
+        if block is not None:
+            self._learn_block(*block)
+        snaps += [map_array(m) for k in marks if k > 0]
+        value = m.interpolate_one(corner_vals, w_now)
+        out = value if lam == 1.0 else lam * value + (1.0 - lam) * theta  # (E)
+        return np.array([out]), snaps
 
     def _feed(
         self, steps: tuple[Any, ...], idx_now: Int64Array, todo: list[int],
@@ -372,7 +384,7 @@ class MapLearner:
         i = 0
         ti = 0
         while i < n:
-            j = min(n, i + b - self._n_pending)
+            j = min(n, i + b - self._blocks.size)
             if ti < len(todo):
                 j = min(j, todo[ti])
             corner_vals[i:j] = m.flat_values[idx_now[i:j]]  # the map before these steps
@@ -386,17 +398,9 @@ class MapLearner:
 
     def _queue(self, part: tuple[Any, ...]) -> None:
         """Add consecutive steps to the pending block; learn it once it has ``B`` steps."""
-        self._pending.append(part)
-        self._n_pending += part[0].size
-        if self._n_pending == self._block:
-            parts = self._pending
-            self._pending = []
-            self._n_pending = 0
-            if len(parts) == 1:
-                self._learn_block(*parts[0])
-            else:
-                self._learn_block(*(np.concatenate([p[c] for p in parts])
-                                    for c in range(len(part))))
+        block = self._blocks.add_part(part)
+        if block is not None:
+            self._learn_block(*block)
 
     def _learn_block(
         self, th: FloatArray, u: FloatArray, y: FloatArray, idx: Int64Array, w: FloatArray,
@@ -582,11 +586,8 @@ class MapLearner:
         """Forget the delayed operating points and the carried prediction (a clock jump: they
         belong to another time line); the next sensor sample starts the prediction again. The
         map and the counters are kept."""
-        self._hist_s = np.full(self._d, math.nan)
-        self._hist_f = np.full(self._d, math.nan)
-        self._hist_th = np.full(self._d, math.nan)
-        self._pending = []
-        self._n_pending = 0
+        self._ring.clear()
+        self._blocks.clear()
         self._started = False
         self._z = 0.0
         self._g = np.zeros(self._map.size)

@@ -336,6 +336,41 @@ class DriftMap:
         w[~ok] = 0.0
         return idx, w
 
+    def corners_one(self, speed: float, fuel: float) -> tuple[list[int], list[float]]:
+        """:meth:`corners` of one point in plain Python (the node's step): the same indices
+        and weights, by the same arithmetic."""
+        sbp, fbp = self._sbp, self._fbp
+        ok = speed - speed == 0.0 and fuel - fuel == 0.0  # both finite
+        s, f = (speed, fuel) if ok else (sbp[0], fbp[0])
+        i = min(max(bisect.bisect_right(sbp, s) - 1, 0), len(sbp) - 2)
+        j = min(max(bisect.bisect_right(fbp, f) - 1, 0), len(fbp) - 2)
+        t = min(max((s - sbp[i]) / (sbp[i + 1] - sbp[i]), 0.0), 1.0)
+        u = min(max((f - fbp[j]) / (fbp[j + 1] - fbp[j]), 0.0), 1.0)
+        nf = self._nf
+        k = i * nf + j
+        if not ok:
+            return [k, k + 1, k + nf, k + nf + 1], [0.0, 0.0, 0.0, 0.0]
+        t1, u1 = 1.0 - t, 1.0 - u
+        return [k, k + 1, k + nf, k + nf + 1], [t1 * u1, t1 * u, t * u1, t * u]
+
+    def interpolate_one(self, v: Sequence[float], w: Sequence[float]) -> float:
+        """:meth:`interpolate`'s Θ̂ of one point (corner values ``v``, weights ``w``, four
+        each) in plain Python, by the same arithmetic."""
+        w0 = self._settings.init_weight
+        wu = [0.0, 0.0, 0.0, 0.0]
+        for q in range(4):
+            if w[q] > 0.0:
+                if v[q] == v[q]:
+                    wu[q] = w[q]
+                elif w[q] >= w0:
+                    return math.nan  # a needed node never learned
+        total = ((wu[0] + wu[1]) + wu[2]) + wu[3]
+        if total == 0.0:
+            return math.nan
+        h = wu if total == 1.0 else [x / total for x in wu]
+        terms = [h[q] * v[q] if wu[q] > 0.0 else 0.0 for q in range(4)]
+        return ((terms[0] + terms[1]) + terms[2]) + terms[3]
+
     def values_at(self, speed: FloatArray, fuel: FloatArray) -> FloatArray:
         """Vectorised :meth:`value`: Θ̂ at each point (NaN: not finite, or a needed node never
         learned). Element-wise, so one point gives the same number alone or in a batch."""

@@ -431,9 +431,9 @@ class StepPipeline:
         if res is None:
             e = np.full(1, math.nan)
             return e, e, np.zeros(1, dtype=bool), np.zeros(1, dtype=bool), e, y, [None]
-        drift, aligned, updated, u, event = res
-        return (np.array([drift]), np.array([aligned]), np.array([updated]), None,
-                np.array([u]), y, [event])
+        theta, aligned, updated, u_k, event = res
+        return (np.array([theta]), np.array([aligned]), np.array([updated]), None,
+                np.array([u_k]), y, [event])
 
     def _event_step(
         self, t_k: int, model: float, times: list[int], values: list[float]
