@@ -118,7 +118,7 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
         last_map[0] = list(msg.data)
 
     node.create_subscription(Float64MultiArray, f"{names['on']}/nox/drift_map", on_map, 10)
-    rows: list[tuple[str, float, float, int]] = []
+    rows: list[tuple[str, float, float, int, float]] = []
     t_bench = 0.0  # bench time (s), continued over the rounds
 
     def bench(t: float) -> tuple[float, float, float, float]:
@@ -161,19 +161,22 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
                 drain = time.perf_counter() + 0.5
                 while time.perf_counter() < drain:
                     ex.spin_once(timeout_sec=0.01)
-                cpu = (cpu_seconds(pid) - cpu0) / (time.perf_counter() - w0) * 100
+                used = cpu_seconds(pid) - cpu0
+                cpu = used / (time.perf_counter() - w0) * 100
                 got = count[name]["estimate"] - c0["estimate"]
                 got_map = count[name]["estimate_map"] - c0["estimate_map"]
                 if rnd:
-                    rows.append((name, 100.0 * max(0.0, 1 - got / n), cpu, got_map))
+                    rows.append((name, 100.0 * max(0.0, 1 - got / n), cpu, got_map,
+                                 used / max(got, 1) * 1e6))
             t_bench += seconds
     finally:
         _teardown(node, procs)
     print(f"drift map side by side: {rounds} interleaved rounds of {seconds:g} s, nox/model at "
           f"1 kHz, sensor and operating point at 10 Hz ({os.cpu_count()} CPUs, loopback)")
-    print(f"{'round':>5} {'map':>4} {'loss %':>7} {'CPU %':>7} {'estimate_map msgs':>18}")
-    for i, (name, loss, cpu, gm) in enumerate(rows):
-        print(f"{i // 2 + 1:5d} {name:>4} {loss:7.2f} {cpu:7.1f} {gm:18d}")
+    print(f"{'round':>5} {'map':>4} {'loss %':>7} {'CPU %':>7} {'estimate_map msgs':>18} "
+          f"{'CPU us/estimate':>16}")
+    for i, (name, loss, cpu, gm, per) in enumerate(rows):
+        print(f"{i // 2 + 1:5d} {name:>4} {loss:7.2f} {cpu:7.1f} {gm:18d} {per:16.1f}")
     med = {name: (statistics.median(r[1] for r in rows if r[0] == name),
                   statistics.median(r[2] for r in rows if r[0] == name)) for name in names}
     ratios = [on[2] / off[2] for off, on in zip((r for r in rows if r[0] == "off"),
@@ -185,6 +188,11 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
     print(f"median CPU: map off {med['off'][1]:.1f} %, map on {med['on'][1]:.1f} % of a core; "
           f"ratio on/off per round {', '.join(f'{r:.2f}' for r in ratios)}, median "
           f"{statistics.median(ratios):.2f} (goal <= 1.2x)")
+    per = [on[4] / off[4] for off, on in zip((r for r in rows if r[0] == "off"),
+                                               (r for r in rows if r[0] == "on"))]
+    print(f"CPU per nox/estimate received (what a lossy round does not understate): ratio "
+          f"on/off per round {', '.join(f'{r:.2f}' for r in per)}, median "
+          f"{statistics.median(per):.2f}")
     return 0
 
 

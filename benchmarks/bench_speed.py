@@ -1,6 +1,6 @@
 """Issue 25 §6 ("and it stays fast"): the four speed ratios in one run.
 
-    .venv/bin/python benchmarks/bench_speed.py [--before SRC] [--repeats 5] [--duration 600]
+    .venv/bin/python benchmarks/bench_speed.py [--before SRC] [--repeats 5] [--duration 1200]
         [--node-rounds 3] [--node-seconds 5] [--no-node]
 
 1. The grid case against the path before the per-sample filter (``--before SRC``: a source
@@ -11,7 +11,8 @@
    * the node's step: :class:`~drift_observer.ros.live.LiveObserver` fed as the node feeds it
      (``nox/model`` at 1 kHz, the sensor at 10 Hz, the step timer 0.3 ms after each grid time),
      no ROS: µs per step (the model message that runs it and the timer's tick) and µs per
-     model message between steps; the sensor stamped on the grid and 0.3 ms off it;
+     model message between steps; the sensor stamped on the grid and 0.3 ms off it; and the
+     whole data path (ms per second of input) with the map off and on;
    * ``replay`` of a soi-steps bag sampled on the grid (``--duration`` s): input messages/s.
 
    Goal: after/before ≤ 1.0 (no cost for the grid case).
@@ -20,8 +21,11 @@
    node).
 3. ``replay --drift-map`` against map off on that op-map bag (input messages/s), and with the
    learner a no-op (what the map's other outputs cost): goal on/off ≥ 0.65.
-4. The map-on node's CPU at 1 kHz against map off: ``bench_node.py --map-side-by-side``
-   (real nodes over loopback DDS, interleaved rounds): goal ≤ 1.15.
+4. The map-on node's CPU at 1 kHz against map off (goal ≤ 1.15): its data path without ROS
+   (as in 1, in this process), and the real nodes over loopback DDS,
+   ``bench_node.py --map-side-by-side`` (interleaved rounds; ``--no-node`` skips them). The
+   first is what the package's code costs; the second adds rclpy's executor and DDS, which
+   the map's two more subscriptions and its ``nox/estimate_map`` publisher load too.
 
 The machine is shared: every ratio compares runs made alternately in this one run, the fastest
 of each.
@@ -53,13 +57,16 @@ ROOT = HERE.parent.parent
 
 # ------------------------------------------------------------------ workers (either tree)
 
-def node_steps(grid_sensor: bool, seconds: float = 20.0) -> tuple[float, float]:
-    """µs per step (the model message that runs it plus the timer's tick) and µs per model
-    message between steps, of a :class:`LiveObserver` fed as the node feeds it."""
+def node_steps(grid_sensor: bool, map_on: bool = False,
+               seconds: float = 20.0) -> tuple[float, float, float]:
+    """µs per step (the model message that runs it plus the timer's tick), µs per model
+    message between steps and ms per second of input, of a :class:`LiveObserver` fed as the
+    node feeds it (with the map: the operating point at 10 Hz, ``estimate_map`` of every
+    model message)."""
     from drift_observer.core.params import Params
     from drift_observer.ros.live import LiveObserver
 
-    live = LiveObserver(Params())
+    live = LiveObserver(Params.create(**{"drift_map.enabled": True}) if map_on else Params())
     t0 = 1_000_000_000_000
     n = round(seconds * 1000)
     t_step = t_other = 0.0
@@ -68,11 +75,16 @@ def node_steps(grid_sensor: bool, seconds: float = 20.0) -> tuple[float, float]:
     for i in range(n):
         t = t0 + i * 1_000_000 + 200_000  # received 0.2 ms after each ms
         m = 400.0 + 80.0 * math.sin(t / 3e9)
-        if i % 100 == 0:  # 10 Hz, just before the model message that runs the step
-            live.on_sensor(t0 + i * 1_000_000 if grid_sensor else t + 100_000,
-                           m + 10.0 + math.sin(t / 1e9))
         c0 = clock()
+        if i % 100 == 0:  # 10 Hz, just before the model message that runs the step
+            ts = t0 + i * 1_000_000 if grid_sensor else t + 100_000
+            live.on_sensor(ts, m + 10.0 + math.sin(t / 1e9))
+            if map_on:
+                live.on_speed(ts, 2000.0 + 900.0 * math.sin(t / 7e9))
+                live.on_fuel(ts, 25.0 + 18.0 * math.sin(t / 4.3e9))
         live.on_model(t, m)
+        if map_on:
+            live.estimate_map(m)
         c1 = clock()
         if i % 100 == 0:
             t_step += c1 - c0
@@ -83,7 +95,8 @@ def node_steps(grid_sensor: bool, seconds: float = 20.0) -> tuple[float, float]:
             c0 = clock()
             live.tick(t0 + (i - 1) * 1_000_000 + 300_000)
             t_step += clock() - c0
-    return t_step / steps * 1e6, t_other / (n - steps) * 1e6
+    return (t_step / steps * 1e6, t_other / (n - steps) * 1e6,
+            (t_step + t_other) / seconds * 1e3)
 
 
 def replay_time(bag: str, out: str, map_on: bool = False) -> tuple[float, int]:
@@ -100,7 +113,8 @@ def replay_time(bag: str, out: str, map_on: bool = False) -> tuple[float, int]:
 def worker(kind: str, args: list[str]) -> int:
     """``--worker KIND ARGS``: one measurement, printed as a JSON line."""
     if kind == "node":
-        out: Any = {"grid": node_steps(True), "off_grid": node_steps(False)}
+        out: Any = {"grid": node_steps(True), "off_grid": node_steps(False),
+                    "map_off": node_steps(False), "map_on": node_steps(False, True)}
     else:
         out = replay_time(args[0], args[1])
     print(json.dumps(out))
@@ -136,6 +150,8 @@ def grid_case(before: Path, root: Path, repeats: int, duration: float) -> None:
             for where in ("grid", "off_grid"):
                 keep(side, f"step_{where}", r[where][0])
                 keep(side, f"msg_{where}", r[where][1])
+            for where in ("map_off", "map_on"):
+                keep(side, where, r[where][2])
             sec, msgs = run_worker(sides[side], "replay", str(bag), str(root / f"out-{side}"))
             keep(side, "replay_s", sec)
     b, a = best["before"], best["after"]
@@ -145,13 +161,17 @@ def grid_case(before: Path, root: Path, repeats: int, duration: float) -> None:
     rows = [("node step, sensor on the grid (us)", "step_grid"),
             ("node step, sensor 0.3 ms off the grid (us)", "step_off_grid"),
             ("node model message between steps (us)", "msg_grid"),
-            ("  the same, sensor off the grid (us)", "msg_off_grid")]
+            ("  the same, sensor off the grid (us)", "msg_off_grid"),
+            ("node data path, map off (ms per s of input)", "map_off"),
+            ("node data path, map on (ms per s of input)", "map_on")]
     for label, key in rows:
         print(f"   {label:44}{b[key]:10.1f}{a[key]:10.1f}{a[key] / b[key]:8.2f}")
     tb, ta = msgs / b["replay_s"], msgs / a["replay_s"]
     print(f"   {'replay of a grid bag (msg/s, higher is better)':44}{tb:10,.0f}{ta:10,.0f}"
           f"{ta / tb:8.2f}")
     print(f"   replay of the grid bag: after/before time {a['replay_s'] / b['replay_s']:.2f}")
+    print(f"   node data path map on / off: before {b['map_on'] / b['map_off']:.2f}, after "
+          f"{a['map_on'] / a['map_off']:.2f}")
 
 
 # ------------------------------------------------------------------ 2. and 3. the map
@@ -284,7 +304,17 @@ def map_cases(root: Path, repeats: int, duration: float) -> None:
 
 # ------------------------------------------------------------------ 4. the node's CPU
 
-def node_cpu(rounds: int, seconds: float) -> None:
+def node_cpu(rounds: int, seconds: float, repeats: int) -> None:
+    best = {True: math.inf, False: math.inf}
+    for rep in range(repeats):
+        for map_on in (False, True) if rep % 2 == 0 else (True, False):
+            best[map_on] = min(best[map_on], node_steps(False, map_on)[2])
+    print("4. the node at 1 kHz, map on / off (goal <= 1.15)")
+    print(f"   its data path without ROS (LiveObserver, this process): map off {best[False]:.1f}, "
+          f"map on {best[True]:.1f} ms per s of input: {best[True] / best[False]:.2f}x")
+    if rounds <= 0:
+        print("   the nodes' CPU: skipped (--no-node)")
+        return
     env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     done = subprocess.run(
         [sys.executable, str(HERE.parent / "bench_node.py"), "--map-side-by-side",
@@ -292,8 +322,8 @@ def node_cpu(rounds: int, seconds: float) -> None:
         env=env, capture_output=True, text=True, check=False, cwd=ROOT)
     lines = done.stdout.splitlines()
     cpu = [ln for ln in lines if ln.startswith("median CPU")]
-    print(f"4. the node's CPU at 1 kHz, map on / off (bench_node.py --map-side-by-side, "
-          f"{rounds} rounds of {seconds:g} s; goal <= 1.15)")
+    print(f"   the nodes' CPU (bench_node.py --map-side-by-side, {rounds} rounds of {seconds:g} s"
+          f", real nodes over loopback DDS):")
     if done.returncode or not cpu:
         print(f"   (bench_node failed: exit {done.returncode} "
               f"{done.stderr.strip().splitlines()[-1:]})")
@@ -303,7 +333,7 @@ def node_cpu(rounds: int, seconds: float) -> None:
     print(f"   {cpu[0]}")
     print(f"   {loss[0] if loss else ''}")
     if m:
-        print(f"   map on / off CPU: {float(m.group(1)):.2f}x (goal <= 1.15)")
+        print(f"   the nodes' CPU map on / off: {float(m.group(1)):.2f}x (goal <= 1.15)")
 
 
 def main() -> int:
@@ -313,7 +343,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=1200.0, help="bag length (s)")
     ap.add_argument("--node-rounds", type=int, default=3)
     ap.add_argument("--node-seconds", type=float, default=5.0)
-    ap.add_argument("--no-node", action="store_true", help="skip part 4 (ROS nodes)")
+    ap.add_argument("--no-node", action="store_true", help="part 4 without the ROS nodes")
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
@@ -325,10 +355,8 @@ def main() -> int:
         else:
             grid_case(args.before.resolve(), root, max(1, args.repeats), args.duration)
         map_cases(root, max(1, args.repeats), args.duration)
-        if args.no_node:
-            print("4. the node's CPU: skipped (--no-node)")
-        else:
-            node_cpu(args.node_rounds, args.node_seconds)
+        node_cpu(0 if args.no_node else args.node_rounds, args.node_seconds,
+                 max(1, args.repeats))
     finally:
         shutil.rmtree(root, ignore_errors=True)
     return 0

@@ -525,7 +525,8 @@ class StepPipeline:
         lr = self.learner
         assert lr is not None
         times = sorted(int(ts) for ts in snapshot_ns)
-        marks = np.searchsorted(t_ns, np.asarray(times, dtype=np.int64), side="right").tolist()
+        marks = np.searchsorted(t_ns, np.asarray(times, dtype=np.int64),
+                                side="right").tolist() if times else []
         mv, arrays = lr.run(drift, u, y, speed, fuel, marks)  # marks: steps <= each time
         snaps = [MapSnapshot(ts, dims, data) for ts, (dims, data) in zip(times, arrays)]
         self._map_value = float(mv[-1])
