@@ -136,13 +136,15 @@ def grid_case(before: Path, root: Path, repeats: int, duration: float) -> None:
     bag = root / "grid"  # no stamp jitter: model and sensor on the grid
     write_scenario_bag(bag, Scenario(scenario="soi-steps", duration=duration, seed=1,
                                      jitter=0.0))
+    jit = root / "jittered"  # synth's default 2 ms stamp jitter: every step off the grid
+    write_scenario_bag(jit, Scenario(scenario="soi-steps", duration=duration, seed=1))
     sides = {"before": before, "after": ROOT}
     best: dict[str, dict[str, float]] = {s: {} for s in sides}
 
     def keep(side: str, key: str, value: float) -> None:
         best[side][key] = min(best[side].get(key, math.inf), value)
 
-    msgs = 0
+    msgs = msgs_j = 0
     for rep in range(repeats):
         order = ("before", "after") if rep % 2 == 0 else ("after", "before")
         for side in order:
@@ -154,6 +156,8 @@ def grid_case(before: Path, root: Path, repeats: int, duration: float) -> None:
                 keep(side, where, r[where][2])
             sec, msgs = run_worker(sides[side], "replay", str(bag), str(root / f"out-{side}"))
             keep(side, "replay_s", sec)
+            sec, msgs_j = run_worker(sides[side], "replay", str(jit), str(root / f"jit-{side}"))
+            keep(side, "jit_s", sec)
     b, a = best["before"], best["after"]
     print(f"1. grid case, this tree against {before} (fastest of {repeats} alternating runs; "
           "goal after/before <= 1.00)")
@@ -169,7 +173,8 @@ def grid_case(before: Path, root: Path, repeats: int, duration: float) -> None:
     tb, ta = msgs / b["replay_s"], msgs / a["replay_s"]
     print(f"   {'replay of a grid bag (msg/s, higher is better)':44}{tb:10,.0f}{ta:10,.0f}"
           f"{ta / tb:8.2f}")
-    print(f"   replay of the grid bag: after/before time {a['replay_s'] / b['replay_s']:.2f}")
+    tb, ta = msgs_j / b["jit_s"], msgs_j / a["jit_s"]
+    print(f"   {'  not the grid case: 2 ms stamp jitter':44}{tb:10,.0f}{ta:10,.0f}{ta / tb:8.2f}")
     print(f"   node data path map on / off: before {b['map_on'] / b['map_off']:.2f}, after "
           f"{a['map_on'] / a['map_off']:.2f}")
 
@@ -329,9 +334,11 @@ def node_cpu(rounds: int, seconds: float, repeats: int) -> None:
               f"{done.stderr.strip().splitlines()[-1:]})")
         return
     loss = [ln for ln in lines if ln.startswith("median loss")]
+    loss += [ln for ln in lines if ln.startswith("CPU per nox/estimate")]
     m = re.search(r"median (\d+\.\d+) \(goal", cpu[0])
     print(f"   {cpu[0]}")
-    print(f"   {loss[0] if loss else ''}")
+    for ln in loss:
+        print(f"   {ln}")
     if m:
         print(f"   the nodes' CPU map on / off: {float(m.group(1)):.2f}x (goal <= 1.15)")
 

@@ -456,10 +456,12 @@ class StepPipeline:
         if obs.rejected_steps > rejected:  # the observer refused the step: state kept
             return obs.drift, math.nan, False, math.nan, StepEvent((), self.covariance.p11)
         u = obs.delayed_model
-        with np.errstate(over="ignore", invalid="ignore"):
-            r = self.covariance.step(theta, xf, u, t_k, times, values, obs.drift_bound)
+        # Plain floats throughout (no numpy scalar, so no floating-point warning to silence).
+        r = self.covariance.step(float(theta), float(xf), float(u), t_k, times, values,
+                                 obs.drift_bound)
+        th_obs, xf_obs = obs.state
         if not (math.isfinite(r.theta) and math.isfinite(r.xf) and math.isfinite(predicted)
-                and all(math.isfinite(v) for v in obs.state)):
+                and math.isfinite(th_obs) and math.isfinite(xf_obs)):
             self.bad_steps += 1
             obs.reset(self._good_drift)
             self.covariance.reset()

@@ -265,9 +265,10 @@ class Sampler:
         return mask
 
     def _check(self, value: float, model: bool) -> bool:
-        """Count one message; True if it is a sample."""
+        """Count one message; True if it is a sample (:meth:`plausible`)."""
         c = self.counters
-        ok = self.plausible(value)
+        lo, hi = self.valid_range
+        ok = math.isfinite(value) and lo <= value <= hi
         if model:
             c.model_msgs += 1
         else:
@@ -287,6 +288,9 @@ class Sampler:
         self._model = _Stream()
         self._sensor = _Stream()
         self._next_k: int | None = None
+        #: A model message stamped after this time (ns) has a step due before it
+        #: (:meth:`due` with ``inclusive=False``): the grid time of the next step.
+        self.next_step_ns: int | float = math.inf
 
     def set_timeouts(
         self, sensor_timeout: float | None = None, model_timeout: float | None = None
@@ -301,7 +305,7 @@ class Sampler:
 
     def _first(self, t0: int) -> None:
         if self._next_k is None:
-            self._next_k = -(-t0 // self.period_ns)  # first grid time >= t0
+            self._set_next(-(-t0 // self.period_ns))  # first grid time >= t0
 
     def add_model(self, t_ns: int, value: float) -> bool:
         """One model message stamped ``t_ns``; returns False if it is no sample."""
@@ -372,13 +376,14 @@ class Sampler:
         c.rejected_sensor += bad
         c.implausible_sensor += implausible
 
+    def _set_next(self, k: int) -> None:
+        self._next_k = k
+        self.next_step_ns = k * self.period_ns
+
     def due(self, now_ns: int, inclusive: bool = True) -> bool:
         """True if :meth:`advance` with these arguments would produce or skip a step (else it
         returns no step and changes nothing): what the node asks at every model message."""
-        k = self._next_k
-        if k is None:
-            return False
-        return (now_ns if inclusive else now_ns - 1) // self.period_ns >= k
+        return now_ns >= self.next_step_ns if inclusive else now_ns > self.next_step_ns
 
     def advance(self, now_ns: int, inclusive: bool = True) -> SampledSteps:
         """All steps with ``t_k <= now_ns`` (``< now_ns`` if not inclusive) not yet produced.
@@ -395,7 +400,7 @@ class Sampler:
             return self._advance_one(k_last * p)
         if k_last - self._next_k >= _DENSE_LIMIT:
             grid = self._model_steps(self._next_k, k_last)
-            self._next_k = k_last + 1
+            self._set_next(k_last + 1)
             if grid.size == 0:
                 return SampledSteps(np.empty(0, np.int64), np.empty(0), np.empty(0))
         else:
@@ -403,7 +408,7 @@ class Sampler:
         model = self._model.hold(grid, self.model_timeout_ns)
         samples = self._samples(grid, model)
         sensor = self._sensor.hold(grid, self.sensor_timeout_ns)
-        self._next_k = k_last + 1
+        self._set_next(k_last + 1)
         return SampledSteps(grid, model, sensor, samples)
 
     def _advance_one(self, g: int) -> SampledSteps:
@@ -412,7 +417,7 @@ class Sampler:
         t, v = self._sensor.pending_lists()
         samples = self._samples_of_one(g, math.isfinite(model), t, v)
         sensor = self._sensor.hold_one(g, self.sensor_timeout_ns)
-        self._next_k = g // self.period_ns + 1
+        self._set_next(g // self.period_ns + 1)
         return SampledSteps(np.array([g], dtype=np.int64), np.array([model]),
                             np.array([sensor]), samples)
 

@@ -226,7 +226,7 @@ class LiveObserver:
         now_ns = self._time(now_ns)
         ok = self.sampler.add_model(now_ns, value)
         self.model.add(now_ns, ok)
-        if ok and self.sampler.due(now_ns, inclusive=False):
+        if ok and now_ns > self.sampler.next_step_ns:  # a step is due (Sampler.due)
             due = self.tick(now_ns, inclusive=False)  # (tick replaces self._early)
             self._early.extend(due)
         return value + self.observer.drift if ok else None
