@@ -179,19 +179,45 @@ class SampleCovariance:
         """Step ``k`` (grid time ``t_k``) from the state at ``t_k - period``: predict to each
         sample's time (stamps in ``(t_k - period, t_k]``, sorted), update, predict to
         ``t_k``. An update that takes θ̂ beyond ``±bound`` sets it to the bound."""
-        t_prev = t_k - self.period_ns
+        period = self.period_ns
+        t_prev = t_k - period
         clamped = 0
         z: list[float] = []
-        for t, y in zip(times, values):
-            xf = self.predict(theta, xf, u, t - t_prev)
+        # predict() and update() inlined on local copies of P (the same expressions in the
+        # same order: the same numbers), P written back before settle().
+        a, rho = self.a, self.rho
+        p11, p12, p22 = self.p11, self.p12, self.p22
+        moved = False
+        n = len(times)
+        for i in range(n + 1):  # each sample, then (i = n) the prediction to t_k
+            t = times[i] if i < n else t_k
+            h = t - t_prev
+            if h > 0:  # predict over h (eq. 6a, module docstring)
+                phi = a if h == period else float(a ** (h / period))
+                b = 1.0 - phi
+                q12 = b * p11 + phi * p12
+                p22 = b * (b * p11 + phi * p12) + phi * (b * p12 + phi * p22)
+                p12 = q12
+                p11 = p11 + rho * (h / period)
+                moved = True
+                xf = b * theta + phi * xf + b * u
+            if i == n:
+                break
+            y = values[i]
+            sv = p22 + 1.0  # update (eq. 6b-6c)
             e = y - xf
-            z.append(e / math.sqrt(self.p22 + 1.0))
-            theta, xf = self.update(theta, xf, y)
+            z.append(e / math.sqrt(sv))
+            k1, k2 = p12 / sv, p22 / sv
+            p11 -= p12 * k1
+            p12, p22 = k1, k2
+            theta, xf = theta + k1 * e, xf + k2 * e
             if not abs(theta) <= bound and abs(theta) < math.inf:
                 theta = math.copysign(bound, theta)
                 clamped += 1
             t_prev = max(t_prev, t)
-        xf = self.predict(theta, xf, u, t_k - t_prev)
+        self.p11, self.p12, self.p22 = p11, p12, p22
+        if moved:
+            self.steady = False
         self.settle()
         return EventStep(theta, xf, len(times), clamped, values[-1] if values else math.nan,
                          tuple(z), self.p11)
