@@ -33,6 +33,10 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+#: The nodes run from the first PYTHONPATH entry if there is one (another source tree, as
+#: side_by_side.py and bench_speed.py --after run them), else from this checkout.
+SRC = Path(os.environ["PYTHONPATH"].split(os.pathsep)[0]) if os.environ.get("PYTHONPATH") \
+    else ROOT
 
 
 def relay_main() -> int:
@@ -95,7 +99,7 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
             [sys.executable, "-m", "drift_observer.cli", "node", "--ros-args",
              "-r", f"__ns:={ns}", "--log-level", "warn",
              "-p", f"drift_map.enabled:={'true' if name == 'on' else 'false'}"],
-            env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
+            env=env, cwd=SRC, stdout=subprocess.DEVNULL)
         for name, ns in names.items()}
     rclpy.init()
     node = rclpy.create_node("bench_driver")
@@ -175,8 +179,8 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
           f"1 kHz, sensor and operating point at 10 Hz ({os.cpu_count()} CPUs, loopback)")
     print(f"{'round':>5} {'map':>4} {'loss %':>7} {'CPU %':>7} {'estimate_map msgs':>18} "
           f"{'CPU us/estimate':>16}")
-    for i, (name, loss, cpu, gm, per) in enumerate(rows):
-        print(f"{i // 2 + 1:5d} {name:>4} {loss:7.2f} {cpu:7.1f} {gm:18d} {per:16.1f}")
+    for i, (name, loss, cpu, gm, per_est) in enumerate(rows):
+        print(f"{i // 2 + 1:5d} {name:>4} {loss:7.2f} {cpu:7.1f} {gm:18d} {per_est:16.1f}")
     med = {name: (statistics.median(r[1] for r in rows if r[0] == name),
                   statistics.median(r[2] for r in rows if r[0] == name)) for name in names}
     ratios = [on[2] / off[2] for off, on in zip((r for r in rows if r[0] == "off"),
@@ -236,11 +240,11 @@ def main() -> int:
              # The values are sequence numbers, not NOx: all of them plausible.
              "-p", "valid_range:=[-1.0e9, 1.0e9]",
              *(x for p in args.node_param for x in ("-p", p))],
-            env=env, cwd=ROOT, stdout=subprocess.DEVNULL),
+            env=env, cwd=SRC, stdout=subprocess.DEVNULL),
         "relay": subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "--relay", "--ros-args",
              "-r", "__ns:=/bench_relay"],
-            env=env, cwd=ROOT, stdout=subprocess.DEVNULL),
+            env=env, cwd=SRC, stdout=subprocess.DEVNULL),
     }
     rclpy.init()
     node = rclpy.create_node("bench_driver")

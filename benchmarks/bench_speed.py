@@ -28,7 +28,9 @@
    the map's two more subscriptions and its ``nox/estimate_map`` publisher load too.
 
 The machine is shared: every ratio compares runs made alternately in this one run, the fastest
-of each.
+of each; replay and the learner are timed in CPU time of this process (``time.process_time``:
+what other processes take of the cores is not counted), the node's calls on the wall clock
+(each call is shorter than a time slice).
 """
 
 from __future__ import annotations
@@ -105,9 +107,9 @@ def replay_time(bag: str, out: str, map_on: bool = False) -> tuple[float, int]:
     from drift_observer.tools.replay import replay_bag
 
     params = Params.create(**{"drift_map.enabled": True}) if map_on else Params()
-    c0 = time.perf_counter()
+    c0 = time.process_time()
     r = replay_bag(bag, out, params, overwrite=True)
-    return time.perf_counter() - c0, int(r.messages_in)
+    return time.process_time() - c0, int(r.messages_in)
 
 
 def worker(kind: str, args: list[str]) -> int:
@@ -130,7 +132,7 @@ def run_worker(src: Path, kind: str, *args: str) -> Any:
 
 # ------------------------------------------------------------------ 1. the grid case
 
-def grid_case(before: Path, root: Path, repeats: int, duration: float) -> None:
+def grid_case(before: Path, after: Path, root: Path, repeats: int, duration: float) -> None:
     from drift_observer.tools.synth import Scenario, write_scenario_bag
 
     bag = root / "grid"  # no stamp jitter: model and sensor on the grid
@@ -138,7 +140,7 @@ def grid_case(before: Path, root: Path, repeats: int, duration: float) -> None:
                                      jitter=0.0))
     jit = root / "jittered"  # synth's default 2 ms stamp jitter: every step off the grid
     write_scenario_bag(jit, Scenario(scenario="soi-steps", duration=duration, seed=1))
-    sides = {"before": before, "after": ROOT}
+    sides = {"before": before, "after": after}
     best: dict[str, dict[str, float]] = {s: {} for s in sides}
 
     def keep(side: str, key: str, value: float) -> None:
@@ -159,7 +161,7 @@ def grid_case(before: Path, root: Path, repeats: int, duration: float) -> None:
             sec, msgs_j = run_worker(sides[side], "replay", str(jit), str(root / f"jit-{side}"))
             keep(side, "jit_s", sec)
     b, a = best["before"], best["after"]
-    print(f"1. grid case, this tree against {before} (fastest of {repeats} alternating runs; "
+    print(f"1. grid case, {after} against {before} (fastest of {repeats} alternating runs; "
           "goal after/before <= 1.00)")
     print(f"   {'':44}{'before':>10}{'after':>10}{'ratio':>8}")
     rows = [("node step, sensor on the grid (us)", "step_grid"),
@@ -231,9 +233,9 @@ def block_timer(spent: list[float]) -> Iterator[None]:
     real = getattr(MapLearner, name)
 
     def timed(self: Any, *args: Any) -> None:
-        c0 = time.perf_counter()
+        c0 = time.process_time()
         real(self, *args)
-        spent[0] += time.perf_counter() - c0
+        spent[0] += time.process_time() - c0
 
     setattr(MapLearner, name, timed)
     try:
@@ -258,10 +260,10 @@ def learner_cost(learner: Any, calls: list[tuple[Any, ...]], repeats: int,
             lr = copy.deepcopy(learner)
             spent = [0.0]
             with block_timer(spent):
-                c0 = time.perf_counter()
+                c0 = time.process_time()
                 for c in cuts:
                     lr.run(*c)
-                total = time.perf_counter() - c0
+                total = time.process_time() - c0
             if total < best[mode]:
                 best[mode], best[f"{mode}_block"] = total, spent[0]
     out = {k: v / n[k.split("_")[0]] * 1e6 for k, v in best.items()}
@@ -288,9 +290,9 @@ def map_cases(root: Path, repeats: int, duration: float) -> None:
         order = ("off", "on", "free") if rep % 2 == 0 else ("free", "on", "off")
         for mode in order:
             with learner_free() if mode == "free" else contextlib.nullcontext():
-                c0 = time.perf_counter()
+                c0 = time.process_time()
                 replay_bag(bag, root / f"{mode}", off if mode == "off" else on, overwrite=True)
-                t[mode] = min(t[mode], time.perf_counter() - c0)
+                t[mode] = min(t[mode], time.process_time() - c0)
     c = learner_cost(first[0], calls, repeats)
     print(f"2. MapLearner.run per step (op-map bag, {c['steps']:.0f} steps in {len(calls)} calls; "
           "goal <= 2 us)")
@@ -309,7 +311,7 @@ def map_cases(root: Path, repeats: int, duration: float) -> None:
 
 # ------------------------------------------------------------------ 4. the node's CPU
 
-def node_cpu(rounds: int, seconds: float, repeats: int) -> None:
+def node_cpu(src: Path, rounds: int, seconds: float, repeats: int) -> None:
     best = {True: math.inf, False: math.inf}
     for rep in range(repeats):
         for map_on in (False, True) if rep % 2 == 0 else (True, False):
@@ -320,11 +322,11 @@ def node_cpu(rounds: int, seconds: float, repeats: int) -> None:
     if rounds <= 0:
         print("   the nodes' CPU: skipped (--no-node)")
         return
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    env = {**os.environ, "PYTHONPATH": str(src), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     done = subprocess.run(
         [sys.executable, str(HERE.parent / "bench_node.py"), "--map-side-by-side",
          "--rounds", str(rounds), "--seconds", str(seconds)],
-        env=env, capture_output=True, text=True, check=False, cwd=ROOT)
+        env=env, capture_output=True, text=True, check=False, cwd=src)
     lines = done.stdout.splitlines()
     cpu = [ln for ln in lines if ln.startswith("median CPU")]
     print(f"   the nodes' CPU (bench_node.py --map-side-by-side, {rounds} rounds of {seconds:g} s"
@@ -346,6 +348,9 @@ def node_cpu(rounds: int, seconds: float, repeats: int) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", type=Path, help="source tree before the per-sample filter")
+    ap.add_argument("--after", type=Path, default=ROOT,
+                    help="source tree of part 1's 'after' and of part 4's nodes (default: this "
+                         "one; parts 2-4 in this process import the package on PYTHONPATH)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--duration", type=float, default=1200.0, help="bag length (s)")
     ap.add_argument("--node-rounds", type=int, default=3)
@@ -360,9 +365,10 @@ def main() -> int:
         if args.before is None:
             print("1. grid case: skipped (no --before SRC to compare with)")
         else:
-            grid_case(args.before.resolve(), root, max(1, args.repeats), args.duration)
+            grid_case(args.before.resolve(), args.after.resolve(), root, max(1, args.repeats),
+                      args.duration)
         map_cases(root, max(1, args.repeats), args.duration)
-        node_cpu(0 if args.no_node else args.node_rounds, args.node_seconds,
+        node_cpu(args.after.resolve(), 0 if args.no_node else args.node_rounds, args.node_seconds,
                  max(1, args.repeats))
     finally:
         shutil.rmtree(root, ignore_errors=True)
