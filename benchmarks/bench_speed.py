@@ -13,7 +13,8 @@
      no ROS: µs per step (the model message that runs it and the timer's tick) and µs per
      model message between steps; the sensor stamped on the grid and 0.3 ms off it; and the
      whole data path (ms per second of input) with the map off and on;
-   * ``replay`` of a soi-steps bag sampled on the grid (``--duration`` s): input messages/s.
+   * ``replay`` of a soi-steps bag sampled on the grid (3 x ``--duration`` s): input
+     messages/s (and, not the grid case, of the same bag with synth's 2 ms stamp jitter).
 
    Goal: after/before ≤ 1.0 (no cost for the grid case).
 2. ``MapLearner.run`` per step, µs (goal ≤ 2): fed the steps a map-on replay of an op-map bag
@@ -102,14 +103,18 @@ def node_steps(grid_sensor: bool, map_on: bool = False,
 
 
 def replay_time(bag: str, out: str, map_on: bool = False) -> tuple[float, int]:
-    """Seconds of one ``replay_bag`` (default parameters) and its input messages."""
+    """CPU seconds of ``replay_bag`` (default parameters; the fastest of three) and its input
+    messages."""
     from drift_observer.core.params import Params
     from drift_observer.tools.replay import replay_bag
 
     params = Params.create(**{"drift_map.enabled": True}) if map_on else Params()
-    c0 = time.process_time()
-    r = replay_bag(bag, out, params, overwrite=True)
-    return time.process_time() - c0, int(r.messages_in)
+    best = math.inf
+    for _ in range(3):  # the fastest of three in this process
+        c0 = time.process_time()
+        r = replay_bag(bag, out, params, overwrite=True)
+        best = min(best, time.process_time() - c0)
+    return best, int(r.messages_in)
 
 
 def worker(kind: str, args: list[str]) -> int:
@@ -135,11 +140,12 @@ def run_worker(src: Path, kind: str, *args: str) -> Any:
 def grid_case(before: Path, after: Path, root: Path, repeats: int, duration: float) -> None:
     from drift_observer.tools.synth import Scenario, write_scenario_bag
 
+    # Three times --duration: a replay of the bag takes long enough to be timed.
     bag = root / "grid"  # no stamp jitter: model and sensor on the grid
-    write_scenario_bag(bag, Scenario(scenario="soi-steps", duration=duration, seed=1,
+    write_scenario_bag(bag, Scenario(scenario="soi-steps", duration=3 * duration, seed=1,
                                      jitter=0.0))
     jit = root / "jittered"  # synth's default 2 ms stamp jitter: every step off the grid
-    write_scenario_bag(jit, Scenario(scenario="soi-steps", duration=duration, seed=1))
+    write_scenario_bag(jit, Scenario(scenario="soi-steps", duration=3 * duration, seed=1))
     sides = {"before": before, "after": after}
     best: dict[str, dict[str, float]] = {s: {} for s in sides}
 
