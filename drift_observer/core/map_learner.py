@@ -342,7 +342,7 @@ class MapLearner:
         """:meth:`run` of one step (the node's) in plain Python: the same numbers, the step
         queued as a row (its block's arrays are built when the block is complete)."""
         m = self._map
-        snaps = [map_array(m) for k in marks if k <= 0]
+        snaps = [map_array(m) for k in marks if k <= 0] if marks else []
         if not (speed - speed == 0.0 and fuel - fuel == 0.0  # operating_point_valid
                 and self._speed_lo <= speed <= self._speed_hi
                 and self._fuel_lo <= fuel <= self._fuel_hi):
@@ -363,7 +363,8 @@ class MapLearner:
         block = self._blocks.add_row((theta, u, y, *corners_del, have_y, xo))
         if block is not None:
             self._learn_block(*block)
-        snaps += [map_array(m) for k in marks if k > 0]
+        if marks:
+            snaps += [map_array(m) for k in marks if k > 0]
         value = m.interpolate_one(corner_vals, w_now)
         out = value if lam == 1.0 else lam * value + (1.0 - lam) * theta  # (E)
         return np.array([out]), snaps
