@@ -91,27 +91,40 @@ def coverage(drift: FloatArray, std: FloatArray, theta: FloatArray) -> dict[str,
             "worst_tenth": min(tenths)}
 
 
-def run_chain(bench: Bench, work: Path, rho_override: float | None = None) -> dict[str, Any]:
-    """identify → tune → replay of the bench's bag; the outputs on the grid and the fits."""
+def identify_tune(bench: Bench, work: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """identify → tune of the bench's bag (written to ``work/in`` if absent): their JSON; the
+    tuned parameters are ``work/tuned.yaml``."""
     bag = work / "in"
     if not bag.exists():
         tb.write_bag(bench, bag)
     ident = cli_json(["identify", str(bag), "--out", str(work / "id.yaml")])
     tune = cli_json(["tune", str(bag), "--params", str(work / "id.yaml"),
                      "--out", str(work / "tuned.yaml")])
+    return ident, tune
+
+
+def replay_map(bench: Bench, work: Path, params: Path, out: Path,
+               extra: list[str]) -> dict[str, Any]:
+    """replay --drift-map of ``work/in`` with ``params``: the outputs on the grid and the
+    learned nodes (the map is written to ``work/map.yaml``)."""
+    cli_json(["replay", str(work / "in"), str(out), "--params", str(params),
+              "--drift-map", "--map-out", str(work / "map.yaml"), "--force", *extra])
+    n = bench.model.size
+    res: dict[str, Any] = {name: on_grid(out, f"nox/{name}", n)
+                           for name in ("estimate", "drift", "drift_std", "estimate_map")}
+    res["learned_mask"] = learned_nodes(work / "map.yaml")
+    return res
+
+
+def run_chain(bench: Bench, work: Path, rho_override: float | None = None) -> dict[str, Any]:
+    """identify → tune → replay of the bench's bag; the outputs on the grid and the fits."""
+    ident, tune = identify_tune(bench, work)
     out = work / ("out" if rho_override is None else "out_rho")
     extra = [] if rho_override is None else ["--noise-ratio", repr(rho_override)]
-    cli_json(["replay", str(bag), str(out), "--params", str(work / "tuned.yaml"),
-                    "--drift-map", "--map-out", str(work / "map.yaml"), "--force", *extra])
-    n = bench.model.size
     res: dict[str, Any] = {"a": float(ident["a"]), "tau": float(ident["tau"]),
                            "rho": float(tune["noise_ratio"]) if rho_override is None
                            else rho_override}
-    res["estimate"] = on_grid(out, "nox/estimate", n)
-    res["drift"] = on_grid(out, "nox/drift", n)
-    res["drift_std"] = on_grid(out, "nox/drift_std", n)
-    res["estimate_map"] = on_grid(out, "nox/estimate_map", n)
-    res["learned_mask"] = learned_nodes(work / "map.yaml")
+    res.update(replay_map(bench, work, work / "tuned.yaml", out, extra))
     return res
 
 
@@ -138,14 +151,20 @@ def score(bench: Bench, chain: dict[str, Any]) -> dict[str, Any]:
             **coverage(chain["drift"], chain["drift_std"], bench.theta)}
 
 
-def map_row(bench: Bench, chain: dict[str, Any], rho_ref: float) -> dict[str, Any]:
-    """§4 figures of one 10 Hz grid bench: map, m + θ̂ and the joint-KF reference."""
+def joint_reference(bench: Bench, rho_ref: float) -> tuple[float, float, float]:
+    """The joint-KF map reference of a 10 Hz grid bench: ``(q_theta, q_node, rmse)``."""
     y = np.full(bench.model.size, np.nan)
     y[bench.sensor_ns // tb.PERIOD_NS] = bench.sensor
-    q_t, q_n, r_joint = ref.best_joint_map(bench.model, bench.truth, y, bench.weights,
-                                           a=tb.A_TRUE, d=tb.DELAY_STEPS, k0=K0,
-                                           node_prior=25.0 ** 2, r=tb.SENSOR_NOISE ** 2,
-                                           q_theta0=rho_ref * tb.SENSOR_NOISE ** 2)
+    return ref.best_joint_map(bench.model, bench.truth, y, bench.weights, a=tb.A_TRUE,
+                              d=tb.DELAY_STEPS, k0=K0, node_prior=25.0 ** 2,
+                              r=tb.SENSOR_NOISE ** 2, q_theta0=rho_ref * tb.SENSOR_NOISE ** 2)
+
+
+def map_row(bench: Bench, chain: dict[str, Any], rho_ref: float,
+            joint: tuple[float, float, float] | None = None) -> dict[str, Any]:
+    """§4 figures of one 10 Hz grid bench: map, m + θ̂ and the joint-KF reference (``joint``
+    of :func:`joint_reference`, computed when None)."""
+    q_t, q_n, r_joint = joint_reference(bench, rho_ref) if joint is None else joint
     r_map = rmse(chain["estimate_map"], bench.truth)
     r_obs = rmse(chain["estimate"], bench.truth)
     visited = bench.weights.mean(axis=0) >= 0.02  # share of the interpolation weight
@@ -177,6 +196,18 @@ def run_group(trace: tb.Trace, drift: str, error: str, tmp: Path) -> dict[str, l
     return {"rows": rows, "maps": maps}
 
 
+def print_map_table(maps: list[dict[str, Any]]) -> None:
+    """The table of §4 (module docstring)."""
+    print("\n§4 drift map, 10 Hz grid sensor: RMSE of nox/estimate_map, m + θ̂ (nox/estimate) "
+          "and the joint KF over [θ, nodes]; nodes learned of those with >= 2 % of the weight")
+    print(f"{'bench':<19} {'map':>6} {'m+θ̂':>6} {'joint':>6} {'map/m+θ̂':>9} {'map/joint':>9} "
+          f"{'joint/m+θ̂':>10} {'learned/visited':>15}")
+    for m in maps:
+        print(f"{m['bench']:<19} {m['rmse_map']:6.2f} {m['rmse_obs']:6.2f} "
+              f"{m['rmse_joint']:6.2f} {m['map_to_obs']:9.3f} {m['map_to_joint']:9.3f} "
+              f"{m['joint_to_obs']:10.3f} {m['learned']:>15}")
+
+
 def print_tables(rows: list[dict[str, Any]], maps: list[dict[str, Any]]) -> None:
     """The tables of §1-§5 (module docstring)."""
     print(f"real-trace benches (gengine1; a {tb.A_TRUE}, tau {tb.TAU_TRUE} s, sensor noise "
@@ -197,14 +228,7 @@ def print_tables(rows: list[dict[str, Any]], maps: list[dict[str, Any]]) -> None
         same = [r["same_step_ratio"] for r in rows if r["sensor"] == name]
         print(f"  {name:<21} mean {np.mean(est):6.3f}x  worst {max(est):6.3f}x   "
               f"({np.mean(same):6.3f}x, {max(same):6.3f}x)")
-    print("\n§4 drift map, 10 Hz grid sensor: RMSE of nox/estimate_map, m + θ̂ (nox/estimate) "
-          "and the joint KF over [θ, nodes]; nodes learned of those with >= 2 % of the weight")
-    print(f"{'bench':<19} {'map':>6} {'m+θ̂':>6} {'joint':>6} {'map/m+θ̂':>9} {'map/joint':>9} "
-          f"{'joint/m+θ̂':>10} {'learned/visited':>15}")
-    for m in maps:
-        print(f"{m['bench']:<19} {m['rmse_map']:6.2f} {m['rmse_obs']:6.2f} "
-              f"{m['rmse_joint']:6.2f} {m['map_to_obs']:9.3f} {m['map_to_joint']:9.3f} "
-              f"{m['joint_to_obs']:10.3f} {m['learned']:>15}")
+    print_map_table(maps)
     print("\n§5 nox/drift_std at ±2σ against θ d steps back")
     print(f"{'bench':<19} {'sensor':<21} {'coverage':>8} {'band/err':>8} {'worst 10th':>10}")
     for r in rows:
