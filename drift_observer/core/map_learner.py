@@ -28,7 +28,10 @@ BLOCK_STEPS = 32
 # node's value at that time), so the active set stays the recently visited nodes.
 _G_TINY = 1e-9
 #: Sensor samples in the exponential window of the combination weight λ (eq. C).
-_COMBINE_WINDOW = 1000
+COMBINE_WINDOW = 10_000
+#: Standard errors of λ's least-squares estimate taken off it (eq. C): the map's share only
+#: where the sensor's evidence for it is clear.
+COMBINE_CONFIDENCE = 1.0
 # A step counts as an update of a node when its lag-filtered weight is at least this.
 _COUNT_WEIGHT = 1e-3
 
@@ -104,7 +107,7 @@ class MapLearner:
 
         λ = clip(Σ e_o (ŷ - z_o) / Σ (ŷ - z_o)², 0, 1),   e_o = y - z_o                 (C)
 
-    exponentially weighted over :data:`_COMBINE_WINDOW` samples and updated per block (the
+    exponentially weighted over :data:`COMBINE_WINDOW` samples and updated per block (the
     sensor noise cancels in ``ŷ - z_o``). The first :attr:`combine_warmup` samples after the
     observer starts (its start transient, ``DriftStd.warmup_updates``) are left out of the sums,
     ``λ = 1`` meanwhile: θ̂ is still converging then, and the transient's large differences would
@@ -148,6 +151,11 @@ class MapLearner:
         self._block = int(block_steps)
         # The common offset's random-walk variance per step (eq. B4): the nodes' own.
         self._common_var = drift_map.settings.process_var
+        # The full covariance of the learned nodes ``_cov_nodes`` as of their last update, and
+        # the learning steps since (eqs. B1-B4).
+        self._cov: FloatArray = np.zeros((0, 0))
+        self._cov_nodes: Int64Array = np.empty(0, dtype=np.int64)
+        self._cov_steps = 0
         self.learning = bool(learning)
         self._a = 0.0
         self._d = 0
@@ -163,6 +171,8 @@ class MapLearner:
         self._zo = 0.0  # the observer-like predictor of eq. (C)
         self._ca = 0.0  # the sums of eq. (C)
         self._cb = 0.0
+        self._cc = 0.0
+        self._cn = 0.0
         self._lam = 1.0  # λ of eq. (E)
         self._combine_seen = 0  # sensor samples since the observer (re)started
         self._combine_warmup = 0
@@ -254,7 +264,7 @@ class MapLearner:
     def observer_restarted(self) -> None:
         """The observer's θ̂ started again (reset): λ's evidence is forgotten, λ = 1 through
         the new start transient (eq. C). The map and the carried prediction are kept."""
-        self._ca = self._cb = 0.0
+        self._ca = self._cb = self._cc = self._cn = 0.0
         self._lam = 1.0
         self._combine_seen = 0
 
@@ -445,6 +455,7 @@ class MapLearner:
         some_unlearned = bool(unlearned.any())
         if self.learning:
             m.age(n)  # ageing (P) of the block's steps, lazily
+            self._cov_steps += n
             if some_unlearned:
                 need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
                 if need.any():
@@ -516,54 +527,98 @@ class MapLearner:
 
     def _combine(self, ny: int, yv: FloatArray, pred_y: FloatArray, zo_y: FloatArray) -> None:
         """Eq. (C): λ from the block's sensor samples ``yv``, the map's prediction ``pred_y``
-        and the observer-like one ``zo_y``, after the warm-up."""
+        and the observer-like one ``zo_y``, after the warm-up; the least-squares weight less
+        :data:`COMBINE_CONFIDENCE` of its standard errors."""
         self._combine_seen += ny
         if ny and self._combine_seen > self._combine_warmup:
             e_obs = yv - zo_y
             diff = pred_y - zo_y  # = e_obs - e_map: the sensor noise cancels
-            beta = (1.0 - 1.0 / _COMBINE_WINDOW) ** ny
+            beta = (1.0 - 1.0 / COMBINE_WINDOW) ** ny
             ca = beta * self._ca + float(e_obs @ diff)
             cb = beta * self._cb + float(diff @ diff)
-            if math.isfinite(ca) and math.isfinite(cb):
-                self._ca, self._cb = ca, cb
-                self._lam = min(max(ca / cb, 0.0), 1.0) if cb > 0.0 else 1.0
+            cc = beta * self._cc + float(e_obs @ e_obs)
+            cn = beta * self._cn + ny
+            if math.isfinite(ca) and math.isfinite(cb) and math.isfinite(cc):
+                self._ca, self._cb, self._cc, self._cn = ca, cb, cc, cn
+                if cb > 0.0:
+                    lam = ca / cb
+                    res = max(cc - ca * lam, 0.0) / max(cn - 1.0, 1.0)  # residual variance
+                    lam -= COMBINE_CONFIDENCE * math.sqrt(res / cb)
+                    self._lam = min(max(lam, 0.0), 1.0)
+                else:
+                    self._lam = 1.0
 
     def _update(self, act: Int64Array, gv: FloatArray, ey: FloatArray, ny: int, n: int) -> None:
-        """(B1)-(B4) on the active nodes ``act`` and the block's common offset ``c``: rows
-        ``gv``, ``ey = y - z``, ``n`` steps in the block (class docstring)."""
+        """(B1)-(B4) over every learned node with their full covariance: rows ``gv`` on the
+        active nodes ``act``, ``ey = y - z``, ``n`` steps in the block (class docstring)."""
         m = self._map
         st = m.settings
+        nodes, cov = self._aged_covariance()
+        at = np.searchsorted(nodes, act)
         e = ey - gv @ m.flat_values[act]
-        p = m.prior_variances(act)
-        na = act.size
-        pc = n * self._common_var
-        sq = np.empty(na + 1)
-        sq[:na] = p
-        sq[na] = pc
-        np.sqrt(sq, out=sq)
-        gs = np.empty((gv.shape[0], na + 1))
-        gs[:, :na] = gv
-        gs[:, na] = np.add.reduce(gv, axis=1)  # the common offset: the row's whole weight
-        gs *= sq
-        r = st.measurement_var
-        jj = gs.T @ gs
-        jj /= r
-        jj.flat[:: na + 2] += 1.0  # J' = I + D Gᵀ G D / r
+        pg = cov[:, at] @ gv.T  # P Gᵀ over all learned nodes (|L| x ny)
+        s = gv @ pg[at]  # G P Gᵀ
+        s.flat[:: ny + 1] += st.measurement_var
         with np.errstate(all="ignore"):
             try:
-                jinv = np.linalg.inv(jj)
+                kt = np.linalg.solve(s, pg.T)  # Kᵀ = S⁻¹ G P  (B1)
             except np.linalg.LinAlgError:
                 self.numeric_skips += 1
                 return
-            delta = sq * (jinv @ (gs.T @ e)) / r  # (B2)
-            pnew = p * jinv.diagonal()[:na]  # (B3)
+            delta = kt.T @ e  # (B2)
+            cov -= pg @ kt  # (B3): P - K G P
+        pnew = cov.diagonal().copy()
         if not math.isfinite(float(np.add.reduce(delta)) + float(np.add.reduce(pnew))):
             self.numeric_skips += 1
+            self._cov_nodes = np.empty(0, dtype=np.int64)  # start again from the diagonal
             return
-        # (B4): the common offset moves every node that has a value (NaN stays).
-        m.apply_update(act, delta[:na], delta[na] if pc > 0.0 else None, pnew,
-                       (gv >= _COUNT_WEIGHT).sum(axis=0))  # (count_nonzero(axis=) is slow)
+        self._cov = 0.5 * (cov + cov.T)
+        counts = np.zeros(nodes.size, dtype=np.int64)
+        counts[at] = (gv >= _COUNT_WEIGHT).sum(axis=0)  # (count_nonzero(axis=) is slow)
+        m.apply_update(nodes, delta, None, pnew, counts)
         self.learned_steps += ny
+
+    def _aged_covariance(self) -> tuple[Int64Array, FloatArray]:
+        """The learned nodes ``L`` and their covariance after the ageing of the steps since
+        the last update (eq. P with the common random walk, B4): ``P <- P + s (q_w I + q_c 11ᵀ)``,
+        then scaled ``P <- D P D`` so that no variance exceeds ``p_max``. A node the carried
+        covariance does not know yet (started, restored) enters with its map variance."""
+        m = self._map
+        st = m.settings
+        nodes = np.flatnonzero(~np.isnan(m.flat_values))
+        steps = self._cov_steps
+        self._cov_steps = 0
+        old = self._cov_nodes
+        if old.size == nodes.size and (old.size == 0 or bool(np.array_equal(old, nodes))):
+            cov = self._cov
+            steps_new = steps
+        else:  # the learned set changed: carry what is known, the new nodes from the map
+            cov = np.diag(m.prior_variances(nodes))
+            keep = np.isin(nodes, old)
+            if keep.any():
+                ki = np.flatnonzero(keep)
+                oi = np.searchsorted(old, nodes[ki])
+                cov[np.ix_(ki, ki)] = self._cov[np.ix_(oi, oi)]
+                cov[ki, ki] += steps * st.process_var
+            steps_new = 0
+        if steps_new:
+            cov.flat[:: nodes.size + 1] += steps_new * st.process_var
+        if steps:
+            cov += steps * self._common_var
+        d = cov.diagonal()
+        over = d > st.max_var
+        if over.any():
+            sc = np.where(over, np.sqrt(st.max_var / np.where(over, d, 1.0)), 1.0)
+            cov *= np.multiply.outer(sc, sc)
+        self._cov_nodes = nodes
+        return nodes, cov
+
+    def _forget_covariance(self) -> None:
+        """The map's nodes were replaced: the carried covariance starts again from their
+        variances (diagonal)."""
+        self._cov = np.zeros((0, 0))
+        self._cov_nodes = np.empty(0, dtype=np.int64)
+        self._cov_steps = 0
 
     def reset(self) -> None:
         """Empty the map (every node never learned); the carried prediction's map part moves
@@ -574,9 +629,10 @@ class MapLearner:
             fin = g != 0.0
             self._z += float(g[fin] @ val[fin])
         self._g = np.zeros(self._map.size)
-        self._ca = self._cb = 0.0
+        self._ca = self._cb = self._cc = self._cn = 0.0
         self._lam = 1.0
         self._map.reset()
+        self._forget_covariance()
 
     def restart(self) -> None:
         """Forget the delayed operating points and the carried prediction (a clock jump: they
@@ -625,6 +681,7 @@ class MapLearner:
                 raise ValueError(f"map learner counter {name} must be an integer >= 0, got {v!r}")
             new[str(name)] = int(v)
         self._map.load_state(d["map"])  # validates fully before changing anything
+        self._forget_covariance()
         for name, v in new.items():
             setattr(self, name, v)
         self.restart()
