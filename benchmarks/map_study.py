@@ -53,11 +53,20 @@ def fixed_part(bench: Bench, work: Path) -> dict[str, Any]:
 
 
 def with_settings(tuned: Path, out: Path, sets: list[tuple[str, float]]) -> Path:
-    """The tuned params file with the ``--set`` parameters added (``out``)."""
+    """The tuned params file (``out``) with the map learner's settings of this checkout's
+    defaults (a cached file may hold older ones; tune writes the defaults of the code that
+    runs it) and then the ``--set`` parameters."""
+    from drift_observer.core.map_settings import MapSettings
+
     doc = yaml.safe_load(tuned.read_text())
     section = next(iter(doc.values()))["ros__parameters"]
+    section["drift_map"].update(MapSettings().to_dict())
     for name, value in sets:
-        section[name] = value
+        *path, leaf = name.split(".")
+        node = section
+        for key in path:
+            node = node.setdefault(key, {})
+        node[leaf] = value
     out.write_text(yaml.safe_dump(doc))
     return out
 

@@ -169,10 +169,12 @@ def map_row(bench: Bench, chain: dict[str, Any], rho_ref: float,
     r_obs = rmse(chain["estimate"], bench.truth)
     visited = bench.weights.mean(axis=0) >= 0.02  # share of the interpolation weight
     learned = f"{int(np.count_nonzero(visited & chain['learned_mask']))}/{int(visited.sum())}"
+    touched = bench.weights.max(axis=0) >= 0.05  # ever weighed at >= 5 %
+    reached = f"{int(np.count_nonzero(touched & chain['learned_mask']))}/{int(touched.sum())}"
     return {"bench": bench.name, "rmse_map": r_map, "rmse_obs": r_obs, "rmse_joint": r_joint,
             "q_theta": q_t, "q_node": q_n, "map_to_obs": r_map / r_obs,
             "map_to_joint": r_map / r_joint, "joint_to_obs": r_joint / r_obs,
-            "learned": learned}
+            "learned": learned, "reached": reached}
 
 
 def run_group(trace: tb.Trace, drift: str, error: str, tmp: Path) -> dict[str, list[Any]]:
@@ -199,13 +201,14 @@ def run_group(trace: tb.Trace, drift: str, error: str, tmp: Path) -> dict[str, l
 def print_map_table(maps: list[dict[str, Any]]) -> None:
     """The table of §4 (module docstring)."""
     print("\n§4 drift map, 10 Hz grid sensor: RMSE of nox/estimate_map, m + θ̂ (nox/estimate) "
-          "and the joint KF over [θ, nodes]; nodes learned of those with >= 2 % of the weight")
+          "and the joint KF over [θ, nodes]; nodes learned of those with >= 2 % of the weight, "
+          "and of those ever weighed >= 5 %")
     print(f"{'bench':<19} {'map':>6} {'m+θ̂':>6} {'joint':>6} {'map/m+θ̂':>9} {'map/joint':>9} "
-          f"{'joint/m+θ̂':>10} {'learned/visited':>15}")
+          f"{'joint/m+θ̂':>10} {'learned/visited':>15} {'of >= 5 %':>9}")
     for m in maps:
         print(f"{m['bench']:<19} {m['rmse_map']:6.2f} {m['rmse_obs']:6.2f} "
               f"{m['rmse_joint']:6.2f} {m['map_to_obs']:9.3f} {m['map_to_joint']:9.3f} "
-              f"{m['joint_to_obs']:10.3f} {m['learned']:>15}")
+              f"{m['joint_to_obs']:10.3f} {m['learned']:>15} {m['reached']:>9}")
 
 
 def print_tables(rows: list[dict[str, Any]], maps: list[dict[str, Any]]) -> None:

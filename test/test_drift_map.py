@@ -117,7 +117,7 @@ def test_nodes_and_clamping() -> None:
 def test_unlearned_node_needed_gives_nan_else_left_out() -> None:
     table = np.ones((5, 5)) * 7.0
     table[1, 1] = NAN
-    m = filled(table)  # default init_weight = 0.25
+    m = filled(table, settings=MapSettings(init_weight=0.25))
     assert math.isnan(m.value(1500.0, 15.0))  # at the node
     assert math.isnan(m.value(1400.0, 13.0))  # weight 0.8 * 0.8 on it
     assert math.isnan(m.std(1400.0, 13.0))

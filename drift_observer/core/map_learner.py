@@ -459,10 +459,24 @@ class MapLearner:
             if some_unlearned:
                 need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
                 if need.any():
-                    m.start_nodes(np.unique(idx[need]), float(th[0]))
+                    self._start_nodes(th, idx, w, need, unlearned)
                     unlearned = np.isnan(val[idx])
         mapped = (w > 0.0) & ~unlearned if some_unlearned else w > 0.0
         return mapped, np.where(mapped, w, 0.0)
+
+    def _start_nodes(self, th: FloatArray, idx: Int64Array, w: FloatArray,
+                     need: npt.NDArray[np.bool_], unlearned: npt.NDArray[np.bool_]) -> None:
+        """Start the never-learned nodes ``need`` marks, each at the first step that needs it:
+        prior mean the map's value there from its learned corners, or θ̂ if it has none."""
+        rows, cols = np.nonzero(need)
+        nodes, first = np.unique(idx[rows, cols], return_index=True)
+        m = self._map
+        for node, row in zip(nodes.tolist(), rows[first].tolist()):
+            known = ~unlearned[row] & (w[row] > 0.0)
+            sw = float(w[row][known].sum())
+            value = (float(w[row][known] @ m.flat_values[idx[row][known]]) / sw if sw > 0.0
+                     else float(th[row]))
+            m.start_nodes(np.array([node]), value)
 
     def _lagged(
         self, th: FloatArray, u: FloatArray, idx: Int64Array, mapped: npt.NDArray[np.bool_],
@@ -534,9 +548,10 @@ class MapLearner:
             e_obs = yv - zo_y
             diff = pred_y - zo_y  # = e_obs - e_map: the sensor noise cancels
             beta = (1.0 - 1.0 / COMBINE_WINDOW) ** ny
-            ca = beta * self._ca + float(e_obs @ diff)
-            cb = beta * self._cb + float(diff @ diff)
-            cc = beta * self._cc + float(e_obs @ e_obs)
+            with np.errstate(over="ignore", invalid="ignore"):
+                ca = beta * self._ca + float(e_obs @ diff)
+                cb = beta * self._cb + float(diff @ diff)
+                cc = beta * self._cc + float(e_obs @ e_obs)
             cn = beta * self._cn + ny
             if math.isfinite(ca) and math.isfinite(cb) and math.isfinite(cc):
                 self._ca, self._cb, self._cc, self._cn = ca, cb, cc, cn
@@ -552,30 +567,36 @@ class MapLearner:
         """(B1)-(B4) over every learned node with their full covariance: rows ``gv`` on the
         active nodes ``act``, ``ey = y - z``, ``n`` steps in the block (class docstring)."""
         m = self._map
-        st = m.settings
         nodes, cov = self._aged_covariance()
         at = np.searchsorted(nodes, act)
         e = ey - gv @ m.flat_values[act]
-        pg = cov[:, at] @ gv.T  # P Gᵀ over all learned nodes (|L| x ny)
-        s = gv @ pg[at]  # G P Gᵀ
-        s.flat[:: ny + 1] += st.measurement_var
+        r = m.settings.measurement_var
+        info = gv.T @ gv  # Gᵀ G (the block's information on A, times r)
+        rhs = np.empty((act.size, nodes.size + 1))
+        pa = cov[at]  # P_AL
+        np.matmul(info, pa, out=rhs[:, 1:])
+        rhs[:, 0] = gv.T @ e
+        mm = rhs[:, 1:][:, at]  # Gᵀ G P_AA
+        mm.flat[:: act.size + 1] += r  # r I + Gᵀ G P_AA                              (B1)
         with np.errstate(all="ignore"):
             try:
-                kt = np.linalg.solve(s, pg.T)  # Kᵀ = S⁻¹ G P  (B1)
+                x = np.linalg.solve(mm, rhs)
             except np.linalg.LinAlgError:
                 self.numeric_skips += 1
                 return
-            delta = kt.T @ e  # (B2)
-            cov -= pg @ kt  # (B3): P - K G P
+            delta = x[:, 0] @ pa  # P_LA (r I + Gᵀ G P_AA)⁻¹ Gᵀ e                     (B2)
+            cov -= pa.T @ x[:, 1:]  # P - P_LA (r I + Gᵀ G P_AA)⁻¹ Gᵀ G P_AL            (B3)
         pnew = cov.diagonal().copy()
         if not math.isfinite(float(np.add.reduce(delta)) + float(np.add.reduce(pnew))):
             self.numeric_skips += 1
-            self._cov_nodes = np.empty(0, dtype=np.int64)  # start again from the diagonal
+            self._forget_covariance()  # start again from the map's variances
             return
-        self._cov = 0.5 * (cov + cov.T)
         counts = np.zeros(nodes.size, dtype=np.int64)
         counts[at] = (gv >= _COUNT_WEIGHT).sum(axis=0)  # (count_nonzero(axis=) is slow)
         m.apply_update(nodes, delta, None, pnew, counts)
+        cov += cov.T  # kept symmetric against rounding
+        cov *= 0.5
+        self._cov = cov
         self.learned_steps += ny
 
     def _aged_covariance(self) -> tuple[Int64Array, FloatArray]:

@@ -129,7 +129,7 @@ class MapSettings:
     measurement_var: float = 25.0
     initial_var: float = 400.0
     max_var: float = 400.0
-    init_weight: float = 0.25
+    init_weight: float = 0.05
 
     def __post_init__(self) -> None:
         q = real_number("process_var", self.process_var)
