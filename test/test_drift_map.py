@@ -172,6 +172,33 @@ def test_every_point_starts_its_nearest_node(
     assert m.values[i + q // 2, j + q % 2] == pytest.approx(5.0)
 
 
+@pytest.mark.parametrize("weight", [0.06, 0.1, 0.2, 0.24])
+def test_a_node_visited_only_at_a_small_weight_is_started(weight: float) -> None:
+    # 1000 + weight * 500 rpm at 5 mg: node (1, 0) weighs `weight` (0.05 <= w < 0.25), never
+    # more; node (0, 0) the rest. The sensor says 10 ppm; θ̂ stands at 0 (not yet settled).
+    n = 1000.0 + weight * 500.0
+    m = DriftMap(SBP, FBP)  # default init_weight
+    assert m.settings.init_weight <= 0.05
+    lr = MapLearner(m, a=0.0, delay_steps=0)
+    ones = np.ones(320)
+    lr.run(0.0 * ones, 100.0 * ones, 110.0 * ones, n * ones, 5.0 * ones)
+    v = m.values
+    assert m.learned[1, 0] and m.learned[0, 0] and m.coverage == pytest.approx(2 / 25)
+    assert m.value(n, 5.0) == pytest.approx(10.0, abs=0.5)  # the sensor's drift at the point
+    # One point cannot split its drift between the two nodes; both moved from θ̂ toward it.
+    assert 0.0 < v[0, 0] < 20.0 and 0.0 < v[1, 0] < 20.0
+    # At the largest init_weight, 1/4, the same node is never started.
+    m25 = DriftMap(SBP, FBP, init_weight=0.25)
+    MapLearner(m25, a=0.0, delay_steps=0).run(0.0 * ones, 100.0 * ones, 110.0 * ones,
+                                              n * ones, 5.0 * ones)
+    assert m25.learned[0, 0] and not m25.learned[1, 0]
+    # Below init_weight it is left out (neither needed nor started).
+    m4 = DriftMap(SBP, FBP)
+    MapLearner(m4, a=0.0, delay_steps=0).run(0.0 * ones, 100.0 * ones, 110.0 * ones,
+                                             (1000.0 + 0.04 * 500.0) * ones, 5.0 * ones)
+    assert m4.learned[0, 0] and not m4.learned[1, 0]
+
+
 def test_first_measurement_initialises_and_no_overshoot() -> None:
     m = DriftMap(SBP, FBP)
     assert m.coverage == 0.0 and np.isnan(m.values).all()

@@ -10,8 +10,14 @@ transient cycle (rarely still), a NOx truth with its own dynamics, and
   to settle and the 0.2 learner learned 0 nodes, "gated 12976"), every node the engine visited
   for >= 2 % of the run is learned, within 3 ppm of the truth, and the map estimate's RMSE is
   <= 0.6 of that of m + θ̂;
-* a **global** drift: the map estimate is no worse than m + θ̂ (within 1 %; 1.02-1.045 before the
-  combination left θ̂'s start transient out of its evidence, eq. C of MapLearner).
+* a **global** drift: the map estimate is no worse than m + θ̂ (within 0.1 %; 1.02-1.045 before
+  the combination left θ̂'s start transient out of its evidence, 1.000-1.005 before λ was
+  shrunk by its standard error, eq. C of MapLearner);
+* against an independent **joint Kalman filter** over [θ, the 25 nodes, the sensor's lag state]
+  written here (noise variances of the bench: sensor 3 ppm and model 1 ppm, r = 10 ppm²; θ's
+  random walk 1e-4 ppm² per step, nodes 1e-6), the map estimate's RMSE is within 1.2x of
+  the joint filter's (measured 1.115x-1.14x; the rest is the learner's 32-step blocks: the
+  same joint filter whose estimate uses its state of the last block end loses 9 %).
 
 The sensor: delay 0.6 s, lag a = 0.85 at 10 Hz, noise 3 ppm; model noise 1 ppm.
 """
@@ -79,6 +85,45 @@ def bench(kind: str, seed: int) -> dict[str, object]:
             "node_map": node_map + ageing[-1]}
 
 
+def node_weights(sp: np.ndarray, fu: np.ndarray) -> np.ndarray:
+    """``(n, 25)`` bilinear weights of each node (speed-major), from :func:`bilinear`."""
+    out = np.empty((sp.size, 25))
+    for q in range(25):
+        unit = np.zeros((5, 5))
+        unit.flat[q] = 1.0
+        out[:, q] = bilinear(unit, sp, fu)
+    return out
+
+
+def joint_kf(b: dict[str, object], q_theta: float, q_node: float, prior: float,
+             r: float) -> np.ndarray:
+    """A plain Kalman filter over x = [θ, nodes, x_f] on the grid, written from eqs. 1-2:
+    ``x_f,k = a x_f,k-1 + (1 - a)(m_{k-d} + θ + w(op_{k-d})·nodes)``, ``y_k = x_f,k + v``,
+    θ and each node a random walk. Returns ``m_k + θ̂ + w(op_k)·nodeŝ`` after step k."""
+    model, y = np.asarray(b["model"]), np.asarray(b["sensor"])
+    w = node_weights(np.asarray(b["speed"]), np.asarray(b["fuel"]))
+    n, g = w.shape
+    u = np.concatenate((np.full(D, model[0]), model[: n - D]))
+    wd = np.concatenate((np.repeat(w[:1], D, axis=0), w[: n - D]))
+    x = np.zeros(g + 2)
+    x[-1] = y[0]
+    p = np.diag([1e4] + [prior] * g + [r])
+    q = np.diag([q_theta] + [q_node] * g + [0.0])
+    f = np.eye(g + 2)
+    out = np.empty(n)
+    for k in range(n):
+        if k:
+            f[-1, 0], f[-1, 1:-1], f[-1, -1] = 1.0 - A, (1.0 - A) * wd[k], A
+            x = f @ x
+            x[-1] += (1.0 - A) * u[k]
+            p = f @ p @ f.T + q
+        gain = p[:, -1] / (p[-1, -1] + r)
+        x = x + gain * (y[k] - x[-1])
+        p = p - np.outer(gain, p[-1])
+        out[k] = model[k] + x[0] + w[k] @ x[1:-1]
+    return out
+
+
 def run(b: dict[str, object], noise_ratio: float) -> tuple[StepPipeline, dict[str, float]]:
     params = Params.create(**{"a": A, "tau": D * 0.1, "noise_ratio": noise_ratio,
                               "drift_map.enabled": True,
@@ -125,7 +170,19 @@ def test_global_drift_the_map_is_no_worse(seed: int) -> None:
     b = bench("global", seed)
     _, rms = run(b, 2e-4)
     print(seed, rms)
-    assert rms["map"] <= 1.01 * rms["obs"]
+    assert rms["map"] <= 1.001 * rms["obs"]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_op_drift_map_within_a_factor_of_a_joint_kalman_filter(seed: int) -> None:
+    b = bench("op", seed)
+    _, rms = run(b, 7e-5)
+    truth = np.asarray(b["truth"])
+    joint = joint_kf(b, q_theta=1e-4, q_node=1e-6, prior=400.0, r=10.0)
+    rms_joint = float(np.sqrt(np.mean((joint - truth)[600:] ** 2)))
+    print(seed, rms, rms_joint, rms["map"] / rms_joint)
+    assert rms_joint < 0.5 * rms["obs"]  # the reference does learn the map
+    assert rms["map"] <= 1.2 * rms_joint
 
 
 def test_estimate_map_stays_in_valid_range() -> None:

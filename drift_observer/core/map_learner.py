@@ -68,32 +68,37 @@ class MapLearner:
     Start (and after a clock jump): ``z`` = the first sensor value, ``g = 0`` (as the observer
     starts its ``x_f`` at the sensor, :class:`~.estimator.DriftObserver`).
 
-    Update (a Kalman filter over the node values, random walk ``θ_k = θ_k-1 + η``,
-    ``η ~ N(0, q_w I)``; measurement (M2) with noise ``r`` = ``measurement_var``). For speed the
-    measurements are taken in blocks of ``B`` = :data:`BLOCK_STEPS` steps: per block, with ``G``
-    the rows ``g_k`` of its steps with a sensor sample (restricted to the active nodes ``A``,
-    those with a non-zero weight), ``e = y - z - G θ_A`` the innovations and ``P`` the prior
-    (diagonal, aged: ``p <- min(p + n q_w, p_max)``, eq. P of the module docstring)::
+    Update (a Kalman filter over the learned node values ``L``: a random walk
+    ``θ_k = θ_k-1 + η``, ``η ~ N(0, q_w I + q_c 11ᵀ)``, each node's own wander ``q_w`` =
+    ``process_var`` plus one shared by all nodes, ``q_c`` = ``q_w`` (ageing, a drift common to
+    every operating point); measurement (M2) with noise ``r`` = ``measurement_var``). The
+    covariance ``P`` over ``L`` is kept in full: the shared walk correlates the nodes, so what
+    the sensor says at the visited nodes moves the others by their correlation (a plain joint
+    Kalman filter over [θ, nodes], :mod:`benchmarks.reference_kf`, has the same structure).
+    For speed the measurements are taken in blocks of ``B`` = :data:`BLOCK_STEPS` steps: per
+    block, with ``G`` the rows ``g_k`` of its steps with a sensor sample (on the active nodes
+    ``A``, those with a non-zero weight), ``e = y - z - G θ_A`` the innovations and ``P`` aged
+    by the block's steps ``s`` (eq. P)::
 
-        J   = P⁻¹ + Gᵀ G / r                      information                         (B1)
-        θ_A <- θ_A + J⁻¹ Gᵀ e / r                                                      (B2)
-        p_A <- diag(J⁻¹)                          covariance kept diagonal (SKF)       (B3)
+        P   <- D (P + s (q_w I + q_c 11ᵀ)) D,   D scales every variance down to <= p_max   (P)
+        M   = r I + Gᵀ G P_AA                                                           (B1)
+        θ_L <- θ_L + P_LA M⁻¹ Gᵀ e                                                      (B2)
+        P   <- P - P_LA M⁻¹ Gᵀ G P_AL                                                   (B3)
 
-    The unknowns are the active nodes plus the block's common offset ``c`` (prior variance
-    ``n q_w``, its row the row's whole weight ``Σ g_k``), which is then added to every learned
-    node (B4): a drift common to all points (ageing) moves the nodes not visited too.
-
-    (B1)-(B3) are the exact Kalman update of the block's measurements taken together from a
-    diagonal prior; keeping only the diagonal afterwards is the simplified Kalman filter of
-    Guardiola et al. 2013 (each node carries its own variance), the variance cap ``p_max`` and the
-    random-walk forgetting are those of Höckerdal, Eriksson and Frisk 2012. Numerically (B1) is
-    solved in the scaled form ``J' = I + D Gᵀ G D / r``, ``D = P^½`` (eigenvalues >= 1); values
-    are kept within ``±value_limit`` and variances within ``[VAR_MIN, p_max]``, and a block whose
-    solution is not finite is dropped (counted in ``numeric_skips``).
+    the exact Kalman update of the block's measurements taken together (``Gᵀ (G P Gᵀ + r I)⁻¹
+    = (r I + Gᵀ G P)⁻¹ Gᵀ``: an ``|A| x |A|`` system instead of ``ny x ny``). Every learned node
+    is updated (B4): the nodes the engine does not visit follow the shared part of the drift.
+    The map table keeps each node's variance (the diagonal of ``P``, for its files and its
+    standard deviation); a node the carried ``P`` does not know yet (started, restored from a
+    file) enters with that variance and no correlation. The variance cap ``p_max`` and the
+    random-walk forgetting are those of Höckerdal, Eriksson and Frisk 2012. Values are kept
+    within ``±value_limit`` and variances within ``[VAR_MIN, p_max]``, and a block whose
+    solution is not finite is dropped (counted in ``numeric_skips``; ``P`` starts again from
+    the table's variances).
 
     A node never learned starts when a step of the block weighs it with at least
-    ``init_weight`` (w_0): prior mean θ̂ (the observer's drift at the block's first step, the
-    best global guess), prior variance ``initial_var``. The map is updated at the end of each
+    ``init_weight`` (w_0): prior mean the map's value at the first such step from the node's
+    learned neighbours there (θ̂ of that step if it has none), prior variance ``initial_var``. The map is updated at the end of each
     block (every ``B`` steps; at 10 Hz 3.2 s); :meth:`run` returns, for each step, Θ̂ at that
     step's own (current, not delayed) operating point from the map as it was before the step
     (blocks completed at earlier steps), the same for any way the steps are cut into calls, so
@@ -105,10 +110,15 @@ class MapLearner:
     least-squares weight of the two predictions of each sensor sample: the map's (M2) before the
     block's update, ``ŷ``, and ``z_o``, the same lag fed with ``m_{k-d} + θ̂_{k-d}``::
 
-        λ = clip(Σ e_o (ŷ - z_o) / Σ (ŷ - z_o)², 0, 1),   e_o = y - z_o                 (C)
+        λ̂ = Σ e_o δ / Σ δ²,   δ = ŷ - z_o,   e_o = y - z_o
+        λ = clip(λ̂ - κ σ_λ, 0, 1),   σ_λ² = (Σ e_o² - λ̂ Σ e_o δ) / ((N - 1) Σ δ²)      (C)
 
-    exponentially weighted over :data:`COMBINE_WINDOW` samples and updated per block (the
-    sensor noise cancels in ``ŷ - z_o``). The first :attr:`combine_warmup` samples after the
+    the sums exponentially weighted over :data:`COMBINE_WINDOW` samples (N their weighted
+    count) and updated per block (the sensor noise cancels in ``δ``). ``λ̂`` less ``κ`` =
+    :data:`COMBINE_CONFIDENCE` of its standard errors ``σ_λ``: the map's share only as far as
+    the sensor's evidence for it goes (on a global drift ``λ̂`` scatters about 0 and an
+    unshrunk λ cost 0.2-0.8 % against ``m + θ̂`` on the real-trace benches; a window of 10 000
+    samples rather than 1000 took another 0.5-2 % off the op-drift ones). The first :attr:`combine_warmup` samples after the
     observer starts (its start transient, ``DriftStd.warmup_updates``) are left out of the sums,
     ``λ = 1`` meanwhile: θ̂ is still converging then, and the transient's large differences would
     hold λ up for a whole window after θ̂ has converged (on a global drift the map estimate was
@@ -149,7 +159,7 @@ class MapLearner:
                 or not 1 <= block_steps <= 100_000:
             raise ValueError(f"block_steps must be an integer in [1, 100000], got {block_steps!r}")
         self._block = int(block_steps)
-        # The common offset's random-walk variance per step (eq. B4): the nodes' own.
+        # q_c: the shared random walk's variance per step (eq. P): the nodes' own.
         self._common_var = drift_map.settings.process_var
         # The full covariance of the learned nodes ``_cov_nodes`` as of their last update, and
         # the learning steps since (eqs. B1-B4).

@@ -119,10 +119,10 @@ class MapSettings:
         init_weight: ``w_0`` in [0, 0.25]: a never-learned node with interpolation weight
             ``>= w_0`` is needed by a point (Θ̂ is NaN there until it learns) and is started by a
             measurement at that point; with a smaller non-zero weight it is left out of the
-            point's support (neither needed nor started). Default 0.25: one of the four weights
-            is always >= 1/4, so every point starts at least its nearest node, while a point near
-            one node neither starts its neighbours with that node's drift nor loses the map
-            because they have not learned yet.
+            point's support (neither needed nor started). Default 0.05: every node the engine
+            comes near learns (at 1/4, the largest allowed, a node whose weight never exceeds
+            1/4 is never started: 2 of 18 such nodes on a real-trace bench), while a point
+            within 5 % of a cell's edge does not need the far side's nodes.
     """
 
     process_var: float = 0.003

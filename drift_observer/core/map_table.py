@@ -9,9 +9,9 @@ mass ``m_f`` (mg/stroke) and correct the model with the table's value at the *cu
     estimate_k = m_k + Θ̂(n_k, m_f,k)
 
 This module owns :class:`DriftMap`, the table (numpy only, free of ROS): its grid, bilinear
-interpolation (clamped outside the grid), the state of a recursive estimator per node (a Kalman
-filter with diagonal covariance, the "simplified Kalman filter" of Guardiola et al. 2013, with
-random-walk forgetting and a variance cap), its dict form (the map file's content) and its
+interpolation (clamped outside the grid), each node's estimator state (value, variance and
+count of a Kalman filter over the table with random-walk forgetting and a variance cap; the
+learner carries the nodes' correlations), its dict form (the map file's content) and its
 ``std_msgs/Float64MultiArray`` form. :class:`~.map_learner.MapLearner` feeds it from the sensor.
 
 Interpolation. Breakpoints ``n_0 < ... < n_{N-1}`` and ``f_0 < ... < f_{M-1}``; node values
@@ -24,7 +24,7 @@ Interpolation. Breakpoints ``n_0 < ... < n_{N-1}`` and ``f_0 < ... < f_{M-1}``; 
 so outside the grid the edge value is used (clamping). The *support* of a point is the set ``Q``
 of nodes with ``w_q > 0`` that have learned or are needed, and ``h_q = w_q / Σ_{Q} w`` its
 renormalised weights. A node that has never learned is *needed* if ``w_q >= w_0``
-(``init_weight``, default 1/4): then Θ̂ is NaN (the caller's fallback applies). Never-learned
+(``init_weight``, default 0.05): then Θ̂ is NaN (the caller's fallback applies). Never-learned
 nodes with ``0 < w_q < w_0`` are left out of the support, so a point a few rpm beside a learned
 node does not lose the map because a neighbour has not learned yet. With ``w_0 = 0`` every node
 of non-zero weight is needed. Where every node has learned, ``h = w`` (plain bilinear).
@@ -41,14 +41,14 @@ never wipes it out. The measurement update of the nodes is the learner's
 (:class:`~.map_learner.MapLearner`, eqs. B1-B4): the table offers it the node state
 (:meth:`DriftMap.prior_variances`, :meth:`DriftMap.start_nodes`, :meth:`DriftMap.apply_update`).
 
-This is the simplified Kalman filter (SKF) of Guardiola, Pla, Blanco-Rodríguez and Eriksson
+The table keeps each node's own variance (the diagonal of the learner's covariance): what
+a map file, a checkpoint and ``var Θ̂`` need. The learner
+(:class:`~.map_learner.MapLearner`) carries the full covariance of the learned nodes between
+its updates; the simplified Kalman filter of Guardiola, Pla, Blanco-Rodríguez and Eriksson
 (2013, "A computationally efficient Kalman filter based estimator for updating look-up tables
-applied to NOx estimation in diesel engines", Control Engineering Practice 21(11), 1455-1468):
-a Kalman filter over the whole table whose covariance is kept diagonal, so each node carries only
-its own variance, its gain is its own variance times its own interpolation weight over the
-shared innovation variance, and a step costs a few multiplications on the (at most) four active
-nodes instead of ``O((N M)^2)``. The learner applies it to blocks of sensor samples through the
-sensor's lag (:class:`~.map_learner.MapLearner`, docs/drift-map.md).
+applied to NOx estimation in diesel engines", Control Engineering Practice 21(11), 1455-1468),
+which keeps only this diagonal, lost 3-7 % of map RMSE against the full filter on the
+real-trace benches (docs/drift-map.md), at 25 nodes the full one is cheap.
 
 The innovation is that of the interpolated value, not of each node: a neighbour of the point
 with a small weight and a large (aged) variance is only corrected by what the table mispredicts,
@@ -61,7 +61,7 @@ without bound (which would make one future sample replace its value entirely); t
 
 The ageing (P) is evaluated lazily: a node's stored variance carries the step at which it was
 last brought up to date, and ``min(p + n q_w, p_max)`` is the same as ``n`` capped additions, so
-:meth:`DriftMap.age` is O(1) and a learning step touches only the (at most) four active nodes.
+:meth:`DriftMap.age` is O(1).
 """
 
 from __future__ import annotations
