@@ -166,6 +166,7 @@ class MapLearner:
         self._cov: FloatArray = np.zeros((0, 0))
         self._cov_nodes: Int64Array = np.empty(0, dtype=np.int64)
         self._cov_steps = 0
+        self._links: dict[int, tuple[Int64Array, FloatArray]] = {}
         self.learning = bool(learning)
         self._a = 0.0
         self._d = 0
@@ -484,9 +485,12 @@ class MapLearner:
         for node, row in zip(nodes.tolist(), rows[first].tolist()):
             known = ~unlearned[row] & (w[row] > 0.0)
             sw = float(w[row][known].sum())
-            value = (float(w[row][known] @ m.flat_values[idx[row][known]]) / sw if sw > 0.0
-                     else float(th[row]))
-            m.start_nodes(np.array([node]), value)
+            if sw > 0.0:
+                corners, h = idx[row][known], w[row][known] / sw
+                m.start_nodes(np.array([node]), float(h @ m.flat_values[corners]))
+                self._links[node] = (corners, h)
+            else:
+                m.start_nodes(np.array([node]), float(th[row]))
 
     def _lagged(
         self, th: FloatArray, u: FloatArray, idx: Int64Array, mapped: npt.NDArray[np.bool_],
@@ -631,6 +635,8 @@ class MapLearner:
                 oi = np.searchsorted(old, nodes[ki])
                 cov[np.ix_(ki, ki)] = self._cov[np.ix_(oi, oi)]
                 cov[ki, ki] += steps * st.process_var
+                self._link_started(nodes, keep, cov)
+            self._links = {}
             steps_new = 0
         if steps_new:
             cov.flat[:: nodes.size + 1] += steps_new * st.process_var
@@ -644,12 +650,28 @@ class MapLearner:
         self._cov_nodes = nodes
         return nodes, cov
 
+    def _link_started(self, nodes: Int64Array, keep: npt.NDArray[np.bool_],
+                      cov: FloatArray) -> None:
+        """Nodes started from their learned neighbours' value ``hᵀ θ_C`` (:meth:`_start_nodes`)
+        enter ``P`` as that value plus an independent part of variance ``initial_var``: row
+        ``hᵀ P_C·``, variance ``hᵀ P_CC h + initial_var``."""
+        for node, (corners, h) in self._links.items():
+            ni = int(np.searchsorted(nodes, node))
+            ci = np.searchsorted(nodes, corners)
+            if ni >= nodes.size or nodes[ni] != node or keep[ni] or not keep[ci].all():
+                continue
+            row = h @ cov[ci]
+            cov[ni] = row
+            cov[:, ni] = row
+            cov[ni, ni] = float(h @ row[ci]) + self._map.settings.initial_var
+
     def _forget_covariance(self) -> None:
         """The map's nodes were replaced: the carried covariance starts again from their
         variances (diagonal)."""
         self._cov = np.zeros((0, 0))
         self._cov_nodes = np.empty(0, dtype=np.int64)
         self._cov_steps = 0
+        self._links = {}
 
     def reset(self) -> None:
         """Empty the map (every node never learned); the carried prediction's map part moves
