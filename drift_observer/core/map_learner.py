@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from .map_covariance import NodeCovariance
 from .map_settings import is_finite, real_number, value_pair
 from .map_table import DriftMap, map_array
 from .units import FloatArray, Int64Array
@@ -96,13 +97,13 @@ class MapLearner:
     solution is not finite is dropped (counted in ``numeric_skips``; ``P`` starts again from
     the table's variances).
 
-    A node never learned starts when a step of the block weighs it with at least
-    ``init_weight`` (w_0): prior mean the map's value at the first such step from the node's
-    learned neighbours there (θ̂ of that step if it has none), prior variance ``initial_var``. The map is updated at the end of each
-    block (every ``B`` steps; at 10 Hz 3.2 s); :meth:`run` returns, for each step, Θ̂ at that
-    step's own (current, not delayed) operating point from the map as it was before the step
-    (blocks completed at earlier steps), the same for any way the steps are cut into calls, so
-    the node (one step per call) and replay (thousands) give the same numbers.
+    A node never learned starts when a step of the block weighs it with at least ``init_weight``
+    (w_0): prior mean the map's value at the first such step from the node's learned neighbours
+    there (θ̂ of that step if it has none), prior variance ``initial_var``. The map is updated
+    at the end of each block (every ``B`` steps; at 10 Hz 3.2 s); :meth:`run` returns, for each
+    step, Θ̂ at that step's own (current, not delayed) operating point from the map as it was
+    before the step (blocks completed at earlier steps), the same for any way the steps are cut
+    into calls, so the node (one step per call) and replay (thousands) give the same numbers.
 
     Combination with θ̂ (forecast combination, Bates and Granger 1969; docs/drift-map.md). Where
     the drift does not depend on the operating point the map only adds its estimation noise to
@@ -113,19 +114,21 @@ class MapLearner:
         λ̂ = Σ e_o δ / Σ δ²,   δ = ŷ - z_o,   e_o = y - z_o
         λ = clip(λ̂ - κ σ_λ, 0, 1),   σ_λ² = (Σ e_o² - λ̂ Σ e_o δ) / ((N - 1) Σ δ²)      (C)
 
-    the sums exponentially weighted over :data:`COMBINE_WINDOW` samples (N their weighted
-    count) and updated per block (the sensor noise cancels in ``δ``). ``λ̂`` less ``κ`` =
+    the sums exponentially weighted over :data:`COMBINE_WINDOW` samples (N their weighted count)
+    and updated per block (the sensor noise cancels in ``δ``). ``λ̂`` less ``κ`` =
     :data:`COMBINE_CONFIDENCE` of its standard errors ``σ_λ``: the map's share only as far as
-    the sensor's evidence for it goes (on a global drift ``λ̂`` scatters about 0 and an
-    unshrunk λ cost 0.2-0.8 % against ``m + θ̂`` on the real-trace benches; a window of 10 000
-    samples rather than 1000 took another 0.5-2 % off the op-drift ones). The first :attr:`combine_warmup` samples after the
-    observer starts (its start transient, ``DriftStd.warmup_updates``) are left out of the sums,
-    ``λ = 1`` meanwhile: θ̂ is still converging then, and the transient's large differences would
-    hold λ up for a whole window after θ̂ has converged (on a global drift the map estimate was
-    1-4 % worse than ``m + θ̂`` for that).
+    the sensor's evidence for it goes (on a global drift ``λ̂`` scatters about 0 and an unshrunk
+    λ cost 0.2-0.8 % against ``m + θ̂`` on the real-trace benches; a window of 10 000 samples
+    rather than 1000 took another 0.5-2 % off the op-drift ones). The first
+    :attr:`combine_warmup` samples after the observer starts (its start transient,
+    ``DriftStd.warmup_updates``) are left out of the sums, ``λ = 1`` meanwhile: θ̂ is still
+    converging then, and the transient's large differences would hold λ up for a whole window
+    after θ̂ has converged (on a global drift the map estimate was 1-4 % worse than ``m + θ̂``
+    for that).
 
     Cost: per block a handful of numpy operations on ``B x |A|`` arrays (``|A|`` about 4-12
-    nodes), independent of the grid's size but for an O(N M) scaling of the carried weights.
+    nodes) and on the learned nodes' ``|L| x |L|`` covariance (:mod:`.map_covariance`; at most
+    the grid's ``N M``, 25 by default), one ``|A| x |A|`` solve.
 
     Args:
         drift_map: the table to learn into (shared: the learner updates it in place).
@@ -159,14 +162,7 @@ class MapLearner:
                 or not 1 <= block_steps <= 100_000:
             raise ValueError(f"block_steps must be an integer in [1, 100000], got {block_steps!r}")
         self._block = int(block_steps)
-        # q_c: the shared random walk's variance per step (eq. P): the nodes' own.
-        self._common_var = drift_map.settings.process_var
-        # The full covariance of the learned nodes ``_cov_nodes`` as of their last update, and
-        # the learning steps since (eqs. B1-B4).
-        self._cov: FloatArray = np.zeros((0, 0))
-        self._cov_nodes: Int64Array = np.empty(0, dtype=np.int64)
-        self._cov_steps = 0
-        self._links: dict[int, tuple[Int64Array, FloatArray]] = {}
+        self._cov = NodeCovariance(drift_map)  # the learned nodes' P (eqs. P, B1-B4)
         self.learning = bool(learning)
         self._a = 0.0
         self._d = 0
@@ -466,7 +462,7 @@ class MapLearner:
         some_unlearned = bool(unlearned.any())
         if self.learning:
             m.age(n)  # ageing (P) of the block's steps, lazily
-            self._cov_steps += n
+            self._cov.age(n)
             if some_unlearned:
                 need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
                 if need.any():
@@ -488,7 +484,7 @@ class MapLearner:
             if sw > 0.0:
                 corners, h = idx[row][known], w[row][known] / sw
                 m.start_nodes(np.array([node]), float(h @ m.flat_values[corners]))
-                self._links[node] = (corners, h)
+                self._cov.link(node, corners, h)
             else:
                 m.start_nodes(np.array([node]), float(th[row]))
 
@@ -580,98 +576,10 @@ class MapLearner:
     def _update(self, act: Int64Array, gv: FloatArray, ey: FloatArray, ny: int, n: int) -> None:
         """(B1)-(B4) over every learned node with their full covariance: rows ``gv`` on the
         active nodes ``act``, ``ey = y - z``, ``n`` steps in the block (class docstring)."""
-        m = self._map
-        nodes, cov = self._aged_covariance()
-        at = np.searchsorted(nodes, act)
-        e = ey - gv @ m.flat_values[act]
-        r = m.settings.measurement_var
-        info = gv.T @ gv  # Gᵀ G (the block's information on A, times r)
-        rhs = np.empty((act.size, nodes.size + 1))
-        pa = cov[at]  # P_AL
-        np.matmul(info, pa, out=rhs[:, 1:])
-        rhs[:, 0] = gv.T @ e
-        mm = rhs[:, 1:][:, at]  # Gᵀ G P_AA
-        mm.flat[:: act.size + 1] += r  # r I + Gᵀ G P_AA                              (B1)
-        with np.errstate(all="ignore"):
-            try:
-                x = np.linalg.solve(mm, rhs)
-            except np.linalg.LinAlgError:
-                self.numeric_skips += 1
-                return
-            delta = x[:, 0] @ pa  # P_LA (r I + Gᵀ G P_AA)⁻¹ Gᵀ e                     (B2)
-            cov -= pa.T @ x[:, 1:]  # P - P_LA (r I + Gᵀ G P_AA)⁻¹ Gᵀ G P_AL            (B3)
-        pnew = cov.diagonal().copy()
-        if not math.isfinite(float(np.add.reduce(delta)) + float(np.add.reduce(pnew))):
+        if self._cov.update(act, gv, ey, _COUNT_WEIGHT):
+            self.learned_steps += ny
+        else:
             self.numeric_skips += 1
-            self._forget_covariance()  # start again from the map's variances
-            return
-        counts = np.zeros(nodes.size, dtype=np.int64)
-        counts[at] = (gv >= _COUNT_WEIGHT).sum(axis=0)  # (count_nonzero(axis=) is slow)
-        m.apply_update(nodes, delta, None, pnew, counts)
-        cov += cov.T  # kept symmetric against rounding
-        cov *= 0.5
-        self._cov = cov
-        self.learned_steps += ny
-
-    def _aged_covariance(self) -> tuple[Int64Array, FloatArray]:
-        """The learned nodes ``L`` and their covariance after the ageing of the steps since
-        the last update (eq. P with the common random walk, B4): ``P <- P + s (q_w I + q_c 11ᵀ)``,
-        then scaled ``P <- D P D`` so that no variance exceeds ``p_max``. A node the carried
-        covariance does not know yet (started, restored) enters with its map variance."""
-        m = self._map
-        st = m.settings
-        nodes = np.flatnonzero(~np.isnan(m.flat_values))
-        steps = self._cov_steps
-        self._cov_steps = 0
-        old = self._cov_nodes
-        if old.size == nodes.size and (old.size == 0 or bool(np.array_equal(old, nodes))):
-            cov = self._cov
-            steps_new = steps
-        else:  # the learned set changed: carry what is known, the new nodes from the map
-            cov = np.diag(m.prior_variances(nodes))
-            keep = np.isin(nodes, old)
-            if keep.any():
-                ki = np.flatnonzero(keep)
-                oi = np.searchsorted(old, nodes[ki])
-                cov[np.ix_(ki, ki)] = self._cov[np.ix_(oi, oi)]
-                cov[ki, ki] += steps * st.process_var
-                self._link_started(nodes, keep, cov)
-            self._links = {}
-            steps_new = 0
-        if steps_new:
-            cov.flat[:: nodes.size + 1] += steps_new * st.process_var
-        if steps:
-            cov += steps * self._common_var
-        d = cov.diagonal()
-        over = d > st.max_var
-        if over.any():
-            sc = np.where(over, np.sqrt(st.max_var / np.where(over, d, 1.0)), 1.0)
-            cov *= np.multiply.outer(sc, sc)
-        self._cov_nodes = nodes
-        return nodes, cov
-
-    def _link_started(self, nodes: Int64Array, keep: npt.NDArray[np.bool_],
-                      cov: FloatArray) -> None:
-        """Nodes started from their learned neighbours' value ``hᵀ θ_C`` (:meth:`_start_nodes`)
-        enter ``P`` as that value plus an independent part of variance ``initial_var``: row
-        ``hᵀ P_C·``, variance ``hᵀ P_CC h + initial_var``."""
-        for node, (corners, h) in self._links.items():
-            ni = int(np.searchsorted(nodes, node))
-            ci = np.searchsorted(nodes, corners)
-            if ni >= nodes.size or nodes[ni] != node or keep[ni] or not keep[ci].all():
-                continue
-            row = h @ cov[ci]
-            cov[ni] = row
-            cov[:, ni] = row
-            cov[ni, ni] = float(h @ row[ci]) + self._map.settings.initial_var
-
-    def _forget_covariance(self) -> None:
-        """The map's nodes were replaced: the carried covariance starts again from their
-        variances (diagonal)."""
-        self._cov = np.zeros((0, 0))
-        self._cov_nodes = np.empty(0, dtype=np.int64)
-        self._cov_steps = 0
-        self._links = {}
 
     def reset(self) -> None:
         """Empty the map (every node never learned); the carried prediction's map part moves
@@ -685,7 +593,7 @@ class MapLearner:
         self._ca = self._cb = self._cc = self._cn = 0.0
         self._lam = 1.0
         self._map.reset()
-        self._forget_covariance()
+        self._cov.forget()
 
     def restart(self) -> None:
         """Forget the delayed operating points and the carried prediction (a clock jump: they
@@ -734,7 +642,7 @@ class MapLearner:
                 raise ValueError(f"map learner counter {name} must be an integer >= 0, got {v!r}")
             new[str(name)] = int(v)
         self._map.load_state(d["map"])  # validates fully before changing anything
-        self._forget_covariance()
+        self._cov.forget()
         for name, v in new.items():
             setattr(self, name, v)
         self.restart()
