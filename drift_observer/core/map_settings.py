@@ -106,12 +106,15 @@ class MapSettings:
     """Settings of the node estimators of a :class:`~.map_table.DriftMap` (ppm², per filter step).
 
     Attributes:
-        process_var: ``q_w``, random-walk variance added to every node per step (forgetting);
-            ``>= 0``. The default, 0.003 ppm²/step, is a drift wander of about
-            ``sqrt(0.003 * 36000) = 10`` ppm per hour at 10 Hz, and gives a node visited
-            continuously a memory of about ``sqrt(r / q_w) = 91`` steps (9 s at 10 Hz).
-        measurement_var: ``r``, variance of θ̂ as a measurement of the drift at the point it is
-            attributed to; ``> 0``. Default 25 ppm² (θ̂ noise of 5 ppm std).
+        process_var: ``q_w``, random-walk variance added to every node per step (forgetting),
+            and that of the walk all nodes share (ageing); ``>= 0``. The default, 0.003
+            ppm²/step, is a drift wander of about ``sqrt(0.003 * 36000) = 10`` ppm per hour at
+            10 Hz, and gives a node visited continuously a memory of about ``sqrt(r / q_w) =
+            91`` steps (9 s at 10 Hz). A joint Kalman filter given these defaults did as well
+            as with variances searched against the truth on the real-trace benches
+            (docs/drift-map.md), so they do not follow the observer's noise ratio.
+        measurement_var: ``r``, variance of a sensor sample about the map's prediction (the
+            sensor's and the model's noise); ``> 0``. Default 25 ppm² (5 ppm std).
         initial_var: prior variance of a node that has never learned, around the first
             measurement attributed to it; ``0 < initial_var <= max_var``. Default 400 ppm².
         max_var: ``p_max``, cap of every node's variance (bounded forgetting); ``> 0``. Default
