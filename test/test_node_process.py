@@ -11,6 +11,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -188,8 +189,7 @@ def test_checkpoint_survives_kill_9_and_sigterm(ros_env: dict[str, str], tmp_pat
     saved = json.loads(state.read_text())["drift"]
     with node_process(ros_env, *args) as proc:
         spin_until(node, lambda: p.pub_model.get_subscription_count() > 0, 20, "restart")
-        rclpy_spin(node, 0.3)  # drain what the killed node sent
-        p.estimate.clear()
+        drain_killed(node, p.estimate)
 
         def estimate() -> bool:
             p.publish(model=10.0)  # no sensor: the estimate is model + restored drift
@@ -223,6 +223,24 @@ def rclpy_spin(node: Node, seconds: float) -> None:
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         _EXECUTORS[node].spin_once(timeout_sec=0.01)
+
+
+def drain_killed(node: Node, *stores: list[Any], quiet: float = 0.5,
+                 timeout: float = 20.0) -> None:
+    """Take what a killed node sent until ``stores`` have had no message for ``quiet``
+    seconds, then empty them. (A fixed drain time lost the race on a loaded machine: the
+    probe's queues still held the killed node's estimates, which then passed for the
+    restarted node's.)"""
+    end = time.monotonic() + timeout
+    sizes = [len(s) for s in stores]
+    last_change = time.monotonic()
+    while time.monotonic() - last_change < quiet and time.monotonic() < end:
+        _EXECUTORS[node].spin_once(timeout_sec=0.01)
+        now = [len(s) for s in stores]
+        if now != sizes:
+            sizes, last_change = now, time.monotonic()
+    for s in stores:
+        s.clear()
 
 
 def _started(line: str) -> bool:
@@ -364,8 +382,7 @@ def test_drift_map_survives_kill_9(ros_env: dict[str, str], tmp_path: Path,
     saved = json.loads(state.read_text())["drift_map"]["map"]["values"][2][2]
     with node_process(ros_env, *args) as proc:
         spin_until(node, lambda: p.pub_speed.get_subscription_count() > 0, 20, "restart")
-        rclpy_spin(node, 0.3)  # drain what the killed node sent
-        p.estimate_map.clear()
+        drain_killed(node, p.estimate_map)
 
         def estimate() -> bool:  # model and operating point, no sensor: steps run, the
             p.publish(model=10.0, speed=2000.0, fuel=25.0)  # map is used (no learning)
