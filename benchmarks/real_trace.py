@@ -17,6 +17,7 @@ truth after the first 60 s:
   RMS band / RMS error, and the worst tenth of the run's coverage.
 
     PYTHONPATH=. .venv/bin/python benchmarks/real_trace.py [--quick] [--data DIR] [--json]
+        [--rates HZ ...]
 
 ``--quick``: recording 61 only, white model error only (about a quarter of the full run).
 Skips with one line (exit 0) when the data folder is absent.
@@ -156,12 +157,14 @@ def map_row(bench: Bench, chain: dict[str, Any], rho_ref: float) -> dict[str, An
             "learned": learned}
 
 
-def run_group(trace: tb.Trace, drift: str, error: str, tmp: Path) -> dict[str, list[Any]]:
-    """Every timing of one (recording, drift, error), plus the 1 Hz at the 10 Hz noise ratio."""
+def run_group(trace: tb.Trace, drift: str, error: str, tmp: Path,
+              timings: tuple[tb.Timing, ...] = tb.TIMINGS) -> dict[str, list[Any]]:
+    """Every timing of one (recording, drift, error), plus the 1 Hz at the 10 Hz noise ratio
+    (``timings[0]`` is the 10 Hz grid sensor)."""
     rows: list[dict[str, Any]] = []
     maps: list[dict[str, Any]] = []
     rho10 = None
-    for i, timing in enumerate(tb.TIMINGS):
+    for i, timing in enumerate(timings):
         bench = tb.make_bench(trace, drift, error, timing)
         work = tmp / f"{trace.name}-{drift}-{error}-{i}"
         work.mkdir()
@@ -217,7 +220,11 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=tb.find_data())
     ap.add_argument("--quick", action="store_true", help="recording 61, white error only")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--rates", type=float, nargs="*", default=[], metavar="HZ",
+                    help="also these sensor rates, 50 ms phase, ±30 ms jitter (e.g. 2 5)")
     args = ap.parse_args()
+    timings = tb.TIMINGS + tuple(tb.Timing(f"{r:g} Hz +50ms ±30ms", r, 0.05, 0.03)
+                                 for r in args.rates)
     if not all((args.data / f).is_file() for f in tb.FILES):
         print(f"real_trace: skipped, the data are not at {args.data}")
         return 0
@@ -230,7 +237,7 @@ def main() -> int:
             trace = tb.load_trace(args.data / f)
             for drift in ("global", "op"):
                 for error in errors:
-                    got = run_group(trace, drift, error, Path(tmp))
+                    got = run_group(trace, drift, error, Path(tmp), timings)
                     rows += got["rows"]
                     maps += got["maps"]
     if args.json:
