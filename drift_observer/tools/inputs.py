@@ -63,6 +63,7 @@ __all__ = [
     "input_bag",
     "is_recording_path",
     "open_recording_as_bag",
+    "scratch_bag_name",
 ]
 
 #: The CSV/start options: (argparse dest, option).
@@ -114,9 +115,21 @@ def open_recording_as_bag(
 ) -> Path:
     """Convert a recording into a bag inside ``tmpdir`` (which the caller removes) and return
     the bag's path: how ``replay`` takes an MDF/CSV file as IN (same channel options)."""
-    out = Path(tmpdir) / f"{Path(path).name}.bag"
+    out = Path(tmpdir) / scratch_bag_name(path)
     convert_recording(path, out, options, overwrite=True, warnings=warnings, prog=prog)
     return out
+
+
+def scratch_bag_name(path: str | os.PathLike[str]) -> str:
+    """``<name>.bag`` for the bag a recording is converted into. A name of over 200 bytes is
+    cut to its first 200 at a character boundary (a file system takes 255 at most, and the
+    bag's own .mcap inside adds its suffix); a name that is not UTF-8 (the bag stores its
+    file names as UTF-8) becomes ``recording.bag``."""
+    try:
+        raw = Path(path).name.encode("utf-8")
+    except UnicodeEncodeError:
+        return "recording.bag"
+    return f"{raw[:200].decode('utf-8', errors='ignore')}.bag"
 
 
 @contextlib.contextmanager

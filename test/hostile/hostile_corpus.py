@@ -730,6 +730,14 @@ def _files() -> list[Hostile]:
         Hostile("glyph_format_chars_name", "recording",
                 _csv("bench_\u202egnp\u200b\ufeff.csv", _csv_rows()), glyphs),
         Hostile("glyph_cjk_bag_name", "recording", _bag_copy("台架_🧪_bag"), glyphs),
+        # a name near the file system's 255 bytes: the tools' scratch bag of it must fit too
+        Hostile("name_250_bytes_csv", "recording", _csv("b" * 246 + ".csv", _csv_rows()),
+                glyphs),
+        Hostile("name_250_bytes_cjk_csv", "recording",
+                _csv("測" * 80 + "b" * 6 + ".csv", _csv_rows()), glyphs),
+        # a file name that is not UTF-8 (Latin-1 bytes from an old bench PC's share)
+        Hostile("name_not_utf8_csv", "recording",
+                _csv(os.fsdecode(b"bench_m\xfcller.csv"), _csv_rows()), glyphs),
     ]
     # MDF
     out += [
