@@ -41,6 +41,7 @@ sensor warm-up) does not favour a large ``rho``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -59,6 +60,7 @@ from ..io.params_file import param_values, value_error, with_fit
 from .grid import SampleData, load_samples
 from .identify_fit import identify_samples
 from .inputs import add_input_arguments, input_bag
+from .model_error import ModelErrorFit, colour_lines, fit_model_error
 from .numerics import overflow_refused
 from .options import add_topic_arguments
 from .param_options import reporting_retired
@@ -110,7 +112,8 @@ class TuneResult:
     """Result of :func:`tune_arrays`.
 
     Attributes:
-        noise_ratio: the maximum-likelihood ``rho``.
+        noise_ratio: the choice: the maximum-likelihood ``rho``, or where the model error is
+            coloured, the ratio of least estimate error under it (:mod:`.model_error`).
         a, delay_steps, sample_period: the sensor model used.
         sigma_v2: ML sensor noise variance at ``noise_ratio`` (ppm^2).
         sigma_w2: implied drift random-walk variance per step, ``rho sigma_v^2`` (ppm^2).
@@ -124,6 +127,8 @@ class TuneResult:
         n_innovations: innovations in the likelihood; initial_drift: the start value used.
         likelihood_delay: the (sub-sample) delay in steps the likelihood's filter used.
         curve: every evaluated point, ascending in ``rho``.
+        likelihood_noise_ratio: the maximum-likelihood ``rho`` of the two-term model.
+        model_error: the fit of a coloured model error (None: not fitted).
     """
 
     noise_ratio: float
@@ -144,6 +149,8 @@ class TuneResult:
     likelihood_delay: float
     initial_drift: float
     curve: tuple[CurvePoint, ...] = field(repr=False)
+    likelihood_noise_ratio: float = math.nan
+    model_error: ModelErrorFit | None = None
 
     @property
     def ratio_to_truth_optimal(self) -> float | None:
@@ -156,6 +163,7 @@ class TuneResult:
         """JSON-ready dict."""
         out = asdict(self)
         out["ratio_to_truth_optimal"] = self.ratio_to_truth_optimal
+        out["model_error"] = None if self.model_error is None else self.model_error.as_dict()
         if with_curve:
             out["curve"] = [asdict(c) for c in self.curve]
         else:
@@ -433,6 +441,7 @@ def tune_arrays(
     points_per_decade: int = POINTS_PER_DECADE,
     delay: float | None = None,
     sample_times: npt.ArrayLike | None = None,
+    coloured_error: bool = True,
 ) -> TuneResult:
     """Choose ``rho`` by the innovation likelihood of the per-sample filter (mathematics.md; and
     against ``truth`` if given).
@@ -453,6 +462,8 @@ def tune_arrays(
             node's filter.
         sample_times: each sample's own time (s, on the model's time axis), non-decreasing;
             None: the sensor is on the grid.
+        coloured_error: also fit an AR(1) model error (:mod:`.model_error`) and, where the
+            data show it, choose the ratio of least estimate error under it.
 
     Raises:
         TuningError: the data do not determine ``rho`` (see :func:`_require_identifiable`),
@@ -472,25 +483,36 @@ def tune_arrays(
         level = best.loglik - LOGLIK_DROP
         flat = _flat_range(points, rho_ml, ll, level, ll >= level)
         _require_identifiable(curve, rho_ml, flat, grid, _largest(m, y))
+        colour = None
+        if coloured_error:
+            colour = fit_model_error(inp, a, curve.lik_delay, curve.theta0, curve.valid,
+                                     (max(float(np.log10(grid[0])), -9.0),
+                                      min(float(np.log10(grid[-1])), 1.0)), d, curve.burn_in)
         truth_fit = None if tr is None else _truth_optimum(curve, grid)
-    return _tune_result(curve, rho_ml, best, flat, grid, truth_fit, a, d, sample_period)
+        rho = rho_ml
+        if colour is not None and colour.coloured:
+            rho = float(np.clip(colour.noise_ratio, grid[0], grid[-1]))
+            best = curve(rho)
+    res = _tune_result(curve, rho_ml, rho, best, flat, grid, truth_fit, a, d, sample_period)
+    return dataclasses.replace(res, model_error=colour)
 
 
-def _tune_result(curve: _NoiseRatioCurve, rho_ml: float, best: CurvePoint,
+def _tune_result(curve: _NoiseRatioCurve, rho_ml: float, rho: float, best: CurvePoint,
                  flat: tuple[float, float], grid: FloatArray,
                  truth_fit: tuple[float, float, tuple[float, float]] | None, a: float, d: int,
                  sample_period: float) -> TuneResult:
-    """The :class:`TuneResult` of the likelihood's choice ``rho_ml`` (and the truth's)."""
+    """The :class:`TuneResult` of the choice ``rho`` (the likelihood's ``rho_ml``; and the
+    truth's)."""
     t_min = t_flat = rho_truth = None
     if truth_fit is not None:
         rho_truth, t_min, t_flat = truth_fit
     return TuneResult(
-        noise_ratio=rho_ml,
+        noise_ratio=rho,
         a=a,
         delay_steps=d,
         sample_period=float(sample_period),
         sigma_v2=best.sigma_v2,
-        sigma_w2=rho_ml * best.sigma_v2,
+        sigma_w2=rho * best.sigma_v2,
         loglik=best.loglik,
         flat_range=flat,
         at_bound=rho_ml in (float(grid[0]), float(grid[-1])),
@@ -503,6 +525,7 @@ def _tune_result(curve: _NoiseRatioCurve, rho_ml: float, best: CurvePoint,
         likelihood_delay=curve.lik_delay,
         initial_drift=curve.theta0,
         curve=curve.sorted_points(),
+        likelihood_noise_ratio=rho_ml,
     )
 
 
@@ -537,6 +560,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--range", nargs=2, type=float, metavar=("LO", "HI"),
                         default=list(LOG10_RHO_RANGE),
                         help="log10 range of noise_ratio searched (default: %(default)s)")
+    parser.add_argument("--white-model-error", action="store_true",
+                        help="take the noise_ratio of maximum likelihood even where the model "
+                        "error is coloured (no AR(1) fit; the choice of 0.3)")
     parser.add_argument("--integer-delay", action="store_true",
                         help="evaluate the likelihood with the node's whole-step delay instead "
                         "of the sub-sample tau")
@@ -616,7 +642,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         res = tune_arrays(data.grid.model, data.samples.values, params.a, params.delay_steps,
                           params.sample_period, data.grid.truth, log10_range=(lo, hi),
-                          delay=delay, sample_times=data.sample_times)
+                          delay=delay, sample_times=data.sample_times,
+                          coloured_error=not args.white_model_error)
     except InputError as exc:  # TuningError, no valid samples, too few: name the bag
         raise InputError(f"{args.input}: {exc}") from None
     tuned = params.replace(noise_ratio=res.noise_ratio)
@@ -633,12 +660,16 @@ def format_report(res: TuneResult, tau: float, source: str) -> str:
     lines = [
         f"sensor model     a = {res.a:.4f}, tau = {tau:.3f} s (d = {res.delay_steps}; "
         f"{source})",
-        f"noise_ratio      {res.noise_ratio:.4g}  (max innovation likelihood"
+        f"noise_ratio      {res.noise_ratio:.4g}  ("
+        + (f"least estimate error under the coloured model error; max likelihood "
+           f"{res.likelihood_noise_ratio:.4g}" if res.noise_ratio != res.likelihood_noise_ratio
+           else "max innovation likelihood")
         + (", AT THE EDGE of the searched range" if res.at_bound else "") + ")",
         f"  flat within    {lo:.3g} .. {hi:.3g}  (log-likelihood within {LOGLIK_DROP:g})",
         f"  noise          sigma_v = {math.sqrt(res.sigma_v2):.3g} ppm, sigma_w = "
         f"{math.sqrt(res.sigma_w2):.3g} ppm/step",
     ]
+    lines += colour_lines(res.model_error, res.sample_period)
     if res.truth_optimal is not None:
         tlo, thi = res.truth_flat_range or (math.nan, math.nan)
         lines += [
@@ -654,3 +685,4 @@ def format_report(res: TuneResult, tau: float, source: str) -> str:
         rm = f" {p.rmse:8.3f}" if p.rmse is not None else ""
         lines.append(f"  {p.noise_ratio:12.4g} {p.loglik:13.2f}{rm}{mark}")
     return "\n".join(lines)
+
