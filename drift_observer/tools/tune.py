@@ -483,18 +483,20 @@ def tune_arrays(
         level = best.loglik - LOGLIK_DROP
         flat = _flat_range(points, rho_ml, ll, level, ll >= level)
         _require_identifiable(curve, rho_ml, flat, grid, _largest(m, y))
-        colour = None
-        if coloured_error:
-            colour = fit_model_error(inp, a, curve.lik_delay, curve.theta0, curve.valid,
-                                     (max(float(np.log10(grid[0])), -9.0),
-                                      min(float(np.log10(grid[-1])), 1.0)), d, curve.burn_in)
+        colour = _colour(curve, inp, a, d, grid) if coloured_error else None
         truth_fit = None if tr is None else _truth_optimum(curve, grid)
-        rho = rho_ml
         if colour is not None and colour.coloured:
-            rho = float(np.clip(colour.noise_ratio, grid[0], grid[-1]))
-            best = curve(rho)
-    res = _tune_result(curve, rho_ml, rho, best, flat, grid, truth_fit, a, d, sample_period)
-    return dataclasses.replace(res, model_error=colour)
+            best = curve(float(np.clip(colour.noise_ratio, grid[0], grid[-1])))
+    return dataclasses.replace(_tune_result(curve, rho_ml, best.noise_ratio, best, flat, grid,
+                                            truth_fit, a, d, sample_period), model_error=colour)
+
+
+def _colour(curve: _NoiseRatioCurve, inp: SampleInputs, a: float, d: int,
+            grid: FloatArray) -> ModelErrorFit:
+    """The AR(1) model-error fit (:mod:`.model_error`) on the likelihood's samples."""
+    rho_range = (max(float(np.log10(grid[0])), -9.0), min(float(np.log10(grid[-1])), 1.0))
+    return fit_model_error(inp, a, curve.lik_delay, curve.theta0, curve.valid, rho_range, d,
+                           curve.burn_in)
 
 
 def _tune_result(curve: _NoiseRatioCurve, rho_ml: float, rho: float, best: CurvePoint,
