@@ -283,8 +283,12 @@ def _identify_and_tune(bag: Path, params: Path, scenario: dict[str, Any]) -> dic
           f"(synth: {true_tau} s of continuous-time delay; the discrete model of eq. 1 sees "
           "about half a step more)")
     lo, hi = tuned["flat_range"]
-    line = (f"tuned noise_ratio = {tuned['noise_ratio']:.3g} by innovation likelihood "
-            f"(flat within 1 log-likelihood unit over {lo:.2g} .. {hi:.2g})")
+    colour = tuned.get("model_error") or {}
+    how = ("for the least estimate error under the coloured model error tune found "
+           f"(innovation likelihood: {tuned['likelihood_noise_ratio']:.3g}, flat"
+           if colour.get("coloured") else "by innovation likelihood (flat")
+    line = (f"tuned noise_ratio = {tuned['noise_ratio']:.3g} {how} within 1 log-likelihood "
+            f"unit over {lo:.2g} .. {hi:.2g})")
     if tuned.get("truth_optimal") is not None:
         line += f"; truth-optimal {tuned['truth_optimal']:.3g} (not used)"
     print(line)
