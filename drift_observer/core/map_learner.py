@@ -176,10 +176,7 @@ class MapLearner:
         self._z = 0.0
         self._g: FloatArray = np.zeros(drift_map.size)
         self._zo = 0.0  # the observer-like predictor of eq. (C)
-        self._ca = 0.0  # the sums of eq. (C)
-        self._cb = 0.0
-        self._cc = 0.0
-        self._cn = 0.0
+        self._ca = self._cb = self._cc = self._cn = 0.0  # the sums of eq. (C)
         self._lam = 1.0  # λ of eq. (E)
         self._combine_seen = 0  # sensor samples since the observer (re)started
         self._combine_warmup = 0
@@ -552,26 +549,21 @@ class MapLearner:
     def _combine(self, ny: int, yv: FloatArray, pred_y: FloatArray, zo_y: FloatArray) -> None:
         """Eq. (C): λ from the block's sensor samples ``yv``, the map's prediction ``pred_y``
         and the observer-like one ``zo_y``, after the warm-up; the least-squares weight less
-        :data:`COMBINE_CONFIDENCE` of its standard errors."""
+        :data:`COMBINE_CONFIDENCE` of its standard errors (from the blocks' sums)."""
+        warm = self._combine_seen <= self._combine_warmup
         self._combine_seen += ny
-        if ny and self._combine_seen > self._combine_warmup:
+        if warm and self._combine_seen > self._combine_warmup:  # the transient's sums go
+            self._ca = self._cb = self._cc = self._cn = 0.0
+        if ny:
             e_obs = yv - zo_y
             diff = pred_y - zo_y  # = e_obs - e_map: the sensor noise cancels
             beta = (1.0 - 1.0 / COMBINE_WINDOW) ** ny
             with np.errstate(over="ignore", invalid="ignore"):
-                ca = beta * self._ca + float(e_obs @ diff)
-                cb = beta * self._cb + float(diff @ diff)
-                cc = beta * self._cc + float(e_obs @ e_obs)
-            cn = beta * self._cn + ny
-            if math.isfinite(ca) and math.isfinite(cb) and math.isfinite(cc):
-                self._ca, self._cb, self._cc, self._cn = ca, cb, cc, cn
-                if cb > 0.0:
-                    lam = ca / cb
-                    res = max(cc - ca * lam, 0.0) / max(cn - 1.0, 1.0)  # residual variance
-                    lam -= COMBINE_CONFIDENCE * math.sqrt(res / cb)
-                    self._lam = min(max(lam, 0.0), 1.0)
-                else:
-                    self._lam = 1.0
+                sums = (beta * self._ca + float(e_obs @ diff), beta * self._cb + float(diff @ diff),
+                        beta * self._cc + float(e_obs @ e_obs), beta * self._cn + ny)
+            if all(math.isfinite(x) for x in sums):
+                self._ca, self._cb, self._cc, self._cn = sums
+                self._lam = _shrunk_weight(*sums)
 
     def _update(self, act: Int64Array, gv: FloatArray, ey: FloatArray, ny: int, n: int) -> None:
         """(B1)-(B4) over every learned node with their full covariance: rows ``gv`` on the
@@ -646,6 +638,18 @@ class MapLearner:
         for name, v in new.items():
             setattr(self, name, v)
         self.restart()
+
+
+def _shrunk_weight(ca: float, cb: float, cc: float, cn: float) -> float:
+    """λ of eq. (C) from its sums ``Σ e_o δ``, ``Σ δ²``, ``Σ e_o²`` and the samples' weight
+    ``N``: ``λ̂ = ca / cb`` less :data:`COMBINE_CONFIDENCE` standard errors, clipped to
+    [0, 1]."""
+    if not cb > 0.0:
+        return 1.0
+    lam = ca / cb
+    res = max(cc - ca * lam, 0.0) / max(cn - 1.0, 1.0)  # residual variance
+    lam -= COMBINE_CONFIDENCE * math.sqrt(res / cb)
+    return min(max(lam, 0.0), 1.0)
 
 
 #: Counter names of the 0.2 learner (gating on a settled θ̂), accepted and ignored on restore.
