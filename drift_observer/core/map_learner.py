@@ -550,11 +550,8 @@ class MapLearner:
         """Eq. (C): λ from the block's sensor samples ``yv``, the map's prediction ``pred_y``
         and the observer-like one ``zo_y``, after the warm-up; the least-squares weight less
         :data:`COMBINE_CONFIDENCE` of its standard errors (from the blocks' sums)."""
-        warm = self._combine_seen <= self._combine_warmup
         self._combine_seen += ny
-        if warm and self._combine_seen > self._combine_warmup:  # the transient's sums go
-            self._ca = self._cb = self._cc = self._cn = 0.0
-        if ny:
+        if ny and self._combine_seen > self._combine_warmup:
             e_obs = yv - zo_y
             diff = pred_y - zo_y  # = e_obs - e_map: the sensor noise cancels
             beta = (1.0 - 1.0 / COMBINE_WINDOW) ** ny
