@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .map_blocks import BlockQueue, DelayRing
+from .map_covariance import NodeCovariance
 from .map_settings import is_finite, real_number, value_pair
 from .map_table import DriftMap, map_array
 from .units import FloatArray, Int64Array
@@ -29,7 +30,10 @@ BLOCK_STEPS = 32
 # node's value at that time), so the active set stays the recently visited nodes.
 _G_TINY = 1e-9
 #: Sensor samples in the exponential window of the combination weight λ (eq. C).
-_COMBINE_WINDOW = 1000
+COMBINE_WINDOW = 10_000
+#: Standard errors of λ's least-squares estimate taken off it (eq. C): the map's share only
+#: where the sensor's evidence for it is clear.
+COMBINE_CONFIDENCE = 1.0
 # A step counts as an update of a node when its lag-filtered weight is at least this.
 _COUNT_WEIGHT = 1e-3
 
@@ -66,36 +70,41 @@ class MapLearner:
     Start (and after a clock jump): ``z`` = the first sensor value, ``g = 0`` (as the observer
     starts its ``x_f`` at the sensor, :class:`~.estimator.DriftObserver`).
 
-    Update (a Kalman filter over the node values, random walk ``θ_k = θ_k-1 + η``,
-    ``η ~ N(0, q_w I)``; measurement (M2) with noise ``r`` = ``measurement_var``). For speed the
-    measurements are taken in blocks of ``B`` = :data:`BLOCK_STEPS` steps: per block, with ``G``
-    the rows ``g_k`` of its steps with a sensor sample (restricted to the active nodes ``A``,
-    those with a non-zero weight), ``e = y - z - G θ_A`` the innovations and ``P`` the prior
-    (diagonal, aged: ``p <- min(p + n q_w, p_max)``, eq. P of the module docstring)::
+    Update (a Kalman filter over the learned node values ``L``: a random walk
+    ``θ_k = θ_k-1 + η``, ``η ~ N(0, q_w I + q_c 11ᵀ)``, each node's own wander ``q_w`` =
+    ``process_var`` plus one shared by all nodes, ``q_c`` = ``q_w`` (ageing, a drift common to
+    every operating point); measurement (M2) with noise ``r`` = ``measurement_var``). The
+    covariance ``P`` over ``L`` is kept in full: the shared walk correlates the nodes, so what
+    the sensor says at the visited nodes moves the others by their correlation (a plain joint
+    Kalman filter over [θ, nodes], :mod:`benchmarks.reference_kf`, has the same structure).
+    For speed the measurements are taken in blocks of ``B`` = :data:`BLOCK_STEPS` steps: per
+    block, with ``G`` the rows ``g_k`` of its steps with a sensor sample (on the active nodes
+    ``A``, those with a non-zero weight), ``e = y - z - G θ_A`` the innovations and ``P`` aged
+    by the block's steps ``s`` (eq. P)::
 
-        J   = P⁻¹ + Gᵀ G / r                      information                         (B1)
-        θ_A <- θ_A + J⁻¹ Gᵀ e / r                                                      (B2)
-        p_A <- diag(J⁻¹)                          covariance kept diagonal (SKF)       (B3)
+        P   <- D (P + s (q_w I + q_c 11ᵀ)) D,   D scales every variance down to <= p_max   (P)
+        M   = r I + Gᵀ G P_AA                                                           (B1)
+        θ_L <- θ_L + P_LA M⁻¹ Gᵀ e                                                      (B2)
+        P   <- P - P_LA M⁻¹ Gᵀ G P_AL                                                   (B3)
 
-    The unknowns are the active nodes plus the block's common offset ``c`` (prior variance
-    ``n q_w``, its row the row's whole weight ``Σ g_k``), which is then added to every learned
-    node (B4): a drift common to all points (ageing) moves the nodes not visited too.
+    the exact Kalman update of the block's measurements taken together (``Gᵀ (G P Gᵀ + r I)⁻¹
+    = (r I + Gᵀ G P)⁻¹ Gᵀ``: an ``|A| x |A|`` system instead of ``ny x ny``). Every learned node
+    is updated (B4): the nodes the engine does not visit follow the shared part of the drift.
+    The map table keeps each node's variance (the diagonal of ``P``, for its files and its
+    standard deviation); a node the carried ``P`` does not know yet (started, restored from a
+    file) enters with that variance and no correlation. The variance cap ``p_max`` and the
+    random-walk forgetting are those of Höckerdal, Eriksson and Frisk 2012. Values are kept
+    within ``±value_limit`` and variances within ``[VAR_MIN, p_max]``, and a block whose
+    solution is not finite is dropped (counted in ``numeric_skips``; ``P`` starts again from
+    the table's variances).
 
-    (B1)-(B3) are the exact Kalman update of the block's measurements taken together from a
-    diagonal prior; keeping only the diagonal afterwards is the simplified Kalman filter of
-    Guardiola et al. 2013 (each node carries its own variance), the variance cap ``p_max`` and the
-    random-walk forgetting are those of Höckerdal, Eriksson and Frisk 2012. Numerically (B1) is
-    solved in the scaled form ``J' = I + D Gᵀ G D / r``, ``D = P^½`` (eigenvalues >= 1); values
-    are kept within ``±value_limit`` and variances within ``[VAR_MIN, p_max]``, and a block whose
-    solution is not finite is dropped (counted in ``numeric_skips``).
-
-    A node never learned starts when a step of the block weighs it with at least
-    ``init_weight`` (w_0): prior mean θ̂ (the observer's drift at the block's first step, the
-    best global guess), prior variance ``initial_var``. The map is updated at the end of each
-    block (every ``B`` steps; at 10 Hz 3.2 s); :meth:`run` returns, for each step, Θ̂ at that
-    step's own (current, not delayed) operating point from the map as it was before the step
-    (blocks completed at earlier steps), the same for any way the steps are cut into calls, so
-    the node (one step per call) and replay (thousands) give the same numbers.
+    A node never learned starts when a step of the block weighs it with at least ``init_weight``
+    (w_0): prior mean the map's value at the first such step from the node's learned neighbours
+    there (θ̂ of that step if it has none), prior variance ``initial_var``. The map is updated
+    at the end of each block (every ``B`` steps; at 10 Hz 3.2 s); :meth:`run` returns, for each
+    step, Θ̂ at that step's own (current, not delayed) operating point from the map as it was
+    before the step (blocks completed at earlier steps), the same for any way the steps are cut
+    into calls, so the node (one step per call) and replay (thousands) give the same numbers.
 
     Combination with θ̂ (forecast combination, Bates and Granger 1969; docs/drift-map.md). Where
     the drift does not depend on the operating point the map only adds its estimation noise to
@@ -103,17 +112,24 @@ class MapLearner:
     least-squares weight of the two predictions of each sensor sample: the map's (M2) before the
     block's update, ``ŷ``, and ``z_o``, the same lag fed with ``m_{k-d} + θ̂_{k-d}``::
 
-        λ = clip(Σ e_o (ŷ - z_o) / Σ (ŷ - z_o)², 0, 1),   e_o = y - z_o                 (C)
+        λ̂ = Σ e_o δ / Σ δ²,   δ = ŷ - z_o,   e_o = y - z_o
+        λ = clip(λ̂ - κ σ_λ, 0, 1),   σ_λ² = (Σ e_o² - λ̂ Σ e_o δ) / ((N - 1) Σ δ²)      (C)
 
-    exponentially weighted over :data:`_COMBINE_WINDOW` samples and updated per block (the
-    sensor noise cancels in ``ŷ - z_o``). The first :attr:`combine_warmup` samples after the
-    observer starts (its start transient, ``DriftStd.warmup_updates``) are left out of the sums,
-    ``λ = 1`` meanwhile: θ̂ is still converging then, and the transient's large differences would
-    hold λ up for a whole window after θ̂ has converged (on a global drift the map estimate was
-    1-4 % worse than ``m + θ̂`` for that).
+    the sums exponentially weighted over :data:`COMBINE_WINDOW` samples (N their weighted count)
+    and updated per block (the sensor noise cancels in ``δ``). ``λ̂`` less ``κ`` =
+    :data:`COMBINE_CONFIDENCE` of its standard errors ``σ_λ``: the map's share only as far as
+    the sensor's evidence for it goes (on a global drift ``λ̂`` scatters about 0 and an unshrunk
+    λ cost 0.2-0.8 % against ``m + θ̂`` on the real-trace benches; a window of 10 000 samples
+    rather than 1000 took another 0.5-2 % off the op-drift ones). The first
+    :attr:`combine_warmup` samples after the observer starts (its start transient,
+    ``DriftStd.warmup_updates``) are left out of the sums, ``λ = 1`` meanwhile: θ̂ is still
+    converging then, and the transient's large differences would hold λ up for a whole window
+    after θ̂ has converged (on a global drift the map estimate was 1-4 % worse than ``m + θ̂``
+    for that).
 
     Cost: per block a handful of numpy operations on ``B x |A|`` arrays (``|A|`` about 4-12
-    nodes), independent of the grid's size but for an O(N M) scaling of the carried weights.
+    nodes) and on the learned nodes' ``|L| x |L|`` covariance (:mod:`.map_covariance`; at most
+    the grid's ``N M``, 25 by default), one ``|A| x |A|`` solve.
 
     Args:
         drift_map: the table to learn into (shared: the learner updates it in place).
@@ -147,8 +163,7 @@ class MapLearner:
                 or not 1 <= block_steps <= 100_000:
             raise ValueError(f"block_steps must be an integer in [1, 100000], got {block_steps!r}")
         self._block = int(block_steps)
-        # The common offset's random-walk variance per step (eq. B4): the nodes' own.
-        self._common_var = drift_map.settings.process_var
+        self._cov = NodeCovariance(drift_map)  # the learned nodes' P (eqs. P, B1-B4)
         self.learning = bool(learning)
         self._a = 0.0
         self._d = 0
@@ -159,8 +174,7 @@ class MapLearner:
         self._z = 0.0
         self._g: FloatArray = np.zeros(drift_map.size)
         self._zo = 0.0  # the observer-like predictor of eq. (C)
-        self._ca = 0.0  # the sums of eq. (C)
-        self._cb = 0.0
+        self._ca = self._cb = self._cc = self._cn = 0.0  # the sums of eq. (C)
         self._lam = 1.0  # λ of eq. (E)
         self._combine_seen = 0  # sensor samples since the observer (re)started
         self._combine_warmup = 0
@@ -244,7 +258,7 @@ class MapLearner:
     def observer_restarted(self) -> None:
         """The observer's θ̂ started again (reset): λ's evidence is forgotten, λ = 1 through
         the new start transient (eq. C). The map and the carried prediction are kept."""
-        self._ca = self._cb = 0.0
+        self._ca = self._cb = self._cc = self._cn = 0.0
         self._lam = 1.0
         self._combine_seen = 0
 
@@ -450,13 +464,31 @@ class MapLearner:
         some_unlearned = bool(unlearned.any())
         if self.learning:
             m.age(n)  # ageing (P) of the block's steps, lazily
+            self._cov.age(n)
             if some_unlearned:
                 need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
                 if need.any():
-                    m.start_nodes(np.unique(idx[need]), float(th[0]))
+                    self._start_nodes(th, idx, w, need, unlearned)
                     unlearned = np.isnan(val[idx])
         mapped = (w > 0.0) & ~unlearned if some_unlearned else w > 0.0
         return mapped, np.where(mapped, w, 0.0)
+
+    def _start_nodes(self, th: FloatArray, idx: Int64Array, w: FloatArray,
+                     need: npt.NDArray[np.bool_], unlearned: npt.NDArray[np.bool_]) -> None:
+        """Start the never-learned nodes ``need`` marks, each at the first step that needs it:
+        prior mean the map's value there from its learned corners, or θ̂ if it has none."""
+        rows, cols = np.nonzero(need)
+        nodes, first = np.unique(idx[rows, cols], return_index=True)
+        m = self._map
+        for node, row in zip(nodes.tolist(), rows[first].tolist()):
+            known = ~unlearned[row] & (w[row] > 0.0)
+            sw = float(w[row][known].sum())
+            if sw > 0.0:
+                corners, h = idx[row][known], w[row][known] / sw
+                m.start_nodes(np.array([node]), float(h @ m.flat_values[corners]))
+                self._cov.link(node, corners, h)
+            else:
+                m.start_nodes(np.array([node]), float(th[row]))
 
     def _lagged(
         self, th: FloatArray, u: FloatArray, idx: Int64Array, mapped: npt.NDArray[np.bool_],
@@ -521,54 +553,27 @@ class MapLearner:
 
     def _combine(self, ny: int, yv: FloatArray, pred_y: FloatArray, zo_y: FloatArray) -> None:
         """Eq. (C): λ from the block's sensor samples ``yv``, the map's prediction ``pred_y``
-        and the observer-like one ``zo_y``, after the warm-up."""
+        and the observer-like one ``zo_y``, after the warm-up; the least-squares weight less
+        :data:`COMBINE_CONFIDENCE` of its standard errors (from the blocks' sums)."""
         self._combine_seen += ny
         if ny and self._combine_seen > self._combine_warmup:
             e_obs = yv - zo_y
             diff = pred_y - zo_y  # = e_obs - e_map: the sensor noise cancels
-            beta = (1.0 - 1.0 / _COMBINE_WINDOW) ** ny
-            ca = beta * self._ca + float(e_obs @ diff)
-            cb = beta * self._cb + float(diff @ diff)
-            if math.isfinite(ca) and math.isfinite(cb):
-                self._ca, self._cb = ca, cb
-                self._lam = min(max(ca / cb, 0.0), 1.0) if cb > 0.0 else 1.0
+            beta = (1.0 - 1.0 / COMBINE_WINDOW) ** ny
+            with np.errstate(over="ignore", invalid="ignore"):
+                sums = (beta * self._ca + float(e_obs @ diff), beta * self._cb + float(diff @ diff),
+                        beta * self._cc + float(e_obs @ e_obs), beta * self._cn + ny)
+            if all(math.isfinite(x) for x in sums):
+                self._ca, self._cb, self._cc, self._cn = sums
+                self._lam = _shrunk_weight(*sums)
 
     def _update(self, act: Int64Array, gv: FloatArray, ey: FloatArray, ny: int, n: int) -> None:
-        """(B1)-(B4) on the active nodes ``act`` and the block's common offset ``c``: rows
-        ``gv``, ``ey = y - z``, ``n`` steps in the block (class docstring)."""
-        m = self._map
-        st = m.settings
-        e = ey - gv @ m.flat_values[act]
-        p = m.prior_variances(act)
-        na = act.size
-        pc = n * self._common_var
-        sq = np.empty(na + 1)
-        sq[:na] = p
-        sq[na] = pc
-        np.sqrt(sq, out=sq)
-        gs = np.empty((gv.shape[0], na + 1))
-        gs[:, :na] = gv
-        gs[:, na] = np.add.reduce(gv, axis=1)  # the common offset: the row's whole weight
-        gs *= sq
-        r = st.measurement_var
-        jj = gs.T @ gs
-        jj /= r
-        jj.flat[:: na + 2] += 1.0  # J' = I + D Gᵀ G D / r
-        with np.errstate(all="ignore"):
-            try:
-                jinv = np.linalg.inv(jj)
-            except np.linalg.LinAlgError:
-                self.numeric_skips += 1
-                return
-            delta = sq * (jinv @ (gs.T @ e)) / r  # (B2)
-            pnew = p * jinv.diagonal()[:na]  # (B3)
-        if not math.isfinite(float(np.add.reduce(delta)) + float(np.add.reduce(pnew))):
+        """(B1)-(B4) over every learned node with their full covariance: rows ``gv`` on the
+        active nodes ``act``, ``ey = y - z``, ``n`` steps in the block (class docstring)."""
+        if self._cov.update(act, gv, ey, _COUNT_WEIGHT):
+            self.learned_steps += ny
+        else:
             self.numeric_skips += 1
-            return
-        # (B4): the common offset moves every node that has a value (NaN stays).
-        m.apply_update(act, delta[:na], delta[na] if pc > 0.0 else None, pnew,
-                       (gv >= _COUNT_WEIGHT).sum(axis=0))  # (count_nonzero(axis=) is slow)
-        self.learned_steps += ny
 
     def reset(self) -> None:
         """Empty the map (every node never learned); the carried prediction's map part moves
@@ -579,9 +584,10 @@ class MapLearner:
             fin = g != 0.0
             self._z += float(g[fin] @ val[fin])
         self._g = np.zeros(self._map.size)
-        self._ca = self._cb = 0.0
+        self._ca = self._cb = self._cc = self._cn = 0.0
         self._lam = 1.0
         self._map.reset()
+        self._cov.forget()
 
     def restart(self) -> None:
         """Forget the delayed operating points and the carried prediction (a clock jump: they
@@ -627,9 +633,22 @@ class MapLearner:
                 raise ValueError(f"map learner counter {name} must be an integer >= 0, got {v!r}")
             new[str(name)] = int(v)
         self._map.load_state(d["map"])  # validates fully before changing anything
+        self._cov.forget()
         for name, v in new.items():
             setattr(self, name, v)
         self.restart()
+
+
+def _shrunk_weight(ca: float, cb: float, cc: float, cn: float) -> float:
+    """λ of eq. (C) from its sums ``Σ e_o δ``, ``Σ δ²``, ``Σ e_o²`` and the samples' weight
+    ``N``: ``λ̂ = ca / cb`` less :data:`COMBINE_CONFIDENCE` standard errors, clipped to
+    [0, 1]."""
+    if not cb > 0.0:
+        return 1.0
+    lam = ca / cb
+    res = max(cc - ca * lam, 0.0) / max(cn - 1.0, 1.0)  # residual variance
+    lam -= COMBINE_CONFIDENCE * math.sqrt(res / cb)
+    return min(max(lam, 0.0), 1.0)
 
 
 #: Counter names of the 0.2 learner (gating on a settled θ̂), accepted and ignored on restore.

@@ -106,12 +106,15 @@ class MapSettings:
     """Settings of the node estimators of a :class:`~.map_table.DriftMap` (ppm², per filter step).
 
     Attributes:
-        process_var: ``q_w``, random-walk variance added to every node per step (forgetting);
-            ``>= 0``. The default, 0.003 ppm²/step, is a drift wander of about
-            ``sqrt(0.003 * 36000) = 10`` ppm per hour at 10 Hz, and gives a node visited
-            continuously a memory of about ``sqrt(r / q_w) = 91`` steps (9 s at 10 Hz).
-        measurement_var: ``r``, variance of θ̂ as a measurement of the drift at the point it is
-            attributed to; ``> 0``. Default 25 ppm² (θ̂ noise of 5 ppm std).
+        process_var: ``q_w``, random-walk variance added to every node per step (forgetting),
+            and that of the walk all nodes share (ageing); ``>= 0``. The default, 0.003
+            ppm²/step, is a drift wander of about ``sqrt(0.003 * 36000) = 10`` ppm per hour at
+            10 Hz, and gives a node visited continuously a memory of about ``sqrt(r / q_w) =
+            91`` steps (9 s at 10 Hz). A joint Kalman filter given these defaults did as well
+            as with variances searched against the truth on the real-trace benches
+            (docs/drift-map.md), so they do not follow the observer's noise ratio.
+        measurement_var: ``r``, variance of a sensor sample about the map's prediction (the
+            sensor's and the model's noise); ``> 0``. Default 25 ppm² (5 ppm std).
         initial_var: prior variance of a node that has never learned, around the first
             measurement attributed to it; ``0 < initial_var <= max_var``. Default 400 ppm².
         max_var: ``p_max``, cap of every node's variance (bounded forgetting); ``> 0``. Default
@@ -119,17 +122,17 @@ class MapSettings:
         init_weight: ``w_0`` in [0, 0.25]: a never-learned node with interpolation weight
             ``>= w_0`` is needed by a point (Θ̂ is NaN there until it learns) and is started by a
             measurement at that point; with a smaller non-zero weight it is left out of the
-            point's support (neither needed nor started). Default 0.25: one of the four weights
-            is always >= 1/4, so every point starts at least its nearest node, while a point near
-            one node neither starts its neighbours with that node's drift nor loses the map
-            because they have not learned yet.
+            point's support (neither needed nor started). Default 0.05: every node the engine
+            comes near learns (at 1/4, the largest allowed, a node whose weight never exceeds
+            1/4 is never started: 2 of 18 such nodes on a real-trace bench), while a point
+            within 5 % of a cell's edge does not need the far side's nodes.
     """
 
     process_var: float = 0.003
     measurement_var: float = 25.0
     initial_var: float = 400.0
     max_var: float = 400.0
-    init_weight: float = 0.25
+    init_weight: float = 0.05
 
     def __post_init__(self) -> None:
         q = real_number("process_var", self.process_var)
