@@ -251,8 +251,9 @@ def test_reset_and_reset_map_and_time_jump() -> None:
 
 def test_combination_leaves_out_the_observers_start_transient() -> None:
     """λ (eq. C of MapLearner) takes no evidence from θ̂'s start transient: the learner's
-    warm-up is drift_std's (after a retune too), λ = 1 through it, and a reset of θ̂ starts it
-    again."""
+    warm-up is drift_std's (after a retune too); through it λ is 0 for a map that started
+    empty (what it learns meanwhile comes from θ̂'s own samples) and 1 for one that has learned
+    nodes (a reset of θ̂ starts the warm-up again)."""
     x = inputs(1000)
     pipe = StepPipeline.from_params(Params.create(noise_ratio=2e-4), drift_map=DriftMap(SBP, FBP))
     lr = pipe.learner
@@ -264,7 +265,7 @@ def test_combination_leaves_out_the_observers_start_transient() -> None:
     warm = lr.combine_warmup
     n = 32 * (warm // 32)  # whole blocks, all inside the warm-up
     pipe.run_steps(x["t"][:n], x["model"][:n], x["sensor"][:n], x["speed"][:n], x["fuel"][:n])
-    assert lr.learned_steps > 0 and lr._lam == 1.0 and lr._cb == 0.0
+    assert lr.learned_steps > 0 and lr._lam == 0.0 and lr._cb == 0.0
     pipe.run_steps(x["t"][n:], x["model"][n:], x["sensor"][n:], x["speed"][n:], x["fuel"][n:])
     assert lr._cb > 0.0
     pipe.reset(0.0)

@@ -177,7 +177,7 @@ class MapLearner:
         self._g: FloatArray = np.zeros(drift_map.size)
         self._zo = 0.0  # the observer-like predictor of eq. (C)
         self._ca = self._cb = self._cc = self._cn = 0.0  # the sums of eq. (C)
-        self._lam = 1.0  # λ of eq. (E)
+        self._lam = self._start_weight()  # λ of eq. (E)
         self._combine_seen = 0  # sensor samples since the observer (re)started
         self._combine_warmup = 0
         #: Steps seen.
@@ -266,11 +266,19 @@ class MapLearner:
         self._combine_warmup = int(n)
 
     def observer_restarted(self) -> None:
-        """The observer's θ̂ started again (reset): λ's evidence is forgotten, λ = 1 through
-        the new start transient (eq. C). The map and the carried prediction are kept."""
+        """The observer's θ̂ started again (reset): λ's evidence is forgotten; through the new
+        start transient λ is :meth:`_start_weight` (eq. C). The map and the carried prediction
+        are kept."""
         self._ca = self._cb = self._cc = self._cn = 0.0
-        self._lam = 1.0
+        self._lam = self._start_weight()
         self._combine_seen = 0
+
+    def _start_weight(self) -> float:
+        """λ before any evidence (θ̂'s start transient): 1 for a map that has learned nodes
+        already (loaded, restored, or learned before θ̂ restarted: it is used at once), 0 for
+        an empty one (what it learns meanwhile is learned from the same samples as θ̂, and on
+        a drift that does not depend on the operating point only adds its noise)."""
+        return 1.0 if bool(np.any(self._map.learned)) else 0.0
 
     @property
     def counters(self) -> dict[str, int]:
@@ -580,8 +588,8 @@ class MapLearner:
             self._z += float(g[fin] @ val[fin])
         self._g = np.zeros(self._map.size)
         self._ca = self._cb = self._cc = self._cn = 0.0
-        self._lam = 1.0
         self._map.reset()
+        self._lam = 0.0  # an empty map: no share until the sensor shows it (eq. C)
         self._cov.forget()
 
     def restart(self) -> None:
@@ -634,6 +642,8 @@ class MapLearner:
         self._cov.forget()
         for name, v in new.items():
             setattr(self, name, v)
+        if not self._cb > 0.0:  # no evidence for λ yet: a restored map is used at once
+            self._lam = self._start_weight()
         self.restart()
 
 
