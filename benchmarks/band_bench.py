@@ -165,12 +165,21 @@ def synth_case(work: Path, scen: str) -> BandCase:
 def cached(path: Path, make: Callable[[], BandCase]) -> BandCase:
     if path.exists():
         with path.open("rb") as fh:
-            case: BandCase = pickle.load(fh)
+            case: BandCase = _Unpickler(fh).load()
         return case
     case = make()
     with path.open("wb") as fh:
         pickle.dump(case, fh)
     return case
+
+
+class _Unpickler(pickle.Unpickler):
+    """A cache written by this file run as a script names its classes ``__main__``."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        if module == "__main__" and name == "BandCase":
+            return BandCase
+        return super().find_class(module, name)
 
 
 def all_cases(cache: Path, quick: bool = False) -> list[BandCase]:
@@ -263,3 +272,34 @@ def main() -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def with_offsets(case: BandCase) -> BandCase:
+    """The case with each event's sample times (``StepEvent.offsets``, periods after the step's
+    start) filled in from the bench's own sample times (real-trace benches)."""
+    if case.info.get("kind") != "real":
+        return case
+    per = tb.PERIOD_NS
+    t = np.asarray(case.info["sensor_ns"])
+    k = -(-t // per)
+    offs: dict[int, list[float]] = {}
+    for ti, ki in zip(t.tolist(), k.tolist()):
+        offs.setdefault(ki, []).append((ti - (ki - 1) * per) / per)
+    fin = np.flatnonzero(np.isfinite(case.drift))
+    n_rec = sum(c[1].size for c in case.calls)
+    grid = fin[fin.size - n_rec:]
+    calls = []
+    pos = 0
+    for th0, th, upd, ev in case.calls:
+        if ev is not None:
+            new = []
+            for i, e in enumerate(ev):
+                if e is not None:
+                    o = offs.get(int(grid[pos + i]), [])
+                    e = ds_mod.StepEvent(e.z, e.p00, tuple(o)) if len(o) == len(e.z) else e
+                new.append(e)
+            ev = new
+        calls.append((th0, th, upd, ev))
+        pos += th.size
+    return BandCase(case.name, case.sensor, case.a, case.rho, calls, case.drift,
+                    case.published, case.truth, case.skip, case.steps, case.info)

@@ -95,19 +95,17 @@ from typing import Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from ._iir import lfilter
+from .error_band import LAGS, PHIS, REFIT, TERMS, AlsSums, ErrorModel, fit_terms
 from .steady_state import (
     steady_state_covariance,
     steady_state_gain,
     validate_a,
     validate_noise_ratio,
 )
-from .units import FloatArray, Int64Array
+from .units import FloatArray
 
 __all__ = ["DEFAULT_WINDOW", "LAGS", "DriftStd", "StepEvent", "als_weights", "validate_window"]
 
-#: Number of innovation lags ``L`` fitted (lags 0..L).
-LAGS = 20
 #: Default ``window`` ``N`` (complete samples, about sensor updates).
 DEFAULT_WINDOW = 1000
 # The excess variance of a gap is dropped once below this share of the steady variance.
@@ -121,6 +119,8 @@ class StepEvent(NamedTuple):
     z: tuple[float, ...]
     #: The filter's own ``P[0, 0]`` at the end of the step (σv² = 1).
     p00: float
+    #: Each update's time after the step's start, in periods (0, 1]; empty: at the grid time.
+    offsets: tuple[float, ...] = ()
 
 
 def validate_window(window: object) -> int:
@@ -196,40 +196,30 @@ class DriftStd:
 
     def _setup(self) -> None:
         self._k1, self._k2 = steady_state_gain(self._a, self._rho)
-        self._w, self._mr, self._gr, lam = als_weights(self._a, self._rho)
-        self._wl = self._w.tolist()
-        self._mrl = self._mr.tolist()
-        self._lam2 = lam * lam
-        # Start-up transient: the first updates' innovations carry the error of the start
-        # state (θ̂ = initial_drift), which decays as λ^k; they are left out of the fit (V) until
-        # it has decayed to 1 % (at most one window).
+        lam = als_weights(self._a, self._rho)[3]
         self._warm = (min(self._window, math.ceil(math.log(0.01) / math.log(lam)))
                       if 0.0 < lam < 1.0 else 0)
-        self._p1 = float(steady_state_covariance(self._a, self._rho)[0, 0])
-        # sqrt(S) of a steady-state update (S = 1 / (1 - k2), σv² = 1): e² (1 - k2) = e² / S
-        self._sqrt_s = math.sqrt(1.0 / (1.0 - self._k2))
         self._alpha = 1.0 / self._window
         self._min = max(LAGS + 1, self._window // 5)
+        self._model = ErrorModel(self._a, self._rho)
 
     def reset(self) -> None:
         """Forget everything: NaN until the next innovation."""
-        self._hist: deque[float] = deque(maxlen=LAGS + 1)  # newest last
-        self._run = 0  # consecutive updates ending at the last step
-        self._num_v = 0.0  # weighted sums over complete samples: w . products
-        self._num_r = 0.0  # m_r . products
-        self._den = 0.0
+        self._model.reset()
+        self._sums = AlsSums(self._window)
         self._complete = 0
-        self._num_s = 0.0  # weighted sum of e^2 over all updates (start value)
-        self._den_s = 0.0
         self._updates = 0
-        self._excess = 0.0
+        self._num_s = 0.0  # weighted sum of z² over all updates (start value)
+        self._den_s = 0.0
+        self._clean = False  # σ̂v²'s sums restarted after the start transient
+        self._q: FloatArray | None = None
+        self._ip = 0
         self._value = math.nan
 
     def restart(self) -> None:
         """The innovation sequence breaks (observer restarted after a time jump, a restored
         checkpoint): no lag product spans the break; the statistics are kept."""
-        self._hist.clear()
-        self._run = 0
+        self._model.restart()
 
     # ----------------------------------------------------------------- configuration
 
@@ -240,13 +230,13 @@ class DriftStd:
 
     @property
     def warmup_updates(self) -> int:
-        """Innovations at the start (after a reset) left out of the fit (V): the start-up
+        """Innovations at the start (after a reset) left out of the fit: the start-up
         transient, until ``λ^k`` is below 1 % (at most one window)."""
         return self._warm
 
     @property
     def min_samples(self) -> int:
-        """Complete samples needed before the fit (V) replaces the start value."""
+        """Complete samples needed before the fit replaces the start value."""
         return self._min
 
     def retune(
@@ -262,10 +252,14 @@ class DriftStd:
         new_rho = self._rho if noise_ratio is None else validate_noise_ratio(noise_ratio)
         new_w = self._window if window is None else validate_window(window)
         gain_changed = (new_a, new_rho) != (self._a, self._rho)
+        keep = (self._sums, self._model)
         self._a, self._rho, self._window = new_a, new_rho, new_w
         self._setup()
         if gain_changed:
             self.reset()
+        else:
+            self._sums, self._model = keep
+            self._sums.alpha = self._alpha
 
     # ----------------------------------------------------------------- estimates
 
@@ -276,9 +270,18 @@ class DriftStd:
 
     @property
     def sensor_noise_var(self) -> float:
-        """``r̂``: the fitted innovation-level sensor noise variance (ppm²), start value
-        ``σ̂v²`` before :attr:`min_samples`; NaN before the first innovation."""
-        return self._r_hat()
+        """``r̂``: the fitted sensor noise variance (ppm²), start value ``σ̂v²`` before the
+        fit; NaN before the first innovation."""
+        if self._q is not None:
+            return float(self._q[1])
+        return self._num_s / self._den_s if self._den_s > 0.0 else math.nan
+
+    @property
+    def noise_terms(self) -> dict[str, float]:
+        """The fitted ``q_theta, r, q_eta`` and the model-error pole ``phi`` (NaN: no fit yet)."""
+        if self._q is None:
+            return {**dict.fromkeys(TERMS, math.nan), "phi": math.nan}
+        return {**dict(zip(TERMS, self._q.tolist())), "phi": PHIS[self._ip]}
 
     @property
     def samples(self) -> int:
@@ -290,19 +293,11 @@ class DriftStd:
         """Innovations seen (since the last reset)."""
         return self._updates
 
-    def _r_hat(self) -> float:
-        if self._complete >= self._min:
-            return max(self._num_r / self._den, 0.0)
+    def _variance(self) -> float:
+        if self._q is not None:
+            return self._model.variance(self._q, self._ip)
         if self._den_s > 0.0:
-            return self._num_s / self._den_s * (1.0 - self._k2)
-        return math.nan
-
-    def _var_ss(self) -> float:
-        if self._complete >= self._min:
-            r = max(self._num_r / self._den, 0.0)
-            return max(self._num_v / self._den, self._gr * r)
-        if self._den_s > 0.0:
-            return self._p1 * (self._num_s / self._den_s * (1.0 - self._k2))
+            return self._model.p00() * (self._num_s / self._den_s)
         return math.nan
 
     # ----------------------------------------------------------------- per step
@@ -315,64 +310,55 @@ class DriftStd:
 
         Returns the standard deviation of θ̂ after the step (also :attr:`value`).
         """
-        if event is not None:
-            return self._event_step(event)
-        if updated:
-            self._update((theta_after - theta_before) / self._k1)
+        model = self._model
+        if event is None:
+            model.steady()
+            model.predict()
+            if updated:
+                e = (theta_after - theta_before) / self._k1
+                self._update(e, e / model.innovation_scale())
         else:
-            self._run = 0
-            self._hist.clear()
-            r = self._r_hat()
-            if r == r:
-                self._excess += self._rho * r
-        var = self._var_ss()
-        if self._excess > 0.0 and var == var and self._excess < _EXCESS_TINY * var:
-            self._excess = 0.0
-        self._value = math.sqrt(var + self._excess) if var == var else math.nan
+            model.begin_step()
+            offs = event.offsets if len(event.offsets) == len(event.z) else (1.0,) * len(event.z)
+            t = 0.0
+            for z, off in zip(event.z, offs):
+                model.advance(off - t)
+                t = max(t, off)
+                self._update(z * model.innovation_scale(), z)
+            model.advance(1.0 - t)
+        var = self._variance()
+        self._value = math.sqrt(var) if var >= 0.0 else math.nan
         return self._value
 
-    def _update(self, e: float) -> None:
-        """One innovation ``e`` (steady-state scale) into the sums."""
+    def _update(self, e: float, z: float) -> None:
+        """One innovation ``e`` (ppm; ``z`` normalised by the filter's own ``S``)."""
+        model = self._model
+        if not (math.isfinite(e) and math.isfinite(z)):
+            model.restart()
+            return
         alpha, beta = self._alpha, 1.0 - self._alpha
-        hist = self._hist
-        hist.append(e)
-        self._run += 1
         self._updates += 1
-        self._num_s = beta * self._num_s + alpha * e * e
+        if model.started and not self._clean:  # the start transient has gone: σ̂v² anew
+            self._clean = True
+            self._num_s = self._den_s = 0.0
+        self._num_s = beta * self._num_s + alpha * z * z
         self._den_s = beta * self._den_s + alpha
-        if self._run > LAGS and self._updates > self._warm:
-            zv = zr = 0.0
-            wl, mrl = self._wl, self._mrl
-            for j in range(LAGS + 1):
-                p = e * hist[LAGS - j]
-                zv += wl[j] * p
-                zr += mrl[j] * p
-            self._num_v = beta * self._num_v + alpha * zv
-            self._num_r = beta * self._num_r + alpha * zr
-            self._den = beta * self._den + alpha
+        hist = model.hist
+        if len(hist) == LAGS and model.started:
+            p = np.empty(LAGS + 1)
+            p[0] = e * e
+            p[1:] = e * np.asarray(hist)
+            self._sums.add(model.regressors(), p)
             self._complete += 1
-        self._excess *= self._lam2
+            if self._complete >= self._min and (self._complete - self._min) % REFIT == 0:
+                self._refit()
+        model.update(e)
 
-    def _event_step(self, event: StepEvent) -> float:
-        """An event step (module docstring, "Event steps"): a single update continues the
-        innovation sequence with ``e / sqrt(S)`` on the steady-state scale, ``sqrt(S_ss)``;
-        none or several break it (each one's ``e² / S`` joins the σ̂v² mean). The variance is
-        the filter's own ``P00`` times the estimate's steady variance per ``p1``."""
-        if len(event.z) == 1:
-            self._update(event.z[0] * self._sqrt_s)
-        else:
-            alpha, beta = self._alpha, 1.0 - self._alpha
-            self._run = 0
-            self._hist.clear()
-            s_ss = self._sqrt_s * self._sqrt_s
-            for z in event.z:
-                self._num_s = beta * self._num_s + alpha * (z * z * s_ss)
-                self._den_s = beta * self._den_s + alpha
-                self._updates += 1
-        self._excess = 0.0
-        var = self._var_ss()
-        self._value = math.sqrt(event.p00 / self._p1 * var) if var == var else math.nan
-        return self._value
+    def _refit(self) -> None:
+        s = self._sums
+        q, ip = fit_terms(s.a, s.b, s.ss, self._rho)
+        if q is not None:
+            self._q, self._ip = q, ip
 
     # ----------------------------------------------------------------- vectorised
 
@@ -386,174 +372,13 @@ class DriftStd:
 
         Returns the standard deviation after each step; the state ends as the loop leaves it.
         """
-        ev = [] if events is None else [i for i, e in enumerate(events) if e is not None]
-        if not ev:
-            return self._run_plain(theta_before, theta, updated)
-        assert events is not None
         out = np.empty(theta.size)
-        i = 0
-        for j in [*ev, theta.size]:
-            if j > i:
-                th0 = theta_before if i == 0 else float(theta[i - 1])
-                out[i:j] = self._run_plain(th0, theta[i:j], updated[i:j])
-            if j < theta.size:
-                event = events[j]
-                assert event is not None
-                out[j] = self._event_step(event)
-            i = j + 1
-        return out
-
-    def _run_plain(
-        self, theta_before: float, theta: FloatArray, updated: npt.NDArray[np.bool_]
-    ) -> FloatArray:
-        """:meth:`run` without event steps."""
-        n = theta.size
-        if n == 0:
-            return np.empty(0)
-        if n <= 16:
-            return self._run_steps(theta_before, theta, updated)
-        upd = np.asarray(updated, dtype=bool)
-        prev = np.concatenate(([theta_before], theta[:-1]))
-        e_all = (theta - prev) / self._k1
-        run, ext, comp = self._runs_and_history(upd, e_all)
-        ci = np.flatnonzero(comp)
-        zv, zr = self._lag_products(ext, ci, ext.size - n)
-        ui = np.flatnonzero(upd)
-        es = e_all[ui]
-        sums = self._sums(zv, zr, es, int(ci.size), int(ui.size))
-        r_hat, var = self._estimates(sums, comp, upd, int(ci.size), int(ui.size))
-        excess, x = self._gap_excess(upd, r_hat, var)
-        out: FloatArray = np.sqrt(var + excess)
-        self._write_back(sums, int(ci.size), int(ui.size), x, int(run[-1]), ext, float(out[-1]))
-        return out
-
-    def _run_steps(self, theta_before: float, theta: FloatArray,
-                   updated: npt.NDArray[np.bool_]) -> FloatArray:
-        """:meth:`run` as a loop of :meth:`step` (for a few steps, where it is faster)."""
-        few = np.empty(theta.size)
         th_prev = theta_before
+        ev = [None] * theta.size if events is None else events
         for i, (th, up) in enumerate(zip(theta.tolist(), updated.tolist())):
-            few[i] = self.step(th_prev, th, bool(up))
+            out[i] = self.step(th_prev, th, bool(up), ev[i])
             th_prev = th
-        return few
-
-    def _runs_and_history(
-        self, upd: npt.NDArray[np.bool_], e_all: FloatArray,
-    ) -> tuple[Int64Array, FloatArray, npt.NDArray[np.bool_]]:
-        """Per step: the run of consecutive updates ending there (continuing the previous
-        call's), the innovations with the previous call's history in front (for the lag
-        products), and whether the step completes a lag product after the warm-up."""
-        n = upd.size
-        idx = np.arange(n)
-        last_gap = np.maximum.accumulate(np.where(~upd, idx, -1))
-        run = np.where(last_gap >= 0, idx - last_gap, idx + 1 + self._run)
-        run = np.where(upd, run, 0)
-        hist = list(self._hist)
-        ext = np.concatenate((np.asarray(hist, dtype=np.float64), np.where(upd, e_all, 0.0)))
-        n_upd = self._updates + np.cumsum(upd)  # innovations so far, at each step
-        comp = (run > LAGS) & (n_upd > self._warm)
-        return run, ext, comp
-
-    def _lag_products(self, ext: FloatArray, ci: Int64Array,
-                      off: int) -> tuple[FloatArray, FloatArray]:
-        """The weighted lag products of the variance and noise fits at the complete steps
-        ``ci`` (``off``: the history in front of ``ext``)."""
-        zv = np.zeros(ci.size)
-        zr = np.zeros(ci.size)
-        if ci.size:
-            ec = ext[ci + off]
-            for j in range(LAGS + 1):
-                p = ec * ext[ci + off - j]
-                zv += self._wl[j] * p
-                zr += self._mrl[j] * p
-        return zv, zr
-
-    def _sums(self, zv: FloatArray, zr: FloatArray, es: FloatArray, nc: int,
-              nu: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-        """Exponentially weighted sums (lfilter continues from the previous state): of the
-        ``nc`` lag products and of the ``nu`` squared innovations ``es``."""
-        alpha, beta = self._alpha, 1.0 - self._alpha
-        fb, fa = [alpha], [1.0, -beta]
-        num_v = lfilter(fb, fa, zv, zi=[beta * self._num_v])[0] if nc else zv
-        num_r = lfilter(fb, fa, zr, zi=[beta * self._num_r])[0] if nc else zr
-        den = lfilter(fb, fa, np.ones(nc), zi=[beta * self._den])[0] if nc else zv
-        num_s = lfilter(fb, fa, es * es, zi=[beta * self._num_s])[0] if nu else es
-        den_s = lfilter(fb, fa, np.ones(nu), zi=[beta * self._den_s])[0] if nu else es
-        return num_v, num_r, den, num_s, den_s
-
-    def _estimates(
-        self, sums: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
-        comp: npt.NDArray[np.bool_], upd: npt.NDArray[np.bool_], nc: int, nu: int,
-    ) -> tuple[FloatArray, FloatArray]:
-        """Per step: the sensor noise variance and θ̂'s variance (the fit, or the eq. 6c
-        start value before it), each sum held from its last sample."""
-        num_v, num_r, den, num_s, den_s = sums
-        pos_c = np.cumsum(comp) - 1  # index into the complete samples, -1 = none yet
-        pos_u = np.cumsum(upd) - 1
-        complete = self._complete + pos_c + 1
-        nv = np.where(pos_c >= 0, num_v[np.maximum(pos_c, 0)] if nc else 0.0, self._num_v)
-        nr = np.where(pos_c >= 0, num_r[np.maximum(pos_c, 0)] if nc else 0.0, self._num_r)
-        dn = np.where(pos_c >= 0, den[np.maximum(pos_c, 0)] if nc else 0.0, self._den)
-        ns = np.where(pos_u >= 0, num_s[np.maximum(pos_u, 0)] if nu else 0.0, self._num_s)
-        ds = np.where(pos_u >= 0, den_s[np.maximum(pos_u, 0)] if nu else 0.0, self._den_s)
-        fitted = complete >= self._min
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r_fit = np.maximum(nr / dn, 0.0)
-            v_fit = np.maximum(nv / dn, self._gr * r_fit)
-            s2 = ns / ds * (1.0 - self._k2)
-        have_s = ds > 0.0
-        r_hat: FloatArray = np.where(fitted, r_fit, np.where(have_s, s2, np.nan))
-        var: FloatArray = np.where(fitted, v_fit, np.where(have_s, self._p1 * s2, np.nan))
-        return r_hat, var
-
-    def _gap_excess(self, upd: npt.NDArray[np.bool_], r_hat: FloatArray,
-                    var: FloatArray) -> tuple[FloatArray, float]:
-        """The variance θ̂ gains in sensor gaps, per step, and its value after the last: a
-        loop only where it is non-zero (gaps and the decay after them)."""
-        n = upd.size
-        excess = np.zeros(n)
-        x = self._excess
-        gaps = np.flatnonzero(~upd)
-        gi = 0
-        i = 0
-        lam2, rho = self._lam2, self._rho
-        while i < n:
-            if x == 0.0:
-                while gi < gaps.size and gaps[gi] < i:
-                    gi += 1
-                if gi == gaps.size:
-                    break
-                i = int(gaps[gi])
-            if upd[i]:
-                x *= lam2
-            else:
-                r = r_hat[i]
-                if r == r:
-                    x += rho * r
-            v = var[i]
-            if x > 0.0 and v == v and x < _EXCESS_TINY * v:
-                x = 0.0
-            excess[i] = x
-            i += 1
-        return excess, x
-
-    def _write_back(
-        self, sums: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
-        nc: int, nu: int, excess: float, run: int, ext: FloatArray, value: float,
-    ) -> None:
-        """Leave the state as the loop of :meth:`step` would."""
-        num_v, num_r, den, num_s, den_s = sums
-        if nc:
-            self._num_v, self._num_r, self._den = float(num_v[-1]), float(num_r[-1]), float(den[-1])
-            self._complete += nc
-        if nu:
-            self._num_s, self._den_s = float(num_s[-1]), float(den_s[-1])
-            self._updates += nu
-        self._excess = excess
-        self._run = run
-        keep = min(self._run, LAGS + 1)
-        self._hist = deque(ext[ext.size - keep:].tolist() if keep else [], maxlen=LAGS + 1)
-        self._value = value
+        return out
 
     # ----------------------------------------------------------------- checkpoints
 
@@ -562,9 +387,9 @@ class DriftStd:
         innovation sequence)."""
         return {
             "a": self._a, "noise_ratio": self._rho, "window": self._window,
-            "num_v": self._num_v, "num_r": self._num_r, "den": self._den,
-            "complete": self._complete, "num_s": self._num_s, "den_s": self._den_s,
-            "updates": self._updates, "excess": self._excess,
+            "sums": self._sums.to_dict(), "complete": self._complete, "updates": self._updates,
+            "num_s": self._num_s, "den_s": self._den_s,
+            "q": None if self._q is None else self._q.tolist(), "pole": self._ip,
         }
 
     def load_dict(self, d: object) -> bool:
@@ -574,22 +399,24 @@ class DriftStd:
             return False
         try:
             same = (float(d["a"]), float(d["noise_ratio"])) == (self._a, self._rho)
-            vals = {k: float(d[k]) for k in ("num_v", "num_r", "den", "num_s", "den_s",
-                                               "excess")}
-            counts = {k: d[k] for k in ("complete", "updates")}
+            sums = AlsSums.from_dict(d["sums"], self._window)
+            num_s, den_s = float(d["num_s"]), float(d["den_s"])
+            counts = (d["complete"], d["updates"], d["pole"])
+            q = None if d["q"] is None else np.asarray(d["q"], dtype=np.float64)
         except (KeyError, TypeError, ValueError):
             return False
-        if not same or not all(math.isfinite(v) for v in vals.values()):
+        if not same or sums is None or not (math.isfinite(num_s) and math.isfinite(den_s)):
             return False
-        if any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in counts.values()):
+        if any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in counts):
             return False
-        if vals["den"] < 0 or vals["den_s"] < 0 or vals["num_s"] < 0 or vals["excess"] < 0:
+        if counts[2] >= len(PHIS) or num_s < 0.0 or den_s < 0.0:
             return False
-        self._num_v, self._num_r, self._den = vals["num_v"], vals["num_r"], vals["den"]
-        self._num_s, self._den_s, self._excess = vals["num_s"], vals["den_s"], vals["excess"]
-        self._complete, self._updates = int(counts["complete"]), int(counts["updates"])
-        self.restart()
-        var = self._var_ss()
-        self._value = math.sqrt(var + self._excess) if var == var else math.nan
+        if q is not None and (q.shape != (len(TERMS),) or not bool(np.all(q >= 0.0))
+                              or not bool(np.all(np.isfinite(q)))):
+            return False
+        self._sums, self._num_s, self._den_s, self._q = sums, num_s, den_s, q
+        self._complete, self._updates, self._ip = int(counts[0]), int(counts[1]), int(counts[2])
+        self._model.reset()
+        var = self._variance()
+        self._value = math.sqrt(var) if var >= 0.0 else math.nan
         return True
-
