@@ -95,7 +95,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from .error_band import LAGS, PHIS, REFIT, TERMS, AlsSums, ErrorModel, fit_terms
+from ._iir import lfilter
+from .error_band import LAGS, PHIS, REFIT, AlsSums, ErrorModel, fit_many, fit_terms
 from .steady_state import (
     steady_state_covariance,
     steady_state_gain,
@@ -212,6 +213,7 @@ class DriftStd:
         self._num_s = 0.0  # weighted sum of z² over all updates (start value)
         self._den_s = 0.0
         self._clean = False  # σ̂v²'s sums restarted after the start transient
+        self._after_event = False  # the last step was an event step
         self._q: FloatArray | None = None
         self._ip = 0
         self._value = math.nan
@@ -280,8 +282,9 @@ class DriftStd:
     def noise_terms(self) -> dict[str, float]:
         """The fitted ``q_theta, r, q_eta`` and the model-error pole ``phi`` (NaN: no fit yet)."""
         if self._q is None:
-            return {**dict.fromkeys(TERMS, math.nan), "phi": math.nan}
-        return {**dict(zip(TERMS, self._q.tolist())), "phi": PHIS[self._ip]}
+            return dict.fromkeys(("q_theta", "r", "q_eta", "phi"), math.nan)
+        r, q_eta = self._q.tolist()
+        return {"q_theta": self._rho * r, "r": r, "q_eta": q_eta, "phi": PHIS[self._ip]}
 
     @property
     def samples(self) -> int:
@@ -312,12 +315,21 @@ class DriftStd:
         """
         model = self._model
         if event is None:
-            model.steady()
-            model.predict()
-            if updated:
-                e = (theta_after - theta_before) / self._k1
-                self._update(e, e / model.innovation_scale())
+            if self._after_event and updated:  # the filter's P is back at its steady state
+                model.snap()
+                self._after_event = False
+            e = (theta_after - theta_before) / self._k1
+            if updated and model.stationary and math.isfinite(e):
+                self._update(e, e / model.sqrt_s_steady, stationary=True)
+            else:
+                model.steady()
+                model.predict()
+                if updated:
+                    self._update(e, e / model.innovation_scale())
+                    if model.near_stationary():
+                        model.snap()
         else:
+            self._after_event = True
             model.begin_step()
             offs = event.offsets if len(event.offsets) == len(event.z) else (1.0,) * len(event.z)
             t = 0.0
@@ -330,8 +342,9 @@ class DriftStd:
         self._value = math.sqrt(var) if var >= 0.0 else math.nan
         return self._value
 
-    def _update(self, e: float, z: float) -> None:
-        """One innovation ``e`` (ppm; ``z`` normalised by the filter's own ``S``)."""
+    def _update(self, e: float, z: float, stationary: bool = False) -> None:
+        """One innovation ``e`` (ppm; ``z`` normalised by the filter's own ``S``); with
+        ``stationary`` the error model is at its stationary state and stays there."""
         model = self._model
         if not (math.isfinite(e) and math.isfinite(z)):
             model.restart()
@@ -348,15 +361,21 @@ class DriftStd:
             p = np.empty(LAGS + 1)
             p[0] = e * e
             p[1:] = e * np.asarray(hist)
-            self._sums.add(model.regressors(), p)
+            if stationary:
+                self._sums.add_fixed(model.stat_hth, model.stat_h, p)
+            else:
+                self._sums.add(model.regressors(), p)
             self._complete += 1
             if self._complete >= self._min and (self._complete - self._min) % REFIT == 0:
                 self._refit()
-        model.update(e)
+        if stationary:
+            model.push(e)
+        else:
+            model.update(e)
 
     def _refit(self) -> None:
         s = self._sums
-        q, ip = fit_terms(s.a, s.b, s.ss, self._rho)
+        q, ip = fit_terms(s.a, s.b, s.ss)
         if q is not None:
             self._q, self._ip = q, ip
 
@@ -372,12 +391,106 @@ class DriftStd:
 
         Returns the standard deviation after each step; the state ends as the loop leaves it.
         """
-        out = np.empty(theta.size)
-        th_prev = theta_before
-        ev = [None] * theta.size if events is None else events
-        for i, (th, up) in enumerate(zip(theta.tolist(), updated.tolist())):
-            out[i] = self.step(th_prev, th, bool(up), ev[i])
-            th_prev = th
+        n = theta.size
+        out = np.empty(n)
+        upd = np.asarray(updated, dtype=bool)
+        fast = upd & np.isfinite(theta)
+        if events is not None:
+            fast &= np.fromiter((e is None for e in events), dtype=bool, count=n)
+        slow = np.flatnonzero(~fast)
+        i = 0
+        prev = float(theta_before)
+        while i < n:
+            if fast[i] and self._fast_ready():
+                k = int(np.searchsorted(slow, i))
+                j = int(slow[k]) if k < slow.size else n
+                out[i:j] = self._run_stationary(prev, theta[i:j])
+                i = j
+            else:
+                out[i] = self.step(prev, float(theta[i]), bool(upd[i]),
+                                   None if events is None else events[i])
+                i += 1
+            prev = float(theta[i - 1])
+        return out
+
+    def _fast_ready(self) -> bool:
+        """Whether updated steady steps can run vectorised: the error model at its
+        stationary state, past the start transient (σ̂v² restarted)."""
+        m = self._model
+        return m.stationary and m.started and self._clean and not self._after_event
+
+    def _run_stationary(self, theta_before: float, theta: FloatArray) -> FloatArray:
+        """Updated steady-state steps from the stationary error model, vectorised (equal to
+        the loop of :meth:`step` to rounding): the regressors are the stationary ones, so the
+        sums (N1) follow in closed form between the fits."""
+        m = theta.size
+        if m <= 16:
+            out = np.empty(m)
+            prev = theta_before
+            for i, th in enumerate(theta.tolist()):
+                out[i] = self.step(prev, th, True)
+                prev = th
+            return out
+        model = self._model
+        alpha, beta = self._alpha, 1.0 - self._alpha
+        e = (theta - np.concatenate(([theta_before], theta[:-1]))) / self._k1
+        z2 = (e / model.sqrt_s_steady) ** 2
+        fb, fa = [alpha], [1.0, -beta]
+        ns = lfilter(fb, fa, z2, zi=[beta * self._num_s])[0]
+        ds = lfilter(fb, fa, np.ones(m), zi=[beta * self._den_s])[0]
+        hist0 = model.hist
+        ext = np.concatenate((np.asarray(hist0[::-1], dtype=np.float64), e))
+        ci = np.arange(max(0, LAGS - len(hist0)), m)
+        idx = ci[:, None] + len(hist0) - np.arange(LAGS + 1)[None, :]
+        prods = ext[ci + len(hist0), None] * ext[idx]
+        wsum = np.empty_like(prods)
+        for j in range(LAGS + 1):
+            wsum[:, j] = lfilter(fb, fa, prods[:, j])
+        wss = lfilter(fb, fa, np.einsum("ij,ij->i", prods, prods)) if ci.size else np.empty(0)
+        decay = np.power(beta, np.arange(1, ci.size + 1))
+        sums = self._sums
+        cnt = self._complete + np.arange(1, ci.size + 1)
+        refits = np.flatnonzero((cnt >= self._min) & ((cnt - self._min) % REFIT == 0))
+        held: list[tuple[int, float]] = [(0, self._variance_fit())]
+        if refits.size:
+            dr = decay[refits]
+            a = dr[:, None, None, None] * sums.a + (1.0 - dr)[:, None, None, None] * model.stat_hth
+            b = dr[:, None, None] * sums.b + np.einsum("rj,pjt->rpt", wsum[refits], model.stat_h)
+            q, ip, ok = fit_many(a, b, dr * sums.ss + wss[refits])
+            for r, qr, ir, okr in zip(refits.tolist(), q, ip.tolist(), ok.tolist()):
+                if okr:
+                    self._q, self._ip = qr, ir
+                held.append((int(ci[r]), self._variance_fit()))
+        out = self._stationary_values(m, ns / ds, held)
+        if ci.size:
+            last = decay[-1]
+            sums.a = last * sums.a + (1.0 - last) * model.stat_hth
+            sums.b = last * sums.b + wsum[-1] @ model.stat_h
+            sums.ss = last * sums.ss + float(wss[-1])
+            sums.den = last * sums.den + (1.0 - last)
+        self._complete += int(ci.size)
+        self._updates += m
+        self._num_s, self._den_s = float(ns[-1]), float(ds[-1])
+        model.hist = ext[::-1][:LAGS].tolist()
+        self._value = float(out[-1])
+        return out
+
+    def _variance_fit(self) -> float:
+        """The fitted variance at the stationary state (NaN: no fit yet)."""
+        if self._q is None:
+            return math.nan
+        return self._model.variance(self._q, self._ip, stationary=True)
+
+    def _stationary_values(self, m: int, sv2: FloatArray,
+                           held: list[tuple[int, float]]) -> FloatArray:
+        """The band of ``m`` stationary steps: each ``(step, variance)`` of ``held`` from
+        that step on (NaN: no fit yet, the start value ``P00 σ̂v²``)."""
+        var = np.empty(m)
+        for (k, v), nxt in zip(held, [h[0] for h in held[1:]] + [m]):
+            var[k:nxt] = v
+        start = self._model.steady_p[0] * sv2
+        var = np.where(np.isnan(var), start, var)
+        out: FloatArray = np.sqrt(np.maximum(var, 0.0))
         return out
 
     # ----------------------------------------------------------------- checkpoints
@@ -411,7 +524,7 @@ class DriftStd:
             return False
         if counts[2] >= len(PHIS) or num_s < 0.0 or den_s < 0.0:
             return False
-        if q is not None and (q.shape != (len(TERMS),) or not bool(np.all(q >= 0.0))
+        if q is not None and (q.shape != (2,) or not bool(np.all(q >= 0.0))
                               or not bool(np.all(np.isfinite(q)))):
             return False
         self._sums, self._num_s, self._den_s, self._q = sums, num_s, den_s, q

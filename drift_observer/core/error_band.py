@@ -48,27 +48,29 @@ import numpy as np
 from .steady_state import steady_state_covariance
 from .units import FloatArray
 
-__all__ = ["LAGS", "PHIS", "REFIT", "TERMS", "TRANSIENT_LEFT", "AlsSums", "ErrorModel", "fit_terms"]
+__all__ = ["LAGS", "PHIS", "REFIT", "TRANSIENT_LEFT", "AlsSums", "ErrorModel", "fit_many",
+           "fit_terms"]
 
 #: Innovation lags ``L`` fitted (lags 0..L, over updates).
 LAGS = 20
 #: AR(1) poles per step of the model error (0: white). At 10 Hz, φ^10 is the autocorrelation
 #: at 1 s (0.9 -> 0.35, 0.95 -> 0.60).
 PHIS = (0.0, 0.5, 0.8, 0.9, 0.95, 0.98)
-#: The noise terms ``q``: drift wander, sensor noise, model-error drive.
-TERMS = ("q_theta", "r", "q_eta")
 #: The start transient (θ̂'s start error, 1 at the start) is left out of the fit until it is
 #: below this share.
 TRANSIENT_LEFT = 0.01
 #: The fit runs at every REFIT-th complete sample from min_samples on (held in between).
 REFIT = 10
-_NP, _NT = len(PHIS), len(TERMS)
-_PHI = np.asarray(PHIS)
+_NP = len(PHIS)
+#: Channels of the error model: 0 the sensor noise with the drift wander tied to it
+#: (``q_θ = ρ r`` per unit ``r``), 1.. the model error at each pole.
+_PHI_CH = np.asarray((0.0, *PHIS))
+_NC = _PHI_CH.size
 
 
 class ErrorModel:
-    """``Σ`` and the innovation cross covariances per pole and unit term (module docstring),
-    with the mirrored filter ``P`` (σv² = 1) that gives the gains."""
+    """``Σ`` and the innovation cross covariances per channel (module docstring), with the
+    mirrored filter ``P`` (σv² = 1) that gives the gains and the start transient."""
 
     def __init__(self, a: float, noise_ratio: float) -> None:
         self.a, self.rho = float(a), float(noise_ratio)
@@ -77,7 +79,9 @@ class ErrorModel:
         self.f = np.array([[1.0, 0.0, 0.0], [1.0 - a, a, -(1.0 - a)], [0.0, 0.0, 1.0]])
         self.ft = np.ascontiguousarray(self.f.T)
         self.stat_s, self.stat_c = self._stationary()
-        self.c = np.zeros((_NP, _NT, LAGS, 3))
+        self.c = np.zeros((_NC, LAGS, 3))
+        self.hist: list[float] = []
+        self.started = True
         self.snap()
         self.stat_h = self.regressors_after_step()
         self.stat_hth: FloatArray = self.stat_h.transpose(0, 2, 1) @ self.stat_h
@@ -87,24 +91,13 @@ class ErrorModel:
         """Stationary state (the filter at its steady state), no innovation history, the
         start transient at its start."""
         self.snap()
-        self.hist: list[float] = []
+        self.hist = []
         self.tr = [1.0, 1.0]
         self.started = False
 
-    def transient_step(self, frac: float, k1: float = 0.0, k2: float = 0.0,
-                       update: bool = False) -> None:
-        """The start error ``[θ̂ - θ, x̂_f - x_f]`` (1 at the start) over ``frac`` of a
-        period, then an update with gains ``k1, k2``; :attr:`started` once below 1 %."""
-        t, f = self.tr
-        if frac > 0.0:
-            a = self.a if frac == 1.0 else self.a ** frac
-            f = a * f + (1.0 - a) * t
-        if update:
-            t -= k1 * f
-            f -= k2 * f
-        self.tr = [t, f]
-        if abs(t) <= TRANSIENT_LEFT:
-            self.started = True
+    def restart(self) -> None:
+        """The innovation sequence breaks (no cross covariance spans it)."""
+        self.hist = []
 
     def snap(self) -> None:
         """``Σ``, the cross covariances and ``P`` to the stationary state of the steady gain
@@ -115,54 +108,49 @@ class ErrorModel:
         self.stationary = True
 
     def near_stationary(self, tol: float = 1e-9) -> bool:
-        """Whether ``Σ`` is within ``tol`` (relative, per entry of the largest) of stationary."""
-        return bool(np.all(np.abs(self.s - self.stat_s)
-                           <= tol * np.abs(self.stat_s).max(axis=(2, 3), keepdims=True)))
+        """Whether ``Σ`` is within ``tol`` (relative to each channel's largest entry) of the
+        stationary state."""
+        scale = np.abs(self.stat_s).max(axis=(1, 2), keepdims=True)
+        return bool(np.all(np.abs(self.s - self.stat_s) <= tol * scale))
 
     def regressors_after_step(self) -> FloatArray:
-        """The regressors of an update after one whole step from the present state (the
-        state is not changed)."""
-        keep = (self.s.copy(), self.c.copy(), list(self.p), list(getattr(self, "hist", [])),
-                getattr(self, "started", True))
+        """The regressors of an update one whole step after the present state (the state is
+        not changed)."""
+        keep = (self.s.copy(), self.c.copy(), list(self.p), self.hist, self.started)
         self.hist, self.started = [0.0], True
         self.predict()
         h = self.regressors()
         self.s, self.c, self.p, self.hist, self.started = keep
         return h
 
-    def restart(self) -> None:
-        """The innovation sequence breaks (no cross covariance spans it)."""
-        self.hist = []
-
     def _stationary(self) -> tuple[FloatArray, FloatArray]:
         """``Σ⁺`` and the cross covariances ``E[ζ⁺_i e_{i-j}]`` (j = 0..L-1) at the steady gain,
-        per pole and term: ``Σ⁺ = T Σ⁺ Tᵀ + G F Q_t Fᵀ Gᵀ + K Kᵀ δ_r``, ``T = G F D_φ``."""
+        per channel: ``Σ⁺ = T Σ⁺ Tᵀ + G F Q Fᵀ Gᵀ + K Kᵀ δ``, ``T = G F D_φ``."""
         p11, p12, p22 = self.steady_p
         a = self.a
         pm12 = (1.0 - a) * p11 + a * p12
         pm22 = (1.0 - a) ** 2 * p11 + 2 * a * (1.0 - a) * p12 + a * a * p22
         sv = pm22 + 1.0
         k = np.array([pm12 / sv, pm22 / sv, 0.0])
+        self.k_steady = (float(k[0]), float(k[1]))
+        self.sqrt_s_steady = math.sqrt(sv)
         g = np.eye(3) - np.outer(k, [0.0, 1.0, 0.0])
         f = self.f
-        sig = np.zeros((_NP, _NT, 3, 3))
-        cc = np.zeros((_NP, _NT, LAGS, 3))
-        for ip, phi in enumerate(PHIS):
+        sig = np.zeros((_NC, 3, 3))
+        cc = np.zeros((_NC, LAGS, 3))
+        for ch, phi in enumerate(_PHI_CH.tolist()):
             fd = f @ np.diag([1.0, 1.0, phi])
             t = g @ fd
+            q = np.diag([self.rho, 0.0, 0.0]) if ch == 0 else np.diag([0.0, 0.0, 1.0])
+            rhs = g @ f @ q @ f.T @ g.T + (np.outer(k, k) if ch == 0 else 0.0)
             lyap = np.eye(9) - np.kron(t, t)
-            for it in range(_NT):
-                q = np.zeros((3, 3))
-                if it != 1:
-                    q[0 if it == 0 else 2, 0 if it == 0 else 2] = 1.0
-                rhs = g @ f @ q @ f.T @ g.T + (np.outer(k, k) if it == 1 else 0.0)
-                s_post = np.linalg.solve(lyap, rhs.reshape(-1)).reshape(3, 3)
-                sig[ip, it] = s_post
-                s_prior = fd @ s_post @ fd.T + f @ q @ f.T
-                c = g @ s_prior[:, 1] - (k if it == 1 else 0.0)
-                for j in range(LAGS):
-                    cc[ip, it, j] = c
-                    c = t @ c
+            s_post = np.linalg.solve(lyap, rhs.reshape(-1)).reshape(3, 3)
+            sig[ch] = 0.5 * (s_post + s_post.T)
+            s_prior = fd @ sig[ch] @ fd.T + f @ q @ f.T
+            c = g @ s_prior[:, 1] - (k if ch == 0 else 0.0)
+            for j in range(LAGS):
+                cc[ch, j] = c
+                c = t @ c
         return sig, cc
 
     # ----------------------------------------------------------------- per step
@@ -173,15 +161,15 @@ class ErrorModel:
         self.advance(1.0)
 
     def begin_step(self) -> None:
-        """The step's noise: ``ξ <- φ ξ + η``, ``θ <- θ + w`` (unit terms)."""
+        """The step's noise: ``ξ <- φ ξ + η``, ``θ <- θ + w``."""
         self.stationary = False
         s = self.s
-        s[:, :, 2, :] *= _PHI[:, None, None]
-        s[:, :, :, 2] *= _PHI[:, None, None]
-        s[:, 0, 0, 0] += 1.0
-        s[:, 2, 2, 2] += 1.0
+        s[:, 2, :] *= _PHI_CH[:, None]
+        s[:, :, 2] *= _PHI_CH[:, None]
+        s[0, 0, 0] += self.rho
+        s[1:, 2, 2] += 1.0
         if self.hist:
-            self.c[..., 2] *= _PHI[:, None, None]
+            self.c[:, :, 2] *= _PHI_CH[:, None]
 
     def advance(self, frac: float) -> None:
         """The lag over ``frac`` of a period (input held): ``Σ``, cross covariances, ``P``."""
@@ -203,17 +191,43 @@ class ErrorModel:
         self.p = [p11 + self.rho * frac, b * p11 + a * p12,
                   b * (b * p11 + a * p12) + a * (b * p12 + a * p22)]
 
+    def transient_step(self, frac: float, k1: float = 0.0, k2: float = 0.0,
+                       update: bool = False) -> None:
+        """The start error ``[θ̂ - θ, x̂_f - x_f]`` (1 at the start) over ``frac`` of a
+        period, then an update with gains ``k1, k2``; :attr:`started` once below
+        :data:`TRANSIENT_LEFT`."""
+        t, f = self.tr
+        if frac > 0.0:
+            a = self.a if frac == 1.0 else self.a ** frac
+            f = a * f + (1.0 - a) * t
+        if update:
+            t -= k1 * f
+            f -= k2 * f
+        self.tr = [t, f]
+        if abs(t) <= TRANSIENT_LEFT:
+            self.started = True
+
     def regressors(self) -> FloatArray:
-        """``h`` (poles, lags 0..L, terms) of the next update; valid with L innovations behind."""
-        h = np.empty((_NP, LAGS + 1, _NT))
-        h[:, 0, :] = self.s[:, :, 1, 1]
-        h[:, 0, 1] += 1.0
-        h[:, 1:, :] = self.c[:, :, :, 1].transpose(0, 2, 1)
+        """``h`` (poles, lags 0..L, 2) of the next update: column 0 the sensor noise (with
+        the tied wander), 1 the pole's model error; valid with L innovations behind."""
+        h = np.empty((_NP, LAGS + 1, 2))
+        h[:, 0, 0] = self.s[0, 1, 1] + 1.0
+        h[:, 1:, 0] = self.c[0, :, 1]
+        h[:, 0, 1] = self.s[1:, 1, 1]
+        h[:, 1:, 1] = self.c[1:, :, 1]
         return h
 
     def innovation_scale(self) -> float:
         """``sqrt(S)`` of the next update (σv² = 1): ``e = z sqrt(S)``."""
         return math.sqrt(self.p[2] + 1.0)
+
+    def push(self, e: float) -> None:
+        """An update at the stationary state (it stays there): the history and the start
+        transient only."""
+        if not self.started:
+            self.transient_step(0.0, self.k_steady[0], self.k_steady[1], True)
+        self.hist.insert(0, e)
+        del self.hist[LAGS:]
 
     def update(self, e: float) -> None:
         """An update with innovation ``e`` (ppm): ``Σ``, cross covariances, ``P``, history."""
@@ -224,19 +238,18 @@ class ErrorModel:
         if not self.started:
             self.transient_step(0.0, k1, k2, True)
         gt = np.array([[1.0, 0.0, 0.0], [-k1, 1.0 - k2, 0.0], [0.0, 0.0, 1.0]])
-        new_c = self.s[:, :, :, 1] @ gt
-        new_c[:, 1, 0] -= k1
-        new_c[:, 1, 1] -= k2
+        new_c = self.s[:, :, 1] @ gt
+        new_c[0, 0] -= k1
+        new_c[0, 1] -= k2
         c = self.c
         if self.hist:
-            c[:, :, 1:, :] = (c[:, :, :-1, :].reshape(-1, 3) @ gt).reshape(
-                _NP, _NT, LAGS - 1, 3)
-        c[:, :, 0, :] = new_c
+            c[:, 1:, :] = (c[:, :-1, :].reshape(-1, 3) @ gt).reshape(_NC, LAGS - 1, 3)
+        c[:, 0, :] = new_c
         s = _sandwich(self.s, gt)
-        s[:, 1, 0, 0] += k1 * k1
-        s[:, 1, 0, 1] += k1 * k2
-        s[:, 1, 1, 0] += k1 * k2
-        s[:, 1, 1, 1] += k2 * k2
+        s[0, 0, 0] += k1 * k1
+        s[0, 0, 1] += k1 * k2
+        s[0, 1, 0] += k1 * k2
+        s[0, 1, 1] += k2 * k2
         self.s = s
         self.hist.insert(0, e)
         del self.hist[LAGS:]
@@ -245,9 +258,11 @@ class ErrorModel:
         """``P`` at the steady state (the pipeline's steady path)."""
         self.p = list(self.steady_p)
 
-    def variance(self, q: FloatArray, ip: int) -> float:
-        """var θ̂ after the step for the terms ``q`` at pole index ``ip``."""
-        return float(self.s[ip, :, 0, 0] @ q)
+    def variance(self, q: FloatArray, ip: int, stationary: bool = False) -> float:
+        """var θ̂ after the step for ``q = (r, q_η)`` at pole index ``ip`` (``stationary``:
+        of the stationary state)."""
+        s = self.stat_s if stationary else self.s
+        return float(q[0] * s[0, 0, 0] + q[1] * s[1 + ip, 0, 0])
 
     def p00(self) -> float:
         """The mirrored filter's own ``P[0, 0]`` (σv² = 1)."""
@@ -255,7 +270,7 @@ class ErrorModel:
 
 
 def _sandwich(s: FloatArray, mt: FloatArray) -> FloatArray:
-    """``M Σ Mᵀ`` for every symmetric ``Σ`` of ``s`` (..., 3, 3), ``mt = Mᵀ``: two 2-D
+    """``M Σ Mᵀ`` for every symmetric ``Σ`` of ``s`` (n, 3, 3), ``mt = Mᵀ``: two 2-D
     products (``(Σ Mᵀ)ᵀ = M Σ``)."""
     shape = s.shape
     m = (s.reshape(-1, 3) @ mt).reshape(-1, 3, 3)
@@ -268,19 +283,22 @@ class AlsSums:
 
     def __init__(self, window: int) -> None:
         self.alpha = 1.0 / window
-        self.a = np.zeros((_NP, _NT, _NT))
-        self.b = np.zeros((_NP, _NT))
+        self.a = np.zeros((_NP, 2, 2))
+        self.b = np.zeros((_NP, 2))
         self.ss = 0.0
         self.den = 0.0
 
-    def add(self, h: FloatArray, p: FloatArray) -> None:
-        """One update's regressors ``h`` (poles, lags, terms) and lag products ``p``."""
+    def add_fixed(self, hth: FloatArray, h: FloatArray, p: FloatArray) -> None:
+        """:meth:`add` with ``hᵀh`` given (the stationary regressors)."""
         al, be = self.alpha, 1.0 - self.alpha
-        ht = h.transpose(0, 2, 1)
-        self.a = be * self.a + al * (ht @ h)
-        self.b = be * self.b + al * (ht @ p)
+        self.a = be * self.a + al * hth
+        self.b = be * self.b + al * (p @ h)
         self.ss = be * self.ss + al * float(p @ p)
         self.den = be * self.den + al
+
+    def add(self, h: FloatArray, p: FloatArray) -> None:
+        """One update's regressors ``h`` (poles, lags, 2) and lag products ``p``."""
+        self.add_fixed(h.transpose(0, 2, 1) @ h, h, p)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready sums."""
@@ -297,38 +315,45 @@ class AlsSums:
             ss, den = float(d["ss"]), float(d["den"])
         except (KeyError, TypeError, ValueError):
             return None
-        if a.shape != (_NP, _NT, _NT) or b.shape != (_NP, _NT):
+        if a.shape != (_NP, 2, 2) or b.shape != (_NP, 2):
             return None
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and math.isfinite(ss)
-                and math.isfinite(den) and den >= 0.0 and ss >= 0.0):
+        if not (bool(np.all(np.isfinite(a))) and bool(np.all(np.isfinite(b)))
+                and math.isfinite(ss) and math.isfinite(den) and den >= 0.0 and ss >= 0.0):
             return None
         out = cls(window)
         out.a, out.b, out.ss, out.den = a, b, ss, den
         return out
 
 
-def fit_terms(a: FloatArray, b: FloatArray, ss: float,
-              rho: float) -> tuple[FloatArray | None, int]:
-    """The fit of the module docstring: ``(q̂, pole index)`` of the smallest residual
-    ``ss - qᵀb`` of the non-negative least squares over the poles, with the drift wander tied
-    to the filter's own assumption ``q_θ = ρ r`` (free terms ``r, q_η``); None if no
-    non-negative solution exists."""
-    t = np.array([[rho, 0.0], [1.0, 0.0], [0.0, 1.0]])
-    a2 = t.T @ a @ t
-    b2 = b @ t
-    best_res, best_q, best_ip = math.inf, None, 0
-    for sub in ([0], [0, 1]):
-        asub = a2[:, sub][:, :, sub]
-        bsub = b2[:, sub]
-        try:
-            qs = np.linalg.solve(asub, bsub[:, :, None])[:, :, 0]
-        except np.linalg.LinAlgError:
-            continue
-        res = np.where(np.all(qs >= 0.0, axis=1), ss - np.sum(qs * bsub, axis=1), np.inf)
-        ip = int(np.argmin(res))
-        if res[ip] < best_res:
-            best_res, best_ip = float(res[ip]), ip
-            q2 = np.zeros(2)
-            q2[sub] = qs[ip]
-            best_q = t @ q2
-    return best_q, best_ip
+def fit_many(a: FloatArray, b: FloatArray,
+             ss: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The fit of the module docstring for sums ``a`` (n, poles, 2, 2), ``b`` (n, poles, 2),
+    ``ss`` (n): the non-negative least squares ``(r, q_η)`` of the smallest residual
+    ``ss - qᵀb`` over the poles and the two supports (``r`` alone, both), in closed form.
+    Returns ``q`` (n, 2), the pole index (n) and whether a solution exists (n)."""
+    a00, a01, a11 = a[..., 0, 0], a[..., 0, 1], a[..., 1, 1]
+    b0, b1 = b[..., 0], b[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r_only = b0 / a00
+        det = a00 * a11 - a01 * a01
+        r_both = (a11 * b0 - a01 * b1) / det
+        e_both = (a00 * b1 - a01 * b0) / det
+    ok1 = (a00 > 0.0) & (r_only > 0.0)
+    ok2 = (det > 0.0) & (r_both > 0.0) & (e_both >= 0.0)
+    res1 = np.where(ok1, ss[:, None] - r_only * b0, np.inf)
+    res2 = np.where(ok2, ss[:, None] - r_both * b0 - e_both * b1, np.inf)
+    both = res2 < res1
+    res = np.where(both, res2, res1)
+    ip = np.argmin(res, axis=1)
+    rows = np.arange(a.shape[0])
+    pick = both[rows, ip]
+    q = np.stack([np.where(pick, r_both[rows, ip], r_only[rows, ip]),
+                  np.where(pick, e_both[rows, ip], 0.0)], axis=1)
+    ok = np.isfinite(res[rows, ip])
+    return q, ip, ok
+
+
+def fit_terms(a: FloatArray, b: FloatArray, ss: float) -> tuple[FloatArray | None, int]:
+    """:func:`fit_many` of one set of sums: ``(q, pole index)``, q None without a solution."""
+    q, ip, ok = fit_many(a[None], b[None], np.array([ss]))
+    return (q[0] if bool(ok[0]) else None), int(ip[0])
