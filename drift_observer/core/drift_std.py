@@ -283,8 +283,8 @@ class DriftStd:
         """The fitted ``q_theta, r, q_eta`` and the model-error pole ``phi`` (NaN: no fit yet)."""
         if self._q is None:
             return dict.fromkeys(("q_theta", "r", "q_eta", "phi"), math.nan)
-        r, q_eta = self._q.tolist()
-        return {"q_theta": self._rho * r, "r": r, "q_eta": q_eta, "phi": PHIS[self._ip]}
+        q_theta, r, q_eta = self._q.tolist()
+        return {"q_theta": q_theta, "r": r, "q_eta": q_eta, "phi": PHIS[self._ip]}
 
     @property
     def samples(self) -> int:
@@ -375,7 +375,7 @@ class DriftStd:
 
     def _refit(self) -> None:
         s = self._sums
-        q, ip = fit_terms(s.a, s.b, s.ss)
+        q, ip = fit_terms(s.a, s.b, s.ss, s.den, self._rho, self._alpha)
         if q is not None:
             self._q, self._ip = q, ip
 
@@ -456,7 +456,8 @@ class DriftStd:
             dr = decay[refits]
             a = dr[:, None, None, None] * sums.a + (1.0 - dr)[:, None, None, None] * model.stat_hth
             b = dr[:, None, None] * sums.b + np.einsum("rj,pjt->rpt", wsum[refits], model.stat_h)
-            q, ip, ok = fit_many(a, b, dr * sums.ss + wss[refits])
+            q, ip, ok = fit_many(a, b, dr * sums.ss + wss[refits],
+                                 dr * sums.den + (1.0 - dr), self._rho, self._alpha)
             for r, qr, ir, okr in zip(refits.tolist(), q, ip.tolist(), ok.tolist()):
                 if okr:
                     self._q, self._ip = qr, ir
@@ -524,7 +525,7 @@ class DriftStd:
             return False
         if counts[2] >= len(PHIS) or num_s < 0.0 or den_s < 0.0:
             return False
-        if q is not None and (q.shape != (2,) or not bool(np.all(q >= 0.0))
+        if q is not None and (q.shape != (3,) or not bool(np.all(q >= 0.0))
                               or not bool(np.all(np.isfinite(q)))):
             return False
         self._sums, self._num_s, self._den_s, self._q = sums, num_s, den_s, q

@@ -62,9 +62,12 @@ TRANSIENT_LEFT = 0.01
 #: The fit runs at every REFIT-th complete sample from min_samples on (held in between).
 REFIT = 10
 _NP = len(PHIS)
-#: Channels of the error model: 0 the sensor noise with the drift wander tied to it
-#: (``q_θ = ρ r`` per unit ``r``), 1.. the model error at each pole.
-_PHI_CH = np.asarray((0.0, *PHIS))
+#: The free drift wander replaces the tied one ``q_θ = ρ r`` when it differs from it by more
+#: than this many standard errors (module docstring, "The fit").
+SIGNIFICANCE = 3.0
+#: Channels of the error model: 0 the drift wander, 1 the sensor noise, 2.. the model error
+#: at each pole of :data:`PHIS`.
+_PHI_CH = np.asarray((0.0, 0.0, *PHIS))
 _NC = _PHI_CH.size
 
 
@@ -141,13 +144,13 @@ class ErrorModel:
         for ch, phi in enumerate(_PHI_CH.tolist()):
             fd = f @ np.diag([1.0, 1.0, phi])
             t = g @ fd
-            q = np.diag([self.rho, 0.0, 0.0]) if ch == 0 else np.diag([0.0, 0.0, 1.0])
-            rhs = g @ f @ q @ f.T @ g.T + (np.outer(k, k) if ch == 0 else 0.0)
+            q = np.diag([1.0 if ch == 0 else 0.0, 0.0, 1.0 if ch >= 2 else 0.0])
+            rhs = g @ f @ q @ f.T @ g.T + (np.outer(k, k) if ch == 1 else 0.0)
             lyap = np.eye(9) - np.kron(t, t)
             s_post = np.linalg.solve(lyap, rhs.reshape(-1)).reshape(3, 3)
             sig[ch] = 0.5 * (s_post + s_post.T)
             s_prior = fd @ sig[ch] @ fd.T + f @ q @ f.T
-            c = g @ s_prior[:, 1] - (k if ch == 0 else 0.0)
+            c = g @ s_prior[:, 1] - (k if ch == 1 else 0.0)
             for j in range(LAGS):
                 cc[ch, j] = c
                 c = t @ c
@@ -166,8 +169,8 @@ class ErrorModel:
         s = self.s
         s[:, 2, :] *= _PHI_CH[:, None]
         s[:, :, 2] *= _PHI_CH[:, None]
-        s[0, 0, 0] += self.rho
-        s[1:, 2, 2] += 1.0
+        s[0, 0, 0] += 1.0
+        s[2:, 2, 2] += 1.0
         if self.hist:
             self.c[:, :, 2] *= _PHI_CH[:, None]
 
@@ -208,13 +211,15 @@ class ErrorModel:
             self.started = True
 
     def regressors(self) -> FloatArray:
-        """``h`` (poles, lags 0..L, 2) of the next update: column 0 the sensor noise (with
-        the tied wander), 1 the pole's model error; valid with L innovations behind."""
-        h = np.empty((_NP, LAGS + 1, 2))
-        h[:, 0, 0] = self.s[0, 1, 1] + 1.0
+        """``h`` (poles, lags 0..L, terms ``q_θ, r, q_η``) of the next update; valid with L
+        innovations behind."""
+        h = np.empty((_NP, LAGS + 1, 3))
+        h[:, 0, 0] = self.s[0, 1, 1]
         h[:, 1:, 0] = self.c[0, :, 1]
-        h[:, 0, 1] = self.s[1:, 1, 1]
-        h[:, 1:, 1] = self.c[1:, :, 1]
+        h[:, 0, 1] = self.s[1, 1, 1] + 1.0
+        h[:, 1:, 1] = self.c[1, :, 1]
+        h[:, 0, 2] = self.s[2:, 1, 1]
+        h[:, 1:, 2] = self.c[2:, :, 1]
         return h
 
     def innovation_scale(self) -> float:
@@ -225,7 +230,7 @@ class ErrorModel:
         """An update at the stationary state (it stays there): the history and the start
         transient only."""
         if not self.started:
-            self.transient_step(0.0, self.k_steady[0], self.k_steady[1], True)
+            self.transient_step(1.0, self.k_steady[0], self.k_steady[1], True)
         self.hist.insert(0, e)
         del self.hist[LAGS:]
 
@@ -239,17 +244,17 @@ class ErrorModel:
             self.transient_step(0.0, k1, k2, True)
         gt = np.array([[1.0, 0.0, 0.0], [-k1, 1.0 - k2, 0.0], [0.0, 0.0, 1.0]])
         new_c = self.s[:, :, 1] @ gt
-        new_c[0, 0] -= k1
-        new_c[0, 1] -= k2
+        new_c[1, 0] -= k1
+        new_c[1, 1] -= k2
         c = self.c
         if self.hist:
             c[:, 1:, :] = (c[:, :-1, :].reshape(-1, 3) @ gt).reshape(_NC, LAGS - 1, 3)
         c[:, 0, :] = new_c
         s = _sandwich(self.s, gt)
-        s[0, 0, 0] += k1 * k1
-        s[0, 0, 1] += k1 * k2
-        s[0, 1, 0] += k1 * k2
-        s[0, 1, 1] += k2 * k2
+        s[1, 0, 0] += k1 * k1
+        s[1, 0, 1] += k1 * k2
+        s[1, 1, 0] += k1 * k2
+        s[1, 1, 1] += k2 * k2
         self.s = s
         self.hist.insert(0, e)
         del self.hist[LAGS:]
@@ -259,10 +264,10 @@ class ErrorModel:
         self.p = list(self.steady_p)
 
     def variance(self, q: FloatArray, ip: int, stationary: bool = False) -> float:
-        """var θ̂ after the step for ``q = (r, q_η)`` at pole index ``ip`` (``stationary``:
-        of the stationary state)."""
+        """var θ̂ after the step for ``q = (q_θ, r, q_η)`` at pole index ``ip``
+        (``stationary``: of the stationary state)."""
         s = self.stat_s if stationary else self.s
-        return float(q[0] * s[0, 0, 0] + q[1] * s[1 + ip, 0, 0])
+        return float(q[0] * s[0, 0, 0] + q[1] * s[1, 0, 0] + q[2] * s[2 + ip, 0, 0])
 
     def p00(self) -> float:
         """The mirrored filter's own ``P[0, 0]`` (σv² = 1)."""
@@ -283,8 +288,8 @@ class AlsSums:
 
     def __init__(self, window: int) -> None:
         self.alpha = 1.0 / window
-        self.a = np.zeros((_NP, 2, 2))
-        self.b = np.zeros((_NP, 2))
+        self.a = np.zeros((_NP, 3, 3))
+        self.b = np.zeros((_NP, 3))
         self.ss = 0.0
         self.den = 0.0
 
@@ -315,7 +320,7 @@ class AlsSums:
             ss, den = float(d["ss"]), float(d["den"])
         except (KeyError, TypeError, ValueError):
             return None
-        if a.shape != (_NP, 2, 2) or b.shape != (_NP, 2):
+        if a.shape != (_NP, 3, 3) or b.shape != (_NP, 3):
             return None
         if not (bool(np.all(np.isfinite(a))) and bool(np.all(np.isfinite(b)))
                 and math.isfinite(ss) and math.isfinite(den) and den >= 0.0 and ss >= 0.0):
@@ -325,12 +330,11 @@ class AlsSums:
         return out
 
 
-def fit_many(a: FloatArray, b: FloatArray,
-             ss: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The fit of the module docstring for sums ``a`` (n, poles, 2, 2), ``b`` (n, poles, 2),
-    ``ss`` (n): the non-negative least squares ``(r, q_η)`` of the smallest residual
-    ``ss - qᵀb`` over the poles and the two supports (``r`` alone, both), in closed form.
-    Returns ``q`` (n, 2), the pole index (n) and whether a solution exists (n)."""
+def _tied(a: FloatArray, b: FloatArray,
+          ss: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Per pole, the non-negative least squares ``(r, q_η)`` of two columns (``a`` (n, poles,
+    2, 2), ``b`` (n, poles, 2)) over the supports ``r`` alone and both, in closed form:
+    ``(q (n, poles, 2), residual (n, poles))``, the residual inf without a solution."""
     a00, a01, a11 = a[..., 0, 0], a[..., 0, 1], a[..., 1, 1]
     b0, b1 = b[..., 0], b[..., 1]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -340,20 +344,51 @@ def fit_many(a: FloatArray, b: FloatArray,
         e_both = (a00 * b1 - a01 * b0) / det
     ok1 = (a00 > 0.0) & (r_only > 0.0)
     ok2 = (det > 0.0) & (r_both > 0.0) & (e_both >= 0.0)
-    res1 = np.where(ok1, ss[:, None] - r_only * b0, np.inf)
-    res2 = np.where(ok2, ss[:, None] - r_both * b0 - e_both * b1, np.inf)
+    ssb = ss if ss.ndim == 2 else ss[:, None]
+    res1 = np.where(ok1, ssb - r_only * b0, np.inf)
+    res2 = np.where(ok2, ssb - r_both * b0 - e_both * b1, np.inf)
     both = res2 < res1
-    res = np.where(both, res2, res1)
-    ip = np.argmin(res, axis=1)
-    rows = np.arange(a.shape[0])
-    pick = both[rows, ip]
-    q = np.stack([np.where(pick, r_both[rows, ip], r_only[rows, ip]),
-                  np.where(pick, e_both[rows, ip], 0.0)], axis=1)
-    ok = np.isfinite(res[rows, ip])
-    return q, ip, ok
+    q = np.stack([np.where(both, r_both, r_only), np.where(both, e_both, 0.0)], axis=-1)
+    return q, np.where(both, res2, res1), ok1 | ok2
 
 
-def fit_terms(a: FloatArray, b: FloatArray, ss: float) -> tuple[FloatArray | None, int]:
+def fit_many(a: FloatArray, b: FloatArray, ss: FloatArray, den: FloatArray, rho: float,
+             alpha: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The fit of the module docstring for sums ``a`` (n, poles, 3, 3), ``b`` (n, poles, 3),
+    ``ss``, ``den`` (n): the tied fit (``q_θ = ρ r``; ``r, q_η`` non-negative least squares),
+    and the free one (``q_θ, r, q_η``), taken where its ``q_θ`` differs from ``ρ r`` by more
+    than :data:`SIGNIFICANCE` standard errors. Returns ``q`` (n, 3), the pole index (n) and
+    whether a solution exists (n)."""
+    n = a.shape[0]
+    rows = np.arange(n)
+    t = np.array([[rho, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    q2, res2, ok2 = _tied(t.T @ a @ t, b @ t, ss)
+    ip = np.argmin(res2, axis=1)
+    q = q2[rows, ip] @ t.T
+    ok = np.isfinite(res2[rows, ip])
+    # The free fit: its r and q_η at q_θ's least-squares value (kept >= 0).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.linalg.pinv(a)
+        qf = (inv @ b[..., None])[..., 0]
+        sig2 = np.maximum(ss[:, None] - np.sum(qf * b, axis=-1), 0.0) / (den[:, None]
+                                                                           * (LAGS + 1))
+        se = np.sqrt(sig2 * 0.5 * alpha * np.abs(inv[..., 0, 0]))
+    qf_theta = np.maximum(qf[..., 0], 0.0)
+    b_rest = b[..., 1:] - a[..., 1:, 0] * qf_theta[..., None]
+    ss_rest = ss[:, None] - 2.0 * qf_theta * b[..., 0] + qf_theta ** 2 * a[..., 0, 0]
+    qr, resr, okr = _tied(a[..., 1:, 1:], b_rest, ss_rest)
+    jp = np.argmin(np.where(okr, resr, np.inf), axis=1)
+    theta_f = qf_theta[rows, jp]
+    r_f = qr[rows, jp, 0]
+    free = okr[rows, jp] & (np.abs(theta_f - rho * r_f) > SIGNIFICANCE * se[rows, jp])
+    qfree = np.stack([theta_f, r_f, qr[rows, jp, 1]], axis=1)
+    q = np.where(free[:, None], qfree, q)
+    ip = np.where(free, jp, ip)
+    return q, ip, ok | free
+
+
+def fit_terms(a: FloatArray, b: FloatArray, ss: float, den: float, rho: float,
+              alpha: float) -> tuple[FloatArray | None, int]:
     """:func:`fit_many` of one set of sums: ``(q, pole index)``, q None without a solution."""
-    q, ip, ok = fit_many(a[None], b[None], np.array([ss]))
+    q, ip, ok = fit_many(a[None], b[None], np.array([ss]), np.array([den]), rho, alpha)
     return (q[0] if bool(ok[0]) else None), int(ip[0])
