@@ -47,7 +47,11 @@ def test_run_with_events_equals_the_loop() -> None:
     parts = [ds.run(0.0, theta[:250], upd[:250], events[:250]),
              ds.run(float(theta[249]), theta[250:], upd[250:], events[250:])]
     np.testing.assert_allclose(np.concatenate(parts), loop, rtol=1e-9)
-    assert ds.to_dict() == pytest.approx(ref.to_dict(), rel=1e-9)
+    got, want = ds.to_dict(), ref.to_dict()
+    for key in ("a", "b"):
+        np.testing.assert_allclose(got["sums"][key], want["sums"][key], rtol=1e-9)
+    assert {k: v for k, v in got.items() if k != "sums"} == pytest.approx(
+        {k: v for k, v in want.items() if k != "sums"}, rel=1e-9)
 
 
 def test_event_steps_use_the_filters_own_p00() -> None:

@@ -214,6 +214,7 @@ class DriftStd:
         self._den_s = 0.0
         self._clean = False  # σ̂v²'s sums restarted after the start transient
         self._after_event = False  # the last step was an event step
+        self._p00 = math.nan  # the filter's own P00 of the last (event) step
         self._q: FloatArray | None = None
         self._ip = 0
         self._value = math.nan
@@ -287,6 +288,12 @@ class DriftStd:
         return {"q_theta": q_theta, "r": r, "q_eta": q_eta, "phi": PHIS[self._ip]}
 
     @property
+    def started(self) -> bool:
+        """Whether θ̂'s start transient has gone (below 1 % of the start error on the actual
+        gain path): the innovations from then on enter the fit."""
+        return self._model.started
+
+    @property
     def samples(self) -> int:
         """Complete samples seen (since the last reset)."""
         return self._complete
@@ -300,7 +307,8 @@ class DriftStd:
         if self._q is not None:
             return self._model.variance(self._q, self._ip)
         if self._den_s > 0.0:
-            return self._model.p00() * (self._num_s / self._den_s)
+            p00 = self._model.p00() if math.isnan(self._p00) else self._p00
+            return p00 * (self._num_s / self._den_s)
         return math.nan
 
     # ----------------------------------------------------------------- per step
@@ -315,6 +323,7 @@ class DriftStd:
         """
         model = self._model
         if event is None:
+            self._p00 = math.nan
             if self._after_event and updated:  # the filter's P is back at its steady state
                 model.snap()
                 self._after_event = False
@@ -330,6 +339,7 @@ class DriftStd:
                         model.snap()
         else:
             self._after_event = True
+            self._p00 = event.p00 if math.isfinite(event.p00) and event.p00 >= 0.0 else math.nan
             model.begin_step()
             offs = event.offsets if len(event.offsets) == len(event.z) else (1.0,) * len(event.z)
             t = 0.0

@@ -64,7 +64,7 @@ REFIT = 10
 _NP = len(PHIS)
 #: The free drift wander replaces the tied one ``q_θ = ρ r`` when it differs from it by more
 #: than this many standard errors (module docstring, "The fit").
-SIGNIFICANCE = 3.0
+SIGNIFICANCE = 2.0
 #: Channels of the error model: 0 the drift wander, 1 the sensor noise, 2.. the model error
 #: at each pole of :data:`PHIS`.
 _PHI_CH = np.asarray((0.0, 0.0, *PHIS))
