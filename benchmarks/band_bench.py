@@ -106,7 +106,8 @@ def real_cases(data: Path, cache: Path, quick: bool) -> Iterator[BandCase]:
                     for label, rho in runs:
                         key = f"{trace.name}-{drift}-{error}-{i}-{'t' if rho is None else 'r'}"
                         case = cached(cache / f"{key}.pkl",
-                                      lambda: real_case(bench, cache / key, label, rho))
+                                      lambda b=bench, k=key, lab=label, r=rho:
+                                      real_case(b, cache / k, lab, r))
                         if i == 0 and rho is None:
                             rho10 = case.rho
                         yield case
@@ -135,8 +136,8 @@ def real_case(bench: tb.Bench, work: Path, label: str, rho: float | None) -> Ban
 def synth_cases(cache: Path, quick: bool) -> Iterator[BandCase]:
     """The synthetic benches of study_band, cached."""
     for scen in sb.SYNTH[:1] if quick else sb.SYNTH:
-        yield cached(cache / f"synth-{scen}.pkl", lambda: synth_case(cache / f"synth-{scen}",
-                                                                     scen))
+        yield cached(cache / f"synth-{scen}.pkl",
+                     lambda s=scen: synth_case(cache / f"synth-{s}", s))
 
 
 def synth_case(work: Path, scen: str) -> BandCase:

@@ -50,8 +50,9 @@ def test_run_with_events_equals_the_loop() -> None:
     got, want = ds.to_dict(), ref.to_dict()
     for key in ("a", "b"):
         np.testing.assert_allclose(got["sums"][key], want["sums"][key], rtol=1e-9)
-    assert {k: v for k, v in got.items() if k != "sums"} == pytest.approx(
-        {k: v for k, v in want.items() if k != "sums"}, rel=1e-9)
+    np.testing.assert_allclose(got["q"], want["q"], rtol=1e-9)
+    assert {k: v for k, v in got.items() if k not in ("sums", "q")} == pytest.approx(
+        {k: v for k, v in want.items() if k not in ("sums", "q")}, rel=1e-9)
 
 
 def test_event_steps_use_the_filters_own_p00() -> None:

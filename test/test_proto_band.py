@@ -118,9 +118,10 @@ def test_band_converges_to_true_std(ar1_run: tuple[np.ndarray, np.ndarray, float
     err = (est - theta)[10000:]
     cov = float(np.mean(np.abs(err) <= 2.0 * late))
     assert 0.92 <= cov <= 0.98
-    # Today's white-noise fit is narrower under the same error (the point of the prototype).
+    # The product's DriftStd (an AR(1) model-error term since issue 25 §5) gets it too; the
+    # white-noise fit it had before was narrower under the same error.
     today = DriftStd(A, RHO, 2000).run(0.0, est, np.ones(est.size, dtype=bool))[10000:]
-    assert float(np.median(today)) < float(np.median(late))
+    assert float(np.median(today)) == pytest.approx(true_std, rel=0.08)
 
 
 def test_white_noise_band_is_the_true_std() -> None:
@@ -142,6 +143,7 @@ def test_start_transient_is_covered() -> None:
     band = pb.BandStd(A, rho, 1000).run(0.0, est, np.ones(est.size, dtype=bool))
     assert float(np.mean(np.abs(err[big]) <= 2.0 * band[big])) >= 0.9
     today = DriftStd(A, rho, 1000).run(0.0, est, np.ones(est.size, dtype=bool))
+    # DriftStd leaves the transient out of its fit and does not size it (issue 25 §5 left it).
     assert float(np.mean(np.abs(err[big]) <= 2.0 * today[big])) < 0.5
 
 

@@ -1,94 +1,55 @@
 r"""Standard deviation of the drift estimate θ̂ (``nox/drift_std``), estimated online.
 
-The steady-state filter (eq. 5) has a fixed gain ``K``; how far θ̂ is from the true drift depends
-on the noise the filter actually meets, which its parameters only assume (``noise_ratio`` ρ is a
-*ratio*, and often a tuning knob rather than the truth). The error covariance is estimated here
-from the filter's own innovations, causally, with no extra tuning.
+What it estimates. The standard deviation of θ̂'s actual error, ``θ̂ - θ`` with θ the drift the
+sensor saw (the model's drift ``d`` steps back), for the package's own filter: the steady-state
+one of eq. (5), or the per-sample filter of :mod:`~drift_observer.core.sensor_events` with its
+time-varying gains. That filter is suboptimal wherever the world is not its model (``noise_ratio``
+ρ is a tuning knob, the model error is coloured, a slow sensor leaves long predictions), so its
+own ``P[0, 0]`` is not the answer. The error is that of
+:mod:`~drift_observer.core.error_band`: a drift that wanders as a random walk (``q_θ``), an
+AR(1) model error (pole ``φ``, drive ``q_η``; white at ``φ = 0``) and white sensor noise
+(``r``), propagated along the filter's actual gains (a time-varying Lyapunov recursion, the
+stationary Lyapunov equation on the grid).
 
-Innovations. At a step with a sensor update, eq. (5b) moves θ̂ by ``k1 e_k`` with the innovation
-``e_k = y_k - C x̂⁻_k``, so ``e_k = (θ̂_k - θ̂_{k-1}) / k1`` (``k1 > 0`` for every ρ > 0). No state of
-the observer is needed beyond θ̂.
+The noise terms are fitted online, causally, from the innovations' autocovariance (ALS:
+Odelson, Rajamani and Rawlings 2006, Automatica 42(2) 303-308) over an exponential window of
+``N`` complete samples (``window``, default :data:`DEFAULT_WINDOW` = 1000; a complete sample is
+an update with :data:`LAGS` updates behind it since the last break). Every
+:data:`~drift_observer.core.error_band.REFIT`-th complete sample from :attr:`DriftStd.min_samples`
+(``max(L + 1, N // 5)``) on, the fit is redone and held. ``q_θ`` is hardly visible in 21 lags
+of innovations where ρ is about right (the fit's ``q_θ`` then scatters between 0 and twice the
+truth from one window to the next), so it is tied to the filter's own ``q_θ = ρ r`` unless the
+free fit differs from that by more than
+:data:`~drift_observer.core.error_band.SIGNIFICANCE` standard errors (a ρ far from the data:
+then the free fit is used).
 
-The error model (the fixed-gain filter on the paper's system, eqs. 1-5). Let the true system be
-``x_k = A x_{k-1} + B u_k + w_k``, ``y_k = C x_k + v_k`` with white ``w ~ (0, Q)``,
-``Q = diag(q_θ, q_f)`` (drift wander, and model error through the sensor lag), ``v ~ (0, r)``.
-With ``Ā = A (I - K C)`` the prior error ``ε⁻_k = x_k - x̂⁻_k`` and the innovations obey::
+Innovations. At a steady-state step eq. (5b) moves θ̂ by ``k1 e_k``, so ``e_k = (θ̂_k -
+θ̂_{k-1}) / k1``; on an event step (:class:`StepEvent`) the pipeline hands over the normalised
+innovations ``z = e / sqrt(S)`` of the per-sample filter, ``e = z sqrt(S)`` with ``S`` from the
+mirrored filter covariance, the updates taken at their times within the step (``offsets``;
+without them at the grid time).
 
-    P⁻ = Ā P⁻ Āᵀ + A K r Kᵀ Aᵀ + Q                                     (L1, Lyapunov)
-    c_0 = E[e_k²]         = C P⁻ Cᵀ + r                                   (L2)
-    c_j = E[e_k e_{k-j}]  = C Ā^{j-1} A (P⁻ Cᵀ - K c_0),   j >= 1          (L3)
-    P   = (I - K C) P⁻ (I - K C)ᵀ + K r Kᵀ        posterior error covariance (L4)
+Start. NaN before the first innovation. θ̂'s start error (θ̂ = initial_drift) is followed on the
+actual gain path; until it is below 1 % (:attr:`DriftStd.started`) the innovations stay out of
+the fit. Before the fit the band is the filter's own model, ``sqrt(P00 σ̂v²)`` (eq. 6c with
+``σ̂v²`` the weighted mean of ``z²``, eq. 12f; ``P00`` the filter's own, of the event step or the
+steady state), ``σ̂v²`` restarted once the start transient has gone.
 
-(Mehra 1970; the autocovariance least-squares method of Odelson, Rajamani and Rawlings 2006,
-Automatica 42(2) 303-308). Every quantity is linear in ``q = (q_θ, q_f, r)``: ``c = H q`` for the
-lags ``0..L`` (``H`` of size ``(L+1) x 3``, from (L1)-(L3) with the three unit noises), and the
-variance of θ̂ is ``P[0,0] = g · q`` (L4). The least-squares fit ``q̂ = H⁺ ĉ`` of the estimated
-autocovariances then gives::
+Gaps. A step without an update is a prediction of the error model: θ̂'s variance grows by the
+fitted ``q̂_θ`` per step and decays as the closed loop removes it once updates resume.
 
-    var θ̂ = g · H⁺ ĉ = w · ĉ                                               (V)
-
-one fixed linear combination ``w`` of the innovation autocovariances, computed once per
-``(a, ρ)``. For the filter's own model (``q_f = 0``, ``q_θ = ρ r``) (V) is exactly the
-steady-state ``p1 r`` of eq. (6c); where the assumed ρ is wrong (the usual case: a drift that
-does not wander as fast as ρ says, or model noise the filter does not model), (V) still gives
-the actual error variance of θ̂, where ``p1 · σ̂v²`` would be off by the mismatch (measured on
-the synthetic benches: coverage of ±2 std 95-97 % for ρ from 1 to 0.001, against 35-99.7 % for
-``p1 · σ̂v²``; see ``docs/node.md``).
-
-Estimation window. ``ĉ`` is an exponentially weighted mean of the lag products
-``e_k e_{k-j}`` (``j = 0..L``, :data:`LAGS` = 20), over the steps at which ``e_k .. e_{k-L}`` are
-all innovations of consecutive sensor updates ("complete samples"): weight ``(1 - 1/N)^i`` for
-the complete sample ``i`` samples ago, ``N`` = ``window`` (default :data:`DEFAULT_WINDOW` = 1000
-samples, 100 s at 10 Hz), normalised by the sum of the weights (so it is the plain mean while
-fewer than ``N`` samples exist). Because (V) is linear only ``w · ĉ`` (and ``r̂``, below) are
-averaged: two multiply-adds per lag and step.
-
-Start-up transient. The first innovations after a start (or a reset) carry the error of the
-start state (θ̂ = initial_drift, perhaps far from the drift), which the closed loop removes as
-``λ^k`` (``λ`` below); with a small noise ratio that takes minutes, and lag products of that
-transient would dominate ĉ for a whole window (the band was then several times the actual
-error long after it had gone). The first :attr:`DriftStd.warmup_updates` innovations
-(``ceil(ln 0.01 / ln λ)``, at most one window: the transient down to 1 %) are therefore left
-out of the fit (V); the start value below covers them.
-
-Start value. Before the first innovation the standard deviation is NaN (unknown: no sensor
-sample has informed θ̂ yet). Until :attr:`DriftStd.min_samples` (``max(L + 1, N // 5)``) complete
-samples exist it is the steady-state value of the filter's own model, ``sqrt(p1 σ̂v²)``,
-``p1`` from eq. (6c) (``steady_state_covariance(a, ρ)[0, 0]``) and
-``σ̂v² = ê²/innovation_variance(a, ρ) = ê² (1 - k2)`` (eq. 12f), ``ê²`` the same kind of weighted
-mean of ``e_k²`` over all updates. Afterwards (V), floored at the sensor-noise part alone,
-``g_r r̂`` with ``r̂`` the fitted ``r`` (each part of ``q`` is >= 0, so the variance is at least
-that; the floor catches a noisy fit going below it).
-
-Gaps. A step without a sensor update (sensor stale, warming up, ``hold_drift``) moves θ̂ by the
-model only, so its error grows like the drift's random walk in the filter's own model, by
-``ρ r̂`` per step; after updates resume the excess decays with the closed loop's slowest mode,
-by ``λ²`` per update (``λ`` the spectral radius of ``Ā``)::
-
-    var_k = var_ss,k + x_k,    x_k = x_{k-1} + ρ r̂   (no update),   x_k = λ² x_{k-1}  (update)
-
-Event steps. Where the per-sample filter (:mod:`~drift_observer.core.sensor_events`,
-docs/mathematics.md) leaves the steady-state path (a sample off its grid time, several or none
-in a step, P grown by a gap), θ̂ does not move by ``k1 e_k`` and the innovations above are not
-``Δθ̂ / k1``. The pipeline then hands over what the filter did (:class:`StepEvent`): each
-update's normalised innovation ``z = e / sqrt(S)`` (``S = P22⁻ + 1``, σv² units) and the
-filter's own ``P00`` after the step. One update continues the innovation sequence with
-``z · sqrt(S_ss)`` (the innovation it would have had on the steady scale); none or several
-break the sequence (each ``z² S_ss`` joins the ``ê²`` mean, so ``σ̂v²`` keeps learning). The
-variance of an event step is the filter's own ``P00`` scaled as the steady band is:
-``var = P00 · var_ss / p1`` (before the fit that is ``P00 σ̂v²``; after it the fit's mismatch
-factor carries over), and the gap excess is cleared (``P00`` grows over gaps itself). A
-recording with one sample on every grid time never leaves the steady path, so its band is the
-ALS band above bit for bit.
-
-:meth:`DriftStd.step` is the per-step form (the node at 10 Hz); :meth:`DriftStd.run` the
-vectorised one (replay of long bags), equal to looping :meth:`step` to rounding.
+Node and replay. :meth:`DriftStd.step` is the per-step form (the node), :meth:`DriftStd.run` the
+vectorised one (replay): updated steady-state steps from the stationary error model run in
+closed form (the regressors are constant there), everything else step by step; the two agree to
+rounding for any way the steps are cut into calls. An event step's state, and P back at its
+steady state, end in the stationary model (the pipeline returns to the steady path only once
+the filter's P is back within 1e-12 of it). A non-finite innovation breaks the innovation
+sequence instead of entering the state.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
@@ -98,7 +59,6 @@ import numpy.typing as npt
 from ._iir import lfilter
 from .error_band import LAGS, PHIS, REFIT, AlsSums, ErrorModel, fit_many, fit_terms
 from .steady_state import (
-    steady_state_covariance,
     steady_state_gain,
     validate_a,
     validate_noise_ratio,
@@ -141,10 +101,13 @@ def validate_window(window: object) -> int:
 def als_weights(
     a: float, noise_ratio: float, lags: int = LAGS
 ) -> tuple[FloatArray, FloatArray, float, float]:
-    """``(w, m_r, g_r, λ)`` of the module docstring for the gain of ``(a, noise_ratio)``.
+    """``(w, m_r, g_r, λ)`` of the white-noise ALS for the steady gain of ``(a, noise_ratio)``.
 
-    ``w``: var θ̂ = ``w · ĉ`` (eq. V); ``m_r``: the fitted sensor noise ``r̂ = m_r · ĉ``; ``g_r``:
-    the posterior θ variance per unit ``r``; ``λ``: spectral radius of ``Ā = A (I - K C)``.
+    With white noises ``q = (q_θ, q_f, r)`` (``q_f`` added to x_f) the innovations'
+    autocovariance over lags 0..L is ``c = H q`` (Mehra 1970) and θ̂'s posterior variance
+    ``g · q``; ``w = g H⁺`` gives var θ̂ ``= w · ĉ``, ``m_r`` (the last row of ``H⁺``) the sensor
+    noise ``r̂ = m_r · ĉ``, ``g_r`` the variance per unit ``r``; ``λ`` is the spectral radius of
+    ``Ā = A (I - K C)`` (the closed loop's slowest mode: :attr:`DriftStd.warmup_updates`).
     """
     a = validate_a(a)
     rho = validate_noise_ratio(noise_ratio)

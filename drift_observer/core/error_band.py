@@ -44,9 +44,10 @@ import math
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from .steady_state import steady_state_covariance
-from .units import FloatArray
+from .units import FloatArray, Int64Array
 
 __all__ = ["LAGS", "PHIS", "REFIT", "TRANSIENT_LEFT", "AlsSums", "ErrorModel", "fit_many",
            "fit_terms"]
@@ -331,7 +332,7 @@ class AlsSums:
 
 
 def _tied(a: FloatArray, b: FloatArray,
-          ss: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+          ss: FloatArray) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
     """Per pole, the non-negative least squares ``(r, q_η)`` of two columns (``a`` (n, poles,
     2, 2), ``b`` (n, poles, 2)) over the supports ``r`` alone and both, in closed form:
     ``(q (n, poles, 2), residual (n, poles))``, the residual inf without a solution."""
@@ -353,7 +354,7 @@ def _tied(a: FloatArray, b: FloatArray,
 
 
 def fit_many(a: FloatArray, b: FloatArray, ss: FloatArray, den: FloatArray, rho: float,
-             alpha: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+             alpha: float) -> tuple[FloatArray, Int64Array, npt.NDArray[np.bool_]]:
     """The fit of the module docstring for sums ``a`` (n, poles, 3, 3), ``b`` (n, poles, 3),
     ``ss``, ``den`` (n): the tied fit (``q_θ = ρ r``; ``r, q_η`` non-negative least squares),
     and the free one (``q_θ, r, q_η``), taken where its ``q_θ`` differs from ``ρ r`` by more
@@ -362,7 +363,7 @@ def fit_many(a: FloatArray, b: FloatArray, ss: FloatArray, den: FloatArray, rho:
     n = a.shape[0]
     rows = np.arange(n)
     t = np.array([[rho, 0.0], [1.0, 0.0], [0.0, 1.0]])
-    q2, res2, ok2 = _tied(t.T @ a @ t, b @ t, ss)
+    q2, res2, _ = _tied(t.T @ a @ t, b @ t, ss)
     ip = np.argmin(res2, axis=1)
     q = q2[rows, ip] @ t.T
     ok = np.isfinite(res2[rows, ip])

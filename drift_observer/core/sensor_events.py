@@ -107,6 +107,9 @@ class EventStep(NamedTuple):
     z: tuple[float, ...] = ()
     #: ``P[0, 0]`` at ``t_k`` after the step (σv² = 1): the filter's own variance of θ̂.
     p11: float = math.nan
+    #: Each update's time after the step's start ``t_k - period``, in periods (0, 1]: where
+    #: :class:`~drift_observer.core.drift_std.DriftStd` takes its error model's updates.
+    offsets: tuple[float, ...] = ()
 
 
 class SampleCovariance:
@@ -180,6 +183,7 @@ class SampleCovariance:
         sample's time (stamps in ``(t_k - period, t_k]``, sorted), update, predict to
         ``t_k``. An update that takes θ̂ beyond ``±bound`` sets it to the bound."""
         t_prev = t_k - self.period_ns
+        start = t_prev
         clamped = 0
         z: list[float] = []
         for t, y in zip(times, values):
@@ -194,7 +198,8 @@ class SampleCovariance:
         xf = self.predict(theta, xf, u, t_k - t_prev)
         self.settle()
         return EventStep(theta, xf, len(times), clamped, values[-1] if values else math.nan,
-                         tuple(z), self.p11)
+                         tuple(z), self.p11,
+                         tuple(min(max((t - start) / self.period_ns, 0.0), 1.0) for t in times))
 
 
 class EventObserver(DriftObserver):
