@@ -10,8 +10,13 @@ traces, ``nox/true_drift`` on the synthetic ones) are cached (pickle, one file a
 band estimator with DriftStd's ``run`` is evaluated on exactly the pipeline's inputs in seconds.
 
 The table is the §5 table of :mod:`real_trace` (its :func:`real_trace.coverage` criteria):
-coverage at ±2σ after 60 s, RMS band / RMS error, the worst tenth; plus the ORACLE band
-(:mod:`band_oracle`: the same filter's error variance with the bench's true noise terms).
+coverage at ±2σ after 60 s, RMS band / RMS error, the worst tenth; columns: the published
+``nox/drift_std`` of the replay (the band of the checkout that filled the cache), DriftStd of
+this checkout fed the recorded inputs with each event's sample times (``StepEvent.offsets``,
+filled in from the bench) and without them (updates at the grid time), and with ``--oracle``
+the ORACLE band (:mod:`band_oracle`: the same filter's error variance with the bench's true
+noise terms) and the oracle scaled with hindsight to 95 % coverage (the best band of its
+shape).
 
     PYTHONPATH=. .venv/bin/python benchmarks/band_bench.py --cache DIR [--quick] [--oracle]
 """
@@ -261,18 +266,18 @@ def main() -> int:
         return 0
     cols: dict[str, Callable[[BandCase], FloatArray]] = {
         "published": lambda c: c.published,
-        "DriftStd": lambda c: replay_band(c, ds_mod.DriftStd),
+        "DriftStd": lambda c: replay_band(with_offsets(c), ds_mod.DriftStd),
+        "DriftStd, grid times": lambda c: replay_band(c, ds_mod.DriftStd),
     }
     if args.oracle:
         import band_oracle
 
         cols["oracle"] = band_oracle.oracle_band
+        cols["oracle scaled to 95 %"] = lambda c: band_oracle.scaled_to_coverage(
+            c, band_oracle.oracle_band(c))[1]
     print_table(cases, cols)
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())
 
 
 def with_offsets(case: BandCase) -> BandCase:
@@ -304,3 +309,7 @@ def with_offsets(case: BandCase) -> BandCase:
         pos += th.size
     return BandCase(case.name, case.sensor, case.a, case.rho, calls, case.drift,
                     case.published, case.truth, case.skip, case.steps, case.info)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -134,3 +134,16 @@ def _predict(s: FloatArray, cov: SampleCovariance, a: float, h: int, per: int) -
     f = np.array([[1.0, 0.0, 0.0], [1.0 - ph, ph, -(1.0 - ph)], [0.0, 0.0, 1.0]])
     out: FloatArray = f @ s @ f.T
     return out
+
+
+def scaled_to_coverage(case: Any, band: FloatArray, target: float = 0.95) -> tuple[float,
+                                                                                   FloatArray]:
+    """``(c, c · band)`` with ``c`` chosen with hindsight so that ±2 ``c · band`` covers
+    ``target`` of the scored steps: the best any band of this shape can do (its worst tenth
+    and band/err at the goal's centre)."""
+    err = case.drift - case.truth
+    ok = np.flatnonzero(np.isfinite(err) & np.isfinite(band) & (band > 0.0))
+    ok = ok[ok >= case.skip]
+    ratio = np.abs(err[ok]) / (2.0 * band[ok])
+    c = float(np.quantile(ratio, target))
+    return c, c * band

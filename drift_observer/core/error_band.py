@@ -61,7 +61,7 @@ PHIS = (0.0, 0.5, 0.8, 0.9, 0.95, 0.98)
 #: below this share.
 TRANSIENT_LEFT = 0.01
 #: The fit runs at every REFIT-th complete sample from min_samples on (held in between).
-REFIT = 10
+REFIT = 50
 _NP = len(PHIS)
 #: The free drift wander replaces the tied one ``q_θ = ρ r`` when it differs from it by more
 #: than this many standard errors (module docstring, "The fit").
@@ -82,6 +82,7 @@ class ErrorModel:
         self.steady_p = (float(ss[0, 0]), float(ss[0, 1]), float(ss[1, 1]))
         self.f = np.array([[1.0, 0.0, 0.0], [1.0 - a, a, -(1.0 - a)], [0.0, 0.0, 1.0]])
         self.ft = np.ascontiguousarray(self.f.T)
+        self._frac, self._frac_a, self._frac_ft = 1.0, self.a, self.ft  # the last fraction
         self.stat_s, self.stat_c = self._stationary()
         self.c = np.zeros((_NC, LAGS, 3))
         self.hist: list[float] = []
@@ -181,9 +182,12 @@ class ErrorModel:
             return
         if frac == 1.0:
             a, ft = self.a, self.ft
+        elif frac == self._frac:
+            a, ft = self._frac_a, self._frac_ft
         else:
             a = self.a ** frac
             ft = np.array([[1.0, 1.0 - a, 0.0], [0.0, a, 0.0], [0.0, -(1.0 - a), 1.0]])
+            self._frac, self._frac_a, self._frac_ft = frac, a, ft
         self.s = _sandwich(self.s, ft)
         if self.hist:
             c = self.c
@@ -252,10 +256,7 @@ class ErrorModel:
             c[:, 1:, :] = (c[:, :-1, :].reshape(-1, 3) @ gt).reshape(_NC, LAGS - 1, 3)
         c[:, 0, :] = new_c
         s = _sandwich(self.s, gt)
-        s[1, 0, 0] += k1 * k1
-        s[1, 0, 1] += k1 * k2
-        s[1, 1, 0] += k1 * k2
-        s[1, 1, 1] += k2 * k2
+        s[1, :2, :2] += np.array([[k1 * k1, k1 * k2], [k1 * k2, k2 * k2]])
         self.s = s
         self.hist.insert(0, e)
         del self.hist[LAGS:]
@@ -331,6 +332,24 @@ class AlsSums:
         return out
 
 
+def _inv3(a: FloatArray) -> FloatArray:
+    """The inverses of symmetric 3x3 matrices ``a`` (..., 3, 3) by their adjugates (NaN/inf
+    for a singular one, no exception)."""
+    a00, a01, a02 = a[..., 0, 0], a[..., 0, 1], a[..., 0, 2]
+    a11, a12, a22 = a[..., 1, 1], a[..., 1, 2], a[..., 2, 2]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    adj = np.stack([np.stack([c00, c01, c02], -1), np.stack([c01, c11, c12], -1),
+                    np.stack([c02, c12, c22], -1)], -2)
+    out: FloatArray = adj / det[..., None, None]
+    return out
+
+
 def _tied(a: FloatArray, b: FloatArray,
           ss: FloatArray) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
     """Per pole, the non-negative least squares ``(r, q_η)`` of two columns (``a`` (n, poles,
@@ -369,7 +388,7 @@ def fit_many(a: FloatArray, b: FloatArray, ss: FloatArray, den: FloatArray, rho:
     ok = np.isfinite(res2[rows, ip])
     # The free fit: its r and q_η at q_θ's least-squares value (kept >= 0).
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.linalg.pinv(a)
+        inv = _inv3(a)
         qf = (inv @ b[..., None])[..., 0]
         sig2 = np.maximum(ss[:, None] - np.sum(qf * b, axis=-1), 0.0) / (den[:, None]
                                                                            * (LAGS + 1))
