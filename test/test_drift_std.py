@@ -322,3 +322,33 @@ def test_band_tracks_the_error_after_a_start_transient() -> None:
     ratio = float(np.median(std[after]) / np.sqrt(np.mean(err[after] ** 2)))
     assert 0.6 < ratio < 2.0, ratio
     assert np.mean(np.abs(err[after]) <= 2 * std[after]) >= 0.9
+
+
+def test_bad_inputs_never_enter_the_state() -> None:
+    """NaN, inf and overflowing steps of θ̂ (and bad event values) break the innovation
+    sequence instead of entering the sums: the band stays finite, run equals the loop, and the
+    checkpoint stays loadable."""
+    from drift_observer.core.drift_std import StepEvent
+
+    rng = np.random.default_rng(9)
+    n = 3000
+    theta = np.cumsum(rng.normal(0.0, 0.2, n))
+    for i, bad in ((700, math.nan), (1500, math.inf), (2200, 1e300)):
+        theta[i] = bad
+    upd = np.ones(n, dtype=bool)
+    events: list[StepEvent | None] = [None] * n
+    events[2600] = StepEvent((math.nan, 1e200), math.inf, (math.nan, 2.0))
+    events[2601] = StepEvent((0.5,), 0.3, (0.5,))
+    ref = DriftStd(0.9, 0.1, window=200)
+    prev, loop = 0.0, []
+    for i in range(n):
+        loop.append(ref.step(prev, float(theta[i]), True, events[i]))
+        prev = float(theta[i])
+    ds = DriftStd(0.9, 0.1, window=200)
+    got = np.concatenate([ds.run(0.0, theta[:1000], upd[:1000], events[:1000]),
+                          ds.run(float(theta[999]), theta[1000:], upd[1000:], events[1000:])])
+    np.testing.assert_allclose(got, np.array(loop), rtol=1e-9)
+    assert np.isfinite(got[50:]).all() and math.isfinite(ds.value)
+    d = ds.to_dict()
+    assert all(math.isfinite(float(x)) for x in np.ravel(d["sums"]["a"]))
+    assert DriftStd(0.9, 0.1, window=200).load_dict(d)

@@ -65,6 +65,9 @@ from .steady_state import (
 )
 from .units import FloatArray
 
+# Innovations at least this large are refused (their squares would overflow the sums).
+_HUGE = 1e100
+
 __all__ = ["DEFAULT_WINDOW", "LAGS", "DriftStd", "StepEvent", "als_weights", "validate_window"]
 
 #: Default ``window`` ``N`` (complete samples, about sensor updates).
@@ -291,7 +294,7 @@ class DriftStd:
                 model.snap()
                 self._after_event = False
             e = (theta_after - theta_before) / self._k1
-            if updated and model.stationary and math.isfinite(e):
+            if updated and model.stationary and abs(e) < _HUGE:
                 self._update(e, e / model.sqrt_s_steady, stationary=True)
             else:
                 model.steady()
@@ -304,7 +307,9 @@ class DriftStd:
             self._after_event = True
             self._p00 = event.p00 if math.isfinite(event.p00) and event.p00 >= 0.0 else math.nan
             model.begin_step()
-            offs = event.offsets if len(event.offsets) == len(event.z) else (1.0,) * len(event.z)
+            offs = event.offsets
+            if len(offs) != len(event.z) or not all(0.0 <= o <= 1.0 for o in offs):
+                offs = (1.0,) * len(event.z)  # unknown (or unusable): at the grid time
             t = 0.0
             for z, off in zip(event.z, offs):
                 model.advance(off - t)
@@ -319,7 +324,7 @@ class DriftStd:
         """One innovation ``e`` (ppm; ``z`` normalised by the filter's own ``S``); with
         ``stationary`` the error model is at its stationary state and stays there."""
         model = self._model
-        if not (math.isfinite(e) and math.isfinite(z)):
+        if not (abs(e) < _HUGE and abs(z) < _HUGE):  # NaN, inf, or a square that overflows
             model.restart()
             return
         alpha, beta = self._alpha, 1.0 - self._alpha
@@ -398,15 +403,12 @@ class DriftStd:
         sums (N1) follow in closed form between the fits."""
         m = theta.size
         if m <= 16:
-            out = np.empty(m)
-            prev = theta_before
-            for i, th in enumerate(theta.tolist()):
-                out[i] = self.step(prev, th, True)
-                prev = th
-            return out
+            return self._run_steps(theta_before, theta)
         model = self._model
         alpha, beta = self._alpha, 1.0 - self._alpha
         e = (theta - np.concatenate(([theta_before], theta[:-1]))) / self._k1
+        if not bool(np.all(np.abs(e) < _HUGE)):  # a bad innovation: step by step
+            return self._run_steps(theta_before, theta)
         z2 = (e / model.sqrt_s_steady) ** 2
         fb, fa = [alpha], [1.0, -beta]
         ns = lfilter(fb, fa, z2, zi=[beta * self._num_s])[0]
@@ -447,6 +449,15 @@ class DriftStd:
         self._num_s, self._den_s = float(ns[-1]), float(ds[-1])
         model.hist = ext[::-1][:LAGS].tolist()
         self._value = float(out[-1])
+        return out
+
+    def _run_steps(self, theta_before: float, theta: FloatArray) -> FloatArray:
+        """Updated steady-state steps as a loop of :meth:`step`."""
+        out = np.empty(theta.size)
+        prev = theta_before
+        for i, th in enumerate(theta.tolist()):
+            out[i] = self.step(prev, th, True)
+            prev = th
         return out
 
     def _variance_fit(self) -> float:
