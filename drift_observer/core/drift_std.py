@@ -1,94 +1,55 @@
 r"""Standard deviation of the drift estimate θ̂ (``nox/drift_std``), estimated online.
 
-The steady-state filter (eq. 5) has a fixed gain ``K``; how far θ̂ is from the true drift depends
-on the noise the filter actually meets, which its parameters only assume (``noise_ratio`` ρ is a
-*ratio*, and often a tuning knob rather than the truth). The error covariance is estimated here
-from the filter's own innovations, causally, with no extra tuning.
+What it estimates. The standard deviation of θ̂'s actual error, ``θ̂ - θ`` with θ the drift the
+sensor saw (the model's drift ``d`` steps back), for the package's own filter: the steady-state
+one of eq. (5), or the per-sample filter of :mod:`~drift_observer.core.sensor_events` with its
+time-varying gains. That filter is suboptimal wherever the world is not its model (``noise_ratio``
+ρ is a tuning knob, the model error is coloured, a slow sensor leaves long predictions), so its
+own ``P[0, 0]`` is not the answer. The error is that of
+:mod:`~drift_observer.core.error_band`: a drift that wanders as a random walk (``q_θ``), an
+AR(1) model error (pole ``φ``, drive ``q_η``; white at ``φ = 0``) and white sensor noise
+(``r``), propagated along the filter's actual gains (a time-varying Lyapunov recursion, the
+stationary Lyapunov equation on the grid).
 
-Innovations. At a step with a sensor update, eq. (5b) moves θ̂ by ``k1 e_k`` with the innovation
-``e_k = y_k - C x̂⁻_k``, so ``e_k = (θ̂_k - θ̂_{k-1}) / k1`` (``k1 > 0`` for every ρ > 0). No state of
-the observer is needed beyond θ̂.
+The noise terms are fitted online, causally, from the innovations' autocovariance (ALS:
+Odelson, Rajamani and Rawlings 2006, Automatica 42(2) 303-308) over an exponential window of
+``N`` complete samples (``window``, default :data:`DEFAULT_WINDOW` = 1000; a complete sample is
+an update with :data:`LAGS` updates behind it since the last break). Every
+:data:`~drift_observer.core.error_band.REFIT`-th complete sample from :attr:`DriftStd.min_samples`
+(``max(L + 1, N // 5)``) on, the fit is redone and held. ``q_θ`` is hardly visible in 21 lags
+of innovations where ρ is about right (the fit's ``q_θ`` then scatters between 0 and twice the
+truth from one window to the next), so it is tied to the filter's own ``q_θ = ρ r`` unless the
+free fit differs from that by more than
+:data:`~drift_observer.core.error_band.SIGNIFICANCE` standard errors (a ρ far from the data:
+then the free fit is used).
 
-The error model (the fixed-gain filter on the paper's system, eqs. 1-5). Let the true system be
-``x_k = A x_{k-1} + B u_k + w_k``, ``y_k = C x_k + v_k`` with white ``w ~ (0, Q)``,
-``Q = diag(q_θ, q_f)`` (drift wander, and model error through the sensor lag), ``v ~ (0, r)``.
-With ``Ā = A (I - K C)`` the prior error ``ε⁻_k = x_k - x̂⁻_k`` and the innovations obey::
+Innovations. At a steady-state step eq. (5b) moves θ̂ by ``k1 e_k``, so ``e_k = (θ̂_k -
+θ̂_{k-1}) / k1``; on an event step (:class:`StepEvent`) the pipeline hands over the normalised
+innovations ``z = e / sqrt(S)`` of the per-sample filter, ``e = z sqrt(S)`` with ``S`` from the
+mirrored filter covariance, the updates taken at their times within the step (``offsets``;
+without them at the grid time).
 
-    P⁻ = Ā P⁻ Āᵀ + A K r Kᵀ Aᵀ + Q                                     (L1, Lyapunov)
-    c_0 = E[e_k²]         = C P⁻ Cᵀ + r                                   (L2)
-    c_j = E[e_k e_{k-j}]  = C Ā^{j-1} A (P⁻ Cᵀ - K c_0),   j >= 1          (L3)
-    P   = (I - K C) P⁻ (I - K C)ᵀ + K r Kᵀ        posterior error covariance (L4)
+Start. NaN before the first innovation. θ̂'s start error (θ̂ = initial_drift) is followed on the
+actual gain path; until it is below 1 % (:attr:`DriftStd.started`) the innovations stay out of
+the fit. Before the fit the band is the filter's own model, ``sqrt(P00 σ̂v²)`` (eq. 6c with
+``σ̂v²`` the weighted mean of ``z²``, eq. 12f; ``P00`` the filter's own, of the event step or the
+steady state), ``σ̂v²`` restarted once the start transient has gone.
 
-(Mehra 1970; the autocovariance least-squares method of Odelson, Rajamani and Rawlings 2006,
-Automatica 42(2) 303-308). Every quantity is linear in ``q = (q_θ, q_f, r)``: ``c = H q`` for the
-lags ``0..L`` (``H`` of size ``(L+1) x 3``, from (L1)-(L3) with the three unit noises), and the
-variance of θ̂ is ``P[0,0] = g · q`` (L4). The least-squares fit ``q̂ = H⁺ ĉ`` of the estimated
-autocovariances then gives::
+Gaps. A step without an update is a prediction of the error model: θ̂'s variance grows by the
+fitted ``q̂_θ`` per step and decays as the closed loop removes it once updates resume.
 
-    var θ̂ = g · H⁺ ĉ = w · ĉ                                               (V)
-
-one fixed linear combination ``w`` of the innovation autocovariances, computed once per
-``(a, ρ)``. For the filter's own model (``q_f = 0``, ``q_θ = ρ r``) (V) is exactly the
-steady-state ``p1 r`` of eq. (6c); where the assumed ρ is wrong (the usual case: a drift that
-does not wander as fast as ρ says, or model noise the filter does not model), (V) still gives
-the actual error variance of θ̂, where ``p1 · σ̂v²`` would be off by the mismatch (measured on
-the synthetic benches: coverage of ±2 std 95-97 % for ρ from 1 to 0.001, against 35-99.7 % for
-``p1 · σ̂v²``; see ``docs/node.md``).
-
-Estimation window. ``ĉ`` is an exponentially weighted mean of the lag products
-``e_k e_{k-j}`` (``j = 0..L``, :data:`LAGS` = 20), over the steps at which ``e_k .. e_{k-L}`` are
-all innovations of consecutive sensor updates ("complete samples"): weight ``(1 - 1/N)^i`` for
-the complete sample ``i`` samples ago, ``N`` = ``window`` (default :data:`DEFAULT_WINDOW` = 1000
-samples, 100 s at 10 Hz), normalised by the sum of the weights (so it is the plain mean while
-fewer than ``N`` samples exist). Because (V) is linear only ``w · ĉ`` (and ``r̂``, below) are
-averaged: two multiply-adds per lag and step.
-
-Start-up transient. The first innovations after a start (or a reset) carry the error of the
-start state (θ̂ = initial_drift, perhaps far from the drift), which the closed loop removes as
-``λ^k`` (``λ`` below); with a small noise ratio that takes minutes, and lag products of that
-transient would dominate ĉ for a whole window (the band was then several times the actual
-error long after it had gone). The first :attr:`DriftStd.warmup_updates` innovations
-(``ceil(ln 0.01 / ln λ)``, at most one window: the transient down to 1 %) are therefore left
-out of the fit (V); the start value below covers them.
-
-Start value. Before the first innovation the standard deviation is NaN (unknown: no sensor
-sample has informed θ̂ yet). Until :attr:`DriftStd.min_samples` (``max(L + 1, N // 5)``) complete
-samples exist it is the steady-state value of the filter's own model, ``sqrt(p1 σ̂v²)``,
-``p1`` from eq. (6c) (``steady_state_covariance(a, ρ)[0, 0]``) and
-``σ̂v² = ê²/innovation_variance(a, ρ) = ê² (1 - k2)`` (eq. 12f), ``ê²`` the same kind of weighted
-mean of ``e_k²`` over all updates. Afterwards (V), floored at the sensor-noise part alone,
-``g_r r̂`` with ``r̂`` the fitted ``r`` (each part of ``q`` is >= 0, so the variance is at least
-that; the floor catches a noisy fit going below it).
-
-Gaps. A step without a sensor update (sensor stale, warming up, ``hold_drift``) moves θ̂ by the
-model only, so its error grows like the drift's random walk in the filter's own model, by
-``ρ r̂`` per step; after updates resume the excess decays with the closed loop's slowest mode,
-by ``λ²`` per update (``λ`` the spectral radius of ``Ā``)::
-
-    var_k = var_ss,k + x_k,    x_k = x_{k-1} + ρ r̂   (no update),   x_k = λ² x_{k-1}  (update)
-
-Event steps. Where the per-sample filter (:mod:`~drift_observer.core.sensor_events`,
-docs/mathematics.md) leaves the steady-state path (a sample off its grid time, several or none
-in a step, P grown by a gap), θ̂ does not move by ``k1 e_k`` and the innovations above are not
-``Δθ̂ / k1``. The pipeline then hands over what the filter did (:class:`StepEvent`): each
-update's normalised innovation ``z = e / sqrt(S)`` (``S = P22⁻ + 1``, σv² units) and the
-filter's own ``P00`` after the step. One update continues the innovation sequence with
-``z · sqrt(S_ss)`` (the innovation it would have had on the steady scale); none or several
-break the sequence (each ``z² S_ss`` joins the ``ê²`` mean, so ``σ̂v²`` keeps learning). The
-variance of an event step is the filter's own ``P00`` scaled as the steady band is:
-``var = P00 · var_ss / p1`` (before the fit that is ``P00 σ̂v²``; after it the fit's mismatch
-factor carries over), and the gap excess is cleared (``P00`` grows over gaps itself). A
-recording with one sample on every grid time never leaves the steady path, so its band is the
-ALS band above bit for bit.
-
-:meth:`DriftStd.step` is the per-step form (the node at 10 Hz); :meth:`DriftStd.run` the
-vectorised one (replay of long bags), equal to looping :meth:`step` to rounding.
+Node and replay. :meth:`DriftStd.step` is the per-step form (the node), :meth:`DriftStd.run` the
+vectorised one (replay): updated steady-state steps from the stationary error model run in
+closed form (the regressors are constant there), everything else step by step; the two agree to
+rounding for any way the steps are cut into calls. An event step's state, and P back at its
+steady state, end in the stationary model (the pipeline returns to the steady path only once
+the filter's P is back within 1e-12 of it). A non-finite innovation breaks the innovation
+sequence instead of entering the state.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
@@ -96,18 +57,19 @@ import numpy as np
 import numpy.typing as npt
 
 from ._iir import lfilter
+from .error_band import LAGS, PHIS, REFIT, AlsSums, ErrorModel, fit_many, fit_terms
 from .steady_state import (
-    steady_state_covariance,
     steady_state_gain,
     validate_a,
     validate_noise_ratio,
 )
-from .units import FloatArray, Int64Array
+from .units import FloatArray
+
+# Innovations at least this large are refused (their squares would overflow the sums).
+_HUGE = 1e100
 
 __all__ = ["DEFAULT_WINDOW", "LAGS", "DriftStd", "StepEvent", "als_weights", "validate_window"]
 
-#: Number of innovation lags ``L`` fitted (lags 0..L).
-LAGS = 20
 #: Default ``window`` ``N`` (complete samples, about sensor updates).
 DEFAULT_WINDOW = 1000
 # The excess variance of a gap is dropped once below this share of the steady variance.
@@ -121,6 +83,8 @@ class StepEvent(NamedTuple):
     z: tuple[float, ...]
     #: The filter's own ``P[0, 0]`` at the end of the step (σv² = 1).
     p00: float
+    #: Each update's time after the step's start, in periods (0, 1]; empty: at the grid time.
+    offsets: tuple[float, ...] = ()
 
 
 def validate_window(window: object) -> int:
@@ -140,10 +104,13 @@ def validate_window(window: object) -> int:
 def als_weights(
     a: float, noise_ratio: float, lags: int = LAGS
 ) -> tuple[FloatArray, FloatArray, float, float]:
-    """``(w, m_r, g_r, λ)`` of the module docstring for the gain of ``(a, noise_ratio)``.
+    """``(w, m_r, g_r, λ)`` of the white-noise ALS for the steady gain of ``(a, noise_ratio)``.
 
-    ``w``: var θ̂ = ``w · ĉ`` (eq. V); ``m_r``: the fitted sensor noise ``r̂ = m_r · ĉ``; ``g_r``:
-    the posterior θ variance per unit ``r``; ``λ``: spectral radius of ``Ā = A (I - K C)``.
+    With white noises ``q = (q_θ, q_f, r)`` (``q_f`` added to x_f) the innovations'
+    autocovariance over lags 0..L is ``c = H q`` (Mehra 1970) and θ̂'s posterior variance
+    ``g · q``; ``w = g H⁺`` gives var θ̂ ``= w · ĉ``, ``m_r`` (the last row of ``H⁺``) the sensor
+    noise ``r̂ = m_r · ĉ``, ``g_r`` the variance per unit ``r``; ``λ`` is the spectral radius of
+    ``Ā = A (I - K C)`` (the closed loop's slowest mode: :attr:`DriftStd.warmup_updates`).
     """
     a = validate_a(a)
     rho = validate_noise_ratio(noise_ratio)
@@ -196,40 +163,32 @@ class DriftStd:
 
     def _setup(self) -> None:
         self._k1, self._k2 = steady_state_gain(self._a, self._rho)
-        self._w, self._mr, self._gr, lam = als_weights(self._a, self._rho)
-        self._wl = self._w.tolist()
-        self._mrl = self._mr.tolist()
-        self._lam2 = lam * lam
-        # Start-up transient: the first updates' innovations carry the error of the start
-        # state (θ̂ = initial_drift), which decays as λ^k; they are left out of the fit (V) until
-        # it has decayed to 1 % (at most one window).
+        lam = als_weights(self._a, self._rho)[3]
         self._warm = (min(self._window, math.ceil(math.log(0.01) / math.log(lam)))
                       if 0.0 < lam < 1.0 else 0)
-        self._p1 = float(steady_state_covariance(self._a, self._rho)[0, 0])
-        # sqrt(S) of a steady-state update (S = 1 / (1 - k2), σv² = 1): e² (1 - k2) = e² / S
-        self._sqrt_s = math.sqrt(1.0 / (1.0 - self._k2))
         self._alpha = 1.0 / self._window
         self._min = max(LAGS + 1, self._window // 5)
+        self._model = ErrorModel(self._a, self._rho)
 
     def reset(self) -> None:
         """Forget everything: NaN until the next innovation."""
-        self._hist: deque[float] = deque(maxlen=LAGS + 1)  # newest last
-        self._run = 0  # consecutive updates ending at the last step
-        self._num_v = 0.0  # weighted sums over complete samples: w . products
-        self._num_r = 0.0  # m_r . products
-        self._den = 0.0
+        self._model.reset()
+        self._sums = AlsSums(self._window)
         self._complete = 0
-        self._num_s = 0.0  # weighted sum of e^2 over all updates (start value)
-        self._den_s = 0.0
         self._updates = 0
-        self._excess = 0.0
+        self._num_s = 0.0  # weighted sum of z² over all updates (start value)
+        self._den_s = 0.0
+        self._clean = False  # σ̂v²'s sums restarted after the start transient
+        self._after_event = False  # the last step was an event step
+        self._p00 = math.nan  # the filter's own P00 of the last (event) step
+        self._q: FloatArray | None = None
+        self._ip = 0
         self._value = math.nan
 
     def restart(self) -> None:
         """The innovation sequence breaks (observer restarted after a time jump, a restored
         checkpoint): no lag product spans the break; the statistics are kept."""
-        self._hist.clear()
-        self._run = 0
+        self._model.restart()
 
     # ----------------------------------------------------------------- configuration
 
@@ -240,13 +199,13 @@ class DriftStd:
 
     @property
     def warmup_updates(self) -> int:
-        """Innovations at the start (after a reset) left out of the fit (V): the start-up
+        """Innovations at the start (after a reset) left out of the fit: the start-up
         transient, until ``λ^k`` is below 1 % (at most one window)."""
         return self._warm
 
     @property
     def min_samples(self) -> int:
-        """Complete samples needed before the fit (V) replaces the start value."""
+        """Complete samples needed before the fit replaces the start value."""
         return self._min
 
     def retune(
@@ -262,10 +221,14 @@ class DriftStd:
         new_rho = self._rho if noise_ratio is None else validate_noise_ratio(noise_ratio)
         new_w = self._window if window is None else validate_window(window)
         gain_changed = (new_a, new_rho) != (self._a, self._rho)
+        keep = (self._sums, self._model)
         self._a, self._rho, self._window = new_a, new_rho, new_w
         self._setup()
         if gain_changed:
             self.reset()
+        else:
+            self._sums, self._model = keep
+            self._sums.alpha = self._alpha
 
     # ----------------------------------------------------------------- estimates
 
@@ -276,9 +239,25 @@ class DriftStd:
 
     @property
     def sensor_noise_var(self) -> float:
-        """``r̂``: the fitted innovation-level sensor noise variance (ppm²), start value
-        ``σ̂v²`` before :attr:`min_samples`; NaN before the first innovation."""
-        return self._r_hat()
+        """``r̂``: the fitted sensor noise variance (ppm²), start value ``σ̂v²`` before the
+        fit; NaN before the first innovation."""
+        if self._q is not None:
+            return float(self._q[1])
+        return self._num_s / self._den_s if self._den_s > 0.0 else math.nan
+
+    @property
+    def noise_terms(self) -> dict[str, float]:
+        """The fitted ``q_theta, r, q_eta`` and the model-error pole ``phi`` (NaN: no fit yet)."""
+        if self._q is None:
+            return dict.fromkeys(("q_theta", "r", "q_eta", "phi"), math.nan)
+        q_theta, r, q_eta = self._q.tolist()
+        return {"q_theta": q_theta, "r": r, "q_eta": q_eta, "phi": PHIS[self._ip]}
+
+    @property
+    def started(self) -> bool:
+        """Whether θ̂'s start transient has gone (below 1 % of the start error on the actual
+        gain path): the innovations from then on enter the fit."""
+        return self._model.started
 
     @property
     def samples(self) -> int:
@@ -290,19 +269,12 @@ class DriftStd:
         """Innovations seen (since the last reset)."""
         return self._updates
 
-    def _r_hat(self) -> float:
-        if self._complete >= self._min:
-            return max(self._num_r / self._den, 0.0)
+    def _variance(self) -> float:
+        if self._q is not None:
+            return self._model.variance(self._q, self._ip)
         if self._den_s > 0.0:
-            return self._num_s / self._den_s * (1.0 - self._k2)
-        return math.nan
-
-    def _var_ss(self) -> float:
-        if self._complete >= self._min:
-            r = max(self._num_r / self._den, 0.0)
-            return max(self._num_v / self._den, self._gr * r)
-        if self._den_s > 0.0:
-            return self._p1 * (self._num_s / self._den_s * (1.0 - self._k2))
+            p00 = self._model.p00() if math.isnan(self._p00) else self._p00
+            return p00 * (self._num_s / self._den_s)
         return math.nan
 
     # ----------------------------------------------------------------- per step
@@ -315,64 +287,75 @@ class DriftStd:
 
         Returns the standard deviation of θ̂ after the step (also :attr:`value`).
         """
-        if event is not None:
-            return self._event_step(event)
-        if updated:
-            self._update((theta_after - theta_before) / self._k1)
+        model = self._model
+        if event is None:
+            self._p00 = math.nan
+            if self._after_event and updated:  # the filter's P is back at its steady state
+                model.snap()
+                self._after_event = False
+            e = (theta_after - theta_before) / self._k1
+            if updated and model.stationary and abs(e) < _HUGE:
+                self._update(e, e / model.sqrt_s_steady, stationary=True)
+            else:
+                model.steady()
+                model.predict()
+                if updated:
+                    self._update(e, e / model.innovation_scale())
+                    if model.near_stationary():
+                        model.snap()
         else:
-            self._run = 0
-            self._hist.clear()
-            r = self._r_hat()
-            if r == r:
-                self._excess += self._rho * r
-        var = self._var_ss()
-        if self._excess > 0.0 and var == var and self._excess < _EXCESS_TINY * var:
-            self._excess = 0.0
-        self._value = math.sqrt(var + self._excess) if var == var else math.nan
+            self._after_event = True
+            self._p00 = event.p00 if math.isfinite(event.p00) and event.p00 >= 0.0 else math.nan
+            model.begin_step()
+            offs = event.offsets
+            if len(offs) != len(event.z) or not all(0.0 <= o <= 1.0 for o in offs):
+                offs = (1.0,) * len(event.z)  # unknown (or unusable): at the grid time
+            t = 0.0
+            for z, off in zip(event.z, offs):
+                model.advance(off - t)
+                t = max(t, off)
+                self._update(z * model.innovation_scale(), z)
+            model.advance(1.0 - t)
+        var = self._variance()
+        self._value = math.sqrt(var) if var >= 0.0 else math.nan
         return self._value
 
-    def _update(self, e: float) -> None:
-        """One innovation ``e`` (steady-state scale) into the sums."""
+    def _update(self, e: float, z: float, stationary: bool = False) -> None:
+        """One innovation ``e`` (ppm; ``z`` normalised by the filter's own ``S``); with
+        ``stationary`` the error model is at its stationary state and stays there."""
+        model = self._model
+        if not (abs(e) < _HUGE and abs(z) < _HUGE):  # NaN, inf, or a square that overflows
+            model.restart()
+            return
         alpha, beta = self._alpha, 1.0 - self._alpha
-        hist = self._hist
-        hist.append(e)
-        self._run += 1
         self._updates += 1
-        self._num_s = beta * self._num_s + alpha * e * e
+        if model.started and not self._clean:  # the start transient has gone: σ̂v² anew
+            self._clean = True
+            self._num_s = self._den_s = 0.0
+        self._num_s = beta * self._num_s + alpha * z * z
         self._den_s = beta * self._den_s + alpha
-        if self._run > LAGS and self._updates > self._warm:
-            zv = zr = 0.0
-            wl, mrl = self._wl, self._mrl
-            for j in range(LAGS + 1):
-                p = e * hist[LAGS - j]
-                zv += wl[j] * p
-                zr += mrl[j] * p
-            self._num_v = beta * self._num_v + alpha * zv
-            self._num_r = beta * self._num_r + alpha * zr
-            self._den = beta * self._den + alpha
+        hist = model.hist
+        if len(hist) == LAGS and model.started:
+            p = np.empty(LAGS + 1)
+            p[0] = e * e
+            p[1:] = e * np.asarray(hist)
+            if stationary:
+                self._sums.add_fixed(model.stat_hth, model.stat_h, p)
+            else:
+                self._sums.add(model.regressors(), p)
             self._complete += 1
-        self._excess *= self._lam2
-
-    def _event_step(self, event: StepEvent) -> float:
-        """An event step (module docstring, "Event steps"): a single update continues the
-        innovation sequence with ``e / sqrt(S)`` on the steady-state scale, ``sqrt(S_ss)``;
-        none or several break it (each one's ``e² / S`` joins the σ̂v² mean). The variance is
-        the filter's own ``P00`` times the estimate's steady variance per ``p1``."""
-        if len(event.z) == 1:
-            self._update(event.z[0] * self._sqrt_s)
+            if self._complete >= self._min and (self._complete - self._min) % REFIT == 0:
+                self._refit()
+        if stationary:
+            model.push(e)
         else:
-            alpha, beta = self._alpha, 1.0 - self._alpha
-            self._run = 0
-            self._hist.clear()
-            s_ss = self._sqrt_s * self._sqrt_s
-            for z in event.z:
-                self._num_s = beta * self._num_s + alpha * (z * z * s_ss)
-                self._den_s = beta * self._den_s + alpha
-                self._updates += 1
-        self._excess = 0.0
-        var = self._var_ss()
-        self._value = math.sqrt(event.p00 / self._p1 * var) if var == var else math.nan
-        return self._value
+            model.update(e)
+
+    def _refit(self) -> None:
+        s = self._sums
+        q, ip = fit_terms(s.a, s.b, s.ss, s.den, self._rho, self._alpha)
+        if q is not None:
+            self._q, self._ip = q, ip
 
     # ----------------------------------------------------------------- vectorised
 
@@ -386,174 +369,114 @@ class DriftStd:
 
         Returns the standard deviation after each step; the state ends as the loop leaves it.
         """
-        ev = [] if events is None else [i for i, e in enumerate(events) if e is not None]
-        if not ev:
-            return self._run_plain(theta_before, theta, updated)
-        assert events is not None
-        out = np.empty(theta.size)
-        i = 0
-        for j in [*ev, theta.size]:
-            if j > i:
-                th0 = theta_before if i == 0 else float(theta[i - 1])
-                out[i:j] = self._run_plain(th0, theta[i:j], updated[i:j])
-            if j < theta.size:
-                event = events[j]
-                assert event is not None
-                out[j] = self._event_step(event)
-            i = j + 1
-        return out
-
-    def _run_plain(
-        self, theta_before: float, theta: FloatArray, updated: npt.NDArray[np.bool_]
-    ) -> FloatArray:
-        """:meth:`run` without event steps."""
         n = theta.size
-        if n == 0:
-            return np.empty(0)
-        if n <= 16:
-            return self._run_steps(theta_before, theta, updated)
+        out = np.empty(n)
         upd = np.asarray(updated, dtype=bool)
-        prev = np.concatenate(([theta_before], theta[:-1]))
-        e_all = (theta - prev) / self._k1
-        run, ext, comp = self._runs_and_history(upd, e_all)
-        ci = np.flatnonzero(comp)
-        zv, zr = self._lag_products(ext, ci, ext.size - n)
-        ui = np.flatnonzero(upd)
-        es = e_all[ui]
-        sums = self._sums(zv, zr, es, int(ci.size), int(ui.size))
-        r_hat, var = self._estimates(sums, comp, upd, int(ci.size), int(ui.size))
-        excess, x = self._gap_excess(upd, r_hat, var)
-        out: FloatArray = np.sqrt(var + excess)
-        self._write_back(sums, int(ci.size), int(ui.size), x, int(run[-1]), ext, float(out[-1]))
+        fast = upd & np.isfinite(theta)
+        if events is not None:
+            fast &= np.fromiter((e is None for e in events), dtype=bool, count=n)
+        slow = np.flatnonzero(~fast)
+        i = 0
+        prev = float(theta_before)
+        while i < n:
+            if fast[i] and self._fast_ready():
+                k = int(np.searchsorted(slow, i))
+                j = int(slow[k]) if k < slow.size else n
+                out[i:j] = self._run_stationary(prev, theta[i:j])
+                i = j
+            else:
+                out[i] = self.step(prev, float(theta[i]), bool(upd[i]),
+                                   None if events is None else events[i])
+                i += 1
+            prev = float(theta[i - 1])
         return out
 
-    def _run_steps(self, theta_before: float, theta: FloatArray,
-                   updated: npt.NDArray[np.bool_]) -> FloatArray:
-        """:meth:`run` as a loop of :meth:`step` (for a few steps, where it is faster)."""
-        few = np.empty(theta.size)
-        th_prev = theta_before
-        for i, (th, up) in enumerate(zip(theta.tolist(), updated.tolist())):
-            few[i] = self.step(th_prev, th, bool(up))
-            th_prev = th
-        return few
+    def _fast_ready(self) -> bool:
+        """Whether updated steady steps can run vectorised: the error model at its
+        stationary state, past the start transient (σ̂v² restarted)."""
+        m = self._model
+        return m.stationary and m.started and self._clean and not self._after_event
 
-    def _runs_and_history(
-        self, upd: npt.NDArray[np.bool_], e_all: FloatArray,
-    ) -> tuple[Int64Array, FloatArray, npt.NDArray[np.bool_]]:
-        """Per step: the run of consecutive updates ending there (continuing the previous
-        call's), the innovations with the previous call's history in front (for the lag
-        products), and whether the step completes a lag product after the warm-up."""
-        n = upd.size
-        idx = np.arange(n)
-        last_gap = np.maximum.accumulate(np.where(~upd, idx, -1))
-        run = np.where(last_gap >= 0, idx - last_gap, idx + 1 + self._run)
-        run = np.where(upd, run, 0)
-        hist = list(self._hist)
-        ext = np.concatenate((np.asarray(hist, dtype=np.float64), np.where(upd, e_all, 0.0)))
-        n_upd = self._updates + np.cumsum(upd)  # innovations so far, at each step
-        comp = (run > LAGS) & (n_upd > self._warm)
-        return run, ext, comp
-
-    def _lag_products(self, ext: FloatArray, ci: Int64Array,
-                      off: int) -> tuple[FloatArray, FloatArray]:
-        """The weighted lag products of the variance and noise fits at the complete steps
-        ``ci`` (``off``: the history in front of ``ext``)."""
-        zv = np.zeros(ci.size)
-        zr = np.zeros(ci.size)
-        if ci.size:
-            ec = ext[ci + off]
-            for j in range(LAGS + 1):
-                p = ec * ext[ci + off - j]
-                zv += self._wl[j] * p
-                zr += self._mrl[j] * p
-        return zv, zr
-
-    def _sums(self, zv: FloatArray, zr: FloatArray, es: FloatArray, nc: int,
-              nu: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-        """Exponentially weighted sums (lfilter continues from the previous state): of the
-        ``nc`` lag products and of the ``nu`` squared innovations ``es``."""
+    def _run_stationary(self, theta_before: float, theta: FloatArray) -> FloatArray:
+        """Updated steady-state steps from the stationary error model, vectorised (equal to
+        the loop of :meth:`step` to rounding): the regressors are the stationary ones, so the
+        sums (N1) follow in closed form between the fits."""
+        m = theta.size
+        if m <= 16:
+            return self._run_steps(theta_before, theta)
+        model = self._model
         alpha, beta = self._alpha, 1.0 - self._alpha
+        e = (theta - np.concatenate(([theta_before], theta[:-1]))) / self._k1
+        if not bool(np.all(np.abs(e) < _HUGE)):  # a bad innovation: step by step
+            return self._run_steps(theta_before, theta)
+        z2 = (e / model.sqrt_s_steady) ** 2
         fb, fa = [alpha], [1.0, -beta]
-        num_v = lfilter(fb, fa, zv, zi=[beta * self._num_v])[0] if nc else zv
-        num_r = lfilter(fb, fa, zr, zi=[beta * self._num_r])[0] if nc else zr
-        den = lfilter(fb, fa, np.ones(nc), zi=[beta * self._den])[0] if nc else zv
-        num_s = lfilter(fb, fa, es * es, zi=[beta * self._num_s])[0] if nu else es
-        den_s = lfilter(fb, fa, np.ones(nu), zi=[beta * self._den_s])[0] if nu else es
-        return num_v, num_r, den, num_s, den_s
+        ns = lfilter(fb, fa, z2, zi=[beta * self._num_s])[0]
+        ds = lfilter(fb, fa, np.ones(m), zi=[beta * self._den_s])[0]
+        hist0 = model.hist
+        ext = np.concatenate((np.asarray(hist0[::-1], dtype=np.float64), e))
+        ci = np.arange(max(0, LAGS - len(hist0)), m)
+        idx = ci[:, None] + len(hist0) - np.arange(LAGS + 1)[None, :]
+        prods = ext[ci + len(hist0), None] * ext[idx]
+        wsum = np.empty_like(prods)
+        for j in range(LAGS + 1):
+            wsum[:, j] = lfilter(fb, fa, prods[:, j])
+        wss = lfilter(fb, fa, np.einsum("ij,ij->i", prods, prods)) if ci.size else np.empty(0)
+        decay = np.power(beta, np.arange(1, ci.size + 1))
+        sums = self._sums
+        cnt = self._complete + np.arange(1, ci.size + 1)
+        refits = np.flatnonzero((cnt >= self._min) & ((cnt - self._min) % REFIT == 0))
+        held: list[tuple[int, float]] = [(0, self._variance_fit())]
+        if refits.size:
+            dr = decay[refits]
+            a = dr[:, None, None, None] * sums.a + (1.0 - dr)[:, None, None, None] * model.stat_hth
+            b = dr[:, None, None] * sums.b + np.einsum("rj,pjt->rpt", wsum[refits], model.stat_h)
+            q, ip, ok = fit_many(a, b, dr * sums.ss + wss[refits],
+                                 dr * sums.den + (1.0 - dr), self._rho, self._alpha)
+            for r, qr, ir, okr in zip(refits.tolist(), q, ip.tolist(), ok.tolist()):
+                if okr:
+                    self._q, self._ip = qr, ir
+                held.append((int(ci[r]), self._variance_fit()))
+        out = self._stationary_values(m, ns / ds, held)
+        if ci.size:
+            last = decay[-1]
+            sums.a = last * sums.a + (1.0 - last) * model.stat_hth
+            sums.b = last * sums.b + wsum[-1] @ model.stat_h
+            sums.ss = last * sums.ss + float(wss[-1])
+            sums.den = last * sums.den + (1.0 - last)
+        self._complete += int(ci.size)
+        self._updates += m
+        self._num_s, self._den_s = float(ns[-1]), float(ds[-1])
+        model.hist = ext[::-1][:LAGS].tolist()
+        self._value = float(out[-1])
+        return out
 
-    def _estimates(
-        self, sums: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
-        comp: npt.NDArray[np.bool_], upd: npt.NDArray[np.bool_], nc: int, nu: int,
-    ) -> tuple[FloatArray, FloatArray]:
-        """Per step: the sensor noise variance and θ̂'s variance (the fit, or the eq. 6c
-        start value before it), each sum held from its last sample."""
-        num_v, num_r, den, num_s, den_s = sums
-        pos_c = np.cumsum(comp) - 1  # index into the complete samples, -1 = none yet
-        pos_u = np.cumsum(upd) - 1
-        complete = self._complete + pos_c + 1
-        nv = np.where(pos_c >= 0, num_v[np.maximum(pos_c, 0)] if nc else 0.0, self._num_v)
-        nr = np.where(pos_c >= 0, num_r[np.maximum(pos_c, 0)] if nc else 0.0, self._num_r)
-        dn = np.where(pos_c >= 0, den[np.maximum(pos_c, 0)] if nc else 0.0, self._den)
-        ns = np.where(pos_u >= 0, num_s[np.maximum(pos_u, 0)] if nu else 0.0, self._num_s)
-        ds = np.where(pos_u >= 0, den_s[np.maximum(pos_u, 0)] if nu else 0.0, self._den_s)
-        fitted = complete >= self._min
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r_fit = np.maximum(nr / dn, 0.0)
-            v_fit = np.maximum(nv / dn, self._gr * r_fit)
-            s2 = ns / ds * (1.0 - self._k2)
-        have_s = ds > 0.0
-        r_hat: FloatArray = np.where(fitted, r_fit, np.where(have_s, s2, np.nan))
-        var: FloatArray = np.where(fitted, v_fit, np.where(have_s, self._p1 * s2, np.nan))
-        return r_hat, var
+    def _run_steps(self, theta_before: float, theta: FloatArray) -> FloatArray:
+        """Updated steady-state steps as a loop of :meth:`step`."""
+        out = np.empty(theta.size)
+        prev = theta_before
+        for i, th in enumerate(theta.tolist()):
+            out[i] = self.step(prev, th, True)
+            prev = th
+        return out
 
-    def _gap_excess(self, upd: npt.NDArray[np.bool_], r_hat: FloatArray,
-                    var: FloatArray) -> tuple[FloatArray, float]:
-        """The variance θ̂ gains in sensor gaps, per step, and its value after the last: a
-        loop only where it is non-zero (gaps and the decay after them)."""
-        n = upd.size
-        excess = np.zeros(n)
-        x = self._excess
-        gaps = np.flatnonzero(~upd)
-        gi = 0
-        i = 0
-        lam2, rho = self._lam2, self._rho
-        while i < n:
-            if x == 0.0:
-                while gi < gaps.size and gaps[gi] < i:
-                    gi += 1
-                if gi == gaps.size:
-                    break
-                i = int(gaps[gi])
-            if upd[i]:
-                x *= lam2
-            else:
-                r = r_hat[i]
-                if r == r:
-                    x += rho * r
-            v = var[i]
-            if x > 0.0 and v == v and x < _EXCESS_TINY * v:
-                x = 0.0
-            excess[i] = x
-            i += 1
-        return excess, x
+    def _variance_fit(self) -> float:
+        """The fitted variance at the stationary state (NaN: no fit yet)."""
+        if self._q is None:
+            return math.nan
+        return self._model.variance(self._q, self._ip, stationary=True)
 
-    def _write_back(
-        self, sums: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
-        nc: int, nu: int, excess: float, run: int, ext: FloatArray, value: float,
-    ) -> None:
-        """Leave the state as the loop of :meth:`step` would."""
-        num_v, num_r, den, num_s, den_s = sums
-        if nc:
-            self._num_v, self._num_r, self._den = float(num_v[-1]), float(num_r[-1]), float(den[-1])
-            self._complete += nc
-        if nu:
-            self._num_s, self._den_s = float(num_s[-1]), float(den_s[-1])
-            self._updates += nu
-        self._excess = excess
-        self._run = run
-        keep = min(self._run, LAGS + 1)
-        self._hist = deque(ext[ext.size - keep:].tolist() if keep else [], maxlen=LAGS + 1)
-        self._value = value
+    def _stationary_values(self, m: int, sv2: FloatArray,
+                           held: list[tuple[int, float]]) -> FloatArray:
+        """The band of ``m`` stationary steps: each ``(step, variance)`` of ``held`` from
+        that step on (NaN: no fit yet, the start value ``P00 σ̂v²``)."""
+        var = np.empty(m)
+        for (k, v), nxt in zip(held, [h[0] for h in held[1:]] + [m]):
+            var[k:nxt] = v
+        start = self._model.steady_p[0] * sv2
+        var = np.where(np.isnan(var), start, var)
+        out: FloatArray = np.sqrt(np.maximum(var, 0.0))
+        return out
 
     # ----------------------------------------------------------------- checkpoints
 
@@ -562,9 +485,9 @@ class DriftStd:
         innovation sequence)."""
         return {
             "a": self._a, "noise_ratio": self._rho, "window": self._window,
-            "num_v": self._num_v, "num_r": self._num_r, "den": self._den,
-            "complete": self._complete, "num_s": self._num_s, "den_s": self._den_s,
-            "updates": self._updates, "excess": self._excess,
+            "sums": self._sums.to_dict(), "complete": self._complete, "updates": self._updates,
+            "num_s": self._num_s, "den_s": self._den_s,
+            "q": None if self._q is None else self._q.tolist(), "pole": self._ip,
         }
 
     def load_dict(self, d: object) -> bool:
@@ -574,22 +497,24 @@ class DriftStd:
             return False
         try:
             same = (float(d["a"]), float(d["noise_ratio"])) == (self._a, self._rho)
-            vals = {k: float(d[k]) for k in ("num_v", "num_r", "den", "num_s", "den_s",
-                                               "excess")}
-            counts = {k: d[k] for k in ("complete", "updates")}
+            sums = AlsSums.from_dict(d["sums"], self._window)
+            num_s, den_s = float(d["num_s"]), float(d["den_s"])
+            counts = (d["complete"], d["updates"], d["pole"])
+            q = None if d["q"] is None else np.asarray(d["q"], dtype=np.float64)
         except (KeyError, TypeError, ValueError):
             return False
-        if not same or not all(math.isfinite(v) for v in vals.values()):
+        if not same or sums is None or not (math.isfinite(num_s) and math.isfinite(den_s)):
             return False
-        if any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in counts.values()):
+        if any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in counts):
             return False
-        if vals["den"] < 0 or vals["den_s"] < 0 or vals["num_s"] < 0 or vals["excess"] < 0:
+        if counts[2] >= len(PHIS) or num_s < 0.0 or den_s < 0.0:
             return False
-        self._num_v, self._num_r, self._den = vals["num_v"], vals["num_r"], vals["den"]
-        self._num_s, self._den_s, self._excess = vals["num_s"], vals["den_s"], vals["excess"]
-        self._complete, self._updates = int(counts["complete"]), int(counts["updates"])
-        self.restart()
-        var = self._var_ss()
-        self._value = math.sqrt(var + self._excess) if var == var else math.nan
+        if q is not None and (q.shape != (3,) or not bool(np.all(q >= 0.0))
+                              or not bool(np.all(np.isfinite(q)))):
+            return False
+        self._sums, self._num_s, self._den_s, self._q = sums, num_s, den_s, q
+        self._complete, self._updates, self._ip = int(counts[0]), int(counts[1]), int(counts[2])
+        self._model.reset()
+        var = self._variance()
+        self._value = math.sqrt(var) if var >= 0.0 else math.nan
         return True
-

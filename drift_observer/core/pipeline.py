@@ -468,7 +468,7 @@ class StepPipeline:
             return None
         obs.set_state(r.theta, r.xf, r.updates > 0, r.clamped)
         self._good_drift = r.theta
-        return r.theta, u + r.theta, r.updates > 0, u, StepEvent(r.z, r.p11)
+        return r.theta, u + r.theta, r.updates > 0, u, StepEvent(r.z, r.p11, r.offsets)
 
     def _filter_steady(
         self, model: FloatArray, y: FloatArray

@@ -1,0 +1,414 @@
+r"""The actual error variance of θ̂ under an identified noise model, and its online fit (ALS).
+
+What this module owns: the error model behind ``nox/drift_std`` (issue 25 §5) and the
+autocovariance least-squares fit of its noise terms (Odelson, Rajamani and Rawlings 2006,
+Automatica 42(2) 303-308), on the observer's actual (suboptimal, fixed-model) gain sequence.
+
+The noise model. The drift the sensor sees is a random walk, the model error an AR(1) with pole
+``φ`` (white at ``φ = 0``), the sensor noise white::
+
+    θ_k = θ_{k-1} + w_k              w ~ (0, q_θ)
+    ξ_k = φ ξ_{k-1} + η_k            η ~ (0, q_η)      model error of the step's input u_k
+    x_k = a x_{k-1} + (1 - a)(u_k + θ_k - ξ_k),   y = x + v,   v ~ (0, r)
+
+The filter (eq. 5, or the per-sample filter of :mod:`~drift_observer.core.sensor_events`) runs
+its own model (``ρ``, white) and gains ``K_i = P⁻H/(HP⁻Hᵀ + 1)`` from its own ``P`` (mirrored
+here, σv² = 1, every update at its step's grid time). Its error and the model error,
+``ζ = [θ - θ̂, x_f - x̂_f, ξ]``, obey, per step and per update (``e₃`` the ξ axis)::
+
+    predict:  ζ <- F D_φ ζ + [w, 0, η]ᵀ,   F = [[1, 0, 0], [1-a, a, -(1-a)], [0, 0, 1]],
+              D_φ = diag(1, 1, φ)
+    update:   e_i = H ζ⁻ + v_i,   ζ⁺ = G ζ⁻ - K v_i,   G = I - K H,   H = [0, 1, 0]
+
+so ``Σ = E[ζ ζᵀ]`` (a time-varying Lyapunov recursion) and the innovations' autocovariance
+``E[e_i e_{i-j}] = H E[ζ⁻_i e_{i-j}]`` are linear in ``q = (q_θ, r, q_η)``. :class:`ErrorModel`
+propagates, for each pole of :data:`PHIS` and each unit term, ``Σ`` and the cross covariances
+``E[ζ e_{i-j}]`` of the last :data:`LAGS` innovations (after an update ``E[ζ⁺ e_i] = G Σ⁻ Hᵀ -
+K r``; each later prediction and update applies its map to them). At an update with ``L``
+innovations behind it the regressors ``h_{t,j}`` (row ``j``: lag ``j``, column ``t``: term)
+meet the lag products ``p_j = e_i e_{i-j}`` in exponentially weighted normal equations
+(:class:`AlsSums`, the window ``N``)::
+
+    A_φ <- β A_φ + α hᵀh,   b_φ <- β b_φ + α hᵀp,   s <- β s + α pᵀp,   β = 1 - 1/N     (N1)
+
+and the fit is the non-negative least squares ``min_{q >= 0, φ} |p - h q|²`` over the window,
+solved exactly over the subsets of the three terms (the residual ``s - qᵀb`` at each subset's
+optimum). The variance of θ̂ after a step is then ``Σ_t q̂_t Σ_{φ̂,t}[0, 0]``: on the grid with
+the steady gain the stationary Lyapunov solution, after a gap or at a slow sensor the
+variance the filter actually has there (it grows with ``q̂_θ``, not with the filter's ``ρ``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .steady_state import steady_state_covariance
+from .units import FloatArray, Int64Array
+
+__all__ = ["LAGS", "PHIS", "REFIT", "TRANSIENT_LEFT", "AlsSums", "ErrorModel", "fit_many",
+           "fit_terms"]
+
+#: Innovation lags ``L`` fitted (lags 0..L, over updates).
+LAGS = 20
+#: AR(1) poles per step of the model error (0: white). At 10 Hz, φ^10 is the autocorrelation
+#: at 1 s (0.9 -> 0.35, 0.95 -> 0.60).
+PHIS = (0.0, 0.5, 0.8, 0.9, 0.95, 0.98)
+#: The start transient (θ̂'s start error, 1 at the start) is left out of the fit until it is
+#: below this share.
+TRANSIENT_LEFT = 0.01
+#: The fit runs at every REFIT-th complete sample from min_samples on (held in between).
+REFIT = 50
+_NP = len(PHIS)
+#: The free drift wander replaces the tied one ``q_θ = ρ r`` when it differs from it by more
+#: than this many standard errors (module docstring, "The fit").
+SIGNIFICANCE = 2.0
+#: Channels of the error model: 0 the drift wander, 1 the sensor noise, 2.. the model error
+#: at each pole of :data:`PHIS`.
+_PHI_CH = np.asarray((0.0, 0.0, *PHIS))
+_NC = _PHI_CH.size
+
+
+class ErrorModel:
+    """``Σ`` and the innovation cross covariances per channel (module docstring), with the
+    mirrored filter ``P`` (σv² = 1) that gives the gains and the start transient."""
+
+    def __init__(self, a: float, noise_ratio: float) -> None:
+        self.a, self.rho = float(a), float(noise_ratio)
+        ss = steady_state_covariance(self.a, self.rho)
+        self.steady_p = (float(ss[0, 0]), float(ss[0, 1]), float(ss[1, 1]))
+        self.f = np.array([[1.0, 0.0, 0.0], [1.0 - a, a, -(1.0 - a)], [0.0, 0.0, 1.0]])
+        self.ft = np.ascontiguousarray(self.f.T)
+        self._frac, self._frac_a, self._frac_ft = 1.0, self.a, self.ft  # the last fraction
+        self.stat_s, self.stat_c = self._stationary()
+        self.c = np.zeros((_NC, LAGS, 3))
+        self.hist: list[float] = []
+        self.started = True
+        self.snap()
+        self.stat_h = self.regressors_after_step()
+        self.stat_hth: FloatArray = self.stat_h.transpose(0, 2, 1) @ self.stat_h
+        self.reset()
+
+    def reset(self) -> None:
+        """Stationary state (the filter at its steady state), no innovation history, the
+        start transient at its start."""
+        self.snap()
+        self.hist = []
+        self.tr = [1.0, 1.0]
+        self.started = False
+
+    def restart(self) -> None:
+        """The innovation sequence breaks (no cross covariance spans it)."""
+        self.hist = []
+
+    def snap(self) -> None:
+        """``Σ``, the cross covariances and ``P`` to the stationary state of the steady gain
+        (:attr:`stationary`)."""
+        self.p = list(self.steady_p)
+        self.s = self.stat_s.copy()
+        self.c[:] = self.stat_c
+        self.stationary = True
+
+    def near_stationary(self, tol: float = 1e-9) -> bool:
+        """Whether ``Σ`` is within ``tol`` (relative to each channel's largest entry) of the
+        stationary state."""
+        scale = np.abs(self.stat_s).max(axis=(1, 2), keepdims=True)
+        return bool(np.all(np.abs(self.s - self.stat_s) <= tol * scale))
+
+    def regressors_after_step(self) -> FloatArray:
+        """The regressors of an update one whole step after the present state (the state is
+        not changed)."""
+        keep = (self.s.copy(), self.c.copy(), list(self.p), self.hist, self.started)
+        self.hist, self.started = [0.0], True
+        self.predict()
+        h = self.regressors()
+        self.s, self.c, self.p, self.hist, self.started = keep
+        return h
+
+    def _stationary(self) -> tuple[FloatArray, FloatArray]:
+        """``Σ⁺`` and the cross covariances ``E[ζ⁺_i e_{i-j}]`` (j = 0..L-1) at the steady gain,
+        per channel: ``Σ⁺ = T Σ⁺ Tᵀ + G F Q Fᵀ Gᵀ + K Kᵀ δ``, ``T = G F D_φ``."""
+        p11, p12, p22 = self.steady_p
+        a = self.a
+        pm12 = (1.0 - a) * p11 + a * p12
+        pm22 = (1.0 - a) ** 2 * p11 + 2 * a * (1.0 - a) * p12 + a * a * p22
+        sv = pm22 + 1.0
+        k = np.array([pm12 / sv, pm22 / sv, 0.0])
+        self.k_steady = (float(k[0]), float(k[1]))
+        self.sqrt_s_steady = math.sqrt(sv)
+        g = np.eye(3) - np.outer(k, [0.0, 1.0, 0.0])
+        f = self.f
+        sig = np.zeros((_NC, 3, 3))
+        cc = np.zeros((_NC, LAGS, 3))
+        for ch, phi in enumerate(_PHI_CH.tolist()):
+            fd = f @ np.diag([1.0, 1.0, phi])
+            t = g @ fd
+            q = np.diag([1.0 if ch == 0 else 0.0, 0.0, 1.0 if ch >= 2 else 0.0])
+            rhs = g @ f @ q @ f.T @ g.T + (np.outer(k, k) if ch == 1 else 0.0)
+            lyap = np.eye(9) - np.kron(t, t)
+            s_post = np.linalg.solve(lyap, rhs.reshape(-1)).reshape(3, 3)
+            sig[ch] = 0.5 * (s_post + s_post.T)
+            s_prior = fd @ sig[ch] @ fd.T + f @ q @ f.T
+            c = g @ s_prior[:, 1] - (k if ch == 1 else 0.0)
+            for j in range(LAGS):
+                cc[ch, j] = c
+                c = t @ c
+        return sig, cc
+
+    # ----------------------------------------------------------------- per step
+
+    def predict(self) -> None:
+        """One whole step without a sample (:meth:`begin_step`, :meth:`advance` by 1)."""
+        self.begin_step()
+        self.advance(1.0)
+
+    def begin_step(self) -> None:
+        """The step's noise: ``ξ <- φ ξ + η``, ``θ <- θ + w``."""
+        self.stationary = False
+        s = self.s
+        s[:, 2, :] *= _PHI_CH[:, None]
+        s[:, :, 2] *= _PHI_CH[:, None]
+        s[0, 0, 0] += 1.0
+        s[2:, 2, 2] += 1.0
+        if self.hist:
+            self.c[:, :, 2] *= _PHI_CH[:, None]
+
+    def advance(self, frac: float) -> None:
+        """The lag over ``frac`` of a period (input held): ``Σ``, cross covariances, ``P``."""
+        if frac <= 0.0:
+            return
+        if frac == 1.0:
+            a, ft = self.a, self.ft
+        elif frac == self._frac:
+            a, ft = self._frac_a, self._frac_ft
+        else:
+            a = self.a ** frac
+            ft = np.array([[1.0, 1.0 - a, 0.0], [0.0, a, 0.0], [0.0, -(1.0 - a), 1.0]])
+            self._frac, self._frac_a, self._frac_ft = frac, a, ft
+        self.s = _sandwich(self.s, ft)
+        if self.hist:
+            c = self.c
+            self.c = (c.reshape(-1, 3) @ ft).reshape(c.shape)
+        if not self.started:
+            self.transient_step(frac)
+        p11, p12, p22 = self.p
+        b = 1.0 - a
+        self.p = [p11 + self.rho * frac, b * p11 + a * p12,
+                  b * (b * p11 + a * p12) + a * (b * p12 + a * p22)]
+
+    def transient_step(self, frac: float, k1: float = 0.0, k2: float = 0.0,
+                       update: bool = False) -> None:
+        """The start error ``[θ̂ - θ, x̂_f - x_f]`` (1 at the start) over ``frac`` of a
+        period, then an update with gains ``k1, k2``; :attr:`started` once below
+        :data:`TRANSIENT_LEFT`."""
+        t, f = self.tr
+        if frac > 0.0:
+            a = self.a if frac == 1.0 else self.a ** frac
+            f = a * f + (1.0 - a) * t
+        if update:
+            t -= k1 * f
+            f -= k2 * f
+        self.tr = [t, f]
+        if abs(t) <= TRANSIENT_LEFT:
+            self.started = True
+
+    def regressors(self) -> FloatArray:
+        """``h`` (poles, lags 0..L, terms ``q_θ, r, q_η``) of the next update; valid with L
+        innovations behind."""
+        h = np.empty((_NP, LAGS + 1, 3))
+        h[:, 0, 0] = self.s[0, 1, 1]
+        h[:, 1:, 0] = self.c[0, :, 1]
+        h[:, 0, 1] = self.s[1, 1, 1] + 1.0
+        h[:, 1:, 1] = self.c[1, :, 1]
+        h[:, 0, 2] = self.s[2:, 1, 1]
+        h[:, 1:, 2] = self.c[2:, :, 1]
+        return h
+
+    def innovation_scale(self) -> float:
+        """``sqrt(S)`` of the next update (σv² = 1): ``e = z sqrt(S)``."""
+        return math.sqrt(self.p[2] + 1.0)
+
+    def push(self, e: float) -> None:
+        """An update at the stationary state (it stays there): the history and the start
+        transient only."""
+        if not self.started:
+            self.transient_step(1.0, self.k_steady[0], self.k_steady[1], True)
+        self.hist.insert(0, e)
+        del self.hist[LAGS:]
+
+    def update(self, e: float) -> None:
+        """An update with innovation ``e`` (ppm): ``Σ``, cross covariances, ``P``, history."""
+        p11, p12, p22 = self.p
+        sv = p22 + 1.0
+        k1, k2 = p12 / sv, p22 / sv
+        self.p = [p11 - p12 * k1, k1, k2]
+        if not self.started:
+            self.transient_step(0.0, k1, k2, True)
+        gt = np.array([[1.0, 0.0, 0.0], [-k1, 1.0 - k2, 0.0], [0.0, 0.0, 1.0]])
+        new_c = self.s[:, :, 1] @ gt
+        new_c[1, 0] -= k1
+        new_c[1, 1] -= k2
+        c = self.c
+        if self.hist:
+            c[:, 1:, :] = (c[:, :-1, :].reshape(-1, 3) @ gt).reshape(_NC, LAGS - 1, 3)
+        c[:, 0, :] = new_c
+        s = _sandwich(self.s, gt)
+        s[1, :2, :2] += np.array([[k1 * k1, k1 * k2], [k1 * k2, k2 * k2]])
+        self.s = s
+        self.hist.insert(0, e)
+        del self.hist[LAGS:]
+
+    def steady(self) -> None:
+        """``P`` at the steady state (the pipeline's steady path)."""
+        self.p = list(self.steady_p)
+
+    def variance(self, q: FloatArray, ip: int, stationary: bool = False) -> float:
+        """var θ̂ after the step for ``q = (q_θ, r, q_η)`` at pole index ``ip``
+        (``stationary``: of the stationary state)."""
+        s = self.stat_s if stationary else self.s
+        return float(q[0] * s[0, 0, 0] + q[1] * s[1, 0, 0] + q[2] * s[2 + ip, 0, 0])
+
+    def p00(self) -> float:
+        """The mirrored filter's own ``P[0, 0]`` (σv² = 1)."""
+        return self.p[0]
+
+
+def _sandwich(s: FloatArray, mt: FloatArray) -> FloatArray:
+    """``M Σ Mᵀ`` for every symmetric ``Σ`` of ``s`` (n, 3, 3), ``mt = Mᵀ``: two 2-D
+    products (``(Σ Mᵀ)ᵀ = M Σ``)."""
+    shape = s.shape
+    m = (s.reshape(-1, 3) @ mt).reshape(-1, 3, 3)
+    out: FloatArray = (m.transpose(0, 2, 1).reshape(-1, 3) @ mt).reshape(shape)
+    return out
+
+
+class AlsSums:
+    """The weighted normal equations (N1) of the module docstring, window ``N``."""
+
+    def __init__(self, window: int) -> None:
+        self.alpha = 1.0 / window
+        self.a = np.zeros((_NP, 3, 3))
+        self.b = np.zeros((_NP, 3))
+        self.ss = 0.0
+        self.den = 0.0
+
+    def add_fixed(self, hth: FloatArray, h: FloatArray, p: FloatArray) -> None:
+        """:meth:`add` with ``hᵀh`` given (the stationary regressors)."""
+        al, be = self.alpha, 1.0 - self.alpha
+        self.a = be * self.a + al * hth
+        self.b = be * self.b + al * (p @ h)
+        self.ss = be * self.ss + al * float(p @ p)
+        self.den = be * self.den + al
+
+    def add(self, h: FloatArray, p: FloatArray) -> None:
+        """One update's regressors ``h`` (poles, lags, 2) and lag products ``p``."""
+        self.add_fixed(h.transpose(0, 2, 1) @ h, h, p)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready sums."""
+        return {"a": self.a.tolist(), "b": self.b.tolist(), "ss": self.ss, "den": self.den}
+
+    @classmethod
+    def from_dict(cls, d: object, window: int) -> AlsSums | None:
+        """:meth:`to_dict` data if sound (finite, the right shapes), else None."""
+        if not isinstance(d, dict):
+            return None
+        try:
+            a = np.asarray(d["a"], dtype=np.float64)
+            b = np.asarray(d["b"], dtype=np.float64)
+            ss, den = float(d["ss"]), float(d["den"])
+        except (KeyError, TypeError, ValueError):
+            return None
+        if a.shape != (_NP, 3, 3) or b.shape != (_NP, 3):
+            return None
+        if not (bool(np.all(np.isfinite(a))) and bool(np.all(np.isfinite(b)))
+                and math.isfinite(ss) and math.isfinite(den) and den >= 0.0 and ss >= 0.0):
+            return None
+        out = cls(window)
+        out.a, out.b, out.ss, out.den = a, b, ss, den
+        return out
+
+
+def _inv3(a: FloatArray) -> FloatArray:
+    """The inverses of symmetric 3x3 matrices ``a`` (..., 3, 3) by their adjugates (NaN/inf
+    for a singular one, no exception)."""
+    a00, a01, a02 = a[..., 0, 0], a[..., 0, 1], a[..., 0, 2]
+    a11, a12, a22 = a[..., 1, 1], a[..., 1, 2], a[..., 2, 2]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    adj = np.stack([np.stack([c00, c01, c02], -1), np.stack([c01, c11, c12], -1),
+                    np.stack([c02, c12, c22], -1)], -2)
+    out: FloatArray = adj / det[..., None, None]
+    return out
+
+
+def _tied(a: FloatArray, b: FloatArray,
+          ss: FloatArray) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """Per pole, the non-negative least squares ``(r, q_η)`` of two columns (``a`` (n, poles,
+    2, 2), ``b`` (n, poles, 2)) over the supports ``r`` alone and both, in closed form:
+    ``(q (n, poles, 2), residual (n, poles))``, the residual inf without a solution."""
+    a00, a01, a11 = a[..., 0, 0], a[..., 0, 1], a[..., 1, 1]
+    b0, b1 = b[..., 0], b[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r_only = b0 / a00
+        det = a00 * a11 - a01 * a01
+        r_both = (a11 * b0 - a01 * b1) / det
+        e_both = (a00 * b1 - a01 * b0) / det
+    ok1 = (a00 > 0.0) & (r_only > 0.0)
+    ok2 = (det > 0.0) & (r_both > 0.0) & (e_both >= 0.0)
+    ssb = ss if ss.ndim == 2 else ss[:, None]
+    res1 = np.where(ok1, ssb - r_only * b0, np.inf)
+    res2 = np.where(ok2, ssb - r_both * b0 - e_both * b1, np.inf)
+    both = res2 < res1
+    q = np.stack([np.where(both, r_both, r_only), np.where(both, e_both, 0.0)], axis=-1)
+    return q, np.where(both, res2, res1), ok1 | ok2
+
+
+def fit_many(a: FloatArray, b: FloatArray, ss: FloatArray, den: FloatArray, rho: float,
+             alpha: float) -> tuple[FloatArray, Int64Array, npt.NDArray[np.bool_]]:
+    """The fit of the module docstring for sums ``a`` (n, poles, 3, 3), ``b`` (n, poles, 3),
+    ``ss``, ``den`` (n): the tied fit (``q_θ = ρ r``; ``r, q_η`` non-negative least squares),
+    and the free one (``q_θ, r, q_η``), taken where its ``q_θ`` differs from ``ρ r`` by more
+    than :data:`SIGNIFICANCE` standard errors. Returns ``q`` (n, 3), the pole index (n) and
+    whether a solution exists (n)."""
+    n = a.shape[0]
+    rows = np.arange(n)
+    t = np.array([[rho, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    q2, res2, _ = _tied(t.T @ a @ t, b @ t, ss)
+    ip = np.argmin(res2, axis=1)
+    q = q2[rows, ip] @ t.T
+    ok = np.isfinite(res2[rows, ip])
+    # The free fit: its r and q_η at q_θ's least-squares value (kept >= 0).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = _inv3(a)
+        qf = (inv @ b[..., None])[..., 0]
+        sig2 = np.maximum(ss[:, None] - np.sum(qf * b, axis=-1), 0.0) / (den[:, None]
+                                                                           * (LAGS + 1))
+        se = np.sqrt(sig2 * 0.5 * alpha * np.abs(inv[..., 0, 0]))
+    qf_theta = np.maximum(qf[..., 0], 0.0)
+    b_rest = b[..., 1:] - a[..., 1:, 0] * qf_theta[..., None]
+    ss_rest = ss[:, None] - 2.0 * qf_theta * b[..., 0] + qf_theta ** 2 * a[..., 0, 0]
+    qr, resr, okr = _tied(a[..., 1:, 1:], b_rest, ss_rest)
+    jp = np.argmin(np.where(okr, resr, np.inf), axis=1)
+    theta_f = qf_theta[rows, jp]
+    r_f = qr[rows, jp, 0]
+    free = okr[rows, jp] & (np.abs(theta_f - rho * r_f) > SIGNIFICANCE * se[rows, jp])
+    qfree = np.stack([theta_f, r_f, qr[rows, jp, 1]], axis=1)
+    q = np.where(free[:, None], qfree, q)
+    ip = np.where(free, jp, ip)
+    return q, ip, ok | free
+
+
+def fit_terms(a: FloatArray, b: FloatArray, ss: float, den: float, rho: float,
+              alpha: float) -> tuple[FloatArray | None, int]:
+    """:func:`fit_many` of one set of sums: ``(q, pole index)``, q None without a solution."""
+    q, ip, ok = fit_many(a[None], b[None], np.array([ss]), np.array([den]), rho, alpha)
+    return (q[0] if bool(ok[0]) else None), int(ip[0])
