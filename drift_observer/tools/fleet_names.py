@@ -18,7 +18,7 @@ from __future__ import annotations
 import hashlib
 import re
 
-__all__ = ["HASH_CHARS", "STEM_CHARS", "derived_name", "map_name", "run_name"]
+__all__ = ["HASH_CHARS", "STEM_CHARS", "derived_name", "map_name", "run_name", "text_name"]
 
 #: Characters of the readable part of a derived name.
 STEM_CHARS = 60
@@ -26,6 +26,13 @@ STEM_CHARS = 60
 HASH_CHARS = 12
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
+
+
+def text_name(name: str) -> str:
+    """``name`` as UTF-8 text: a file name's bytes that are not UTF-8 (Python's surrogate
+    escapes, e.g. Latin-1 from an old bench PC's share) written as ``\\xNN``. What
+    ``summary.csv`` holds for a name, and what ``--resume`` matches its rows by."""
+    return name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
 
 
 def derived_name(name: str) -> str:

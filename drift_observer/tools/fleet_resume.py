@@ -24,6 +24,7 @@ from typing import Any
 
 from .conversion import ROLES
 from .fleet_find import FleetItem
+from .fleet_names import text_name
 from .fleet_options import FleetOptions
 
 __all__ = ["OK_REQUIRED", "ResumeCheck", "check_rows", "resume_command", "resume_note",
@@ -66,8 +67,9 @@ def _same_tree(was: Any, root: Path) -> bool:
 
 def check_rows(rows: list[dict[str, Any]], root_was: Any, root: Path,
                recs: Sequence[FleetItem]) -> ResumeCheck:
-    """Judge the rows of a resumed summary (see the module docstring)."""
-    known = {r.name: r for r in recs}
+    """Judge the rows of a resumed summary (see the module docstring). Rows name their
+    recordings as :func:`~.fleet_names.text_name` does."""
+    known = {text_name(r.name): r for r in recs}
     counts = Counter(str(r["recording"]) for r in rows)
     dropped = tuple(sorted({n for n in counts if n not in known}))
     rerun: dict[str, str] = {}
@@ -84,7 +86,7 @@ def check_rows(rows: list[dict[str, Any]], root_was: Any, root: Path,
             why = _row_problem(row, known[name])
             if why is not None:
                 rerun[name] = why
-    done = frozenset(n for n in counts if n in known and n not in rerun)
+    done = frozenset(known[n].name for n in counts if n in known and n not in rerun)
     return ResumeCheck(done, rerun, dropped)
 
 

@@ -27,7 +27,7 @@ from ..io.recording import one_line
 from ..io.safe_read import describe, read_bytes, read_json
 from .fleet_find import FleetItem
 from .fleet_manifest import fleet_out, write_manifest
-from .fleet_names import map_name
+from .fleet_names import map_name, text_name
 from .fleet_options import FleetOptions, usage
 from .report import to_json
 
@@ -86,7 +86,7 @@ def _cell(value: Any) -> str:
         return ""
     if isinstance(value, float):
         return repr(value) if math.isfinite(value) else ""
-    return str(value)
+    return text_name(str(value))
 
 
 def _parse(column: str, text: str) -> Any:

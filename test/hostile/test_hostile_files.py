@@ -51,12 +51,12 @@ def _tree_digest(p: Path) -> str:
     (never opened), directories recursively."""
     h = hashlib.sha256()
     if p.is_symlink():
-        h.update(b"link:" + os.readlink(p).encode())
+        h.update(b"link:" + os.fsencode(os.readlink(p)))
         return h.hexdigest()
     st = p.lstat()
     if stat.S_ISDIR(st.st_mode):
         for child in sorted(p.iterdir()):
-            h.update(child.name.encode() + b"=" + _tree_digest(child).encode())
+            h.update(os.fsencode(child.name) + b"=" + _tree_digest(child).encode())
     elif stat.S_ISREG(st.st_mode):
         with p.open("rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
