@@ -72,6 +72,8 @@ __all__ = ["DEFAULT_WINDOW", "LAGS", "DriftStd", "StepEvent", "als_weights", "va
 
 #: Default ``window`` ``N`` (complete samples, about sensor updates).
 DEFAULT_WINDOW = 1000
+# Complete updates waiting for the sums at most (memory; :meth:`DriftStd._flush`).
+_PENDING = 256
 # The excess variance of a gap is dropped once below this share of the steady variance.
 _EXCESS_TINY = 1e-12
 
@@ -174,6 +176,7 @@ class DriftStd:
         """Forget everything: NaN until the next innovation."""
         self._model.reset()
         self._sums = AlsSums(self._window)
+        self._clear_pending()
         self._complete = 0
         self._updates = 0
         self._num_s = 0.0  # weighted sum of z² over all updates (start value)
@@ -183,11 +186,33 @@ class DriftStd:
         self._p00 = math.nan  # the filter's own P00 of the last (event) step
         self._q: FloatArray | None = None
         self._ip = 0
+        self._var_stat = math.nan  # the fitted variance at the stationary state
         self._value = math.nan
+
+    def _clear_pending(self) -> None:
+        """No complete update waits for the sums (N1)."""
+        self._pend_e: list[float] = []
+        self._pend_h: list[tuple[FloatArray, FloatArray] | None] = []
+        self._pend_hist: list[float] = []
+
+    def _flush(self) -> None:
+        """The complete updates waiting since the last flush into the sums (N1), at once
+        (:meth:`AlsSums.add_many`): the sums are read only at a fit and a checkpoint."""
+        if self._pend_e:
+            m = self._model
+            self._sums.add_many(self._pend_hist, self._pend_e, self._pend_h, m.stat_hth,
+                                m.stat_h)
+            self._clear_pending()
+
+    def _set_fit(self, q: FloatArray, ip: int) -> None:
+        """A fit's noise terms and pole, and their variance at the stationary state."""
+        self._q, self._ip = q, ip
+        self._var_stat = self._model.variance(q, ip, stationary=True)
 
     def restart(self) -> None:
         """The innovation sequence breaks (observer restarted after a time jump, a restored
         checkpoint): no lag product spans the break; the statistics are kept."""
+        self._flush()
         self._model.restart()
 
     # ----------------------------------------------------------------- configuration
@@ -221,6 +246,7 @@ class DriftStd:
         new_rho = self._rho if noise_ratio is None else validate_noise_ratio(noise_ratio)
         new_w = self._window if window is None else validate_window(window)
         gain_changed = (new_a, new_rho) != (self._a, self._rho)
+        self._flush()
         keep = (self._sums, self._model)
         self._a, self._rho, self._window = new_a, new_rho, new_w
         self._setup()
@@ -271,6 +297,8 @@ class DriftStd:
 
     def _variance(self) -> float:
         if self._q is not None:
+            if self._model.stationary:
+                return self._var_stat
             return self._model.variance(self._q, self._ip)
         if self._den_s > 0.0:
             p00 = self._model.p00() if math.isnan(self._p00) else self._p00
@@ -325,7 +353,7 @@ class DriftStd:
         ``stationary`` the error model is at its stationary state and stays there."""
         model = self._model
         if not (abs(e) < _HUGE and abs(z) < _HUGE):  # NaN, inf, or a square that overflows
-            model.restart()
+            self.restart()
             return
         alpha, beta = self._alpha, 1.0 - self._alpha
         self._updates += 1
@@ -336,13 +364,13 @@ class DriftStd:
         self._den_s = beta * self._den_s + alpha
         hist = model.hist
         if len(hist) == LAGS and model.started:
-            p = np.empty(LAGS + 1)
-            p[0] = e * e
-            p[1:] = e * np.asarray(hist)
-            if stationary:
-                self._sums.add_fixed(model.stat_hth, model.stat_h, p)
-            else:
-                self._sums.add(model.regressors(), p)
+            pend = self._pend_e
+            if not pend:
+                self._pend_hist = list(hist)
+            pend.append(e)
+            self._pend_h.append(None if stationary else model.regressor_rows())
+            if len(pend) >= _PENDING:
+                self._flush()
             self._complete += 1
             if self._complete >= self._min and (self._complete - self._min) % REFIT == 0:
                 self._refit()
@@ -352,10 +380,11 @@ class DriftStd:
             model.update(e)
 
     def _refit(self) -> None:
+        self._flush()
         s = self._sums
         q, ip = fit_terms(s.a, s.b, s.ss, s.den, self._rho, self._alpha)
         if q is not None:
-            self._q, self._ip = q, ip
+            self._set_fit(q, ip)
 
     # ----------------------------------------------------------------- vectorised
 
@@ -405,6 +434,7 @@ class DriftStd:
         if m <= 16:
             return self._run_steps(theta_before, theta)
         model = self._model
+        self._flush()
         alpha, beta = self._alpha, 1.0 - self._alpha
         e = (theta - np.concatenate(([theta_before], theta[:-1]))) / self._k1
         if not bool(np.all(np.abs(e) < _HUGE)):  # a bad innovation: step by step
@@ -435,7 +465,7 @@ class DriftStd:
                                  dr * sums.den + (1.0 - dr), self._rho, self._alpha)
             for r, qr, ir, okr in zip(refits.tolist(), q, ip.tolist(), ok.tolist()):
                 if okr:
-                    self._q, self._ip = qr, ir
+                    self._set_fit(qr, ir)
                 held.append((int(ci[r]), self._variance_fit()))
         out = self._stationary_values(m, ns / ds, held)
         if ci.size:
@@ -483,6 +513,7 @@ class DriftStd:
     def to_dict(self) -> dict[str, Any]:
         """The statistics (not the innovation history: a restored observer starts a new
         innovation sequence)."""
+        self._flush()
         return {
             "a": self._a, "noise_ratio": self._rho, "window": self._window,
             "sums": self._sums.to_dict(), "complete": self._complete, "updates": self._updates,
@@ -512,8 +543,12 @@ class DriftStd:
         if q is not None and (q.shape != (3,) or not bool(np.all(q >= 0.0))
                               or not bool(np.all(np.isfinite(q)))):
             return False
-        self._sums, self._num_s, self._den_s, self._q = sums, num_s, den_s, q
-        self._complete, self._updates, self._ip = int(counts[0]), int(counts[1]), int(counts[2])
+        self._sums, self._num_s, self._den_s = sums, num_s, den_s
+        self._clear_pending()
+        self._complete, self._updates = int(counts[0]), int(counts[1])
+        self._q, self._ip, self._var_stat = None, int(counts[2]), math.nan
+        if q is not None:
+            self._set_fit(q, int(counts[2]))
         self._model.reset()
         var = self._variance()
         self._value = math.sqrt(var) if var >= 0.0 else math.nan

@@ -227,6 +227,10 @@ class ErrorModel:
         h[:, 1:, 2] = self.c[2:, :, 1]
         return h
 
+    def regressor_rows(self) -> tuple[FloatArray, FloatArray]:
+        """What :meth:`regressors` is made of (copies): ``Σ[:, 1, 1]`` and ``C[:, :, 1]``."""
+        return self.s[:, 1, 1].copy(), self.c[:, :, 1].copy()
+
     def innovation_scale(self) -> float:
         """``sqrt(S)`` of the next update (σv² = 1): ``e = z sqrt(S)``."""
         return math.sqrt(self.p[2] + 1.0)
@@ -276,6 +280,21 @@ class ErrorModel:
         return self.p[0]
 
 
+def regressors_of(rows: list[tuple[FloatArray, FloatArray]]) -> FloatArray:
+    """:meth:`ErrorModel.regressors` (m, poles, lags 0..L, terms) of updates given by their
+    :meth:`ErrorModel.regressor_rows`."""
+    s11 = np.stack([r[0] for r in rows])
+    c1 = np.stack([r[1] for r in rows])
+    h = np.empty((len(rows), _NP, LAGS + 1, 3))
+    h[:, :, 0, 0] = s11[:, 0, None]
+    h[:, :, 1:, 0] = c1[:, None, 0, :]
+    h[:, :, 0, 1] = s11[:, 1, None] + 1.0
+    h[:, :, 1:, 1] = c1[:, None, 1, :]
+    h[:, :, 0, 2] = s11[:, 2:]
+    h[:, :, 1:, 2] = c1[:, 2:, :]
+    return h
+
+
 def _sandwich(s: FloatArray, mt: FloatArray) -> FloatArray:
     """``M Σ Mᵀ`` for every symmetric ``Σ`` of ``s`` (n, 3, 3), ``mt = Mᵀ``: two 2-D
     products (``(Σ Mᵀ)ᵀ = M Σ``)."""
@@ -306,6 +325,40 @@ class AlsSums:
     def add(self, h: FloatArray, p: FloatArray) -> None:
         """One update's regressors ``h`` (poles, lags, 2) and lag products ``p``."""
         self.add_fixed(h.transpose(0, 2, 1) @ h, h, p)
+
+    def add_many(self, hist: list[float], es: list[float],
+                 hs: list[tuple[FloatArray, FloatArray] | None],
+                 stat_hth: FloatArray, stat_h: FloatArray) -> None:
+        """(N1) for consecutive complete updates at once, in closed form: innovations ``es``
+        (in time order) after the history ``hist`` (the last :data:`LAGS`, newest first),
+        each update's regressor rows (``Σ[:, 1, 1]`` and ``C[:, :, 1]`` per channel, as
+        :meth:`ErrorModel.regressor_rows` gives them) or None (the stationary ones, ``hᵀh``
+        = ``stat_hth``, ``h`` = ``stat_h``). Equal to :meth:`add` update by update to
+        rounding."""
+        n = len(es)
+        if n == 0:
+            return
+        be = 1.0 - self.alpha
+        ext = np.asarray(hist[::-1] + es, dtype=np.float64)
+        p = ext[LAGS:, None] * ext[np.arange(n)[:, None] + LAGS - np.arange(LAGS + 1)]
+        w = self.alpha * np.power(be, np.arange(n - 1, -1, -1, dtype=np.float64))
+        decay = be ** n
+        ev = [k for k, h in enumerate(hs) if h is not None]
+        if len(ev) < n:
+            ws = w.copy()
+            ws[ev] = 0.0
+            a = decay * self.a + float(ws.sum()) * stat_hth
+            b = decay * self.b + (ws @ p) @ stat_h
+        else:
+            a, b = decay * self.a, decay * self.b
+        if ev:
+            hh = regressors_of([h for h in hs if h is not None])
+            we = w[ev]
+            a = a + np.einsum("k,kpti,kptj->pij", we, hh, hh)
+            b = b + np.einsum("k,kt,kpti->pi", we, p[ev], hh)
+        self.a, self.b = a, b
+        self.ss = decay * self.ss + float(w @ np.einsum("kj,kj->k", p, p))
+        self.den = decay * self.den + float(w.sum())
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready sums."""
