@@ -192,7 +192,7 @@ class DriftStd:
     def _clear_pending(self) -> None:
         """No complete update waits for the sums (N1)."""
         self._pend_e: list[float] = []
-        self._pend_h: list[tuple[FloatArray, FloatArray] | None] = []
+        self._pend_h: list[FloatArray | None] = []
         self._pend_hist: list[float] = []
 
     def _flush(self) -> None:

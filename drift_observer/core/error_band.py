@@ -82,9 +82,16 @@ class ErrorModel:
         self.steady_p = (float(ss[0, 0]), float(ss[0, 1]), float(ss[1, 1]))
         self.f = np.array([[1.0, 0.0, 0.0], [1.0 - a, a, -(1.0 - a)], [0.0, 0.0, 1.0]])
         self.ft = np.ascontiguousarray(self.f.T)
-        self._frac, self._frac_a, self._frac_ft = 1.0, self.a, self.ft  # the last fraction
         self.stat_s, self.stat_c = self._stationary()
-        self.c = np.zeros((_NC, LAGS, 3))
+        self.stat_x: FloatArray = np.concatenate((self.stat_s, self.stat_c), axis=1)
+        self.x = self.stat_x.copy()
+        self._ft = np.array(self.ft)  # Fᵀ of a fraction of a period (advance)
+        self._gt = np.eye(3)  # Gᵀ of an update
+        # begin_step: Σ <- D_φ Σ D_φ, C <- C D_φ (one product), then the step's noise.
+        d = np.ones((_NC, 3))
+        d[:, 2] = _PHI_CH
+        self._d_phi = np.concatenate((d[:, :, None] * d[:, None, :],
+                                      np.repeat(d[:, None, :], LAGS, axis=1)), axis=1)
         self.hist: list[float] = []
         self.started = True
         self.snap()
@@ -108,24 +115,34 @@ class ErrorModel:
         """``Σ``, the cross covariances and ``P`` to the stationary state of the steady gain
         (:attr:`stationary`)."""
         self.p = list(self.steady_p)
-        self.s = self.stat_s.copy()
-        self.c[:] = self.stat_c
+        self.x = self.stat_x.copy()
         self.stationary = True
+
+    @property
+    def s(self) -> FloatArray:
+        """``Σ`` per channel (channels, 3, 3): a view of :attr:`x`."""
+        return self.x[:, :3, :]
+
+    @property
+    def c(self) -> FloatArray:
+        """The cross covariances ``E[ζ e_{i-j}]`` per channel (channels, L, 3), newest first
+        (rows of :attr:`x` after ``Σ``'s; valid for the last ``len(hist)``)."""
+        return self.x[:, 3:, :]
 
     def near_stationary(self, tol: float = 1e-9) -> bool:
         """Whether ``Σ`` is within ``tol`` (relative to each channel's largest entry) of the
         stationary state."""
         scale = np.abs(self.stat_s).max(axis=(1, 2), keepdims=True)
-        return bool(np.all(np.abs(self.s - self.stat_s) <= tol * scale))
+        return bool(np.all(np.abs(self.x[:, :3, :] - self.stat_s) <= tol * scale))
 
     def regressors_after_step(self) -> FloatArray:
         """The regressors of an update one whole step after the present state (the state is
         not changed)."""
-        keep = (self.s.copy(), self.c.copy(), list(self.p), self.hist, self.started)
+        keep = (self.x.copy(), list(self.p), self.hist, self.started)
         self.hist, self.started = [0.0], True
         self.predict()
         h = self.regressors()
-        self.s, self.c, self.p, self.hist, self.started = keep
+        self.x, self.p, self.hist, self.started = keep
         return h
 
     def _stationary(self) -> tuple[FloatArray, FloatArray]:
@@ -168,13 +185,10 @@ class ErrorModel:
     def begin_step(self) -> None:
         """The step's noise: ``ξ <- φ ξ + η``, ``θ <- θ + w``."""
         self.stationary = False
-        s = self.s
-        s[:, 2, :] *= _PHI_CH[:, None]
-        s[:, :, 2] *= _PHI_CH[:, None]
-        s[0, 0, 0] += 1.0
-        s[2:, 2, 2] += 1.0
-        if self.hist:
-            self.c[:, :, 2] *= _PHI_CH[:, None]
+        x = self.x
+        np.multiply(x, self._d_phi, out=x)
+        x[0, 0, 0] += 1.0
+        x[2:, 2, 2] += 1.0
 
     def advance(self, frac: float) -> None:
         """The lag over ``frac`` of a period (input held): ``Σ``, cross covariances, ``P``."""
@@ -182,16 +196,14 @@ class ErrorModel:
             return
         if frac == 1.0:
             a, ft = self.a, self.ft
-        elif frac == self._frac:
-            a, ft = self._frac_a, self._frac_ft
         else:
             a = self.a ** frac
-            ft = np.array([[1.0, 1.0 - a, 0.0], [0.0, a, 0.0], [0.0, -(1.0 - a), 1.0]])
-            self._frac, self._frac_a, self._frac_ft = frac, a, ft
-        self.s = _sandwich(self.s, ft)
-        if self.hist:
-            c = self.c
-            self.c = (c.reshape(-1, 3) @ ft).reshape(c.shape)
+            ft = self._ft
+            ft[0, 1], ft[1, 1], ft[2, 1] = 1.0 - a, a, -(1.0 - a)
+        # Σ <- F Σ Fᵀ, C <- C Fᵀ: every row times Fᵀ, then Σ's rows by F.
+        x = self.x @ ft
+        x[:, :3, :] = np.matmul(ft.T, x[:, :3, :])
+        self.x = x
         if not self.started:
             self.transient_step(frac)
         p11, p12, p22 = self.p
@@ -218,18 +230,14 @@ class ErrorModel:
     def regressors(self) -> FloatArray:
         """``h`` (poles, lags 0..L, terms ``q_θ, r, q_η``) of the next update; valid with L
         innovations behind."""
-        h = np.empty((_NP, LAGS + 1, 3))
-        h[:, 0, 0] = self.s[0, 1, 1]
-        h[:, 1:, 0] = self.c[0, :, 1]
-        h[:, 0, 1] = self.s[1, 1, 1] + 1.0
-        h[:, 1:, 1] = self.c[1, :, 1]
-        h[:, 0, 2] = self.s[2:, 1, 1]
-        h[:, 1:, 2] = self.c[2:, :, 1]
+        h: FloatArray = regressors_of([self.regressor_rows()])[0]
         return h
 
-    def regressor_rows(self) -> tuple[FloatArray, FloatArray]:
-        """What :meth:`regressors` is made of (copies): ``Σ[:, 1, 1]`` and ``C[:, :, 1]``."""
-        return self.s[:, 1, 1].copy(), self.c[:, :, 1].copy()
+    def regressor_rows(self) -> FloatArray:
+        """What :meth:`regressors` is made of (a copy): ``x[:, :, 1]`` (``Σ[:, :, 1]`` and
+        ``C[:, :, 1]`` per channel)."""
+        rows: FloatArray = self.x[:, :, 1].copy()
+        return rows
 
     def innovation_scale(self) -> float:
         """``sqrt(S)`` of the next update (σv² = 1): ``e = z sqrt(S)``."""
@@ -251,17 +259,20 @@ class ErrorModel:
         self.p = [p11 - p12 * k1, k1, k2]
         if not self.started:
             self.transient_step(0.0, k1, k2, True)
-        gt = np.array([[1.0, 0.0, 0.0], [-k1, 1.0 - k2, 0.0], [0.0, 0.0, 1.0]])
-        new_c = self.s[:, :, 1] @ gt
-        new_c[1, 0] -= k1
-        new_c[1, 1] -= k2
-        c = self.c
-        if self.hist:
-            c[:, 1:, :] = (c[:, :-1, :].reshape(-1, 3) @ gt).reshape(_NC, LAGS - 1, 3)
-        c[:, 0, :] = new_c
-        s = _sandwich(self.s, gt)
-        s[1, :2, :2] += np.array([[k1 * k1, k1 * k2], [k1 * k2, k2 * k2]])
-        self.s = s
+        gt = self._gt
+        gt[1, 0], gt[1, 1] = -k1, 1.0 - k2
+        x = self.x
+        x[:, 4:, :] = x[:, 3:-1, :]  # the cross covariances one innovation older
+        x = x @ gt  # every row times Gᵀ: C <- C Gᵀ, Σ <- Σ Gᵀ
+        x[:, 3, :] = x[:, 1, :]  # E[ζ⁺ e_i] = G Σ⁻ Hᵀ (- K r)
+        x[1, 3, 0] -= k1
+        x[1, 3, 1] -= k2
+        x[:, :3, :] = np.matmul(gt.T, x[:, :3, :])  # Σ <- G Σ Gᵀ (+ K Kᵀ r)
+        x[1, 0, 0] += k1 * k1
+        x[1, 0, 1] += k1 * k2
+        x[1, 1, 0] += k1 * k2
+        x[1, 1, 1] += k2 * k2
+        self.x = x
         self.hist.insert(0, e)
         del self.hist[LAGS:]
 
@@ -272,7 +283,7 @@ class ErrorModel:
     def variance(self, q: FloatArray, ip: int, stationary: bool = False) -> float:
         """var θ̂ after the step for ``q = (q_θ, r, q_η)`` at pole index ``ip``
         (``stationary``: of the stationary state)."""
-        s = self.stat_s if stationary else self.s
+        s = self.stat_s if stationary else self.x
         return float(q[0] * s[0, 0, 0] + q[1] * s[1, 0, 0] + q[2] * s[2 + ip, 0, 0])
 
     def p00(self) -> float:
@@ -280,11 +291,11 @@ class ErrorModel:
         return self.p[0]
 
 
-def regressors_of(rows: list[tuple[FloatArray, FloatArray]]) -> FloatArray:
+def regressors_of(rows: list[FloatArray]) -> FloatArray:
     """:meth:`ErrorModel.regressors` (m, poles, lags 0..L, terms) of updates given by their
     :meth:`ErrorModel.regressor_rows`."""
-    s11 = np.stack([r[0] for r in rows])
-    c1 = np.stack([r[1] for r in rows])
+    r = np.stack(rows)
+    s11, c1 = r[:, :, 1], r[:, :, 3:]
     h = np.empty((len(rows), _NP, LAGS + 1, 3))
     h[:, :, 0, 0] = s11[:, 0, None]
     h[:, :, 1:, 0] = c1[:, None, 0, :]
@@ -293,15 +304,6 @@ def regressors_of(rows: list[tuple[FloatArray, FloatArray]]) -> FloatArray:
     h[:, :, 0, 2] = s11[:, 2:]
     h[:, :, 1:, 2] = c1[:, 2:, :]
     return h
-
-
-def _sandwich(s: FloatArray, mt: FloatArray) -> FloatArray:
-    """``M Σ Mᵀ`` for every symmetric ``Σ`` of ``s`` (n, 3, 3), ``mt = Mᵀ``: two 2-D
-    products (``(Σ Mᵀ)ᵀ = M Σ``)."""
-    shape = s.shape
-    m = (s.reshape(-1, 3) @ mt).reshape(-1, 3, 3)
-    out: FloatArray = (m.transpose(0, 2, 1).reshape(-1, 3) @ mt).reshape(shape)
-    return out
 
 
 class AlsSums:
@@ -327,7 +329,7 @@ class AlsSums:
         self.add_fixed(h.transpose(0, 2, 1) @ h, h, p)
 
     def add_many(self, hist: list[float], es: list[float],
-                 hs: list[tuple[FloatArray, FloatArray] | None],
+                 hs: list[FloatArray | None],
                  stat_hth: FloatArray, stat_h: FloatArray) -> None:
         """(N1) for consecutive complete updates at once, in closed form: innovations ``es``
         (in time order) after the history ``hist`` (the last :data:`LAGS`, newest first),
