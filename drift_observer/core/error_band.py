@@ -354,10 +354,14 @@ class AlsSums:
         else:
             a, b = decay * self.a, decay * self.b
         if ev:
-            hh = regressors_of([h for h in hs if h is not None])
+            m = len(ev)
+            # (poles, updates x lags, terms): hᵀh and hᵀp summed over the updates at once.
+            hh = regressors_of([h for h in hs if h is not None]).transpose(1, 0, 2, 3).reshape(
+                _NP, m * (LAGS + 1), 3)
             we = w[ev]
-            a = a + np.einsum("k,kpti,kptj->pij", we, hh, hh)
-            b = b + np.einsum("k,kt,kpti->pi", we, p[ev], hh)
+            hw = hh * np.repeat(we, LAGS + 1)[None, :, None]
+            a = a + hw.transpose(0, 2, 1) @ hh
+            b = b + (we[:, None] * p[ev]).reshape(-1) @ hh
         self.a, self.b = a, b
         self.ss = decay * self.ss + float(w @ np.einsum("kj,kj->k", p, p))
         self.den = decay * self.den + float(w.sum())
@@ -462,8 +466,72 @@ def fit_many(a: FloatArray, b: FloatArray, ss: FloatArray, den: FloatArray, rho:
     return q, ip, ok | free
 
 
+def _tied_one(a00: float, a01: float, a11: float, b0: float, b1: float,
+              ss: float) -> tuple[float, float, float]:
+    """:func:`_tied` of one pole in plain floats: ``(r, q_η, residual)``, the residual inf
+    without a solution."""
+    res, r, e = math.inf, math.nan, 0.0
+    if a00 > 0.0:
+        r = b0 / a00
+        if r > 0.0:
+            res = ss - r * b0
+    det = a00 * a11 - a01 * a01
+    if det > 0.0:
+        r2 = (a11 * b0 - a01 * b1) / det
+        e2 = (a00 * b1 - a01 * b0) / det
+        if r2 > 0.0 and e2 >= 0.0:
+            res2 = ss - r2 * b0 - e2 * b1
+            if res2 < res:
+                res, r, e = res2, r2, e2
+    return r, e, res
+
+
+def _free_one(a: list[list[float]], b: list[float], ss: float, den: float,
+              alpha: float) -> tuple[float, float, float, float, float]:
+    """The free fit of one pole (:func:`fit_many`) in plain floats: ``(q_θ, r, q_η,
+    residual, standard error of q_θ)``, the residual inf without a solution."""
+    (a00, a01, a02), (a10, a11, a12), (a20, _, a22) = a
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if not det != 0.0:
+        return math.nan, math.nan, 0.0, math.inf, math.nan
+    i00, i01, i02 = c00 / det, c01 / det, c02 / det
+    i11 = (a00 * a22 - a02 * a02) / det
+    i12 = (a01 * a02 - a00 * a12) / det
+    i22 = (a00 * a11 - a01 * a01) / det
+    b0, b1, b2 = b
+    q0 = i00 * b0 + i01 * b1 + i02 * b2
+    q1 = i01 * b0 + i11 * b1 + i12 * b2
+    q2 = i02 * b0 + i12 * b1 + i22 * b2
+    dd = den * (LAGS + 1)
+    sig2 = max(ss - (q0 * b0 + q1 * b1 + q2 * b2), 0.0) / dd if dd > 0.0 else math.nan
+    se2 = sig2 * 0.5 * alpha * abs(i00)
+    qt = q0 if not q0 < 0.0 else 0.0
+    r, e, res = _tied_one(a11, a12, a22, b1 - a10 * qt, b2 - a20 * qt,
+                          ss - 2.0 * qt * b0 + qt * qt * a00)
+    return qt, r, e, res, math.sqrt(se2) if se2 >= 0.0 else math.nan
+
+
 def fit_terms(a: FloatArray, b: FloatArray, ss: float, den: float, rho: float,
               alpha: float) -> tuple[FloatArray | None, int]:
-    """:func:`fit_many` of one set of sums: ``(q, pole index)``, q None without a solution."""
-    q, ip, ok = fit_many(a[None], b[None], np.array([ss]), np.array([den]), rho, alpha)
-    return (q[0] if bool(ok[0]) else None), int(ip[0])
+    """:func:`fit_many` of one set of sums in plain floats (equal to it to rounding):
+    ``(q, pole index)``, q None without a solution."""
+    al, bl = a.tolist(), b.tolist()
+    best, ip, q = math.inf, 0, (math.nan, math.nan, 0.0)
+    best_f, jp, qf, se_f = math.inf, -1, (math.nan, math.nan, 0.0), math.nan
+    for k in range(_NP):
+        (a00, a01, a02), (_, a11, a12), (_, _, a22) = al[k]
+        b0, b1, b2 = bl[k]
+        r, e, res = _tied_one(rho * rho * a00 + rho * a01 + rho * a01 + a11,
+                              rho * a02 + a12, a22, rho * b0 + b1, b2, ss)
+        if res < best or k == 0:
+            best, ip, q = res, k, (rho * r, r, e)
+        ft, fr, fe, fres, fse = _free_one(al[k], bl[k], ss, den, alpha)
+        if fres < best_f:
+            best_f, jp, qf, se_f = fres, k, (ft, fr, fe), fse
+    ok = math.isfinite(best)
+    if jp >= 0 and abs(qf[0] - rho * qf[1]) > SIGNIFICANCE * se_f:
+        return np.array(qf), jp
+    return (np.array(q) if ok else None), ip
