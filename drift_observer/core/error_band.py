@@ -85,7 +85,8 @@ class ErrorModel:
         self.stat_s, self.stat_c = self._stationary()
         self.stat_x: FloatArray = np.concatenate((self.stat_s, self.stat_c), axis=1)
         self.x = self.stat_x.copy()
-        self._ft = np.array(self.ft)  # Fᵀ of a fraction of a period (advance)
+        self._m1 = self.f[1].copy()  # F's row 1 (advance), of a whole period
+        self._m = self.f[1].copy()  # and of a fraction
         self._gt = np.eye(3)  # Gᵀ of an update
         # begin_step: Σ <- D_φ Σ D_φ, C <- C D_φ (one product), then the step's noise.
         d = np.ones((_NC, 3))
@@ -195,15 +196,18 @@ class ErrorModel:
         if frac <= 0.0:
             return
         if frac == 1.0:
-            a, ft = self.a, self.ft
+            a, m = self.a, self._m1
         else:
             a = self.a ** frac
-            ft = self._ft
-            ft[0, 1], ft[1, 1], ft[2, 1] = 1.0 - a, a, -(1.0 - a)
-        # Σ <- F Σ Fᵀ, C <- C Fᵀ: every row times Fᵀ, then Σ's rows by F.
-        x = self.x @ ft
-        x[:, :3, :] = np.matmul(ft.T, x[:, :3, :])
-        self.x = x
+            m = self._m
+            m[0], m[1], m[2] = 1.0 - a, a, -(1.0 - a)
+        # Σ <- F Σ Fᵀ, C <- C Fᵀ: only column 1 of every row (times F's row 1, ``m``) and
+        # then row 1 of Σ change.
+        x = self.x
+        x2 = x.view()
+        x2.shape = (-1, 3)  # a view of x (raises rather than copy)
+        x2[:, 1] = np.dot(x2, m)
+        x[:, 1, :] = np.dot(m, x[:, :3, :])
         if not self.started:
             self.transient_step(frac)
         p11, p12, p22 = self.p
