@@ -143,6 +143,9 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=3600.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--bags", default=None, help="directory to keep the bags in (reused)")
+    ap.add_argument("--bag", action="append", default=[], metavar="LABEL=PATH",
+                    help="another bag to time (e.g. a real-trace bench's, trace_bench.write_bag)")
+    ap.add_argument("--no-synth", action="store_true", help="only the --bag bags")
     ap.add_argument("--worker", nargs=3, metavar=("CAPTURE", "MODE", "OUT"), default=None)
     ap.add_argument("--capture", nargs=2, metavar=("BAG", "OUT"), default=None)
     args = ap.parse_args()
@@ -157,9 +160,12 @@ def main() -> int:
         bags = Path(args.bags) if args.bags else Path(tmp)
         bags.mkdir(parents=True, exist_ok=True)
         rows = []
-        for k, (name, extra) in enumerate(BAGS.items()):
-            bag = bags / f"bench{k}-{args.duration:g}.mcap"
-            if not bag.exists():
+        todo: list[tuple[str, tuple[str, ...] | None, Path]] = [] if args.no_synth else [
+            (name, extra, bags / f"bench{k}-{args.duration:g}.mcap")
+            for k, (name, extra) in enumerate(BAGS.items())]
+        todo += [(b.split("=", 1)[0], None, Path(b.split("=", 1)[1])) for b in args.bag]
+        for k, (name, extra, bag) in enumerate(todo):
+            if extra is not None and not bag.exists():
                 subprocess.run([sys.executable, "-m", "drift_observer.cli", "synth",
                                 "--scenario", "soi-steps", "--duration", str(args.duration),
                                 *extra, str(bag)], check=True, capture_output=True,
@@ -179,14 +185,14 @@ def main() -> int:
             rows.append((name, best, vals))
         print(f"DriftStd per step, µs (fastest of {args.repeats} alternating runs, "
               f"{args.duration:g} s bags; before = {sides['before']})")
-        print(f"  {'bag':16}{'call':8}{'before':>9}{'after':>9}{'after/before':>14}"
+        print(f"  {'bag':22}{'call':8}{'before':>9}{'after':>9}{'after/before':>14}"
               f"{'rel diff vs before':>20}{'vs run (after)':>16}")
         for name, best, vals in rows:
             for mode in MODES:
                 b, a = best["before", mode], best["after", mode]
                 d = rel_diff(vals["after", mode], vals["before", mode])
                 dr = rel_diff(vals["after", mode], vals["after", "run"])
-                print(f"  {name:16}{mode:8}{b:9.2f}{a:9.2f}{a / b:14.2f}{d:20.1e}{dr:16.1e}")
+                print(f"  {name:22}{mode:8}{b:9.2f}{a:9.2f}{a / b:14.2f}{d:20.1e}{dr:16.1e}")
     return 0
 
 

@@ -74,6 +74,9 @@ __all__ = ["DEFAULT_WINDOW", "LAGS", "DriftStd", "StepEvent", "als_weights", "va
 DEFAULT_WINDOW = 1000
 # Complete updates waiting for the sums at most (memory; :meth:`DriftStd._flush`).
 _PENDING = 256
+# Updated steady steps in a row from which run() takes them vectorised (fewer: step by step,
+# which is cheaper there).
+_VECTOR_MIN = 512
 # The excess variance of a gap is dropped once below this share of the steady variance.
 _EXCESS_TINY = 1e-12
 
@@ -474,7 +477,7 @@ class DriftStd:
         the loop of :meth:`step` to rounding): the regressors are the stationary ones, so the
         sums (N1) follow in closed form between the fits."""
         m = theta.size
-        if m <= 16:
+        if m < _VECTOR_MIN:
             return self._run_steps(theta_before, theta)
         model = self._model
         self._flush()
