@@ -70,6 +70,8 @@ SIGNIFICANCE = 2.0
 #: at each pole of :data:`PHIS`.
 _PHI_CH = np.asarray((0.0, 0.0, *PHIS))
 _NC = _PHI_CH.size
+#: The channels of each pole's terms (q_θ, r, q_η).
+_POLE_CH = np.array([[0, 1, 2 + k] for k in range(_NP)])
 
 
 class ErrorModel:
@@ -358,14 +360,17 @@ class AlsSums:
         else:
             a, b = decay * self.a, decay * self.b
         if ev:
-            m = len(ev)
-            # (poles, updates x lags, terms): hᵀh and hᵀp summed over the updates at once.
-            hh = regressors_of([h for h in hs if h is not None]).transpose(1, 0, 2, 3).reshape(
-                _NP, m * (LAGS + 1), 3)
-            we = w[ev]
-            hw = hh * np.repeat(we, LAGS + 1)[None, :, None]
-            a = a + hw.transpose(0, 2, 1) @ hh
-            b = b + (we[:, None] * p[ev]).reshape(-1) @ hh
+            # Each update's regressor rows R (channels, lags) make every pole's hᵀh and hᵀp:
+            # the channels' weighted Gram matrix and R p, at the pole's three channels.
+            r = np.stack([h for h in hs if h is not None])
+            rr = np.concatenate((r[:, :, 1:2], r[:, :, 3:]), axis=2)
+            rr[:, 1, 0] += 1.0
+            rf = rr.transpose(1, 0, 2).reshape(_NC, -1)
+            we = np.repeat(w[ev], LAGS + 1)
+            gram = (rf * we) @ rf.T
+            g = rf @ (we * p[ev].reshape(-1))
+            a = a + gram[_POLE_CH[:, :, None], _POLE_CH[:, None, :]]
+            b = b + g[_POLE_CH]
         self.a, self.b = a, b
         self.ss = decay * self.ss + float(w @ np.einsum("kj,kj->k", p, p))
         self.den = decay * self.den + float(w.sum())
