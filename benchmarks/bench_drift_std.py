@@ -58,7 +58,7 @@ def capture(bag: str, out: str) -> None:
     def rec(self: DriftStd, theta_before: float, theta: Any, updated: Any,
             events: Any = None) -> Any:
         if not setup:
-            setup.append((self._a, self._rho, self.window))  # noqa: SLF001 (benchmark)
+            setup.append((self._a, self._rho, self.window))
         calls.append((float(theta_before), np.array(theta), np.array(updated),
                       None if events is None else list(events)))
         return real(self, theta_before, theta, updated, events)

@@ -387,10 +387,7 @@ class DriftStd:
             del hist[LAGS:]
         else:
             model.push(e)
-        if self._q is not None:
-            var = self._var_stat
-        else:
-            var = model.p[0] * (self._num_s / den)
+        var = self._var_stat if self._q is not None else model.p[0] * (self._num_s / den)
         self._value = v = math.sqrt(var) if var >= 0.0 else math.nan
         return v
 

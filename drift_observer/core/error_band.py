@@ -124,13 +124,15 @@ class ErrorModel:
     @property
     def s(self) -> FloatArray:
         """``Σ`` per channel (channels, 3, 3): a view of :attr:`x`."""
-        return self.x[:, :3, :]
+        s: FloatArray = self.x[:, :3, :]
+        return s
 
     @property
     def c(self) -> FloatArray:
         """The cross covariances ``E[ζ e_{i-j}]`` per channel (channels, L, 3), newest first
         (rows of :attr:`x` after ``Σ``'s; valid for the last ``len(hist)``)."""
-        return self.x[:, 3:, :]
+        c: FloatArray = self.x[:, 3:, :]
+        return c
 
     def near_stationary(self, tol: float = 1e-9) -> bool:
         """Whether ``Σ`` is within ``tol`` (relative to each channel's largest entry) of the
@@ -504,7 +506,7 @@ def _free_one(a: list[list[float]], b: list[float], ss: float, den: float,
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
     det = a00 * c00 + a01 * c01 + a02 * c02
-    if not det != 0.0:
+    if det == 0.0 or math.isnan(det):
         return math.nan, math.nan, 0.0, math.inf, math.nan
     i00, i01, i02 = c00 / det, c01 / det, c02 / det
     i11 = (a00 * a22 - a02 * a02) / det
