@@ -352,3 +352,43 @@ def test_bad_inputs_never_enter_the_state() -> None:
     d = ds.to_dict()
     assert all(math.isfinite(float(x)) for x in np.ravel(d["sums"]["a"]))
     assert DriftStd(0.9, 0.1, window=200).load_dict(d)
+
+
+def test_sums_at_once_and_the_one_fit_equal_the_step_by_step_ones() -> None:
+    """The normal equations (N1) of consecutive updates at once (``AlsSums.add_many``, what
+    DriftStd does at a fit) against ``add`` update by update, for stationary and event
+    updates mixed; the plain-float ``fit_terms`` against the batched ``fit_many``."""
+    from drift_observer.core.error_band import AlsSums, ErrorModel, fit_many, fit_terms
+
+    rng = np.random.default_rng(3)
+    model = ErrorModel(0.9, 0.3)
+    model.started = True
+    hist = rng.normal(0.0, 3.0, LAGS).tolist()
+    es = rng.normal(0.0, 3.0, 120).tolist()
+    at_once, one_by_one = AlsSums(200), AlsSums(200)
+    rows: list[np.ndarray | None] = []
+    ext = hist[::-1] + es
+    for k, e in enumerate(es):
+        p = np.array([e * ext[LAGS + k - j] for j in range(LAGS + 1)])
+        if k % 3 == 0:  # a stationary update
+            rows.append(None)
+            one_by_one.add_fixed(model.stat_hth, model.stat_h, p)
+        else:  # an event update a random fraction into the step
+            model.begin_step()
+            model.advance(float(rng.uniform(0.05, 0.95)))
+            rows.append(model.regressor_rows())
+            one_by_one.add(model.regressors(), p)
+            model.update(e)
+            model.advance(0.5)
+    at_once.add_many(hist, es, rows, model.stat_hth, model.stat_h)
+    for x, y in ((at_once.a, one_by_one.a), (at_once.b, one_by_one.b)):
+        assert np.max(np.abs(x - y)) <= 1e-12 * np.max(np.abs(y))
+    assert at_once.ss == pytest.approx(one_by_one.ss, rel=1e-12)
+    assert at_once.den == pytest.approx(one_by_one.den, rel=1e-12)
+    for rho in (0.3, 1e-3, 30.0):
+        s = one_by_one
+        q, ip = fit_terms(s.a, s.b, s.ss, s.den, rho, s.alpha)
+        qm, ipm, ok = fit_many(s.a[None], s.b[None], np.array([s.ss]), np.array([s.den]), rho,
+                               s.alpha)
+        assert bool(ok[0]) and q is not None and ip == int(ipm[0])
+        np.testing.assert_allclose(q, qm[0], rtol=1e-12, atol=0.0)
