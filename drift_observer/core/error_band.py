@@ -31,7 +31,9 @@ meet the lag products ``p_j = e_i e_{i-j}`` in exponentially weighted normal equ
 
     A_φ <- β A_φ + α hᵀh,   b_φ <- β b_φ + α hᵀp,   s <- β s + α pᵀp,   β = 1 - 1/N     (N1)
 
-and the fit is the non-negative least squares ``min_{q >= 0, φ} |p - h q|²`` over the window,
+(an update only keeps its innovation and regressor rows; the sums are brought up to date at
+once when they are read, :meth:`AlsSums.add_many`, equal to the recursion to rounding) and
+the fit is the non-negative least squares ``min_{q >= 0, φ} |p - h q|²`` over the window,
 solved exactly over the subsets of the three terms (the residual ``s - qᵀb`` at each subset's
 optimum). The variance of θ̂ after a step is then ``Σ_t q̂_t Σ_{φ̂,t}[0, 0]``: on the grid with
 the steady gain the stationary Lyapunov solution, after a gap or at a slow sensor the
