@@ -183,8 +183,9 @@ def main() -> int:
                         best[side, mode] = min(best[side, mode], r["s"] / r["n"] * 1e6)
             vals = {(s, m): np.load(Path(tmp) / f"{s}-{k}-{m}.npy") for s in sides for m in MODES}
             rows.append((name, best, vals))
-        print(f"DriftStd per step, µs (fastest of {args.repeats} alternating runs, "
-              f"{args.duration:g} s bags; before = {sides['before']})")
+        synth = "" if args.no_synth else f", synth bags of {args.duration:g} s"
+        print(f"DriftStd per step, µs (fastest of {args.repeats} alternating runs{synth}; "
+              f"before = {sides['before']})")
         print(f"  {'bag':22}{'call':8}{'before':>9}{'after':>9}{'after/before':>14}"
               f"{'rel diff vs before':>20}{'vs run (after)':>16}")
         for name, best, vals in rows:
