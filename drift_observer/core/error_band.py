@@ -31,7 +31,9 @@ meet the lag products ``p_j = e_i e_{i-j}`` in exponentially weighted normal equ
 
     A_φ <- β A_φ + α hᵀh,   b_φ <- β b_φ + α hᵀp,   s <- β s + α pᵀp,   β = 1 - 1/N     (N1)
 
-and the fit is the non-negative least squares ``min_{q >= 0, φ} |p - h q|²`` over the window,
+(an update only keeps its innovation and regressor rows; the sums are brought up to date at
+once when they are read, :meth:`AlsSums.add_many`, equal to the recursion to rounding) and
+the fit is the non-negative least squares ``min_{q >= 0, φ} |p - h q|²`` over the window,
 solved exactly over the subsets of the three terms (the residual ``s - qᵀb`` at each subset's
 optimum). The variance of θ̂ after a step is then ``Σ_t q̂_t Σ_{φ̂,t}[0, 0]``: on the grid with
 the steady gain the stationary Lyapunov solution, after a gap or at a slow sensor the
@@ -70,6 +72,8 @@ SIGNIFICANCE = 2.0
 #: at each pole of :data:`PHIS`.
 _PHI_CH = np.asarray((0.0, 0.0, *PHIS))
 _NC = _PHI_CH.size
+#: The channels of each pole's terms (q_θ, r, q_η).
+_POLE_CH = np.array([[0, 1, 2 + k] for k in range(_NP)])
 
 
 class ErrorModel:
@@ -82,9 +86,17 @@ class ErrorModel:
         self.steady_p = (float(ss[0, 0]), float(ss[0, 1]), float(ss[1, 1]))
         self.f = np.array([[1.0, 0.0, 0.0], [1.0 - a, a, -(1.0 - a)], [0.0, 0.0, 1.0]])
         self.ft = np.ascontiguousarray(self.f.T)
-        self._frac, self._frac_a, self._frac_ft = 1.0, self.a, self.ft  # the last fraction
         self.stat_s, self.stat_c = self._stationary()
-        self.c = np.zeros((_NC, LAGS, 3))
+        self.stat_x: FloatArray = np.concatenate((self.stat_s, self.stat_c), axis=1)
+        self.x = self.stat_x.copy()
+        self._m1 = self.f[1].copy()  # F's row 1 (advance), of a whole period
+        self._m = self.f[1].copy()  # and of a fraction
+        self._gt = np.eye(3)  # Gᵀ of an update
+        # begin_step: Σ <- D_φ Σ D_φ, C <- C D_φ (one product), then the step's noise.
+        d = np.ones((_NC, 3))
+        d[:, 2] = _PHI_CH
+        self._d_phi = np.concatenate((d[:, :, None] * d[:, None, :],
+                                      np.repeat(d[:, None, :], LAGS, axis=1)), axis=1)
         self.hist: list[float] = []
         self.started = True
         self.snap()
@@ -108,24 +120,36 @@ class ErrorModel:
         """``Σ``, the cross covariances and ``P`` to the stationary state of the steady gain
         (:attr:`stationary`)."""
         self.p = list(self.steady_p)
-        self.s = self.stat_s.copy()
-        self.c[:] = self.stat_c
+        self.x = self.stat_x.copy()
         self.stationary = True
+
+    @property
+    def s(self) -> FloatArray:
+        """``Σ`` per channel (channels, 3, 3): a view of :attr:`x`."""
+        s: FloatArray = self.x[:, :3, :]
+        return s
+
+    @property
+    def c(self) -> FloatArray:
+        """The cross covariances ``E[ζ e_{i-j}]`` per channel (channels, L, 3), newest first
+        (rows of :attr:`x` after ``Σ``'s; valid for the last ``len(hist)``)."""
+        c: FloatArray = self.x[:, 3:, :]
+        return c
 
     def near_stationary(self, tol: float = 1e-9) -> bool:
         """Whether ``Σ`` is within ``tol`` (relative to each channel's largest entry) of the
         stationary state."""
         scale = np.abs(self.stat_s).max(axis=(1, 2), keepdims=True)
-        return bool(np.all(np.abs(self.s - self.stat_s) <= tol * scale))
+        return bool(np.all(np.abs(self.x[:, :3, :] - self.stat_s) <= tol * scale))
 
     def regressors_after_step(self) -> FloatArray:
         """The regressors of an update one whole step after the present state (the state is
         not changed)."""
-        keep = (self.s.copy(), self.c.copy(), list(self.p), self.hist, self.started)
+        keep = (self.x.copy(), list(self.p), self.hist, self.started)
         self.hist, self.started = [0.0], True
         self.predict()
         h = self.regressors()
-        self.s, self.c, self.p, self.hist, self.started = keep
+        self.x, self.p, self.hist, self.started = keep
         return h
 
     def _stationary(self) -> tuple[FloatArray, FloatArray]:
@@ -168,30 +192,28 @@ class ErrorModel:
     def begin_step(self) -> None:
         """The step's noise: ``ξ <- φ ξ + η``, ``θ <- θ + w``."""
         self.stationary = False
-        s = self.s
-        s[:, 2, :] *= _PHI_CH[:, None]
-        s[:, :, 2] *= _PHI_CH[:, None]
-        s[0, 0, 0] += 1.0
-        s[2:, 2, 2] += 1.0
-        if self.hist:
-            self.c[:, :, 2] *= _PHI_CH[:, None]
+        x = self.x
+        np.multiply(x, self._d_phi, out=x)
+        x[0, 0, 0] += 1.0
+        x[2:, 2, 2] += 1.0
 
     def advance(self, frac: float) -> None:
         """The lag over ``frac`` of a period (input held): ``Σ``, cross covariances, ``P``."""
         if frac <= 0.0:
             return
         if frac == 1.0:
-            a, ft = self.a, self.ft
-        elif frac == self._frac:
-            a, ft = self._frac_a, self._frac_ft
+            a, m = self.a, self._m1
         else:
             a = self.a ** frac
-            ft = np.array([[1.0, 1.0 - a, 0.0], [0.0, a, 0.0], [0.0, -(1.0 - a), 1.0]])
-            self._frac, self._frac_a, self._frac_ft = frac, a, ft
-        self.s = _sandwich(self.s, ft)
-        if self.hist:
-            c = self.c
-            self.c = (c.reshape(-1, 3) @ ft).reshape(c.shape)
+            m = self._m
+            m[0], m[1], m[2] = 1.0 - a, a, -(1.0 - a)
+        # Σ <- F Σ Fᵀ, C <- C Fᵀ: only column 1 of every row (times F's row 1, ``m``) and
+        # then row 1 of Σ change.
+        x = self.x
+        x2 = x.view()
+        x2.shape = (-1, 3)  # a view of x (raises rather than copy)
+        x2[:, 1] = np.dot(x2, m)
+        x[:, 1, :] = np.dot(m, x[:, :3, :])
         if not self.started:
             self.transient_step(frac)
         p11, p12, p22 = self.p
@@ -218,14 +240,14 @@ class ErrorModel:
     def regressors(self) -> FloatArray:
         """``h`` (poles, lags 0..L, terms ``q_θ, r, q_η``) of the next update; valid with L
         innovations behind."""
-        h = np.empty((_NP, LAGS + 1, 3))
-        h[:, 0, 0] = self.s[0, 1, 1]
-        h[:, 1:, 0] = self.c[0, :, 1]
-        h[:, 0, 1] = self.s[1, 1, 1] + 1.0
-        h[:, 1:, 1] = self.c[1, :, 1]
-        h[:, 0, 2] = self.s[2:, 1, 1]
-        h[:, 1:, 2] = self.c[2:, :, 1]
+        h: FloatArray = regressors_of([self.regressor_rows()])[0]
         return h
+
+    def regressor_rows(self) -> FloatArray:
+        """What :meth:`regressors` is made of (a copy): ``x[:, :, 1]`` (``Σ[:, :, 1]`` and
+        ``C[:, :, 1]`` per channel)."""
+        rows: FloatArray = self.x[:, :, 1].copy()
+        return rows
 
     def innovation_scale(self) -> float:
         """``sqrt(S)`` of the next update (σv² = 1): ``e = z sqrt(S)``."""
@@ -247,17 +269,20 @@ class ErrorModel:
         self.p = [p11 - p12 * k1, k1, k2]
         if not self.started:
             self.transient_step(0.0, k1, k2, True)
-        gt = np.array([[1.0, 0.0, 0.0], [-k1, 1.0 - k2, 0.0], [0.0, 0.0, 1.0]])
-        new_c = self.s[:, :, 1] @ gt
-        new_c[1, 0] -= k1
-        new_c[1, 1] -= k2
-        c = self.c
-        if self.hist:
-            c[:, 1:, :] = (c[:, :-1, :].reshape(-1, 3) @ gt).reshape(_NC, LAGS - 1, 3)
-        c[:, 0, :] = new_c
-        s = _sandwich(self.s, gt)
-        s[1, :2, :2] += np.array([[k1 * k1, k1 * k2], [k1 * k2, k2 * k2]])
-        self.s = s
+        gt = self._gt
+        gt[1, 0], gt[1, 1] = -k1, 1.0 - k2
+        x = self.x
+        x[:, 4:, :] = x[:, 3:-1, :]  # the cross covariances one innovation older
+        x = x @ gt  # every row times Gᵀ: C <- C Gᵀ, Σ <- Σ Gᵀ
+        x[:, 3, :] = x[:, 1, :]  # E[ζ⁺ e_i] = G Σ⁻ Hᵀ (- K r)
+        x[1, 3, 0] -= k1
+        x[1, 3, 1] -= k2
+        x[:, :3, :] = np.matmul(gt.T, x[:, :3, :])  # Σ <- G Σ Gᵀ (+ K Kᵀ r)
+        x[1, 0, 0] += k1 * k1
+        x[1, 0, 1] += k1 * k2
+        x[1, 1, 0] += k1 * k2
+        x[1, 1, 1] += k2 * k2
+        self.x = x
         self.hist.insert(0, e)
         del self.hist[LAGS:]
 
@@ -268,7 +293,7 @@ class ErrorModel:
     def variance(self, q: FloatArray, ip: int, stationary: bool = False) -> float:
         """var θ̂ after the step for ``q = (q_θ, r, q_η)`` at pole index ``ip``
         (``stationary``: of the stationary state)."""
-        s = self.stat_s if stationary else self.s
+        s = self.stat_s if stationary else self.x
         return float(q[0] * s[0, 0, 0] + q[1] * s[1, 0, 0] + q[2] * s[2 + ip, 0, 0])
 
     def p00(self) -> float:
@@ -276,13 +301,19 @@ class ErrorModel:
         return self.p[0]
 
 
-def _sandwich(s: FloatArray, mt: FloatArray) -> FloatArray:
-    """``M Σ Mᵀ`` for every symmetric ``Σ`` of ``s`` (n, 3, 3), ``mt = Mᵀ``: two 2-D
-    products (``(Σ Mᵀ)ᵀ = M Σ``)."""
-    shape = s.shape
-    m = (s.reshape(-1, 3) @ mt).reshape(-1, 3, 3)
-    out: FloatArray = (m.transpose(0, 2, 1).reshape(-1, 3) @ mt).reshape(shape)
-    return out
+def regressors_of(rows: list[FloatArray]) -> FloatArray:
+    """:meth:`ErrorModel.regressors` (m, poles, lags 0..L, terms) of updates given by their
+    :meth:`ErrorModel.regressor_rows`."""
+    r = np.stack(rows)
+    s11, c1 = r[:, :, 1], r[:, :, 3:]
+    h = np.empty((len(rows), _NP, LAGS + 1, 3))
+    h[:, :, 0, 0] = s11[:, 0, None]
+    h[:, :, 1:, 0] = c1[:, None, 0, :]
+    h[:, :, 0, 1] = s11[:, 1, None] + 1.0
+    h[:, :, 1:, 1] = c1[:, None, 1, :]
+    h[:, :, 0, 2] = s11[:, 2:]
+    h[:, :, 1:, 2] = c1[:, 2:, :]
+    return h
 
 
 class AlsSums:
@@ -306,6 +337,47 @@ class AlsSums:
     def add(self, h: FloatArray, p: FloatArray) -> None:
         """One update's regressors ``h`` (poles, lags, 2) and lag products ``p``."""
         self.add_fixed(h.transpose(0, 2, 1) @ h, h, p)
+
+    def add_many(self, hist: list[float], es: list[float],
+                 hs: list[FloatArray | None],
+                 stat_hth: FloatArray, stat_h: FloatArray) -> None:
+        """(N1) for consecutive complete updates at once, in closed form: innovations ``es``
+        (in time order) after the history ``hist`` (the last :data:`LAGS`, newest first),
+        each update's regressor rows (``Σ[:, 1, 1]`` and ``C[:, :, 1]`` per channel, as
+        :meth:`ErrorModel.regressor_rows` gives them) or None (the stationary ones, ``hᵀh``
+        = ``stat_hth``, ``h`` = ``stat_h``). Equal to :meth:`add` update by update to
+        rounding."""
+        n = len(es)
+        if n == 0:
+            return
+        be = 1.0 - self.alpha
+        ext = np.asarray(hist[::-1] + es, dtype=np.float64)
+        p = ext[LAGS:, None] * ext[np.arange(n)[:, None] + LAGS - np.arange(LAGS + 1)]
+        w = self.alpha * np.power(be, np.arange(n - 1, -1, -1, dtype=np.float64))
+        decay = be ** n
+        ev = [k for k, h in enumerate(hs) if h is not None]
+        if len(ev) < n:
+            ws = w.copy()
+            ws[ev] = 0.0
+            a = decay * self.a + float(ws.sum()) * stat_hth
+            b = decay * self.b + (ws @ p) @ stat_h
+        else:
+            a, b = decay * self.a, decay * self.b
+        if ev:
+            # Each update's regressor rows R (channels, lags) make every pole's hᵀh and hᵀp:
+            # the channels' weighted Gram matrix and R p, at the pole's three channels.
+            r = np.stack([h for h in hs if h is not None])
+            rr = np.concatenate((r[:, :, 1:2], r[:, :, 3:]), axis=2)
+            rr[:, 1, 0] += 1.0
+            rf = rr.transpose(1, 0, 2).reshape(_NC, -1)
+            we = np.repeat(w[ev], LAGS + 1)
+            gram = (rf * we) @ rf.T
+            g = rf @ (we * p[ev].reshape(-1))
+            a = a + gram[_POLE_CH[:, :, None], _POLE_CH[:, None, :]]
+            b = b + g[_POLE_CH]
+        self.a, self.b = a, b
+        self.ss = decay * self.ss + float(w @ np.einsum("kj,kj->k", p, p))
+        self.den = decay * self.den + float(w.sum())
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready sums."""
@@ -407,8 +479,72 @@ def fit_many(a: FloatArray, b: FloatArray, ss: FloatArray, den: FloatArray, rho:
     return q, ip, ok | free
 
 
+def _tied_one(a00: float, a01: float, a11: float, b0: float, b1: float,
+              ss: float) -> tuple[float, float, float]:
+    """:func:`_tied` of one pole in plain floats: ``(r, q_η, residual)``, the residual inf
+    without a solution."""
+    res, r, e = math.inf, math.nan, 0.0
+    if a00 > 0.0:
+        r = b0 / a00
+        if r > 0.0:
+            res = ss - r * b0
+    det = a00 * a11 - a01 * a01
+    if det > 0.0:
+        r2 = (a11 * b0 - a01 * b1) / det
+        e2 = (a00 * b1 - a01 * b0) / det
+        if r2 > 0.0 and e2 >= 0.0:
+            res2 = ss - r2 * b0 - e2 * b1
+            if res2 < res:
+                res, r, e = res2, r2, e2
+    return r, e, res
+
+
+def _free_one(a: list[list[float]], b: list[float], ss: float, den: float,
+              alpha: float) -> tuple[float, float, float, float, float]:
+    """The free fit of one pole (:func:`fit_many`) in plain floats: ``(q_θ, r, q_η,
+    residual, standard error of q_θ)``, the residual inf without a solution."""
+    (a00, a01, a02), (a10, a11, a12), (a20, _, a22) = a
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if det == 0.0 or math.isnan(det):
+        return math.nan, math.nan, 0.0, math.inf, math.nan
+    i00, i01, i02 = c00 / det, c01 / det, c02 / det
+    i11 = (a00 * a22 - a02 * a02) / det
+    i12 = (a01 * a02 - a00 * a12) / det
+    i22 = (a00 * a11 - a01 * a01) / det
+    b0, b1, b2 = b
+    q0 = i00 * b0 + i01 * b1 + i02 * b2
+    q1 = i01 * b0 + i11 * b1 + i12 * b2
+    q2 = i02 * b0 + i12 * b1 + i22 * b2
+    dd = den * (LAGS + 1)
+    sig2 = max(ss - (q0 * b0 + q1 * b1 + q2 * b2), 0.0) / dd if dd > 0.0 else math.nan
+    se2 = sig2 * 0.5 * alpha * abs(i00)
+    qt = q0 if not q0 < 0.0 else 0.0
+    r, e, res = _tied_one(a11, a12, a22, b1 - a10 * qt, b2 - a20 * qt,
+                          ss - 2.0 * qt * b0 + qt * qt * a00)
+    return qt, r, e, res, math.sqrt(se2) if se2 >= 0.0 else math.nan
+
+
 def fit_terms(a: FloatArray, b: FloatArray, ss: float, den: float, rho: float,
               alpha: float) -> tuple[FloatArray | None, int]:
-    """:func:`fit_many` of one set of sums: ``(q, pole index)``, q None without a solution."""
-    q, ip, ok = fit_many(a[None], b[None], np.array([ss]), np.array([den]), rho, alpha)
-    return (q[0] if bool(ok[0]) else None), int(ip[0])
+    """:func:`fit_many` of one set of sums in plain floats (equal to it to rounding):
+    ``(q, pole index)``, q None without a solution."""
+    al, bl = a.tolist(), b.tolist()
+    best, ip, q = math.inf, 0, (math.nan, math.nan, 0.0)
+    best_f, jp, qf, se_f = math.inf, -1, (math.nan, math.nan, 0.0), math.nan
+    for k in range(_NP):
+        (a00, a01, a02), (_, a11, a12), (_, _, a22) = al[k]
+        b0, b1, b2 = bl[k]
+        r, e, res = _tied_one(rho * rho * a00 + rho * a01 + rho * a01 + a11,
+                              rho * a02 + a12, a22, rho * b0 + b1, b2, ss)
+        if res < best or k == 0:
+            best, ip, q = res, k, (rho * r, r, e)
+        ft, fr, fe, fres, fse = _free_one(al[k], bl[k], ss, den, alpha)
+        if fres < best_f:
+            best_f, jp, qf, se_f = fres, k, (ft, fr, fe), fse
+    ok = math.isfinite(best)
+    if jp >= 0 and abs(qf[0] - rho * qf[1]) > SIGNIFICANCE * se_f:
+        return np.array(qf), jp
+    return (np.array(q) if ok else None), ip
