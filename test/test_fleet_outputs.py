@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -283,3 +284,20 @@ def test_every_force_help_reads_the_same(command: str) -> None:
     force = next(a for a in parser._actions if "--force" in a.option_strings)
     text = " ".join(str(force.help).split())
     assert re.match(FORCE_HELP, text), text
+
+
+def test_a_name_that_is_not_utf8_is_written_as_text_and_resumed(
+        client: Any, tmp_path: Path) -> None:
+    """A recording's file name in Latin-1 bytes (an old bench PC's share): summary.csv holds
+    it as UTF-8 text (the byte as \\xfc), and --resume finds its row done."""
+    root = tmp_path / "benches"
+    name = os.fsdecode(b"m\xfcller.mcap")
+    synth(root / "b" / "m.mcap", scenario="op-map", duration=40.0, seed=61,
+          start=1_700_000_000.0).rename(root / "b" / name)
+    out = tmp_path / "out"
+    assert run_fleet([root], out, FleetOptions(), client=client).ok == 1
+    rows = read_summary(out / "summary.csv")
+    assert [r["recording"] for r in rows] == ["b/m\\xfcller.mcap"]
+    s = run_fleet([root], out, FleetOptions(resume=True), client=client)
+    assert s.complete and s.rerun == 0 and s.ok == 1
+    assert len(read_summary(out / "summary.csv")) == 1
