@@ -11,6 +11,7 @@ benches).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -44,8 +45,12 @@ class NodeCovariance:
         self._map = drift_map
         self._cov: FloatArray = np.zeros((0, 0))
         self._nodes: Int64Array = np.empty(0, dtype=np.int64)
+        self._pos: Int64Array = np.zeros(drift_map.size, dtype=np.int64)  # node -> row of P
         self._steps = 0
         self._links: dict[int, tuple[Int64Array, FloatArray]] = {}
+        # The table's values array P's nodes were read from, None: read them again (a node
+        # was started, or the table's nodes replaced: DriftMap.reset/load_state make a new one).
+        self._values: FloatArray | None = None
 
     def age(self, steps: int) -> None:
         """``steps`` more filter steps of the random walk before the next update."""
@@ -55,59 +60,84 @@ class NodeCovariance:
         """``node`` was just started at ``hᵀ θ_corners`` (the weights ``h`` sum to 1)."""
         self._links[node] = (corners, h)
 
+    def nodes_started(self) -> None:
+        """Nodes of the table were started (:meth:`DriftMap.start_nodes`) since the last
+        update: the next one reads the learned nodes again."""
+        self._values = None
+
     def forget(self) -> None:
         """The table's nodes were replaced (reset, restore): start again from its variances."""
         self._cov = np.zeros((0, 0))
         self._nodes = np.empty(0, dtype=np.int64)
         self._steps = 0
         self._links = {}
+        self._values = None
 
-    def update(self, act: Int64Array, gv: FloatArray, ey: FloatArray,
+    def update(self, act: Int64Array, gv: FloatArray, e: FloatArray,
                count_weight: float) -> bool:
         r"""(B1)-(B3) of a block: rows ``gv`` (``ny x |A|``) on the active nodes ``act``,
-        ``ey = y - z`` (the innovations before the nodes' part), written into the table
-        (every learned node moves; counts of the rows >= ``count_weight`` added). False,
-        and nothing changed but ``P`` forgotten, if the solution is not finite::
+        ``e = y - z - G θ_A`` (the innovations), written into the table (every learned node
+        moves; counts of the rows >= ``count_weight`` added). False, and nothing changed but
+        ``P`` forgotten, if the solution is not finite::
 
             M = r I + Gᵀ G P_AA,  θ_L <- θ_L + P_LA M⁻¹ Gᵀ e,  P <- P - P_LA M⁻¹ Gᵀ G P_AL
         """
         m = self._map
         nodes, cov = self._aged()
-        at = np.searchsorted(nodes, act)
-        e = ey - gv @ m.flat_values[act]
-        rhs = np.empty((act.size, nodes.size + 1))
+        at = act if nodes.size == m.size else self._pos[act]
+        na = act.size
+        rhs = np.empty((na, nodes.size + 1))
         pa = cov[at]  # P_AL
-        np.matmul(gv.T @ gv, pa, out=rhs[:, 1:])  # Gᵀ G P_AL
-        rhs[:, 0] = gv.T @ e
-        mm = rhs[:, 1:][:, at]  # Gᵀ G P_AA
-        mm.flat[:: act.size + 1] += m.settings.measurement_var  # M                     (B1)
-        with np.errstate(all="ignore"):
-            try:
-                x = np.linalg.solve(mm, rhs)
-            except np.linalg.LinAlgError:
-                self.forget()
-                return False
-            delta = x[:, 0] @ pa  # P_LA M⁻¹ Gᵀ e                                        (B2)
-            cov -= pa.T @ x[:, 1:]  # P - P_LA M⁻¹ Gᵀ G P_AL                              (B3)
-        pnew = cov.diagonal().copy()
+        gt = gv.T
+        np.matmul(gt @ gv, pa, out=rhs[:, 1:])  # Gᵀ G P_AL
+        np.matmul(gt, e, out=rhs[:, 0])
+        mm = rhs[:, at + 1]  # Gᵀ G P_AA
+        mm.flat[:: na + 1] += m.settings.measurement_var  # M                           (B1)
+        _lu, _piv, x, info = _dgesv()(mm, rhs, overwrite_a=1)
+        if info:
+            self.forget()
+            return False
+        delta = x[:, 0] @ pa  # P_LA M⁻¹ Gᵀ e                                            (B2)
+        cov -= pa.T @ x[:, 1:]  # P - P_LA M⁻¹ Gᵀ G P_AL                                  (B3)
+        pnew = cov.diagonal()
         if not math.isfinite(float(np.add.reduce(delta)) + float(np.add.reduce(pnew))):
             self.forget()
             return False
-        counts = np.zeros(nodes.size, dtype=np.int64)
-        counts[at] = (gv >= count_weight).sum(axis=0)  # (count_nonzero(axis=) is slow)
-        m.apply_update(nodes, delta, None, pnew, counts)
+        # (count_nonzero(axis=) is slow)
+        m.apply_update(nodes, delta, None, pnew, (gv >= count_weight).sum(axis=0), act)
         cov += cov.T  # kept symmetric against rounding
         cov *= 0.5
-        self._cov = cov
         return True
 
     def _aged(self) -> tuple[Int64Array, FloatArray]:
         """The learned nodes and their ``P`` aged by the steps since the last update (eq. P)."""
         m = self._map
         st = m.settings
-        nodes = np.flatnonzero(~np.isnan(m.flat_values))
         steps = self._steps
         self._steps = 0
+        val = m.flat_values
+        if val is self._values:  # the same learned nodes
+            nodes, cov = self._nodes, self._cov
+            if steps:
+                q = steps * st.process_var
+                cov.flat[:: nodes.size + 1] += q
+                cov += q  # q_c 11ᵀ, q_c = q_w
+        else:
+            nodes, cov = self._read_nodes(steps)
+        d = cov.diagonal()
+        if d.size and d.max() > st.max_var:
+            over = d > st.max_var
+            sc = np.where(over, np.sqrt(st.max_var / np.where(over, d, 1.0)), 1.0)
+            cov *= np.multiply.outer(sc, sc)
+        return nodes, cov
+
+    def _read_nodes(self, steps: int) -> tuple[Int64Array, FloatArray]:
+        """The table's learned nodes, and ``P`` over them aged by ``steps`` (eq. P): what the
+        carried ``P`` knows, the new nodes from the table (or their links)."""
+        m = self._map
+        st = m.settings
+        val = m.flat_values
+        nodes = np.flatnonzero(~np.isnan(val))
         old = self._nodes
         if old.size == nodes.size and (old.size == 0 or bool(np.array_equal(old, nodes))):
             cov = self._cov
@@ -124,12 +154,8 @@ class NodeCovariance:
             self._links = {}
         if steps:
             cov += steps * st.process_var  # q_c 11ᵀ, q_c = q_w
-        d = cov.diagonal()
-        over = d > st.max_var
-        if over.any():
-            sc = np.where(over, np.sqrt(st.max_var / np.where(over, d, 1.0)), 1.0)
-            cov *= np.multiply.outer(sc, sc)
-        self._nodes = nodes
+        self._nodes, self._cov, self._values = nodes, cov, val
+        self._pos[nodes] = np.arange(nodes.size)
         return nodes, cov
 
     def _link_started(self, nodes: Int64Array, keep: npt.NDArray[np.bool_],
@@ -144,3 +170,10 @@ class NodeCovariance:
             cov[ni] = row
             cov[:, ni] = row
             cov[ni, ni] = float(h @ row[ci]) + self._map.settings.initial_var
+
+
+def _dgesv() -> Any:
+    """LAPACK's general solver (scipy; imported at the first update, not at start-up)."""
+    from scipy.linalg import lapack
+
+    return lapack.dgesv

@@ -163,6 +163,8 @@ class MapLearner:
                 or not 1 <= block_steps <= 100_000:
             raise ValueError(f"block_steps must be an integer in [1, 100000], got {block_steps!r}")
         self._block = int(block_steps)
+        # Flat offsets of a block's rows in _lagged's input (N M + 2 columns).
+        self._cells: Int64Array = np.arange(self._block)[:, None] * (drift_map.size + 2)
         self._cov = NodeCovariance(drift_map)  # the learned nodes' P (eqs. P, B1-B4)
         self.learning = bool(learning)
         self._a = 0.0
@@ -171,9 +173,11 @@ class MapLearner:
         self._retune(a, delay_steps)
         self._blocks = BlockQueue(self._block)
         self._started = False
-        self._z = 0.0
-        self._g: FloatArray = np.zeros(drift_map.size)
-        self._zo = 0.0  # the observer-like predictor of eq. (C)
+        # The carried prediction (M2): the lag-filtered rows g over every node, then the known
+        # part z and the observer-like predictor z_o of eq. (C) (one array: a block's last row).
+        self._state: FloatArray = np.zeros(drift_map.size + 2)
+        # Every node learned: no corner needs masking (False: not known).
+        self._all_learned = not bool(np.isnan(drift_map.flat_values).any())
         self._ca = self._cb = self._cc = self._cn = 0.0  # the sums of eq. (C)
         self._lam = self._start_weight()  # λ of eq. (E)
         self._combine_seen = 0  # sensor samples since the observer (re)started
@@ -440,13 +444,14 @@ class MapLearner:
             xo = xo[k0:]
             n -= k0
             ny -= 1
-        mapped, wm = self._mapped_weights(th, idx, w, n)
-        act, lagged = self._lagged(th, u, idx, mapped, wm, xo, n)
-        ly = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
-        yv = y[have_y] if ny < n else y
-        pred_y = self._learn_rows(act, ly, yv, ny, n)
-        self._carry(act, lagged[-1], n)
-        self._combine(ny, yv, pred_y, ly[:, act.size + 1])
+        wm = self._mapped_weights(th, idx, w, n)
+        with np.errstate(all="ignore"):
+            act, lagged = self._lagged(th, u, idx, wm, xo, n)
+            rows = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
+            yv = y[have_y] if ny < n else y
+            pred_y = self._learn_rows(act, rows, yv, ny)
+            self._combine(ny, yv, pred_y, rows[:, -1])
+            self._carry(lagged[n - 1])
 
     def _start_prediction(self, y: FloatArray, have_y: npt.NDArray[np.bool_]) -> int | None:
         """Start the carried prediction at the block's first sensor sample (``z`` = it,
@@ -456,30 +461,33 @@ class MapLearner:
             return None
         k0 = int(first[0])
         self._started = True
-        self._z = self._zo = float(y[k0])
-        self._g = np.zeros(self._map.size)
+        self._state = np.zeros(self._map.size + 2)
+        self._state[-2:] = y[k0]
         return k0 + 1
 
     def _mapped_weights(
         self, th: FloatArray, idx: Int64Array, w: FloatArray, n: int,
-    ) -> tuple[npt.NDArray[np.bool_], FloatArray]:
+    ) -> FloatArray:
         """Age the map by the block's ``n`` steps (P), start the never-learned nodes the block
-        needs (prior mean θ̂ of its first step) when learning; the corners the map can say
-        (weight > 0, learned) and their weights (0 elsewhere)."""
+        needs (prior mean θ̂ of its first step) when learning; the weights of the corners the
+        map can say (0 where a corner was never learned)."""
         m = self._map
-        val = m.flat_values
-        unlearned = np.isnan(val[idx])
-        some_unlearned = bool(unlearned.any())
         if self.learning:
             m.age(n)  # ageing (P) of the block's steps, lazily
             self._cov.age(n)
-            if some_unlearned:
-                need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
-                if need.any():
-                    self._start_nodes(th, idx, w, need, unlearned)
-                    unlearned = np.isnan(val[idx])
-        mapped = (w > 0.0) & ~unlearned if some_unlearned else w > 0.0
-        return mapped, np.where(mapped, w, 0.0)
+        if self._all_learned:
+            return w
+        val = m.flat_values
+        unlearned = np.isnan(val[idx])
+        if not unlearned.any():
+            return w
+        if self.learning:
+            need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
+            if need.any():
+                self._start_nodes(th, idx, w, need, unlearned)
+                self._all_learned = not bool(np.isnan(val).any())
+                unlearned = np.isnan(val[idx])
+        return np.where(unlearned, 0.0, w)  # the weights are >= 0
 
     def _start_nodes(self, th: FloatArray, idx: Int64Array, w: FloatArray,
                      need: npt.NDArray[np.bool_], unlearned: npt.NDArray[np.bool_]) -> None:
@@ -497,67 +505,59 @@ class MapLearner:
                 self._cov.link(node, corners, h)
             else:
                 m.start_nodes(np.array([node]), float(th[row]))
+        self._cov.nodes_started()
 
     def _lagged(
-        self, th: FloatArray, u: FloatArray, idx: Int64Array, mapped: npt.NDArray[np.bool_],
-        wm: FloatArray, xo: FloatArray, n: int,
+        self, th: FloatArray, u: FloatArray, idx: Int64Array, wm: FloatArray, xo: FloatArray,
+        n: int,
     ) -> tuple[Int64Array, FloatArray]:
-        """Eq. (M2) over the block: the active nodes ``A`` and, per step, the lag-filtered
-        rows ``g`` over ``A`` (``|A|`` columns), the known part ``z`` and, eq. (C), the same
-        lag fed with the causal m + θ̂ of the time the sensor shows (the last two columns)."""
-        # Known input: θ̂ for the share the map lacks.
-        x = u + (1.0 - np.add.reduce(wm, axis=1)) * th
-        g = self._g
-        mask = g != 0.0
-        mi = idx[mapped]
-        mask[mi] = True
-        act = np.flatnonzero(mask)
-        na = act.size
-        h = np.zeros((n, na + 2))
-        if na:
-            h[np.nonzero(mapped)[0], np.searchsorted(act, mi)] = wm[mapped]
-        h[:, na] = x
-        h[:, na + 1] = xo
-        start = np.empty(na + 2)
-        start[:na] = g[act]
-        start[na] = self._z
-        start[na + 1] = self._zo
-        lagged: FloatArray = np.multiply.outer(self._pow[:n], start) + self._tri[:n, :n] @ h
+        """Eq. (M2) over the block: per step, the lag-filtered rows ``g`` over every node
+        (``N M`` columns, 0 off the nodes weighed), the known part ``z`` and, eq. (C), the same
+        lag fed with the causal m + θ̂ of the time the sensor shows (the last two columns);
+        and the active nodes ``A`` (``g`` > 0 at some step of the block)."""
+        size = self._map.size
+        h = np.zeros((n, size + 2))
+        h.flat[self._cells[:n] + idx] = wm  # the four corners of a step are distinct nodes
+        h[:, size] = u + (1.0 - np.add.reduce(wm, axis=1)) * th  # θ̂ for the share the map lacks
+        h[:, size + 1] = xo
+        st = self._state
+        lagged: FloatArray = np.multiply.outer(self._pow[:n], st)
+        lagged += self._tri[:n, :n] @ h
+        # Every term is >= 0: a node is active where its column of h or its carried g is > 0.
+        act = np.flatnonzero(np.add.reduce(h[:, :size], axis=0) + st[:size])
         return act, lagged
 
-    def _learn_rows(self, act: Int64Array, ly: FloatArray, yv: FloatArray, ny: int,
-                    n: int) -> FloatArray:
+    def _learn_rows(self, act: Int64Array, rows: FloatArray, yv: FloatArray,
+                    ny: int) -> FloatArray:
         """The map's prediction of the block's ``ny`` sensor samples ``yv`` (before its
-        update; rows ``ly`` of :meth:`_lagged`), then the update (B1)-(B4) if learning."""
-        na = act.size
-        zz_y: FloatArray = ly[:, na]
-        if not na:
+        update; ``rows`` of :meth:`_lagged`), then the update (B1)-(B4) over every learned
+        node with their full covariance if learning."""
+        zz_y: FloatArray = rows[:, -2]
+        if not act.size:
             if not self.learning:
                 self.frozen_steps += ny
             return zz_y
-        gv = ly[:, :na]
-        pred_y: FloatArray = zz_y + gv @ self._map.flat_values[act]
+        gv = rows[:, act]
+        part = gv @ self._map.flat_values[act]
         if ny and self.learning:
-            self._update(act, gv, yv - zz_y, ny, n)
+            if self._cov.update(act, gv, (yv - zz_y) - part, _COUNT_WEIGHT):
+                self.learned_steps += ny
+            else:
+                self.numeric_skips += 1
         elif ny:
             self.frozen_steps += ny
+        pred_y: FloatArray = zz_y + part
         return pred_y
 
-    def _carry(self, act: Int64Array, last: FloatArray, n: int) -> None:
-        """Carry the lag-filtered rows and the known parts to the next block (``last``: the
-        block's last row of :meth:`_lagged`); tiny weights fold into the known part."""
-        na = act.size
-        g_end = self._g * self._pow[n - 1]
-        if na:
-            g_end[act] = last[:na]
-        z_end = float(last[na])
-        tiny = (g_end != 0.0) & (g_end < _G_TINY)
-        if tiny.any():
-            z_end += float(g_end[tiny] @ self._map.flat_values[tiny])
-            g_end[tiny] = 0.0
-        self._z = z_end
-        self._g = g_end
-        self._zo = float(last[na + 1])
+    def _carry(self, last: FloatArray) -> None:
+        """Carry the block's last row of :meth:`_lagged` (the lag-filtered rows and the known
+        parts) to the next block; tiny weights fold into the known part."""
+        g = last[:-2]
+        if g[g < _G_TINY].any():
+            tiny = (g != 0.0) & (g < _G_TINY)
+            last[-2] = float(last[-2]) + float(g[tiny] @ self._map.flat_values[tiny])
+            g[tiny] = 0.0
+        self._state = last
 
     def _combine(self, ny: int, yv: FloatArray, pred_y: FloatArray, zo_y: FloatArray) -> None:
         """Eq. (C): λ from the block's sensor samples ``yv``, the map's prediction ``pred_y``
@@ -565,33 +565,28 @@ class MapLearner:
         :data:`COMBINE_CONFIDENCE` of its standard errors (from the blocks' sums)."""
         self._combine_seen += ny
         if ny and self._combine_seen > self._combine_warmup:
-            e_obs = yv - zo_y
-            diff = pred_y - zo_y  # = e_obs - e_map: the sensor noise cancels
+            ed = np.empty((2, ny))
+            np.subtract(yv, zo_y, out=ed[0])  # e_o
+            np.subtract(pred_y, zo_y, out=ed[1])  # δ = e_o - e_map: the sensor noise cancels
+            (ee, ea), (_, eb) = (ed @ ed.T).tolist()
             beta = (1.0 - 1.0 / COMBINE_WINDOW) ** ny
-            with np.errstate(over="ignore", invalid="ignore"):
-                sums = (beta * self._ca + float(e_obs @ diff), beta * self._cb + float(diff @ diff),
-                        beta * self._cc + float(e_obs @ e_obs), beta * self._cn + ny)
+            sums = (beta * self._ca + ea, beta * self._cb + eb, beta * self._cc + ee,
+                    beta * self._cn + ny)
             if all(math.isfinite(x) for x in sums):
                 self._ca, self._cb, self._cc, self._cn = sums
                 self._lam = _shrunk_weight(*sums)
 
-    def _update(self, act: Int64Array, gv: FloatArray, ey: FloatArray, ny: int, n: int) -> None:
-        """(B1)-(B4) over every learned node with their full covariance: rows ``gv`` on the
-        active nodes ``act``, ``ey = y - z``, ``n`` steps in the block (class docstring)."""
-        if self._cov.update(act, gv, ey, _COUNT_WEIGHT):
-            self.learned_steps += ny
-        else:
-            self.numeric_skips += 1
-
     def reset(self) -> None:
         """Empty the map (every node never learned); the carried prediction's map part moves
         to its known part. The counters are kept: they describe the steps, not the map."""
-        g = self._g
+        st = self._state
+        g = st[:-2]
         if self._started and g.any():
             val = self._map.flat_values
             fin = g != 0.0
-            self._z += float(g[fin] @ val[fin])
-        self._g = np.zeros(self._map.size)
+            st[-2] += float(g[fin] @ val[fin])
+        g[:] = 0.0
+        self._all_learned = False
         self._ca = self._cb = self._cc = self._cn = 0.0
         self._map.reset()
         self._lam = 0.0  # an empty map: no share until the sensor shows it (eq. C)
@@ -604,8 +599,7 @@ class MapLearner:
         self._ring.clear()
         self._blocks.clear()
         self._started = False
-        self._z = 0.0
-        self._g = np.zeros(self._map.size)
+        self._state = np.zeros(self._map.size + 2)
 
     # ----------------------------------------------------------------- checkpoints
 
@@ -642,6 +636,7 @@ class MapLearner:
             new[str(name)] = int(v)
         self._map.load_state(d["map"])  # validates fully before changing anything
         self._cov.forget()
+        self._all_learned = not bool(np.isnan(self._map.flat_values).any())
         for name, v in new.items():
             setattr(self, name, v)
         if not self._cb > 0.0:  # no evidence for λ yet: a restored map is used at once

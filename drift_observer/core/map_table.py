@@ -449,11 +449,12 @@ class DriftMap:
         self._t[nodes] = self._now
 
     def apply_update(self, nodes: Int64Array, delta: FloatArray, common: float | None,
-                     variances: FloatArray, counts: Int64Array) -> None:
+                     variances: FloatArray, counts: Int64Array,
+                     count_nodes: Int64Array | None = None) -> None:
         """A measurement update: ``common`` (if not None) added to every learned node, then
         ``delta`` to ``nodes``; every value kept within ``±value_limit``; the posterior
         ``variances`` of ``nodes`` (kept within ``[VAR_MIN, max_var]``) as of now, and
-        ``counts`` added to their counts."""
+        ``counts`` added to the counts of ``count_nodes`` (default ``nodes``)."""
         val = self._val
         lim = self.value_limit
         if common is not None:
@@ -462,7 +463,7 @@ class DriftMap:
         np.minimum(np.maximum(val, -lim, out=val), lim, out=val)
         self._var[nodes] = np.minimum(np.maximum(variances, VAR_MIN), self._settings.max_var)
         self._t[nodes] = self._now
-        self._cnt[nodes] += counts
+        self._cnt[nodes if count_nodes is None else count_nodes] += counts
 
     # ----------------------------------------------------------------- (de)serialisation
 
