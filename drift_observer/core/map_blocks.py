@@ -25,7 +25,7 @@ __all__ = ["BlockQueue", "Corners", "DelayRing"]
 Corners = tuple[list[int], list[float]]
 
 #: dtypes of the columns of a block: θ̂, u, y, corner indices (n, 4), weights (n, 4), has y,
-#: x_o (the learner's ``_learn_block`` arguments).
+#: the known inputs (n, 2) (the learner's ``_learn_block`` arguments).
 _DTYPES = (np.float64, np.float64, np.float64, np.int64, np.float64, np.bool_, np.float64)
 
 

@@ -45,12 +45,15 @@ class NodeCovariance:
         self._map = drift_map
         self._cov: FloatArray = np.zeros((0, 0))
         self._nodes: Int64Array = np.empty(0, dtype=np.int64)
-        self._pos: Int64Array = np.zeros(drift_map.size, dtype=np.int64)  # node -> row of P
         self._steps = 0
         self._links: dict[int, tuple[Int64Array, FloatArray]] = {}
         # The table's values array P's nodes were read from, None: read them again (a node
         # was started, or the table's nodes replaced: DriftMap.reset/load_state make a new one).
         self._values: FloatArray | None = None
+        self._eye_key: tuple[int, float] = (-1, 0.0)
+        self._eye_r: FloatArray = np.zeros((0, 0))
+        self._walk_key: tuple[int, float] = (-1, 0.0)
+        self._walk_q: FloatArray = np.zeros((0, 0))
 
     def age(self, steps: int) -> None:
         """``steps`` more filter steps of the random walk before the next update."""
@@ -73,41 +76,54 @@ class NodeCovariance:
         self._links = {}
         self._values = None
 
-    def update(self, act: Int64Array, gv: FloatArray, e: FloatArray,
-               count_weight: float) -> bool:
-        r"""(B1)-(B3) of a block: rows ``gv`` (``ny x |A|``) on the active nodes ``act``,
-        ``e = y - z - G θ_A`` (the innovations), written into the table (every learned node
-        moves; counts of the rows >= ``count_weight`` added). False, and nothing changed but
-        ``P`` forgotten, if the solution is not finite::
+    def update(self, gtg: FloatArray, gte: FloatArray, counts: Int64Array) -> bool:
+        r"""(B1)-(B3) of a block over the learned nodes ``L`` (in node order): ``gtg`` =
+        ``Gᵀ G`` and ``gte`` = ``Gᵀ e`` of its rows ``G`` (0 off the active nodes ``A``) and
+        innovations ``e = y - z - G θ``, written into the table (every learned node moves;
+        ``counts`` added). False, and nothing changed but ``P`` forgotten, if the solution is
+        not finite::
 
-            M = r I + Gᵀ G P_AA,  θ_L <- θ_L + P_LA M⁻¹ Gᵀ e,  P <- P - P_LA M⁻¹ Gᵀ G P_AL
+            M = r I + Gᵀ G P,  θ_L <- θ_L + P M⁻¹ Gᵀ e,  P <- P - P M⁻¹ Gᵀ G P = r P M⁻¹
+
+        (the rows and columns of the nodes off ``A`` are 0 in ``Gᵀ G``: the same as the
+        ``|A| x |A|`` system of the learner's class docstring, eqs. B1-B3; over every learned
+        node ``M⁻¹ Gᵀ G P = M⁻¹ (M - r I) = I - r M⁻¹``, so one solve, ``Y = P M⁻¹``, gives
+        both).
         """
         m = self._map
         nodes, cov = self._aged()
-        at = act if nodes.size == m.size else self._pos[act]
-        na = act.size
-        rhs = np.empty((na, nodes.size + 1))
-        pa = cov[at]  # P_AL
-        gt = gv.T
-        np.matmul(gt @ gv, pa, out=rhs[:, 1:])  # Gᵀ G P_AL
-        np.matmul(gt, e, out=rhs[:, 0])
-        mm = rhs[:, at + 1]  # Gᵀ G P_AA
-        mm.flat[:: na + 1] += m.settings.measurement_var  # M                           (B1)
-        _lu, _piv, x, info = _dgesv()(mm, rhs, overwrite_a=1)
-        if info:
+        r = m.settings.measurement_var
+        mm = gtg @ cov
+        mm += self._eye(mm.shape[0], r)  # M                                              (B1)
+        # Y = P M⁻¹ from Mᵀ Yᵀ = P: LAPACK's Fortran-ordered arrays are the transposes of
+        # these (no copies).
+        _lu, _piv, yt, info = _dgesv()(mm.T, cov.T, overwrite_a=1)
+        if info or not math.isfinite(float(np.add.reduce(yt, axis=None))):
             self.forget()
             return False
-        delta = x[:, 0] @ pa  # P_LA M⁻¹ Gᵀ e                                            (B2)
-        cov -= pa.T @ x[:, 1:]  # P - P_LA M⁻¹ Gᵀ G P_AL                                  (B3)
-        pnew = cov.diagonal()
-        if not math.isfinite(float(np.add.reduce(delta)) + float(np.add.reduce(pnew))):
-            self.forget()
-            return False
-        # (count_nonzero(axis=) is slow)
-        m.apply_update(nodes, delta, None, pnew, (gv >= count_weight).sum(axis=0), act)
-        cov += cov.T  # kept symmetric against rounding
-        cov *= 0.5
+        y = yt.T
+        delta = y @ gte  # P M⁻¹ Gᵀ e                                                      (B2)
+        cov = y + yt  # (B3): P - P M⁻¹ Gᵀ G P = r P M⁻¹, kept symmetric against rounding
+        cov *= 0.5 * r
+        m.apply_update(nodes, delta, None, cov.diagonal(), counts)
+        self._cov = cov
         return True
+
+    def _eye(self, size: int, r: float) -> FloatArray:
+        """``r I`` of ``size`` (kept between blocks)."""
+        key = (size, r)
+        if self._eye_key != key:
+            self._eye_key, self._eye_r = key, np.eye(size) * r
+        return self._eye_r
+
+    def _walk(self, steps: int, size: int) -> FloatArray:
+        """The random walk's covariance over ``steps`` steps, ``steps (q_w I + q_c 11ᵀ)`` with
+        ``q_c = q_w`` (eq. P; kept between blocks)."""
+        q = steps * self._map.settings.process_var
+        key = (size, q)
+        if self._walk_key != key:
+            self._walk_key, self._walk_q = key, (np.eye(size) + 1.0) * q
+        return self._walk_q
 
     def _aged(self) -> tuple[Int64Array, FloatArray]:
         """The learned nodes and their ``P`` aged by the steps since the last update (eq. P)."""
@@ -115,13 +131,10 @@ class NodeCovariance:
         st = m.settings
         steps = self._steps
         self._steps = 0
-        val = m.flat_values
-        if val is self._values:  # the same learned nodes
+        if m.flat_values is self._values:  # the same learned nodes
             nodes, cov = self._nodes, self._cov
             if steps:
-                q = steps * st.process_var
-                cov.flat[:: nodes.size + 1] += q
-                cov += q  # q_c 11ᵀ, q_c = q_w
+                cov += self._walk(steps, nodes.size)
         else:
             nodes, cov = self._read_nodes(steps)
         d = cov.diagonal()
@@ -155,7 +168,6 @@ class NodeCovariance:
         if steps:
             cov += steps * st.process_var  # q_c 11ᵀ, q_c = q_w
         self._nodes, self._cov, self._values = nodes, cov, val
-        self._pos[nodes] = np.arange(nodes.size)
         return nodes, cov
 
     def _link_started(self, nodes: Int64Array, keep: npt.NDArray[np.bool_],
@@ -174,6 +186,12 @@ class NodeCovariance:
 
 def _dgesv() -> Any:
     """LAPACK's general solver (scipy; imported at the first update, not at start-up)."""
-    from scipy.linalg import lapack
+    global _SOLVER
+    if _SOLVER is None:
+        from scipy.linalg import lapack
 
-    return lapack.dgesv
+        _SOLVER = lapack.dgesv
+    return _SOLVER
+
+
+_SOLVER: Any = None

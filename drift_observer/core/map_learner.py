@@ -163,8 +163,8 @@ class MapLearner:
                 or not 1 <= block_steps <= 100_000:
             raise ValueError(f"block_steps must be an integer in [1, 100000], got {block_steps!r}")
         self._block = int(block_steps)
-        # Flat offsets of a block's rows in _lagged's input (N M + 2 columns).
-        self._cells: Int64Array = np.arange(self._block)[:, None] * (drift_map.size + 2)
+        # Flat offsets of a block's rows in _lagged's input (N M + 3 columns).
+        self._cells: Int64Array = np.arange(self._block)[:, None] * (drift_map.size + 3)
         self._cov = NodeCovariance(drift_map)  # the learned nodes' P (eqs. P, B1-B4)
         self.learning = bool(learning)
         self._a = 0.0
@@ -174,10 +174,10 @@ class MapLearner:
         self._blocks = BlockQueue(self._block)
         self._started = False
         # The carried prediction (M2): the lag-filtered rows g over every node, then the known
-        # part z and the observer-like predictor z_o of eq. (C) (one array: a block's last row).
-        self._state: FloatArray = np.zeros(drift_map.size + 2)
-        # Every node learned: no corner needs masking (False: not known).
-        self._all_learned = not bool(np.isnan(drift_map.flat_values).any())
+        # part z and the observer-like predictor z_o of eq. (C) (a block's last row).
+        self._state: FloatArray = np.zeros(drift_map.size + 3)  # and a spare 0 (_lagged)
+        self._learned: Int64Array | None = None  # _learned_nodes of the values array:
+        self._learned_of: FloatArray | None = None
         self._ca = self._cb = self._cc = self._cn = 0.0  # the sums of eq. (C)
         self._lam = self._start_weight()  # λ of eq. (E)
         self._combine_seen = 0  # sensor samples since the observer (re)started
@@ -354,8 +354,12 @@ class MapLearner:
         self.invalid_op_steps += n - int(np.count_nonzero(np.isfinite(s_del)))
         self.no_sensor_steps += n - int(np.count_nonzero(have_y))
         # Eq. (C)'s input: the causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
-        xo = u + np.where(np.isnan(th_del), theta, th_del)
-        corner_vals, lam = self._feed((theta, u, y, idx_del, w_del, have_y, xo), idx_now,
+        # The inputs of the known part z (eq. M2, every corner said) and of eq. (C)'s z_o: the
+        # causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
+        known = np.empty((n, 2))
+        known[:, 0] = u + (1.0 - np.add.reduce(w_del, axis=1)) * theta
+        known[:, 1] = u + np.where(np.isnan(th_del), theta, th_del)
+        corner_vals, lam = self._feed((theta, u, y, idx_del, w_del, have_y, known), idx_now,
                                       todo, snaps)
         value, _ = m.interpolate(corner_vals, w_now)
         out: FloatArray = np.where(lam == 1.0, value, lam * value + (1.0 - lam) * theta)  # (E)
@@ -382,11 +386,13 @@ class MapLearner:
         self.steps += 1
         self.invalid_op_steps += s_del - s_del != 0.0  # not finite
         self.no_sensor_steps += not have_y
-        xo = u + (theta if th_del != th_del else th_del)  # eq. (C)'s input
+        w = corners_del[1]  # the known inputs of run(), by numpy's arithmetic
+        known = (u + (1.0 - (((w[0] + w[1]) + w[2]) + w[3])) * theta,
+                 u + (theta if th_del != th_del else th_del))
         val = m.flat_values
         corner_vals = [val.item(k) for k in idx_now]  # the map before this step
         lam = self._lam
-        block = self._blocks.add_row((theta, u, y, *corners_del, have_y, xo))
+        block = self._blocks.add_row((theta, u, y, *corners_del, have_y, known))
         if block is not None:
             self._learn_block(*block)
         if marks:
@@ -431,9 +437,10 @@ class MapLearner:
 
     def _learn_block(
         self, th: FloatArray, u: FloatArray, y: FloatArray, idx: Int64Array, w: FloatArray,
-        have_y: npt.NDArray[np.bool_], xo: FloatArray,
+        have_y: npt.NDArray[np.bool_], known: FloatArray,
     ) -> None:
-        """Eqs. (M2), (B1)-(B4) and (C) over one block of ``B`` steps (class docstring)."""
+        """Eqs. (M2), (B1)-(B4) and (C) over one block of ``B`` steps (class docstring);
+        ``known``: per step the inputs of ``z`` (every corner said) and of ``z_o``."""
         n = th.size
         ny = int(np.count_nonzero(have_y))
         if not self._started:
@@ -441,17 +448,18 @@ class MapLearner:
             if k0 is None or k0 == n:
                 return
             th, u, y, idx, w, have_y = th[k0:], u[k0:], y[k0:], idx[k0:], w[k0:], have_y[k0:]
-            xo = xo[k0:]
+            known = known[k0:]
             n -= k0
             ny -= 1
         wm = self._mapped_weights(th, idx, w, n)
         with np.errstate(all="ignore"):
-            act, lagged = self._lagged(th, u, idx, wm, xo, n)
-            rows = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
-            yv = y[have_y] if ny < n else y
-            pred_y = self._learn_rows(act, rows, yv, ny)
-            self._combine(ny, yv, pred_y, rows[:, -1])
-            self._carry(lagged[n - 1])
+            lagged = self._lagged(th, u, idx, w, wm, known, n)
+            size = self._map.size
+            active = bool(self._state[:size].any() or wm.any())  # A not empty
+            self._carry(lagged[n - 1].copy())
+            if ny:
+                rows = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
+                self._learn_rows(rows, y[have_y] if ny < n else y, ny, active)
 
     def _start_prediction(self, y: FloatArray, have_y: npt.NDArray[np.bool_]) -> int | None:
         """Start the carried prediction at the block's first sensor sample (``z`` = it,
@@ -461,21 +469,32 @@ class MapLearner:
             return None
         k0 = int(first[0])
         self._started = True
-        self._state = np.zeros(self._map.size + 2)
-        self._state[-2:] = y[k0]
+        size = self._map.size
+        self._state = np.zeros(size + 3)
+        self._state[size:size + 2] = y[k0]
         return k0 + 1
+
+    def _learned_nodes(self) -> Int64Array | None:
+        """The learned nodes, None if every node is (cached while the table's values array is
+        the same and no node was started)."""
+        val = self._map.flat_values
+        if val is not self._learned_of:
+            nodes = np.flatnonzero(~np.isnan(val))
+            self._learned = None if nodes.size == val.size else nodes
+            self._learned_of = val
+        return self._learned
 
     def _mapped_weights(
         self, th: FloatArray, idx: Int64Array, w: FloatArray, n: int,
     ) -> FloatArray:
         """Age the map by the block's ``n`` steps (P), start the never-learned nodes the block
         needs (prior mean θ̂ of its first step) when learning; the weights of the corners the
-        map can say (0 where a corner was never learned)."""
+        map can say (0 where a corner was never learned; ``w`` itself if none is)."""
         m = self._map
         if self.learning:
             m.age(n)  # ageing (P) of the block's steps, lazily
             self._cov.age(n)
-        if self._all_learned:
+        if self._learned_nodes() is None:
             return w
         val = m.flat_values
         unlearned = np.isnan(val[idx])
@@ -485,7 +504,6 @@ class MapLearner:
             need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
             if need.any():
                 self._start_nodes(th, idx, w, need, unlearned)
-                self._all_learned = not bool(np.isnan(val).any())
                 unlearned = np.isnan(val[idx])
         return np.where(unlearned, 0.0, w)  # the weights are >= 0
 
@@ -506,69 +524,74 @@ class MapLearner:
             else:
                 m.start_nodes(np.array([node]), float(th[row]))
         self._cov.nodes_started()
+        self._learned_of = None
 
     def _lagged(
-        self, th: FloatArray, u: FloatArray, idx: Int64Array, wm: FloatArray, xo: FloatArray,
-        n: int,
-    ) -> tuple[Int64Array, FloatArray]:
+        self, th: FloatArray, u: FloatArray, idx: Int64Array, w: FloatArray, wm: FloatArray,
+        known: FloatArray, n: int,
+    ) -> FloatArray:
         """Eq. (M2) over the block: per step, the lag-filtered rows ``g`` over every node
         (``N M`` columns, 0 off the nodes weighed), the known part ``z`` and, eq. (C), the same
-        lag fed with the causal m + θ̂ of the time the sensor shows (the last two columns);
-        and the active nodes ``A`` (``g`` > 0 at some step of the block)."""
+        lag fed with the causal m + θ̂ of the time the sensor shows ``z_o``; one more column
+        (0) for :meth:`_learn_rows`."""
         size = self._map.size
-        h = np.zeros((n, size + 2))
+        h = np.zeros((n, size + 3))
         h.flat[self._cells[:n] + idx] = wm  # the four corners of a step are distinct nodes
-        h[:, size] = u + (1.0 - np.add.reduce(wm, axis=1)) * th  # θ̂ for the share the map lacks
-        h[:, size + 1] = xo
-        st = self._state
-        lagged: FloatArray = np.multiply.outer(self._pow[:n], st)
+        if wm is w:  # every corner said: known[:, 0] is z's input
+            h[:, size:size + 2] = known
+        else:  # θ̂ for the share the map lacks
+            h[:, size] = u + (1.0 - np.add.reduce(wm, axis=1)) * th
+            h[:, size + 1] = known[:, 1]
+        lagged: FloatArray = np.multiply.outer(self._pow[:n], self._state)
         lagged += self._tri[:n, :n] @ h
-        # Every term is >= 0: a node is active where its column of h or its carried g is > 0.
-        act = np.flatnonzero(np.add.reduce(h[:, :size], axis=0) + st[:size])
-        return act, lagged
+        return lagged
 
-    def _learn_rows(self, act: Int64Array, rows: FloatArray, yv: FloatArray,
-                    ny: int) -> FloatArray:
+    def _learn_rows(self, rows: FloatArray, yv: FloatArray, ny: int, active: bool) -> None:
         """The map's prediction of the block's ``ny`` sensor samples ``yv`` (before its
-        update; ``rows`` of :meth:`_lagged`), then the update (B1)-(B4) over every learned
-        node with their full covariance if learning."""
-        zz_y: FloatArray = rows[:, -2]
-        if not act.size:
-            if not self.learning:
-                self.frozen_steps += ny
-            return zz_y
-        gv = rows[:, act]
-        part = gv @ self._map.flat_values[act]
-        if ny and self.learning:
-            if self._cov.update(act, gv, (yv - zz_y) - part, _COUNT_WEIGHT):
+        update; ``rows`` of :meth:`_lagged`, overwritten: the innovations), λ's sums (C), then
+        the update (B1)-(B4) over every learned node with their full covariance if learning
+        and some node is active."""
+        size = self._map.size
+        nodes = self._learned_nodes()
+        val = self._map.flat_values
+        g = rows[:, :size] if nodes is None else rows[:, nodes]
+        z, zo, dl = rows[:, size], rows[:, size + 1], rows[:, size + 2]
+        part = g @ (val if nodes is None else val[nodes])  # 0 off the active nodes
+        np.add(z, part, out=dl)
+        dl -= zo  # δ = ŷ - z_o                                                          (C)
+        np.subtract(yv, z, out=z)
+        z -= part  # e = y - ŷ                                                          (B2)
+        np.subtract(yv, zo, out=zo)  # e_o                                               (C)
+        q = rows.T @ rows  # the sums: Gᵀ G, Gᵀ e and those of eq. (C)
+        self._combine(ny, q, size + 1)
+        if not self.learning:
+            self.frozen_steps += ny
+        elif active:
+            gtg = q[:size, :size] if nodes is None else q[np.ix_(nodes, nodes)]
+            gte = q[:size, size] if nodes is None else q[nodes, size]
+            if self._cov.update(gtg, gte, (g >= _COUNT_WEIGHT).sum(axis=0)):
                 self.learned_steps += ny
             else:
                 self.numeric_skips += 1
-        elif ny:
-            self.frozen_steps += ny
-        pred_y: FloatArray = zz_y + part
-        return pred_y
 
     def _carry(self, last: FloatArray) -> None:
         """Carry the block's last row of :meth:`_lagged` (the lag-filtered rows and the known
         parts) to the next block; tiny weights fold into the known part."""
-        g = last[:-2]
+        g = last[:-3]
         if g[g < _G_TINY].any():
             tiny = (g != 0.0) & (g < _G_TINY)
-            last[-2] = float(last[-2]) + float(g[tiny] @ self._map.flat_values[tiny])
+            last[-3] = float(last[-3]) + float(g[tiny] @ self._map.flat_values[tiny])
             g[tiny] = 0.0
         self._state = last
 
-    def _combine(self, ny: int, yv: FloatArray, pred_y: FloatArray, zo_y: FloatArray) -> None:
-        """Eq. (C): λ from the block's sensor samples ``yv``, the map's prediction ``pred_y``
-        and the observer-like one ``zo_y``, after the warm-up; the least-squares weight less
-        :data:`COMBINE_CONFIDENCE` of its standard errors (from the blocks' sums)."""
+    def _combine(self, ny: int, q: FloatArray, k: int) -> None:
+        """Eq. (C): λ from the block's ``ny`` sensor samples (``q[k:k+2, k:k+2]``: the sums
+        of e_o², e_o δ and δ², δ = ŷ - z_o = e_o - e: the sensor noise cancels), after the
+        warm-up; the least-squares weight less :data:`COMBINE_CONFIDENCE` of its standard
+        errors (from the blocks' sums)."""
         self._combine_seen += ny
-        if ny and self._combine_seen > self._combine_warmup:
-            ed = np.empty((2, ny))
-            np.subtract(yv, zo_y, out=ed[0])  # e_o
-            np.subtract(pred_y, zo_y, out=ed[1])  # δ = e_o - e_map: the sensor noise cancels
-            (ee, ea), (_, eb) = (ed @ ed.T).tolist()
+        if self._combine_seen > self._combine_warmup:
+            ee, ea, eb = float(q[k, k]), float(q[k, k + 1]), float(q[k + 1, k + 1])
             beta = (1.0 - 1.0 / COMBINE_WINDOW) ** ny
             sums = (beta * self._ca + ea, beta * self._cb + eb, beta * self._cc + ee,
                     beta * self._cn + ny)
@@ -580,13 +603,12 @@ class MapLearner:
         """Empty the map (every node never learned); the carried prediction's map part moves
         to its known part. The counters are kept: they describe the steps, not the map."""
         st = self._state
-        g = st[:-2]
+        g = st[:-3]
         if self._started and g.any():
             val = self._map.flat_values
             fin = g != 0.0
-            st[-2] += float(g[fin] @ val[fin])
+            st[-3] += float(g[fin] @ val[fin])
         g[:] = 0.0
-        self._all_learned = False
         self._ca = self._cb = self._cc = self._cn = 0.0
         self._map.reset()
         self._lam = 0.0  # an empty map: no share until the sensor shows it (eq. C)
@@ -599,7 +621,7 @@ class MapLearner:
         self._ring.clear()
         self._blocks.clear()
         self._started = False
-        self._state = np.zeros(self._map.size + 2)
+        self._state = np.zeros(self._map.size + 3)
 
     # ----------------------------------------------------------------- checkpoints
 
@@ -636,7 +658,6 @@ class MapLearner:
             new[str(name)] = int(v)
         self._map.load_state(d["map"])  # validates fully before changing anything
         self._cov.forget()
-        self._all_learned = not bool(np.isnan(self._map.flat_values).any())
         for name, v in new.items():
             setattr(self, name, v)
         if not self._cb > 0.0:  # no evidence for λ yet: a restored map is used at once

@@ -449,21 +449,27 @@ class DriftMap:
         self._t[nodes] = self._now
 
     def apply_update(self, nodes: Int64Array, delta: FloatArray, common: float | None,
-                     variances: FloatArray, counts: Int64Array,
-                     count_nodes: Int64Array | None = None) -> None:
+                     variances: FloatArray, counts: Int64Array) -> None:
         """A measurement update: ``common`` (if not None) added to every learned node, then
         ``delta`` to ``nodes``; every value kept within ``±value_limit``; the posterior
         ``variances`` of ``nodes`` (kept within ``[VAR_MIN, max_var]``) as of now, and
-        ``counts`` added to the counts of ``count_nodes`` (default ``nodes``)."""
+        ``counts`` added to their counts."""
         val = self._val
         lim = self.value_limit
         if common is not None:
             val += common
-        val[nodes] = val[nodes] + delta
+        pmax = self._settings.max_var
+        if nodes.size == self._size:  # every node (the learner's usual case): no indexing
+            val += delta
+            np.minimum(np.maximum(variances, VAR_MIN, out=self._var), pmax, out=self._var)
+            self._t.fill(self._now)
+            self._cnt += counts
+        else:
+            val[nodes] = val[nodes] + delta
+            self._var[nodes] = np.minimum(np.maximum(variances, VAR_MIN), pmax)
+            self._t[nodes] = self._now
+            self._cnt[nodes] += counts
         np.minimum(np.maximum(val, -lim, out=val), lim, out=val)
-        self._var[nodes] = np.minimum(np.maximum(variances, VAR_MIN), self._settings.max_var)
-        self._t[nodes] = self._now
-        self._cnt[nodes if count_nodes is None else count_nodes] += counts
 
     # ----------------------------------------------------------------- (de)serialisation
 
