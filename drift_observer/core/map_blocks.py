@@ -24,9 +24,8 @@ __all__ = ["BlockQueue", "Corners", "DelayRing"]
 #: four node indices and four weights.
 Corners = tuple[list[int], list[float]]
 
-#: dtypes of the columns of a block: θ̂, u, y, corner indices (n, 4), weights (n, 4), has y,
-#: the known inputs (n, 2) (the learner's ``_learn_block`` arguments).
-_DTYPES = (np.float64, np.float64, np.float64, np.int64, np.float64, np.bool_, np.float64)
+# The columns of a block (the learner's ``_learn_block`` arguments): θ̂, u, y, corner indices
+# (n, 4), weights (n, 4), has y, the known inputs (n, 2); a row: the 14 values in this order.
 
 
 class BlockQueue:
@@ -39,7 +38,7 @@ class BlockQueue:
     def __init__(self, block: int) -> None:
         self.block = block
         self._parts: list[tuple[Any, ...]] = []
-        self._rows: list[tuple[Any, ...]] = []
+        self._rows: list[tuple[float, ...]] = []
         #: Steps queued (fewer than ``block``).
         self.size = 0
 
@@ -51,8 +50,9 @@ class BlockQueue:
 
     def _flush_rows(self) -> None:
         if self._rows:
-            cols = list(zip(*self._rows))
-            self._parts.append(tuple(np.array(c, dtype=dt) for c, dt in zip(cols, _DTYPES)))
+            a = np.array(self._rows, dtype=np.float64)  # the indices are small integers: exact
+            self._parts.append((a[:, 0], a[:, 1], a[:, 2], a[:, 3:7].astype(np.int64),
+                                a[:, 7:11], a[:, 11] != 0.0, a[:, 12:14]))
             self._rows = []
 
     def add_part(self, part: tuple[Any, ...]) -> tuple[Any, ...] | None:
@@ -63,9 +63,10 @@ class BlockQueue:
         self.size += part[0].size
         return self._complete()
 
-    def add_row(self, row: tuple[Any, ...]) -> tuple[Any, ...] | None:
-        """Queue one step as a row of plain values (four-element lists for the corners and
-        weights); returns the block's columns once it is complete, else None."""
+    def add_row(self, row: tuple[float, ...]) -> tuple[Any, ...] | None:
+        """Queue one step as a row of 14 plain numbers (the columns' values
+        in order, the corners and weights four each, has y 1 or 0); returns the block's
+        columns once it is complete, else None."""
         self._rows.append(row)
         self.size += 1
         return self._complete()

@@ -29,6 +29,8 @@ BLOCK_STEPS = 32
 # Lag-filtered weights below this are folded into the known part of the prediction (exact: the
 # node's value at that time), so the active set stays the recently visited nodes.
 _G_TINY = 1e-9
+_ONE = np.uint64(1)
+_TINY_BITS = np.float64(_G_TINY).view(np.uint64) - _ONE
 #: Sensor samples in the exponential window of the combination weight λ (eq. C).
 COMBINE_WINDOW = 10_000
 #: Standard errors of λ's least-squares estimate taken off it (eq. C): the map's share only
@@ -163,8 +165,8 @@ class MapLearner:
                 or not 1 <= block_steps <= 100_000:
             raise ValueError(f"block_steps must be an integer in [1, 100000], got {block_steps!r}")
         self._block = int(block_steps)
-        # Flat offsets of a block's rows in _lagged's input (N M + 3 columns).
-        self._cells: Int64Array = np.arange(self._block)[:, None] * (drift_map.size + 3)
+        # Flat offsets of a block's steps in _lagged's input (rows 1.., N M + 3 columns).
+        self._cells: Int64Array = np.arange(1, self._block + 1)[:, None] * (drift_map.size + 3)
         self._cov = NodeCovariance(drift_map)  # the learned nodes' P (eqs. P, B1-B4)
         self.learning = bool(learning)
         self._a = 0.0
@@ -215,8 +217,9 @@ class MapLearner:
         k = np.arange(b)
         lag = np.subtract.outer(k, k)
         with np.errstate(over="ignore", under="ignore"):
-            self._pow = a_ ** (k + 1.0)  # a^(k+1)
-            self._tri = np.where(lag >= 0, (1.0 - a_) * a_ ** np.maximum(lag, 0), 0.0)
+            pw = a_ ** (k + 1.0)  # a^(k+1): the carried row's share at each step
+            tri = np.where(lag >= 0, (1.0 - a_) * a_ ** np.maximum(lag, 0), 0.0)
+        self._lag: FloatArray = np.column_stack((pw, tri))  # the lag over a block (M2)
 
     def retune(self, a: float | None = None, delay_steps: int | None = None) -> None:
         """Change ``a`` and/or ``delay_steps``; the map and the carried prediction are kept.
@@ -392,7 +395,7 @@ class MapLearner:
         val = m.flat_values
         corner_vals = [val.item(k) for k in idx_now]  # the map before this step
         lam = self._lam
-        block = self._blocks.add_row((theta, u, y, *corners_del, have_y, known))
+        block = self._blocks.add_row((theta, u, y, *corners_del[0], *w, have_y, *known))
         if block is not None:
             self._learn_block(*block)
         if marks:
@@ -455,7 +458,7 @@ class MapLearner:
         with np.errstate(all="ignore"):
             lagged = self._lagged(th, u, idx, w, wm, known, n)
             size = self._map.size
-            active = bool(self._state[:size].any() or wm.any())  # A not empty
+            active = bool(np.count_nonzero(self._state[:size]) or np.count_nonzero(wm))
             self._carry(lagged[n - 1].copy())
             if ny:
                 rows = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
@@ -498,7 +501,7 @@ class MapLearner:
             return w
         val = m.flat_values
         unlearned = np.isnan(val[idx])
-        if not unlearned.any():
+        if not np.count_nonzero(unlearned):
             return w
         if self.learning:
             need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
@@ -535,15 +538,15 @@ class MapLearner:
         lag fed with the causal m + θ̂ of the time the sensor shows ``z_o``; one more column
         (0) for :meth:`_learn_rows`."""
         size = self._map.size
-        h = np.zeros((n, size + 3))
+        h = np.zeros((n + 1, size + 3))  # the carried row, then each step's input
+        h[0] = self._state
         h.flat[self._cells[:n] + idx] = wm  # the four corners of a step are distinct nodes
         if wm is w:  # every corner said: known[:, 0] is z's input
-            h[:, size:size + 2] = known
+            h[1:, size:size + 2] = known
         else:  # θ̂ for the share the map lacks
-            h[:, size] = u + (1.0 - np.add.reduce(wm, axis=1)) * th
-            h[:, size + 1] = known[:, 1]
-        lagged: FloatArray = np.multiply.outer(self._pow[:n], self._state)
-        lagged += self._tri[:n, :n] @ h
+            h[1:, size] = u + (1.0 - np.add.reduce(wm, axis=1)) * th
+            h[1:, size + 1] = known[:, 1]
+        lagged: FloatArray = self._lag[:n, :n + 1] @ h
         return lagged
 
     def _learn_rows(self, rows: FloatArray, yv: FloatArray, ny: int, active: bool) -> None:
@@ -578,7 +581,8 @@ class MapLearner:
         """Carry the block's last row of :meth:`_lagged` (the lag-filtered rows and the known
         parts) to the next block; tiny weights fold into the known part."""
         g = last[:-3]
-        if g[g < _G_TINY].any():
+        # 0 < g < _G_TINY: as the bits of doubles >= 0 (g is), less one, unsigned
+        if np.count_nonzero(g.view(np.uint64) - _ONE < _TINY_BITS):
             tiny = (g != 0.0) & (g < _G_TINY)
             last[-3] = float(last[-3]) + float(g[tiny] @ self._map.flat_values[tiny])
             g[tiny] = 0.0
