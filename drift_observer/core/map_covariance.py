@@ -42,6 +42,7 @@ class NodeCovariance:
     """
 
     def __init__(self, drift_map: DriftMap) -> None:
+        _dgesv()  # imported now: not as a pause at the first update (the node's step)
         self._map = drift_map
         self._cov: FloatArray = np.zeros((0, 0))
         self._nodes: Int64Array = np.empty(0, dtype=np.int64)
@@ -185,7 +186,8 @@ class NodeCovariance:
 
 
 def _dgesv() -> Any:
-    """LAPACK's general solver (scipy; imported at the first update, not at start-up)."""
+    """LAPACK's general solver (scipy; imported with the first covariance, not at start-up
+    of the package)."""
     global _SOLVER
     if _SOLVER is None:
         from scipy.linalg import lapack

@@ -338,8 +338,8 @@ class MapLearner:
         sorted ``marks``."""
         n = theta.size
         if n == 1:
-            return self._run_one(float(theta[0]), float(u[0]), float(y[0]), float(speed[0]),
-                                 float(fuel[0]), marks)
+            return self._run_one(float(theta.item(0)), float(u.item(0)), float(y.item(0)),
+                                 float(speed.item(0)), float(fuel.item(0)), marks)
         snaps = [map_array(self._map) for k in marks if k <= 0]
         todo = [min(int(k), n) for k in marks if k > 0]
         if n == 0:
@@ -425,7 +425,11 @@ class MapLearner:
                 j = min(j, todo[ti])
             corner_vals[i:j] = m.flat_values[idx_now[i:j]]  # the map before these steps
             lam[i:j] = self._lam
-            self._queue(tuple(c[i:j] for c in steps))
+            part = [c[i:j] for c in steps]
+            if j - i == b:  # a whole block (none pending): learnt at once
+                self._learn_block(*part)
+            else:
+                self._queue(tuple(part))
             i = j
             while ti < len(todo) and todo[ti] <= i:
                 snaps.append(map_array(m))
