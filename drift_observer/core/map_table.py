@@ -356,6 +356,14 @@ class DriftMap:
     def interpolate_one(self, v: Sequence[float], w: Sequence[float]) -> float:
         """:meth:`interpolate`'s Θ̂ of one point (corner values ``v``, weights ``w``, four
         each) in plain Python, by the same arithmetic."""
+        v0, v1, v2, v3 = v
+        q0, q1, q2, q3 = w
+        if (q0 > 0.0 and q1 > 0.0 and q2 > 0.0 and q3 > 0.0  # the usual case, the same sums
+                and v0 == v0 and v1 == v1 and v2 == v2 and v3 == v3):
+            total = ((q0 + q1) + q2) + q3
+            if total != 1.0:
+                q0, q1, q2, q3 = q0 / total, q1 / total, q2 / total, q3 / total
+            return ((q0 * v0 + q1 * v1) + q2 * v2) + q3 * v3
         w0 = self._settings.init_weight
         wu = [0.0, 0.0, 0.0, 0.0]
         for q in range(4):
