@@ -129,9 +129,10 @@ class MapLearner:
     after θ̂ has converged (on a global drift the map estimate was 1-4 % worse than ``m + θ̂``
     for that).
 
-    Cost: per block a handful of numpy operations on ``B x |A|`` arrays (``|A|`` about 4-12
-    nodes) and on the learned nodes' ``|L| x |L|`` covariance (:mod:`.map_covariance`; at most
-    the grid's ``N M``, 25 by default), one ``|A| x |A|`` solve.
+    Cost: per block about 40 numpy calls on ``B x N M`` and ``|L| x |L|`` arrays (``|L|`` at
+    most the grid's ``N M``, 25 by default): one matmul for the lag (M2) of every node, one
+    for ``Gᵀ G``, ``Gᵀ e`` and the sums of (C), one ``|L| x |L|`` solve for (B1)-(B3) taken
+    over every learned node (the nodes off ``A`` have 0 rows; :mod:`.map_covariance`).
 
     Args:
         drift_map: the table to learn into (shared: the learner updates it in place).
@@ -175,10 +176,9 @@ class MapLearner:
         self._retune(a, delay_steps)
         self._blocks = BlockQueue(self._block)
         self._started = False
-        # The carried prediction (M2): the lag-filtered rows g over every node, then the known
-        # part z and the observer-like predictor z_o of eq. (C) (a block's last row).
-        self._state: FloatArray = np.zeros(drift_map.size + 3)  # and a spare 0 (_lagged)
-        self._learned: Int64Array | None = None  # _learned_nodes of the values array:
+        # The carried prediction (M2), a block's last row: g over every node, z, z_o (C), 0.
+        self._state: FloatArray = np.zeros(drift_map.size + 3)
+        self._learned: Int64Array | None = None  # _learned_nodes() of the values array:
         self._learned_of: FloatArray | None = None
         self._ca = self._cb = self._cc = self._cn = 0.0  # the sums of eq. (C)
         self._lam = self._start_weight()  # λ of eq. (E)
@@ -461,8 +461,7 @@ class MapLearner:
         wm = self._mapped_weights(th, idx, w, n)
         with np.errstate(all="ignore"):
             lagged = self._lagged(th, u, idx, w, wm, known, n)
-            size = self._map.size
-            active = bool(np.count_nonzero(self._state[:size]) or np.count_nonzero(wm))
+            active = bool(np.count_nonzero(self._state[:-3]) or np.count_nonzero(wm))
             self._carry(lagged[n - 1].copy())
             if ny:
                 rows = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
@@ -476,14 +475,12 @@ class MapLearner:
             return None
         k0 = int(first[0])
         self._started = True
-        size = self._map.size
-        self._state = np.zeros(size + 3)
-        self._state[size:size + 2] = y[k0]
+        self._state = np.zeros(self._map.size + 3)
+        self._state[-3:-1] = y[k0]
         return k0 + 1
 
     def _learned_nodes(self) -> Int64Array | None:
-        """The learned nodes, None if every node is (cached while the table's values array is
-        the same and no node was started)."""
+        """The learned nodes, None: all (kept while the values array is the same, no start)."""
         val = self._map.flat_values
         if val is not self._learned_of:
             nodes = np.flatnonzero(~np.isnan(val))
@@ -537,10 +534,9 @@ class MapLearner:
         self, th: FloatArray, u: FloatArray, idx: Int64Array, w: FloatArray, wm: FloatArray,
         known: FloatArray, n: int,
     ) -> FloatArray:
-        """Eq. (M2) over the block: per step, the lag-filtered rows ``g`` over every node
-        (``N M`` columns, 0 off the nodes weighed), the known part ``z`` and, eq. (C), the same
-        lag fed with the causal m + θ̂ of the time the sensor shows ``z_o``; one more column
-        (0) for :meth:`_learn_rows`."""
+        """Eq. (M2) over the block: per step, ``g`` over every node (0 off the nodes weighed),
+        the known part ``z``, eq. (C)'s ``z_o`` (the lag of the causal m + θ̂ of the time the
+        sensor shows) and a 0 (for :meth:`_learn_rows`)."""
         size = self._map.size
         h = np.zeros((n + 1, size + 3))  # the carried row, then each step's input
         h[0] = self._state
@@ -582,8 +578,7 @@ class MapLearner:
                 self.numeric_skips += 1
 
     def _carry(self, last: FloatArray) -> None:
-        """Carry the block's last row of :meth:`_lagged` (the lag-filtered rows and the known
-        parts) to the next block; tiny weights fold into the known part."""
+        """Carry the block's last row of :meth:`_lagged`; tiny weights fold into ``z``."""
         g = last[:-3]
         # 0 < g < _G_TINY: as the bits of doubles >= 0 (g is), less one, unsigned
         if np.count_nonzero(g.view(np.uint64) - _ONE < _TINY_BITS):
@@ -593,10 +588,9 @@ class MapLearner:
         self._state = last
 
     def _combine(self, ny: int, q: FloatArray, k: int) -> None:
-        """Eq. (C): λ from the block's ``ny`` sensor samples (``q[k:k+2, k:k+2]``: the sums
-        of e_o², e_o δ and δ², δ = ŷ - z_o = e_o - e: the sensor noise cancels), after the
-        warm-up; the least-squares weight less :data:`COMBINE_CONFIDENCE` of its standard
-        errors (from the blocks' sums)."""
+        """Eq. (C): λ from the block's ``ny`` samples (``q[k:k+2, k:k+2]``: Σ e_o², Σ e_o δ,
+        Σ δ²; δ = ŷ - z_o: the sensor noise cancels), after the warm-up; the least-squares
+        weight less :data:`COMBINE_CONFIDENCE` of its standard errors (the blocks' sums)."""
         self._combine_seen += ny
         if self._combine_seen > self._combine_warmup:
             ee, ea, eb = float(q[k, k]), float(q[k, k + 1]), float(q[k + 1, k + 1])
