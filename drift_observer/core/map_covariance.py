@@ -11,6 +11,7 @@ benches).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -41,11 +42,19 @@ class NodeCovariance:
     """
 
     def __init__(self, drift_map: DriftMap) -> None:
+        _dgesv()  # imported now: not as a pause at the first update (the node's step)
         self._map = drift_map
         self._cov: FloatArray = np.zeros((0, 0))
         self._nodes: Int64Array = np.empty(0, dtype=np.int64)
         self._steps = 0
         self._links: dict[int, tuple[Int64Array, FloatArray]] = {}
+        # The table's values array P's nodes were read from, None: read them again (a node
+        # was started, or the table's nodes replaced: DriftMap.reset/load_state make a new one).
+        self._values: FloatArray | None = None
+        self._eye_key: tuple[int, float] = (-1, 0.0)
+        self._eye_r: FloatArray = np.zeros((0, 0))
+        self._walk_key: tuple[int, float] = (-1, 0.0)
+        self._walk_q: FloatArray = np.zeros((0, 0))
 
     def age(self, steps: int) -> None:
         """``steps`` more filter steps of the random walk before the next update."""
@@ -55,59 +64,94 @@ class NodeCovariance:
         """``node`` was just started at ``hᵀ θ_corners`` (the weights ``h`` sum to 1)."""
         self._links[node] = (corners, h)
 
+    def nodes_started(self) -> None:
+        """Nodes of the table were started (:meth:`DriftMap.start_nodes`) since the last
+        update: the next one reads the learned nodes again."""
+        self._values = None
+
     def forget(self) -> None:
         """The table's nodes were replaced (reset, restore): start again from its variances."""
         self._cov = np.zeros((0, 0))
         self._nodes = np.empty(0, dtype=np.int64)
         self._steps = 0
         self._links = {}
+        self._values = None
 
-    def update(self, act: Int64Array, gv: FloatArray, ey: FloatArray,
-               count_weight: float) -> bool:
-        r"""(B1)-(B3) of a block: rows ``gv`` (``ny x |A|``) on the active nodes ``act``,
-        ``ey = y - z`` (the innovations before the nodes' part), written into the table
-        (every learned node moves; counts of the rows >= ``count_weight`` added). False,
-        and nothing changed but ``P`` forgotten, if the solution is not finite::
+    def update(self, gtg: FloatArray, gte: FloatArray, counts: Int64Array) -> bool:
+        r"""(B1)-(B3) of a block over the learned nodes ``L`` (in node order): ``gtg`` =
+        ``Gᵀ G`` and ``gte`` = ``Gᵀ e`` of its rows ``G`` (0 off the active nodes ``A``) and
+        innovations ``e = y - z - G θ``, written into the table (every learned node moves;
+        ``counts`` added). False, and nothing changed but ``P`` forgotten, if the solution is
+        not finite::
 
-            M = r I + Gᵀ G P_AA,  θ_L <- θ_L + P_LA M⁻¹ Gᵀ e,  P <- P - P_LA M⁻¹ Gᵀ G P_AL
+            M = r I + Gᵀ G P,  θ_L <- θ_L + P M⁻¹ Gᵀ e,  P <- P - P M⁻¹ Gᵀ G P = r P M⁻¹
+
+        (the rows and columns of the nodes off ``A`` are 0 in ``Gᵀ G``: the same as the
+        ``|A| x |A|`` system of the learner's class docstring, eqs. B1-B3; over every learned
+        node ``M⁻¹ Gᵀ G P = M⁻¹ (M - r I) = I - r M⁻¹``, so one solve, ``Y = P M⁻¹``, gives
+        both).
         """
         m = self._map
         nodes, cov = self._aged()
-        at = np.searchsorted(nodes, act)
-        e = ey - gv @ m.flat_values[act]
-        rhs = np.empty((act.size, nodes.size + 1))
-        pa = cov[at]  # P_AL
-        np.matmul(gv.T @ gv, pa, out=rhs[:, 1:])  # Gᵀ G P_AL
-        rhs[:, 0] = gv.T @ e
-        mm = rhs[:, 1:][:, at]  # Gᵀ G P_AA
-        mm.flat[:: act.size + 1] += m.settings.measurement_var  # M                     (B1)
-        with np.errstate(all="ignore"):
-            try:
-                x = np.linalg.solve(mm, rhs)
-            except np.linalg.LinAlgError:
-                self.forget()
-                return False
-            delta = x[:, 0] @ pa  # P_LA M⁻¹ Gᵀ e                                        (B2)
-            cov -= pa.T @ x[:, 1:]  # P - P_LA M⁻¹ Gᵀ G P_AL                              (B3)
-        pnew = cov.diagonal().copy()
-        if not math.isfinite(float(np.add.reduce(delta)) + float(np.add.reduce(pnew))):
+        r = m.settings.measurement_var
+        mm = gtg @ cov
+        mm += self._eye(mm.shape[0], r)  # M                                              (B1)
+        # Y = P M⁻¹ from Mᵀ Yᵀ = P: LAPACK's Fortran-ordered arrays are the transposes of
+        # these (no copies).
+        _lu, _piv, yt, info = _dgesv()(mm.T, cov.T, overwrite_a=1)
+        if info or not math.isfinite(float(np.add.reduce(yt, axis=None))):
             self.forget()
             return False
-        counts = np.zeros(nodes.size, dtype=np.int64)
-        counts[at] = (gv >= count_weight).sum(axis=0)  # (count_nonzero(axis=) is slow)
-        m.apply_update(nodes, delta, None, pnew, counts)
-        cov += cov.T  # kept symmetric against rounding
-        cov *= 0.5
+        y = yt.T
+        delta = y @ gte  # P M⁻¹ Gᵀ e                                                      (B2)
+        cov = y + yt  # (B3): P - P M⁻¹ Gᵀ G P = r P M⁻¹, kept symmetric against rounding
+        cov *= 0.5 * r
+        m.apply_update(nodes, delta, None, cov.diagonal(), counts)
         self._cov = cov
         return True
+
+    def _eye(self, size: int, r: float) -> FloatArray:
+        """``r I`` of ``size`` (kept between blocks)."""
+        key = (size, r)
+        if self._eye_key != key:
+            self._eye_key, self._eye_r = key, np.eye(size) * r
+        return self._eye_r
+
+    def _walk(self, steps: int, size: int) -> FloatArray:
+        """The random walk's covariance over ``steps`` steps, ``steps (q_w I + q_c 11ᵀ)`` with
+        ``q_c = q_w`` (eq. P; kept between blocks)."""
+        q = steps * self._map.settings.process_var
+        key = (size, q)
+        if self._walk_key != key:
+            self._walk_key, self._walk_q = key, (np.eye(size) + 1.0) * q
+        return self._walk_q
 
     def _aged(self) -> tuple[Int64Array, FloatArray]:
         """The learned nodes and their ``P`` aged by the steps since the last update (eq. P)."""
         m = self._map
         st = m.settings
-        nodes = np.flatnonzero(~np.isnan(m.flat_values))
         steps = self._steps
         self._steps = 0
+        if m.flat_values is self._values:  # the same learned nodes
+            nodes, cov = self._nodes, self._cov
+            if steps:
+                cov += self._walk(steps, nodes.size)
+        else:
+            nodes, cov = self._read_nodes(steps)
+        d = cov.diagonal()
+        if d.size and d.max() > st.max_var:
+            over = d > st.max_var
+            sc = np.where(over, np.sqrt(st.max_var / np.where(over, d, 1.0)), 1.0)
+            cov *= np.multiply.outer(sc, sc)
+        return nodes, cov
+
+    def _read_nodes(self, steps: int) -> tuple[Int64Array, FloatArray]:
+        """The table's learned nodes, and ``P`` over them aged by ``steps`` (eq. P): what the
+        carried ``P`` knows, the new nodes from the table (or their links)."""
+        m = self._map
+        st = m.settings
+        val = m.flat_values
+        nodes = np.flatnonzero(~np.isnan(val))
         old = self._nodes
         if old.size == nodes.size and (old.size == 0 or bool(np.array_equal(old, nodes))):
             cov = self._cov
@@ -124,12 +168,7 @@ class NodeCovariance:
             self._links = {}
         if steps:
             cov += steps * st.process_var  # q_c 11ᵀ, q_c = q_w
-        d = cov.diagonal()
-        over = d > st.max_var
-        if over.any():
-            sc = np.where(over, np.sqrt(st.max_var / np.where(over, d, 1.0)), 1.0)
-            cov *= np.multiply.outer(sc, sc)
-        self._nodes = nodes
+        self._nodes, self._cov, self._values = nodes, cov, val
         return nodes, cov
 
     def _link_started(self, nodes: Int64Array, keep: npt.NDArray[np.bool_],
@@ -144,3 +183,17 @@ class NodeCovariance:
             cov[ni] = row
             cov[:, ni] = row
             cov[ni, ni] = float(h @ row[ci]) + self._map.settings.initial_var
+
+
+def _dgesv() -> Any:
+    """LAPACK's general solver (scipy; imported with the first covariance, not at start-up
+    of the package)."""
+    global _SOLVER
+    if _SOLVER is None:
+        from scipy.linalg import lapack
+
+        _SOLVER = lapack.dgesv
+    return _SOLVER
+
+
+_SOLVER: Any = None

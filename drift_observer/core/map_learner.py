@@ -29,6 +29,8 @@ BLOCK_STEPS = 32
 # Lag-filtered weights below this are folded into the known part of the prediction (exact: the
 # node's value at that time), so the active set stays the recently visited nodes.
 _G_TINY = 1e-9
+_ONE = np.uint64(1)
+_TINY_BITS = np.float64(_G_TINY).view(np.uint64) - _ONE
 #: Sensor samples in the exponential window of the combination weight λ (eq. C).
 COMBINE_WINDOW = 10_000
 #: Standard errors of λ's least-squares estimate taken off it (eq. C): the map's share only
@@ -127,9 +129,10 @@ class MapLearner:
     after θ̂ has converged (on a global drift the map estimate was 1-4 % worse than ``m + θ̂``
     for that).
 
-    Cost: per block a handful of numpy operations on ``B x |A|`` arrays (``|A|`` about 4-12
-    nodes) and on the learned nodes' ``|L| x |L|`` covariance (:mod:`.map_covariance`; at most
-    the grid's ``N M``, 25 by default), one ``|A| x |A|`` solve.
+    Cost: per block about 40 numpy calls on ``B x N M`` and ``|L| x |L|`` arrays (``|L|`` at
+    most the grid's ``N M``, 25 by default): one matmul for the lag (M2) of every node, one
+    for ``Gᵀ G``, ``Gᵀ e`` and the sums of (C), one ``|L| x |L|`` solve for (B1)-(B3) taken
+    over every learned node (the nodes off ``A`` have 0 rows; :mod:`.map_covariance`).
 
     Args:
         drift_map: the table to learn into (shared: the learner updates it in place).
@@ -163,6 +166,8 @@ class MapLearner:
                 or not 1 <= block_steps <= 100_000:
             raise ValueError(f"block_steps must be an integer in [1, 100000], got {block_steps!r}")
         self._block = int(block_steps)
+        # Flat offsets of a block's steps in _lagged's input (rows 1.., N M + 3 columns).
+        self._cells: Int64Array = np.arange(1, self._block + 1)[:, None] * (drift_map.size + 3)
         self._cov = NodeCovariance(drift_map)  # the learned nodes' P (eqs. P, B1-B4)
         self.learning = bool(learning)
         self._a = 0.0
@@ -171,9 +176,10 @@ class MapLearner:
         self._retune(a, delay_steps)
         self._blocks = BlockQueue(self._block)
         self._started = False
-        self._z = 0.0
-        self._g: FloatArray = np.zeros(drift_map.size)
-        self._zo = 0.0  # the observer-like predictor of eq. (C)
+        # The carried prediction (M2), a block's last row: g over every node, z, z_o (C), 0.
+        self._state: FloatArray = np.zeros(drift_map.size + 3)
+        self._learned: Int64Array | None = None  # _learned_nodes() of the values array:
+        self._learned_of: FloatArray | None = None
         self._ca = self._cb = self._cc = self._cn = 0.0  # the sums of eq. (C)
         self._lam = self._start_weight()  # λ of eq. (E)
         self._combine_seen = 0  # sensor samples since the observer (re)started
@@ -211,8 +217,9 @@ class MapLearner:
         k = np.arange(b)
         lag = np.subtract.outer(k, k)
         with np.errstate(over="ignore", under="ignore"):
-            self._pow = a_ ** (k + 1.0)  # a^(k+1)
-            self._tri = np.where(lag >= 0, (1.0 - a_) * a_ ** np.maximum(lag, 0), 0.0)
+            pw = a_ ** (k + 1.0)  # a^(k+1): the carried row's share at each step
+            tri = np.where(lag >= 0, (1.0 - a_) * a_ ** np.maximum(lag, 0), 0.0)
+        self._lag: FloatArray = np.column_stack((pw, tri))  # the lag over a block (M2)
 
     def retune(self, a: float | None = None, delay_steps: int | None = None) -> None:
         """Change ``a`` and/or ``delay_steps``; the map and the carried prediction are kept.
@@ -331,8 +338,8 @@ class MapLearner:
         sorted ``marks``."""
         n = theta.size
         if n == 1:
-            return self._run_one(float(theta[0]), float(u[0]), float(y[0]), float(speed[0]),
-                                 float(fuel[0]), marks)
+            return self._run_one(float(theta.item(0)), float(u.item(0)), float(y.item(0)),
+                                 float(speed.item(0)), float(fuel.item(0)), marks)
         snaps = [map_array(self._map) for k in marks if k <= 0]
         todo = [min(int(k), n) for k in marks if k > 0]
         if n == 0:
@@ -350,8 +357,12 @@ class MapLearner:
         self.invalid_op_steps += n - int(np.count_nonzero(np.isfinite(s_del)))
         self.no_sensor_steps += n - int(np.count_nonzero(have_y))
         # Eq. (C)'s input: the causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
-        xo = u + np.where(np.isnan(th_del), theta, th_del)
-        corner_vals, lam = self._feed((theta, u, y, idx_del, w_del, have_y, xo), idx_now,
+        # The inputs of the known part z (eq. M2, every corner said) and of eq. (C)'s z_o: the
+        # causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
+        known = np.empty((n, 2))
+        known[:, 0] = u + (1.0 - np.add.reduce(w_del, axis=1)) * theta
+        known[:, 1] = u + np.where(np.isnan(th_del), theta, th_del)
+        corner_vals, lam = self._feed((theta, u, y, idx_del, w_del, have_y, known), idx_now,
                                       todo, snaps)
         value, _ = m.interpolate(corner_vals, w_now)
         out: FloatArray = np.where(lam == 1.0, value, lam * value + (1.0 - lam) * theta)  # (E)
@@ -378,11 +389,13 @@ class MapLearner:
         self.steps += 1
         self.invalid_op_steps += s_del - s_del != 0.0  # not finite
         self.no_sensor_steps += not have_y
-        xo = u + (theta if th_del != th_del else th_del)  # eq. (C)'s input
+        w = corners_del[1]  # the known inputs of run(), by numpy's arithmetic
+        known = (u + (1.0 - (((w[0] + w[1]) + w[2]) + w[3])) * theta,
+                 u + (theta if th_del != th_del else th_del))
         val = m.flat_values
         corner_vals = [val.item(k) for k in idx_now]  # the map before this step
         lam = self._lam
-        block = self._blocks.add_row((theta, u, y, *corners_del, have_y, xo))
+        block = self._blocks.add_row((theta, u, y, *corners_del[0], *w, have_y, *known))
         if block is not None:
             self._learn_block(*block)
         if marks:
@@ -412,7 +425,11 @@ class MapLearner:
                 j = min(j, todo[ti])
             corner_vals[i:j] = m.flat_values[idx_now[i:j]]  # the map before these steps
             lam[i:j] = self._lam
-            self._queue(tuple(c[i:j] for c in steps))
+            part = [c[i:j] for c in steps]
+            if j - i == b:  # a whole block (none pending): learnt at once
+                self._learn_block(*part)
+            else:
+                self._queue(tuple(part))
             i = j
             while ti < len(todo) and todo[ti] <= i:
                 snaps.append(map_array(m))
@@ -427,9 +444,10 @@ class MapLearner:
 
     def _learn_block(
         self, th: FloatArray, u: FloatArray, y: FloatArray, idx: Int64Array, w: FloatArray,
-        have_y: npt.NDArray[np.bool_], xo: FloatArray,
+        have_y: npt.NDArray[np.bool_], known: FloatArray,
     ) -> None:
-        """Eqs. (M2), (B1)-(B4) and (C) over one block of ``B`` steps (class docstring)."""
+        """Eqs. (M2), (B1)-(B4) and (C) over one block of ``B`` steps (class docstring);
+        ``known``: per step the inputs of ``z`` (every corner said) and of ``z_o``."""
         n = th.size
         ny = int(np.count_nonzero(have_y))
         if not self._started:
@@ -437,16 +455,17 @@ class MapLearner:
             if k0 is None or k0 == n:
                 return
             th, u, y, idx, w, have_y = th[k0:], u[k0:], y[k0:], idx[k0:], w[k0:], have_y[k0:]
-            xo = xo[k0:]
+            known = known[k0:]
             n -= k0
             ny -= 1
-        mapped, wm = self._mapped_weights(th, idx, w, n)
-        act, lagged = self._lagged(th, u, idx, mapped, wm, xo, n)
-        ly = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
-        yv = y[have_y] if ny < n else y
-        pred_y = self._learn_rows(act, ly, yv, ny, n)
-        self._carry(act, lagged[-1], n)
-        self._combine(ny, yv, pred_y, ly[:, act.size + 1])
+        wm = self._mapped_weights(th, idx, w, n)
+        with np.errstate(all="ignore"):
+            lagged = self._lagged(th, u, idx, w, wm, known, n)
+            active = bool(np.count_nonzero(self._state[:-3]) or np.count_nonzero(wm))
+            self._carry(lagged[n - 1].copy())
+            if ny:
+                rows = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
+                self._learn_rows(rows, y[have_y] if ny < n else y, ny, active)
 
     def _start_prediction(self, y: FloatArray, have_y: npt.NDArray[np.bool_]) -> int | None:
         """Start the carried prediction at the block's first sensor sample (``z`` = it,
@@ -456,30 +475,41 @@ class MapLearner:
             return None
         k0 = int(first[0])
         self._started = True
-        self._z = self._zo = float(y[k0])
-        self._g = np.zeros(self._map.size)
+        self._state = np.zeros(self._map.size + 3)
+        self._state[-3:-1] = y[k0]
         return k0 + 1
+
+    def _learned_nodes(self) -> Int64Array | None:
+        """The learned nodes, None: all (kept while the values array is the same, no start)."""
+        val = self._map.flat_values
+        if val is not self._learned_of:
+            nodes = np.flatnonzero(~np.isnan(val))
+            self._learned = None if nodes.size == val.size else nodes
+            self._learned_of = val
+        return self._learned
 
     def _mapped_weights(
         self, th: FloatArray, idx: Int64Array, w: FloatArray, n: int,
-    ) -> tuple[npt.NDArray[np.bool_], FloatArray]:
+    ) -> FloatArray:
         """Age the map by the block's ``n`` steps (P), start the never-learned nodes the block
-        needs (prior mean θ̂ of its first step) when learning; the corners the map can say
-        (weight > 0, learned) and their weights (0 elsewhere)."""
+        needs (prior mean θ̂ of its first step) when learning; the weights of the corners the
+        map can say (0 where a corner was never learned; ``w`` itself if none is)."""
         m = self._map
-        val = m.flat_values
-        unlearned = np.isnan(val[idx])
-        some_unlearned = bool(unlearned.any())
         if self.learning:
             m.age(n)  # ageing (P) of the block's steps, lazily
             self._cov.age(n)
-            if some_unlearned:
-                need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
-                if need.any():
-                    self._start_nodes(th, idx, w, need, unlearned)
-                    unlearned = np.isnan(val[idx])
-        mapped = (w > 0.0) & ~unlearned if some_unlearned else w > 0.0
-        return mapped, np.where(mapped, w, 0.0)
+        if self._learned_nodes() is None:
+            return w
+        val = m.flat_values
+        unlearned = np.isnan(val[idx])
+        if not np.count_nonzero(unlearned):
+            return w
+        if self.learning:
+            need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
+            if need.any():
+                self._start_nodes(th, idx, w, need, unlearned)
+                unlearned = np.isnan(val[idx])
+        return np.where(unlearned, 0.0, w)  # the weights are >= 0
 
     def _start_nodes(self, th: FloatArray, idx: Int64Array, w: FloatArray,
                      need: npt.NDArray[np.bool_], unlearned: npt.NDArray[np.bool_]) -> None:
@@ -497,101 +527,90 @@ class MapLearner:
                 self._cov.link(node, corners, h)
             else:
                 m.start_nodes(np.array([node]), float(th[row]))
+        self._cov.nodes_started()
+        self._learned_of = None
 
     def _lagged(
-        self, th: FloatArray, u: FloatArray, idx: Int64Array, mapped: npt.NDArray[np.bool_],
-        wm: FloatArray, xo: FloatArray, n: int,
-    ) -> tuple[Int64Array, FloatArray]:
-        """Eq. (M2) over the block: the active nodes ``A`` and, per step, the lag-filtered
-        rows ``g`` over ``A`` (``|A|`` columns), the known part ``z`` and, eq. (C), the same
-        lag fed with the causal m + θ̂ of the time the sensor shows (the last two columns)."""
-        # Known input: θ̂ for the share the map lacks.
-        x = u + (1.0 - np.add.reduce(wm, axis=1)) * th
-        g = self._g
-        mask = g != 0.0
-        mi = idx[mapped]
-        mask[mi] = True
-        act = np.flatnonzero(mask)
-        na = act.size
-        h = np.zeros((n, na + 2))
-        if na:
-            h[np.nonzero(mapped)[0], np.searchsorted(act, mi)] = wm[mapped]
-        h[:, na] = x
-        h[:, na + 1] = xo
-        start = np.empty(na + 2)
-        start[:na] = g[act]
-        start[na] = self._z
-        start[na + 1] = self._zo
-        lagged: FloatArray = np.multiply.outer(self._pow[:n], start) + self._tri[:n, :n] @ h
-        return act, lagged
+        self, th: FloatArray, u: FloatArray, idx: Int64Array, w: FloatArray, wm: FloatArray,
+        known: FloatArray, n: int,
+    ) -> FloatArray:
+        """Eq. (M2) over the block: per step, ``g`` over every node (0 off the nodes weighed),
+        the known part ``z``, eq. (C)'s ``z_o`` (the lag of the causal m + θ̂ of the time the
+        sensor shows) and a 0 (for :meth:`_learn_rows`)."""
+        size = self._map.size
+        h = np.zeros((n + 1, size + 3))  # the carried row, then each step's input
+        h[0] = self._state
+        h.flat[self._cells[:n] + idx] = wm  # the four corners of a step are distinct nodes
+        if wm is w:  # every corner said: known[:, 0] is z's input
+            h[1:, size:size + 2] = known
+        else:  # θ̂ for the share the map lacks
+            h[1:, size] = u + (1.0 - np.add.reduce(wm, axis=1)) * th
+            h[1:, size + 1] = known[:, 1]
+        lagged: FloatArray = self._lag[:n, :n + 1] @ h
+        return lagged
 
-    def _learn_rows(self, act: Int64Array, ly: FloatArray, yv: FloatArray, ny: int,
-                    n: int) -> FloatArray:
+    def _learn_rows(self, rows: FloatArray, yv: FloatArray, ny: int, active: bool) -> None:
         """The map's prediction of the block's ``ny`` sensor samples ``yv`` (before its
-        update; rows ``ly`` of :meth:`_lagged`), then the update (B1)-(B4) if learning."""
-        na = act.size
-        zz_y: FloatArray = ly[:, na]
-        if not na:
-            if not self.learning:
-                self.frozen_steps += ny
-            return zz_y
-        gv = ly[:, :na]
-        pred_y: FloatArray = zz_y + gv @ self._map.flat_values[act]
-        if ny and self.learning:
-            self._update(act, gv, yv - zz_y, ny, n)
-        elif ny:
+        update; ``rows`` of :meth:`_lagged`, overwritten: the innovations), λ's sums (C), then
+        the update (B1)-(B4) over every learned node with their full covariance if learning
+        and some node is active."""
+        size = self._map.size
+        nodes = self._learned_nodes()
+        val = self._map.flat_values
+        g = rows[:, :size] if nodes is None else rows[:, nodes]
+        z, zo, dl = rows[:, size], rows[:, size + 1], rows[:, size + 2]
+        part = g @ (val if nodes is None else val[nodes])  # 0 off the active nodes
+        np.add(z, part, out=dl)
+        dl -= zo  # δ = ŷ - z_o                                                          (C)
+        np.subtract(yv, z, out=z)
+        z -= part  # e = y - ŷ                                                          (B2)
+        np.subtract(yv, zo, out=zo)  # e_o                                               (C)
+        q = rows.T @ rows  # the sums: Gᵀ G, Gᵀ e and those of eq. (C)
+        self._combine(ny, q, size + 1)
+        if not self.learning:
             self.frozen_steps += ny
-        return pred_y
+        elif active:
+            gtg = q[:size, :size] if nodes is None else q[np.ix_(nodes, nodes)]
+            gte = q[:size, size] if nodes is None else q[nodes, size]
+            if self._cov.update(gtg, gte, (g >= _COUNT_WEIGHT).sum(axis=0)):
+                self.learned_steps += ny
+            else:
+                self.numeric_skips += 1
 
-    def _carry(self, act: Int64Array, last: FloatArray, n: int) -> None:
-        """Carry the lag-filtered rows and the known parts to the next block (``last``: the
-        block's last row of :meth:`_lagged`); tiny weights fold into the known part."""
-        na = act.size
-        g_end = self._g * self._pow[n - 1]
-        if na:
-            g_end[act] = last[:na]
-        z_end = float(last[na])
-        tiny = (g_end != 0.0) & (g_end < _G_TINY)
-        if tiny.any():
-            z_end += float(g_end[tiny] @ self._map.flat_values[tiny])
-            g_end[tiny] = 0.0
-        self._z = z_end
-        self._g = g_end
-        self._zo = float(last[na + 1])
+    def _carry(self, last: FloatArray) -> None:
+        """Carry the block's last row of :meth:`_lagged`; tiny weights fold into ``z``."""
+        g = last[:-3]
+        # 0 < g < _G_TINY: as the bits of doubles >= 0 (g is), less one, unsigned
+        if np.count_nonzero(g.view(np.uint64) - _ONE < _TINY_BITS):
+            tiny = (g != 0.0) & (g < _G_TINY)
+            last[-3] = float(last[-3]) + float(g[tiny] @ self._map.flat_values[tiny])
+            g[tiny] = 0.0
+        self._state = last
 
-    def _combine(self, ny: int, yv: FloatArray, pred_y: FloatArray, zo_y: FloatArray) -> None:
-        """Eq. (C): λ from the block's sensor samples ``yv``, the map's prediction ``pred_y``
-        and the observer-like one ``zo_y``, after the warm-up; the least-squares weight less
-        :data:`COMBINE_CONFIDENCE` of its standard errors (from the blocks' sums)."""
+    def _combine(self, ny: int, q: FloatArray, k: int) -> None:
+        """Eq. (C): λ from the block's ``ny`` samples (``q[k:k+2, k:k+2]``: Σ e_o², Σ e_o δ,
+        Σ δ²; δ = ŷ - z_o: the sensor noise cancels), after the warm-up; the least-squares
+        weight less :data:`COMBINE_CONFIDENCE` of its standard errors (the blocks' sums)."""
         self._combine_seen += ny
-        if ny and self._combine_seen > self._combine_warmup:
-            e_obs = yv - zo_y
-            diff = pred_y - zo_y  # = e_obs - e_map: the sensor noise cancels
+        if self._combine_seen > self._combine_warmup:
+            ee, ea, eb = float(q[k, k]), float(q[k, k + 1]), float(q[k + 1, k + 1])
             beta = (1.0 - 1.0 / COMBINE_WINDOW) ** ny
-            with np.errstate(over="ignore", invalid="ignore"):
-                sums = (beta * self._ca + float(e_obs @ diff), beta * self._cb + float(diff @ diff),
-                        beta * self._cc + float(e_obs @ e_obs), beta * self._cn + ny)
+            sums = (beta * self._ca + ea, beta * self._cb + eb, beta * self._cc + ee,
+                    beta * self._cn + ny)
             if all(math.isfinite(x) for x in sums):
                 self._ca, self._cb, self._cc, self._cn = sums
                 self._lam = _shrunk_weight(*sums)
 
-    def _update(self, act: Int64Array, gv: FloatArray, ey: FloatArray, ny: int, n: int) -> None:
-        """(B1)-(B4) over every learned node with their full covariance: rows ``gv`` on the
-        active nodes ``act``, ``ey = y - z``, ``n`` steps in the block (class docstring)."""
-        if self._cov.update(act, gv, ey, _COUNT_WEIGHT):
-            self.learned_steps += ny
-        else:
-            self.numeric_skips += 1
-
     def reset(self) -> None:
         """Empty the map (every node never learned); the carried prediction's map part moves
         to its known part. The counters are kept: they describe the steps, not the map."""
-        g = self._g
+        st = self._state
+        g = st[:-3]
         if self._started and g.any():
             val = self._map.flat_values
             fin = g != 0.0
-            self._z += float(g[fin] @ val[fin])
-        self._g = np.zeros(self._map.size)
+            st[-3] += float(g[fin] @ val[fin])
+        g[:] = 0.0
         self._ca = self._cb = self._cc = self._cn = 0.0
         self._map.reset()
         self._lam = 0.0  # an empty map: no share until the sensor shows it (eq. C)
@@ -604,8 +623,7 @@ class MapLearner:
         self._ring.clear()
         self._blocks.clear()
         self._started = False
-        self._z = 0.0
-        self._g = np.zeros(self._map.size)
+        self._state = np.zeros(self._map.size + 3)
 
     # ----------------------------------------------------------------- checkpoints
 
