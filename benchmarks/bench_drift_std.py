@@ -139,7 +139,8 @@ def rel_diff(x: np.ndarray, y: np.ndarray) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--before", default="/work/main", help="source tree before (PYTHONPATH)")
+    ap.add_argument("--before", default=None,
+                    help="source tree before (PYTHONPATH; without it: skipped, one line)")
     ap.add_argument("--duration", type=float, default=3600.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--bags", default=None, help="directory to keep the bags in (reused)")
@@ -154,6 +155,9 @@ def main() -> int:
         return 0
     if args.capture:
         capture(*args.capture)
+        return 0
+    if args.before is None:
+        print("bench_drift_std: skipped, give --before (a source tree to time against this one)")
         return 0
     sides = {"before": Path(args.before).resolve(), "after": ROOT}
     with tempfile.TemporaryDirectory() as tmp:

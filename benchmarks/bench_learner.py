@@ -76,7 +76,8 @@ def load(tree: Path, pkl: Path, name: str, root: Path) -> tuple[Any, list[tuple[
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("before", type=Path, help="source tree before the change")
+    ap.add_argument("before", type=Path, nargs="?", default=None,
+                    help="source tree before the change (without it: skipped, one line)")
     ap.add_argument("after", type=Path, nargs="?", default=ROOT,
                     help="source tree after it (default: this one)")
     ap.add_argument("--repeats", type=int, default=10)
@@ -85,6 +86,9 @@ def main() -> int:
     args = ap.parse_args()
     if args.capture:
         capture(*args.capture)
+        return 0
+    if args.before is None:
+        print("bench_learner: skipped, give BEFORE (a source tree to time against this one)")
         return 0
     root = Path(tempfile.mkdtemp(prefix="bench_learner."))
     try:
