@@ -236,12 +236,18 @@ def _spin(node: Adapter, stop: _StopFlag) -> None:
     ``~/get_state`` is still answered for :data:`FINALIZED_LINGER`)."""
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    with contextlib.suppress(ExternalShutdownException):
-        while stop.signal is None and ok() and not getattr(node, "finalized", False):
-            executor.spin_once(timeout_sec=SPIN_TIMEOUT)
-        linger = time.monotonic() + FINALIZED_LINGER
-        while stop.signal is None and ok() and time.monotonic() < linger:
-            executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+    try:
+        with contextlib.suppress(ExternalShutdownException):
+            while stop.signal is None and ok() and not getattr(node, "finalized", False):
+                executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+            linger = time.monotonic() + FINALIZED_LINGER
+            while stop.signal is None and ok() and time.monotonic() < linger:
+                executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+    finally:
+        # Its guard conditions destroyed now, while the context is valid: the executor and
+        # the node refer to each other, so the garbage collector may reach it only after
+        # rclpy's shutdown, whose Executor.__del__ then printed a traceback at exit.
+        executor.shutdown(timeout_sec=0)
 
 
 def _run_node(argv: list[str]) -> int:

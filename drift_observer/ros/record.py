@@ -331,16 +331,19 @@ def _record(args: argparse.Namespace, node: Node, topics: list[str],
     end = None if args.duration is None else start + args.duration
     next_discovery = start
     _say(f"recording into {writer.out} ({len(rec.wanted)} topic(s); Ctrl-C to stop)")
-    with contextlib.suppress(ExternalShutdownException):
-        while stop.signal is None and ok():
-            now = time.monotonic()
-            if end is not None and now >= end:
-                break
-            if now >= next_discovery:
-                rec.discover()
-                next_discovery = now + DISCOVERY_PERIOD_S
-            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
-            writer.flush_due()
+    try:
+        with contextlib.suppress(ExternalShutdownException):
+            while stop.signal is None and ok():
+                now = time.monotonic()
+                if end is not None and now >= end:
+                    break
+                if now >= next_discovery:
+                    rec.discover()
+                    next_discovery = now + DISCOVERY_PERIOD_S
+                executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+                writer.flush_due()
+    finally:
+        executor.shutdown(timeout_sec=0)  # before rclpy's shutdown (ros/node.py's _spin)
     counts = writer.counts
     why = (signal.Signals(stop.signal).name if stop.signal is not None
            else "--duration reached" if end is not None else "shutdown")
