@@ -38,7 +38,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ..core.units import FloatArray
-from .tune_filter import SampleInputs
+from .tune_filter import SampleInputs, Walk, event_walk
 
 __all__ = ["COLOUR_LR", "ModelErrorFit", "colour_lines", "fit_model_error"]
 
@@ -159,58 +159,40 @@ class _Run:
     sq_err: FloatArray
 
 
-def _pass(inp: SampleInputs, a: float, delay: float, theta0: float, cols: tuple[FloatArray, ...],
-          valid: npt.NDArray[np.bool_], target: FloatArray | None, first_step: int) -> _Run:
-    """The three-state filter over the recording for the parameter columns
-    ``(ρ_θ, φ, s)``: innovations scored where ``valid``; θ̂ against ``target`` from
-    ``first_step`` on."""
+def _pass(inp: SampleInputs, walk: Walk, a: float, cols: tuple[FloatArray, ...],
+          theta0: float, valid: npt.NDArray[np.bool_], target: FloatArray | None,
+          first_step: int) -> _Run:
+    """The three-state filter over the recording's events ``walk`` (those of ``tune``'s
+    filter, :func:`~.tune_filter.event_walk`) for the parameter columns ``(ρ_θ, φ, s)``:
+    innovations scored where ``valid``; θ̂ against ``target`` from ``first_step`` on."""
     rho, phi, s = cols
     m_cnt = rho.size
     p = inp.period_ns
     lag_t = -p / math.log(a) if a > 0.0 else 1e-300
-    d = math.floor(delay + 1e-9)
-    switch = round((delay - d) * p) if delay - d > 1e-6 else 0
-    m = inp.model.tolist()
-    n = len(m)
-    bounds = np.searchsorted(inp.step, np.arange(n + 1), side="left").tolist()
-    times, values, ok = inp.t_ns.tolist(), inp.values.tolist(), valid.tolist()
+    n = inp.model.size
+    values, ok = inp.values.tolist(), valid.tolist()
     z = np.zeros(m_cnt)
-    x0 = values[0] if values and bounds[1] > 0 else m[0] + theta0
+    x0 = values[0] if walk.starts_at_sample else float(inp.model[0]) + theta0
     c = _Columns(z + theta0, z.copy(), z + x0, z + P0, z.copy(), z.copy(), s.copy(), z.copy(),
                  z.copy())
     q = s * (1.0 - phi * phi)
     e2s, lns, sq = z.copy(), z.copy(), z.copy()
     count = 0
-    for k in range(n):
-        u_new = m[k - d] if k >= d else m[0]
-        u_old = m[k - d - 1] if k > d else m[0]
-        if k:
-            c.ar_step(phi, q)
-        t_prev = (k - 1) * p
-        t_sw = t_prev + switch
-        for j in range(bounds[k], bounds[k + 1]):
-            t = times[j]
-            if t_prev < t_sw:
-                mid = min(t, t_sw)
-                if mid > t_prev:
-                    c.predict(mid - t_prev, p, lag_t, u_old, rho)
-                t_prev = mid
-            if t > t_prev:
-                c.predict(t - t_prev, p, lag_t, u_new, rho)
-                t_prev = t
+    for h, u, j, end in zip(walk.h, walk.u, walk.j, walk.end):
+        if h > 0:
+            c.predict(h, p, lag_t, u, rho)
+        if j >= 0:
             e, var = c.update(values[j])
             if ok[j]:
                 e2s += e * e / var
                 lns += np.log(var)
                 count += 1
-        if t_prev < t_sw:
-            c.predict(t_sw - t_prev, p, lag_t, u_old, rho)
-            t_prev = t_sw
-        if k * p > t_prev:
-            c.predict(k * p - t_prev, p, lag_t, u_new, rho)
-        if target is not None and k >= first_step:
-            err = c.th - target[k]
-            sq += err * err
+        elif end >= 0:
+            if target is not None and end >= first_step:
+                err = c.th - target[end]
+                sq += err * err
+            if end + 1 < n:
+                c.ar_step(phi, q)  # the model error's step at the next interval's start
     return _Run(e2s, lns, count, sq)
 
 
@@ -236,16 +218,17 @@ def _best(cols: tuple[FloatArray, ...], ll: FloatArray, sig: FloatArray,
             float(sig[i]))
 
 
-def fit_model_error(inp: SampleInputs, a: float, delay: float, theta0: float,
+def fit_model_error(inp: SampleInputs, walk: Walk, a: float, theta0: float,
                     valid: npt.NDArray[np.bool_], rho_range: tuple[float, float],
                     d: int, burn_in: int) -> ModelErrorFit:
-    """The fit of the module docstring over ``ρ_θ`` in ``10**rho_range``; ``delay`` the
-    likelihood's (fractional) delay in steps, ``d`` the node's whole steps; innovations
-    counted where ``valid``; θ̂'s error scored from ``burn_in`` on."""
+    """The fit of the module docstring over ``ρ_θ`` in ``10**rho_range``; ``walk`` the
+    likelihood's events (:func:`~.tune_filter.event_walk` with its fractional delay), ``d``
+    the node's whole steps; innovations counted where ``valid``; θ̂'s error scored from
+    ``burn_in`` on."""
     lo, hi = rho_range
     rhos = 10.0 ** np.arange(lo, hi + 1e-9, 0.5)
     cols = _grid(rhos, np.asarray(PHIS), 10.0 ** np.asarray(LOG10_S))
-    ll, sig = _loglik(_pass(inp, a, delay, theta0, cols, valid, None, 0))
+    ll, sig = _loglik(_pass(inp, walk, a, cols, theta0, valid, None, 0))
     white = _best(cols, ll, sig, cols[1] == 0.0)
     rho, phi, s, _, _ = _best(cols, ll, sig)
     # A finer grid around the best: quarter decades, the neighbouring poles.
@@ -253,7 +236,7 @@ def fit_model_error(inp: SampleInputs, a: float, delay: float, theta0: float,
     fine = _grid(np.clip(rho * 10.0 ** np.array([-0.25, 0.0, 0.25]), 10.0 ** lo, 10.0 ** hi),
                  np.asarray(PHIS[max(0, i_phi - 1): i_phi + 2]),
                  s * 10.0 ** np.array([-0.25, 0.0, 0.25]))
-    ll_f, sig_f = _loglik(_pass(inp, a, delay, theta0, fine, valid, None, 0))
+    ll_f, sig_f = _loglik(_pass(inp, walk, a, fine, theta0, valid, None, 0))
     rho, phi, s, loglik, sigma_v2 = _best(fine, ll_f, sig_f)
     coloured = phi > 0.0 and 2.0 * (loglik - white[3]) >= COLOUR_LR
     choice = _choice(inp, a, d, rho, phi, s, burn_in) if coloured else math.nan
@@ -289,8 +272,8 @@ def _choice(inp: SampleInputs, a: float, d: int, rho: float, phi: float, s: floa
     top = math.log10(max(rho, s * (1.0 - phi * phi))) + hi
     rhos = rho * 10.0 ** np.arange(lo, top - math.log10(rho) + 1e-9, 1.0 / CHOICE_PER_DECADE)
     z = np.zeros(rhos.size)
-    run = _pass(sim, a, float(d), 0.0, (rhos, z, z), np.zeros(sim.step.size, dtype=bool),
-                target, burn_in)
+    run = _pass(sim, event_walk(sim, float(d)), a, (rhos, z, z), 0.0,
+                np.zeros(sim.step.size, dtype=bool), target, burn_in)
     i = int(np.argmin(run.sq_err))
     if 0 < i < rhos.size - 1:  # the parabola's vertex in log rho through the three points
         y0, y1, y2 = run.sq_err[i - 1: i + 2]

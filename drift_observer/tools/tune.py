@@ -65,7 +65,7 @@ from .numerics import overflow_refused
 from .options import add_topic_arguments
 from .param_options import reporting_retired
 from .report import add_report_arguments, check_report_output, emit_report
-from .tune_filter import SampleInputs, run_filter
+from .tune_filter import SampleInputs, event_walk, run_filter
 
 __all__ = [
     "CurvePoint",
@@ -186,6 +186,9 @@ class _NoiseRatioCurve:
         self.a, self.d, self.lik_delay, self.theta0 = a, d, lik_delay, theta0
         self.burn_in = burn_in
         self.same = lik_delay == float(d)
+        #: The filter's events with the likelihood's delay and (truth RMSE) the node's.
+        self.walk = event_walk(inp, lik_delay)
+        self._node_walk = self.walk if self.same else None
         n = raw_model.size
         fin = np.isfinite(raw_model)
         # A sample counts when its step has a model value (the node runs it) and its
@@ -212,7 +215,7 @@ class _NoiseRatioCurve:
         hit = self.points.get(rho)
         if hit is not None:
             return hit
-        run = run_filter(self.inp, self.a, rho, self.lik_delay, self.theta0)
+        run = run_filter(self.inp, self.a, rho, self.lik_delay, self.theta0, self.walk)
         e = run.innovation[self.valid]
         s = run.variance[self.valid]
         ms = float(e @ e) / max(1, e.size)
@@ -223,8 +226,10 @@ class _NoiseRatioCurve:
                          + float(np.sum(np.log(s))))
         rmse = None
         if self.truth is not None and self.truth_rows is not None and self.truth_rows.size:
+            if self._node_walk is None:
+                self._node_walk = event_walk(self.inp, float(self.d))
             theta = run.theta if self.same else run_filter(
-                self.inp, self.a, rho, float(self.d), self.theta0).theta
+                self.inp, self.a, rho, float(self.d), self.theta0, self._node_walk).theta
             r = self.truth_rows
             err = self.model[r - self.d] + theta[r] - self.truth[r - self.d]  # eq. (26)
             rmse = float(np.sqrt(np.mean(err * err)))
@@ -495,7 +500,7 @@ def _colour(curve: _NoiseRatioCurve, inp: SampleInputs, a: float, d: int,
             grid: FloatArray) -> ModelErrorFit:
     """The AR(1) model-error fit (:mod:`.model_error`) on the likelihood's samples."""
     rho_range = (max(float(np.log10(grid[0])), -9.0), min(float(np.log10(grid[-1])), 1.0))
-    return fit_model_error(inp, a, curve.lik_delay, curve.theta0, curve.valid, rho_range, d,
+    return fit_model_error(inp, curve.walk, a, curve.theta0, curve.valid, rho_range, d,
                            curve.burn_in)
 
 

@@ -33,7 +33,7 @@ import numpy as np
 from ..core.sensor_events import SampleCovariance
 from ..core.units import FloatArray, Int64Array
 
-__all__ = ["FilterRun", "SampleInputs", "run_filter"]
+__all__ = ["FilterRun", "SampleInputs", "Walk", "event_walk", "run_filter"]
 
 
 @dataclass(frozen=True)
@@ -62,26 +62,45 @@ class FilterRun:
     variance: FloatArray
 
 
-def run_filter(inp: SampleInputs, a: float, noise_ratio: float, delay: float,
-               theta0: float) -> FilterRun:
-    """The per-sample filter (module docstring) from θ̂ = ``theta0`` (``x_f``: the first
-    step's first sample, else ``m_0 + theta0``, as the node starts), with the (possibly
-    fractional) ``delay`` in steps."""
+@dataclass(frozen=True)
+class Walk:
+    """The per-sample filter's events over a recording for one delay (module docstring): in
+    time order, a prediction over ``h`` ns (nothing if ``h <= 0``) with the held input ``u``,
+    then the update with sample ``j`` (``-1``: none); ``end`` is ``k`` where the event is the
+    prediction to ``t_k`` that closes step ``k`` (``-1`` elsewhere). The same for every noise
+    ratio, so it is built once per recording and delay (:func:`event_walk`)."""
+
+    h: list[int]
+    u: list[float]
+    j: list[int]
+    end: list[int]
+    #: The first step holds a sample: ``x_f`` starts at it (else at ``m_0 + θ̂``).
+    starts_at_sample: bool
+
+
+def event_walk(inp: SampleInputs, delay: float) -> Walk:
+    """The :class:`Walk` of ``inp`` with the (possibly fractional) ``delay`` in steps: over
+    step ``k`` the input is ``m_{k-d-1}`` for the first ``phi·P`` of the interval and
+    ``m_{k-d}`` after it (``delay = d + phi``)."""
     p = inp.period_ns
     d = math.floor(delay + 1e-9)
     phi = delay - d
     switch = round(phi * p) if phi > 1e-6 else 0
-    cov = SampleCovariance(a, noise_ratio, p)
     m = inp.model.tolist()
     n = len(m)
     bounds = np.searchsorted(inp.step, np.arange(n + 1), side="left").tolist()
-    times, values = inp.t_ns.tolist(), inp.values.tolist()
-    theta_out = np.empty(n)
-    e_out = np.empty(len(values))
-    s_out = np.empty(len(values))
-    theta = float(theta0)
-    # Start-up as the node's (mathematics.md): x_f from the first step's first sample, else m + θ̂.
-    xf = values[0] if values and bounds[1] > 0 else m[0] + theta
+    times = inp.t_ns.tolist()
+    hs: list[int] = []
+    us: list[float] = []
+    js: list[int] = []
+    ends: list[int] = []
+
+    def event(h: int, u: float, j: int, end: int) -> None:
+        hs.append(h)
+        us.append(u)
+        js.append(j)
+        ends.append(end)
+
     for k in range(n):
         u_new = m[k - d] if k >= d else m[0]
         u_old = m[k - d - 1] if k > d else m[0]
@@ -91,17 +110,38 @@ def run_filter(inp: SampleInputs, a: float, noise_ratio: float, delay: float,
             t = times[j]
             if t_prev < t_sw:
                 mid = min(t, t_sw)
-                xf = cov.predict(theta, xf, u_old, mid - t_prev)
+                event(mid - t_prev, u_old, -1, -1)
                 t_prev = mid
-            xf = cov.predict(theta, xf, u_new, t - t_prev)
+            event(t - t_prev, u_new, j, -1)
             t_prev = max(t_prev, t)
+        if t_prev < t_sw:
+            event(t_sw - t_prev, u_old, -1, -1)
+            t_prev = t_sw
+        event(k * p - t_prev, u_new, -1, k)
+    return Walk(hs, us, js, ends, bool(times) and bounds[1] > 0)
+
+
+def run_filter(inp: SampleInputs, a: float, noise_ratio: float, delay: float,
+               theta0: float, walk: Walk | None = None) -> FilterRun:
+    """The per-sample filter (module docstring) from θ̂ = ``theta0`` (``x_f``: the first
+    step's first sample, else ``m_0 + theta0``, as the node starts), with the (possibly
+    fractional) ``delay`` in steps; ``walk``: its :func:`event_walk`, if built already."""
+    w = event_walk(inp, delay) if walk is None else walk
+    cov = SampleCovariance(a, noise_ratio, inp.period_ns)
+    values = inp.values.tolist()
+    theta_out = np.empty(inp.model.size)
+    e_out = np.empty(len(values))
+    s_out = np.empty(len(values))
+    theta = float(theta0)
+    # Start-up as the node's (mathematics.md): x_f from the first step's first sample, else m + θ̂.
+    xf = values[0] if w.starts_at_sample else float(inp.model[0]) + theta
+    for h, u, j, end in zip(w.h, w.u, w.j, w.end):
+        xf = cov.predict(theta, xf, u, h)
+        if j >= 0:
             e_out[j] = values[j] - xf
             s_out[j] = cov.p22 + 1.0
             theta, xf = cov.update(theta, xf, values[j])
-        if t_prev < t_sw:
-            xf = cov.predict(theta, xf, u_old, t_sw - t_prev)
-            t_prev = t_sw
-        xf = cov.predict(theta, xf, u_new, k * p - t_prev)
-        cov.settle()
-        theta_out[k] = theta
+        elif end >= 0:
+            cov.settle()
+            theta_out[end] = theta
     return FilterRun(theta_out, e_out, s_out)
