@@ -146,26 +146,16 @@ def synth_cases(cache: Path, quick: bool) -> Iterator[BandCase]:
 
 
 def synth_case(work: Path, scen: str) -> BandCase:
-    from drift_observer.core.topics import TRUE_DRIFT_TOPIC
-    from drift_observer.io.bags import read_series
 
     work.mkdir(parents=True, exist_ok=True)
     bag = work / "in"
     if not bag.exists():
         sb.synth_bag(bag, scen)
     ident, tune, res, calls = chain(bag, work, [])
-    drift = read_series(res, "nox/drift")
-    std = read_series(res, "nox/drift_std")
-    true = read_series(bag, TRUE_DRIFT_TOPIC)
-    idx = np.searchsorted(true.t_ns, drift.t_ns, side="right") - 1
-    truth = np.where(idx >= 0, true.values[np.maximum(idx, 0)], np.nan)
-    pos = np.searchsorted(drift.t_ns, std.t_ns)
-    std_grid = np.full(drift.t_ns.size, np.nan)
-    std_grid[pos] = std.values
-    period = float(np.median(np.diff(drift.t_ns))) / 1e9
+    drift, std_grid, truth, period = sb.replayed_band(bag, res)
     return BandCase(f"synth {scen}", "10 Hz (synth)", float(ident["a"]),
-                    float(tune["noise_ratio"]), calls, drift.values, std_grid, truth,
-                    round(sb.SKIP_S / period), np.arange(drift.values.size), {"kind": "synth"})
+                    float(tune["noise_ratio"]), calls, drift, std_grid, truth,
+                    round(sb.SKIP_S / period), np.arange(drift.size), {"kind": "synth"})
 
 
 def cached(path: Path, make: Callable[[], BandCase]) -> BandCase:

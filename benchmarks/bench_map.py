@@ -31,6 +31,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import numpy as np
 
@@ -59,7 +60,7 @@ def _run(root: Path, seed: int, duration: float, model_noise: float,
         r_on = replay_bag(bag, root / f"on-{seed}-{rep}", on,
                           map_out=root / f"map-{seed}-{rep}.yaml")
         t_on = min(t_on, time.perf_counter() - t0)
-        with _learner_free():
+        with learner_free():
             t0 = time.perf_counter()
             replay_bag(bag, root / f"free-{seed}-{rep}", on)
             t_free = min(t_free, time.perf_counter() - t0)
@@ -108,22 +109,17 @@ def _run(root: Path, seed: int, duration: float, model_noise: float,
 
 
 @contextlib.contextmanager
-def _learner_free() -> Iterator[None]:
+def learner_free() -> Iterator[None]:
     """``MapLearner.run`` as a no-op meanwhile: the map answers θ̂, learns nothing (what replay
     with the map costs besides the learner)."""
     from drift_observer.core import drift_map
-
-    real = drift_map.MapLearner.run
 
     def free(self: Any, theta: np.ndarray, u: Any, y: Any, speed: Any, fuel: Any,
              marks: Any = ()) -> Any:
         return theta.copy(), [drift_map.map_array(self.map) for _ in marks]
 
-    drift_map.MapLearner.run = free  # type: ignore[method-assign]
-    try:
+    with mock.patch.object(drift_map.MapLearner, "run", free):
         yield
-    finally:
-        drift_map.MapLearner.run = real  # type: ignore[method-assign]
 
 
 def main() -> int:

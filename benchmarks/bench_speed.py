@@ -51,8 +51,10 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import numpy as np
+from bench_map import learner_free
 
 HERE = Path(__file__).resolve()
 ROOT = HERE.parent.parent
@@ -204,29 +206,8 @@ def captured_learner(calls: list[tuple[Any, ...]], first: list[Any]) -> Iterator
         calls.append(tuple(np.array(x) for x in (theta, u, y, speed, fuel)))
         return real(self, theta, u, y, speed, fuel, marks)
 
-    drift_map.MapLearner.run = spy  # type: ignore[method-assign]
-    try:
+    with mock.patch.object(drift_map.MapLearner, "run", spy):
         yield
-    finally:
-        drift_map.MapLearner.run = real  # type: ignore[method-assign]
-
-
-@contextlib.contextmanager
-def learner_free() -> Iterator[None]:
-    """``MapLearner.run`` as a no-op meanwhile (the map answers θ̂, learns nothing)."""
-    from drift_observer.core import drift_map
-
-    real = drift_map.MapLearner.run
-
-    def free(self: Any, theta: np.ndarray, u: Any, y: Any, speed: Any, fuel: Any,
-             marks: Any = ()) -> Any:
-        return theta.copy(), [drift_map.map_array(self.map) for _ in marks]
-
-    drift_map.MapLearner.run = free  # type: ignore[method-assign]
-    try:
-        yield
-    finally:
-        drift_map.MapLearner.run = real  # type: ignore[method-assign]
 
 
 @contextlib.contextmanager
@@ -235,19 +216,15 @@ def block_timer(spent: list[float]) -> Iterator[None]:
     to ``spent[0]`` meanwhile."""
     from drift_observer.core.map_learner import MapLearner
 
-    name = "_learn_block"
-    real = getattr(MapLearner, name)
+    real = MapLearner._learn_block
 
     def timed(self: Any, *args: Any) -> None:
         c0 = time.process_time()
         real(self, *args)
         spent[0] += time.process_time() - c0
 
-    setattr(MapLearner, name, timed)
-    try:
+    with mock.patch.object(MapLearner, "_learn_block", timed):
         yield
-    finally:
-        setattr(MapLearner, name, real)
 
 
 def learner_cost(learner: Any, calls: list[tuple[Any, ...]], repeats: int,

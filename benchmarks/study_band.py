@@ -172,11 +172,25 @@ def synth_bag(bag: Path, scenario: str) -> None:
         raise RuntimeError(f"drift-observer synth --scenario {scenario}: exit {code}")
 
 
-def synth_cases(cache: Path, quick: bool) -> list[Case]:
-    """The synthetic benches (module docstring), replayed once per cache folder."""
+def replayed_band(bag: Path, res: Path) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+    """A synthetic bag's replay ``res``: ``nox/drift`` per step, ``nox/drift_std`` on the same
+    steps (NaN where none), the bag's true drift held at each step, and the step period (s)."""
     from drift_observer.core.topics import TRUE_DRIFT_TOPIC
     from drift_observer.io.bags import read_series
 
+    drift = read_series(res, "nox/drift")
+    std = read_series(res, "nox/drift_std")
+    true = read_series(bag, TRUE_DRIFT_TOPIC)
+    idx = np.searchsorted(true.t_ns, drift.t_ns, side="right") - 1
+    truth: FloatArray = np.where(idx >= 0, true.values[np.maximum(idx, 0)], np.nan)
+    pos = np.searchsorted(drift.t_ns, std.t_ns)
+    std_grid: FloatArray = np.full(drift.t_ns.size, np.nan)
+    std_grid[pos] = std.values
+    return drift.values, std_grid, truth, float(np.median(np.diff(drift.t_ns))) / 1e9
+
+
+def synth_cases(cache: Path, quick: bool) -> list[Case]:
+    """The synthetic benches (module docstring), replayed once per cache folder."""
     out: list[Case] = []
     for scen in SYNTH[:1] if quick else SYNTH:
         path = cache / f"synth-{scen}.npz"
@@ -192,17 +206,9 @@ def synth_cases(cache: Path, quick: bool) -> list[Case]:
             res = work / "out"
             rt.cli_json(["replay", str(bag), str(res), "--params", str(work / "tuned.yaml"),
                          "--force"])
-            drift = read_series(res, "nox/drift")
-            std = read_series(res, "nox/drift_std")
-            true = read_series(bag, TRUE_DRIFT_TOPIC)
-            idx = np.searchsorted(true.t_ns, drift.t_ns, side="right") - 1
-            truth = np.where(idx >= 0, true.values[np.maximum(idx, 0)], np.nan)
-            pos = np.searchsorted(drift.t_ns, std.t_ns)
-            std_grid = np.full(drift.t_ns.size, np.nan)
-            std_grid[pos] = std.values
-            period = float(np.median(np.diff(drift.t_ns))) / 1e9
+            drift, std_grid, truth, period = replayed_band(bag, res)
             Case(f"synth {scen}", "10 Hz (synth)", float(ident["a"]),
-                 float(tune["noise_ratio"]), drift.values, std_grid, truth,
+                 float(tune["noise_ratio"]), drift, std_grid, truth,
                  round(SKIP_S / period)).to_npz(path)
         out.append(Case.from_npz(path))
     return out
