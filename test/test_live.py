@@ -72,6 +72,24 @@ def test_converges_and_matches_offline_replay() -> None:
     np.testing.assert_allclose(drift, ref, rtol=0, atol=1e-9)
 
 
+def test_steps_run_by_a_model_message_are_taken_once() -> None:
+    """A model message after a grid time runs that step (its estimate needs θ̂ₖ|ₖ); its
+    outputs wait for the next tick, or for take_computed when the node stops stepping (the
+    node publishes them before its deactivate checkpoint: last nox/drift == checkpoint θ̂)."""
+    live = LiveObserver(Params.create())
+    t = np.arange(0, 3, 0.1)
+    model, sensor = bench(t)
+    for k, (m, y) in enumerate(zip(model, sensor)):
+        s = k * NS // 10 + 20_000_000
+        live.on_sensor(s, float(y))
+        live.on_model(s + 10_000_000, float(m))  # runs the step at k * 100 ms
+    taken = live.take_computed()
+    assert taken.t_ns == [k * NS // 10 for k in range(1, t.size)]
+    assert taken.drift[-1] == live.drift  # the state a checkpoint saves
+    assert live.take_computed().drift == []
+    assert live.tick(t.size * NS // 10 - 1).drift == []  # not returned again
+
+
 def test_invalid_model_value_has_no_estimate_and_no_step() -> None:
     """NaN is "no sample" (docs/node.md): no estimate at all, not a NaN estimate; counted."""
     live = LiveObserver(Params.create())

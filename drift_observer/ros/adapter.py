@@ -213,6 +213,10 @@ class Adapter(NodeDiagnostics, NodeParameters):
         ))
 
     def _stop_io(self) -> None:
+        """Inputs and timers removed; the steps already run are published first (a model
+        message runs the steps due before it, the next timer tick publishes them)."""
+        if self._timers:
+            self._publish_steps(self._live.take_computed())
         for _, sub in self._subs:
             self._topic_of.pop(sub, None)
             self.destroy_subscription(sub)

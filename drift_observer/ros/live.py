@@ -290,6 +290,13 @@ class LiveObserver:
 
     # ----------------------------------------------------------------- steps
 
+    def take_computed(self) -> StepOutputs:
+        """The outputs of steps already run (by :meth:`on_model`) but not yet returned by a
+        :meth:`tick`; they are returned once. The node publishes them when it stops stepping
+        (deactivate, cleanup, shutdown), so its last ``nox/drift`` is the checkpoint's θ̂."""
+        early, self._early = self._early, StepOutputs()
+        return early
+
     def tick(self, now_ns: int, inclusive: bool = True) -> StepOutputs:
         """Run every filter step due at ``now_ns``; returns the outputs.
 

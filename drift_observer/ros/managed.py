@@ -32,7 +32,7 @@ class ManagedDriftObserverNode(Adapter, LifecycleNode):  # type: ignore[misc]
       parameter or a ``state_file`` another process holds fails the transition (ERROR log,
       the node stays unconfigured);
     * activate: inputs and outputs live (the publishers are lifecycle publishers);
-    * deactivate: no step, no output, a checkpoint;
+    * deactivate: the steps already run published, then no step, no output, a checkpoint;
     * cleanup, shutdown: everything released (final checkpoint, the state file's lock,
       publishers, services); a configure after a cleanup starts again from the checkpoint
       and the parameters' current values.
