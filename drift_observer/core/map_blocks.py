@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from .units import FloatArray
+from .units import FloatArray, Int64Array
 
-__all__ = ["BlockQueue", "Corners", "DelayRing"]
+__all__ = ["BlockQueue", "Corners", "DelayRing", "block_cells"]
 
 #: The corners of a point (:meth:`~drift_observer.core.map_table.DriftMap.corners_one`):
 #: four node indices and four weights.
@@ -82,6 +82,23 @@ class BlockQueue:
         return tuple(np.concatenate([p[c] for p in parts]) for c in range(len(parts[0])))
 
 
+def block_cells(idx: Int64Array, w: FloatArray, pending: int, block: int,
+                size: int) -> tuple[Int64Array, FloatArray]:
+    """Consecutive steps' entries of the learner's lag input (its ``_lagged``: a block's
+    ``block + 1`` rows of ``size + 3``, flat, the carried row first), the first step
+    ``pending`` steps into its block: per step the flat offsets of its corners ``idx`` and of
+    the two known inputs, and the values, ``w`` then two columns for the caller to fill."""
+    n = w.shape[0]
+    cells = np.empty((n, 6), dtype=np.int64)
+    cells[:, 4] = ((np.arange(n) + pending) % block + 1) * (size + 3)  # each step's row
+    cells[:, :4] = idx + cells[:, 4:5]
+    cells[:, 4] += size
+    cells[:, 5] = cells[:, 4] + 1
+    flat = np.empty((n, 6))
+    flat[:, :4] = w
+    return cells, flat
+
+
 class DelayRing:
     """The operating point and θ̂ of the last ``d`` steps (NaN: unknown), a ring whose oldest
     entry is at :attr:`pos`; with each entry, the corners of its point once known (a point's
@@ -135,7 +152,9 @@ class DelayRing:
 
     def shift(self, sp: FloatArray, fu: FloatArray,
               th: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """The values ``d`` steps before each of these steps; the ring moves on by them."""
+        """The ring's ``d`` values, oldest first, then these steps' (``n + d`` each: the first
+        ``n`` are the values ``d`` steps before each of these steps); the ring moves on by
+        them."""
         d = self.size
         if not d:
             return sp, fu, th
@@ -146,7 +165,7 @@ class DelayRing:
         ht = np.concatenate((self.theta, th))
         self.speed, self.fuel, self.theta = hs[n:], hf[n:], ht[n:]
         self.corners = [None] * d
-        return hs[:n], hf[:n], ht[:n]
+        return hs, hf, ht
 
     def shift_one(self, sp: float, fu: float,
                   th: float, corners: Corners) -> tuple[float, float, float, Corners | None]:

@@ -64,6 +64,26 @@ class NodeCovariance:
         """``node`` was just started at ``hᵀ θ_corners`` (the weights ``h`` sum to 1)."""
         self._links[node] = (corners, h)
 
+    def start_nodes(self, th: FloatArray, idx: Int64Array, w: FloatArray,
+                    need: npt.NDArray[np.bool_], unlearned: npt.NDArray[np.bool_]) -> None:
+        """Start the table's never-learned nodes ``need`` marks among the corners ``idx``
+        (weights ``w``, per step) of a block's steps, each at the first step that needs it:
+        prior mean the map's value there from its learned corners (:meth:`link`), or that
+        step's θ̂ ``th`` if it has none."""
+        rows, cols = np.nonzero(need)
+        nodes, first = np.unique(idx[rows, cols], return_index=True)
+        m = self._map
+        for node, row in zip(nodes.tolist(), rows[first].tolist()):
+            known = ~unlearned[row] & (w[row] > 0.0)
+            sw = float(w[row][known].sum())
+            if sw > 0.0:
+                corners, h = idx[row][known], w[row][known] / sw
+                m.start_nodes(np.array([node]), float(h @ m.flat_values[corners]))
+                self.link(node, corners, h)
+            else:
+                m.start_nodes(np.array([node]), float(th[row]))
+        self.nodes_started()
+
     def nodes_started(self) -> None:
         """Nodes of the table were started (:meth:`DriftMap.start_nodes`) since the last
         update: the next one reads the learned nodes again."""
@@ -77,12 +97,12 @@ class NodeCovariance:
         self._links = {}
         self._values = None
 
-    def update(self, gtg: FloatArray, gte: FloatArray, counts: Int64Array) -> bool:
+    def update(self, gtg: FloatArray, gte: FloatArray, counts: Int64Array | None) -> bool:
         r"""(B1)-(B3) of a block over the learned nodes ``L`` (in node order): ``gtg`` =
         ``Gᵀ G`` and ``gte`` = ``Gᵀ e`` of its rows ``G`` (0 off the active nodes ``A``) and
         innovations ``e = y - z - G θ``, written into the table (every learned node moves;
-        ``counts`` added). False, and nothing changed but ``P`` forgotten, if the solution is
-        not finite::
+        ``counts`` added unless None). False, and nothing changed but ``P`` forgotten, if the
+        solution is not finite::
 
             M = r I + Gᵀ G P,  θ_L <- θ_L + P M⁻¹ Gᵀ e,  P <- P - P M⁻¹ Gᵀ G P = r P M⁻¹
 
@@ -139,7 +159,7 @@ class NodeCovariance:
         else:
             nodes, cov = self._read_nodes(steps)
         d = cov.diagonal()
-        if d.size and d.max() > st.max_var:
+        if d.size and max(d.tolist()) > st.max_var:  # (a Python max: faster at this size)
             over = d > st.max_var
             sc = np.where(over, np.sqrt(st.max_var / np.where(over, d, 1.0)), 1.0)
             cov *= np.multiply.outer(sc, sc)

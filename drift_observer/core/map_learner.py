@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from .map_blocks import BlockQueue, DelayRing
+from .map_blocks import BlockQueue, DelayRing, block_cells
 from .map_covariance import NodeCovariance
-from .map_settings import is_finite, real_number, value_pair
+from .map_settings import is_finite, lag_steps, real_number, value_pair
 from .map_table import DriftMap, map_array
 from .units import FloatArray, Int64Array
 
@@ -29,8 +29,6 @@ BLOCK_STEPS = 32
 # Lag-filtered weights below this are folded into the known part of the prediction (exact: the
 # node's value at that time), so the active set stays the recently visited nodes.
 _G_TINY = 1e-9
-_ONE = np.uint64(1)
-_TINY_BITS = np.float64(_G_TINY).view(np.uint64) - _ONE
 #: Sensor samples in the exponential window of the combination weight λ (eq. C).
 COMBINE_WINDOW = 10_000
 #: Standard errors of λ's least-squares estimate taken off it (eq. C): the map's share only
@@ -178,6 +176,8 @@ class MapLearner:
         self._started = False
         # The carried prediction (M2), a block's last row: g over every node, z, z_o (C), 0.
         self._state: FloatArray = np.zeros(drift_map.size + 3)
+        self._live = False  # some weight in it (g ≠ 0)
+        self._counted: list[FloatArray] = []  # rows g of the updates whose counts are pending
         self._learned: Int64Array | None = None  # _learned_nodes() of the values array:
         self._learned_of: FloatArray | None = None
         self._ca = self._cb = self._cc = self._cn = 0.0  # the sums of eq. (C)
@@ -349,21 +349,25 @@ class MapLearner:
         ok = self.valid_points(speed, fuel)
         sp = np.where(ok, speed, math.nan)
         fu = np.where(ok, fuel, math.nan)
-        s_del, f_del, th_del = self._ring.shift(sp, fu, theta)
-        idx_now, w_now = m.corners(sp, fu)
-        idx_del, w_del = m.corners(s_del, f_del)
+        s_all, f_all, th_all = self._ring.shift(sp, fu, theta)  # the d steps before, these
+        idx_all, w_all = m.corners(s_all, f_all)  # element-wise: the same as one by one
+        d = s_all.size - n
+        idx_now, w_now, idx_del, w_del = idx_all[d:], w_all[d:], idx_all[:n], w_all[:n]
+        s_del, th_del = s_all[:n], th_all[:n]
         have_y = np.isfinite(y)
         self.steps += n  # counted as they arrive (the diagnostics are current)
         self.invalid_op_steps += n - int(np.count_nonzero(np.isfinite(s_del)))
         self.no_sensor_steps += n - int(np.count_nonzero(have_y))
-        # Eq. (C)'s input: the causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
         # The inputs of the known part z (eq. M2, every corner said) and of eq. (C)'s z_o: the
-        # causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
-        known = np.empty((n, 2))
+        # causal m + θ̂ of the time the sensor shows (θ̂ delayed by d); the steps' entries of
+        # _lagged's input in a whole block.
+        cells, flat = block_cells(idx_del, w_del, self._blocks.size, self._block, m.size)
+        known = flat[:, 4:]
         known[:, 0] = u + (1.0 - np.add.reduce(w_del, axis=1)) * theta
         known[:, 1] = u + np.where(np.isnan(th_del), theta, th_del)
         corner_vals, lam = self._feed((theta, u, y, idx_del, w_del, have_y, known), idx_now,
-                                      todo, snaps)
+                                      todo, snaps, (cells, flat))
+        self._add_counts()
         value, _ = m.interpolate(corner_vals, w_now)
         out: FloatArray = np.where(lam == 1.0, value, lam * value + (1.0 - lam) * theta)  # (E)
         return out, snaps
@@ -397,7 +401,9 @@ class MapLearner:
         lam = self._lam
         block = self._blocks.add_row((theta, u, y, *corners_del[0], *w, have_y, *known))
         if block is not None:
-            self._learn_block(*block)
+            with np.errstate(all="ignore"):
+                self._learn_block(*block)
+            self._add_counts()
         if marks:
             snaps += [map_array(m) for k in marks if k > 0]
         value = m.interpolate_one(corner_vals, w_now)
@@ -407,47 +413,46 @@ class MapLearner:
     def _feed(
         self, steps: tuple[Any, ...], idx_now: Int64Array, todo: list[int],
         snaps: list[tuple[tuple[tuple[str, int, int], ...], list[float]]],
+        cells: tuple[Int64Array, FloatArray],
     ) -> tuple[FloatArray, FloatArray]:
         """Queue the ``steps`` (the columns of :meth:`_learn_block`) into blocks, learning each
-        block as it completes. Returns, per step, the values of its current corners
-        ``idx_now`` and λ from before the step; appends the map to ``snaps`` after the first
-        ``k`` steps for each ``k`` of ``todo``."""
+        block as it completes (a whole one with its ``cells``). Returns, per step, the values
+        of its current corners ``idx_now`` and λ from before the step; appends the map to
+        ``snaps`` after the first ``k`` steps for each ``k`` of ``todo``."""
         n = idx_now.shape[0]
         m = self._map
-        corner_vals = np.empty((n, 4))
-        lam = np.empty(n)
+        vals, lams, sizes = [], [], []  # per part: the map and λ before it, its steps
         b = self._block
         i = 0
         ti = 0
-        while i < n:
-            j = min(n, i + b - self._blocks.size)
-            if ti < len(todo):
-                j = min(j, todo[ti])
-            corner_vals[i:j] = m.flat_values[idx_now[i:j]]  # the map before these steps
-            lam[i:j] = self._lam
-            part = [c[i:j] for c in steps]
-            if j - i == b:  # a whole block (none pending): learnt at once
-                self._learn_block(*part)
-            else:
-                self._queue(tuple(part))
-            i = j
-            while ti < len(todo) and todo[ti] <= i:
-                snaps.append(map_array(m))
-                ti += 1
-        return corner_vals, lam
-
-    def _queue(self, part: tuple[Any, ...]) -> None:
-        """Add consecutive steps to the pending block; learn it once it has ``B`` steps."""
-        block = self._blocks.add_part(part)
-        if block is not None:
-            self._learn_block(*block)
+        with np.errstate(all="ignore"):  # the block math's (NaN inputs, overflow)
+            while i < n:
+                j = min(n, i + b - self._blocks.size)
+                if ti < len(todo):
+                    j = min(j, todo[ti])
+                vals.append(m.flat_values.copy())
+                lams.append(self._lam)
+                sizes.append(j - i)
+                part = [c[i:j] for c in steps]
+                if j - i == b:  # a whole block (none pending): learnt at once
+                    self._learn_block(*part, cells=(cells[0][i:j], cells[1][i:j]))
+                elif (block := self._blocks.add_part(tuple(part))) is not None:
+                    self._learn_block(*block)  # the pending block completed
+                i = j
+                while ti < len(todo) and todo[ti] <= i:
+                    snaps.append(map_array(m))
+                    ti += 1
+        at = np.repeat(np.arange(0, len(sizes) * m.size, m.size), sizes)  # each step's map
+        return np.concatenate(vals)[idx_now + at[:, None]], np.repeat(lams, sizes)
 
     def _learn_block(
         self, th: FloatArray, u: FloatArray, y: FloatArray, idx: Int64Array, w: FloatArray,
-        have_y: npt.NDArray[np.bool_], known: FloatArray,
+        have_y: npt.NDArray[np.bool_], known: FloatArray, *,
+        cells: tuple[Int64Array, FloatArray] | None = None,
     ) -> None:
         """Eqs. (M2), (B1)-(B4) and (C) over one block of ``B`` steps (class docstring);
-        ``known``: per step the inputs of ``z`` (every corner said) and of ``z_o``."""
+        ``known``: per step the inputs of ``z`` (every corner said) and of ``z_o``; ``cells``:
+        the block's entries of :meth:`_lagged`'s input if every corner is said (run())."""
         n = th.size
         ny = int(np.count_nonzero(have_y))
         if not self._started:
@@ -455,17 +460,15 @@ class MapLearner:
             if k0 is None or k0 == n:
                 return
             th, u, y, idx, w, have_y = th[k0:], u[k0:], y[k0:], idx[k0:], w[k0:], have_y[k0:]
-            known = known[k0:]
+            known, cells = known[k0:], None
             n -= k0
             ny -= 1
         wm = self._mapped_weights(th, idx, w, n)
-        with np.errstate(all="ignore"):
-            lagged = self._lagged(th, u, idx, w, wm, known, n)
-            active = bool(np.count_nonzero(self._state[:-3]) or np.count_nonzero(wm))
-            self._carry(lagged[n - 1].copy())
-            if ny:
-                rows = lagged[have_y] if ny < n else lagged  # the rows of the sensor samples
-                self._learn_rows(rows, y[have_y] if ny < n else y, ny, active)
+        lagged = self._lagged(th, u, idx, w, wm, known, n, cells if wm is w else None)
+        active = self._live or bool(np.count_nonzero(wm))  # some node weighed
+        self._carry(lagged[n - 1].copy())
+        if ny:
+            self._learn_rows(lagged, y, have_y if ny < n else None, ny, active)
 
     def _start_prediction(self, y: FloatArray, have_y: npt.NDArray[np.bool_]) -> int | None:
         """Start the carried prediction at the block's first sensor sample (``z`` = it,
@@ -477,6 +480,7 @@ class MapLearner:
         self._started = True
         self._state = np.zeros(self._map.size + 3)
         self._state[-3:-1] = y[k0]
+        self._live = False
         return k0 + 1
 
     def _learned_nodes(self) -> Int64Array | None:
@@ -507,64 +511,52 @@ class MapLearner:
         if self.learning:
             need = (w >= m.settings.init_weight) & (w > 0.0) & unlearned
             if need.any():
-                self._start_nodes(th, idx, w, need, unlearned)
+                self._cov.start_nodes(th, idx, w, need, unlearned)
+                self._learned_of = None
                 unlearned = np.isnan(val[idx])
         return np.where(unlearned, 0.0, w)  # the weights are >= 0
 
-    def _start_nodes(self, th: FloatArray, idx: Int64Array, w: FloatArray,
-                     need: npt.NDArray[np.bool_], unlearned: npt.NDArray[np.bool_]) -> None:
-        """Start the never-learned nodes ``need`` marks, each at the first step that needs it:
-        prior mean the map's value there from its learned corners, or θ̂ if it has none."""
-        rows, cols = np.nonzero(need)
-        nodes, first = np.unique(idx[rows, cols], return_index=True)
-        m = self._map
-        for node, row in zip(nodes.tolist(), rows[first].tolist()):
-            known = ~unlearned[row] & (w[row] > 0.0)
-            sw = float(w[row][known].sum())
-            if sw > 0.0:
-                corners, h = idx[row][known], w[row][known] / sw
-                m.start_nodes(np.array([node]), float(h @ m.flat_values[corners]))
-                self._cov.link(node, corners, h)
-            else:
-                m.start_nodes(np.array([node]), float(th[row]))
-        self._cov.nodes_started()
-        self._learned_of = None
-
     def _lagged(
         self, th: FloatArray, u: FloatArray, idx: Int64Array, w: FloatArray, wm: FloatArray,
-        known: FloatArray, n: int,
+        known: FloatArray, n: int, cells: tuple[Int64Array, FloatArray] | None,
     ) -> FloatArray:
         """Eq. (M2) over the block: per step, ``g`` over every node (0 off the nodes weighed),
         the known part ``z``, eq. (C)'s ``z_o`` (the lag of the causal m + θ̂ of the time the
-        sensor shows) and a 0 (for :meth:`_learn_rows`)."""
+        sensor shows) and a 0 (for :meth:`_learn_rows`); ``cells``: see :meth:`_learn_block`."""
         size = self._map.size
         h = np.zeros((n + 1, size + 3))  # the carried row, then each step's input
         h[0] = self._state
-        h.flat[self._cells[:n] + idx] = wm  # the four corners of a step are distinct nodes
-        if wm is w:  # every corner said: known[:, 0] is z's input
+        flat = h.reshape(-1)  # a view
+        if cells is not None:  # the entries below (every corner said), built by run()
+            flat[cells[0]] = cells[1]
+        elif wm is w:  # every corner said: known[:, 0] is z's input
+            flat[self._cells[:n] + idx] = wm  # a step's four corners are distinct nodes
             h[1:, size:size + 2] = known
         else:  # θ̂ for the share the map lacks
+            flat[self._cells[:n] + idx] = wm
             h[1:, size] = u + (1.0 - np.add.reduce(wm, axis=1)) * th
             h[1:, size + 1] = known[:, 1]
-        lagged: FloatArray = self._lag[:n, :n + 1] @ h
+        lagged: FloatArray = (self._lag if n == self._block else self._lag[:n, :n + 1]) @ h
         return lagged
 
-    def _learn_rows(self, rows: FloatArray, yv: FloatArray, ny: int, active: bool) -> None:
-        """The map's prediction of the block's ``ny`` sensor samples ``yv`` (before its
-        update; ``rows`` of :meth:`_lagged`, overwritten: the innovations), λ's sums (C), then
-        the update (B1)-(B4) over every learned node with their full covariance if learning
-        and some node is active."""
+    def _learn_rows(self, lagged: FloatArray, y: FloatArray, have_y: npt.NDArray[np.bool_] | None,
+                    ny: int, active: bool) -> None:
+        """The map's prediction of the block's ``ny`` sensor samples ``y`` (where ``have_y``,
+        None: every step; before its update; ``lagged``: :meth:`_lagged`'s, overwritten: the
+        innovations), λ's sums (C), then the update (B1)-(B4) over every learned node with
+        their full covariance if learning and some node is active."""
         size = self._map.size
         nodes = self._learned_nodes()
         val = self._map.flat_values
+        z, zo, dl = lagged[:, size], lagged[:, size + 1], lagged[:, size + 2]
+        # Every step's, the rows of the sensor samples kept below (NaN in the others).
+        part = lagged[:, :size] @ val if nodes is None else lagged[:, nodes] @ val[nodes]
+        np.add(z, part, out=z)  # ŷ = z + g θ                                           (M2)
+        np.subtract(z, zo, out=dl)  # δ = ŷ - z_o                                         (C)
+        np.subtract(y, z, out=z)  # e = y - ŷ                                           (B2)
+        np.subtract(y, zo, out=zo)  # e_o                                                (C)
+        rows = lagged if have_y is None else lagged[have_y]
         g = rows[:, :size] if nodes is None else rows[:, nodes]
-        z, zo, dl = rows[:, size], rows[:, size + 1], rows[:, size + 2]
-        part = g @ (val if nodes is None else val[nodes])  # 0 off the active nodes
-        np.add(z, part, out=dl)
-        dl -= zo  # δ = ŷ - z_o                                                          (C)
-        np.subtract(yv, z, out=z)
-        z -= part  # e = y - ŷ                                                          (B2)
-        np.subtract(yv, zo, out=zo)  # e_o                                               (C)
         q = rows.T @ rows  # the sums: Gᵀ G, Gᵀ e and those of eq. (C)
         self._combine(ny, q, size + 1)
         if not self.learning:
@@ -572,20 +564,33 @@ class MapLearner:
         elif active:
             gtg = q[:size, :size] if nodes is None else q[np.ix_(nodes, nodes)]
             gte = q[:size, size] if nodes is None else q[nodes, size]
-            if self._cov.update(gtg, gte, (g >= _COUNT_WEIGHT).sum(axis=0)):
+            if self._cov.update(gtg, gte, None if nodes is None else _counts(g)):
                 self.learned_steps += ny
+                if nodes is None:  # every node: counted with the call's others (_add_counts)
+                    self._counted.append(g)
             else:
                 self.numeric_skips += 1
+
+    def _add_counts(self) -> None:
+        """Add the pending updates' counts to the map's (a node's: its steps of weight at least
+        :data:`_COUNT_WEIGHT`), all at once."""
+        if self._counted:
+            g = self._counted
+            self._map.add_counts(_counts(g[0] if len(g) == 1 else np.concatenate(g)))
+            self._counted = []
 
     def _carry(self, last: FloatArray) -> None:
         """Carry the block's last row of :meth:`_lagged`; tiny weights fold into ``z``."""
         g = last[:-3]
-        # 0 < g < _G_TINY: as the bits of doubles >= 0 (g is), less one, unsigned
-        if np.count_nonzero(g.view(np.uint64) - _ONE < _TINY_BITS):
-            tiny = (g != 0.0) & (g < _G_TINY)
-            last[-3] = float(last[-3]) + float(g[tiny] @ self._map.flat_values[tiny])
-            g[tiny] = 0.0
+        nonzero = int(np.count_nonzero(g))
+        small = g < _G_TINY
+        tiny = int(np.count_nonzero(small)) - (g.size - nonzero)  # 0 < g < _G_TINY
+        if tiny:
+            fold = small & (g != 0.0)
+            last[-3] = float(last[-3]) + float(g[fold] @ self._map.flat_values[fold])
+            g[fold] = 0.0
         self._state = last
+        self._live = nonzero > tiny  # some weight carried
 
     def _combine(self, ny: int, q: FloatArray, k: int) -> None:
         """Eq. (C): λ from the block's ``ny`` samples (``q[k:k+2, k:k+2]``: Σ e_o², Σ e_o δ,
@@ -593,13 +598,12 @@ class MapLearner:
         weight less :data:`COMBINE_CONFIDENCE` of its standard errors (the blocks' sums)."""
         self._combine_seen += ny
         if self._combine_seen > self._combine_warmup:
-            ee, ea, eb = float(q[k, k]), float(q[k, k + 1]), float(q[k + 1, k + 1])
             beta = (1.0 - 1.0 / COMBINE_WINDOW) ** ny
-            sums = (beta * self._ca + ea, beta * self._cb + eb, beta * self._cc + ee,
-                    beta * self._cn + ny)
-            if all(math.isfinite(x) for x in sums):
-                self._ca, self._cb, self._cc, self._cn = sums
-                self._lam = _shrunk_weight(*sums)
+            ca, cb = beta * self._ca + q.item(k, k + 1), beta * self._cb + q.item(k + 1, k + 1)
+            cc, cn = beta * self._cc + q.item(k, k), beta * self._cn + ny
+            if math.isfinite(ca) and math.isfinite(cb) and math.isfinite(cc):  # (cn is)
+                self._ca, self._cb, self._cc, self._cn = ca, cb, cc, cn
+                self._lam = _shrunk_weight(ca, cb, cc, cn)
 
     def reset(self) -> None:
         """Empty the map (every node never learned); the carried prediction's map part moves
@@ -611,6 +615,7 @@ class MapLearner:
             fin = g != 0.0
             st[-3] += float(g[fin] @ val[fin])
         g[:] = 0.0
+        self._live = False
         self._ca = self._cb = self._cc = self._cn = 0.0
         self._map.reset()
         self._lam = 0.0  # an empty map: no share until the sensor shows it (eq. C)
@@ -624,6 +629,7 @@ class MapLearner:
         self._blocks.clear()
         self._started = False
         self._state = np.zeros(self._map.size + 3)
+        self._live = False
 
     # ----------------------------------------------------------------- checkpoints
 
@@ -667,6 +673,14 @@ class MapLearner:
         self.restart()
 
 
+def _counts(g: FloatArray) -> Int64Array:
+    """Per node (column of the rows ``g``), the rows weighing it with at least
+    :data:`_COUNT_WEIGHT` (a sum of ones and zeros as a matrix product: exact, faster)."""
+    out: Int64Array = (np.ones(g.shape[0]) @ (g >= _COUNT_WEIGHT).astype(np.float64)
+                       ).astype(np.int64)
+    return out
+
+
 def _shrunk_weight(ca: float, cb: float, cc: float, cn: float) -> float:
     """λ of eq. (C) from its sums ``Σ e_o δ``, ``Σ δ²``, ``Σ e_o²`` and the samples' weight
     ``N``: ``λ̂ = ca / cb`` less :data:`COMBINE_CONFIDENCE` standard errors, clipped to
@@ -681,20 +695,3 @@ def _shrunk_weight(ca: float, cb: float, cc: float, cn: float) -> float:
 
 #: Counter names of the 0.2 learner (gating on a settled θ̂), accepted and ignored on restore.
 _OLD_COUNTERS = frozenset({"gated_steps", "invalid_theta_steps"})
-
-
-def lag_steps(a: float) -> int:
-    """The sensor lag's time constant in steps, ``round(-1 / ln a)`` (halves up); 0 for a = 0.
-
-    For the paper's ``a = 0.9`` it is 9 (T = 9.49 steps).
-
-    Raises:
-        ValueError: ``a`` outside [0, 1).
-    """
-    a = real_number("a", a)
-    if not (0.0 <= a < 1.0):
-        raise ValueError(f"a must be in [0, 1), got {a!r}")
-    if a == 0.0:
-        return 0
-    return math.floor(-1.0 / math.log(a) + 0.5)
-

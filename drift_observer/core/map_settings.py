@@ -23,6 +23,7 @@ __all__ = [
     "MapSettings",
     "finite_number",
     "is_finite",
+    "lag_steps",
     "real_number",
     "validate_breakpoints",
     "value_pair",
@@ -193,3 +194,20 @@ def value_pair(name: str, value: object) -> tuple[float, float]:
     if math.isnan(lo) or math.isnan(hi) or not lo < hi:
         raise ValueError(f"{name} must be a pair with low < high, got {value!r}")
     return lo, hi
+
+
+def lag_steps(a: float) -> int:
+    """The sensor lag's time constant in steps, ``round(-1 / ln a)`` (halves up); 0 for a = 0.
+
+    For the paper's ``a = 0.9`` it is 9 (T = 9.49 steps).
+
+    Raises:
+        ValueError: ``a`` outside [0, 1).
+    """
+    a = real_number("a", a)
+    if not (0.0 <= a < 1.0):
+        raise ValueError(f"a must be in [0, 1), got {a!r}")
+    if a == 0.0:
+        return 0
+    return math.floor(-1.0 / math.log(a) + 0.5)
+

@@ -457,11 +457,11 @@ class DriftMap:
         self._t[nodes] = self._now
 
     def apply_update(self, nodes: Int64Array, delta: FloatArray, common: float | None,
-                     variances: FloatArray, counts: Int64Array) -> None:
+                     variances: FloatArray, counts: Int64Array | None) -> None:
         """A measurement update: ``common`` (if not None) added to every learned node, then
         ``delta`` to ``nodes``; every value kept within ``±value_limit``; the posterior
         ``variances`` of ``nodes`` (kept within ``[VAR_MIN, max_var]``) as of now, and
-        ``counts`` added to their counts."""
+        ``counts`` (if not None: :meth:`add_counts` later) added to their counts."""
         val = self._val
         lim = self.value_limit
         if common is not None:
@@ -471,13 +471,19 @@ class DriftMap:
             val += delta
             np.minimum(np.maximum(variances, VAR_MIN, out=self._var), pmax, out=self._var)
             self._t.fill(self._now)
-            self._cnt += counts
+            if counts is not None:
+                self._cnt += counts
         else:
             val[nodes] = val[nodes] + delta
             self._var[nodes] = np.minimum(np.maximum(variances, VAR_MIN), pmax)
             self._t[nodes] = self._now
-            self._cnt[nodes] += counts
+            if counts is not None:
+                self._cnt[nodes] += counts
         np.minimum(np.maximum(val, -lim, out=val), lim, out=val)
+
+    def add_counts(self, counts: Int64Array) -> None:
+        """``counts`` (one per node) added to the nodes' counts of updates."""
+        self._cnt += counts
 
     # ----------------------------------------------------------------- (de)serialisation
 
