@@ -218,9 +218,9 @@ def block_timer(spent: list[float]) -> Iterator[None]:
 
     real = MapLearner._learn_block
 
-    def timed(self: Any, *args: Any) -> None:
+    def timed(self: Any, *args: Any, **kwargs: Any) -> None:
         c0 = time.process_time()
-        real(self, *args)
+        real(self, *args, **kwargs)
         spent[0] += time.process_time() - c0
 
     with mock.patch.object(MapLearner, "_learn_block", timed):

@@ -127,10 +127,10 @@ class MapLearner:
     after θ̂ has converged (on a global drift the map estimate was 1-4 % worse than ``m + θ̂``
     for that).
 
-    Cost: per block about 40 numpy calls on ``B x N M`` and ``|L| x |L|`` arrays (``|L|`` at
-    most the grid's ``N M``, 25 by default): one matmul for the lag (M2) of every node, one
-    for ``Gᵀ G``, ``Gᵀ e`` and the sums of (C), one ``|L| x |L|`` solve for (B1)-(B3) taken
-    over every learned node (the nodes off ``A`` have 0 rows; :mod:`.map_covariance`).
+    Cost: per block about 33 numpy calls on ``B x N M`` and ``|L| x |L|`` arrays (``|L|`` at
+    most the grid's ``N M``, 25 by default; the inputs of a call's blocks built once): one
+    matmul for the lag (M2) of every node, one for ``Gᵀ G``, ``Gᵀ e`` and the sums of (C),
+    one ``|L| x |L|`` solve for (B1)-(B3) over every learned node (:mod:`.map_covariance`).
 
     Args:
         drift_map: the table to learn into (shared: the learner updates it in place).
@@ -280,16 +280,7 @@ class MapLearner:
     @property
     def counters(self) -> dict[str, int]:
         """All counters by name."""
-        return {
-            "steps": self.steps,
-            "learned_steps": self.learned_steps,
-            "no_sensor_steps": self.no_sensor_steps,
-            "invalid_op_steps": self.invalid_op_steps,
-            "frozen_steps": self.frozen_steps,
-            "numeric_skips": self.numeric_skips,
-            "map_estimates": self.map_estimates,
-            "fallback_estimates": self.fallback_estimates,
-        }
+        return {name: getattr(self, name) for name in _COUNTERS}
 
     def status(self) -> str:
         """One line: what the map learned, and if nothing, why."""
@@ -433,9 +424,10 @@ class MapLearner:
                 vals.append(m.flat_values.copy())
                 lams.append(self._lam)
                 sizes.append(j - i)
-                part = [c[i:j] for c in steps]
+                sl = slice(i, j)
+                part = [c[sl] for c in steps]
                 if j - i == b:  # a whole block (none pending): learnt at once
-                    self._learn_block(*part, cells=(cells[0][i:j], cells[1][i:j]))
+                    self._learn_block(*part, cells=(cells[0][sl], cells[1][sl]))
                 elif (block := self._blocks.add_part(tuple(part))) is not None:
                     self._learn_block(*block)  # the pending block completed
                 i = j
@@ -454,29 +446,29 @@ class MapLearner:
         ``known``: per step the inputs of ``z`` (every corner said) and of ``z_o``; ``cells``:
         the block's entries of :meth:`_lagged`'s input if every corner is said (run())."""
         n = th.size
-        ny = int(np.count_nonzero(have_y))
+        sel = np.flatnonzero(have_y)  # the steps with a sensor sample
         if not self._started:
-            k0 = self._start_prediction(y, have_y)
+            k0 = self._start_prediction(y, sel)
             if k0 is None or k0 == n:
                 return
-            th, u, y, idx, w, have_y = th[k0:], u[k0:], y[k0:], idx[k0:], w[k0:], have_y[k0:]
-            known, cells = known[k0:], None
+            th, u, y, idx, w, known = th[k0:], u[k0:], y[k0:], idx[k0:], w[k0:], known[k0:]
+            sel, cells = sel[1:] - k0, None
             n -= k0
-            ny -= 1
+        ny = sel.size
         wm = self._mapped_weights(th, idx, w, n)
         lagged = self._lagged(th, u, idx, w, wm, known, n, cells if wm is w else None)
         active = self._live or bool(np.count_nonzero(wm))  # some node weighed
         self._carry(lagged[n - 1].copy())
         if ny:
-            self._learn_rows(lagged, y, have_y if ny < n else None, ny, active)
+            self._learn_rows(lagged, y, sel if ny < n else None, active)
 
-    def _start_prediction(self, y: FloatArray, have_y: npt.NDArray[np.bool_]) -> int | None:
+    def _start_prediction(self, y: FloatArray, sel: Int64Array) -> int | None:
         """Start the carried prediction at the block's first sensor sample (``z`` = it,
-        ``g = 0``); the index of the step after it, or None if the block has no sample."""
-        first = np.flatnonzero(have_y)
-        if first.size == 0:
+        ``g = 0``; ``sel``: the steps with one); the index of the step after it, or None if
+        the block has no sample."""
+        if sel.size == 0:
             return None
-        k0 = int(first[0])
+        k0 = int(sel[0])
         self._started = True
         self._state = np.zeros(self._map.size + 3)
         self._state[-3:-1] = y[k0]
@@ -539,9 +531,9 @@ class MapLearner:
         lagged: FloatArray = (self._lag if n == self._block else self._lag[:n, :n + 1]) @ h
         return lagged
 
-    def _learn_rows(self, lagged: FloatArray, y: FloatArray, have_y: npt.NDArray[np.bool_] | None,
-                    ny: int, active: bool) -> None:
-        """The map's prediction of the block's ``ny`` sensor samples ``y`` (where ``have_y``,
+    def _learn_rows(self, lagged: FloatArray, y: FloatArray, sel: Int64Array | None,
+                    active: bool) -> None:
+        """The map's prediction of the block's sensor samples ``y`` (at the steps ``sel``,
         None: every step; before its update; ``lagged``: :meth:`_lagged`'s, overwritten: the
         innovations), λ's sums (C), then the update (B1)-(B4) over every learned node with
         their full covariance if learning and some node is active."""
@@ -555,7 +547,8 @@ class MapLearner:
         np.subtract(z, zo, out=dl)  # δ = ŷ - z_o                                         (C)
         np.subtract(y, z, out=z)  # e = y - ŷ                                           (B2)
         np.subtract(y, zo, out=zo)  # e_o                                                (C)
-        rows = lagged if have_y is None else lagged[have_y]
+        rows = lagged if sel is None else lagged.take(sel, axis=0)
+        ny = rows.shape[0]
         g = rows[:, :size] if nodes is None else rows[:, nodes]
         q = rows.T @ rows  # the sums: Gᵀ G, Gᵀ e and those of eq. (C)
         self._combine(ny, q, size + 1)
@@ -566,8 +559,10 @@ class MapLearner:
             gte = q[:size, size] if nodes is None else q[nodes, size]
             if self._cov.update(gtg, gte, None if nodes is None else _counts(g)):
                 self.learned_steps += ny
-                if nodes is None:  # every node: counted with the call's others (_add_counts)
+                if nodes is None:  # every node: counted with others (_add_counts)
                     self._counted.append(g)
+                    if len(self._counted) == 16:  # (small arrays)
+                        self._add_counts()
             else:
                 self.numeric_skips += 1
 
@@ -695,3 +690,6 @@ def _shrunk_weight(ca: float, cb: float, cc: float, cn: float) -> float:
 
 #: Counter names of the 0.2 learner (gating on a settled θ̂), accepted and ignored on restore.
 _OLD_COUNTERS = frozenset({"gated_steps", "invalid_theta_steps"})
+#: The counters' names (:attr:`MapLearner.counters`), in order.
+_COUNTERS = ("steps", "learned_steps", "no_sensor_steps", "invalid_op_steps", "frozen_steps",
+             "numeric_skips", "map_estimates", "fallback_estimates")
