@@ -1,7 +1,7 @@
 """Issue 25 §5 harness: ``nox/drift_std`` on every bench, from cached pipeline inputs.
 
 Owns the fast loop of the band study: each bench (the real-trace ones of :mod:`real_trace` /
-:mod:`trace_bench` and the synthetic ones of :mod:`study_band`) is run once through the chain a
+:mod:`trace_bench` and ``drift-observer synth``'s scenarios) is run once through the chain a
 user runs (``identify`` → ``tune`` → ``replay``, in this process) while every call of
 :meth:`DriftStd.run` made by the replay is recorded (θ̂ before, θ̂ after each step, the update
 flags and the per-sample filter's :class:`StepEvent` list). The recording, the published
@@ -37,13 +37,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import real_trace as rt
-import study_band as sb
 import trace_bench as tb
 from trace_bench import FloatArray
 
 from drift_observer.core import drift_std as ds_mod
 
-WINDOW = 1000
+WINDOW = 1000  # drift_std_window 100 s at 0.1 s (the default)
+SKIP_S = 60.0
+SYNTH = ("soi-steps", "eudc", "op-map")
 
 
 @dataclass
@@ -138,9 +139,39 @@ def real_case(bench: tb.Bench, work: Path, label: str, rho: float | None) -> Ban
                     np.flatnonzero(np.isfinite(drift)), info)
 
 
+def synth_bag(bag: Path, scenario: str) -> None:
+    """``drift-observer synth --scenario SCENARIO --seed 0`` into ``bag`` (in this process)."""
+    import contextlib
+    import io
+
+    from drift_observer.cli import main as cli_main
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = cli_main(["synth", str(bag), "--scenario", scenario, "--seed", "0", "--force"])
+    if code != 0:
+        raise RuntimeError(f"drift-observer synth --scenario {scenario}: exit {code}")
+
+
+def replayed_band(bag: Path, res: Path) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+    """A synthetic bag's replay ``res``: ``nox/drift`` per step, ``nox/drift_std`` on the same
+    steps (NaN where none), the bag's true drift held at each step, and the step period (s)."""
+    from drift_observer.core.topics import TRUE_DRIFT_TOPIC
+    from drift_observer.io.bags import read_series
+
+    drift = read_series(res, "nox/drift")
+    std = read_series(res, "nox/drift_std")
+    true = read_series(bag, TRUE_DRIFT_TOPIC)
+    idx = np.searchsorted(true.t_ns, drift.t_ns, side="right") - 1
+    truth: FloatArray = np.where(idx >= 0, true.values[np.maximum(idx, 0)], np.nan)
+    pos = np.searchsorted(drift.t_ns, std.t_ns)
+    std_grid: FloatArray = np.full(drift.t_ns.size, np.nan)
+    std_grid[pos] = std.values
+    return drift.values, std_grid, truth, float(np.median(np.diff(drift.t_ns))) / 1e9
+
+
 def synth_cases(cache: Path, quick: bool) -> Iterator[BandCase]:
-    """The synthetic benches of study_band, cached."""
-    for scen in sb.SYNTH[:1] if quick else sb.SYNTH:
+    """The synthetic benches (``SYNTH``), cached."""
+    for scen in SYNTH[:1] if quick else SYNTH:
         yield cached(cache / f"synth-{scen}.pkl",
                      lambda s=scen: synth_case(cache / f"synth-{s}", s))
 
@@ -150,12 +181,12 @@ def synth_case(work: Path, scen: str) -> BandCase:
     work.mkdir(parents=True, exist_ok=True)
     bag = work / "in"
     if not bag.exists():
-        sb.synth_bag(bag, scen)
+        synth_bag(bag, scen)
     ident, tune, res, calls = chain(bag, work, [])
-    drift, std_grid, truth, period = sb.replayed_band(bag, res)
+    drift, std_grid, truth, period = replayed_band(bag, res)
     return BandCase(f"synth {scen}", "10 Hz (synth)", float(ident["a"]),
                     float(tune["noise_ratio"]), calls, drift, std_grid, truth,
-                    round(sb.SKIP_S / period), np.arange(drift.size), {"kind": "synth"})
+                    round(SKIP_S / period), np.arange(drift.size), {"kind": "synth"})
 
 
 def cached(path: Path, make: Callable[[], BandCase]) -> BandCase:
