@@ -392,3 +392,33 @@ def test_sums_at_once_and_the_one_fit_equal_the_step_by_step_ones() -> None:
                                s.alpha)
         assert bool(ok[0]) and q is not None and ip == int(ipm[0])
         np.testing.assert_allclose(q, qm[0], rtol=1e-12, atol=0.0)
+
+
+def test_checkpoint_keeps_the_start_transient_gone() -> None:
+    """A checkpoint taken after θ̂'s start transient restores it as gone: the restored band
+    goes on counting complete samples as the uninterrupted one (before, a restored band took
+    its converged θ̂ for a fresh start and left the next ~transient of innovations out)."""
+    rng = np.random.default_rng(3)
+    n = 4000
+    theta = np.cumsum(rng.normal(0.0, 0.3, n))
+    upd = np.ones(n, dtype=bool)
+    ds = DriftStd(0.9, 0.05, window=500)
+    ds.run(0.0, theta[:3000], upd[:3000])
+    assert ds.started
+    other = DriftStd(0.9, 0.05, window=500)
+    assert other.load_dict(ds.to_dict())
+    assert other.started
+    ds.restart()  # the restored one starts a new innovation sequence: so does this one
+    a = ds.run(float(theta[2999]), theta[3000:], upd[3000:])
+    b = other.run(float(theta[2999]), theta[3000:], upd[3000:])
+    assert other.samples == ds.samples
+    np.testing.assert_allclose(b, a, rtol=1e-12)
+    # a checkpoint of 0.3 (no such keys) still loads, the transient then not gone
+    old = {k: v for k, v in ds.to_dict().items() if k not in ("started", "clean")}
+    fresh = DriftStd(0.9, 0.05, window=500)
+    assert fresh.load_dict(old)
+    assert not fresh.started
+    for bad in ({**ds.to_dict(), "started": 1}, {**ds.to_dict(), "clean": "yes"}):
+        fresh = DriftStd(0.9, 0.05, window=500)
+        assert not fresh.load_dict(bad)
+        assert math.isnan(fresh.value)

@@ -226,6 +226,9 @@ def test_checkpoint_is_json_and_restores_the_map() -> None:
     np.testing.assert_allclose(fresh.learner.map.values, pipe.learner.map.values,
                                equal_nan=True)
     assert fresh.learner.counters == pipe.learner.counters
+    # λ's evidence (eq. C) goes with the map: the restored map estimate is weighed as before
+    assert pipe.learner._cb > 0.0 and fresh.learner._lam == pipe.learner._lam
+    assert fresh.learner._combine_seen == pipe.learner._combine_seen
     # the last step may be an event step (P00 a hair above p1); the restored filter's P
     # starts at the steady state, so its band is the steady one
     assert fresh.drift_std.value == pytest.approx(pipe.drift_std.value, rel=1e-4)
@@ -233,6 +236,64 @@ def test_checkpoint_is_json_and_restores_the_map() -> None:
     with pytest.raises(ValueError, match="grid differs"):
         other.restore_map(doc["drift_map"])
     assert other.learner is not None and other.learner.map.coverage == 0.0
+
+
+def test_checkpoint_of_the_map_refuses_edited_combination_sums() -> None:
+    x = inputs(1500)
+    pipe = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
+    pipe.run_steps(x["t"], x["model"], x["sensor"], x["speed"], x["fuel"])
+    doc = json.loads(json.dumps(pipe.to_checkpoint(), allow_nan=False))["drift_map"]
+    old = {k: v for k, v in doc.items() if k != "combine"}  # a checkpoint of 0.3
+    fresh = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
+    fresh.restore_map(old)
+    assert fresh.learner is not None and fresh.learner._lam == 1.0  # used at once, as in 0.3
+    for bad in ([1.0, 2.0], [1.0, -2.0, 3.0, 4.0, 5], [1.0, 2.0, None, 4.0, 5],
+                [1.0, 2.0, 3.0, 4.0, 5.5], "12345", [True, 2.0, 3.0, 4.0, 5]):
+        fresh = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
+        with pytest.raises(ValueError, match="combine"):
+            fresh.restore_map({**doc, "combine": bad})
+        assert fresh.learner is not None and fresh.learner.map.coverage == 0.0
+
+
+@pytest.mark.parametrize("one_step", [False, True])
+def test_a_refused_step_never_reaches_the_map(one_step: bool) -> None:
+    """A model value the observer refuses (its filter input u is NaN) drops that block of the
+    learner, counted in numeric_skips; the map stays finite and learned (it was wiped)."""
+    x = inputs(3000)
+    x["model"] = np.nan_to_num(x["model"], nan=100.0)
+    pipe = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
+    pipe.run_steps(x["t"][:2000], x["model"][:2000], x["sensor"][:2000], x["speed"][:2000],
+                   x["fuel"][:2000])
+    lr = pipe.learner
+    assert lr is not None
+    learned, skips = lr.map.learned.copy(), lr.numeric_skips
+    assert learned.any() and pipe.observer.rejected_steps == 0
+    x["model"][2100] = 1e306
+    cols = [x[k][2000:] for k in ("t", "model", "sensor", "speed", "fuel")]
+    if one_step:
+        mv = np.concatenate([pipe.run_steps(*(c[i:i + 1] for c in cols)).map_value
+                             for i in range(1000)])
+    else:
+        mv = pipe.run_steps(*cols).map_value
+    assert pipe.observer.rejected_steps == 1
+    assert lr.numeric_skips == skips + 1
+    assert (lr.map.learned >= learned).all()
+    assert np.isfinite(lr.map.values[lr.map.learned]).all()
+    assert np.isfinite(mv).all()
+
+
+def test_time_jump_puts_the_bands_filter_back_to_steady() -> None:
+    """After a time jump the filter's P is the steady one, and so is drift_std's copy of it
+    (the band's error model follows the filter's actual gains)."""
+    x = inputs(1000)
+    x["sensor"][600:700] = np.nan  # an outage: P grows off the steady state
+    pipe = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
+    pipe.run_steps(x["t"][:650], x["model"][:650], x["sensor"][:650], x["speed"][:650],
+                   x["fuel"][:650])
+    model = pipe.drift_std._model
+    assert model.p != list(model.steady_p)
+    pipe.time_jump()
+    assert model.p == list(model.steady_p)
 
 
 def test_reset_and_reset_map_and_time_jump() -> None:

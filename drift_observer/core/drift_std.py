@@ -77,8 +77,6 @@ _PENDING = 256
 # Updated steady steps in a row from which run() takes them vectorised (fewer: step by step,
 # which is cheaper there).
 _VECTOR_MIN = 512
-# The excess variance of a gap is dropped once below this share of the steady variance.
-_EXCESS_TINY = 1e-12
 
 
 class StepEvent(NamedTuple):
@@ -212,10 +210,14 @@ class DriftStd:
         self._q, self._ip = q, ip
         self._var_stat = self._model.variance(q, ip, stationary=True)
 
-    def restart(self) -> None:
+    def restart(self, steady: bool = False) -> None:
         """The innovation sequence breaks (observer restarted after a time jump, a restored
-        checkpoint): no lag product spans the break; the statistics are kept."""
+        checkpoint): no lag product spans the break; the statistics are kept. ``steady``: the
+        filter's ``P`` went back to its steady state too (a time jump), so does the error
+        model's (``P`` steady, ``Σ`` stationary)."""
         self._flush()
+        if steady:
+            self._model.snap()
         self._model.restart()
 
     # ----------------------------------------------------------------- configuration
@@ -227,8 +229,10 @@ class DriftStd:
 
     @property
     def warmup_updates(self) -> int:
-        """Innovations at the start (after a reset) left out of the fit: the start-up
-        transient, until ``λ^k`` is below 1 % (at most one window)."""
+        """The start-up transient's length in updates at the steady gain, until ``λ^k`` is
+        below 1 % (at most one window; ``λ`` the closed loop's slowest mode): the map
+        learner's warm-up of its combination (eq. C). The band itself follows the transient
+        on the filter's actual gains (:attr:`started`)."""
         return self._warm
 
     @property
@@ -562,6 +566,7 @@ class DriftStd:
             "sums": self._sums.to_dict(), "complete": self._complete, "updates": self._updates,
             "num_s": self._num_s, "den_s": self._den_s,
             "q": None if self._q is None else self._q.tolist(), "pole": self._ip,
+            "started": self._model.started, "clean": self._clean,
         }
 
     def load_dict(self, d: object) -> bool:
@@ -575,7 +580,11 @@ class DriftStd:
             num_s, den_s = float(d["num_s"]), float(d["den_s"])
             counts = (d["complete"], d["updates"], d["pole"])
             q = None if d["q"] is None else np.asarray(d["q"], dtype=np.float64)
+            # θ̂'s start transient gone, σ̂v² restarted after it (absent in a checkpoint of 0.3)
+            started, clean = d.get("started", False), d.get("clean", False)
         except (KeyError, TypeError, ValueError):
+            return False
+        if not (isinstance(started, bool) and isinstance(clean, bool)):
             return False
         if not same or sums is None or not (math.isfinite(num_s) and math.isfinite(den_s)):
             return False
@@ -593,6 +602,7 @@ class DriftStd:
         if q is not None:
             self._set_fit(q, int(counts[2]))
         self._model.reset()
+        self._model.started, self._clean = started, clean
         var = self._variance()
         self._value = math.sqrt(var) if var >= 0.0 else math.nan
         return True

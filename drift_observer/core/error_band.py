@@ -13,10 +13,11 @@ The noise model. The drift the sensor sees is a random walk, the model error an 
 
 The filter (eq. 5, or the per-sample filter of :mod:`~drift_observer.core.sensor_events`) runs
 its own model (``ρ``, white) and gains ``K_i = P⁻H/(HP⁻Hᵀ + 1)`` from its own ``P`` (mirrored
-here, σv² = 1, every update at its step's grid time). Its error and the model error,
-``ζ = [θ - θ̂, x_f - x̂_f, ξ]``, obey, per step and per update (``e₃`` the ξ axis)::
+here, σv² = 1, every update at its own time within the step, ``StepEvent.offsets``). Its
+error and the model error, ``ζ = [θ - θ̂, x_f - x̂_f, ξ]``, obey, per step and per update
+(``e₃`` the ξ axis)::
 
-    predict:  ζ <- F D_φ ζ + [w, 0, η]ᵀ,   F = [[1, 0, 0], [1-a, a, -(1-a)], [0, 0, 1]],
+    predict:  ζ <- F (D_φ ζ + [w, 0, η]ᵀ),   F = [[1, 0, 0], [1-a, a, -(1-a)], [0, 0, 1]],
               D_φ = diag(1, 1, φ)
     update:   e_i = H ζ⁻ + v_i,   ζ⁺ = G ζ⁻ - K v_i,   G = I - K H,   H = [0, 1, 0]
 
@@ -66,7 +67,7 @@ TRANSIENT_LEFT = 0.01
 REFIT = 50
 _NP = len(PHIS)
 #: The free drift wander replaces the tied one ``q_θ = ρ r`` when it differs from it by more
-#: than this many standard errors (module docstring, "The fit").
+#: than this many standard errors (:meth:`fit_terms`).
 SIGNIFICANCE = 2.0
 #: Channels of the error model: 0 the drift wander, 1 the sensor noise, 2.. the model error
 #: at each pole of :data:`PHIS`.

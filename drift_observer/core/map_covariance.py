@@ -104,6 +104,9 @@ class NodeCovariance:
             return False
         y = yt.T
         delta = y @ gte  # P M⁻¹ Gᵀ e                                                      (B2)
+        if not math.isfinite(float(np.add.reduce(delta))):
+            self.forget()
+            return False
         cov = y + yt  # (B3): P - P M⁻¹ Gᵀ G P = r P M⁻¹, kept symmetric against rounding
         cov *= 0.5 * r
         m.apply_update(nodes, delta, None, cov.diagonal(), counts)

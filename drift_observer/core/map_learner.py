@@ -10,7 +10,7 @@ interpolation and its node state are :mod:`.map_table`'s; docs/drift-map.md tell
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -19,6 +19,7 @@ import numpy.typing as npt
 from .map_blocks import BlockQueue, DelayRing
 from .map_covariance import NodeCovariance
 from .map_settings import is_finite, real_number, value_pair
+from .map_state import learner_state
 from .map_table import DriftMap, map_array
 from .units import FloatArray, Int64Array
 
@@ -98,7 +99,8 @@ class MapLearner:
     random-walk forgetting are those of Höckerdal, Eriksson and Frisk 2012. Values are kept
     within ``±value_limit`` and variances within ``[VAR_MIN, p_max]``, and a block whose
     solution is not finite is dropped (counted in ``numeric_skips``; ``P`` starts again from
-    the table's variances).
+    the table's variances), and so is a block whose inputs are not (a step the observer
+    refused has no filter input ``u``; the carried prediction starts again).
 
     A node never learned starts when a step of the block weighs it with at least ``init_weight``
     (w_0): prior mean the map's value at the first such step from the node's learned neighbours
@@ -124,7 +126,8 @@ class MapLearner:
     λ cost 0.2-0.8 % against ``m + θ̂`` on the real-trace benches; a window of 10 000 samples
     rather than 1000 took another 0.5-2 % off the op-drift ones). The first
     :attr:`combine_warmup` samples after the observer starts (its start transient,
-    ``DriftStd.warmup_updates``) are left out of the sums, ``λ = 1`` meanwhile: θ̂ is still
+    ``DriftStd.warmup_updates``) are left out of the sums, ``λ`` meanwhile 0 for a map that
+    started empty and 1 for one with learned nodes (:meth:`_start_weight`): θ̂ is still
     converging then, and the transient's large differences would hold λ up for a whole window
     after θ̂ has converged (on a global drift the map estimate was 1-4 % worse than ``m + θ̂``
     for that).
@@ -356,7 +359,6 @@ class MapLearner:
         self.steps += n  # counted as they arrive (the diagnostics are current)
         self.invalid_op_steps += n - int(np.count_nonzero(np.isfinite(s_del)))
         self.no_sensor_steps += n - int(np.count_nonzero(have_y))
-        # Eq. (C)'s input: the causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
         # The inputs of the known part z (eq. M2, every corner said) and of eq. (C)'s z_o: the
         # causal m + θ̂ of the time the sensor shows (θ̂ delayed by d).
         known = np.empty((n, 2))
@@ -461,6 +463,13 @@ class MapLearner:
         wm = self._mapped_weights(th, idx, w, n)
         with np.errstate(all="ignore"):
             lagged = self._lagged(th, u, idx, w, wm, known, n)
+            if not math.isfinite(float(np.add.reduce(lagged, axis=None))):
+                # A step without a filter input (u NaN: the observer refused it) or an
+                # overflow: the block is dropped and the prediction starts again (never NaN
+                # in the map).
+                self.numeric_skips += 1
+                self.restart_prediction()
+                return
             active = bool(np.count_nonzero(self._state[:-3]) or np.count_nonzero(wm))
             self._carry(lagged[n - 1].copy())
             if ny:
@@ -622,17 +631,24 @@ class MapLearner:
         map and the counters are kept."""
         self._ring.clear()
         self._blocks.clear()
+        self.restart_prediction()
+
+    def restart_prediction(self) -> None:
+        """The carried prediction (M2) only: the next sensor sample starts it again."""
         self._started = False
         self._state = np.zeros(self._map.size + 3)
 
     # ----------------------------------------------------------------- checkpoints
 
     def to_dict(self) -> dict[str, Any]:
-        """State needed to continue: the map (:meth:`DriftMap.to_dict`) and the counters.
+        """State needed to continue: the map (:meth:`DriftMap.to_dict`), the counters and
+        λ's sums (C) with the samples seen since the observer started.
 
-        The carried prediction is not included: after a restore, the next sensor sample starts
-        it again (:meth:`restart`)."""
-        return {"map": self._map.to_dict(), "counters": self.counters}
+        Not included: the carried prediction (after a restore the next sensor sample starts
+        it again, :meth:`restart`) and the nodes' correlations (they enter again with the
+        table's variances)."""
+        return {"map": self._map.to_dict(), "counters": self.counters,
+                "combine": [self._ca, self._cb, self._cc, self._cn, self._combine_seen]}
 
     def load_dict(self, d: object) -> None:
         """Restore :meth:`to_dict` data into this learner (its grid and map settings stay).
@@ -641,29 +657,17 @@ class MapLearner:
             ValueError: the map's grid differs from this learner's, or the data are corrupt;
                 nothing changes then.
         """
-        if not isinstance(d, Mapping):
-            raise ValueError(f"map learner state must be a mapping, got {type(d).__name__}")
-        if "map" not in d:
-            raise ValueError("map learner state lacks the key: map")
-        counters = d.get("counters", {})
-        if not isinstance(counters, Mapping):
-            raise ValueError("map learner counters must be a mapping")
-        known = self.counters
-        new: dict[str, int] = {}
-        for name, v in counters.items():
-            if name in _OLD_COUNTERS:
-                continue  # a checkpoint of the 0.2 learner
-            if name not in known:
-                raise ValueError(f"map learner counters: unknown name {name!r}")
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-                raise ValueError(f"map learner counter {name} must be an integer >= 0, got {v!r}")
-            new[str(name)] = int(v)
-        self._map.load_state(d["map"])  # validates fully before changing anything
+        table, counters, combine = learner_state(d, self.counters)
+        self._map.load_state(table)  # validates fully before changing anything
         self._cov.forget()
-        for name, v in new.items():
+        for name, v in counters.items():
             setattr(self, name, v)
-        if not self._cb > 0.0:  # no evidence for λ yet: a restored map is used at once
-            self._lam = self._start_weight()
+        if combine is not None:  # (a checkpoint of 0.3 has none)
+            self._ca, self._cb, self._cc, self._cn = combine[:4]
+            self._combine_seen = int(combine[4])
+        # λ from its sums; without evidence yet, a restored map is used at once
+        self._lam = (_shrunk_weight(self._ca, self._cb, self._cc, self._cn) if self._cb > 0.0
+                     else self._start_weight())
         self.restart()
 
 
@@ -677,10 +681,6 @@ def _shrunk_weight(ca: float, cb: float, cc: float, cn: float) -> float:
     res = max(cc - ca * lam, 0.0) / max(cn - 1.0, 1.0)  # residual variance
     lam -= COMBINE_CONFIDENCE * math.sqrt(res / cb)
     return min(max(lam, 0.0), 1.0)
-
-
-#: Counter names of the 0.2 learner (gating on a settled θ̂), accepted and ignored on restore.
-_OLD_COUNTERS = frozenset({"gated_steps", "invalid_theta_steps"})
 
 
 def lag_steps(a: float) -> int:

@@ -647,7 +647,7 @@ class StepPipeline:
         no innovation or settled run spans the jump."""
         self.observer.reset(None)
         self.covariance.reset()
-        self.drift_std.restart()
+        self.drift_std.restart(steady=True)
         if self.learner is not None:
             self.learner.restart()
 

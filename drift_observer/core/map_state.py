@@ -1,0 +1,59 @@
+"""The map learner's checkpoint entry, validated before anything changes
+(:meth:`.map_learner.MapLearner.load_dict`; docs/drift-map.md)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["learner_state"]
+
+#: Counter names of the 0.2 learner (gating on a settled θ̂), accepted and ignored on restore.
+_OLD_COUNTERS = frozenset({"gated_steps", "invalid_theta_steps"})
+
+
+def learner_state(
+    d: object, known: Mapping[str, int],
+) -> tuple[object, dict[str, int], list[float] | None]:
+    """A :meth:`~.map_learner.MapLearner.to_dict` entry: its ``map`` (the table validates it),
+    the counters (of the names in ``known``) and λ's sums of eq. (C), ``[Σ e_o δ, Σ δ²,
+    Σ e_o², N, samples seen]`` (None: a checkpoint of 0.3, which has none).
+
+    Raises:
+        ValueError: not such an entry, naming what is wrong.
+    """
+    if not isinstance(d, Mapping):
+        raise ValueError(f"map learner state must be a mapping, got {type(d).__name__}")
+    if "map" not in d:
+        raise ValueError("map learner state lacks the key: map")
+    counters = d.get("counters", {})
+    if not isinstance(counters, Mapping):
+        raise ValueError("map learner counters must be a mapping")
+    new: dict[str, int] = {}
+    for name, v in counters.items():
+        if name in _OLD_COUNTERS:
+            continue  # a checkpoint of the 0.2 learner
+        if name not in known:
+            raise ValueError(f"map learner counters: unknown name {name!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"map learner counter {name} must be an integer >= 0, got {v!r}")
+        new[str(name)] = int(v)
+    return d["map"], new, _combine_sums(d.get("combine"))
+
+
+def _combine_sums(v: object) -> list[float] | None:
+    """λ's sums, or None if absent.
+
+    Raises:
+        ValueError: not five finite numbers with all but the first >= 0 and the last whole.
+    """
+    if v is None:
+        return None
+    if not isinstance(v, Sequence) or isinstance(v, (str, bytes)) or len(v) != 5 or any(
+            isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)
+            or (i and x < 0) for i, x in enumerate(v)) or v[4] != int(v[4]):
+        raise ValueError("map learner combine must be 5 finite numbers (all but the first >= 0, "
+                         f"the last whole), got {v!r}")
+    return [float(x) for x in v]
