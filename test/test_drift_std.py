@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from _arrays import lagged_sensor
 
-from drift_observer.core.drift_std import LAGS, DriftStd, als_weights
+from drift_observer.core.drift_std import LAGS, DriftStd, closed_loop_pole
 from drift_observer.core.estimator import (
     DriftObserver,
     steady_state_covariance,
@@ -57,16 +57,31 @@ def regressor(a: float, rho: float, lags: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize("a, rho", [(0.9, 1.0), (0.9, 0.01), (0.7, 0.1), (0.98, 0.001)])
-def test_weights_against_brute_force_and_eq_6c(a: float, rho: float) -> None:
-    w, m_r, g_r, lam = als_weights(a, rho)
-    h, g = regressor(a, rho, LAGS)
-    np.testing.assert_allclose(w, g @ np.linalg.pinv(h), rtol=1e-6, atol=1e-9)
-    assert g_r == pytest.approx(g[2], rel=1e-9)
-    # The filter's own model (q_theta = rho r, q_f = 0), r = 1: var theta-hat = p1 of eq. (6c).
-    c_own = h @ np.array([rho, 0.0, 1.0])
-    assert float(w @ c_own) == pytest.approx(steady_state_covariance(a, rho)[0, 0], rel=1e-6)
-    assert float(m_r @ c_own) == pytest.approx(1.0, rel=1e-6)
+def test_closed_loop_pole_against_the_dare_and_the_warm_up(a: float, rho: float) -> None:
+    """λ is the slowest mode of the closed loop with the gain of the DARE (scipy, not the
+    package's eq. 19-21 replacement); the warm-up is where λ^k falls below 1 %, and a unit
+    start error of the closed loop decays at that rate."""
+    from scipy.linalg import solve_discrete_are
+
+    A = np.array([[1.0, 0.0], [1.0 - a, a]])
+    C = np.array([[0.0, 1.0]])
+    pm = solve_discrete_are(A.T, C.T, np.diag([rho, 0.0]), np.array([[1.0]]))  # P⁻ (r = 1)
+    K = pm @ C.T / ((C @ pm @ C.T).item() + 1.0)
+    abar = A @ (np.eye(2) - K @ C)
+    lam = closed_loop_pole(a, rho)
+    assert lam == pytest.approx(max(abs(np.linalg.eigvals(abar))), rel=1e-9)
     assert 0.0 < lam < 1.0
+    ds = DriftStd(a, rho, window=10_000)
+    warm = ds.warmup_updates
+    assert lam ** warm < 0.01 <= lam ** (warm - 1)
+    # a unit start error of θ decays at λ a step over the long run (the modes may be complex)
+    x = np.array([1.0, 0.0])
+    norms = []
+    for _ in range(600):
+        x = abar @ x
+        norms.append(float(np.linalg.norm(x)))
+    rate = (max(norms[500:]) / max(norms[100:120])) ** (1.0 / 400)
+    assert rate == pytest.approx(lam, rel=0.02)
 
 
 def simulate(a: float, rho: float, q: tuple[float, float], r: float, n: int, seed: int

@@ -68,7 +68,7 @@ from .units import FloatArray
 # Innovations at least this large are refused (their squares would overflow the sums).
 _HUGE = 1e100
 
-__all__ = ["DEFAULT_WINDOW", "LAGS", "DriftStd", "StepEvent", "als_weights", "validate_window"]
+__all__ = ["DEFAULT_WINDOW", "LAGS", "DriftStd", "StepEvent", "closed_loop_pole", "validate_window"]
 
 #: Default ``window`` ``N`` (complete samples, about sensor updates).
 DEFAULT_WINDOW = 1000
@@ -104,49 +104,15 @@ def validate_window(window: object) -> int:
     return n
 
 
-def als_weights(
-    a: float, noise_ratio: float, lags: int = LAGS
-) -> tuple[FloatArray, FloatArray, float, float]:
-    """``(w, m_r, g_r, λ)`` of the white-noise ALS for the steady gain of ``(a, noise_ratio)``.
-
-    With white noises ``q = (q_θ, q_f, r)`` (``q_f`` added to x_f) the innovations'
-    autocovariance over lags 0..L is ``c = H q`` (Mehra 1970) and θ̂'s posterior variance
-    ``g · q``; ``w = g H⁺`` gives var θ̂ ``= w · ĉ``, ``m_r`` (the last row of ``H⁺``) the sensor
-    noise ``r̂ = m_r · ĉ``, ``g_r`` the variance per unit ``r``; ``λ`` is the spectral radius of
-    ``Ā = A (I - K C)`` (the closed loop's slowest mode: :attr:`DriftStd.warmup_updates`).
-    """
+def closed_loop_pole(a: float, noise_ratio: float) -> float:
+    """``λ``, the spectral radius of ``Ā = A (I - K C)`` at the steady gain of ``(a,
+    noise_ratio)`` (eqs. 5-6): the closed loop's slowest mode, whose powers measure θ̂'s start
+    transient (:attr:`DriftStd.warmup_updates`)."""
     a = validate_a(a)
     rho = validate_noise_ratio(noise_ratio)
     k1, k2 = steady_state_gain(a, rho)
-    A = np.array([[1.0, 0.0], [1.0 - a, a]])
-    C = np.array([[0.0, 1.0]])
-    K = np.array([[k1], [k2]])
-    eye = np.eye(2)
-    ikc = eye - K @ C
-    abar = A @ ikc
-    lyap = np.eye(4) - np.kron(abar, abar)
-    cols: list[list[float]] = []
-    gs: list[float] = []
-    for q, r in ((np.diag([1.0, 0.0]), 0.0), (np.diag([0.0, 1.0]), 0.0), (np.zeros((2, 2)), 1.0)):
-        rhs = (A @ K) @ (A @ K).T * r + q
-        pm = np.linalg.solve(lyap, rhs.reshape(-1)).reshape(2, 2)  # (L1)
-        c0 = (C @ pm @ C.T).item() + r  # (L2)
-        col = [c0]
-        mvec = A @ (pm @ C.T - K * c0)
-        aj = eye
-        for _ in range(lags):  # (L3)
-            col.append((C @ aj @ mvec).item())
-            aj = aj @ abar
-        cols.append(col)
-        post = ikc @ pm @ ikc.T + K @ K.T * r  # (L4)
-        gs.append(float(post[0, 0]))
-    h = np.array(cols).T
-    hp = np.linalg.pinv(h)
-    g = np.array(gs)
-    w: FloatArray = g @ hp
-    m_r: FloatArray = hp[2].copy()
-    lam = float(max(abs(np.linalg.eigvals(abar))))
-    return w, m_r, gs[2], lam
+    abar = np.array([[1.0, 0.0], [1.0 - a, a]]) @ (np.eye(2) - np.array([[0.0, k1], [0.0, k2]]))
+    return float(max(abs(np.linalg.eigvals(abar))))
 
 
 class DriftStd:
@@ -166,7 +132,7 @@ class DriftStd:
 
     def _setup(self) -> None:
         self._k1, self._k2 = steady_state_gain(self._a, self._rho)
-        lam = als_weights(self._a, self._rho)[3]
+        lam = closed_loop_pole(self._a, self._rho)
         self._warm = (min(self._window, math.ceil(math.log(0.01) / math.log(lam)))
                       if 0.0 < lam < 1.0 else 0)
         self._alpha = 1.0 / self._window
