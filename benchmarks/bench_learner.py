@@ -32,8 +32,9 @@ import numpy as np
 
 HERE = Path(__file__).resolve()
 ROOT = HERE.parent.parent
-#: The learner's modules (they import only each other).
-MODULES = ("map_learner", "map_table", "map_covariance", "map_blocks", "map_settings", "units")
+#: The learner's modules (they import only each other): every ``map_*.py`` a tree has, and
+#: these.
+MODULES = ("units",)
 NODE_STEPS = 12_000
 
 
@@ -59,8 +60,9 @@ def load(tree: Path, pkl: Path, name: str, root: Path) -> tuple[Any, list[tuple[
     package ``name``."""
     pkg = root / name
     pkg.mkdir()
-    for m in MODULES:
-        shutil.copy(tree / "drift_observer" / "core" / f"{m}.py", pkg / f"{m}.py")
+    core = tree / "drift_observer" / "core"
+    for src in [*sorted(core.glob("map_*.py")), *(core / f"{m}.py" for m in MODULES)]:
+        shutil.copy(src, pkg / src.name)
     (pkg / "__init__.py").write_text("")
 
     class Loader(pickle.Unpickler):
