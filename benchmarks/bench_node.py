@@ -17,7 +17,10 @@ on, both fed the same bench: ``nox/model`` at 1 kHz (best effort), ``nox/sensor`
 default grid, so the map learns), in ``R`` interleaved rounds of ``S`` seconds. Per round: the
 share of model messages without an ``nox/estimate`` (loss) and each node's CPU; printed per
 round, with the medians and the CPU ratio on/off (goals: loss <= 0.1 %, CPU <= 1.2x), and the
-map-on node's ``nox/estimate_map`` count (so the map was answering).
+map-on node's ``nox/estimate_map`` count (so the map was answering). In the same rounds two
+bare rclpy relays, one publishing ``nox/estimate`` and one both outputs (each value serialized
+once and published twice, as the node does), give the bound: what the second 1 kHz output
+costs rclpy and DDS alone, and the ratio a map-on node would have if it did nothing else more.
 """
 
 from __future__ import annotations
@@ -39,22 +42,34 @@ SRC = Path(os.environ["PYTHONPATH"].split(os.pathsep)[0]) if os.environ.get("PYT
     else ROOT
 
 
-def relay_main() -> int:
-    """The reference: a bare rclpy relay node with the node's QoS and executor."""
+def relay_main(outputs: int = 0) -> int:
+    """The reference: a bare rclpy relay node with the node's QoS and executor; with
+    ``outputs`` 1 or 2 it publishes each value on ``nox/estimate`` (and ``nox/estimate_map``)
+    as the node does (serialized Float64, no publisher event callbacks)."""
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from std_msgs.msg import Float64
 
+    from drift_observer.ros.endpoints import NO_PUB_EVENTS, float64_cdr
     from drift_observer.ros.node import input_qos
 
     rclpy.init(args=sys.argv)
     node = rclpy.create_node("relay")
-    pub = node.create_publisher(Float64, "nox/estimate", 10)
-    out = Float64()
+    if outputs == 0:
+        pub = node.create_publisher(Float64, "nox/estimate", 10)
+        out = Float64()
 
-    def cb(msg: Float64) -> None:
-        out.data = msg.data
-        pub.publish(out)
+        def cb(msg: Float64) -> None:
+            out.data = msg.data
+            pub.publish(out)
+    else:
+        pubs = [node.create_publisher(Float64, t, 10, event_callbacks=NO_PUB_EVENTS)
+                for t in ("nox/estimate", "nox/estimate_map")[:outputs]]
+
+        def cb(msg: Float64) -> None:
+            raw = float64_cdr(msg.data)
+            for p in pubs:
+                p.publish(raw)
 
     node.create_subscription(Float64, "nox/model", cb, input_qos())
     ex = SingleThreadedExecutor()
@@ -101,6 +116,15 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
              "-p", f"drift_map.enabled:={'true' if name == 'on' else 'false'}"],
             env=env, cwd=SRC, stdout=subprocess.DEVNULL)
         for name, ns in names.items()}
+    # The bound: two bare relays, one publishing nox/estimate, one both outputs (2 serialized
+    # publishes a message, as the map-on node): what the second output costs rclpy and DDS.
+    relays = {"relay1": "/bench_relay1", "relay2": "/bench_relay2"}
+    for name, ns in relays.items():
+        procs[name] = subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--relay",
+             "--relay-outputs", name[-1], "--ros-args", "-r", f"__ns:={ns}"],
+            env=env, cwd=SRC, stdout=subprocess.DEVNULL)
+    names.update(relays)
     rclpy.init()
     node = rclpy.create_node("bench_driver")
     ex = SingleThreadedExecutor()
@@ -138,13 +162,16 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
         end = time.monotonic() + 30
         # (the map-off node does not subscribe to the operating point)
         while any(p.get_subscription_count() == 0 for name, d in pubs.items()
-                  for t, p in d.items() if name == "on" or t.startswith("nox/")):
+                  for t, p in d.items()
+                  if name == "on" or (name == "off" and t.startswith("nox/"))
+                  or t == "nox/model"):
             if time.monotonic() > end:
                 raise SystemExit("bench: the nodes did not come up within 30 s")
             ex.spin_once(timeout_sec=0.05)
         msg = Float64()
-        for rnd in range(rounds + 1):  # round 0 warms both up (not counted)
-            for name in ("off", "on") if rnd % 2 else ("on", "off"):
+        for rnd in range(rounds + 1):  # round 0 warms them up (not counted)
+            order = ["off", "on", "relay1", "relay2"]
+            for name in order if rnd % 2 else order[::-1]:
                 c0 = dict(count[name])
                 pid = procs[name].pid
                 cpu0, w0 = cpu_seconds(pid), time.perf_counter()
@@ -177,12 +204,13 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
         _teardown(node, procs)
     print(f"drift map side by side: {rounds} interleaved rounds of {seconds:g} s, nox/model at "
           f"1 kHz, sensor and operating point at 10 Hz ({os.cpu_count()} CPUs, loopback)")
-    print(f"{'round':>5} {'map':>4} {'loss %':>7} {'CPU %':>7} {'estimate_map msgs':>18} "
+    print(f"{'round':>5} {'map':>6} {'loss %':>7} {'CPU %':>7} {'estimate_map msgs':>18} "
           f"{'CPU us/estimate':>16}")
     for i, (name, loss, cpu, gm, per_est) in enumerate(rows):
-        print(f"{i // 2 + 1:5d} {name:>4} {loss:7.2f} {cpu:7.1f} {gm:18d} {per_est:16.1f}")
+        print(f"{i // 4 + 1:5d} {name:>6} {loss:7.2f} {cpu:7.1f} {gm:18d} {per_est:16.1f}")
     med = {name: (statistics.median(r[1] for r in rows if r[0] == name),
-                  statistics.median(r[2] for r in rows if r[0] == name)) for name in names}
+                  statistics.median(r[2] for r in rows if r[0] == name),
+                  statistics.median(r[4] for r in rows if r[0] == name)) for name in names}
     ratios = [on[2] / off[2] for off, on in zip((r for r in rows if r[0] == "off"),
                                                   (r for r in rows if r[0] == "on"))]
     learned = sum(1 for v in last_map[0] if math.isfinite(v))
@@ -197,6 +225,12 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
     print(f"CPU per nox/estimate received (what a lossy round does not understate): ratio "
           f"on/off per round {', '.join(f'{r:.2f}' for r in per)}, median "
           f"{statistics.median(per):.2f}")
+    extra = med["relay2"][2] - med["relay1"][2]
+    print(f"the bound: a bare relay's CPU per message, one output {med['relay1'][2]:.1f} us, both "
+          f"outputs {med['relay2'][2]:.1f} us (medians; loss {med['relay1'][0]:.2f} / "
+          f"{med['relay2'][0]:.2f} %): the second output costs {extra:.1f} us, so a map-on node "
+          f"that did nothing else more than the map-off one ({med['off'][2]:.1f} us) would be at "
+          f"{(med['off'][2] + extra) / med['off'][2]:.2f}x")
     return 0
 
 
@@ -213,9 +247,10 @@ def main() -> int:
     ap.add_argument("--map-side-by-side", action="store_true",
                     help="the map-off and the map-on node side by side (module docstring)")
     ap.add_argument("--relay", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--relay-outputs", type=int, default=0, help=argparse.SUPPRESS)
     args, _ros_args = ap.parse_known_args()
     if args.relay:
-        return relay_main()
+        return relay_main(args.relay_outputs)
 
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.pop("ROS_STATIC_PEERS", None)
