@@ -210,4 +210,3 @@ def lag_steps(a: float) -> int:
     if a == 0.0:
         return 0
     return math.floor(-1.0 / math.log(a) + 0.5)
-
