@@ -129,7 +129,7 @@ class NodeCovariance:
             return False
         cov = y + yt  # (B3): P - P M⁻¹ Gᵀ G P = r P M⁻¹, kept symmetric against rounding
         cov *= 0.5 * r
-        m.apply_update(nodes, delta, None, cov.diagonal(), counts)
+        m.apply_update(nodes, delta, cov.diagonal(), counts)
         self._cov = cov
         return True
 

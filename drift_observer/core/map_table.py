@@ -456,16 +456,14 @@ class DriftMap:
         self._var[nodes] = self._settings.initial_var
         self._t[nodes] = self._now
 
-    def apply_update(self, nodes: Int64Array, delta: FloatArray, common: float | None,
-                     variances: FloatArray, counts: Int64Array | None) -> None:
-        """A measurement update: ``common`` (if not None) added to every learned node, then
-        ``delta`` to ``nodes``; every value kept within ``±value_limit``; the posterior
-        ``variances`` of ``nodes`` (kept within ``[VAR_MIN, max_var]``) as of now, and
-        ``counts`` (if not None: :meth:`add_counts` later) added to their counts."""
+    def apply_update(self, nodes: Int64Array, delta: FloatArray, variances: FloatArray,
+                     counts: Int64Array | None) -> None:
+        """A measurement update: ``delta`` added to ``nodes``; every value kept within
+        ``±value_limit``; the posterior ``variances`` of ``nodes`` (kept within ``[VAR_MIN,
+        max_var]``) as of now, and ``counts`` (if not None: :meth:`add_counts` later) added to
+        their counts."""
         val = self._val
         lim = self.value_limit
-        if common is not None:
-            val += common
         pmax = self._settings.max_var
         if nodes.size == self._size:  # every node (the learner's usual case): no indexing
             val += delta
