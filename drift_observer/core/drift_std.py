@@ -327,37 +327,11 @@ class DriftStd:
 
     def _stationary_step(self, e: float) -> float:
         """:meth:`step` of an updated steady-state step at the stationary state, innovation
-        ``e`` (finite): :meth:`_update` in plain floats, the band held between the fits."""
+        ``e`` (finite): :meth:`_update`, the band held between the fits."""
         model = self._model
         self._p00 = math.nan
-        z = e / model.sqrt_s_steady
-        alpha = self._alpha
-        beta = 1.0 - alpha
-        self._updates += 1
-        started = model.started
-        if started and not self._clean:  # the start transient has gone: σ̂v² anew
-            self._clean = True
-            self._num_s = self._den_s = 0.0
-        self._num_s = beta * self._num_s + alpha * z * z
-        self._den_s = den = beta * self._den_s + alpha
-        hist = model.hist
-        if started and len(hist) == LAGS:
-            pend = self._pend_e
-            if not pend:
-                self._pend_hist = list(hist)
-            pend.append(e)
-            self._pend_h.append(None)
-            if len(pend) >= _PENDING:
-                self._flush()
-            self._complete = c = self._complete + 1
-            if c >= self._min and (c - self._min) % REFIT == 0:
-                self._refit()
-        if started:
-            hist.insert(0, e)
-            del hist[LAGS:]
-        else:
-            model.push(e)
-        var = self._var_stat if self._q is not None else model.p[0] * (self._num_s / den)
+        self._update(e, e / model.sqrt_s_steady, stationary=True)
+        var = self._var_stat if self._q is not None else model.p[0] * (self._num_s / self._den_s)
         self._value = v = math.sqrt(var) if var >= 0.0 else math.nan
         return v
 
