@@ -65,13 +65,18 @@ class BandCase:
 
 
 @contextmanager
-def recording() -> Iterator[list[tuple[float, FloatArray, Any, Any]]]:
-    """Record every :meth:`DriftStd.run` call (inputs copied) while in the block."""
+def recording(
+    setup: list[tuple[float, float, int]] | None = None,
+) -> Iterator[list[tuple[float, FloatArray, Any, Any]]]:
+    """Record every :meth:`DriftStd.run` call (inputs copied) while in the block; ``setup``
+    (if given) gets the ``(a, noise_ratio, window)`` of the first call's DriftStd."""
     calls: list[tuple[float, FloatArray, Any, Any]] = []
     orig = ds_mod.DriftStd.run
 
     def run(self: Any, theta_before: float, theta: FloatArray, updated: Any,
             events: Any = None) -> FloatArray:
+        if setup is not None and not setup:
+            setup.append((self._a, self._rho, self.window))
         calls.append((float(theta_before), np.array(theta), np.array(updated),
                       None if events is None else list(events)))
         return orig(self, theta_before, theta, updated, events)

@@ -47,26 +47,15 @@ MODES = ("run", "step", "cuts")
 
 def capture(bag: str, out: str) -> None:
     """Replay ``bag`` and pickle the calls to ``DriftStd.run`` (and its a, ρ, window)."""
-    from drift_observer.core.drift_std import DriftStd
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from band_bench import recording
+
     from drift_observer.core.params import Params
     from drift_observer.tools.replay import replay_bag
 
-    calls: list[tuple[Any, ...]] = []
     setup: list[tuple[float, float, int]] = []
-    real = DriftStd.run
-
-    def rec(self: DriftStd, theta_before: float, theta: Any, updated: Any,
-            events: Any = None) -> Any:
-        if not setup:
-            setup.append((self._a, self._rho, self.window))
-        calls.append((float(theta_before), np.array(theta), np.array(updated),
-                      None if events is None else list(events)))
-        return real(self, theta_before, theta, updated, events)
-
-    DriftStd.run = rec  # type: ignore[method-assign]
-    with tempfile.TemporaryDirectory() as tmp:
+    with recording(setup) as calls, tempfile.TemporaryDirectory() as tmp:
         replay_bag(bag, Path(tmp) / "out", Params(), overwrite=True)
-    DriftStd.run = real  # type: ignore[method-assign]
     with open(out, "wb") as f:
         pickle.dump({"setup": setup[0], "calls": calls}, f)
 
