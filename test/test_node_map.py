@@ -176,6 +176,31 @@ def test_map_checkpoint_restored_and_another_grid_set_aside(ctx: Context,
         other.close()
 
 
+def test_edited_checkpoint_map_and_band_entries_are_refused(ctx: Context,
+                                                             tmp_path: Path) -> None:
+    """A state file whose map entry's λ sums (``combine``) or band entry's start-transient
+    flag was edited: the map is set aside with one WARN naming the reason, the band starts
+    afresh, θ̂ is restored; the node runs on."""
+    state = tmp_path / "state.json"
+    learned_state(ctx, state)
+    doc = json.loads(state.read_text())
+    assert len(doc["drift_map"]["combine"]) == 5 and isinstance(doc["drift_std"]["started"], bool)
+    doc["drift_map"]["combine"] = "x"
+    doc["drift_std"]["started"] = 1
+    state.write_text(json.dumps(doc))
+    h = Harness(ctx, {**MAP, "state_file": str(state)})
+    try:
+        lr = h.dut.live.pipeline.learner
+        assert lr is not None and lr.map.coverage == 0.0
+        warn = [t for t in h.log.texts("warning") if "its drift map is not used" in t]
+        assert len(warn) == 1 and "combine" in warn[0], h.log.texts("warning")
+        assert len(list(tmp_path.glob("state.json.map-aside-*"))) == 1
+        assert math.isnan(h.dut.live.pipeline.drift_std.value)
+        assert h.dut.live.drift == pytest.approx(DRIFT, abs=2.0)
+    finally:
+        h.close()
+
+
 def test_drift_map_file_and_bad_grids(ctx: Context, tmp_path: Path) -> None:
     good = tmp_path / "map.yaml"
     d = DriftMap([1000.0, 1500.0, 2000.0, 2500.0, 3000.0], [5.0, 15.0, 25.0, 35.0, 45.0]).to_dict()
