@@ -9,7 +9,8 @@ truth after the first 60 s:
 * §1: RMSE of ``nox/estimate`` divided by that of the exact per-sample Kalman filter
   (:func:`reference_kf.best_per_sample`: true a and delay, best noise ratio), and the same for
   ``model + nox/drift`` of the same step (the estimate uses the state one step late); a last
-  row per bench replays the 1 Hz jittered sensor at the noise ratio tuned for the 10 Hz grid;
+  row per bench replays the 1 Hz jittered sensor at the noise ratio tuned for the 10 Hz grid,
+  with the steady-state start and with a vague one (``initial_drift_ratio`` 1e6);
 * §2/§3: identify's a and τ against the truth (0.85, 0.6 s);
 * §4 (10 Hz grid sensor): RMSE of ``nox/estimate_map``, of ``m + θ̂`` and of the joint-KF map
   reference (:func:`reference_kf.best_joint_map`);
@@ -44,6 +45,9 @@ import trace_bench as tb
 from trace_bench import Bench, FloatArray
 
 SKIP_S = 60.0
+#: ``initial_drift_ratio`` of the "vague start" row: the start left to the samples, as the
+#: reference's prior (:data:`reference_kf.P0`).
+VAGUE = 1e6
 K0 = round(SKIP_S / tb.PERIOD)
 
 
@@ -117,15 +121,33 @@ def replay_map(bench: Bench, work: Path, params: Path, out: Path,
     return res
 
 
-def run_chain(bench: Bench, work: Path, rho_override: float | None = None) -> dict[str, Any]:
-    """identify → tune → replay of the bench's bag; the outputs on the grid and the fits."""
+def with_parameter(src: Path, dst: Path, name: str, value: float) -> Path:
+    """``dst``: the params file ``src`` with ``name: value`` added to each section."""
+    import yaml
+
+    doc = yaml.safe_load(src.read_text())
+    for section in doc.values():
+        section["ros__parameters"][name] = value
+    dst.write_text(yaml.safe_dump(doc))
+    return dst
+
+
+def run_chain(bench: Bench, work: Path, rho_override: float | None = None,
+              initial_ratio: float = 0.0) -> dict[str, Any]:
+    """identify → tune → replay of the bench's bag; the outputs on the grid and the fits.
+    ``initial_ratio``: the replay's ``initial_drift_ratio`` (0: the steady-state start)."""
     ident, tune = identify_tune(bench, work)
     out = work / ("out" if rho_override is None else "out_rho")
     extra = [] if rho_override is None else ["--noise-ratio", repr(rho_override)]
+    params = work / "tuned.yaml"
+    if initial_ratio:
+        out = out.with_name(out.name + "_vague")
+        params = with_parameter(params, work / "tuned_vague.yaml", "initial_drift_ratio",
+                                initial_ratio)
     res: dict[str, Any] = {"a": float(ident["a"]), "tau": float(ident["tau"]),
                            "rho": float(tune["noise_ratio"]) if rho_override is None
                            else rho_override}
-    res.update(replay_map(bench, work, work / "tuned.yaml", out, extra))
+    res.update(replay_map(bench, work, params, out, extra))
     return res
 
 
@@ -197,6 +219,10 @@ def run_group(trace: tb.Trace, drift: str, error: str, tmp: Path,
         if timing.rate == 1.0 and timing.jitter > 0.0 and rho10 is not None:
             row = score(bench, run_chain(bench, work, rho_override=rho10))
             row["sensor"] = "1 Hz jit., 10 Hz rho"
+            rows.append(row)
+            row = score(bench, run_chain(bench, work, rho_override=rho10,
+                                         initial_ratio=VAGUE))
+            row["sensor"] = "  same, vague start"
             rows.append(row)
     return {"rows": rows, "maps": maps}
 

@@ -14,6 +14,7 @@
     sensor_stamp: receive # node only, read-only: sample time = receive, or source (DDS stamp)
     model_timeout: 0.5    # older model samples stop the filter (s)
     initial_drift: 0.0    # ppm, when no checkpoint is restored (and after ~/reset)
+    initial_drift_ratio: 0.0  # its error variance / sigma_v^2: 0 steady-state start, 1e6 vague
     state_file: ""        # checkpoint file for the drift; "" = no persistence
     max_delay: 5.0        # history depth (s), (0, 60], read-only at runtime
     drift_limit: 200.0    # diagnostics warn above |drift| (ppm)

@@ -5,7 +5,8 @@ State ``[theta, x_f]``; between events ``h`` apart the lag ``T = -period / ln a`
 the delayed model ``u_k = m_{k-d}`` held over the step's interval ``((k-1) period, k period]``;
 ``theta`` is a random walk of variance ``rho h / period`` (sigma_v^2 = 1). A sample updates
 with ``H = [0, 1]``, ``R = 1``. ``P`` starts at the fixed point of the one-period Riccati
-recursion (found here by iterating it), the state at ``[theta0, s0]`` (DESIGN §3).
+recursion (found here by iterating it), plus ``p0_extra`` on theta's variance (the start
+value's own uncertainty), the state at ``[theta0, s0]`` (DESIGN §3).
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ def steady_posterior(a: float, rho: float) -> np.ndarray:
 
 def reference_filter(step_t: np.ndarray, model: np.ndarray, sample_t: np.ndarray,
                      sample_v: np.ndarray, a: float, rho: float, delay: int, period: int,
-                     theta0: float = 0.0, trace: list | None = None) -> np.ndarray:
+                     theta0: float = 0.0, trace: list | None = None,
+                     p0_extra: float = 0.0) -> np.ndarray:
     """theta-hat at every step ``step_t`` (ns, consecutive grid times) of model ``model``,
     from the samples ``(sample_t, sample_v)`` (ns, sorted) at their own times. ``trace``:
     appended per step with None (P at the steady state and one sample on the grid time) or
@@ -40,7 +42,7 @@ def reference_filter(step_t: np.ndarray, model: np.ndarray, sample_t: np.ndarray
     P_ss = steady_posterior(a, rho)
     T = -period / np.log(a)
     H = np.array([0.0, 1.0])
-    P = steady_posterior(a, rho)
+    P = steady_posterior(a, rho) + np.diag([p0_extra, 0.0])
     hist = [float(model[0])] * (delay + 1)
     out = np.empty(step_t.size)
     first = sample_v[(sample_t > step_t[0] - period) & (sample_t <= step_t[0])]

@@ -505,6 +505,27 @@ def test_reset_returns_theta_to_initial_drift_and_clears_the_delay_line() -> Non
     assert len(drift) == 1 and live.observer.initialized
 
 
+def test_initial_drift_ratio_at_start_and_reset_not_after_a_checkpoint() -> None:
+    """``initial_drift_ratio`` raises θ̂'s start variance at a start without a checkpoint
+    and on ``~/reset`` (a runtime change counts from the next reset); a restored θ̂ starts
+    with the steady-state P; a change of another parameter keeps P (the start goes on)."""
+    p = Params.create(initial_drift=4.0, initial_drift_ratio=100.0)
+    live = LiveObserver(p)
+    cov = live.pipeline.covariance
+    assert not cov.steady and cov.p11 == pytest.approx(cov.steady_p[0] + 100.0)
+    _feed(live, 1, 5, 70.0, 100.0)
+    p11 = live.pipeline.covariance.p11
+    live.update(drift_limit=300.0)  # not a or noise_ratio: P kept
+    assert live.pipeline.covariance.p11 == p11 and not live.pipeline.covariance.steady
+    live.update(initial_drift_ratio=7.0)
+    live.reset()
+    cov = live.pipeline.covariance
+    assert cov.p11 == pytest.approx(cov.steady_p[0] + 7.0) and live.drift == 4.0
+    restored = LiveObserver(p, initial_drift=12.0)
+    assert restored.pipeline.covariance.steady and restored.drift == 12.0
+    assert LiveObserver(p.replace(initial_drift_ratio=0.0)).pipeline.covariance.steady
+
+
 def test_read_only_parameters_are_checked_in_one_place() -> None:
     from drift_observer.core.params import READ_ONLY
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _reference_kf import reference_filter, steady_posterior
+from scipy.signal import lfilter
 
 from drift_observer.core.estimator import filter_batch, steady_state_covariance
 from drift_observer.core.params import Params
@@ -109,6 +110,53 @@ def test_on_the_grid_bit_for_bit_the_steady_state_filter() -> None:
     np.testing.assert_array_equal(np.concatenate(ticks),
                                   [obs.step(m, y) for m, y in zip(model[:300], ys[:300])])
     assert pipe.covariance.steady
+
+
+@pytest.mark.parametrize(("rate", "phase", "jitter"), [
+    (10.0, 0.0, 0.0),    # on the grid: the start is off the steady-state path too
+    (1.0, 0.37, 0.1),    # 1 Hz, jittered
+])
+def test_initial_drift_ratio_is_the_reference_with_that_prior(rate: float, phase: float,
+                                                             jitter: float) -> None:
+    """``initial_drift_ratio`` r0: P starts at P_ss + diag(r0, 0), the reference with that
+    prior to 1e-9, and the filter is back on the steady-state path once P settles. At a
+    small rho a start value 40 ppm off is taken over by the first samples, where the
+    steady-state start is still far off."""
+    rho, r0 = 1e-3, 1e6
+    params = Params.create(a=0.85, tau=0.6, noise_ratio=rho, initial_drift=-40.0,
+                           initial_drift_ratio=r0)
+    t, model, ts, ys = bench(3000, rate, phase, jitter, seed=5)
+    got = run_sampler(params, t, model, ts, ys)
+    ref = reference_filter(t, model, ts, ys, 0.85, rho, params.delay_steps, P, theta0=-40.0,
+                           p0_extra=r0)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
+    steady = run_sampler(params.replace(initial_drift_ratio=0.0), t, model, ts, ys)
+    np.testing.assert_allclose(
+        steady, reference_filter(t, model, ts, ys, 0.85, rho, params.delay_steps, P,
+                                 theta0=-40.0), rtol=0, atol=1e-9)
+    # A sensor that is the model's lag (a = 0.85 at 0.1 s), delayed 0.6 s, plus a constant
+    # 25 ppm drift: the vague start has it within a few seconds, the steady one not in 30 s.
+    lagged = lfilter([0.15], [1.0, -0.85], np.concatenate((np.full(6, model[0]), model))
+                     - model[0], zi=[0.0])[0][: t.size] + model[0]
+    y = np.interp(ts, t, lagged) + 25.0 + np.random.default_rng(6).normal(0.0, 1.0, ts.size)
+    slow = params.replace(noise_ratio=1e-6)  # steady-state gain: a time constant of minutes
+    k = slice(100, 300)  # 10-30 s
+    vague_err = np.abs(run_sampler(slow, t, model, ts, y)[k] - 25.0).max()
+    steady_err = np.abs(run_sampler(slow.replace(initial_drift_ratio=0.0), t, model, ts,
+                                    y)[k] - 25.0).min()
+    assert vague_err < 4.0 < 20.0 < steady_err, (vague_err, steady_err)
+    pipe = StepPipeline.from_params(params)
+    assert not pipe.covariance.steady
+    assert pipe.covariance.p11 == pytest.approx(steady_state_covariance(0.85, rho)[0, 0] + r0)
+    if rate == 10.0:  # on the grid P settles, and the steady-state path resumes
+        pipe.run_steps(t, model, np.interp(t, ts, ys))
+        assert pipe.covariance.steady
+    pipe.reset(-40.0, 0.0)
+    assert pipe.covariance.steady
+    pipe.reset(-40.0, 5.0)
+    assert pipe.covariance.p11 == pytest.approx(steady_state_covariance(0.85, rho)[0, 0] + 5.0)
+    restored = StepPipeline.from_params(params, initial_drift=12.0)  # a checkpoint's θ̂
+    assert restored.covariance.steady and restored.drift == 12.0
 
 
 def test_covariance_pieces() -> None:

@@ -215,6 +215,14 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("initial_drift", float, 0.0, "ppm",
               "Drift estimate at start-up when no state_file checkpoint is restored, and "
               "after ~/reset."),  # bounds: +-(valid_range span)
+    ParamSpec("initial_drift_ratio", float, 0.0, "",
+              "Variance of initial_drift's error over sigma_v^2 (like noise_ratio), added to "
+              "the steady-state variance of the drift at start-up without a checkpoint and "
+              "after ~/reset: the first sensor samples then correct it with the exact "
+              "time-varying gain; 0 starts with the steady-state gain (the paper's filter from "
+              "the first step), 1e6 leaves the start to the samples (a vague prior); "
+              "0 .. 1e12.",
+              lo=0.0, hi=NOISE_RATIO_MAX),
     ParamSpec("state_file", str, "", "",
               "File to checkpoint the drift estimate in; empty disables persistence."),
     ParamSpec("max_delay", float, 5.0, "s",
@@ -422,6 +430,7 @@ class Params:
     sensor_timeout: float = SPECS["sensor_timeout"].default
     model_timeout: float = SPECS["model_timeout"].default
     initial_drift: float = SPECS["initial_drift"].default
+    initial_drift_ratio: float = SPECS["initial_drift_ratio"].default
     state_file: str = SPECS["state_file"].default
     max_delay: float = SPECS["max_delay"].default
     drift_limit: float = SPECS["drift_limit"].default

@@ -203,6 +203,10 @@ class StepPipeline:
         drift_std_window: ``N`` of :class:`DriftStd`.
         learner: the map learner, or None without a map.
         sample_period: the step period (s): the time scale of the per-sample filter.
+        initial_ratio: ``initial_drift_ratio``: the start value's variance over σv², added
+            to ``P``'s steady-state θ variance at the start
+            (:meth:`~drift_observer.core.sensor_events.SampleCovariance.reset`); 0: the
+            steady-state filter from the first step.
     """
 
     def __init__(
@@ -211,11 +215,13 @@ class StepPipeline:
         drift_std_window: int = DEFAULT_WINDOW,
         learner: MapLearner | None = None,
         sample_period: float = 0.1,
+        initial_ratio: float = 0.0,
     ) -> None:
         self.observer = observer
         #: ``P`` of the per-sample filter between steps (docs/mathematics.md).
         self.covariance = SampleCovariance(observer.a, observer.noise_ratio,
                                            round(sample_period * NS_PER_S))
+        self.covariance.reset(initial_ratio)
         self.drift_std = DriftStd(observer.a, observer.noise_ratio, drift_std_window)
         self.learner = learner
         if learner is not None:  # θ̂'s start transient is kept out of the combination (eq. C)
@@ -246,10 +252,12 @@ class StepPipeline:
         map_options: MapOptions | None = None,
         drift_bound: float = math.inf,
         sample_period: float = 0.1,
+        initial_ratio: float = 0.0,
     ) -> StepPipeline:
         """A pipeline from the observer's parameters; with ``drift_map`` the map is enabled
         (learned into in place, with ``map_options``); θ̂ is kept within ``±drift_bound``
-        (:class:`~drift_observer.core.estimator.DriftObserver`)."""
+        (:class:`~drift_observer.core.estimator.DriftObserver`) and starts at
+        ``initial_drift`` known to ``initial_ratio`` σv² (0: the steady state)."""
         obs = EventObserver(
             a=a, delay_steps=delay_steps, noise_ratio=noise_ratio,
             initial_drift=initial_drift, max_delay_steps=max_delay_steps,
@@ -262,7 +270,7 @@ class StepPipeline:
                 drift_map, a=a, delay_steps=delay_steps, learning=o.learning,
                 valid_speed=o.valid_speed, valid_fuel=o.valid_fuel,
             )
-        return cls(obs, drift_std_window, learner, sample_period)
+        return cls(obs, drift_std_window, learner, sample_period, initial_ratio)
 
     @classmethod
     def from_params(
@@ -273,8 +281,9 @@ class StepPipeline:
         map_options: MapOptions | None = None,
     ) -> StepPipeline:
         """The pipeline of a validated parameter set; θ̂ starts at ``initial_drift`` (a
-        restored checkpoint) or ``params.initial_drift``; ``drift_map`` enables the map
-        (learned with ``map_options``, default those of the parameters). θ̂ stays within
+        restored checkpoint: with the steady-state ``P``) or ``params.initial_drift`` (with
+        ``params.initial_drift_ratio``); ``drift_map`` enables the map (learned with
+        ``map_options``, default those of the parameters). θ̂ stays within
         ``±params.drift_bound`` (the span of ``valid_range``, what checkpoints accept)."""
         if drift_map is not None and map_options is None:
             map_options = MapConfig.from_params(params).options
@@ -284,6 +293,7 @@ class StepPipeline:
             max_delay_steps=params.max_delay_steps, drift_std_window=params.drift_std_steps,
             drift_map=drift_map, map_options=map_options, drift_bound=params.drift_bound,
             sample_period=params.sample_period,
+            initial_ratio=params.initial_drift_ratio if initial_drift is None else 0.0,
         )
         pipe.hold = params.hold_drift
         pipe.value_range = (float(params.valid_range[0]), float(params.valid_range[1]))
@@ -623,11 +633,12 @@ class StepPipeline:
                  else drift_std_window)
         return probe.gain
 
-    def reset(self, initial_drift: float) -> None:
-        """``~/reset``: θ̂ back to ``initial_drift``, delay line and start-up state cleared,
-        ``drift_std`` from scratch. The map is kept (:meth:`reset_map`)."""
+    def reset(self, initial_drift: float, initial_ratio: float = 0.0) -> None:
+        """``~/reset``: θ̂ back to ``initial_drift`` (known to ``initial_ratio`` σv², as at
+        the start), delay line and start-up state cleared, ``drift_std`` from scratch. The
+        map is kept (:meth:`reset_map`)."""
         self.observer.reset(initial_drift)
-        self.covariance.reset()
+        self.covariance.reset(initial_ratio)
         self._good_drift = initial_drift
         self.drift_std.reset()
         if self.learner is not None:

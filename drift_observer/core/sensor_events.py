@@ -34,7 +34,10 @@ back ``P`` converges to the steady state again, and once every entry is within
 :data:`STEADY_TOLERANCE` (relative) of it, ``P`` is set to it and the steady-state path
 resumes. ``P`` starts at the steady state (so a recording sampled on the grid, one valid
 sample at every step, gives the steady-state filter of §2 bit for bit), and goes back to it
-on ``~/reset``, a clock jump and a retune.
+on ``~/reset``, a clock jump and a retune. With ``initial_drift_ratio`` ``r0 > 0`` the start
+(and ``~/reset``) is ``P_ss + diag(r0, 0)`` instead: a start value θ̂ = ``initial_drift`` known
+only to ``r0 σv²``, taken over by the first samples through the exact time-varying gain until
+``P`` settles (a vague prior for ``r0`` large).
 """
 
 from __future__ import annotations
@@ -123,19 +126,33 @@ class SampleCovariance:
 
     def __init__(self, a: float, noise_ratio: float, period_ns: int) -> None:
         self.period_ns = int(period_ns)
-        self.retune(a, noise_ratio)
+        self._set(a, noise_ratio)
 
     def retune(self, a: float, noise_ratio: float) -> None:
-        """New parameters; ``P`` back to their steady state."""
+        """New parameters; ``P`` back to their steady state. The same ``a`` and ρ (a change
+        of another parameter) keep ``P``: a start or a gap in progress goes on."""
+        if float(a) != self.a or float(noise_ratio) != self.rho:
+            self._set(a, noise_ratio)
+
+    def _set(self, a: float, noise_ratio: float) -> None:
         self.a, self.rho = float(a), float(noise_ratio)
         ss = steady_state_covariance(a, noise_ratio)
         self.steady_p = (float(ss[0, 0]), float(ss[0, 1]), float(ss[1, 1]))
         self.reset()
 
-    def reset(self) -> None:
-        """``P`` to the steady state."""
+    def reset(self, initial_ratio: float = 0.0) -> None:
+        """``P`` to the steady state, θ's variance raised by ``initial_ratio`` (the start
+        value's own variance over σv², ``initial_drift_ratio``; 0: the steady state itself)::
+
+            P0 = P_ss + diag(initial_ratio, 0)
+
+        The first prediction correlates the raised θ variance with ``x_f``, so the first
+        samples correct θ̂ with the time-varying gain of eq. (6) until ``P`` settles."""
         self.p11, self.p12, self.p22 = self.steady_p
         self.steady = True
+        if initial_ratio > 0.0:
+            self.p11 += float(initial_ratio)
+            self.steady = False
 
     @property
     def matrix(self) -> FloatArray:

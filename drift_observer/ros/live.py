@@ -149,7 +149,6 @@ class LiveObserver:
     def __init__(self, params: Params, initial_drift: float | None = None,
                  sim_time: bool = False, drift_map: DriftMap | None = None) -> None:
         self.params = params
-        theta0 = params.initial_drift if initial_drift is None else initial_drift
         self.sampler = Sampler(params.sample_period, params.sensor_timeout, params.model_timeout,
                                params.valid_range)
         #: With the map: its configuration and the operating point on the step grid.
@@ -162,7 +161,9 @@ class LiveObserver:
                 drift_map = self.map_config.new_map()
         else:
             drift_map = None
-        self.pipeline = StepPipeline.from_params(params, initial_drift=theta0,
+        # None: params.initial_drift, known to params.initial_drift_ratio; a restored θ̂
+        # starts with the steady-state P.
+        self.pipeline = StepPipeline.from_params(params, initial_drift=initial_drift,
                                                  drift_map=drift_map)
         self.model = InputMonitor()
         self.sensor = InputMonitor()
@@ -349,7 +350,7 @@ class LiveObserver:
         on; the map is kept). Returns what was done."""
         before = self.observer.drift
         theta0 = self.params.initial_drift
-        self.pipeline.reset(theta0)
+        self.pipeline.reset(theta0, self.params.initial_drift_ratio)
         return (f"drift {before:g} -> {theta0:g} ppm (initial_drift); delay line and "
                 "start-up state cleared; drift_std restarted")
 
