@@ -31,6 +31,32 @@ def test_grid_recording_keeps_the_steady_state_band_bit_for_bit() -> None:
     assert np.array_equal(batch.drift_std, ref, equal_nan=True)
 
 
+def test_a_vague_start_is_mirrored_by_the_error_model() -> None:
+    """With ``initial_drift_ratio`` the filter starts from P_ss + diag(r0, 0) and runs event
+    steps until P settles; the error model's mirrored P (which turns the normalised
+    innovations back into ppm and gives the gains its variance follows) starts and stays
+    there with it, and the start transient is over sooner than at the steady gain."""
+    rng = np.random.default_rng(4)
+    n = 3000
+    t = (np.arange(1, n + 1) * 100_000_000).astype(np.int64)
+    model = 200.0 + 20.0 * np.sin(np.arange(n) / 50.0)
+    sensor = model + 30.0 + rng.normal(0.0, 5.0, n)
+    pipe = StepPipeline.create(a=0.9, delay_steps=3, noise_ratio=1e-4, initial_ratio=1e6)
+    steady = StepPipeline.create(a=0.9, delay_steps=3, noise_ratio=1e-4)
+    started_at = {}
+    for name, p in (("vague", pipe), ("steady", steady)):
+        for k in range(n):
+            p.run_steps(t[k:k + 1], model[k:k + 1], sensor[k:k + 1])
+            mirror = p.drift_std._model.p  # the error model's copy of the filter's P
+            cov = p.covariance
+            np.testing.assert_allclose(mirror, [cov.p11, cov.p12, cov.p22], rtol=1e-9)
+            if p.drift_std.started and name not in started_at:
+                started_at[name] = k
+    assert pipe.covariance.steady  # settled: the steady-state path again
+    assert started_at["vague"] < 0.6 * started_at["steady"], started_at
+    assert abs(pipe.drift - 30.0) < 2.0  # (the sensor here is not lagged: a small bias)
+
+
 def test_run_with_events_equals_the_loop() -> None:
     rng = np.random.default_rng(5)
     n = 600

@@ -33,7 +33,9 @@ Start. NaN before the first innovation. θ̂'s start error (θ̂ = initial_drift
 actual gain path; until it is below 1 % (:attr:`DriftStd.started`) the innovations stay out of
 the fit. Before the fit the band is the filter's own model, ``sqrt(P00 σ̂v²)`` (eq. 6c with
 ``σ̂v²`` the weighted mean of ``z²``, eq. 12f; ``P00`` the filter's own, of the event step or the
-steady state), ``σ̂v²`` restarted once the start transient has gone.
+steady state), ``σ̂v²`` restarted once the start transient has gone. With
+``initial_drift_ratio`` the filter starts from ``P_ss + diag(r0, 0)`` and so does the error
+model's mirrored ``P`` (:meth:`DriftStd.reset`).
 
 Gaps. A step without an update is a prediction of the error model: θ̂'s variance grows by the
 fitted ``q̂_θ`` per step and decays as the closed loop removes it once updates resume.
@@ -139,9 +141,11 @@ class DriftStd:
         self._min = max(LAGS + 1, self._window // 5)
         self._model = ErrorModel(self._a, self._rho)
 
-    def reset(self) -> None:
-        """Forget everything: NaN until the next innovation."""
-        self._model.reset()
+    def reset(self, initial_ratio: float = 0.0) -> None:
+        """Forget everything: NaN until the next innovation. ``initial_ratio``: the filter
+        starts from ``P_ss + diag(initial_ratio, 0)`` (``initial_drift_ratio``; the mirrored
+        ``P`` of the error model does too)."""
+        self._model.reset(initial_ratio)
         self._sums = AlsSums(self._window)
         self._clear_pending()
         self._complete = 0

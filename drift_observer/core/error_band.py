@@ -105,13 +105,17 @@ class ErrorModel:
         self.stat_hth: FloatArray = self.stat_h.transpose(0, 2, 1) @ self.stat_h
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, initial_ratio: float = 0.0) -> None:
         """Stationary state (the filter at its steady state), no innovation history, the
-        start transient at its start."""
+        start transient at its start. ``initial_ratio`` > 0: the filter starts from
+        ``P_ss + diag(initial_ratio, 0)`` (``initial_drift_ratio``), so does the mirror."""
         self.snap()
         self.hist = []
         self.tr = [1.0, 1.0]
         self.started = False
+        if initial_ratio > 0.0:
+            self.p[0] += float(initial_ratio)
+            self.stationary = False
 
     def restart(self) -> None:
         """The innovation sequence breaks (no cross covariance spans it)."""

@@ -223,6 +223,7 @@ class StepPipeline:
                                            round(sample_period * NS_PER_S))
         self.covariance.reset(initial_ratio)
         self.drift_std = DriftStd(observer.a, observer.noise_ratio, drift_std_window)
+        self.drift_std.reset(initial_ratio)  # its mirrored P starts where the filter's does
         self.learner = learner
         if learner is not None:  # θ̂'s start transient is kept out of the combination (eq. C)
             learner.combine_warmup = self.drift_std.warmup_updates
@@ -640,7 +641,7 @@ class StepPipeline:
         self.observer.reset(initial_drift)
         self.covariance.reset(initial_ratio)
         self._good_drift = initial_drift
-        self.drift_std.reset()
+        self.drift_std.reset(initial_ratio)
         if self.learner is not None:
             self.learner.restart()  # the delay line restarts: so does the map's prediction
             self.learner.observer_restarted()
