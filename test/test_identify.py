@@ -190,9 +190,10 @@ def test_cli_out_keeps_the_params_file_and_holds_a_long_delay(
         "sensor_timeout": 2.5, "model_timeout": 0.7, "initial_drift": 4.0,
         "state_file": "/var/lib/nox/theta.json", "max_delay": 10.0, "drift_limit": 80.0,
         "valid_range": [-500.0, 5000.0], "hold_drift": False, "clock_jump_threshold": 1.0,
-        # not in the file: written as the defaults (drift_std_window, the drift_map table)
+        # not in the file: written as the defaults (drift_std_window, initial_drift_ratio,
+        # the drift_map table)
         **{k: v for k, v in Params().as_dict().items()
-           if k == "drift_std_window" or k.startswith("drift_map.")},
+           if k in ("drift_std_window", "initial_drift_ratio") or k.startswith("drift_map.")},
     }
     assert load_params_yaml(out, node_only=True)["qos_reliability"] == "reliable"
     assert Params.create(**values).delay_steps == res["delay_steps"]  # node/replay accept it

@@ -187,7 +187,8 @@ def test_cli_tune_out_over_its_params_file_keeps_every_value(
     new_params = {"valid_range": [-500.0, 5000.0], "hold_drift": False,
                   "clock_jump_threshold": 1.0,  # not in the file: written as the defaults
                   **{k: v for k, v in Params().as_dict().items()
-                     if k == "drift_std_window" or k.startswith("drift_map.")}}
+                     if k in ("drift_std_window", "initial_drift_ratio")
+                     or k.startswith("drift_map.")}}
     assert after == {**before, "noise_ratio": res["noise_ratio"], **new_params}
     assert res["params"] == {**after, "use_sim_time": True}
     assert load_params_yaml(p, node_only=True)["use_sim_time"] is True
