@@ -43,19 +43,21 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 CLI = [sys.executable, "-m", "drift_observer.cli"]
 
 
-def test_live_node_with_play_clock_matches_replay(tmp_path: Path,
-                                                  ros_env: dict[str, str]) -> None:
+@pytest.mark.parametrize("initial_ratio", [0.0, 1e6])  # the steady start, a vague one
+def test_live_node_with_play_clock_matches_replay(tmp_path: Path, ros_env: dict[str, str],
+                                                  initial_ratio: float) -> None:
     bag = tmp_path / "bench"
     write_scenario_bag(bag, Scenario(scenario="soi-steps", duration=24.0, warmup=3.0,
                                      step_period=4.0, seed=7, jitter=0.0))
-    replay_bag(bag, tmp_path / "replayed", Params())
+    replay_bag(bag, tmp_path / "replayed", Params(initial_drift_ratio=initial_ratio))
     ref_t, ref = read_series(tmp_path / "replayed", "nox/drift")
     tm, _ = read_series(bag, "nox/model")
     assert np.isin(tm, ref_t).sum() >= 200  # model stamps on the step grid
     ref_est = read_series(tmp_path / "replayed", "nox/estimate").values
 
     node = subprocess.Popen([*CLI, "node", "--ros-args", "-p", "use_sim_time:=true",
-                             "-p", "qos_reliability:=reliable"], env=ros_env,
+                             "-p", "qos_reliability:=reliable",
+                             "-p", f"initial_drift_ratio:={initial_ratio!r}"], env=ros_env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     play: subprocess.Popen[str] | None = None
     try:
