@@ -51,10 +51,15 @@ class NodeCovariance:
         # The table's values array P's nodes were read from, None: read them again (a node
         # was started, or the table's nodes replaced: DriftMap.reset/load_state make a new one).
         self._values: FloatArray | None = None
-        self._eye_key: tuple[int, float] = (-1, 0.0)
-        self._eye_r: FloatArray = np.zeros((0, 0))
+        # The block update's two buffers (:meth:`update`), the first one's P being self._cov;
+        # None: not made yet for this P.
+        self._bufs: tuple[_Buffer, _Buffer] | None = None
         self._walk_key: tuple[int, float] = (-1, 0.0)
         self._walk_q: FloatArray = np.zeros((0, 0))
+
+    def __getstate__(self) -> dict[str, Any]:
+        # (a copy makes its own buffers: the views into one would not be copied as such)
+        return {**self.__dict__, "_bufs": None}
 
     def age(self, steps: int) -> None:
         """``steps`` more filter steps of the random walk before the next update."""
@@ -92,15 +97,16 @@ class NodeCovariance:
     def forget(self) -> None:
         """The table's nodes were replaced (reset, restore): start again from its variances."""
         self._cov = np.zeros((0, 0))
+        self._bufs = None
         self._nodes = np.empty(0, dtype=np.int64)
         self._steps = 0
         self._links = {}
         self._values = None
 
-    def update(self, gtg: FloatArray, gte: FloatArray, counts: Int64Array | None) -> bool:
-        r"""(B1)-(B3) of a block over the learned nodes ``L`` (in node order): ``gtg`` =
-        ``Gᵀ G`` and ``gte`` = ``Gᵀ e`` of its rows ``G`` (0 off the active nodes ``A``) and
-        innovations ``e = y - z - G θ``, written into the table (every learned node moves;
+    def update(self, gg: FloatArray, counts: Int64Array | None) -> bool:
+        r"""(B1)-(B3) of a block over the learned nodes ``L`` (in node order): ``gg`` =
+        ``[Gᵀ G; (Gᵀ e)ᵀ]`` (``|L| + 1`` rows) of its rows ``G`` (0 off the active nodes ``A``)
+        and innovations ``e = y - z - G θ``, written into the table (every learned node moves;
         ``counts`` added unless None). False, and nothing changed but ``P`` forgotten, if the
         solution is not finite::
 
@@ -109,36 +115,34 @@ class NodeCovariance:
         (the rows and columns of the nodes off ``A`` are 0 in ``Gᵀ G``: the same as the
         ``|A| x |A|`` system of the learner's class docstring, eqs. B1-B3; over every learned
         node ``M⁻¹ Gᵀ G P = M⁻¹ (M - r I) = I - r M⁻¹``, so one solve, ``Y = P M⁻¹``, gives
-        both).
+        both). One LAPACK solve with ``Mᵀ = r I + P Gᵀ G`` gives ``Y`` (``Mᵀ Yᵀ = P``) and the
+        step (``P M⁻¹ = Mᵀ⁻¹ P``: ``Mᵀ⁻¹ P Gᵀ e``), in place in a buffer that holds
+        ``[Gᵀ G P; (P Gᵀ e)ᵀ; P]`` (:class:`_Buffer`; two: the new ``P`` goes into the other).
         """
         m = self._map
         nodes, cov = self._aged()
         r = m.settings.measurement_var
-        mm = gtg @ cov
-        mm += self._eye(mm.shape[0], r)  # M                                              (B1)
-        # Y = P M⁻¹ from Mᵀ Yᵀ = P: LAPACK's Fortran-ordered arrays are the transposes of
-        # these (no copies).
-        _lu, _piv, yt, info = _dgesv()(mm.T, cov.T, overwrite_a=1)
-        if info or not math.isfinite(float(np.add.reduce(yt, axis=None))):
+        if self._bufs is None or cov is not self._bufs[0].cov:  # a new P (or a copy's)
+            self._bufs = (_Buffer(cov), _Buffer(cov))
+            cov = self._cov = self._bufs[0].cov
+        cur, nxt = self._bufs
+        np.matmul(gg, cov, out=cur.head)  # [Gᵀ G P; (P Gᵀ e)ᵀ]
+        cur.diag += r  # M = r I + Gᵀ G P (LAPACK's order: Mᵀ)                          (B1)
+        # Mᵀ [X | Yᵀ] = [P Gᵀ e | P] in place (LAPACK's Fortran-ordered arrays are the
+        # transposes of the buffer's rows): the step X = P M⁻¹ Gᵀ e and Y.
+        _lu, _piv, x, info = _dgesv()(cur.mt, cur.rhs, overwrite_a=1, overwrite_b=1)
+        if x is not cur.rhs:  # (not in place: a LAPACK wrapper that copies)
+            cur.rhs[...] = x
+        if info or not math.isfinite(float(np.add.reduce(cur.tail, axis=None))):
             self.forget()
             return False
-        y = yt.T
-        delta = y @ gte  # P M⁻¹ Gᵀ e                                                      (B2)
-        if not math.isfinite(float(np.add.reduce(delta))):
-            self.forget()
-            return False
-        cov = y + yt  # (B3): P - P M⁻¹ Gᵀ G P = r P M⁻¹, kept symmetric against rounding
+        y = cur.cov  # now Y
+        cov = np.add(y, y.T, out=nxt.cov)  # (B3): P - P M⁻¹ Gᵀ G P = r P M⁻¹, kept symmetric
         cov *= 0.5 * r
-        m.apply_update(nodes, delta, cov.diagonal(), counts)
+        m.apply_update(nodes, cur.step, cov.diagonal(), counts)  # (B2)
         self._cov = cov
+        self._bufs = (nxt, cur)
         return True
-
-    def _eye(self, size: int, r: float) -> FloatArray:
-        """``r I`` of ``size`` (kept between blocks)."""
-        key = (size, r)
-        if self._eye_key != key:
-            self._eye_key, self._eye_r = key, np.eye(size) * r
-        return self._eye_r
 
     def _walk(self, steps: int, size: int) -> FloatArray:
         """The random walk's covariance over ``steps`` steps, ``steps (q_w I + q_c 11ᵀ)`` with
@@ -206,6 +210,28 @@ class NodeCovariance:
             cov[ni] = row
             cov[:, ni] = row
             cov[ni, ni] = float(h @ row[ci]) + self._map.settings.initial_var
+
+
+class _Buffer:
+    """The arrays of a block update over ``n`` learned nodes (:meth:`NodeCovariance.update`):
+    one ``(2 n + 1) x n`` array, its rows ``Gᵀ G P`` (then ``M``), ``(P Gᵀ e)ᵀ`` (then the
+    step) and ``P`` (then ``Y``), and the views of it that the update uses.
+
+    Args:
+        cov: ``P``, copied in.
+    """
+
+    def __init__(self, cov: FloatArray) -> None:
+        n = cov.shape[0]
+        buf = np.empty((2 * n + 1, n))
+        buf[n + 1:] = cov
+        self.head = buf[:n + 1]  # the product's rows
+        self.diag = buf.reshape(-1)[:n * n:n + 1]  # the diagonal of its first n rows
+        self.mt = buf[:n].T  # Mᵀ (Fortran order)
+        self.rhs = buf[n:].T  # [P Gᵀ e | P] (Fortran order), then the solution
+        self.tail = buf[n:]
+        self.step = buf[n]
+        self.cov = buf[n + 1:]
 
 
 def _dgesv() -> Any:

@@ -449,7 +449,7 @@ class MapLearner:
         ``known``: per step the inputs of ``z`` (every corner said) and of ``z_o``; ``cells``:
         the block's entries of :meth:`_lagged`'s input if every corner is said (run())."""
         n = th.size
-        sel = np.flatnonzero(have_y)  # the steps with a sensor sample
+        sel = have_y.nonzero()[0]  # the steps with a sensor sample
         if not self._started:
             k0 = self._start_prediction(y, sel)
             if k0 is None or k0 == n:
@@ -564,9 +564,10 @@ class MapLearner:
         if not self.learning:
             self.frozen_steps += ny
         elif active:
-            gtg = q[:size, :size] if nodes is None else q[np.ix_(nodes, nodes)]
-            gte = q[:size, size] if nodes is None else q[nodes, size]
-            if self._cov.update(gtg, gte, None if nodes is None else _counts(g)):
+            # [Gᵀ G; (Gᵀ e)ᵀ] (q is symmetric: Gᵀ e is its row size too)
+            gg = q[:size + 1, :size] if nodes is None else q.take(
+                np.append(nodes, size), axis=0).take(nodes, axis=1)
+            if self._cov.update(gg, None if nodes is None else _counts(g)):
                 self.learned_steps += ny
                 if nodes is None:  # every node: counted with others (_add_counts)
                     self._counted.append(g)
