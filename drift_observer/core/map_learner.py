@@ -591,8 +591,8 @@ class MapLearner:
         small = g < _G_TINY
         tiny = int(np.count_nonzero(small)) - (g.size - nonzero)  # 0 < g < _G_TINY
         if tiny:
-            fold = small & (g != 0.0)
-            last[-3] = float(last[-3]) + float(g[fold] @ self._map.flat_values[fold])
+            fold = (small & (g != 0.0)).nonzero()[0]  # (indices: cheaper than a mask)
+            last[-3] = float(last[-3]) + float(g.take(fold) @ self._map.flat_values.take(fold))
             g[fold] = 0.0
         self._state = last
         self._live = nonzero > tiny  # some weight carried
