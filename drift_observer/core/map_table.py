@@ -161,6 +161,11 @@ class DriftMap:
         self._size = len(self._sbp) * self._nf
         self._sbp_a = np.asarray(self._sbp, dtype=np.float64)
         self._fbp_a = np.asarray(self._fbp, dtype=np.float64)
+        # Each cell's width (the same differences corners() took per point) and the four
+        # corners' offsets from the cell's first node.
+        self._sbp_w = self._sbp_a[1:] - self._sbp_a[:-1]
+        self._fbp_w = self._fbp_a[1:] - self._fbp_a[:-1]
+        self._corner_off = np.array([0, 1, self._nf, self._nf + 1], dtype=np.int64)
         self._val: FloatArray = np.empty(0)
         self._var: FloatArray = np.empty(0)
         self._cnt: Int64Array = np.empty(0, dtype=np.int64)
@@ -318,21 +323,16 @@ class DriftMap:
         sb, fb = self._sbp_a, self._fbp_a
         i = np.minimum(np.maximum(np.searchsorted(sb, s, side="right") - 1, 0), sb.size - 2)
         j = np.minimum(np.maximum(np.searchsorted(fb, f, side="right") - 1, 0), fb.size - 2)
-        t = np.minimum(np.maximum((s - sb[i]) / (sb[i + 1] - sb[i]), 0.0), 1.0)
-        u = np.minimum(np.maximum((f - fb[j]) / (fb[j + 1] - fb[j]), 0.0), 1.0)
-        k = (i * self._nf + j).astype(np.int64)
-        nf = self._nf
-        idx = np.empty((k.size, 4), dtype=np.int64)
-        idx[:, 0] = k
-        idx[:, 1] = k + 1
-        idx[:, 2] = k + nf
-        idx[:, 3] = k + nf + 1
+        t = np.minimum(np.maximum((s - sb[i]) / self._sbp_w[i], 0.0), 1.0)
+        u = np.minimum(np.maximum((f - fb[j]) / self._fbp_w[j], 0.0), 1.0)
+        k = (i * self._nf + j).astype(np.int64, copy=False)
+        idx = k[:, None] + self._corner_off
         w = np.empty((k.size, 4))
         t1, u1 = 1.0 - t, 1.0 - u
-        w[:, 0] = t1 * u1
-        w[:, 1] = t1 * u
-        w[:, 2] = t * u1
-        w[:, 3] = t * u
+        np.multiply(t1, u1, out=w[:, 0])
+        np.multiply(t1, u, out=w[:, 1])
+        np.multiply(t, u1, out=w[:, 2])
+        np.multiply(t, u, out=w[:, 3])
         w[~ok] = 0.0
         return idx, w
 
@@ -391,6 +391,15 @@ class DriftMap:
         """Θ̂ from the corner values ``v`` (NaN: never learned) and weights ``w`` (all 0: no
         point), both ``(n, 4)``: the support rule of the module docstring, element-wise; and
         the renormalised weights ``h`` (0 off the support)."""
+        if not math.isnan(float(np.add.reduce(v, axis=None))):  # every corner learned
+            # (the same numbers as below, but for the sign of a zero term)
+            total = ((w[:, 0] + w[:, 1]) + w[:, 2]) + w[:, 3]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                h = np.where((total != 1.0)[:, None], w / total[:, None], w)
+            terms = h * v
+            acc = ((terms[:, 0] + terms[:, 1]) + terms[:, 2]) + terms[:, 3]
+            out: FloatArray = np.where(total == 0.0, math.nan, acc)
+            return out, h
         unlearned = np.isnan(v)
         pos = w > 0.0
         used = pos & ~unlearned
@@ -401,7 +410,7 @@ class DriftMap:
             h = np.where((total != 1.0)[:, None], wu / total[:, None], wu)
             terms = np.where(used, h * v, 0.0)
         acc = ((terms[:, 0] + terms[:, 1]) + terms[:, 2]) + terms[:, 3]
-        out: FloatArray = np.where(missing | (total == 0.0), math.nan, acc)
+        out = np.where(missing | (total == 0.0), math.nan, acc)
         return out, h
 
     def std(self, speed: float, fuel: float) -> float:
