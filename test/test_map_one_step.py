@@ -6,8 +6,10 @@ with map snapshots taken inside the calls."""
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -86,19 +88,39 @@ def test_one_step_calls_equal_the_vectorised_path(delay: int) -> None:
     assert len(snaps) == len(cuts) - 1
 
 
-def test_one_step_values_at_the_corners_equal_the_vectorised_interpolation() -> None:
+@pytest.mark.parametrize("unlearned", [0.3, 0.0])
+def test_one_step_values_at_the_corners_equal_the_vectorised_interpolation(
+        unlearned: float) -> None:
     m = DriftMap(SBP, FBP)
     rng = np.random.default_rng(3)
     vals = rng.normal(0.0, 10.0, m.size)
-    vals[rng.random(m.size) < 0.3] = np.nan
+    vals[rng.random(m.size) < unlearned] = np.nan  # (none: interpolate's every-corner path)
     speed = np.concatenate((rng.uniform(0.0, 5000.0, 300), SBP, [np.nan, np.inf, -np.inf]))
     fuel = np.concatenate((rng.uniform(0.0, 60.0, 300), FBP, [20.0, 20.0, np.nan]))
     idx, w = m.corners(speed, fuel)
     v = vals[idx]
-    value, _ = m.interpolate(v, w)
+    value, h = m.interpolate(v, w)
     for k in range(speed.size):
         i1, w1 = m.corners_one(float(speed[k]), float(fuel[k]))
         assert i1 == idx[k].tolist() and w1 == w[k].tolist()
         got = m.interpolate_one(v[k].tolist(), w1)
         assert got == value[k] or (math.isnan(got) and math.isnan(value[k]))
     assert np.isnan(value).any() and np.isfinite(value).sum() > 50
+    # The support rule's weights where every corner is learned: w, renormalised.
+    full = ~np.isnan(v).any(axis=1) & (w > 0.0).any(axis=1)
+    np.testing.assert_allclose(h[full], w[full] / w[full].sum(axis=1, keepdims=True), rtol=1e-15)
+
+
+def test_a_copy_taken_mid_run_continues_as_the_learner() -> None:
+    """A deep copy (and a pickle) of a learner with a covariance carried continues bit for bit
+    as the learner does (the covariance's update buffers are made again, not shared)."""
+    cols = _inputs(900, 5)
+    lr = MapLearner(DriftMap(SBP, FBP), a=0.9, delay_steps=3, valid_fuel=(0.0, 100.0))
+    lr.run(*(c[:300] for c in cols))
+    assert lr.learned_steps > 0
+    twins = [copy.deepcopy(lr), pickle.loads(pickle.dumps(lr))]
+    want, _ = lr.run(*(c[300:] for c in cols))
+    for twin in twins:
+        got, _ = twin.run(*(c[300:] for c in cols))
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(twin.map.variances, lr.map.variances)
