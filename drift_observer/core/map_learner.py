@@ -421,18 +421,25 @@ class MapLearner:
         ti = 0
         with np.errstate(all="ignore"):  # the block math's (NaN inputs, overflow)
             while i < n:
-                j = min(n, i + b - self._blocks.size)
-                if ti < len(todo):
-                    j = min(j, todo[ti])
-                vals.append(m.flat_values.copy())
-                lams.append(self._lam)
-                sizes.append(j - i)
-                sl = slice(i, j)
-                part = [c[sl] for c in steps]
-                if j - i == b:  # a whole block (none pending): learnt at once
-                    self._learn_block(*part, cells=(cells[0][sl], cells[1][sl]))
-                elif (block := self._blocks.add_part(tuple(part))) is not None:
-                    self._learn_block(*block)  # the pending block completed
+                end = n if ti == len(todo) else todo[ti]
+                if not self._blocks.size and (whole := (end - i) // b):
+                    # Whole blocks (none pending) up to the next mark, learnt at once; their
+                    # columns as views of the columns split into blocks (cheaper than slices).
+                    j = i + whole * b
+                    split = [list(c[i:j].reshape(whole, b, *c.shape[1:]))
+                             for c in (*steps, *cells)]
+                    for part in zip(*split):
+                        vals.append(m.flat_values.copy())
+                        lams.append(self._lam)
+                        self._learn_block(*part[:-2], cells=part[-2:])
+                    sizes += [b] * whole
+                else:
+                    j = min(end, i + b - self._blocks.size)
+                    vals.append(m.flat_values.copy())
+                    lams.append(self._lam)
+                    sizes.append(j - i)
+                    if (block := self._blocks.add_part(tuple(c[i:j] for c in steps))) is not None:
+                        self._learn_block(*block)  # the pending block completed
                 i = j
                 while ti < len(todo) and todo[ti] <= i:
                     snaps.append(map_array(m))
