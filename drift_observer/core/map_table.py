@@ -171,6 +171,10 @@ class DriftMap:
         self._cnt: Int64Array = np.empty(0, dtype=np.int64)
         self._t: Int64Array = np.empty(0, dtype=np.int64)
         self._now = 0
+        # Every node's posterior variance from the last update of them all and its step, not
+        # yet clamped into _var and _t (None: none; _settle() does it when they are read).
+        self._pending: FloatArray | None = None
+        self._pending_at = 0
         self.reset()
 
     # ----------------------------------------------------------------- description
@@ -203,11 +207,23 @@ class DriftMap:
         self._cnt = np.zeros(n, dtype=np.int64)
         self._t = np.zeros(n, dtype=np.int64)
         self._now = 0
+        self._pending = None
 
     # ----------------------------------------------------------------- node state
 
+    def _settle(self) -> None:
+        """The pending variances of an update of every node (:meth:`apply_update`) into the
+        nodes' state: kept within ``[VAR_MIN, max_var]``, as of its step."""
+        p = self._pending
+        if p is not None:
+            self._pending = None
+            np.minimum(np.maximum(p, VAR_MIN, out=self._var), self._settings.max_var,
+                       out=self._var)
+            self._t.fill(self._pending_at)
+
     def _var_now(self, k: int) -> float:
         """Variance of node ``k`` after the ageing (P) accumulated since its last update."""
+        self._settle()
         p = float(self._var[k])
         if self._val[k] != self._val[k]:  # never learned: the prior, not aged
             return p
@@ -217,6 +233,7 @@ class DriftMap:
 
     def _vars_now(self) -> FloatArray:
         """:meth:`_var_now` of every node (vectorised)."""
+        self._settle()
         st = self._settings
         aged = np.minimum(self._var + (self._now - self._t) * st.process_var, st.max_var)
         out: FloatArray = np.where(np.isnan(self._val), self._var, aged)
@@ -452,6 +469,7 @@ class DriftMap:
 
     def prior_variances(self, nodes: Int64Array) -> FloatArray:
         """Variances of ``nodes`` (learned ones) after their ageing (P) up to now."""
+        self._settle()
         st = self._settings
         out: FloatArray = np.minimum(self._var[nodes] + (self._now - self._t[nodes])
                                      * st.process_var, st.max_var)
@@ -460,6 +478,7 @@ class DriftMap:
     def start_nodes(self, nodes: Int64Array, value: float) -> None:
         """Start never-learned ``nodes`` at ``value`` (kept within ``±value_limit``) with the
         prior variance ``initial_var``, as of now."""
+        self._settle()
         lim = self.value_limit
         self._val[nodes] = min(max(value, -lim), lim)
         self._var[nodes] = self._settings.initial_var
@@ -473,14 +492,15 @@ class DriftMap:
         their counts."""
         val = self._val
         lim = self.value_limit
-        pmax = self._settings.max_var
         if nodes.size == self._size:  # every node (the learner's usual case): no indexing
             val += delta
-            np.minimum(np.maximum(variances, VAR_MIN, out=self._var), pmax, out=self._var)
-            self._t.fill(self._now)
+            # (kept as they are until read: the next update of every node replaces them)
+            self._pending, self._pending_at = variances.copy(), self._now
             if counts is not None:
                 self._cnt += counts
         else:
+            self._settle()
+            pmax = self._settings.max_var
             val[nodes] = val[nodes] + delta
             self._var[nodes] = np.minimum(np.maximum(variances, VAR_MIN), pmax)
             self._t[nodes] = self._now
@@ -564,6 +584,7 @@ class DriftMap:
         self._val, self._var, self._cnt = other._val, other._var, other._cnt
         self._t = np.zeros(self._size, dtype=np.int64)
         self._now = 0
+        self._pending = None
 
 
 def _nan_list(values: FloatArray) -> list[float]:
