@@ -417,29 +417,23 @@ class MapLearner:
         m = self._map
         vals, lams, sizes = [], [], []  # per part: the map and λ before it, its steps
         b = self._block
-        i = 0
-        ti = 0
+        i = ti = 0
         with np.errstate(all="ignore"):  # the block math's (NaN inputs, overflow)
             while i < n:
                 end = n if ti == len(todo) else todo[ti]
-                if not self._blocks.size and (whole := (end - i) // b):
-                    # Whole blocks (none pending) up to the next mark, learnt at once; their
-                    # columns as views of the columns split into blocks (cheaper than slices).
-                    j = i + whole * b
-                    split = [list(c[i:j].reshape(whole, b, *c.shape[1:]))
-                             for c in (*steps, *cells)]
-                    for part in zip(*split):
-                        vals.append(m.flat_values.copy())
-                        lams.append(self._lam)
-                        self._learn_block(*part[:-2], cells=part[-2:])
-                    sizes += [b] * whole
-                else:
-                    j = min(end, i + b - self._blocks.size)
+                # The whole blocks (none pending) up to the next mark, learnt at once, or a part
+                # for the queue; the columns' views of each, split at once (cheaper than slices).
+                whole = 0 if self._blocks.size else (end - i) // b
+                j, k = (i + whole * b, whole) if whole else (min(end, i + b - self._blocks.size), 1)
+                for part in zip(*[list(c[i:j].reshape(k, -1, *c.shape[1:]))
+                                  for c in (*steps, *cells)]):
                     vals.append(m.flat_values.copy())
                     lams.append(self._lam)
-                    sizes.append(j - i)
-                    if (block := self._blocks.add_part(tuple(c[i:j] for c in steps))) is not None:
+                    if whole:
+                        self._learn_block(*part[:-2], cells=part[-2:])
+                    elif (block := self._blocks.add_part(part[:-2])) is not None:
                         self._learn_block(*block)  # the pending block completed
+                sizes += [(j - i) // k] * k
                 i = j
                 while ti < len(todo) and todo[ti] <= i:
                     snaps.append(map_array(m))

@@ -161,8 +161,7 @@ class DriftMap:
         self._size = len(self._sbp) * self._nf
         self._sbp_a = np.asarray(self._sbp, dtype=np.float64)
         self._fbp_a = np.asarray(self._fbp, dtype=np.float64)
-        # Each cell's width (the same differences corners() took per point) and the four
-        # corners' offsets from the cell's first node.
+        # Each cell's width (corners() took these differences per point), the corners' offsets.
         self._sbp_w = self._sbp_a[1:] - self._sbp_a[:-1]
         self._fbp_w = self._fbp_a[1:] - self._fbp_a[:-1]
         self._corner_off = np.array([0, 1, self._nf, self._nf + 1], dtype=np.int64)
@@ -171,8 +170,7 @@ class DriftMap:
         self._cnt: Int64Array = np.empty(0, dtype=np.int64)
         self._t: Int64Array = np.empty(0, dtype=np.int64)
         self._now = 0
-        # Every node's posterior variance from the last update of them all and its step, not
-        # yet clamped into _var and _t (None: none; _settle() does it when they are read).
+        # The last update of every node's variances and step, not yet in _var, _t: _settle().
         self._pending: FloatArray | None = None
         self._pending_at = 0
         self.reset()
@@ -212,13 +210,11 @@ class DriftMap:
     # ----------------------------------------------------------------- node state
 
     def _settle(self) -> None:
-        """The pending variances of an update of every node (:meth:`apply_update`) into the
-        nodes' state: kept within ``[VAR_MIN, max_var]``, as of its step."""
+        """:meth:`apply_update`'s pending variances, within ``[VAR_MIN, max_var]``, as of then."""
         p = self._pending
         if p is not None:
             self._pending = None
-            np.minimum(np.maximum(p, VAR_MIN, out=self._var), self._settings.max_var,
-                       out=self._var)
+            self._var = np.minimum(np.maximum(p, VAR_MIN), self._settings.max_var)
             self._t.fill(self._pending_at)
 
     def _var_now(self, k: int) -> float:
