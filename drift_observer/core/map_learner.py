@@ -417,22 +417,23 @@ class MapLearner:
         m = self._map
         vals, lams, sizes = [], [], []  # per part: the map and λ before it, its steps
         b = self._block
-        i = 0
-        ti = 0
+        i = ti = 0
         with np.errstate(all="ignore"):  # the block math's (NaN inputs, overflow)
             while i < n:
-                j = min(n, i + b - self._blocks.size)
-                if ti < len(todo):
-                    j = min(j, todo[ti])
-                vals.append(m.flat_values.copy())
-                lams.append(self._lam)
-                sizes.append(j - i)
-                sl = slice(i, j)
-                part = [c[sl] for c in steps]
-                if j - i == b:  # a whole block (none pending): learnt at once
-                    self._learn_block(*part, cells=(cells[0][sl], cells[1][sl]))
-                elif (block := self._blocks.add_part(tuple(part))) is not None:
-                    self._learn_block(*block)  # the pending block completed
+                end = n if ti == len(todo) else todo[ti]
+                # The whole blocks (none pending) up to the next mark, learnt at once, or a part
+                # for the queue; the columns' views of each, split at once (cheaper than slices).
+                whole = 0 if self._blocks.size else (end - i) // b
+                j, k = (i + whole * b, whole) if whole else (min(end, i + b - self._blocks.size), 1)
+                for part in zip(*[list(c[i:j].reshape(k, -1, *c.shape[1:]))
+                                  for c in (*steps, *cells)]):
+                    vals.append(m.flat_values.copy())
+                    lams.append(self._lam)
+                    if whole:
+                        self._learn_block(*part[:-2], cells=part[-2:])
+                    elif (block := self._blocks.add_part(part[:-2])) is not None:
+                        self._learn_block(*block)  # the pending block completed
+                sizes += [(j - i) // k] * k
                 i = j
                 while ti < len(todo) and todo[ti] <= i:
                     snaps.append(map_array(m))
@@ -449,7 +450,7 @@ class MapLearner:
         ``known``: per step the inputs of ``z`` (every corner said) and of ``z_o``; ``cells``:
         the block's entries of :meth:`_lagged`'s input if every corner is said (run())."""
         n = th.size
-        sel = np.flatnonzero(have_y)  # the steps with a sensor sample
+        sel = have_y.nonzero()[0]  # the steps with a sensor sample
         if not self._started:
             k0 = self._start_prediction(y, sel)
             if k0 is None or k0 == n:
@@ -564,9 +565,10 @@ class MapLearner:
         if not self.learning:
             self.frozen_steps += ny
         elif active:
-            gtg = q[:size, :size] if nodes is None else q[np.ix_(nodes, nodes)]
-            gte = q[:size, size] if nodes is None else q[nodes, size]
-            if self._cov.update(gtg, gte, None if nodes is None else _counts(g)):
+            # [Gᵀ G; (Gᵀ e)ᵀ] (q is symmetric: Gᵀ e is its row size too)
+            gg = q[:size + 1, :size] if nodes is None else q.take(
+                np.append(nodes, size), axis=0).take(nodes, axis=1)
+            if self._cov.update(gg, None if nodes is None else _counts(g)):
                 self.learned_steps += ny
                 if nodes is None:  # every node: counted with others (_add_counts)
                     self._counted.append(g)
@@ -590,8 +592,8 @@ class MapLearner:
         small = g < _G_TINY
         tiny = int(np.count_nonzero(small)) - (g.size - nonzero)  # 0 < g < _G_TINY
         if tiny:
-            fold = small & (g != 0.0)
-            last[-3] = float(last[-3]) + float(g[fold] @ self._map.flat_values[fold])
+            fold = (small & (g != 0.0)).nonzero()[0]  # (indices: cheaper than a mask)
+            last[-3] = float(last[-3]) + float(g.take(fold) @ self._map.flat_values.take(fold))
             g[fold] = 0.0
         self._state = last
         self._live = nonzero > tiny  # some weight carried

@@ -161,11 +161,18 @@ class DriftMap:
         self._size = len(self._sbp) * self._nf
         self._sbp_a = np.asarray(self._sbp, dtype=np.float64)
         self._fbp_a = np.asarray(self._fbp, dtype=np.float64)
+        # Each cell's width (corners() took these differences per point), the corners' offsets.
+        self._sbp_w = self._sbp_a[1:] - self._sbp_a[:-1]
+        self._fbp_w = self._fbp_a[1:] - self._fbp_a[:-1]
+        self._corner_off = np.array([0, 1, self._nf, self._nf + 1], dtype=np.int64)
         self._val: FloatArray = np.empty(0)
         self._var: FloatArray = np.empty(0)
         self._cnt: Int64Array = np.empty(0, dtype=np.int64)
         self._t: Int64Array = np.empty(0, dtype=np.int64)
         self._now = 0
+        # The last update of every node's variances and step, not yet in _var, _t: _settle().
+        self._pending: FloatArray | None = None
+        self._pending_at = 0
         self.reset()
 
     # ----------------------------------------------------------------- description
@@ -198,11 +205,21 @@ class DriftMap:
         self._cnt = np.zeros(n, dtype=np.int64)
         self._t = np.zeros(n, dtype=np.int64)
         self._now = 0
+        self._pending = None
 
     # ----------------------------------------------------------------- node state
 
+    def _settle(self) -> None:
+        """:meth:`apply_update`'s pending variances, within ``[VAR_MIN, max_var]``, as of then."""
+        p = self._pending
+        if p is not None:
+            self._pending = None
+            self._var = np.minimum(np.maximum(p, VAR_MIN), self._settings.max_var)
+            self._t.fill(self._pending_at)
+
     def _var_now(self, k: int) -> float:
         """Variance of node ``k`` after the ageing (P) accumulated since its last update."""
+        self._settle()
         p = float(self._var[k])
         if self._val[k] != self._val[k]:  # never learned: the prior, not aged
             return p
@@ -212,6 +229,7 @@ class DriftMap:
 
     def _vars_now(self) -> FloatArray:
         """:meth:`_var_now` of every node (vectorised)."""
+        self._settle()
         st = self._settings
         aged = np.minimum(self._var + (self._now - self._t) * st.process_var, st.max_var)
         out: FloatArray = np.where(np.isnan(self._val), self._var, aged)
@@ -318,21 +336,16 @@ class DriftMap:
         sb, fb = self._sbp_a, self._fbp_a
         i = np.minimum(np.maximum(np.searchsorted(sb, s, side="right") - 1, 0), sb.size - 2)
         j = np.minimum(np.maximum(np.searchsorted(fb, f, side="right") - 1, 0), fb.size - 2)
-        t = np.minimum(np.maximum((s - sb[i]) / (sb[i + 1] - sb[i]), 0.0), 1.0)
-        u = np.minimum(np.maximum((f - fb[j]) / (fb[j + 1] - fb[j]), 0.0), 1.0)
-        k = (i * self._nf + j).astype(np.int64)
-        nf = self._nf
-        idx = np.empty((k.size, 4), dtype=np.int64)
-        idx[:, 0] = k
-        idx[:, 1] = k + 1
-        idx[:, 2] = k + nf
-        idx[:, 3] = k + nf + 1
+        t = np.minimum(np.maximum((s - sb[i]) / self._sbp_w[i], 0.0), 1.0)
+        u = np.minimum(np.maximum((f - fb[j]) / self._fbp_w[j], 0.0), 1.0)
+        k = (i * self._nf + j).astype(np.int64, copy=False)
+        idx = k[:, None] + self._corner_off
         w = np.empty((k.size, 4))
         t1, u1 = 1.0 - t, 1.0 - u
-        w[:, 0] = t1 * u1
-        w[:, 1] = t1 * u
-        w[:, 2] = t * u1
-        w[:, 3] = t * u
+        np.multiply(t1, u1, out=w[:, 0])
+        np.multiply(t1, u, out=w[:, 1])
+        np.multiply(t, u1, out=w[:, 2])
+        np.multiply(t, u, out=w[:, 3])
         w[~ok] = 0.0
         return idx, w
 
@@ -391,6 +404,15 @@ class DriftMap:
         """Θ̂ from the corner values ``v`` (NaN: never learned) and weights ``w`` (all 0: no
         point), both ``(n, 4)``: the support rule of the module docstring, element-wise; and
         the renormalised weights ``h`` (0 off the support)."""
+        if not math.isnan(float(np.add.reduce(v, axis=None))):  # every corner learned
+            # (the same numbers as below, but for the sign of a zero term)
+            total = ((w[:, 0] + w[:, 1]) + w[:, 2]) + w[:, 3]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                h = np.where((total != 1.0)[:, None], w / total[:, None], w)
+            terms = h * v
+            acc = ((terms[:, 0] + terms[:, 1]) + terms[:, 2]) + terms[:, 3]
+            out: FloatArray = np.where(total == 0.0, math.nan, acc)
+            return out, h
         unlearned = np.isnan(v)
         pos = w > 0.0
         used = pos & ~unlearned
@@ -401,7 +423,7 @@ class DriftMap:
             h = np.where((total != 1.0)[:, None], wu / total[:, None], wu)
             terms = np.where(used, h * v, 0.0)
         acc = ((terms[:, 0] + terms[:, 1]) + terms[:, 2]) + terms[:, 3]
-        out: FloatArray = np.where(missing | (total == 0.0), math.nan, acc)
+        out = np.where(missing | (total == 0.0), math.nan, acc)
         return out, h
 
     def std(self, speed: float, fuel: float) -> float:
@@ -443,6 +465,7 @@ class DriftMap:
 
     def prior_variances(self, nodes: Int64Array) -> FloatArray:
         """Variances of ``nodes`` (learned ones) after their ageing (P) up to now."""
+        self._settle()
         st = self._settings
         out: FloatArray = np.minimum(self._var[nodes] + (self._now - self._t[nodes])
                                      * st.process_var, st.max_var)
@@ -451,6 +474,7 @@ class DriftMap:
     def start_nodes(self, nodes: Int64Array, value: float) -> None:
         """Start never-learned ``nodes`` at ``value`` (kept within ``±value_limit``) with the
         prior variance ``initial_var``, as of now."""
+        self._settle()
         lim = self.value_limit
         self._val[nodes] = min(max(value, -lim), lim)
         self._var[nodes] = self._settings.initial_var
@@ -464,14 +488,15 @@ class DriftMap:
         their counts."""
         val = self._val
         lim = self.value_limit
-        pmax = self._settings.max_var
         if nodes.size == self._size:  # every node (the learner's usual case): no indexing
             val += delta
-            np.minimum(np.maximum(variances, VAR_MIN, out=self._var), pmax, out=self._var)
-            self._t.fill(self._now)
+            # (kept as they are until read: the next update of every node replaces them)
+            self._pending, self._pending_at = variances.copy(), self._now
             if counts is not None:
                 self._cnt += counts
         else:
+            self._settle()
+            pmax = self._settings.max_var
             val[nodes] = val[nodes] + delta
             self._var[nodes] = np.minimum(np.maximum(variances, VAR_MIN), pmax)
             self._t[nodes] = self._now
@@ -555,6 +580,7 @@ class DriftMap:
         self._val, self._var, self._cnt = other._val, other._var, other._cnt
         self._t = np.zeros(self._size, dtype=np.int64)
         self._now = 0
+        self._pending = None
 
 
 def _nan_list(values: FloatArray) -> list[float]:
