@@ -16,11 +16,13 @@ on, both fed the same bench: ``nox/model`` at 1 kHz (best effort), ``nox/sensor`
 ``engine/speed`` and ``engine/fuel_mass`` at 10 Hz (the operating point wanders over the
 default grid, so the map learns), in ``R`` interleaved rounds of ``S`` seconds. Per round: the
 share of model messages without an ``nox/estimate`` (loss) and each node's CPU; printed per
-round, with the medians and the CPU ratio on/off (goals: loss <= 0.1 %, CPU <= 1.2x), and the
+round, with the medians and the CPU ratio on/off (goals: loss <= 0.1 %, CPU <= 1.15x, issue 25 §6), and the
 map-on node's ``nox/estimate_map`` count (so the map was answering). In the same rounds two
 bare rclpy relays, one publishing ``nox/estimate`` and one both outputs (each value serialized
 once and published twice, as the node does), give the bound: what the second 1 kHz output
-costs rclpy and DDS alone, and the ratio a map-on node would have if it did nothing else more.
+costs rclpy and DDS alone, and the ratio a map-on node would have if it did nothing else more;
+a third relay with both outputs and the map's two inputs and its service adds what those
+entities cost the executor.
 """
 
 from __future__ import annotations
@@ -42,13 +44,17 @@ SRC = Path(os.environ["PYTHONPATH"].split(os.pathsep)[0]) if os.environ.get("PYT
     else ROOT
 
 
-def relay_main(outputs: int = 0) -> int:
+def relay_main(outputs: int = 0, map_inputs: bool = False) -> int:
     """The reference: a bare rclpy relay node with the node's QoS and executor; with
     ``outputs`` 1 or 2 it publishes each value on ``nox/estimate`` (and ``nox/estimate_map``)
-    as the node does (serialized Float64, no publisher event callbacks)."""
+    as the node does (serialized Float64, no publisher event callbacks). ``map_inputs``: it
+    also has what the map adds to the node's executor, the ``engine/speed`` and
+    ``engine/fuel_mass`` subscriptions (their values kept) and a ``~/reset_drift_map``
+    Trigger service."""
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from std_msgs.msg import Float64
+    from std_srvs.srv import Trigger
 
     from drift_observer.ros.endpoints import NO_PUB_EVENTS, float64_cdr
     from drift_observer.ros.node import input_qos
@@ -72,6 +78,19 @@ def relay_main(outputs: int = 0) -> int:
                 p.publish(raw)
 
     node.create_subscription(Float64, "nox/model", cb, input_qos())
+    if map_inputs:
+        op = {"engine/speed": 0.0, "engine/fuel_mass": 0.0}
+        for topic in op:
+            def keep(msg: Float64, k: str = topic) -> None:
+                op[k] = msg.data
+
+            node.create_subscription(Float64, topic, keep, input_qos())
+
+        def reset(_req: Any, resp: Any) -> Any:
+            resp.success = True
+            return resp
+
+        node.create_service(Trigger, "~/reset_drift_map", reset)
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     with contextlib.suppress(KeyboardInterrupt, ExternalShutdownException):
@@ -116,13 +135,16 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
              "-p", f"drift_map.enabled:={'true' if name == 'on' else 'false'}"],
             env=env, cwd=SRC, stdout=subprocess.DEVNULL)
         for name, ns in names.items()}
-    # The bound: two bare relays, one publishing nox/estimate, one both outputs (2 serialized
-    # publishes a message, as the map-on node): what the second output costs rclpy and DDS.
-    relays = {"relay1": "/bench_relay1", "relay2": "/bench_relay2"}
+    # The bound: bare relays, one publishing nox/estimate, one both outputs (2 serialized
+    # publishes a message, as the map-on node): what the second output costs rclpy and DDS;
+    # and one with both outputs and the map's two inputs and service too (relay3).
+    relays = {"relay1": "/bench_relay1", "relay2": "/bench_relay2", "relay3": "/bench_relay3"}
     for name, ns in relays.items():
         procs[name] = subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "--relay",
-             "--relay-outputs", name[-1], "--ros-args", "-r", f"__ns:={ns}"],
+             "--relay-outputs", "1" if name == "relay1" else "2",
+             *(["--relay-map-inputs"] if name == "relay3" else []),
+             "--ros-args", "-r", f"__ns:={ns}"],
             env=env, cwd=SRC, stdout=subprocess.DEVNULL)
     names.update(relays)
     rclpy.init()
@@ -163,14 +185,15 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
         # (the map-off node does not subscribe to the operating point)
         while any(p.get_subscription_count() == 0 for name, d in pubs.items()
                   for t, p in d.items()
-                  if name == "on" or (name == "off" and t.startswith("nox/"))
+                  if name == "on" or (name == "relay3" and t != "nox/sensor")
+                  or (name == "off" and t.startswith("nox/"))
                   or t == "nox/model"):
             if time.monotonic() > end:
                 raise SystemExit("bench: the nodes did not come up within 30 s")
             ex.spin_once(timeout_sec=0.05)
         msg = Float64()
         for rnd in range(rounds + 1):  # round 0 warms them up (not counted)
-            order = ["off", "on", "relay1", "relay2"]
+            order = ["off", "on", "relay1", "relay2", "relay3"]
             for name in order if rnd % 2 else order[::-1]:
                 c0 = dict(count[name])
                 pid = procs[name].pid
@@ -207,7 +230,7 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
     print(f"{'round':>5} {'map':>6} {'loss %':>7} {'CPU %':>7} {'estimate_map msgs':>18} "
           f"{'CPU us/estimate':>16}")
     for i, (name, loss, cpu, gm, per_est) in enumerate(rows):
-        print(f"{i // 4 + 1:5d} {name:>6} {loss:7.2f} {cpu:7.1f} {gm:18d} {per_est:16.1f}")
+        print(f"{i // 5 + 1:5d} {name:>6} {loss:7.2f} {cpu:7.1f} {gm:18d} {per_est:16.1f}")
     med = {name: (statistics.median(r[1] for r in rows if r[0] == name),
                   statistics.median(r[2] for r in rows if r[0] == name),
                   statistics.median(r[4] for r in rows if r[0] == name)) for name in names}
@@ -219,7 +242,7 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
           f"(goal <= 0.1 %)")
     print(f"median CPU: map off {med['off'][1]:.1f} %, map on {med['on'][1]:.1f} % of a core; "
           f"ratio on/off per round {', '.join(f'{r:.2f}' for r in ratios)}, median "
-          f"{statistics.median(ratios):.2f} (goal <= 1.2x)")
+          f"{statistics.median(ratios):.2f} (goal <= 1.15x)")
     per = [on[4] / off[4] for off, on in zip((r for r in rows if r[0] == "off"),
                                                (r for r in rows if r[0] == "on"))]
     print(f"CPU per nox/estimate received (what a lossy round does not understate): ratio "
@@ -231,6 +254,13 @@ def side_by_side(rounds: int, seconds: float, env: dict[str, str]) -> int:
           f"{med['relay2'][0]:.2f} %): the second output costs {extra:.1f} us, so a map-on node "
           f"that did nothing else more than the map-off one ({med['off'][2]:.1f} us) would be at "
           f"{(med['off'][2] + extra) / med['off'][2]:.2f}x")
+    extra3 = med["relay3"][2] - med["relay1"][2]
+    print(f"with the map's two inputs and its service as well (relay3, {med['relay3'][2]:.1f} us, "
+          f"loss {med['relay3'][0]:.2f} %): {extra3:.1f} us more than one output, so a map-on "
+          f"node that did nothing else more would be at "
+          f"{(med['off'][2] + extra3) / med['off'][2]:.2f}x; per round relay3/relay1 "
+          + ", ".join(f"{b[4] / a[4]:.2f}" for a, b in zip(
+              (r for r in rows if r[0] == "relay1"), (r for r in rows if r[0] == "relay3"))))
     return 0
 
 
@@ -248,9 +278,10 @@ def main() -> int:
                     help="the map-off and the map-on node side by side (module docstring)")
     ap.add_argument("--relay", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--relay-outputs", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--relay-map-inputs", action="store_true", help=argparse.SUPPRESS)
     args, _ros_args = ap.parse_known_args()
     if args.relay:
-        return relay_main(args.relay_outputs)
+        return relay_main(args.relay_outputs, args.relay_map_inputs)
 
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.pop("ROS_STATIC_PEERS", None)
