@@ -17,11 +17,11 @@ on, both fed the same bench: ``nox/model`` at 1 kHz (best effort), ``nox/sensor`
 default grid, so the map learns), in ``R`` interleaved rounds of ``S`` seconds. Per round: the
 share of model messages without an ``nox/estimate`` (loss) and each node's CPU; printed per
 round, with the medians and the CPU ratio on/off (goals: loss <= 0.1 %, CPU <= 1.15x, issue 25
-§6), and the map-on node's ``nox/estimate_map`` count (so the map was answering). In the same rounds two
-bare rclpy relays, one publishing ``nox/estimate`` and one both outputs (each value serialized
-once and published twice, as the node does), give the bound: what the second 1 kHz output
-costs rclpy and DDS alone, and the ratio a map-on node would have if it did nothing else more;
-a third relay with both outputs and the map's two inputs and its service adds what those
+§6), and the map-on node's ``nox/estimate_map`` count (so the map was answering). In the same
+rounds two bare rclpy relays, one publishing ``nox/estimate`` and one both outputs (each value
+serialized once and published twice, as the node does), give the bound: what the second 1 kHz
+output costs rclpy and DDS alone, and the ratio a map-on node would have if it did nothing else
+more; a third relay with both outputs and the map's two inputs and its service adds what those
 entities cost the executor.
 """
 
