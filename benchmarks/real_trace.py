@@ -122,13 +122,12 @@ def replay_map(bench: Bench, work: Path, params: Path, out: Path,
 
 
 def with_parameter(src: Path, dst: Path, name: str, value: float) -> Path:
-    """``dst``: the params file ``src`` with ``name: value`` added to each section."""
-    import yaml
+    """``dst``: the params file ``src`` (a tool's ``--out``) with ``name: value`` added, read
+    and written as the tools read and write them."""
+    from drift_observer.io.params_file import load_params_yaml, write_params_yaml
+    from drift_observer.tools.report import PARAMS_SECTION
 
-    doc = yaml.safe_load(src.read_text())
-    for section in doc.values():
-        section["ros__parameters"][name] = value
-    dst.write_text(yaml.safe_dump(doc))
+    write_params_yaml(dst, {**load_params_yaml(src), name: value}, PARAMS_SECTION)
     return dst
 
 
