@@ -257,7 +257,12 @@ def test_checkpoint_round_trip_and_refusal() -> None:
     for bad in ({**d, "a": 0.8}, {**d, "num_s": math.nan}, {**d, "complete": -1}, [1, 2],
                 {k: v for k, v in d.items() if k != "sums"}, {**d, "sums": {**sums, "den": -1}},
                 {**d, "sums": {**sums, "a": [[1.0]]}}, {**d, "q": [1.0, -1.0, 0.0]},
-                {**d, "pole": 99}):
+                {**d, "pole": 99},
+                # sums of another pole grid (the one before 0.975: a checkpoint without the
+                # key was summed on it) or an edited one
+                {**d, "poles": [0.0, 0.5, 0.8, 0.9, 0.95, 0.98]},
+                {k: v for k, v in d.items() if k != "poles"}, {**d, "poles": "abc"},
+                {**d, "poles": None}):
         fresh = DriftStd(0.9, 1.0, window=100)
         assert not fresh.load_dict(bad)
         assert math.isnan(fresh.value)

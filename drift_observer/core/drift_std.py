@@ -503,10 +503,11 @@ class DriftStd:
 
     def to_dict(self) -> dict[str, Any]:
         """The statistics (not the innovation history: a restored observer starts a new
-        innovation sequence)."""
+        innovation sequence), with the pole grid they were summed on."""
         self._flush()
         return {
             "a": self._a, "noise_ratio": self._rho, "window": self._window,
+            "poles": list(PHIS),
             "sums": self._sums.to_dict(), "complete": self._complete, "updates": self._updates,
             "num_s": self._num_s, "den_s": self._den_s,
             "q": None if self._q is None else self._q.tolist(), "pole": self._ip,
@@ -514,12 +515,15 @@ class DriftStd:
         }
 
     def load_dict(self, d: object) -> bool:
-        """Restore :meth:`to_dict` data if it belongs to this ``a`` and ``noise_ratio`` (and
-        is sound); returns False (and changes nothing) otherwise."""
+        """Restore :meth:`to_dict` data if it belongs to this ``a``, ``noise_ratio`` and pole
+        grid (:data:`~drift_observer.core.error_band.PHIS`; a checkpoint without one was summed
+        on the grid before 0.975, whose slowest pole was 0.98) and is sound; returns False (and
+        changes nothing) otherwise."""
         if not isinstance(d, Mapping):
             return False
         try:
             same = (float(d["a"]), float(d["noise_ratio"])) == (self._a, self._rho)
+            same = same and [float(p) for p in d["poles"]] == list(PHIS)
             sums = AlsSums.from_dict(d["sums"], self._window)
             num_s, den_s = float(d["num_s"]), float(d["den_s"])
             counts = (d["complete"], d["updates"], d["pole"])

@@ -58,8 +58,9 @@ __all__ = ["LAGS", "PHIS", "REFIT", "TRANSIENT_LEFT", "AlsSums", "ErrorModel", "
 #: Innovation lags ``L`` fitted (lags 0..L, over updates).
 LAGS = 20
 #: AR(1) poles per step of the model error (0: white). At 10 Hz, φ^10 is the autocorrelation
-#: at 1 s (0.9 -> 0.35, 0.95 -> 0.60).
-PHIS = (0.0, 0.5, 0.8, 0.9, 0.95, 0.98)
+#: at 1 s (0.9 -> 0.35, 0.95 -> 0.60, 0.975 -> 0.78). From 0.8 on each pole's time constant is
+#: twice the one before (1 - φ halves: 0.2, 0.1, 0.05, 0.025).
+PHIS = (0.0, 0.5, 0.8, 0.9, 0.95, 0.975)
 #: The start transient (θ̂'s start error, 1 at the start) is left out of the fit until it is
 #: below this share.
 TRANSIENT_LEFT = 0.01

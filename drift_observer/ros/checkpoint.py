@@ -33,8 +33,8 @@ class NodeCheckpoint(AdapterState):
         self._live = LiveObserver(params, initial_drift=restored.drift, sim_time=self._sim)
         if restored.status == "ok" and not self._live.pipeline.restore_drift_std(
                 restored.extra.get("drift_std")):
-            log.info("drift_std starts again (the checkpoint has none for this a and "
-                     "noise_ratio)")
+            log.info("drift_std starts again (the checkpoint has none for this a, "
+                     "noise_ratio and pole grid)")
         self._start_map(params, restored)
 
     def _restore(self) -> LoadResult:
