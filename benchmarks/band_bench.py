@@ -19,6 +19,10 @@ noise terms) and the oracle scaled with hindsight to 95 % coverage (the best ban
 shape).
 
     PYTHONPATH=. .venv/bin/python benchmarks/band_bench.py --cache DIR [--quick] [--oracle]
+        [--seed N]
+
+``--seed N`` draws the real-trace benches' drift, model error and true node map anew
+(``make_bench``): benches a band change was not chosen on (their keys end in ``-sN``).
 """
 
 from __future__ import annotations
@@ -101,8 +105,9 @@ def chain(bag: Path, work: Path, extra: list[str]) -> tuple[dict[str, Any], dict
     return ident, tune, out, calls
 
 
-def real_cases(data: Path, cache: Path, quick: bool) -> Iterator[BandCase]:
-    """The real-trace benches (``real_trace`` §5 rows), cached."""
+def real_cases(data: Path, cache: Path, quick: bool, seed: int = 0) -> Iterator[BandCase]:
+    """The real-trace benches (``real_trace`` §5 rows), cached; ``seed``: ``make_bench``'s
+    (the drift, model error and true node map drawn; 0 is the table of the docs)."""
     files = tb.FILES[1:] if quick else tb.FILES
     for f in files:
         trace = tb.load_trace(data / f)
@@ -110,12 +115,13 @@ def real_cases(data: Path, cache: Path, quick: bool) -> Iterator[BandCase]:
             for error in ("white", "ar1"):
                 rho10: float | None = None
                 for i, timing in enumerate(tb.TIMINGS):
-                    bench = tb.make_bench(trace, drift, error, timing)
+                    bench = tb.make_bench(trace, drift, error, timing, seed=seed)
                     runs: list[tuple[str, float | None]] = [(timing.name, None)]
                     if timing.rate == 1.0 and timing.jitter > 0.0 and rho10 is not None:
                         runs.append(("1 Hz jit., 10 Hz rho", rho10))
                     for label, rho in runs:
                         key = f"{trace.name}-{drift}-{error}-{i}-{'t' if rho is None else 'r'}"
+                        key += f"-s{seed}" if seed else ""
                         case = cached(cache / f"{key}.pkl",
                                       lambda b=bench, k=key, lab=label, r=rho:
                                       real_case(b, cache / k, lab, r))
@@ -214,13 +220,14 @@ class _Unpickler(pickle.Unpickler):
         return super().find_class(module, name)
 
 
-def all_cases(cache: Path, quick: bool = False) -> list[BandCase]:
-    """Every bench (real ones skipped with one line without the data)."""
+def all_cases(cache: Path, quick: bool = False, seed: int = 0) -> list[BandCase]:
+    """Every bench (real ones skipped with one line without the data; ``seed``: the real
+    ones' :func:`real_cases`)."""
     cache.mkdir(parents=True, exist_ok=True)
     data = tb.find_data()
     out: list[BandCase] = []
     if all((data / f).is_file() for f in tb.FILES):
-        out += list(real_cases(data, cache, quick))
+        out += list(real_cases(data, cache, quick, seed))
     else:
         print(f"band_bench: real-trace benches skipped, the data are not at {data}")
     out += list(synth_cases(cache, quick))
@@ -286,8 +293,10 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--oracle", action="store_true", help="add the oracle band")
     ap.add_argument("--collect", action="store_true", help="only fill the cache")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="the real-trace benches' draw (make_bench); 0: the docs' table")
     args = ap.parse_args()
-    cases = all_cases(args.cache, args.quick)
+    cases = all_cases(args.cache, args.quick, args.seed)
     if args.collect:
         return 0
     cols: dict[str, Callable[[BandCase], FloatArray]] = {
