@@ -77,8 +77,9 @@ def test_run_with_events_equals_the_loop() -> None:
     for key in ("a", "b"):
         np.testing.assert_allclose(got["sums"][key], want["sums"][key], rtol=1e-9)
     np.testing.assert_allclose(got["q"], want["q"], rtol=1e-9)
-    assert {k: v for k, v in got.items() if k not in ("sums", "q")} == pytest.approx(
-        {k: v for k, v in want.items() if k not in ("sums", "q")}, rel=1e-9)
+    assert got["poles"] == want["poles"]
+    assert {k: v for k, v in got.items() if k not in ("sums", "q", "poles")} == pytest.approx(
+        {k: v for k, v in want.items() if k not in ("sums", "q", "poles")}, rel=1e-9)
 
 
 def test_event_steps_use_the_filters_own_p00() -> None:

@@ -329,18 +329,22 @@ def test_diagnostics_levels(ctx: Context) -> None:
         assert values["model_age_s"] == values["sensor_age_s"] == "never"  # not inf
         assert values["delay_steps"] == "4" and values["k1"].startswith("0.78")
 
-        def feed_diag(count: int = 1, **kw: Any) -> tuple[int, str, dict[str, str]]:
-            """Feed until ``count`` more diagnostics arrived; the latest one."""
+        def feed_diag(count: int = 1, leaving: int | None = None,
+                      **kw: Any) -> tuple[int, str, dict[str, str]]:
+            """Feed until ``count`` more diagnostics arrived, and one whose level is not
+            ``leaving`` (a diagnostic taken just before the node saw the change still has
+            the old one: on a loaded machine it may be the next few); the latest one."""
             n = len(p.diagnostics)
-            end = time.monotonic() + 3 * count
-            while len(p.diagnostics) < n + count:
-                assert time.monotonic() < end, "no diagnostics"
+            end = time.monotonic() + 3 * count + 10.0
+            while len(p.diagnostics) < n + count or (
+                    leaving is not None and p.last_diag()[0] == leaving):  # type: ignore[index]
+                assert time.monotonic() < end, ("no such diagnostics", p.last_diag())
                 feed(h, 0.05, lag, **kw)
             return p.last_diag()  # type: ignore[return-value]
 
-        level, msg, values = feed_diag(sensor=False)  # model only: prediction only
+        level, msg, values = feed_diag(sensor=False, leaving=2)  # model only: prediction only
         assert level == 1 and msg == "no sensor input: prediction only"
-        level, msg, values = feed_diag(3)
+        level, msg, values = feed_diag(3, leaving=1)
         assert level == 0, msg
         assert float(values["model_age_s"]) < 0.3
         # Rates (on the node clock, here wall time): the messages received between two
@@ -362,9 +366,9 @@ def test_diagnostics_levels(ctx: Context) -> None:
             assert received <= sum(ti < x <= tj for x in sent) + INPUT_DEPTH + 2, name
             assert received >= 0.5 * sum(ti < x <= tj - 0.1 for x in sent) >= 5, name
         h.dut.set_parameters([rclpy.parameter.Parameter("drift_limit", value=0.001)])
-        level, msg, values = feed_diag()
+        level, msg, values = feed_diag(leaving=0)
         assert level == 1 and re.fullmatch(r"\|drift\| \S+ ppm > drift_limit", msg), msg
-        level, msg, values = feed_diag(model=False, sensor=False)  # inputs stop
+        level, msg, values = feed_diag(model=False, sensor=False, leaving=1)  # inputs stop
         assert level == 2 and msg.startswith("model stale: no estimate"), msg
     finally:
         h.close()
