@@ -77,13 +77,9 @@ def raw_bench(bench: tb.Bench, work: Path) -> dict[str, Any]:
             res = rt.replay_map(bench, work, params, work / "out_raw", [])
         np.savez(cache, est=res["estimate"], est_map=res["estimate_map"])
     z = np.load(cache)
-    n = bench.model.size
-    y = np.full(n, np.nan)
-    k = -(-bench.sensor_ns // tb.PERIOD_NS)
-    ok = (k >= 0) & (k < n)
-    y[k[ok]] = bench.sensor[ok]
     a = float(fixed["a"])
-    return {"name": bench.name, "E": z["est"], "Em": z["est_map"], "T": bench.truth, "y": y,
+    return {"name": bench.name, "E": z["est"], "Em": z["est_map"], "T": bench.truth,
+            "y": tb.sensor_on_grid(bench),
             "a": a, "warm": DriftStd(a, float(fixed["rho"])).warmup_updates,
             "joint": float(fixed["joint"][2])}
 

@@ -175,8 +175,7 @@ def score(bench: Bench, chain: dict[str, Any]) -> dict[str, Any]:
 
 def joint_reference(bench: Bench, rho_ref: float) -> tuple[float, float, float]:
     """The joint-KF map reference of a 10 Hz grid bench: ``(q_theta, q_node, rmse)``."""
-    y = np.full(bench.model.size, np.nan)
-    y[bench.sensor_ns // tb.PERIOD_NS] = bench.sensor
+    y = tb.sensor_on_grid(bench)
     return ref.best_joint_map(bench.model, bench.truth, y, bench.weights, a=tb.A_TRUE,
                               d=tb.DELAY_STEPS, k0=K0, node_prior=25.0 ** 2,
                               r=tb.SENSOR_NOISE ** 2, q_theta0=rho_ref * tb.SENSOR_NOISE ** 2)

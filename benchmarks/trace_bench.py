@@ -203,6 +203,17 @@ def sensor_at(truth: FloatArray, t_ns: IntArray) -> FloatArray:
     return out
 
 
+def sensor_on_grid(bench: Bench) -> FloatArray:
+    """The bench's sensor samples at the grid step at or after each (NaN at steps without one;
+    on a grid timing the samples' own steps)."""
+    n = bench.model.size
+    y = np.full(n, np.nan)
+    k = -(-bench.sensor_ns // PERIOD_NS)
+    ok = (k >= 0) & (k < n)
+    y[k[ok]] = bench.sensor[ok]
+    return y
+
+
 def make_bench(trace: Trace, drift: str, error: str, timing: Timing, seed: int = 0) -> Bench:
     """The bench of ``trace`` with that drift, model error and sensor timing.
 

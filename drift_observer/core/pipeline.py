@@ -221,9 +221,10 @@ class StepPipeline:
         #: ``P`` of the per-sample filter between steps (docs/mathematics.md).
         self.covariance = SampleCovariance(observer.a, observer.noise_ratio,
                                            round(sample_period * NS_PER_S))
-        self.covariance.reset(initial_ratio)
         self.drift_std = DriftStd(observer.a, observer.noise_ratio, drift_std_window)
-        self.drift_std.reset(initial_ratio)  # its mirrored P starts where the filter's does
+        if initial_ratio > 0.0:  # (both start at the steady state already)
+            self.covariance.reset(initial_ratio)
+            self.drift_std.reset(initial_ratio)  # its mirrored P starts where the filter's does
         self.learner = learner
         if learner is not None:  # θ̂'s start transient is kept out of the combination (eq. C)
             learner.combine_warmup = self.drift_std.warmup_updates
