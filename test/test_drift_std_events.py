@@ -4,7 +4,9 @@ synthetic benches with a jittered 1 Hz sensor and at the default sensor."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -56,6 +58,47 @@ def test_a_vague_start_is_mirrored_by_the_error_model() -> None:
     assert started_at["vague"] < 0.6 * started_at["steady"], started_at
     assert abs(pipe.drift - 30.0) < 2.0  # (the sensor here is not lagged: a small bias)
 
+
+@pytest.mark.parametrize("initial_ratio", [0.0, 1e6])
+def test_the_mirror_follows_the_filter_past_a_dropped_event_step(
+        initial_ratio: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A step whose state is not finite is dropped and the filter's P goes back to its steady
+    state; with the sensor off the grid the next steps are event steps, and the error model's
+    mirror of P must go there with it (it was left where it was for 300 steps and more)."""
+    rng = np.random.default_rng(4)
+    n = 400
+    t = (np.arange(1, n + 1) * 100_000_000).astype(np.int64)
+    model = 200.0 + 20.0 * np.sin(np.arange(n) / 50.0)
+    sensor = model + 30.0 + rng.normal(0.0, 5.0, n)
+    pipes = [StepPipeline.create(a=0.9, delay_steps=3, noise_ratio=1e-4,
+                                 initial_ratio=initial_ratio) for _ in range(2)]
+    calls = [0, 0]
+    for i, p in enumerate(pipes):
+        def step(*args: object, _real: Any = p.covariance.step, _i: int = i,
+                 **kw: object) -> object:  # the 60th event step: not finite
+            calls[_i] += 1
+            r = _real(*args, **kw)
+            return r._replace(theta=math.nan) if calls[_i] == 60 else r
+
+        monkeypatch.setattr(p.covariance, "step", step)
+    late = t - 37_000_000  # each sample 37 ms before its step's grid time
+    apart, band = [], []
+    pipe = pipes[0]  # one step a call (the node)
+    for k in range(n):
+        s = SensorSamples(late[k:k + 1], sensor[k:k + 1], np.zeros(1, dtype=np.int64))
+        batch = pipe.run_steps(t[k:k + 1], model[k:k + 1], sensor[k:k + 1], samples=s)
+        band += batch.drift_std.tolist()
+        cov = pipe.covariance
+        if not np.allclose(pipe.drift_std._model.p, [cov.p11, cov.p12, cov.p22], rtol=1e-9):
+            apart.append(k)
+        if k == 59:
+            assert pipe.bad_steps == 1 and batch.t_ns.size == 0  # dropped, not published
+    assert calls[0] == n
+    assert apart == [59]  # only inside the dropped step (nothing published from it)
+    whole = pipes[1].run_steps(t, model, sensor, samples=SensorSamples(
+        late, sensor, np.arange(n, dtype=np.int64)))  # one call (replay)
+    assert pipes[1].bad_steps == 1 and whole.t_ns.size == n - 1
+    np.testing.assert_allclose(whole.drift_std, band, rtol=1e-12)
 
 def test_run_with_events_equals_the_loop() -> None:
     rng = np.random.default_rng(5)

@@ -90,6 +90,9 @@ class StepEvent(NamedTuple):
     p00: float
     #: Each update's time after the step's start, in periods (0, 1]; empty: at the grid time.
     offsets: tuple[float, ...] = ()
+    #: The filter's ``P`` was put back at its steady state before this step (a step since the
+    #: last one ``drift_std`` saw was dropped: its state was not finite).
+    from_steady: bool = False
 
 
 def validate_window(window: object) -> int:
@@ -315,6 +318,8 @@ class DriftStd:
         else:
             self._after_event = True
             self._p00 = event.p00 if math.isfinite(event.p00) and event.p00 >= 0.0 else math.nan
+            if event.from_steady:  # the mirror follows the filter's P
+                model.steady()
             model.begin_step()
             offs = event.offsets
             if len(offs) != len(event.z) or not all(0.0 <= o <= 1.0 for o in offs):
