@@ -12,7 +12,8 @@ published estimates ``E = m + θ̂`` and ``E_map = m + Θ̂`` (``D = E_map - E``
 back, through the lag ``a``:
 
 * ``lagged``: ``e_o = y - lag(E)``, ``δ = lag(D)`` (the lag over the whole history, as eq. C
-  of 0.4 compares them, here with the published estimates), λ̂ less one i.i.d. standard error;
+  compared them before the differences, here with the published estimates), λ̂ less one
+  i.i.d. standard error;
 * ``previous``: the same differenced from the previous sample, ``ẽ = e_o - a e_o'``,
   ``δ̃ = δ - a δ'`` (``y_k - a y_k-1`` against ``(1 - a) E``: each estimate judged by the
   sensor's next sample alone, not by its lagged past), the standard error with the blocks as
@@ -54,15 +55,16 @@ WINDOW = 10_000
 @contextmanager
 def raw_map() -> Iterator[None]:
     """λ held at 1 in every MapLearner while in the block (the map itself is unchanged)."""
+    from drift_observer.core import map_combine as mc
     from drift_observer.core import map_learner as ml
 
-    saved = ml._shrunk_weight, ml.MapLearner._start_weight
-    ml._shrunk_weight = lambda *args: 1.0  # type: ignore[assignment]
+    saved = mc.shrunk_weight, ml.MapLearner._start_weight
+    mc.shrunk_weight = lambda *args: 1.0  # type: ignore[assignment]
     ml.MapLearner._start_weight = lambda self: 1.0  # type: ignore[method-assign]
     try:
         yield
     finally:
-        ml._shrunk_weight, ml.MapLearner._start_weight = saved  # type: ignore[method-assign]
+        mc.shrunk_weight, ml.MapLearner._start_weight = saved  # type: ignore[method-assign]
 
 
 def raw_bench(bench: tb.Bench, work: Path) -> dict[str, Any]:

@@ -104,7 +104,9 @@ def test_live_node_with_the_map_matches_replay(tmp_path: Path, ros_env: dict[str
     """The same with the drift map on, on the op-map bench: nox/drift, nox/drift_std and
     nox/estimate_map step by step and message by message, and the learned map."""
     bag = tmp_path / "bench"
-    write_scenario_bag(bag, Scenario(scenario="op-map", duration=50.0, warmup=3.0, seed=3,
+    # (seed 4: the map is used from 9.6 s, at 64 % of the steps; on seed 3 eq. C's λ finds
+    # the evidence for it at 41.6 s only)
+    write_scenario_bag(bag, Scenario(scenario="op-map", duration=50.0, warmup=3.0, seed=4,
                                      jitter=0.0, op_map={"dwell_min": 5.0, "dwell_max": 7.0}))
     params = Params.create(**{"drift_map.enabled": True})
     res = replay_bag(bag, tmp_path / "replayed", params, drift_map=MapConfig.from_params(params),

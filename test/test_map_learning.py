@@ -173,6 +173,28 @@ def test_global_drift_the_map_is_no_worse(seed: int) -> None:
     assert rms["map"] <= 1.001 * rms["obs"]
 
 
+@pytest.mark.parametrize("seed", [1, 3, 4])
+def test_global_drift_under_coloured_model_error_the_map_is_no_worse(seed: int) -> None:
+    """An AR(1) model error (pole 0.9 a step, 2 ppm) on the global drift, at a small noise
+    ratio: the map learns some of the error's recent past, and a combination weight taken from
+    the lagged predictions of the sensor saw that as evidence for the map (1.0045, 1.0062,
+    1.0058 of m + θ̂ on these seeds). From the previous sample (eq. C) it is 1.0012, 1.0027,
+    1.0025."""
+    b = bench("global", seed)
+    rng = np.random.default_rng([seed, 7])
+    phi, sd = 0.9, 2.0
+    drive = rng.normal(0.0, sd * math.sqrt(1.0 - phi * phi), N)
+    xi = np.empty(N)
+    acc = 0.0
+    for k in range(N):
+        acc = phi * acc + drive[k]
+        xi[k] = acc
+    b["model"] = np.asarray(b["model"]) + xi
+    _, rms = run(b, 2e-5)
+    print(seed, rms, rms["map"] / rms["obs"])
+    assert rms["map"] <= 1.004 * rms["obs"]
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_op_drift_map_within_a_factor_of_a_joint_kalman_filter(seed: int) -> None:
     b = bench("op", seed)

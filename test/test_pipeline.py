@@ -227,8 +227,9 @@ def test_checkpoint_is_json_and_restores_the_map() -> None:
                                equal_nan=True)
     assert fresh.learner.counters == pipe.learner.counters
     # λ's evidence (eq. C) goes with the map: the restored map estimate is weighed as before
-    assert pipe.learner._cb > 0.0 and fresh.learner._lam == pipe.learner._lam
-    assert fresh.learner._combine_seen == pipe.learner._combine_seen
+    assert pipe.learner._weight.has_evidence
+    assert fresh.learner.combine_weight == pipe.learner.combine_weight
+    assert fresh.learner._weight.seen == pipe.learner._weight.seen
     # the last step may be an event step (P00 a hair above p1); the restored filter's P
     # starts at the steady state, so its band is the steady one
     assert fresh.drift_std.value == pytest.approx(pipe.drift_std.value, rel=1e-4)
@@ -246,7 +247,15 @@ def test_checkpoint_of_the_map_refuses_edited_combination_sums() -> None:
     old = {k: v for k, v in doc.items() if k != "combine"}  # a checkpoint of 0.3
     fresh = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
     fresh.restore_map(old)
-    assert fresh.learner is not None and fresh.learner._lam == 1.0  # used at once, as in 0.3
+    assert fresh.learner is not None and fresh.learner.combine_weight == 1.0  # used at once
+    assert doc["combine_form"] == 2 and pipe.learner is not None
+    assert pipe.learner._weight.has_evidence
+    earlier = {k: v for k, v in doc.items() if k != "combine_form"}  # lagged sums
+    fresh = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
+    fresh.restore_map(earlier)  # the map comes back, the sums (of another quantity) do not
+    assert fresh.learner is not None and fresh.learner.map.coverage == pipe.learner.map.coverage
+    assert not fresh.learner._weight.has_evidence and fresh.learner._weight.seen == 0
+    assert fresh.learner.combine_weight == 1.0  # a map with learned nodes, used at once
     for bad in ([1.0, 2.0], [1.0, -2.0, 3.0, 4.0, 5], [1.0, 2.0, None, 4.0, 5],
                 [1.0, 2.0, 3.0, 4.0, 5.5], "12345", [True, 2.0, 3.0, 4.0, 5]):
         fresh = StepPipeline.from_params(Params(), drift_map=DriftMap(SBP, FBP))
@@ -326,11 +335,11 @@ def test_combination_leaves_out_the_observers_start_transient() -> None:
     warm = lr.combine_warmup
     n = 32 * (warm // 32)  # whole blocks, all inside the warm-up
     pipe.run_steps(x["t"][:n], x["model"][:n], x["sensor"][:n], x["speed"][:n], x["fuel"][:n])
-    assert lr.learned_steps > 0 and lr._lam == 0.0 and lr._cb == 0.0
+    assert lr.learned_steps > 0 and lr.combine_weight == 0.0 and not lr._weight.has_evidence
     pipe.run_steps(x["t"][n:], x["model"][n:], x["sensor"][n:], x["speed"][n:], x["fuel"][n:])
-    assert lr._cb > 0.0
+    assert lr._weight.has_evidence
     pipe.reset(0.0)
-    assert lr._lam == 1.0 and lr._cb == 0.0 and lr._combine_seen == 0
+    assert lr.combine_weight == 1.0 and not lr._weight.has_evidence and lr._weight.seen == 0
     with pytest.raises(ValueError, match="combine_warmup"):
         lr.combine_warmup = -1
 

@@ -126,7 +126,7 @@ class NodeCovariance:
             self._bufs = (_Buffer(cov), _Buffer(cov))
             cov = self._cov = self._bufs[0].cov
         cur, nxt = self._bufs
-        np.matmul(gg, cov, out=cur.head)  # [Gᵀ G P; (P Gᵀ e)ᵀ]
+        np.dot(gg, cov, out=cur.head)  # [Gᵀ G P; (P Gᵀ e)ᵀ]
         cur.diag += r  # M = r I + Gᵀ G P (LAPACK's order: Mᵀ)                          (B1)
         # Mᵀ [X | Yᵀ] = [P Gᵀ e | P] in place (LAPACK's Fortran-ordered arrays are the
         # transposes of the buffer's rows): the step X = P M⁻¹ Gᵀ e and Y.

@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .map_blocks import BlockQueue, DelayRing, block_cells
+from .map_combine import COMBINE_FORM, CombineWeight
 from .map_covariance import NodeCovariance
 from .map_settings import is_finite, lag_steps, real_number, value_pair
 from .map_state import learner_state
@@ -30,11 +31,6 @@ BLOCK_STEPS = 32
 # Lag-filtered weights below this are folded into the known part of the prediction (exact: the
 # node's value at that time), so the active set stays the recently visited nodes.
 _G_TINY = 1e-9
-#: Sensor samples in the exponential window of the combination weight λ (eq. C).
-COMBINE_WINDOW = 10_000
-#: Standard errors of λ's least-squares estimate taken off it (eq. C): the map's share only
-#: where the sensor's evidence for it is clear.
-COMBINE_CONFIDENCE = 1.0
 # A step counts as an update of a node when its lag-filtered weight is at least this.
 _COUNT_WEIGHT = 1e-3
 
@@ -112,17 +108,12 @@ class MapLearner:
     the drift does not depend on the operating point the map only adds its estimation noise to
     what θ̂ has, so the estimate is ``Θ̃_k = λ Θ̂_k + (1 - λ) θ̂_k`` (E), with ``λ`` the
     least-squares weight of the two predictions of each sensor sample: the map's (M2) before the
-    block's update, ``ŷ``, and ``z_o``, the same lag fed with ``m_{k-d} + θ̂_{k-d}``::
-
-        λ̂ = Σ e_o δ / Σ δ²,   δ = ŷ - z_o,   e_o = y - z_o
-        λ = clip(λ̂ - κ σ_λ, 0, 1),   σ_λ² = (Σ e_o² - λ̂ Σ e_o δ) / ((N - 1) Σ δ²)      (C)
-
-    the sums exponentially weighted over :data:`COMBINE_WINDOW` samples (N their weighted count)
-    and updated per block (the sensor noise cancels in ``δ``). ``λ̂`` less ``κ`` =
-    :data:`COMBINE_CONFIDENCE` of its standard errors ``σ_λ``: the map's share only as far as
-    the sensor's evidence for it goes (on a global drift ``λ̂`` scatters about 0 and an unshrunk
-    λ cost 0.2-0.8 % against ``m + θ̂`` on the real-trace benches; a window of 10 000 samples
-    rather than 1000 took another 0.5-2 % off the op-drift ones). The first
+    block's update, ``ŷ``, and ``z_o``, the same lag fed with ``m_{k-d} + θ̂_{k-d}``, each
+    differenced from the previous sample (each judged by the sample's own news), shrunk by its
+    standard error (eq. C, :mod:`.map_combine`; the sensor noise cancels in ``δ = ŷ - z_o``).
+    Unshrunk, λ cost 0.2-0.8 % against ``m + θ̂`` on a global drift on the real-trace benches;
+    undifferenced, 0.06-0.5 % more on their coloured model errors (1.0057 and 1.0006 against
+    1.0010 and 1.0000). The first
     :attr:`combine_warmup` samples after the observer starts (its start transient,
     ``DriftStd.warmup_updates``) are left out of the sums, ``λ`` meanwhile 0 for a map that
     started empty and 1 for one with learned nodes (:meth:`_start_weight`): θ̂ is still
@@ -132,7 +123,8 @@ class MapLearner:
 
     Cost: per block about 33 numpy calls on ``B x N M`` and ``|L| x |L|`` arrays (``|L|`` at
     most the grid's ``N M``, 25 by default; the inputs of a call's blocks built once): one
-    matmul for the lag (M2) of every node, one for ``Gᵀ G``, ``Gᵀ e`` and the sums of (C),
+    matmul for the lag (M2) of every node, one for ``Gᵀ G`` and ``Gᵀ e``, a queue entry for
+    (C) (differenced per call, :meth:`.CombineWeight.flush`),
     one ``|L| x |L|`` solve for (B1)-(B3) over every learned node (:mod:`.map_covariance`).
 
     Args:
@@ -174,6 +166,7 @@ class MapLearner:
         self._a = 0.0
         self._d = 0
         self._ring = DelayRing()  # the operating points and θ̂ of the last d steps
+        self._weight = CombineWeight(self._block)  # λ of eqs. (C) and (E)
         self._retune(a, delay_steps)
         self._blocks = BlockQueue(self._block)
         self._started = False
@@ -183,10 +176,11 @@ class MapLearner:
         self._counted: list[FloatArray] = []  # rows g of the updates whose counts are pending
         self._learned: Int64Array | None = None  # _learned_nodes() of the values array:
         self._learned_of: FloatArray | None = None
-        self._ca = self._cb = self._cc = self._cn = 0.0  # the sums of eq. (C)
-        self._lam = self._start_weight()  # λ of eq. (E)
-        self._combine_seen = 0  # sensor samples since the observer (re)started
-        self._combine_warmup = 0
+        # eq. (C)'s previous sensor sample: its row g (a view; None: nothing to move, the
+        # prediction started after it or the map was emptied) and g θ with its block's map
+        self._prev_g: FloatArray | None = None
+        self._prev_part = 0.0
+        self._weight.lam = self._start_weight()
         #: Steps seen.
         self.steps = 0
         #: Steps whose sensor sample entered the map.
@@ -216,6 +210,7 @@ class MapLearner:
             raise ValueError(f"delay_steps must be >= 0, got {d}")
         self._a, self._d = a_, d
         self._ring.resize(d)
+        self._weight.set_pole(a_)
         b = self._block
         k = np.arange(b)
         lag = np.subtract.outer(k, k)
@@ -257,21 +252,25 @@ class MapLearner:
     @property
     def combine_warmup(self) -> int:
         """Sensor samples after the observer (re)starts left out of λ's sums (eq. C)."""
-        return self._combine_warmup
+        return self._weight.warmup
 
     @combine_warmup.setter
     def combine_warmup(self, n: int) -> None:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
             raise ValueError(f"combine_warmup must be an integer >= 0, got {n!r}")
-        self._combine_warmup = int(n)
+        self._weight.warmup = int(n)
+
+    @property
+    def combine_weight(self) -> float:
+        """λ of eq. (E): the map's share in the estimate now."""
+        return self._weight.lam
 
     def observer_restarted(self) -> None:
         """The observer's θ̂ started again (reset): λ's evidence is forgotten; through the new
         start transient λ is :meth:`_start_weight` (eq. C). The map and the carried prediction
         are kept."""
-        self._ca = self._cb = self._cc = self._cn = 0.0
-        self._lam = self._start_weight()
-        self._combine_seen = 0
+        self._weight.forget(self._start_weight())
+        self._weight.seen = 0
 
     def _start_weight(self) -> float:
         """λ before any evidence (θ̂'s start transient): 1 for a map that has learned nodes
@@ -392,11 +391,12 @@ class MapLearner:
                  u + (theta if th_del != th_del else th_del))
         val = m.flat_values
         corner_vals = [val.item(k) for k in idx_now]  # the map before this step
-        lam = self._lam
+        lam = self._weight.lam
         block = self._blocks.add_row((theta, u, y, *corners_del[0], *w, have_y, *known))
         if block is not None:
             with np.errstate(all="ignore"):
                 self._learn_block(*block)
+                self._weight.flush()
             self._add_counts()
         if marks:
             snaps += [map_array(m) for k in marks if k > 0]
@@ -415,7 +415,9 @@ class MapLearner:
         ``snaps`` after the first ``k`` steps for each ``k`` of ``todo``."""
         n = idx_now.shape[0]
         m = self._map
-        vals, lams, sizes = [], [], []  # per part: the map and λ before it, its steps
+        vals, sizes = [], []  # per part: the map before it, its steps
+        queued = []  # per part: the blocks queued for λ (eq. C) before it
+        lam0 = self._weight.lam  # λ before the first of them
         b = self._block
         i = ti = 0
         with np.errstate(all="ignore"):  # the block math's (NaN inputs, overflow)
@@ -428,7 +430,7 @@ class MapLearner:
                 for part in zip(*[list(c[i:j].reshape(k, -1, *c.shape[1:]))
                                   for c in (*steps, *cells)]):
                     vals.append(m.flat_values.copy())
-                    lams.append(self._lam)
+                    queued.append(len(self._weight.queued))
                     if whole:
                         self._learn_block(*part[:-2], cells=part[-2:])
                     elif (block := self._blocks.add_part(part[:-2])) is not None:
@@ -438,6 +440,8 @@ class MapLearner:
                 while ti < len(todo) and todo[ti] <= i:
                     snaps.append(map_array(m))
                     ti += 1
+            after = self._weight.flush()  # λ after each block (eq. C)
+        lams = [after[k - 1] if k else lam0 for k in queued]
         at = np.repeat(np.arange(0, len(sizes) * m.size, m.size), sizes)  # each step's map
         return np.concatenate(vals)[idx_now + at[:, None]], np.repeat(lams, sizes)
 
@@ -451,6 +455,8 @@ class MapLearner:
         the block's entries of :meth:`_lagged`'s input if every corner is said (run())."""
         n = th.size
         sel = have_y.nonzero()[0]  # the steps with a sensor sample
+        base = self._weight.steps  # the block's first step on eq. (C)'s clock
+        self._weight.steps = base + n
         if not self._started:
             k0 = self._start_prediction(y, sel)
             if k0 is None or k0 == n:
@@ -458,6 +464,7 @@ class MapLearner:
             th, u, y, idx, w, known = th[k0:], u[k0:], y[k0:], idx[k0:], w[k0:], known[k0:]
             sel, cells = sel[1:] - k0, None
             n -= k0
+            base += k0
         ny = sel.size
         wm = self._mapped_weights(th, idx, w, n)
         lagged = self._lagged(th, u, idx, w, wm, known, n, cells if wm is w else None)
@@ -470,7 +477,7 @@ class MapLearner:
         active = self._live or bool(np.count_nonzero(wm))  # some node weighed
         self._carry(lagged[n - 1].copy())
         if ny:
-            self._learn_rows(lagged, y, sel if ny < n else None, active)
+            self._learn_rows(lagged, y, sel if ny < n else None, active, base)
 
     def _start_prediction(self, y: FloatArray, sel: Int64Array) -> int | None:
         """Start the carried prediction at the block's first sensor sample (``z`` = it,
@@ -483,6 +490,8 @@ class MapLearner:
         self._state = np.zeros(self._map.size + 3)
         self._state[-3:-1] = y[k0]
         self._live = False
+        self._weight.start()
+        self._prev_g = None
         return k0 + 1
 
     def _learned_nodes(self) -> Int64Array | None:
@@ -538,11 +547,11 @@ class MapLearner:
             flat[self._cells[:n] + idx] = wm
             h[1:, size] = u + (1.0 - np.add.reduce(wm, axis=1)) * th
             h[1:, size + 1] = known[:, 1]
-        lagged: FloatArray = (self._lag if n == self._block else self._lag[:n, :n + 1]) @ h
+        lagged: FloatArray = (self._lag if n == self._block else self._lag[:n, :n + 1]).dot(h)
         return lagged
 
     def _learn_rows(self, lagged: FloatArray, y: FloatArray, sel: Int64Array | None,
-                    active: bool) -> None:
+                    active: bool, base: int) -> None:
         """The map's prediction of the block's sensor samples ``y`` (at the steps ``sel``,
         None: every step; before its update; ``lagged``: :meth:`_lagged`'s, overwritten: the
         innovations), λ's sums (C), then the update (B1)-(B4) over every learned node with
@@ -552,7 +561,8 @@ class MapLearner:
         val = self._map.flat_values
         z, zo, dl = lagged[:, size], lagged[:, size + 1], lagged[:, size + 2]
         # Every step's, the rows of the sensor samples kept below (NaN in the others).
-        part = lagged[:, :size] @ val if nodes is None else lagged[:, nodes] @ val[nodes]
+        vn = val if nodes is None else val[nodes]
+        part = (lagged[:, :size] if nodes is None else lagged[:, nodes]).dot(vn)
         np.add(z, part, out=z)  # ŷ = z + g θ                                           (M2)
         np.subtract(z, zo, out=dl)  # δ = ŷ - z_o                                         (C)
         np.subtract(y, z, out=z)  # e = y - ŷ                                           (B2)
@@ -560,8 +570,13 @@ class MapLearner:
         rows = lagged if sel is None else lagged.take(sel, axis=0)
         ny = rows.shape[0]
         g = rows[:, :size] if nodes is None else rows[:, nodes]
-        q = rows.T @ rows  # the sums: Gᵀ G, Gᵀ e and those of eq. (C)
-        self._combine(ny, q, size + 1)
+        pg = self._prev_g  # how far the last update moved the previous sample's ŷ (C)
+        moved = 0.0 if pg is None else float(
+            (pg if nodes is None else pg.take(nodes)).dot(vn)) - self._prev_part
+        self._weight.queue(rows[:, size + 1:size + 3], sel, base, moved)
+        self._prev_g = rows[-1, :size]  # (rows are not written after this)
+        self._prev_part = part.item(-1 if sel is None else sel.item(-1))
+        q = rows.T.dot(rows)  # the sums: Gᵀ G and Gᵀ e
         if not self.learning:
             self.frozen_steps += ny
         elif active:
@@ -598,19 +613,6 @@ class MapLearner:
         self._state = last
         self._live = nonzero > tiny  # some weight carried
 
-    def _combine(self, ny: int, q: FloatArray, k: int) -> None:
-        """Eq. (C): λ from the block's ``ny`` samples (``q[k:k+2, k:k+2]``: Σ e_o², Σ e_o δ,
-        Σ δ²; δ = ŷ - z_o: the sensor noise cancels), after the warm-up; the least-squares
-        weight less :data:`COMBINE_CONFIDENCE` of its standard errors (the blocks' sums)."""
-        self._combine_seen += ny
-        if self._combine_seen > self._combine_warmup:
-            beta = (1.0 - 1.0 / COMBINE_WINDOW) ** ny
-            ca, cb = beta * self._ca + q.item(k, k + 1), beta * self._cb + q.item(k + 1, k + 1)
-            cc, cn = beta * self._cc + q.item(k, k), beta * self._cn + ny
-            if math.isfinite(ca) and math.isfinite(cb) and math.isfinite(cc):  # (cn is)
-                self._ca, self._cb, self._cc, self._cn = ca, cb, cc, cn
-                self._lam = _shrunk_weight(ca, cb, cc, cn)
-
     def reset(self) -> None:
         """Empty the map (every node never learned); the carried prediction's map part moves
         to its known part. The counters are kept: they describe the steps, not the map."""
@@ -621,10 +623,10 @@ class MapLearner:
             fin = g != 0.0
             st[-3] += float(g[fin] @ val[fin])
         g[:] = 0.0
+        self._prev_g = None  # likewise the previous sample's (eq. C)
         self._live = False
-        self._ca = self._cb = self._cc = self._cn = 0.0
         self._map.reset()
-        self._lam = 0.0  # an empty map: no share until the sensor shows it (eq. C)
+        self._weight.forget(0.0)  # an empty map: no share until the sensor shows it (eq. C)
         self._cov.forget()
 
     def restart(self) -> None:
@@ -640,6 +642,7 @@ class MapLearner:
         self._started = False
         self._state = np.zeros(self._map.size + 3)
         self._live = False
+        self._prev_g = None
 
     # ----------------------------------------------------------------- checkpoints
 
@@ -651,7 +654,7 @@ class MapLearner:
         it again, :meth:`restart`) and the nodes' correlations (they enter again with the
         table's variances)."""
         return {"map": self._map.to_dict(), "counters": self.counters,
-                "combine": [self._ca, self._cb, self._cc, self._cn, self._combine_seen]}
+                "combine": self._weight.to_list(), "combine_form": COMBINE_FORM}
 
     def load_dict(self, d: object) -> None:
         """Restore :meth:`to_dict` data into this learner (its grid and map settings stay).
@@ -660,17 +663,15 @@ class MapLearner:
             ValueError: the map's grid differs from this learner's, or the data are corrupt;
                 nothing changes then.
         """
-        table, counters, combine = learner_state(d, self.counters)
+        table, counters, combine = learner_state(d, self.counters, COMBINE_FORM)
         self._map.load_state(table)  # validates fully before changing anything
         self._cov.forget()
         for name, v in counters.items():
             setattr(self, name, v)
-        if combine is not None:  # (a checkpoint of 0.3 has none)
-            self._ca, self._cb, self._cc, self._cn = combine[:4]
-            self._combine_seen = int(combine[4])
-        # λ from its sums; without evidence yet, a restored map is used at once
-        self._lam = (_shrunk_weight(self._ca, self._cb, self._cc, self._cn) if self._cb > 0.0
-                     else self._start_weight())
+        # λ from its sums (none: of 0.3, or of the lagged predictions of earlier builds: the
+        # evidence starts again); without evidence yet, a restored map is used at once
+        self._weight.restore(None if combine is None else combine[:4],
+                             0 if combine is None else int(combine[4]), self._start_weight())
         self.restart()
 
 
@@ -680,18 +681,6 @@ def _counts(g: FloatArray) -> Int64Array:
     out: Int64Array = (np.ones(g.shape[0]) @ (g >= _COUNT_WEIGHT).astype(np.float64)
                        ).astype(np.int64)
     return out
-
-
-def _shrunk_weight(ca: float, cb: float, cc: float, cn: float) -> float:
-    """λ of eq. (C) from its sums ``Σ e_o δ``, ``Σ δ²``, ``Σ e_o²`` and the samples' weight
-    ``N``: ``λ̂ = ca / cb`` less :data:`COMBINE_CONFIDENCE` standard errors, clipped to
-    [0, 1]."""
-    if not cb > 0.0:
-        return 1.0
-    lam = ca / cb
-    res = max(cc - ca * lam, 0.0) / max(cn - 1.0, 1.0)  # residual variance
-    lam -= COMBINE_CONFIDENCE * math.sqrt(res / cb)
-    return min(max(lam, 0.0), 1.0)
 
 
 #: The counters' names (:attr:`MapLearner.counters`), in order.

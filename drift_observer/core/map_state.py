@@ -15,11 +15,13 @@ _OLD_COUNTERS = frozenset({"gated_steps", "invalid_theta_steps"})
 
 
 def learner_state(
-    d: object, known: Mapping[str, int],
+    d: object, known: Mapping[str, int], combine_form: int,
 ) -> tuple[object, dict[str, int], list[float] | None]:
     """A :meth:`~.map_learner.MapLearner.to_dict` entry: its ``map`` (the table validates it),
-    the counters (of the names in ``known``) and λ's sums of eq. (C), ``[Σ e_o δ, Σ δ²,
-    Σ e_o², N, samples seen]`` (None: a checkpoint of 0.3, which has none).
+    the counters (of the names in ``known``) and λ's sums of eq. (C), ``[Σ ẽ δ̃, Σ δ̃², Σ u²,
+    N, samples seen]`` (None: a checkpoint of 0.3, which has none, or one whose
+    ``combine_form`` is not ``combine_form``: its sums are of another quantity; they are
+    validated all the same).
 
     Raises:
         ValueError: not such an entry, naming what is wrong.
@@ -40,7 +42,8 @@ def learner_state(
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
             raise ValueError(f"map learner counter {name} must be an integer >= 0, got {v!r}")
         new[str(name)] = int(v)
-    return d["map"], new, _combine_sums(d.get("combine"))
+    combine = _combine_sums(d.get("combine"))
+    return d["map"], new, combine if d.get("combine_form") == combine_form else None
 
 
 def _combine_sums(v: object) -> list[float] | None:
