@@ -238,3 +238,35 @@ def test_a_rate_the_machine_cannot_reach_is_one_warning(tmp_path: Path,
                           env=ros_env, capture_output=True, text=True, timeout=120)
     assert slow.returncode == 0, slow.stderr
     assert "warning" not in slow.stderr and "published" in slow.stderr, slow.stderr
+
+
+def test_a_clock_subscriber_alone_does_not_end_the_wait(tmp_path: Path,
+                                                        ros_env: dict[str, str]) -> None:
+    """``record --use-sim-time`` started before the node subscribes to /clock only: play must
+    still wait for the node's inputs, matched later on a busy machine (here 2.5 s, more than
+    the 1 s after which topics nobody subscribes to are left out). It left them out and
+    started without the node (the demo's live part failed so, CI running beside it)."""
+    bag = tmp_path / "b"
+    write_scenario_bag(bag, Scenario(duration=3.0, warmup=0.0, seed=2))
+    with open_bag(bag) as b:
+        want = b.series("nox/model").t_ns.size
+    with recorder([], clock=True) as clock_only:
+        proc = subprocess.Popen([*CLI, "play", str(bag), "--clock", "--rate", "2",
+                                 "--topics", "nox/model", "nox/sensor",
+                                 "--wait-subscribers", "1", "--wait-timeout", "30"],
+                                env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            clock_only.spin_until(lambda: proc.poll() is not None, timeout=2.5)
+            assert proc.poll() is None  # still waiting
+            with recorder(["nox/model", "nox/sensor"], clock=False) as late:
+                late.spin_until(lambda: proc.poll() is not None, timeout=40.0)
+                late.spin_until(lambda: len(late.values("nox/model")) >= want, timeout=5.0)
+                got = len(late.values("nox/model"))
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert "not waiting" not in err and "gave up" not in err, err
+    assert got == want  # the late subscriber has the bag from its start

@@ -240,9 +240,12 @@ class _Player:
         anyway.
 
         A topic nobody subscribes to (a bag's ``nox/truth`` with only the node listening) is
-        not waited for: once some topic has a subscriber and no topic's count has changed for
-        :data:`SETTLE_S` (discovery of one node's subscriptions takes well under that), the
-        topics still at 0 are left out (said once on stderr)."""
+        not waited for: once some topic of the bag has a subscriber and no topic's count has
+        changed for :data:`SETTLE_S` (discovery of one node's subscriptions takes well under
+        that), the topics still at 0 are left out (said once on stderr). A subscriber of
+        /clock alone (``record --use-sim-time`` started before the node) does not start that:
+        on a busy machine the node's inputs were matched over a second after it, and play left
+        them out and started without the node."""
         args = self.args
         give_up = time.perf_counter() + args.wait_timeout
         self.send_clock(self.plan.start_ns)
@@ -264,8 +267,8 @@ class _Player:
             new = self._counts()
             if new != counts:
                 counts, stable_since = new, time.perf_counter()
-            elif not ignore and any(counts.values()) and \
-                    time.perf_counter() - stable_since >= SETTLE_S:
+            elif not ignore and any(counts[t] for t in self.pubs) and \
+                    time.perf_counter() - stable_since >= SETTLE_S:  # (docstring: not /clock)
                 ignore = frozenset(t for t, c in counts.items() if c == 0)
                 if ignore:
                     print(f"drift-observer play: no subscriber on {', '.join(sorted(ignore))}"
