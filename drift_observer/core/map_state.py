@@ -1,14 +1,16 @@
 """The map learner's checkpoint entry, validated before anything changes
-(:meth:`.map_learner.MapLearner.load_dict`; docs/drift-map.md)."""
+(:meth:`.map_learner.MapLearner.load_dict`; docs/drift-map.md), and its strict-JSON form
+(NaN as None)."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
-__all__ = ["learner_state"]
+__all__ = ["learner_state", "map_from_jsonable", "map_to_jsonable"]
 
 #: Counter names of the 0.2 learner (gating on a settled θ̂), accepted and ignored on restore.
 _OLD_COUNTERS = frozenset({"gated_steps", "invalid_theta_steps"})
@@ -60,3 +62,28 @@ def _combine_sums(v: object) -> list[float] | None:
         raise ValueError("map learner combine must be 5 finite numbers (all but the first >= 0, "
                          f"the last whole), got {v!r}")
     return [float(x) for x in v]
+
+
+def map_to_jsonable(d: Mapping[str, Any]) -> dict[str, Any]:
+    """A :meth:`MapLearner.to_dict` dict with NaN as None (strict JSON has no NaN)."""
+    def conv(x: Any) -> Any:
+        if isinstance(x, float) and x != x:
+            return None
+        if isinstance(x, list):
+            return [conv(v) for v in x]
+        if isinstance(x, dict):
+            return {k: conv(v) for k, v in x.items()}
+        return x
+    out: dict[str, Any] = conv(dict(d))
+    return out
+
+
+def map_from_jsonable(d: object) -> object:
+    """Inverse of :func:`map_to_jsonable` (None in a list back to NaN)."""
+    def conv(x: Any) -> Any:
+        if isinstance(x, list):
+            return [math.nan if v is None else conv(v) for v in x]
+        if isinstance(x, dict):
+            return {k: conv(v) for k, v in x.items()}
+        return x
+    return conv(d)

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -62,6 +62,7 @@ from .drift_map import (
 )
 from .drift_std import DEFAULT_WINDOW, DriftStd, StepEvent
 from .estimator import DriftObserver
+from .map_state import map_from_jsonable, map_to_jsonable
 from .params import Params
 from .sensor_events import EventObserver, SampleCovariance, SensorSamples
 from .units import NS_PER_S, FloatArray, Int64Array
@@ -162,31 +163,6 @@ def _keep_steps(samples: SensorSamples, keep: BoolArray) -> SensorSamples:
     mine = keep[samples.step]
     return SensorSamples(samples.t_ns[mine], samples.values[mine],
                          new_index[samples.step[mine]].astype(np.int64))
-
-
-def map_to_jsonable(d: Mapping[str, Any]) -> dict[str, Any]:
-    """A :meth:`MapLearner.to_dict` dict with NaN as None (strict JSON has no NaN)."""
-    def conv(x: Any) -> Any:
-        if isinstance(x, float) and x != x:
-            return None
-        if isinstance(x, list):
-            return [conv(v) for v in x]
-        if isinstance(x, dict):
-            return {k: conv(v) for k, v in x.items()}
-        return x
-    out: dict[str, Any] = conv(dict(d))
-    return out
-
-
-def map_from_jsonable(d: object) -> object:
-    """Inverse of :func:`map_to_jsonable` (None in a list back to NaN)."""
-    def conv(x: Any) -> Any:
-        if isinstance(x, list):
-            return [math.nan if v is None else conv(v) for v in x]
-        if isinstance(x, dict):
-            return {k: conv(v) for k, v in x.items()}
-        return x
-    return conv(d)
 
 
 #: Batches of at most this many steps are filtered step by step (:meth:`StepPipeline._filter`).
