@@ -9,10 +9,13 @@ per-sample reference's ρ and the joint-KF reference (:func:`real_trace.joint_re
 Only the replay runs again, so a change of the learner is measured in about a minute.
 
     PYTHONPATH=. .venv/bin/python benchmarks/map_study.py [--cache DIR] [--set NAME=VALUE ...]
+        [--seed N] [--json]
 
 ``--set drift_map.init_weight=0.05`` (any number of them) adds parameters to the tuned params
-file of every bench before the replay (the learner's settings under study). Skips with one
-line (exit 0) when the data folder is absent.
+file of every bench before the replay (the learner's settings under study). ``--seed N``
+draws the benches' drift, model error and true node map anew (``make_bench``'s seed; cache
+keys end in ``-sN``): the held-out check of a change chosen on seed 0. Skips with one line
+(exit 0) when the data folder is absent.
 """
 
 from __future__ import annotations
@@ -84,6 +87,7 @@ def main() -> int:
                     help="keep the map-independent part here between runs")
     ap.add_argument("--set", type=parse_set, action="append", default=[],
                     metavar="NAME=VALUE", help="a parameter added to every bench's params")
+    ap.add_argument("--seed", type=int, default=0, help="the benches' draw (default 0)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     if not all((args.data / f).is_file() for f in tb.FILES):
@@ -91,24 +95,26 @@ def main() -> int:
         return 0
     with tempfile.TemporaryDirectory(prefix="map_study.") as tmp:
         root = args.cache if args.cache is not None else Path(tmp)
-        maps = run_all(args.data, root, args.set)
+        maps = run_all(args.data, root, args.set, args.seed)
     if args.json:
         print(json.dumps(maps, indent=1))
     else:
-        print("settings:", ", ".join(f"{n}={v:g}" for n, v in args.set) or "defaults")
+        print("settings:", ", ".join(f"{n}={v:g}" for n, v in args.set) or "defaults",
+              f"(seed {args.seed})" if args.seed else "")
         rt.print_map_table(maps)
     return 0
 
 
-def run_all(data: Path, root: Path, sets: list[tuple[str, float]]) -> list[dict[str, Any]]:
-    """The §4 rows of the 8 benches (module docstring)."""
+def run_all(data: Path, root: Path, sets: list[tuple[str, float]],
+            seed: int = 0) -> list[dict[str, Any]]:
+    """The §4 rows of the 8 benches (module docstring; ``seed``: ``make_bench``'s)."""
     maps: list[dict[str, Any]] = []
     for f in tb.FILES:
         trace = tb.load_trace(data / f)
         for drift in ("global", "op"):
             for error in ("white", "ar1"):
-                bench = tb.make_bench(trace, drift, error, tb.TIMINGS[0])
-                work = root / f"{trace.name}-{drift}-{error}"
+                bench = tb.make_bench(trace, drift, error, tb.TIMINGS[0], seed=seed)
+                work = root / (f"{trace.name}-{drift}-{error}" + (f"-s{seed}" if seed else ""))
                 work.mkdir(parents=True, exist_ok=True)
                 fixed = fixed_part(bench, work)
                 t0 = time.perf_counter()
