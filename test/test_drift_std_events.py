@@ -164,3 +164,40 @@ def test_coverage_on_synth_benches(tmp_path: Path, extra: list[str]) -> None:
     90-99 % of the steps after 15 s."""
     cov = coverage(tmp_path, extra)
     assert 0.9 <= cov <= 0.99, cov
+
+
+def test_a_refused_event_step_grows_p_and_the_mirror_follows(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The observer refuses a step (its state is kept): the per-sample filter's P grows over
+    the step's period all the same (the drift walks on), as drift_std's mirror of it does;
+    before, P stood still and the mirror stayed apart for 340 steps."""
+    rng = np.random.default_rng(4)
+    n = 400
+    t = (np.arange(1, n + 1) * 100_000_000).astype(np.int64)
+    model = 200.0 + 20.0 * np.sin(np.arange(n) / 50.0)
+    sensor = model + 30.0 + rng.normal(0.0, 5.0, n)
+    pipe = StepPipeline.create(a=0.9, delay_steps=3, noise_ratio=1e-4)
+    obs = pipe.observer
+    real = obs.step
+    calls = [0]
+
+    def step(m: float, y: float | None) -> float:  # the 60th step: refused
+        calls[0] += 1
+        if calls[0] == 60:
+            obs.rejected_steps += 1
+            return obs.drift
+        return real(m, y)
+
+    monkeypatch.setattr(obs, "step", step)
+    apart = []
+    p11 = []
+    for k in range(n):  # each sample 37 ms before its step's grid time: event steps
+        s = SensorSamples(t[k:k + 1] - 37_000_000, sensor[k:k + 1], np.zeros(1, dtype=np.int64))
+        pipe.run_steps(t[k:k + 1], model[k:k + 1], sensor[k:k + 1], samples=s)
+        cov = pipe.covariance
+        p11.append(cov.p11)
+        if not np.allclose(pipe.drift_std._model.p, [cov.p11, cov.p12, cov.p22], rtol=1e-9):
+            apart.append(k)
+    assert obs.rejected_steps == 1
+    assert p11[59] == pytest.approx(p11[58] + 1e-4, rel=1e-9)  # + ρ over the refused period
+    assert apart == []

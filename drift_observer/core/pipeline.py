@@ -444,9 +444,11 @@ class StepPipeline:
             xf = values[0] if values else model + theta
         rejected = obs.rejected_steps
         predicted = obs.step(model, None)
-        if obs.rejected_steps > rejected:  # the observer refused the step: state kept
+        if obs.rejected_steps > rejected:  # the observer refused the step: state kept, P
+            cov = self.covariance  # grows over it (drift_std's mirror advances a period too)
+            cov.predict(0.0, 0.0, 0.0, cov.period_ns)
             return (obs.drift, math.nan, False, math.nan,
-                    StepEvent((), self.covariance.p11, (), self._take_dropped()))
+                    StepEvent((), cov.p11, (), self._take_dropped()))
         u = obs.delayed_model
         # Plain floats throughout (no numpy scalar, so no floating-point warning to silence).
         r = self.covariance.step(float(theta), float(xf), float(u), t_k, times, values,
