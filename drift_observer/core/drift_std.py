@@ -90,8 +90,8 @@ class StepEvent(NamedTuple):
     p00: float
     #: Each update's time after the step's start, in periods (0, 1]; empty: at the grid time.
     offsets: tuple[float, ...] = ()
-    #: The filter's ``P`` was put back at its steady state before this step (a step since the
-    #: last one ``drift_std`` saw was dropped: its state was not finite).
+    #: The filter's ``P`` was at its steady state at the step's start (the mirror starts there
+    #: too: a step dropped since the last one ``drift_std`` saw put the filter's P back there).
     from_steady: bool = False
 
 
@@ -318,7 +318,7 @@ class DriftStd:
         else:
             self._after_event = True
             self._p00 = event.p00 if math.isfinite(event.p00) and event.p00 >= 0.0 else math.nan
-            if event.from_steady:  # the mirror follows the filter's P
+            if event.from_steady:  # the mirror starts where the filter's P does
                 model.steady()
             model.begin_step()
             offs = event.offsets

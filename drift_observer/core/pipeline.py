@@ -209,9 +209,6 @@ class StepPipeline:
         #: Steps whose state was not finite: dropped, θ̂ back to the last good value.
         self.bad_steps = 0
         self._good_drift = observer.drift
-        # An event step was dropped since the last step drift_std saw: the filter's P went
-        # back to its steady state there (the next event tells drift_std's mirror).
-        self._dropped = False
         self._map_value = math.nan
         #: ``(lo, hi)``: the map estimate is kept within it (``valid_range``); None: unbounded.
         self.value_range: tuple[float, float] | None = None
@@ -442,34 +439,26 @@ class StepPipeline:
         else:  # start-up (docs/mathematics.md): x_f from the step's first sample, else m + θ̂
             theta = obs.drift
             xf = values[0] if values else model + theta
+        cov = self.covariance
+        steady = cov.steady  # (drift_std's mirror starts the step there too)
         rejected = obs.rejected_steps
         predicted = obs.step(model, None)
         if obs.rejected_steps > rejected:  # the observer refused the step: state kept, P
-            cov = self.covariance  # grows over it (drift_std's mirror advances a period too)
-            cov.predict(0.0, 0.0, 0.0, cov.period_ns)
-            return (obs.drift, math.nan, False, math.nan,
-                    StepEvent((), cov.p11, (), self._take_dropped()))
+            cov.predict(0.0, 0.0, 0.0, cov.period_ns)  # grows over it (the mirror's does too)
+            return obs.drift, math.nan, False, math.nan, StepEvent((), cov.p11, (), steady)
         u = obs.delayed_model
         # Plain floats throughout (no numpy scalar, so no floating-point warning to silence).
-        r = self.covariance.step(float(theta), float(xf), float(u), t_k, times, values,
-                                 obs.drift_bound)
+        r = cov.step(float(theta), float(xf), float(u), t_k, times, values, obs.drift_bound)
         th_obs, xf_obs = obs.state
         if not (math.isfinite(r.theta) and math.isfinite(r.xf) and math.isfinite(predicted)
                 and math.isfinite(th_obs) and math.isfinite(xf_obs)):
             self.bad_steps += 1
             obs.reset(self._good_drift)
-            self.covariance.reset()
-            self._dropped = True
+            cov.reset()
             return None
         obs.set_state(r.theta, r.xf, r.updates > 0, r.clamped)
         self._good_drift = r.theta
-        return (r.theta, u + r.theta, r.updates > 0, u,
-                StepEvent(r.z, r.p11, r.offsets, self._take_dropped()))
-
-    def _take_dropped(self) -> bool:
-        """Whether an event step was dropped since the last step kept (and no longer)."""
-        dropped, self._dropped = self._dropped, False
-        return dropped
+        return r.theta, u + r.theta, r.updates > 0, u, StepEvent(r.z, r.p11, r.offsets, steady)
 
     def _filter_steady(
         self, model: FloatArray, y: FloatArray
@@ -493,7 +482,6 @@ class StepPipeline:
             theta, xf = obs.state
             if bool(np.isfinite(out.drift).all()) and math.isfinite(theta) and math.isfinite(xf):
                 self._good_drift = theta
-                self._dropped = False  # (drift_std's mirror goes back to steady with these)
                 # A sensor update happened where there was a sample and the step was not
                 # rejected (a rejected step has no filter input: delayed_model NaN).
                 return (out.drift, aligned, np.isfinite(y) & np.isfinite(out.delayed_model),
@@ -518,8 +506,6 @@ class StepPipeline:
             aligned[i] = obs.estimate_aligned
             updated[i] = obs.updates > before
             u[i] = obs.delayed_model
-        if bool(kept.any()):
-            self._dropped = False
         return drift, aligned, updated, None if bool(kept.all()) else kept, u
 
     def _learn(
@@ -634,7 +620,6 @@ class StepPipeline:
         self.observer.reset(initial_drift)
         self.covariance.reset(initial_ratio)
         self._good_drift = initial_drift
-        self._dropped = False
         self.drift_std.reset(initial_ratio)
         if self.learner is not None:
             self.learner.restart()  # the delay line restarts: so does the map's prediction
@@ -653,7 +638,6 @@ class StepPipeline:
         no innovation or settled run spans the jump."""
         self.observer.reset(None)
         self.covariance.reset()
-        self._dropped = False
         self.drift_std.restart(steady=True)
         if self.learner is not None:
             self.learner.restart()
