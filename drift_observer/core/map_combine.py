@@ -158,11 +158,13 @@ class CombineWeight:
         self.lam, self.seen = lam, seen
         return out
 
-    def forget(self, lam: float) -> None:
-        """The evidence starts again (the observer or the map started again): λ is ``lam``
-        until new evidence."""
+    def forget(self, lam: float, *, restarted: bool = False) -> None:
+        """The evidence starts again (the map or, ``restarted``, the observer started again;
+        then its warm-up too): λ is ``lam`` until new evidence."""
         self.sums = [0.0, 0.0, 0.0, 0.0]
         self.lam = lam
+        if restarted:
+            self.seen = 0
 
     def restore(self, sums: list[float] | None, seen: int, lam: float) -> None:
         """Sums and samples seen from a checkpoint (None: none kept); λ from them, or ``lam``

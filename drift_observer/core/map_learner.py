@@ -269,8 +269,7 @@ class MapLearner:
         """The observer's θ̂ started again (reset): λ's evidence is forgotten; through the new
         start transient λ is :meth:`_start_weight` (eq. C). The map and the carried prediction
         are kept."""
-        self._weight.forget(self._start_weight())
-        self._weight.seen = 0
+        self._weight.forget(self._start_weight(), restarted=True)
 
     def _start_weight(self) -> float:
         """λ before any evidence (θ̂'s start transient): 1 for a map that has learned nodes
